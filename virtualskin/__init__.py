@@ -1,0 +1,7 @@
+"""virtualskin: external force estimation and localization on floating-base robots."""
+
+from __future__ import annotations
+
+__version__ = "0.1.0"
+
+__all__ = ["__version__"]
