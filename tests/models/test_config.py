@@ -37,7 +37,7 @@ def test_user_config_by_path(tmp_path):
 
 
 def test_unknown_robot_lists_builtins():
-    with pytest.raises(ModelError, match="built-ins: .*g1"):
+    with pytest.raises(ModelError, match=r"built-ins: .*g1"):
         load_config("no_such_robot")
 
 
@@ -45,7 +45,7 @@ def test_missing_urdf(tmp_path):
     path = tmp_path / "bad.toml"
     path.write_text(G1_TOML.replace('urdf = "erd://g1_description/urdf/g1_29dof_rev_1_0.urdf"',
                                     'urdf = "nowhere/robot.urdf"'))
-    with pytest.raises(ModelError, match="URDF 'nowhere/robot.urdf' does not exist"):
+    with pytest.raises(ModelError, match=r"URDF .nowhere/robot\.urdf. does not exist"):
         load_config(path)
 
 

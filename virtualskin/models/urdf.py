@@ -150,7 +150,7 @@ def repair_inertias(urdf_text: str) -> tuple[str, tuple[str, ...]]:
         moments = np.sort(np.linalg.eigvalsh(tensor))
         floor = mass * MIN_GYRATION_RADIUS**2
         delta = max(floor - moments[0], moments[2] - moments[0] - moments[1], 0.0)
-        if mass <= 0 or delta <= 0 or moments[0] > 1e-9 and moments[0] + moments[1] >= moments[2]:
+        if mass <= 0 or delta <= 0 or (moments[0] > 1e-9 and moments[0] + moments[1] >= moments[2]):
             continue
         for key, value in (("ixx", ixx + delta), ("iyy", iyy + delta), ("izz", izz + delta)):
             inertia.set(key, repr(float(value)))
