@@ -1,0 +1,1 @@
+"""Figures, PDF reports and the reproduction of the paper's figures."""
