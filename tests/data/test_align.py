@@ -1,0 +1,155 @@
+"""Resampling (linear, slerp, hold), sort windows, gaps, and chunk-by-chunk alignment."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from virtualskin.data.align import Aligner, StreamBuffer, hold, interpolate
+from virtualskin.models.conventions import quat_wxyz_to_matrix
+
+MS = 1_000_000
+
+
+def test_linear_signal_is_interpolated_exactly_and_nan_outside() -> None:
+    rng = np.random.default_rng(0)
+    samples = np.cumsum(rng.integers(1 * MS, 3 * MS, size=50)).astype(np.int64)
+    values = np.stack([2.0 * samples / 1e9 + 1.0, -0.5 * samples / 1e9], axis=1)
+    targets = np.sort(rng.integers(samples[0] - 5 * MS, samples[-1] + 5 * MS, size=200))
+    out = interpolate(samples, values, targets)
+    inside = (targets >= samples[0]) & (targets <= samples[-1])
+    np.testing.assert_allclose(out[inside, 0], 2.0 * targets[inside] / 1e9 + 1.0, rtol=1e-12)
+    np.testing.assert_allclose(out[inside, 1], -0.5 * targets[inside] / 1e9, rtol=1e-12)
+    assert np.isnan(out[~inside]).all()
+    np.testing.assert_array_equal(interpolate(samples, values, samples), values)
+
+
+def test_sinusoid_error_is_within_the_linear_interpolation_bound() -> None:
+    period_s, freq = 0.002, 3.0
+    samples = (np.arange(500) * period_s * 1e9).astype(np.int64)
+    signal = np.sin(2 * np.pi * freq * samples / 1e9)[:, None]
+    targets = samples[:-1] + int(0.37 * period_s * 1e9)
+    out = interpolate(samples, signal, targets)[:, 0]
+    exact = np.sin(2 * np.pi * freq * targets / 1e9)
+    bound = (2 * np.pi * freq) ** 2 * period_s**2 / 8  # max |f''| h² / 8
+    assert np.abs(out - exact).max() <= bound
+    assert np.abs(out - exact).max() > bound / 10  # the test can see an error
+
+
+def test_slerp_follows_a_constant_rate_rotation_exactly() -> None:
+    rate = 1.3  # rad/s about a fixed axis
+    axis = np.array([1.0, 2.0, -0.5]) / np.linalg.norm([1.0, 2.0, -0.5])
+
+    def quat_wxyz(t: np.ndarray) -> np.ndarray:
+        half = 0.5 * rate * t
+        return np.concatenate([np.cos(half)[:, None], np.sin(half)[:, None] * axis], axis=1)
+
+    samples = (np.arange(40) * 0.05e9).astype(np.int64)  # 20 Hz: 3.7° per step
+    values = np.concatenate([np.ones((40, 1)), quat_wxyz(samples / 1e9)], axis=1)
+    values[::3, 1:] *= -1  # the same rotations with the opposite sign
+    targets = samples[:-1] + int(0.021e9)
+    out = interpolate(samples, values, targets, quat_columns=(1,))
+    np.testing.assert_allclose(out[:, 0], 1.0)
+    np.testing.assert_allclose(quat_wxyz_to_matrix(out[:, 1:]),
+                               quat_wxyz_to_matrix(quat_wxyz(targets / 1e9)), atol=1e-12)
+    np.testing.assert_allclose(np.linalg.norm(out[:, 1:], axis=1), 1.0)
+    linear = interpolate(samples, values, targets)  # what plain lerp would do: wrong
+    assert np.abs(np.linalg.norm(linear[0::3, 1:], axis=1) - 1).max() > 0.5
+
+
+def test_hold_gives_the_last_value() -> None:
+    samples = np.array([10, 20, 30], dtype=np.int64)
+    values = np.array(["", "hand", ""], dtype=object)
+    out = hold(samples, values, np.array([5, 10, 19, 20, 29, 35], dtype=np.int64))
+    assert out.tolist() == ["", "", "", "hand", "hand", ""]
+
+
+def test_buffer_sorts_within_window_and_counts_late_duplicates_gaps() -> None:
+    buffer = StreamBuffer("s", 1, window_ns=5 * MS)
+    stamps = list(range(0, 100 * MS, MS))
+    stamps[10], stamps[12] = stamps[12], stamps[10]  # reordered within the window
+    del stamps[50:53]  # a gap of 3 samples
+    order = [*stamps[:60], 55 * MS, *stamps[60:]]  # a duplicate
+    for i, stamp in enumerate(order):
+        buffer.add(stamp, (stamp / 1e9,))
+        if i == 70:
+            buffer.finalize(final=False)
+            buffer.add(20 * MS + 1, (0.0,))  # older than the window: dropped
+    buffer.finalize(final=True)
+    assert np.all(np.diff(buffer.t) > 0)
+    np.testing.assert_array_equal(buffer.v[:, 0], buffer.t / 1e9)
+    stats = buffer.stats
+    assert (stats.reordered, stats.duplicates, stats.late) == (4, 1, 1)  # 2 swapped + dup + late
+    assert stats.gap_count == 1 and stats.missing == 3
+    assert stats.gaps[0] == (49 * MS, 53 * MS, 3)
+    assert stats.kept == 97
+
+
+def test_nan_and_zero_quaternions_are_counted() -> None:
+    buffer = StreamBuffer("imu", 5, window_ns=0, quat_columns=(1,))
+    buffer.add(1, (1.0, 1.0, 0.0, 0.0, 0.0))
+    buffer.add(2, (np.nan, 1.0, 0.0, 0.0, 0.0))
+    buffer.add(3, (1.0, 0.0, 0.0, 0.0, 0.0))  # zero quaternion
+    buffer.finalize(final=True)
+    assert buffer.stats.nan_count == 5 and buffer.stats.nan_first_ns == 2
+    assert buffer.stats.nan_columns == {0: 1, 1: 1, 2: 1, 3: 1, 4: 1}
+    assert np.isnan(buffer.v[2, 1:]).all()
+
+
+def _streams(window_ns: int) -> dict[str, StreamBuffer]:
+    return {"ref": StreamBuffer("ref", 1, window_ns), "a": StreamBuffer("a", 1, window_ns),
+            "opt": StreamBuffer("opt", 1, window_ns)}
+
+
+def _feed(streams: dict[str, StreamBuffer], aligner: Aligner, every: int | None
+          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    rows, a_values, opt_values = [], [], []
+    events = []
+    for k in range(2000):
+        events.append(("ref", 3 * MS + k * MS))
+        events.append(("a", 500_000 + k * MS))  # starts before, offset by half a period
+        if 100 <= k < 1500:
+            events.append(("opt", 200_000 + k * MS))
+    for i, (key, stamp) in enumerate(events):
+        streams[key].add(stamp, (2.0 * stamp / 1e9,))
+        if every and i % every == 0:
+            out = aligner.step(final=False)
+            if out is not None:
+                rows.append(out[0])
+                a_values.append(out[1]["a"])
+                opt_values.append(out[1]["opt"])
+    out = aligner.step(final=True)
+    if out is not None:
+        rows.append(out[0])
+        a_values.append(out[1]["a"])
+        opt_values.append(out[1]["opt"])
+    return np.concatenate(rows), np.concatenate(a_values), np.concatenate(opt_values)
+
+
+def test_chunked_alignment_equals_one_shot_and_trims_to_common_span() -> None:
+    one = _streams(2 * MS)
+    t_one, a_one, opt_one = _feed(one, Aligner(one, ["a"], "ref", None, 50 * MS), None)
+    many = _streams(2 * MS)
+    t_many, a_many, opt_many = _feed(many, Aligner(many, ["a"], "ref", None, 50 * MS), 97)
+    np.testing.assert_array_equal(t_one, t_many)
+    np.testing.assert_array_equal(a_one, a_many)
+    np.testing.assert_array_equal(opt_one, opt_many)
+    assert t_one[0] == 3 * MS and t_one[-1] == 500_000 + 1999 * MS - 500_000  # common span
+    np.testing.assert_allclose(a_one[:, 0], 2.0 * t_one / 1e9, rtol=1e-12)
+    covered = (t_one >= 100_200_000) & (t_one <= 1_499_200_000)
+    assert np.isnan(opt_one[~covered]).all() and not np.isnan(opt_one[covered]).any()
+    assert len(many["ref"].t) < 200  # only a carry-over is kept
+
+
+def test_uniform_clock() -> None:
+    streams = _streams(MS)
+    aligner = Aligner(streams, ["a", "ref"], None, 300.0, 50 * MS)
+    t, a, _ = _feed(streams, aligner, 50)
+    assert t[0] == 3 * MS
+    np.testing.assert_allclose(np.diff(t), 1e9 / 300, atol=1)
+    np.testing.assert_allclose(a[:, 0], 2.0 * t / 1e9, rtol=1e-12)
+
+
+def test_aligner_needs_one_clock() -> None:
+    with pytest.raises(ValueError, match="exactly one"):
+        Aligner({}, [], "ref", 100.0, 0)

@@ -1,0 +1,342 @@
+"""Time alignment: streams sorted within a window, resampled chunk by chunk onto one clock.
+
+Pure functions ``interpolate`` (linear, slerp for quaternion blocks) and ``hold`` (last
+value, for strings) resample samples onto target times. ``StreamBuffer`` collects one
+stream's samples as they arrive, sorts them within a bounded window (a sample older than
+the window behind the newest is dropped and counted), drops duplicated stamps, records
+gaps and NaN values, and keeps only a small carry-over once rows are emitted.
+``Aligner`` decides which rows of the reference clock every required stream already
+brackets and emits them; so a log of any length converts in bounded memory.
+
+Times are int64 nanoseconds (ROS stamps) throughout.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from virtualskin.models.conventions import quat_slerp
+
+IntArray = NDArray[np.int64]
+FloatArray = NDArray[np.float64]
+MAX_GAPS_KEPT = 100
+
+
+# --------------------------------------------------------------------------- resampling
+def _brackets(sample_ns: IntArray, target_ns: IntArray
+              ) -> tuple[NDArray[np.intp], FloatArray, NDArray[np.bool_]]:
+    """Left sample index, fraction in [0, 1] towards the next, and whether covered."""
+    n = len(sample_ns)
+    covered = (target_ns >= sample_ns[0]) & (target_ns <= sample_ns[-1]) if n else np.zeros(
+        len(target_ns), bool)
+    if n < 2:
+        return np.zeros(len(target_ns), np.intp), np.zeros(len(target_ns)), covered
+    left = np.clip(np.searchsorted(sample_ns, target_ns, side="right") - 1, 0, n - 2)
+    span = (sample_ns[left + 1] - sample_ns[left]).astype(np.float64)
+    frac = (target_ns - sample_ns[left]).astype(np.float64) / span
+    return left, np.clip(frac, 0.0, 1.0), covered
+
+
+def interpolate(sample_ns: IntArray, values: FloatArray, target_ns: IntArray,
+                quat_columns: Sequence[int] = ()) -> FloatArray:
+    """Values ``(m, k)`` at ``target_ns`` ``(m,)`` from sorted samples ``(n,)``, ``(n, k)``.
+
+    Linear between bracketing samples; the 4 columns from each index in ``quat_columns``
+    (a unit quaternion, either order) by slerp. Exact at sample times; NaN outside the
+    samples' span. A NaN sample makes the rows it brackets NaN (except at its neighbours'
+    own times).
+    """
+    sample_ns = np.asarray(sample_ns, dtype=np.int64)
+    target_ns = np.asarray(target_ns, dtype=np.int64)
+    values = np.asarray(values, dtype=np.float64)
+    m, k = len(target_ns), values.shape[1]
+    out = np.full((m, k), np.nan)
+    if len(sample_ns) == 0 or m == 0:
+        return out
+    left, frac, covered = _brackets(sample_ns, target_ns)
+    if len(sample_ns) == 1:
+        out[covered] = values[0]
+        return out
+    a, b = values[left], values[left + 1]
+    f = frac[:, None]
+    with np.errstate(invalid="ignore"):
+        result = a + f * (b - a)
+    for start in quat_columns:
+        cols = slice(start, start + 4)
+        qa, qb = a[:, cols], b[:, cols]
+        ok = np.isfinite(qa).all(1) & np.isfinite(qb).all(1)
+        ok &= (np.linalg.norm(qa, axis=1) > 1e-12) & (np.linalg.norm(qb, axis=1) > 1e-12)
+        quat = np.full((m, 4), np.nan)
+        if ok.any():
+            quat[ok] = quat_slerp(qa[ok], qb[ok], frac[ok])
+        result[:, cols] = quat
+    result = np.where(f == 0.0, a, np.where(f == 1.0, b, result))
+    out[covered] = result[covered]
+    return out
+
+
+def hold(sample_ns: IntArray, values: NDArray[np.object_], target_ns: IntArray,
+         default: object = "") -> NDArray[np.object_]:
+    """The last sample at or before each target time (``default`` before the first)."""
+    sample_ns = np.asarray(sample_ns, dtype=np.int64)
+    target_ns = np.asarray(target_ns, dtype=np.int64)
+    out = np.full(len(target_ns), default, dtype=object)
+    if len(sample_ns) == 0:
+        return out
+    index = np.searchsorted(sample_ns, target_ns, side="right") - 1
+    seen = index >= 0
+    out[seen] = values[index[seen]]
+    return out
+
+
+# --------------------------------------------------------------------------- streams
+@dataclass
+class StreamStats:
+    """What a stream buffer saw: counts of received, kept, duplicated (same stamp), late
+    (older than the sort window, dropped), reordered (sorted back) and zero-stamp (log time
+    used) samples, gaps (start, end [ns], estimated missing samples) and NaN values."""
+
+    received: int = 0
+    kept: int = 0
+    duplicates: int = 0
+    late: int = 0
+    reordered: int = 0
+    zero_stamps: int = 0
+    first_ns: int | None = None
+    last_ns: int | None = None
+    period_ns: float | None = None
+    gap_count: int = 0
+    missing: int = 0
+    gaps: list[tuple[int, int, int]] = field(default_factory=list)
+    nan_count: int = 0
+    nan_first_ns: int | None = None
+    nan_columns: dict[int, int] = field(default_factory=dict)
+
+    @property
+    def rate_hz(self) -> float:
+        """Mean rate of kept samples over their span [Hz]."""
+        if self.first_ns is None or self.last_ns is None or self.last_ns <= self.first_ns:
+            return 0.0
+        return (self.kept - 1) / ((self.last_ns - self.first_ns) / 1e9)
+
+
+class StreamBuffer:
+    """One stream's samples: sorted within ``window_ns``, final up to a horizon.
+
+    ``width``: values per sample (0 for a text stream). ``quat_columns``: start columns of
+    quaternion blocks (a zero or non-finite quaternion counts as NaN values).
+    """
+
+    def __init__(self, key: str, width: int, window_ns: int,
+                 quat_columns: Sequence[int] = ()) -> None:
+        self.key = key
+        self.width = width
+        self.text = width == 0
+        self.window_ns = window_ns
+        self.quat_columns = tuple(quat_columns)
+        self.stats = StreamStats()
+        self.t: IntArray = np.empty(0, np.int64)
+        self.v: NDArray = (np.empty(0, dtype=object) if self.text
+                           else np.empty((0, width), np.float64))
+        self.max_seen: int | None = None
+        self.last_final: int | None = None
+        self._pending_t: list[int] = []
+        self._pending_v: list[object] = []
+
+    def add(self, stamp_ns: int, row: object) -> None:
+        """Take one sample (any order; late ones are dropped at finalization)."""
+        self._pending_t.append(stamp_ns)
+        self._pending_v.append(row)
+        self.stats.received += 1
+        if self.max_seen is None or stamp_ns > self.max_seen:
+            self.max_seen = stamp_ns
+        elif stamp_ns < self.max_seen:
+            self.stats.reordered += 1
+
+    def finalize(self, final: bool) -> None:
+        """Move pending samples older than the window (all when ``final``) into order."""
+        if not self._pending_t:
+            return
+        stamps = np.asarray(self._pending_t, dtype=np.int64)
+        if final:
+            ready = np.ones(len(stamps), bool)
+        else:
+            assert self.max_seen is not None
+            ready = stamps <= self.max_seen - self.window_ns
+        if not ready.any():
+            return
+        picked = np.flatnonzero(ready)
+        t_new = stamps[picked]
+        rows = [self._pending_v[i] for i in picked]
+        keep = np.flatnonzero(~ready)
+        self._pending_t = [self._pending_t[i] for i in keep]
+        self._pending_v = [self._pending_v[i] for i in keep]
+        order = np.argsort(t_new, kind="stable")
+        t_new = t_new[order]
+        if self.text:
+            v_new = np.empty(len(rows), dtype=object)
+            v_new[:] = [rows[i] for i in order]
+        else:
+            v_new = np.asarray(rows, dtype=np.float64).reshape(len(rows), self.width)[order]
+        stats = self.stats
+        fresh = np.ones(len(t_new), bool)
+        fresh[1:] = t_new[1:] != t_new[:-1]
+        stats.duplicates += int((~fresh).sum())
+        if self.last_final is not None:
+            stats.duplicates += int((t_new == self.last_final).sum())
+            stats.late += int((t_new < self.last_final).sum())
+            fresh &= t_new > self.last_final
+        t_new, v_new = t_new[fresh], v_new[fresh]
+        if not len(t_new):
+            return
+        if not self.text:
+            self._check_values(t_new, v_new)
+        self._gaps(t_new)
+        self.t = np.concatenate([self.t, t_new])
+        self.v = np.concatenate([self.v, v_new])
+        stats.kept += len(t_new)
+        if stats.first_ns is None:
+            stats.first_ns = int(t_new[0])
+        stats.last_ns = int(t_new[-1])
+        self.last_final = int(t_new[-1])
+
+    def _check_values(self, t_new: IntArray, v_new: FloatArray) -> None:
+        bad = ~np.isfinite(v_new)
+        for start in self.quat_columns:
+            cols = slice(start, start + 4)
+            with np.errstate(invalid="ignore"):
+                zero = ~(np.linalg.norm(v_new[:, cols], axis=1) > 1e-12)
+            bad[:, cols] |= zero[:, None]
+        if not bad.any():
+            return
+        v_new[bad] = np.nan
+        stats = self.stats
+        stats.nan_count += int(bad.sum())
+        first = int(t_new[np.flatnonzero(bad.any(1))[0]])
+        if stats.nan_first_ns is None or first < stats.nan_first_ns:
+            stats.nan_first_ns = first
+        for col in np.flatnonzero(bad.any(0)):
+            stats.nan_columns[int(col)] = stats.nan_columns.get(int(col), 0) + int(
+                bad[:, col].sum())
+
+    def _gaps(self, t_new: IntArray) -> None:
+        stats = self.stats
+        times = t_new if self.last_final is None else np.concatenate([[self.last_final], t_new])
+        if len(times) < 2:
+            return
+        dts = np.diff(times)
+        if stats.period_ns is None:
+            if len(dts) < 10 and self.last_final is None:
+                return
+            stats.period_ns = float(np.median(dts[:1000]))
+        period = stats.period_ns
+        if not period or period <= 0:
+            return
+        big = np.flatnonzero(dts > 1.5 * period)
+        for i in big:
+            missing = max(1, round(float(dts[i]) / period) - 1)
+            stats.gap_count += 1
+            stats.missing += missing
+            if len(stats.gaps) < MAX_GAPS_KEPT:
+                stats.gaps.append((int(times[i]), int(times[i + 1]), missing))
+
+    def trim(self, before_ns: int) -> None:
+        """Forget samples no longer needed for rows after ``before_ns`` (keep the bracket)."""
+        if not len(self.t):
+            return
+        start = max(0, int(np.searchsorted(self.t, before_ns, side="right")) - 1)
+        if start:
+            self.t = self.t[start:]
+            self.v = self.v[start:]
+
+    def resample(self, target_ns: IntArray) -> NDArray:
+        """This stream at ``target_ns``: interpolated, or held for text."""
+        if self.text:
+            return hold(self.t, self.v, target_ns)
+        return interpolate(self.t, self.v, target_ns, self.quat_columns)
+
+
+# --------------------------------------------------------------------------- the aligner
+class Aligner:
+    """Emits rows on the reference clock as soon as every required stream brackets them.
+
+    ``reference``: key of the stream whose stamps are the clock, or None with ``rate_hz``
+    for a uniform clock starting where all required streams have begun. Optional streams
+    that are still active (their newest sample within ``idle_ns`` of the newest overall)
+    hold emission back too; idle ones give NaN past their last sample.
+    """
+
+    def __init__(self, streams: Mapping[str, StreamBuffer], required: Sequence[str],
+                 reference: str | None, rate_hz: float | None, idle_ns: int) -> None:
+        if (reference is None) == (rate_hz is None):
+            raise ValueError("give exactly one of reference and rate_hz")
+        self.streams = dict(streams)
+        self.required = list(dict.fromkeys([*required, *([reference] if reference else [])]))
+        self.reference = reference
+        self.rate_hz = rate_hz
+        self.idle_ns = idle_ns
+        self.last_row_ns: int | None = None
+        self.first_row_ns: int | None = None
+        self._grid_start: int | None = None
+        self._grid_next = 0
+
+    def start_ns(self) -> int | None:
+        """The first time every required stream covers (None until all have samples)."""
+        firsts = [self.streams[k].stats.first_ns for k in self.required]
+        if any(f is None for f in firsts):
+            return None
+        return max(f for f in firsts if f is not None)
+
+    def step(self, final: bool) -> tuple[IntArray, dict[str, NDArray]] | None:
+        """Finalize what the sort windows allow and emit the rows now computable."""
+        seen = [s.max_seen for s in self.streams.values() if s.max_seen is not None]
+        newest = max(seen) if seen else 0
+        for stream in self.streams.values():  # an idle stream cannot fill its window: flush
+            idle = stream.max_seen is not None and stream.max_seen < newest - self.idle_ns
+            stream.finalize(final or idle)
+        start = self.start_ns()
+        if start is None:
+            return None
+        limit = min(self.streams[k].last_final or 0 for k in self.required)
+        if not final:
+            for key, stream in self.streams.items():
+                if key in self.required or stream.max_seen is None:
+                    continue
+                if stream.max_seen >= newest - self.idle_ns:
+                    limit = min(limit, stream.last_final if stream.last_final is not None
+                                else start - 1)
+        times = self._targets(start, limit)
+        if not len(times):
+            return None
+        blocks = {key: stream.resample(times) for key, stream in self.streams.items()}
+        self.last_row_ns = int(times[-1])
+        if self.first_row_ns is None:
+            self.first_row_ns = int(times[0])
+        for stream in self.streams.values():
+            stream.trim(self.last_row_ns)
+        return times, blocks
+
+    def _targets(self, start: int, limit: int) -> IntArray:
+        if limit < start:
+            return np.empty(0, np.int64)
+        if self.reference is not None:
+            t = self.streams[self.reference].t
+            keep = (t >= start) & (t <= limit)
+            if self.last_row_ns is not None:
+                keep &= t > self.last_row_ns
+            return t[keep]
+        assert self.rate_hz is not None
+        if self._grid_start is None:
+            self._grid_start = start
+        last = int(np.floor((limit - self._grid_start) * self.rate_hz / 1e9 + 1e-9))
+        if last < self._grid_next:
+            return np.empty(0, np.int64)
+        k = np.arange(self._grid_next, last + 1, dtype=np.float64)
+        times = self._grid_start + np.round(k * (1e9 / self.rate_hz)).astype(np.int64)
+        times = times[times <= limit]
+        self._grid_next += len(times)
+        return times

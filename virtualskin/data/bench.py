@@ -1,0 +1,217 @@
+"""Benchmarks of the log tool chain: LogWriter µs/message, and convert speed and peak memory
+against a plain rosbags AnyReader + deserialize + DataFrame loop, at two log lengths.
+
+Each conversion runs in a fresh subprocess so that its peak resident memory
+(``ru_maxrss``) is its own; the figure reported is the peak above the memory the process
+held once its imports were done (``rss_peak_mb``).
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+from virtualskin.errors import DataError
+
+
+@dataclass(frozen=True)
+class RunFigures:
+    """One measured run: messages handled, wall and CPU time [s], messages per wall
+    second and per CPU second (steadier on a busy machine), peak memory [MB]."""
+
+    messages: int
+    seconds: float
+    cpu_seconds: float
+    messages_per_s: float
+    messages_per_cpu_s: float
+    rss_peak_mb: float
+
+
+@dataclass(frozen=True)
+class ConvertBench:
+    """Convert vs the AnyReader loop on one synthetic MCAP of ``log_seconds`` at 1 kHz."""
+
+    log_seconds: float
+    log_mb: float
+    convert: RunFigures
+    anyreader_loop: RunFigures
+
+
+@dataclass(frozen=True)
+class BenchReport:
+    """All figures of ``convert_bench``."""
+
+    writer_us_per_message: dict[str, float]
+    runs: tuple[ConvertBench, ...]
+
+    def lines(self) -> list[str]:
+        """Human-readable report."""
+        out = ["LogWriter, CPU µs per message (standard types, g1 joint states): " + ", ".join(
+            f"{fmt} {us:.1f}" for fmt, us in self.writer_us_per_message.items())]
+        out.append(f"{'log':>6} {'size':>7} | {'convert: msg/s':>14} {'msg/cpu-s':>9} "
+                   f"{'peak MB':>7} | {'AnyReader loop: msg/s':>21} {'msg/cpu-s':>9} "
+                   f"{'peak MB':>7}")
+        for run in self.runs:
+            c, a = run.convert, run.anyreader_loop
+            out.append(f"{run.log_seconds:>4.0f} s {run.log_mb:>5.1f}MB | "
+                       f"{c.messages_per_s:>14.0f} {c.messages_per_cpu_s:>9.0f} "
+                       f"{c.rss_peak_mb:>7.1f} | {a.messages_per_s:>21.0f} "
+                       f"{a.messages_per_cpu_s:>9.0f} {a.rss_peak_mb:>7.1f}")
+        return out
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready form."""
+        return asdict(self)
+
+
+def writer_bench(messages: int = 20_000, workdir: Path | None = None) -> dict[str, float]:
+    """CPU µs per ``LogWriter.write`` for each format, on a mix like the simulator's."""
+    import numpy as np
+
+    from virtualskin.data.logwriter import LogWriter
+
+    names = [f"joint_{i}_joint" for i in range(29)]
+    header = {"stamp": {"sec": 1, "nanosec": 0}, "frame_id": "pelvis"}
+    vec = {"x": 1.0, "y": 2.0, "z": 3.0}
+    quat = {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}
+    mix: list[tuple[str, str, dict[str, Any]]] = [
+        ("/joint_states", "sensor_msgs/msg/JointState", {
+            "header": header, "name": names, "position": np.zeros(29),
+            "velocity": np.zeros(29), "effort": np.zeros(29)}),
+        ("/ft/left_foot", "geometry_msgs/msg/WrenchStamped",
+         {"header": header, "wrench": {"force": vec, "torque": vec}}),
+        ("/imu", "sensor_msgs/msg/Imu", {"header": header, "orientation": quat,
+                                         "angular_velocity": vec, "linear_acceleration": vec}),
+        ("/odom", "nav_msgs/msg/Odometry", {
+            "header": header, "child_frame_id": "pelvis",
+            "pose": {"pose": {"position": vec, "orientation": quat}},
+            "twist": {"twist": {"linear": vec, "angular": vec}}}),
+        ("/truth/contact_point", "geometry_msgs/msg/PointStamped", {"header": header,
+                                                                    "point": vec}),
+        ("/truth/contact_link", "std_msgs/msg/String", {"data": "torso_link"}),
+    ]
+    out: dict[str, float] = {}
+    with tempfile.TemporaryDirectory(dir=workdir) as tmp:
+        for fmt, name in (("mcap", "w.mcap"), ("rosbag2", "w2"), ("bag", "w.bag")):
+            with LogWriter(Path(tmp) / name, fmt) as writer:  # type: ignore[arg-type]
+                rounds = max(1, messages // len(mix))
+                started = time.process_time()
+                for i in range(rounds):
+                    for topic, msgtype, msg in mix:
+                        writer.write(topic, msgtype, i * 1_000_000, msg)
+                elapsed = time.process_time() - started
+            out[fmt] = elapsed / (rounds * len(mix)) * 1e6
+    return out
+
+
+def convert_bench(seconds: float = 60.0, lengths: Sequence[float] | None = None,
+                  workdir: Path | None = None, robot: str = "g1") -> BenchReport:
+    """Convert synthetic MCAP logs of ``lengths`` seconds (default: seconds/2 and seconds)
+    at 1 kHz and time a plain AnyReader loop over the same files."""
+    from virtualskin.data.synthetic import write_synthetic_log
+    from virtualskin.models.robot import RobotModel
+
+    lengths = tuple(lengths) if lengths else (seconds / 2, seconds)
+    joints = RobotModel.load(robot).joint_names
+    runs = []
+    writer = writer_bench(workdir=workdir)
+    with tempfile.TemporaryDirectory(dir=workdir) as tmp:
+        for length in lengths:
+            log = write_synthetic_log(Path(tmp) / f"bench_{length:g}s.mcap", joints,
+                                      seconds=length)
+            size_mb = log.stat().st_size / 1e6
+            convert = _child("convert", log, Path(tmp) / f"ds_{length:g}", robot)
+            loop = _child("anyreader", log, None, robot)
+            runs.append(ConvertBench(length, size_mb, convert, loop))
+    return BenchReport(writer, tuple(runs))
+
+
+def _child(kind: str, log: Path, output: Path | None, robot: str) -> RunFigures:
+    args = json.dumps({"kind": kind, "log": str(log),
+                       "output": None if output is None else str(output), "robot": robot})
+    proc = subprocess.run([sys.executable, "-m", "virtualskin.data.bench", args],
+                          capture_output=True, text=True, check=False)
+    if proc.returncode != 0:
+        raise DataError(f"benchmark child '{kind}' failed: {proc.stderr.strip()[-500:]}")
+    figures = json.loads(proc.stdout.strip().splitlines()[-1])
+    return RunFigures(**figures)
+
+
+def _run_child(spec: dict[str, Any]) -> RunFigures:
+    import resource
+
+    import pandas as pd  # noqa: F401 - imported before the baseline measure
+    import pyarrow.parquet  # noqa: F401
+
+    from virtualskin.data.convert import convert_log
+    from virtualskin.models.robot import RobotModel
+
+    model = RobotModel.load(spec["robot"])
+    from rosbags.highlevel import AnyReader  # noqa: F401
+
+    base_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    cpu_started = time.process_time()
+    started = time.perf_counter()
+    if spec["kind"] == "convert":
+        result = convert_log(spec["log"], model, spec["output"], overwrite=True)
+        messages = result.messages
+    else:
+        messages = anyreader_loop(Path(spec["log"]))
+    elapsed = time.perf_counter() - started
+    cpu = time.process_time() - cpu_started
+    peak_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return RunFigures(messages, elapsed, cpu, messages / elapsed, messages / max(cpu, 1e-9),
+                      (peak_kb - base_kb) / 1024)
+
+
+def anyreader_loop(path: Path) -> int:
+    """The plain approach: rosbags' AnyReader, deserialize every message, collect the numbers
+    per topic into lists, build one DataFrame per topic. Returns the messages read."""
+    import numpy as np
+    import pandas as pd
+    from rosbags.highlevel import AnyReader
+
+    def stamp(m: Any) -> int:
+        return int(m.header.stamp.sec) * 1_000_000_000 + int(m.header.stamp.nanosec)
+
+    def vec(v: Any) -> list[float]:
+        return [v.x, v.y, v.z]
+
+    def quat(q: Any) -> list[float]:
+        return [q.w, q.x, q.y, q.z]
+
+    extract = {
+        "sensor_msgs/msg/JointState": lambda m: [stamp(m), *np.concatenate(
+            [m.position, m.velocity, m.effort])],
+        "geometry_msgs/msg/WrenchStamped": lambda m: [stamp(m), *vec(m.wrench.force),
+                                                      *vec(m.wrench.torque)],
+        "sensor_msgs/msg/Imu": lambda m: [stamp(m), *vec(m.linear_acceleration),
+                                          *vec(m.angular_velocity), *quat(m.orientation)],
+        "nav_msgs/msg/Odometry": lambda m: [stamp(m), *vec(m.pose.pose.position),
+                                            *quat(m.pose.pose.orientation),
+                                            *vec(m.twist.twist.linear),
+                                            *vec(m.twist.twist.angular)],
+        "geometry_msgs/msg/PointStamped": lambda m: [stamp(m), *vec(m.point)],
+        "std_msgs/msg/String": lambda m: [m.data],
+    }
+    rows: dict[str, list[list[Any]]] = {}
+    count = 0
+    with AnyReader([path]) as reader:
+        for connection, _, raw in reader.messages():
+            msg = reader.deserialize(raw, connection.msgtype)
+            rows.setdefault(connection.topic, []).append(extract[connection.msgtype](msg))
+            count += 1
+    frames = {topic: pd.DataFrame(values) for topic, values in rows.items()}
+    assert sum(len(f) for f in frames.values()) == count
+    return count
+
+
+if __name__ == "__main__":
+    print(json.dumps(asdict(_run_child(json.loads(sys.argv[1])))))

@@ -1,0 +1,436 @@
+"""Convert a robot log into a dataset: ``signals.parquet`` on one clock plus ``meta.json``.
+
+``convert_log`` streams the log once: every message of a mapped topic is turned into a
+row of its stream (``topicmap``), stamped with its header stamp (log time when it has no
+header or a zero stamp), sorted within a bounded window and resampled onto the reference
+clock chunk by chunk (``align``); each chunk is written as a Parquet row group. Memory is
+bounded by the chunk size, not the log length. The dataset is written into a temporary
+folder next to the target and renamed into place at the end, so a failure or an interrupt
+leaves no dataset. The schema is in docs/dataset.md.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import shutil
+import struct
+import tempfile
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from virtualskin.data.align import Aligner, StreamBuffer
+from virtualskin.data.logreader import LogReader, open_log
+from virtualskin.data.topicmap import (
+    Extractor,
+    StreamSpec,
+    TopicMap,
+    build_extractor,
+    load_topic_map,
+    stream_specs,
+)
+from virtualskin.errors import DataError
+
+if TYPE_CHECKING:
+    from virtualskin.models.robot import RobotModel
+
+DATASET_FORMAT = "virtualskin-dataset"
+DATASET_FORMAT_VERSION = 1
+SIGNALS_FILE = "signals.parquet"
+META_FILE = "meta.json"
+
+
+@dataclass(frozen=True)
+class ConvertResult:
+    """What a conversion produced: the dataset folder, its row count and span [s], the
+    number of log messages read, the warnings it printed and its metadata."""
+
+    path: Path
+    rows: int
+    duration_s: float
+    messages: int
+    warnings: tuple[str, ...]
+    meta: dict[str, Any]
+
+
+def convert_log(
+    log: str | Path,
+    robot: RobotModel | str | Path,
+    output: str | Path,
+    *,
+    reference: str | None = None,
+    rate_hz: float | None = None,
+    topic_map: TopicMap | str | Path | None = None,
+    salvage: bool = False,
+    allow_nan: bool = False,
+    overwrite: bool = False,
+    sort_window_s: float = 0.5,
+    chunk_messages: int = 20_000,
+    progress: Callable[[float], None] | None = None,
+) -> ConvertResult:
+    """Convert ``log`` (MCAP, ROS 1 bag, ROS 2 bag) for ``robot`` into dataset ``output``.
+
+    ``reference``: topic whose stamps are the clock (default: the joint states);
+    ``rate_hz``: a uniform clock instead [Hz]. ``topic_map``: a ``TopicMap`` or a TOML
+    path. ``salvage``: convert the readable part of a truncated log. ``allow_nan``: keep
+    NaN (and non-finite) values as NaN instead of failing. ``overwrite``: replace an
+    existing dataset. ``sort_window_s``: how far out of order (by stamp) messages may
+    arrive and still be sorted in [s]. ``progress``: called with the fraction read.
+    """
+    from virtualskin.models.robot import RobotModel
+
+    log, output = Path(log), Path(output)
+    if rate_hz is not None and reference is not None:
+        raise DataError("give a reference topic or a rate, not both")
+    if rate_hz is not None and not (math.isfinite(rate_hz) and rate_hz > 0):
+        raise DataError(f"rate must be a positive number of Hz, got {rate_hz}")
+    if output.exists() and not overwrite:
+        raise DataError(f"dataset {output} exists already (pass --overwrite to replace it)")
+    model = robot if isinstance(robot, RobotModel) else RobotModel.load(robot)
+    tmap = (load_topic_map(topic_map) if isinstance(topic_map, (str, Path)) else topic_map)
+    output.parent.mkdir(parents=True, exist_ok=True)
+    with open_log(log, salvage=salvage) as reader:
+        job = _Conversion(reader, model, tmap, reference, rate_hz, allow_nan,
+                          int(sort_window_s * 1e9), chunk_messages, progress)
+        tmpdir = Path(tempfile.mkdtemp(prefix=f".{output.name}.", suffix=".partial",
+                                       dir=output.parent))
+        try:
+            meta = job.run(tmpdir / SIGNALS_FILE)
+            meta["source"]["sha256"] = sha256_of(log)
+            (tmpdir / META_FILE).write_text(json.dumps(meta, indent=2, allow_nan=False) + "\n")
+            _move_into_place(tmpdir, output)
+        except BaseException:
+            shutil.rmtree(tmpdir, ignore_errors=True)
+            raise
+    return ConvertResult(output, meta["clock"]["rows"], meta["clock"]["duration_s"],
+                         job.messages, tuple(job.warnings), meta)
+
+
+def _move_into_place(built: Path, output: Path) -> None:
+    if not output.exists():
+        os.replace(built, output)
+        return
+    old = Path(tempfile.mkdtemp(prefix=f".{output.name}.", suffix=".old", dir=output.parent))
+    os.replace(output, old / output.name)
+    try:
+        os.replace(built, output)
+    except BaseException:
+        os.replace(old / output.name, output)
+        raise
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def sha256_of(path: Path) -> str:
+    """SHA-256 of a log file, or of a bag folder's files (names and contents, sorted)."""
+    digest = hashlib.sha256()
+    files = sorted(p for p in path.rglob("*") if p.is_file()) if path.is_dir() else [path]
+    for file in files:
+        if path.is_dir():
+            digest.update(str(file.relative_to(path)).encode() + b"\0")
+        with file.open("rb") as stream:
+            for block in iter(lambda: stream.read(1 << 20), b""):
+                digest.update(block)
+    return digest.hexdigest()
+
+
+class _Conversion:
+    """One conversion's state: streams, extractors, the aligner and the Parquet writer."""
+
+    def __init__(self, reader: LogReader, model: RobotModel, tmap: TopicMap | None,
+                 reference: str | None, rate_hz: float | None, allow_nan: bool,
+                 window_ns: int, chunk_messages: int,
+                 progress: Callable[[float], None] | None) -> None:
+        self.reader = reader
+        self.model = model
+        self.config = model.config
+        self.tmap = tmap
+        self.rate_hz = rate_hz
+        self.allow_nan = allow_nan
+        self.chunk_messages = max(1000, chunk_messages)
+        self.progress = progress
+        self.warnings: list[str] = []
+        self.messages = 0
+        self.rows = 0
+        self.payload: tuple[int, str] | None = None
+        topics = reader.topics
+        specs = stream_specs(self.config, model.joint_names, tmap)
+        missing = [s for s in specs if s.required and s.topic not in topics]
+        if missing:
+            what = "; ".join(f"{s.topic} ({s.key})" for s in missing)
+            listed = ", ".join(f"{t} [{i.msgtype}]" for t, i in sorted(topics.items()))
+            raise DataError(f"{reader.path} lacks topics the robot {self.config.name} needs: "
+                            f"{what}; topics in the log: {listed or '(none)'}; map others "
+                            "with --topic-map")
+        self.specs = [s for s in specs if s.topic in topics]
+        self.payload_spec = next((s for s in self.specs if s.key == "truth.payload"), None)
+        self.payload_extractor = (
+            build_extractor(self.payload_spec, topics[self.payload_spec.topic], reader)
+            if self.payload_spec is not None else None)
+        self.column_specs = [s for s in self.specs if s.key != "truth.payload"]
+        self.extractors: dict[str, Extractor] = {
+            s.key: build_extractor(s, topics[s.topic], reader, model.joint_names)
+            for s in self.column_specs}
+        self.buffers = {
+            s.key: StreamBuffer(s.key, self.extractors[s.key].width, window_ns, s.quat_columns)
+            for s in self.column_specs}
+        self.reference_key = self._reference_key(reference)
+        required = [s.key for s in self.column_specs if s.required]
+        self.aligner = Aligner(self.buffers, required, self.reference_key, rate_hz,
+                               idle_ns=2 * window_ns + 2_000_000_000)
+        self.handlers: dict[str, list[tuple[Extractor, StreamBuffer]]] = {}
+        for s in self.column_specs:
+            self.handlers.setdefault(s.topic, []).append(
+                (self.extractors[s.key], self.buffers[s.key]))
+
+    def _reference_key(self, reference: str | None) -> str | None:
+        if self.rate_hz is not None:
+            return None
+        if reference is None:
+            return "joints"
+        for spec in self.column_specs:
+            if spec.topic == reference and spec.kind != "text":
+                return spec.key
+        choices = ", ".join(dict.fromkeys(s.topic for s in self.column_specs if s.kind != "text"))
+        raise DataError(f"reference topic '{reference}' is not one of the converted streams' "
+                        f"topics; choices: {choices}")
+
+    # ---------------------------------------------------------------- the pass
+    def run(self, parquet_path: Path) -> dict[str, Any]:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        fields = [pa.field("t", pa.float64()), pa.field("stamp_ns", pa.int64())]
+        for spec in self.column_specs:
+            kind = pa.string() if spec.kind == "text" else pa.float64()
+            fields.extend(pa.field(c, kind) for c in spec.columns)
+        self.schema = pa.schema(fields)
+        self.writer = pq.ParquetWriter(parquet_path, self.schema, compression="zstd")
+        try:
+            self._read()
+            self._emit(final=True)
+        finally:
+            self.writer.close()
+        self._check()
+        return self._meta()
+
+    def _read(self) -> None:
+        handlers = self.handlers
+        topics = set(handlers)
+        if self.payload_spec is not None:
+            topics.add(self.payload_spec.topic)
+        payload_topic = self.payload_spec.topic if self.payload_spec else None
+        chunk = self.chunk_messages
+        count = 0
+        for raw in self.reader.messages(topics):
+            count += 1
+            entries = handlers.get(raw.topic)
+            if entries is not None:
+                for extractor, buffer in entries:
+                    try:
+                        stamp, row = extractor(raw)
+                    except (ValueError, struct.error, IndexError, UnicodeDecodeError) as err:
+                        raise DataError(f"a {raw.msgtype} message on {raw.topic} at log time "
+                                        f"{raw.log_time_ns} ns cannot be decoded: {err}"
+                                        ) from err
+                    if stamp is None:
+                        stamp = raw.log_time_ns
+                    elif stamp == 0:
+                        stamp = raw.log_time_ns
+                        buffer.stats.zero_stamps += 1
+                    buffer.add(stamp, row)
+            if raw.topic == payload_topic and self.payload_extractor is not None:
+                self.payload = (raw.log_time_ns, str(self.payload_extractor(raw)[1]))
+            if count % chunk == 0:
+                self._emit(final=False)
+                if self.progress is not None:
+                    self.progress(self.reader.progress)
+        self.messages = count
+        if self.progress is not None:
+            self.progress(1.0)
+
+    def _nan_pending(self) -> bool:
+        return not self.allow_nan and any(b.stats.nan_count for b in self.buffers.values())
+
+    def _emit(self, final: bool) -> None:
+        import pyarrow as pa
+
+        out = self.aligner.step(final)
+        if out is None or self._nan_pending():
+            return
+        times, blocks = out
+        first = self.aligner.first_row_ns
+        assert first is not None
+        arrays: dict[str, Any] = {"t": (times - first) / 1e9, "stamp_ns": times}
+        for spec in self.column_specs:
+            block = blocks[spec.key]
+            if spec.kind == "text":
+                arrays[spec.columns[0]] = block
+                continue
+            for i, column in enumerate(spec.columns):
+                arrays[column] = block[:, i]
+        if "truth.px" in arrays:
+            no_force = np.zeros(len(times), bool)
+            if "truth.fx" in arrays:
+                force = np.stack([arrays[c] for c in ("truth.fx", "truth.fy", "truth.fz")], 1)
+                no_force |= np.all(force == 0.0, axis=1)
+            if "truth.link" in arrays:
+                no_force |= arrays["truth.link"] == ""
+            for c in ("truth.px", "truth.py", "truth.pz"):
+                arrays[c] = np.where(no_force, np.nan, arrays[c])
+        table = pa.Table.from_arrays(
+            [pa.array(arrays[f.name], type=f.type) for f in self.schema], schema=self.schema)
+        self.writer.write_table(table)
+        self.rows += len(times)
+
+    # ---------------------------------------------------------------- checks and meta
+    def _log_start(self) -> int:
+        firsts = [b.stats.first_ns for b in self.buffers.values() if b.stats.first_ns is not None]
+        return min(firsts) if firsts else 0
+
+    def _check(self) -> None:
+        empty = [s for s in self.column_specs if s.required and not self.buffers[s.key].stats.kept]
+        if empty:
+            raise DataError(f"{self.reader.path}: no usable messages on "
+                            + ", ".join(f"{s.topic} ({s.key})" for s in empty))
+        start = self._log_start()
+        if self._nan_pending():
+            total = sum(b.stats.nan_count for b in self.buffers.values())
+            first = min(b.stats.nan_first_ns for b in self.buffers.values()
+                        if b.stats.nan_first_ns is not None)
+            per_column = []
+            for spec in self.column_specs:
+                for col, n in sorted(self.buffers[spec.key].stats.nan_columns.items()):
+                    per_column.append(f"{spec.columns[col]} ({n})")
+            shown = ", ".join(per_column[:6]) + (", ..." if len(per_column) > 6 else "")
+            raise DataError(f"{total} NaN or non-numeric values in {self.reader.path}: {shown}; "
+                            f"the first at {(first - start) / 1e9:.3f} s into the log (stamp "
+                            f"{first} ns); pass --allow-nan to keep them as NaN")
+        if self.rows == 0:
+            spans = ", ".join(
+                f"{k} [{((self.buffers[k].stats.first_ns or 0) - start) / 1e9:.3f}, "
+                f"{((self.buffers[k].stats.last_ns or 0) - start) / 1e9:.3f}] s"
+                for k in self.aligner.required)
+            raise DataError(f"{self.reader.path}: the required streams never overlap in time "
+                            f"({spans})")
+        for spec in self.column_specs:
+            stats = self.buffers[spec.key].stats
+            extractor = self.extractors[spec.key]
+            if not stats.kept:
+                self.warnings.append(f"{spec.topic} ({spec.key}) has no messages; its columns "
+                                     "are NaN")
+            if stats.zero_stamps:
+                self.warnings.append(f"{spec.topic} ({spec.key}): {stats.zero_stamps} messages "
+                                     "have a zero header stamp; their log time was used")
+            if extractor.stamp_source == "log_time" and spec.kind != "text":
+                self.warnings.append(f"{spec.topic} ({spec.key}) has no header stamp; log time "
+                                     "is used as its clock")
+            if stats.gap_count:
+                self.warnings.append(f"{spec.topic} ({spec.key}): {stats.gap_count} gaps, about "
+                                     f"{stats.missing} samples missing (see meta.json gaps)")
+            if stats.late:
+                self.warnings.append(f"{spec.topic} ({spec.key}): {stats.late} messages arrived "
+                                     "more than the sort window late and were dropped")
+            if stats.duplicates:
+                self.warnings.append(f"{spec.topic} ({spec.key}): {stats.duplicates} duplicated "
+                                     "stamps dropped")
+        if self.reader.truncation is not None:
+            self.warnings.append("salvaged: " + self.reader.truncation.describe())
+
+    def _meta(self) -> dict[str, Any]:
+        from virtualskin import __version__
+
+        first = self.aligner.first_row_ns or 0
+        last = self.aligner.last_row_ns or first
+
+        def rel(ns: int | None) -> float | None:
+            return None if ns is None else (ns - first) / 1e9
+
+        streams: dict[str, Any] = {}
+        gaps: list[dict[str, Any]] = []
+        columns: dict[str, list[str]] = {}
+        for spec in self.column_specs:
+            stats = self.buffers[spec.key].stats
+            extractor = self.extractors[spec.key]
+            info = self.reader.topics[spec.topic]
+            columns.setdefault(spec.topic, []).extend(spec.columns)
+            streams[spec.key] = {
+                "topic": spec.topic, "msgtype": info.msgtype, "encoding": info.encoding,
+                "required": spec.required, "decoder": extractor.decoder,
+                "stamp_source": extractor.stamp_source,
+                "fields": {k: list(v) for k, v in extractor.fields.items()},
+                "columns": list(spec.columns),
+                "received": stats.received, "kept": stats.kept, "rate_hz": stats.rate_hz,
+                "period_s": None if stats.period_ns is None else stats.period_ns / 1e9,
+                "first_t": rel(stats.first_ns), "last_t": rel(stats.last_ns),
+                "duplicates": stats.duplicates, "late_dropped": stats.late,
+                "reordered": stats.reordered, "zero_stamps": stats.zero_stamps,
+                "gap_count": stats.gap_count, "missing_estimate": stats.missing,
+                "nan_values": stats.nan_count,
+                "nan_first_t": rel(stats.nan_first_ns),
+            }
+            for start, end, missing in stats.gaps:
+                gaps.append({"stream": spec.key, "topic": spec.topic, "start_t": rel(start),
+                             "end_t": rel(end), "duration_s": (end - start) / 1e9,
+                             "missing": missing})
+        meta: dict[str, Any] = {
+            "format": DATASET_FORMAT,
+            "format_version": DATASET_FORMAT_VERSION,
+            "virtualskin_version": __version__,
+            "source": {
+                "path": str(self.reader.path.resolve()), "format": self.reader.format,
+                "sha256": "", "messages_read": self.messages,
+                "truncation": (self.reader.truncation.as_dict()
+                               if self.reader.truncation is not None else None),
+            },
+            "robot": {"name": self.config.name,
+                      "config": str(self.config.source) if self.config.source else None,
+                      "sha256": self.config.sha256},
+            "topic_map": (str(self.tmap.source) if self.tmap and self.tmap.source else None),
+            "joints": list(self.model.joint_names),
+            "ft_sensors": [{"name": s.name, "frame": s.frame, "topic": s.topic, "sign": s.sign}
+                           for s in self.config.ft_sensors],
+            "clock": {
+                "reference": self.reference_key,
+                "reference_topic": next((s.topic for s in self.column_specs
+                                         if s.key == self.reference_key), None),
+                "rate_hz": self.rate_hz, "t0_stamp_ns": first, "rows": self.rows,
+                "duration_s": (last - first) / 1e9,
+            },
+            "columns": columns,
+            "streams": streams,
+            "gaps": gaps,
+            "warnings": list(self.warnings),
+        }
+        if self.payload is not None:
+            meta["truth"] = {"payload": _parse_payload(self.payload[1])}
+        return _json_safe(meta)
+
+
+def _parse_payload(text: str) -> Any:
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as err:
+        raise DataError(f"/truth/payload does not hold JSON: {err}: {text[:80]!r}") from err
+
+
+def _json_safe(value: Any) -> Any:
+    """NaN/inf floats become None so that meta.json is strict JSON."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    return value
+
+
+def required_topics(model: RobotModel, topic_map: TopicMap | None = None
+                    ) -> Sequence[StreamSpec]:
+    """The streams a conversion of ``model`` expects, required and optional (for inspect)."""
+    return stream_specs(model.config, model.joint_names, topic_map)
