@@ -80,3 +80,10 @@ def test_unknown_armature_joint(tmp_path):
 def test_icub_inertias_repaired_identically(robots):
     icub = robots["icub"]
     assert icub.repairs and any("l_ankle_2" in note for note in icub.repairs)
+
+
+def test_links_below_foot_sensors_are_not_searched(g1):
+    """A force on the foot below an F/T sensor is part of the sensor reading: undetectable."""
+    assert set(g1.links_below_sensors()) == {"left_ankle_roll_link", "right_ankle_roll_link"}
+    assert not set(g1.search_links) & set(g1.links_below_sensors())
+    assert "left_ankle_pitch_link" in g1.search_links

@@ -363,7 +363,7 @@ def test_g1_every_searched_link_has_a_sane_ellipsoid(g1, g1_geometry):
     distance 1.5–18 mm): coverage in [0.05, 0.9] (a surface fit leaves part of the mesh on
     either side), volume ratio in [0.3, 12] (the wrist-roll meshes are thin hollow shells,
     8.2), mean vertex-to-surface distance below 3 cm."""
-    assert set(g1_geometry) == set(g1.search_links)
+    assert set(g1_geometry) >= set(g1.search_links)
     for name, link in g1_geometry.items():
         assert link.source == "mesh" and link.fit == "solid", name
         assert 0.05 <= link.coverage <= 0.9, (name, link.coverage)
@@ -428,7 +428,7 @@ def test_moments_match_mujoco_mesh_inertia(g1):
 
 def test_talos_mirrored_links_and_open_meshes(robots):
     geometry = robots["talos"].geometry
-    assert set(geometry) == set(robots["talos"].search_links)
+    assert set(geometry) >= set(robots["talos"].search_links)
     for name, link in geometry.items():
         assert link.source == "mesh", name
         if link.fit == "solid":
@@ -444,7 +444,7 @@ def test_talos_mirrored_links_and_open_meshes(robots):
 def test_icub_uses_the_inertia_rule(robots):
     icub = robots["icub"]
     geometry = icub.geometry
-    assert set(geometry) == set(icub.search_links)
+    assert set(geometry) >= set(icub.search_links)
     for name, link in geometry.items():
         assert link.source == "inertia" and link.fit == "inertia", name
         assert np.isnan(link.coverage) and np.isnan(link.volume_ratio), name

@@ -1055,7 +1055,9 @@ def mesh_geometry(link_name: str, parts: list[tuple[FloatArray, IntArray]],
 
 
 def link_geometries(robot: RobotModel, method: str = "solid") -> dict[str, LinkGeometry]:
-    """The ``LinkGeometry`` of every link in ``robot.search_links``, by the config's rule.
+    """The ``LinkGeometry`` of every searched link and every other link with a surface.
+
+    Links below a foot F/T sensor are not searched but still drawn, so they get geometry too.
 
     ``geometry = "mesh"``: fitted to the visual meshes by ``fit_ellipsoid(method)``; a searched
     link without any visual falls back to the inertia rule and says so (``source``
@@ -1063,7 +1065,9 @@ def link_geometries(robot: RobotModel, method: str = "solid") -> dict[str, LinkG
     """
     cache: dict[Path, tuple[FloatArray, IntArray]] = {}
     out: dict[str, LinkGeometry] = {}
-    for name in robot.search_links:
+    names = [link.name for link in robot.links
+             if link.name in robot.search_links or robot.link_has_surface(link.name)]
+    for name in names:
         if robot.config.geometry == "inertia":
             out[name] = _inertia_geometry(robot, name)
             continue

@@ -5,7 +5,8 @@ kept as its own welded body (``fusestatic`` off, so sensor sites sit in the righ
 a floor, one torque motor per joint, an IMU site with accelerometer, gyro and orientation
 sensors, and a site with force and torque sensors at every F/T sensor frame. Only the feet
 collide, and only with the floor: no self-collision. Joints carry no limits, damping or
-friction (the URDF model has none of these forces either); armature comes from the config.
+friction (the URDF model has none of these forces either) and no hidden actuator-force clamp;
+armature comes from the config.
 """
 
 from __future__ import annotations
@@ -109,6 +110,9 @@ def build_spec(robot: RobotModel, *, floor: bool = True, timestep: float = 0.001
         if joint is None:
             raise ModelError(f"MuJoCo has no joint '{joint_name}' of the Pinocchio model")
         joint.limited = mujoco.mjtLimited.mjLIMITED_FALSE
+        # MuJoCo's URDF importer turns effort limits into hidden actuator-force clamps; the
+        # controller clamps its own commands instead, so the logged effort is the applied torque.
+        joint.actfrclimited = mujoco.mjtLimited.mjLIMITED_FALSE
         joint.damping = np.zeros(3)
         joint.frictionloss = 0.0
         joint.stiffness = np.zeros(3)

@@ -113,10 +113,27 @@ class RobotModel:
         for name in (*self.config.search_links, *self.config.exclude_links):
             if name not in names:
                 raise ModelError(_choices(name, names, "link", self.name))
+        below = self.links_below_sensors()
         chosen = list(self.config.search_links) or [
-            link.name for link in self.links if self.link_has_surface(link.name)
+            link.name for link in self.links
+            if self.link_has_surface(link.name) and link.name not in below
         ]
         return tuple(n for n in chosen if n not in self.config.exclude_links)
+
+    def links_below_sensors(self) -> tuple[str, ...]:
+        """Links that lie entirely below a foot F/T sensor (G1's ankle-roll bodies).
+
+        A force on such a link is part of what the sensor measures, so it never shows in the
+        equation-of-motion residual: these links are left out of the default search.
+        """
+        names = []
+        for sensor in self.config.ft_sensors:
+            link = self.link_of_frame(sensor.frame)
+            fused_below = set(sensor.below) if sensor.below else {link.name}
+            if link.name in fused_below and not any(
+                    self.model.parents[j] == link.joint_id for j in range(self.model.njoints)):
+                names.append(link.name)
+        return tuple(names)
 
     # ------------------------------------------------------------------ look-ups
     @cached_property
