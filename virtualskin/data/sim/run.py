@@ -1,0 +1,342 @@
+"""The simulation loop: MuJoCo physics, the balancing controller, sensor models, log emission.
+
+Per physics step (``mj_step1`` / ``mj_step2`` split, Euler integration): positions and
+velocities are read after ``mj_step1``; the controller computes torques from that true state
+(with the last step's measured acceleration and ankle wrenches for its observer); the
+external force is set in ``xfrc_applied``; ``mj_step2`` computes accelerations and the
+acceleration-stage sensors (accelerometer, F/T) of that same instant, then integrates. A log
+sample therefore holds one consistent instant: state, applied torque, force, sensors.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from virtualskin.data.sim.controller import (
+    BalanceController,
+    ControllerGains,
+    stance_configuration,
+)
+from virtualskin.data.sim.scenarios import ResolvedEpisode, Scenario, resolve_episode, validate
+from virtualskin.data.sim.sensors import SensorModel, noise_model
+from virtualskin.data.sim.world import (
+    FastStates,
+    Payload,
+    apply_point_force,
+    build_sim_world,
+    sole_box,
+)
+from virtualskin.errors import DataError, SimulationError
+from virtualskin.models.conventions import (
+    FloatArray,
+    pin_to_mujoco_q,
+)
+
+if TYPE_CHECKING:
+    from virtualskin.models.robot import RobotModel
+
+START_STAMP_NS = 1_767_225_600 * 10**9
+"""ROS time of the first sample: 2026-01-01T00:00:00Z (fixed, so runs are reproducible)."""
+PHYSICS_MIN_HZ = 1000
+"""The physics runs at the smallest multiple of the log rate that is at least this [Hz]."""
+FALL_HEIGHT = 0.10
+"""Pelvis height deviation [m] from nominal beyond which a run counts as a fall (the
+designed pelvis motion subtracted)."""
+
+JOINT_STATE = "sensor_msgs/msg/JointState"
+WRENCH = "geometry_msgs/msg/WrenchStamped"
+IMU = "sensor_msgs/msg/Imu"
+ODOMETRY = "nav_msgs/msg/Odometry"
+POINT = "geometry_msgs/msg/PointStamped"
+STRING = "std_msgs/msg/String"
+
+TRUTH_TOPICS = {"odom": "/truth/odom", "wrench": "/truth/external_wrench",
+                "point": "/truth/contact_point", "link": "/truth/contact_link",
+                "payload": "/truth/payload"}
+
+
+@dataclass(frozen=True)
+class SimulationOptions:
+    """Options of one run (CLI flags of ``vskin simulate``; defaults in docs/simulate.md).
+
+    ``rate``: log rate [Hz]; ``duration`` [s] (``None``: the scenario's);
+    ``noise``: ``"ideal"`` or ``"realistic"``; ``mismatch``: relative std of the simulated
+    bodies' masses (and CoM shift per body size); ``seed``: noise and draws;
+    ``mismatch_seed``: the simulated robot; ``format``: ``mcap``, ``rosbag2`` or ``bag``.
+    """
+
+    rate: float = 1000.0
+    duration: float | None = None
+    noise: str = "realistic"
+    mismatch: float = 0.0
+    mismatch_seed: int = 0
+    seed: int = 0
+    format: str = "mcap"
+    overwrite: bool = False
+    control_decimation: int = 1
+    """Physics steps per controller update (torques held in between)."""
+
+
+@dataclass(frozen=True)
+class SimulationResult:
+    """What a run did: where it wrote, how long it simulated and took, how well it stood.
+
+    ``wall_time``, ``cpu_time`` [s]: of the simulation loop (set-up excluded; CPU time of
+    this process, which other load on the machine does not inflate);
+    ``nominal_height`` [m]: pelvis height in the stance; ``max_height_deviation`` [m]:
+    largest |pelvis z − nominal − designed z offset|; ``fell``: deviation > ``FALL_HEIGHT``.
+    """
+
+    path: Path
+    samples: int
+    duration: float
+    wall_time: float
+    cpu_time: float
+    physics_hz: float
+    nominal_height: float
+    max_height_deviation: float
+    fell: bool
+    min_limit_margin: float
+    """Smallest distance [rad] of any joint to its URDF position limit over the run."""
+    episodes: tuple[ResolvedEpisode, ...]
+    payload: Payload | None
+
+    @property
+    def realtime_ratio(self) -> float:
+        """Wall time over simulated time (< 1: faster than real time)."""
+        return self.wall_time / self.duration if self.duration else math.nan
+
+
+def _stamp(stamp_ns: int) -> dict[str, int]:
+    return {"sec": stamp_ns // 1_000_000_000, "nanosec": stamp_ns % 1_000_000_000}
+
+
+def _xyzw(R: FloatArray, states: FastStates) -> tuple[float, float, float, float]:
+    w, x, y, z = states.quat_wxyz(R)
+    return float(x), float(y), float(z), float(w)
+
+
+def _vec(a: FloatArray) -> tuple[float, float, float]:
+    return float(a[0]), float(a[1]), float(a[2])
+
+
+def _odometry(header: dict[str, Any], position: FloatArray, quat_xyzw: tuple[float, ...],
+              linear: FloatArray, angular: FloatArray, child: str) -> dict[str, Any]:
+    return {"header": header, "child_frame_id": child,
+            "pose": {"pose": {"position": _vec(position), "orientation": quat_xyzw}},
+            "twist": {"twist": {"linear": _vec(linear), "angular": _vec(angular)}}}
+
+
+def physics_rate(rate: float) -> tuple[float, int]:
+    """Physics rate [Hz] and the number of physics steps per log sample for log ``rate``."""
+    if not rate > 0 or not math.isfinite(rate):
+        raise SimulationError(f"--rate must be a positive number of Hz, got {rate}")
+    steps = max(1, math.ceil(PHYSICS_MIN_HZ / rate - 1e-9))
+    return rate * steps, steps
+
+
+def simulate(robot: RobotModel, scenario: Scenario, output: str | Path,
+             options: SimulationOptions | None = None,
+             progress: Callable[[int], None] | None = None,
+             progress_total: Callable[[int], None] | None = None) -> SimulationResult:
+    """Run ``scenario`` on ``robot`` and write the log to ``output``.
+
+    ``progress(n)`` is called with the number of physics steps done since its last call;
+    ``progress_total(n)`` once with the total. Raises ``SimulationError`` for bad input
+    before anything is written; a failed or interrupted run leaves no file.
+    """
+    import mujoco
+
+    from virtualskin.data.logwriter import LogWriter
+
+    options = options or SimulationOptions()
+    scenario = scenario.expand(robot)
+    validate(scenario, robot)
+    spec = noise_model(options.noise)
+    duration = options.duration if options.duration is not None else scenario.end_time()
+    if not duration > 0:
+        raise SimulationError(f"--duration must be > 0 s, got {duration}")
+    phys_hz, steps_per_sample = physics_rate(options.rate)
+    dt = 1.0 / phys_hz
+    n_samples = math.floor(duration * options.rate + 1e-9)
+    n_steps = n_samples * steps_per_sample
+    if not (isinstance(options.control_decimation, int) and options.control_decimation >= 1):
+        raise SimulationError("control_decimation must be an integer ≥ 1, got "
+                              f"{options.control_decimation!r}")
+    if options.mismatch < 0 or not math.isfinite(options.mismatch):
+        raise SimulationError(f"--mismatch must be ≥ 0, got {options.mismatch}")
+    if options.format not in ("mcap", "rosbag2", "bag"):
+        raise SimulationError(f"unknown log format '{options.format}'; formats: mcap, "
+                              "rosbag2, bag")
+    output = Path(output)
+
+    world, _ = build_sim_world(robot, timestep=dt, mismatch=options.mismatch,
+                               mismatch_seed=options.mismatch_seed, payload=scenario.payload)
+    model = world.model
+    data = mujoco.MjData(model)
+    sole = sole_box(world, robot)
+    q0 = stance_configuration(robot, sole_box=sole)
+    data.qpos[:] = pin_to_mujoco_q(q0, world.index, model.nq)
+    mujoco.mj_forward(model, data)
+    rng = np.random.default_rng(options.seed)
+    episodes = tuple(resolve_episode(robot, e, q0, rng) for e in scenario.episodes)
+    bodies = [world.link_body[e.link] for e in episodes]
+    controller = BalanceController(robot, ControllerGains(sole_box=sole))
+    controller.reset(q0)
+    sensors = SensorModel(spec, len(robot.joint_names), len(robot.config.ft_sensors),
+                          options.rate, int(rng.integers(2**31)))
+    joint_index = {name: i for i, name in enumerate(robot.joint_names)}
+
+    index = world.index
+    states = FastStates(index)
+    names = list(robot.joint_names)
+    ft_cfg = robot.config.ft_sensors
+    ft_adr = [(world.sensor_adr[f"ft_{ft.name}_force"], world.sensor_adr[f"ft_{ft.name}_torque"])
+              for ft in ft_cfg]
+    ft_sign = np.array([ft.sign for ft in ft_cfg])
+    acc_adr = world.sensor_adr["imu_acc"]
+    gyro_adr = world.sensor_adr["imu_gyro"]
+    quat_adr = world.sensor_adr["imu_quat"]
+    topics = robot.config.topics
+    base_frame = robot.config.base_link
+    imu_frame = robot.config.imu_frame
+    actuator = world.actuator
+    payload_json = (json.dumps(scenario.payload.as_json_dict())
+                    if scenario.payload is not None else None)
+
+    nominal_height = float(q0[2])
+    lower, upper = robot.joint_limits()
+    margin = np.inf
+    max_dev = 0.0
+    vdot: FloatArray | None = None
+    ft_true = np.zeros((len(ft_cfg), 6))
+    report_every = max(1, n_steps // 200)
+    pending = 0
+    if progress_total is not None:
+        progress_total(n_steps)
+    started = time.perf_counter()
+    started_cpu = time.process_time()
+    try:
+        writer_cm = LogWriter(output, format=options.format,  # type: ignore[arg-type]
+                              overwrite=options.overwrite)
+    except DataError as err:
+        raise SimulationError(str(err)) from err
+    try:
+        writer = writer_cm.__enter__()
+    except DataError as err:
+        raise SimulationError(str(err)) from err
+    try:
+        for step in range(n_steps):
+            t = step * dt
+            mujoco.mj_step1(model, data)
+            qpos = data.qpos.copy()
+            qvel = data.qvel.copy()
+            q, v = states.q_v(qpos, qvel)
+            targets = scenario.motion.targets(t, joint_index)
+            if step % options.control_decimation == 0:
+                tau, _ = controller.torques(q, v, targets, vdot=vdot, foot_wrenches=ft_true,
+                                            dt=dt * options.control_decimation)
+                data.ctrl[actuator] = tau
+            # External force (at most one episode active at a time is typical; sum them).
+            force_world = np.zeros(3)
+            point_world = np.zeros(3)
+            link_name = ""
+            data.xfrc_applied[:] = 0.0
+            for episode, body in zip(episodes, bodies, strict=True):
+                scale = episode.scale(t)
+                if scale == 0.0:
+                    continue
+                p_world = data.xpos[body] + data.xmat[body].reshape(3, 3) @ episode.point_link
+                f = scale * episode.force_world
+                apply_point_force(model, data, body, p_world, f)
+                force_world = force_world + f
+                point_world = p_world
+                link_name = episode.link
+            mujoco.mj_step2(model, data)
+            vdot = states.vdot(qpos, qvel, data.qacc)
+            sd = data.sensordata
+            for k, (fa, ta) in enumerate(ft_adr):
+                # MuJoCo reports the parent's (leg's) wrench on the child (foot): negate to
+                # get the foot's wrench on the leg above, virtualskin's convention.
+                ft_true[k, 0:3] = -sd[fa: fa + 3]
+                ft_true[k, 3:6] = -sd[ta: ta + 3]
+            targ_z = targets.pelvis_z if targets is not None else 0.0
+            max_dev = max(max_dev, abs(qpos[2] - nominal_height - targ_z))
+            if max_dev > 0.5:
+                raise SimulationError(f"the robot fell at t = {t:.2f} s (pelvis "
+                                      f"{qpos[2]:.2f} m, nominal {nominal_height:.2f} m)")
+            if step % steps_per_sample == 0:
+                margin = min(margin, float(np.min(q[7:] - lower)), float(np.min(upper - q[7:])))
+                sample = step // steps_per_sample
+                stamp_ns = START_STAMP_NS + round(sample * 1e9 / options.rate)
+                _emit(writer, stamp_ns, sensors, names, q, v, tau, ft_true * ft_sign[:, None],
+                      sd[acc_adr: acc_adr + 3].copy(), sd[gyro_adr: gyro_adr + 3].copy(),
+                      states.rotation(sd[quat_adr: quat_adr + 4]),
+                      force_world, point_world, link_name, ft_cfg, topics, base_frame,
+                      imu_frame, payload_json if sample == 0 else None, states)
+            pending += 1
+            if progress is not None and pending >= report_every:
+                progress(pending)
+                pending = 0
+        if progress is not None and pending:
+            progress(pending)
+    except BaseException as err:
+        writer_cm.__exit__(type(err), err, err.__traceback__)
+        raise
+    writer_cm.__exit__(None, None, None)
+    wall = time.perf_counter() - started
+    cpu = time.process_time() - started_cpu
+    return SimulationResult(output, n_samples, n_samples / options.rate, wall, cpu, phys_hz,
+                            nominal_height, max_dev, max_dev > FALL_HEIGHT, margin, episodes,
+                            scenario.payload)
+
+
+def _emit(writer: Any, stamp_ns: int, sensors: SensorModel, names: list[str], q: FloatArray,
+          v: FloatArray, tau: FloatArray, ft: FloatArray, accel: FloatArray, gyro: FloatArray,
+          R_world_imu: FloatArray, force_world: FloatArray, point_world: FloatArray,
+          link_name: str, ft_cfg: Any, topics: Any, base_frame: str, imu_frame: str,
+          payload_json: str | None, states: FastStates) -> None:
+    """Write one log sample: the robot's sensors and the truth topics."""
+    stamp = _stamp(stamp_ns)
+    pos, vel, eff = sensors.joints(q[7:], v[6:], tau)
+    writer.write(topics.joint_states, JOINT_STATE, stamp_ns, {
+        "header": {"stamp": stamp, "frame_id": ""}, "name": names,
+        "position": pos, "velocity": vel, "effort": eff})
+    readings = sensors.ft(ft)
+    for k, cfg in enumerate(ft_cfg):
+        writer.write(cfg.topic, WRENCH, stamp_ns, {
+            "header": {"stamp": stamp, "frame_id": cfg.frame},
+            "wrench": {"force": _vec(readings[k, 0:3]), "torque": _vec(readings[k, 3:6])}})
+    acc, gyr, R_imu = sensors.imu(accel, gyro, R_world_imu)
+    writer.write(topics.imu, IMU, stamp_ns, {
+        "header": {"stamp": stamp, "frame_id": imu_frame},
+        "orientation": _xyzw(R_imu, states), "angular_velocity": _vec(gyr),
+        "linear_acceleration": _vec(acc)})
+    R_world_base = states.rotation(np.array([q[6], q[3], q[4], q[5]]))
+    p_o, R_o, lin_o, ang_o = sensors.odometry(q[0:3], R_world_base, v[0:3], v[3:6])
+    writer.write(topics.odom, ODOMETRY, stamp_ns, _odometry(
+        {"stamp": stamp, "frame_id": "odom"}, p_o, _xyzw(R_o, states), lin_o, ang_o,
+        base_frame))
+    # Truth.
+    writer.write(TRUTH_TOPICS["odom"], ODOMETRY, stamp_ns, _odometry(
+        {"stamp": stamp, "frame_id": "world"}, q[0:3], (q[3], q[4], q[5], q[6]), v[0:3],
+        v[3:6], base_frame))
+    p, f = point_world, force_world
+    torque_origin = (p[1] * f[2] - p[2] * f[1], p[2] * f[0] - p[0] * f[2],
+                     p[0] * f[1] - p[1] * f[0])
+    writer.write(TRUTH_TOPICS["wrench"], WRENCH, stamp_ns, {
+        "header": {"stamp": stamp, "frame_id": "world"},
+        "wrench": {"force": _vec(force_world), "torque": torque_origin}})
+    writer.write(TRUTH_TOPICS["point"], POINT, stamp_ns, {
+        "header": {"stamp": stamp, "frame_id": "world"}, "point": _vec(point_world)})
+    writer.write(TRUTH_TOPICS["link"], STRING, stamp_ns, {"data": link_name})
+    if payload_json is not None:
+        writer.write(TRUTH_TOPICS["payload"], STRING, stamp_ns, {"data": payload_json})

@@ -1,0 +1,618 @@
+"""Simulated experiments: built-in scenarios and user TOML files, parsed, validated and resolved.
+
+A scenario is force episodes (a force on a link, at a point of its surface, ramped in and
+out), an optional motion (sinusoids on the balancing controller's references) and an
+optional payload. The TOML schema and every default are in docs/simulate.md. Resolving an
+episode against a robot draws what the scenario left open (the point, the exact direction)
+from the run's seed.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from virtualskin.data.sim.controller import Targets
+from virtualskin.data.sim.world import BACKPACK_DEFAULT, Payload, box_inertia
+from virtualskin.errors import ModelError, SimulationError
+from virtualskin.models.conventions import FloatArray
+
+BoolArray = NDArray[np.bool_]
+
+if TYPE_CHECKING:
+    from virtualskin.models.robot import RobotModel
+
+DIRECTIONS = ("push", "pull", "random")
+CONE_HALF_ANGLE = math.radians(45.0)
+MOTION_TARGETS = ("pelvis_z", "pelvis_roll", "pelvis_pitch", "pelvis_yaw",
+                  "torso_roll", "torso_pitch", "torso_yaw")
+SETTLE = 1.0
+"""Default start [s] of the first episode or motion: time to settle in the stance."""
+TAIL = 1.5
+"""Default time [s] simulated after the last episode ends."""
+OCCLUSION_REACH = 0.5
+"""A surface point is hidden when another link lies within this distance [m] along its
+outward normal (the way a hand would come)."""
+RAMP = 0.8
+"""Default duration [s] of a force's ramp in and of its ramp out (cosine): a person leaning
+on the robot rather than a kick, which a robot with both feet fixed could not resist."""
+
+
+# --------------------------------------------------------------------------- values
+@dataclass(frozen=True)
+class Episode:
+    """One external force, as a scenario states it.
+
+    ``link``: link name; ``point``: link-frame point ``(3,)`` [m] (projected onto the
+    surface) or ``None`` for a random reachable surface point; ``force``: world-frame force
+    ``(3,)`` [N], or ``None`` to use ``magnitude`` [N] and ``direction``; ``start`` [s]:
+    the ramp-in begins; ``ramp`` [s]: duration of each (cosine) ramp; ``hold`` [s]: time at
+    full force between the ramps.
+    """
+
+    link: str
+    point: tuple[float, float, float] | None = None
+    force: tuple[float, float, float] | None = None
+    magnitude: float = 25.0
+    direction: str = "push"
+    start: float = SETTLE
+    hold: float = 3.0
+    ramp: float = RAMP
+
+    @property
+    def end(self) -> float:
+        """Time [s] the force is back to zero."""
+        return self.start + 2.0 * self.ramp + self.hold
+
+
+@dataclass(frozen=True)
+class ResolvedEpisode:
+    """An episode with everything drawn: ``point_link`` ``(3,)`` [m] on the surface of
+    ``link`` (link frame), ``force_world`` ``(3,)`` [N] at full strength, ``normal_link``
+    ``(3,)`` the outward surface normal there."""
+
+    link: str
+    point_link: FloatArray
+    force_world: FloatArray
+    normal_link: FloatArray
+    start: float
+    hold: float
+    ramp: float
+
+    @property
+    def end(self) -> float:
+        return self.start + 2.0 * self.ramp + self.hold
+
+    def scale(self, t: float) -> float:
+        """Fraction of full force at time ``t`` [s]: cosine ramps in and out."""
+        if t <= self.start or t >= self.end:
+            return 0.0
+        if self.ramp > 0:
+            if t < self.start + self.ramp:
+                return 0.5 - 0.5 * math.cos(math.pi * (t - self.start) / self.ramp)
+            if t > self.end - self.ramp:
+                return 0.5 - 0.5 * math.cos(math.pi * (self.end - t) / self.ramp)
+        return 1.0
+
+
+@dataclass(frozen=True)
+class Channel:
+    """A sinusoid on one reference: ``offset + amplitude sin(2π (t − start)/period + phase)``.
+
+    ``target``: one of ``MOTION_TARGETS`` (pelvis height [m], pelvis/torso roll, pitch, yaw
+    [rad] about world axes) or a joint name (posture offset [rad]).
+    """
+
+    target: str
+    amplitude: float
+    period: float
+    phase: float = 0.0
+    offset: float = 0.0
+
+
+@dataclass(frozen=True)
+class Motion:
+    """Reference motion: channels summed, faded in by a smoothstep over ``ramp`` [s] from
+    ``start`` [s]."""
+
+    channels: tuple[Channel, ...] = ()
+    start: float = SETTLE
+    ramp: float = 1.0
+
+    def targets(self, t: float, joint_index: dict[str, int]) -> Targets | None:
+        """Controller references (values and two derivatives) at time ``t`` [s]."""
+        if not self.channels or t <= self.start:
+            return None
+        s = (t - self.start) / self.ramp if self.ramp > 0 else 1.0
+        if s >= 1.0:
+            env, d_env, dd_env = 1.0, 0.0, 0.0
+        else:
+            env = 3 * s * s - 2 * s ** 3
+            d_env = (6 * s - 6 * s * s) / self.ramp
+            dd_env = (6 - 12 * s) / self.ramp ** 2
+        values: dict[str, list[float]] = {}
+        posture = np.zeros((3, len(joint_index)))
+        for ch in self.channels:
+            w = 2.0 * math.pi / ch.period
+            arg = w * (t - self.start) + ch.phase
+            f = ch.offset + ch.amplitude * math.sin(arg)
+            df = ch.amplitude * w * math.cos(arg)
+            ddf = -ch.amplitude * w * w * math.sin(arg)
+            triple = [env * f, d_env * f + env * df, dd_env * f + 2 * d_env * df + env * ddf]
+            if ch.target in joint_index:
+                posture[:, joint_index[ch.target]] += triple
+            else:
+                acc = values.setdefault(ch.target, [0.0, 0.0, 0.0])
+                for i in range(3):
+                    acc[i] += triple[i]
+
+        def rpy(prefix: str, k: int) -> FloatArray:
+            return np.array([values.get(f"{prefix}_{axis}", [0.0] * 3)[k]
+                             for axis in ("roll", "pitch", "yaw")])
+
+        z = values.get("pelvis_z", [0.0] * 3)
+        return Targets(
+            pelvis_z=z[0], d_pelvis_z=z[1], dd_pelvis_z=z[2],
+            pelvis_rpy=rpy("pelvis", 0), d_pelvis_rpy=rpy("pelvis", 1),
+            dd_pelvis_rpy=rpy("pelvis", 2),
+            torso_rpy=rpy("torso", 0), d_torso_rpy=rpy("torso", 1),
+            dd_torso_rpy=rpy("torso", 2),
+            posture=posture[0], d_posture=posture[1], dd_posture=posture[2])
+
+
+@dataclass(frozen=True)
+class Sweep:
+    """One pull per link in turn: ``links`` (empty = the robot's searched links)."""
+
+    links: tuple[str, ...] = ()
+    magnitude: float = 20.0
+    direction: str = "pull"
+    start: float = SETTLE
+    hold: float = 2.0
+    ramp: float = RAMP
+    gap: float = 1.0
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A simulated experiment. ``duration`` ``None``: until ``TAIL`` s after the last event."""
+
+    name: str
+    episodes: tuple[Episode, ...] = ()
+    motion: Motion = field(default_factory=Motion)
+    payload: Payload | None = None
+    sweep: Sweep | None = None
+    duration: float | None = None
+    description: str = ""
+
+    def expand(self, robot: RobotModel) -> Scenario:
+        """The scenario with its sweep (if any) turned into episodes for ``robot``."""
+        if self.sweep is None:
+            return self
+        sw = self.sweep
+        links = sw.links or robot.search_links
+        episodes = list(self.episodes)
+        t = sw.start
+        for link in links:
+            episodes.append(Episode(link=link, magnitude=sw.magnitude, direction=sw.direction,
+                                    start=t, hold=sw.hold, ramp=sw.ramp))
+            t += 2 * sw.ramp + sw.hold + sw.gap
+        return replace(self, episodes=tuple(episodes), sweep=None)
+
+    def end_time(self) -> float:
+        """The default duration [s]: the last episode's end plus ``TAIL``, at least 5 s;
+        scenarios with a motion and no episodes run 20 s."""
+        if self.duration is not None:
+            return self.duration
+        ends = [e.end for e in self.episodes]
+        if not ends:
+            return 20.0 if self.motion.channels else 5.0
+        return max(5.0, max(ends) + TAIL)
+
+
+# --------------------------------------------------------------------------- built-ins
+def _dynamic_motion() -> Motion:
+    period = 2.5
+    return Motion(channels=(
+        # Down and up by 15 cm: −7.5 cm + 7.5 cm cos(ωt), from the nominal height.
+        Channel("pelvis_z", amplitude=0.075, period=period, phase=math.pi / 2, offset=-0.075),
+        Channel("pelvis_yaw", amplitude=math.radians(25.0), period=period),
+        Channel("torso_yaw", amplitude=math.radians(25.0), period=period),
+    ), start=SETTLE, ramp=1.0)
+
+
+def _backpack_motion() -> Motion:
+    """The exciting whole-body motion of ``backpack`` (docs/simulate.md): incommensurate
+    periods so that the torso's linear and angular accelerations span every axis."""
+    return Motion(channels=(
+        Channel("pelvis_z", amplitude=0.04, period=3.1, phase=math.pi / 2, offset=-0.04),
+        Channel("pelvis_yaw", amplitude=math.radians(15.0), period=4.3),
+        Channel("pelvis_roll", amplitude=math.radians(3.0), period=2.9),
+        Channel("torso_yaw", amplitude=math.radians(25.0), period=3.7),
+        Channel("torso_pitch", amplitude=math.radians(10.0), period=2.3),
+        Channel("torso_roll", amplitude=math.radians(8.0), period=1.9, phase=1.0),
+        Channel("left_shoulder_pitch_joint", amplitude=0.5, period=1.7),
+        Channel("right_shoulder_pitch_joint", amplitude=0.5, period=2.1, phase=2.0),
+        Channel("left_elbow_joint", amplitude=0.3, period=1.3),
+        Channel("right_elbow_joint", amplitude=0.3, period=1.1, phase=1.0),
+    ), start=SETTLE, ramp=1.0)
+
+
+def _builtin(name: str) -> Scenario:
+    if name == "stand":
+        return Scenario("stand", duration=5.0, description="quiet standing")
+    if name == "push":
+        return Scenario("push", episodes=(Episode("torso_link"),),
+                        description="one push on the torso (override with --link ...)")
+    if name == "sweep-links":
+        return Scenario("sweep-links", sweep=Sweep(),
+                        description="one pull per searched link in turn (paper Fig. 4)")
+    if name == "thigh-directions":
+        directions = [(0, 1, 0), (1, 0, 0), (-1, 0, 0), (0, 1, 1), (1, 1, 0), (-1, 1, 0),
+                      (0, 1, -1), (1, 0, 1)]
+        episodes = []
+        t = SETTLE
+        for d in directions:
+            unit = np.asarray(d, dtype=float) / np.linalg.norm(d)
+            episodes.append(Episode("left_hip_yaw_link", force=tuple(20.0 * unit),
+                                    direction="pull", start=t, hold=2.0))
+            t += 2 * RAMP + 2.0 + 1.0
+        return Scenario("thigh-directions", episodes=tuple(episodes),
+                        description="20 N pulls in eight directions on the left thigh "
+                                    "(paper Fig. 5)")
+    if name == "dynamic":
+        forces = (
+            Episode("torso_link", magnitude=25.0, direction="push", start=2.0, hold=2.0),
+            Episode("right_hip_yaw_link", magnitude=25.0, direction="pull", start=6.0,
+                    hold=2.0),
+            Episode("left_knee_link", magnitude=25.0, direction="push", start=10.0, hold=2.0),
+            Episode("left_elbow_link", magnitude=15.0, direction="pull", start=14.0,
+                    hold=2.0),
+        )
+        return Scenario("dynamic", episodes=forces, motion=_dynamic_motion(),
+                        duration=19.0,
+                        description="squats of 15 cm and ±25° yaw (2.5 s period) with four "
+                                    "forces (paper Figs. 6-7)")
+    if name == "backpack":
+        return Scenario("backpack", motion=_backpack_motion(), payload=BACKPACK_DEFAULT,
+                        duration=20.0,
+                        description="3 kg payload on the torso during an exciting motion")
+    raise SimulationError(f"unknown scenario '{name}'; scenarios: " + ", ".join(BUILTINS)
+                          + ", or a path to a .toml file")
+
+
+BUILTINS: tuple[str, ...] = ("stand", "push", "sweep-links", "thigh-directions", "dynamic",
+                             "backpack")
+
+
+def builtin_scenario(name: str) -> Scenario:
+    """A built-in scenario by name (``BUILTINS``)."""
+    return _builtin(name)
+
+
+# --------------------------------------------------------------------------- TOML
+def _type_error(where: str, expected: str, value: Any) -> SimulationError:
+    return SimulationError(f"{where} must be {expected}, got {value!r}")
+
+
+def _number(table: dict[str, Any], key: str, where: str, default: float | None = None,
+            positive: bool = False, nonnegative: bool = False) -> float:
+    if key not in table:
+        if default is None:
+            raise SimulationError(f"{where}: missing field '{key}'")
+        return default
+    value = table[key]
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise _type_error(f"{where}.{key}", "a number", value)
+    if positive and value <= 0:
+        raise _type_error(f"{where}.{key}", "> 0", value)
+    if nonnegative and value < 0:
+        raise _type_error(f"{where}.{key}", "≥ 0", value)
+    return float(value)
+
+
+def _vector(table: dict[str, Any], key: str, where: str, n: int = 3) -> tuple[float, ...]:
+    value = table[key]
+    if (not isinstance(value, list) or len(value) != n
+            or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in value)):
+        raise _type_error(f"{where}.{key}", f"a list of {n} numbers", value)
+    return tuple(float(v) for v in value)
+
+
+def _string(table: dict[str, Any], key: str, where: str, default: str | None = None) -> str:
+    if key not in table:
+        if default is None:
+            raise SimulationError(f"{where}: missing field '{key}'")
+        return default
+    value = table[key]
+    if not isinstance(value, str):
+        raise _type_error(f"{where}.{key}", "a string", value)
+    return value
+
+
+def _check_keys(table: dict[str, Any], allowed: set[str], where: str) -> None:
+    unknown = sorted(set(table) - allowed)
+    if unknown:
+        raise SimulationError(f"{where}: unknown field '{unknown[0]}'; fields: "
+                              + ", ".join(sorted(allowed)))
+
+
+def _direction(value: str, where: str) -> str:
+    if value not in DIRECTIONS:
+        raise SimulationError(f"{where}.direction: unknown direction '{value}'; directions: "
+                              + ", ".join(DIRECTIONS))
+    return value
+
+
+def _episode(table: Any, where: str) -> Episode:
+    if not isinstance(table, dict):
+        raise _type_error(where, "a table", table)
+    _check_keys(table, {"link", "point", "force", "magnitude", "direction", "start", "hold",
+                        "ramp"}, where)
+    point: tuple[float, float, float] | None = None
+    if "point" in table and table["point"] != "random":
+        point = _vector(table, "point", where)  # type: ignore[assignment]
+    force = _vector(table, "force", where) if "force" in table else None
+    return Episode(
+        link=_string(table, "link", where),
+        point=point,
+        force=force,  # type: ignore[arg-type]
+        magnitude=_number(table, "magnitude", where, 25.0, positive=True),
+        direction=_direction(_string(table, "direction", where, "push"), where),
+        start=_number(table, "start", where, SETTLE, nonnegative=True),
+        hold=_number(table, "hold", where, 3.0, nonnegative=True),
+        ramp=_number(table, "ramp", where, RAMP, nonnegative=True),
+    )
+
+
+def scenario_from_dict(data: dict[str, Any], name: str) -> Scenario:
+    """Parse the TOML content of a scenario (schema: docs/simulate.md)."""
+    _check_keys(data, {"name", "description", "duration", "episodes", "motion", "payload",
+                       "sweep"}, name)
+    episodes_raw = data.get("episodes", [])
+    if not isinstance(episodes_raw, list):
+        raise _type_error(f"{name}.episodes", "an array of tables ([[episodes]])", episodes_raw)
+    episodes = tuple(_episode(e, f"episodes[{i}]") for i, e in enumerate(episodes_raw))
+    motion = Motion()
+    if "motion" in data:
+        m = data["motion"]
+        if not isinstance(m, dict):
+            raise _type_error("motion", "a table", m)
+        _check_keys(m, {"start", "ramp", "channels"}, "motion")
+        channels = []
+        raw = m.get("channels", [])
+        if not isinstance(raw, list):
+            raise _type_error("motion.channels", "an array of tables", raw)
+        for i, ch in enumerate(raw):
+            where = f"motion.channels[{i}]"
+            if not isinstance(ch, dict):
+                raise _type_error(where, "a table", ch)
+            _check_keys(ch, {"target", "amplitude", "period", "phase", "offset"}, where)
+            channels.append(Channel(
+                target=_string(ch, "target", where),
+                amplitude=_number(ch, "amplitude", where),
+                period=_number(ch, "period", where, positive=True),
+                phase=_number(ch, "phase", where, 0.0),
+                offset=_number(ch, "offset", where, 0.0)))
+        motion = Motion(tuple(channels), start=_number(m, "start", "motion", SETTLE,
+                                                       nonnegative=True),
+                        ramp=_number(m, "ramp", "motion", 1.0, nonnegative=True))
+    payload = None
+    if "payload" in data:
+        payload = payload_from_dict(data["payload"], "payload")
+    sweep = None
+    if "sweep" in data:
+        sw = data["sweep"]
+        if not isinstance(sw, dict):
+            raise _type_error("sweep", "a table", sw)
+        _check_keys(sw, {"links", "magnitude", "direction", "start", "hold", "ramp", "gap"},
+                    "sweep")
+        links = sw.get("links", [])
+        if not isinstance(links, list) or not all(isinstance(x, str) for x in links):
+            raise _type_error("sweep.links", "a list of link names", links)
+        sweep = Sweep(tuple(links), _number(sw, "magnitude", "sweep", 20.0, positive=True),
+                      _direction(_string(sw, "direction", "sweep", "pull"), "sweep"),
+                      _number(sw, "start", "sweep", SETTLE, nonnegative=True),
+                      _number(sw, "hold", "sweep", 2.0, nonnegative=True),
+                      _number(sw, "ramp", "sweep", RAMP, nonnegative=True),
+                      _number(sw, "gap", "sweep", 1.0, nonnegative=True))
+    duration = _number(data, "duration", name, positive=True) if "duration" in data else None
+    return Scenario(name=_string(data, "name", name, name), episodes=episodes, motion=motion,
+                    payload=payload, sweep=sweep, duration=duration,
+                    description=_string(data, "description", name, ""))
+
+
+def payload_from_dict(table: Any, where: str) -> Payload:
+    """A payload table: ``link``, ``mass``, ``com``, and ``inertia`` (6) or ``size`` (3)."""
+    if not isinstance(table, dict):
+        raise _type_error(where, "a table", table)
+    _check_keys(table, {"link", "mass", "com", "inertia", "size"}, where)
+    d = BACKPACK_DEFAULT
+    mass = _number(table, "mass", where, d.mass, positive=True)
+    com = _vector(table, "com", where) if "com" in table else d.com
+    if "inertia" in table:
+        inertia = _vector(table, "inertia", where, 6)
+    elif "size" in table:
+        inertia = box_inertia(mass, _vector(table, "size", where))  # type: ignore[arg-type]
+    else:
+        inertia = tuple(np.asarray(d.inertia) * mass / d.mass)
+    return Payload(_string(table, "link", where, d.link), mass,
+                   com, inertia)  # type: ignore[arg-type]
+
+
+def load_scenario(name_or_path: str | Path) -> Scenario:
+    """A built-in scenario by name, or a user's TOML file by path."""
+    text = str(name_or_path)
+    if text in BUILTINS:
+        return builtin_scenario(text)
+    path = Path(text)
+    if path.suffix != ".toml" and not path.exists():
+        return builtin_scenario(text)  # raises, listing the scenarios
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError as err:
+        raise SimulationError(f"scenario file {path} does not exist") from err
+    except tomllib.TOMLDecodeError as err:
+        raise SimulationError(f"scenario file {path} is not valid TOML: {err}") from err
+    return scenario_from_dict(data, path.stem)
+
+
+def validate(scenario: Scenario, robot: RobotModel) -> None:
+    """Links, motion targets and payload link must exist in ``robot``; error names the field."""
+    names = [link.name for link in robot.links]
+    for i, e in enumerate(scenario.episodes):
+        try:
+            robot.link(e.link)
+        except ModelError as err:
+            raise SimulationError(f"episodes[{i}].link: {err}") from err
+        if e.force is not None and not np.any(e.force):
+            raise SimulationError(f"episodes[{i}].force must not be zero")
+    if scenario.sweep is not None:
+        for link in scenario.sweep.links:
+            try:
+                robot.link(link)
+            except ModelError as err:
+                raise SimulationError(f"sweep.links: {err}") from err
+    for i, ch in enumerate(scenario.motion.channels):
+        if ch.target not in MOTION_TARGETS and ch.target not in robot.joint_names:
+            raise SimulationError(
+                f"motion.channels[{i}].target: unknown target '{ch.target}'; targets: "
+                + ", ".join(MOTION_TARGETS) + ", or a joint name of " + robot.name)
+    if scenario.payload is not None and scenario.payload.link not in names:
+        raise SimulationError(f"payload.link: link '{scenario.payload.link}' does not exist "
+                              f"in {robot.name}; links: " + ", ".join(names))
+
+
+# --------------------------------------------------------------------------- resolving
+def _surface(robot: RobotModel, link: str) -> tuple[FloatArray, FloatArray]:
+    """Vertices ``(V, 3)`` and outward vertex normals ``(V, 3)`` of a link, link frame."""
+    try:
+        geometry = robot.geometry[link]
+    except KeyError as err:
+        raise SimulationError(f"link '{link}' has no surface geometry in {robot.name}; "
+                              "searched links: " + ", ".join(robot.search_links)) from err
+    vertices = np.asarray(geometry.vertices, dtype=float)
+    faces = np.asarray(geometry.faces, dtype=np.int64)
+    normals = np.zeros_like(vertices)
+    if len(faces):
+        a, b, c = vertices[faces[:, 0]], vertices[faces[:, 1]], vertices[faces[:, 2]]
+        face_normals = np.cross(b - a, c - a)
+        for k in range(3):
+            np.add.at(normals, faces[:, k], face_normals)
+    centre = np.asarray(geometry.ellipsoid.center, dtype=float)
+    radial = vertices - centre
+    # Orient every normal outward (away from the link's centre); radial where degenerate.
+    flip = np.sum(normals * radial, axis=1) < 0
+    normals[flip] *= -1
+    norm = np.linalg.norm(normals, axis=1)
+    bad = norm < 1e-12
+    normals[bad] = radial[bad]
+    norm = np.linalg.norm(normals, axis=1)
+    normals /= np.where(norm < 1e-12, 1.0, norm)[:, None]
+    return vertices, normals
+
+
+def _ray_hits_ellipsoid(origin: FloatArray, direction: FloatArray, centre: FloatArray,
+                        R_world_ellipsoid: FloatArray, semi_axes: FloatArray,
+                        reach: float = OCCLUSION_REACH) -> BoolArray:
+    """Whether unit rays ``direction`` ``(N, 3)`` from ``origin`` ``(N, 3)`` start inside the
+    ellipsoid or enter it within ``reach`` [m]."""
+    o = ((origin - centre) @ R_world_ellipsoid) / semi_axes
+    d = (direction @ R_world_ellipsoid) / semi_axes
+    a = np.sum(d * d, axis=1)
+    b = 2 * np.sum(o * d, axis=1)
+    c = np.sum(o * o, axis=1) - 1.0
+    disc = b * b - 4 * a * c
+    inside = c < 0
+    root = np.sqrt(np.clip(disc, 0, None))
+    t_far = (-b + root) / (2 * a)
+    t_near = (-b - root) / (2 * a)
+    hit: BoolArray = inside | ((disc >= 0) & (t_far > 0) & (t_near < reach))
+    return hit
+
+
+def _reachable(robot: RobotModel, link: str, q: FloatArray, vertices: FloatArray,
+               normals: FloatArray) -> BoolArray:
+    """Mask of surface points a hand could reach at configuration ``q``: not inside another
+    link's ellipsoid, not occluded along the outward normal by another link (within 0.5 m,
+    checked on ellipsoids slightly shrunk), not facing down and at least 5 cm above the
+    floor."""
+    import pinocchio as pin
+
+    data = robot.model.createData()
+    pin.framesForwardKinematics(robot.model, data, q)
+    T = data.oMf[robot.link(link).frame_id]
+    p_world = vertices @ T.rotation.T + T.translation
+    n_world = normals @ T.rotation.T
+    ok: BoolArray = (n_world[:, 2] > -0.5) & (p_world[:, 2] > 0.05)
+    for other in robot.search_links:
+        if other == link or other not in robot.geometry:
+            continue
+        ell = robot.geometry[other].ellipsoid
+        To = data.oMf[robot.link(other).frame_id]
+        centre = To.rotation @ np.asarray(ell.center) + To.translation
+        R = To.rotation @ np.asarray(ell.rotation)
+        semi = 0.9 * np.asarray(ell.semi_axes)
+        hit = _ray_hits_ellipsoid(p_world + 0.005 * n_world, n_world, centre, R, semi)
+        ok &= ~hit
+    return ok
+
+
+def _cone_sample(axis: FloatArray, half_angle: float, rng: np.random.Generator) -> FloatArray:
+    """A unit vector uniformly distributed on the cap of half-angle ``half_angle`` about ``axis``."""
+    cos_t = 1.0 - rng.uniform() * (1.0 - math.cos(half_angle))
+    sin_t = math.sqrt(max(0.0, 1.0 - cos_t * cos_t))
+    phi = rng.uniform(0.0, 2.0 * math.pi)
+    axis = axis / np.linalg.norm(axis)
+    helper = np.array([1.0, 0.0, 0.0]) if abs(axis[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    u = np.cross(axis, helper)
+    u /= np.linalg.norm(u)
+    w = np.cross(axis, u)
+    return cos_t * axis + sin_t * (math.cos(phi) * u + math.sin(phi) * w)
+
+
+def resolve_episode(robot: RobotModel, episode: Episode, q: FloatArray,
+                    rng: np.random.Generator) -> ResolvedEpisode:
+    """Draw the point and direction of ``episode`` for ``robot`` in configuration ``q``.
+
+    The point: ``episode.point`` projected on the surface (its nearest mesh vertex), or a
+    random reachable vertex. The force: ``episode.force`` (world) as given, else
+    ``magnitude`` along a direction drawn within 45° of the inward normal (push), the
+    outward normal (pull) or anywhere (random), the normal taken at the initial pose.
+    """
+    import pinocchio as pin
+
+    vertices, normals = _surface(robot, episode.link)
+    if episode.point is not None:
+        target = np.asarray(episode.point, dtype=float)
+        k = int(np.argmin(np.sum((vertices - target) ** 2, axis=1)))
+    else:
+        mask = _reachable(robot, episode.link, q, vertices, normals)
+        candidates = np.flatnonzero(mask)
+        if len(candidates) == 0:
+            raise SimulationError(f"link '{episode.link}' has no surface point a hand could "
+                                  "reach in the stance; give episodes.point")
+        k = int(rng.choice(candidates))
+    point, normal = vertices[k], normals[k]
+    if episode.force is not None:
+        force = np.asarray(episode.force, dtype=float)
+    else:
+        data = robot.model.createData()
+        pin.framesForwardKinematics(robot.model, data, q)
+        n_world = data.oMf[robot.link(episode.link).frame_id].rotation @ normal
+        if episode.direction == "push":
+            unit = _cone_sample(-n_world, CONE_HALF_ANGLE, rng)
+        elif episode.direction == "pull":
+            unit = _cone_sample(n_world, CONE_HALF_ANGLE, rng)
+        else:
+            unit = rng.standard_normal(3)
+            unit /= np.linalg.norm(unit)
+        force = episode.magnitude * unit
+    return ResolvedEpisode(episode.link, point.copy(), force, normal.copy(), episode.start,
+                           episode.hold, episode.ramp)

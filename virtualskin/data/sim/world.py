@@ -1,0 +1,268 @@
+"""The simulated world: the robot's MuJoCo model with what the URDF lacks (mass mismatch, payload).
+
+Also the small MuJoCo-side helpers of the simulation loop: an external point force applied
+through ``data.xfrc_applied`` and MuJoCo accelerations in Pinocchio's convention.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from virtualskin.errors import ModelError, SimulationError
+from virtualskin.models.conventions import FloatArray, JointIndexMap, quat_wxyz_to_matrix
+
+if TYPE_CHECKING:
+    import mujoco
+
+    from virtualskin.models.mujoco_model import MujocoWorld
+    from virtualskin.models.robot import RobotModel
+
+PAYLOAD_BODY = "payload"
+
+
+@dataclass(frozen=True)
+class Payload:
+    """A rigid payload welded to a link of the simulated robot (absent from the URDF).
+
+    ``link``: URDF link it is welded to; ``mass`` [kg]; ``com`` ``(3,)``: centre of mass in
+    the link frame [m]; ``inertia`` ``(6,)``: ``[ixx, iyy, izz, ixy, ixz, iyz]`` about the
+    CoM, link axes [kg·m²].
+    """
+
+    link: str
+    mass: float
+    com: tuple[float, float, float]
+    inertia: tuple[float, float, float, float, float, float]
+
+    def as_json_dict(self) -> dict[str, Any]:
+        """The ``/truth/payload`` message content (DESIGN.md)."""
+        return {"link": self.link, "mass": self.mass, "com": list(self.com),
+                "inertia": list(self.inertia)}
+
+
+def box_inertia(mass: float, size: tuple[float, float, float]
+                ) -> tuple[float, float, float, float, float, float]:
+    """``[ixx, iyy, izz, 0, 0, 0]`` [kg·m²] of a solid box of ``mass`` [kg], edges ``size`` [m]."""
+    a, b, c = size
+    return (mass * (b * b + c * c) / 12.0, mass * (a * a + c * c) / 12.0,
+            mass * (a * a + b * b) / 12.0, 0.0, 0.0, 0.0)
+
+
+BACKPACK_DEFAULT = Payload("torso_link", 3.0, (-0.10, 0.0, 0.0),
+                           box_inertia(3.0, (0.12, 0.30, 0.25)))
+"""The ``backpack`` scenario's payload: 3 kg, CoM 10 cm behind the torso link origin, a
+30 (wide, y) × 25 (tall, z) × 12 (deep, x) cm box."""
+
+
+@dataclass(frozen=True)
+class Mismatch:
+    """What the simulated robot's bodies differ by from the URDF (one row per MuJoCo body).
+
+    ``bodies``: body names; ``mass_scale`` ``(n,)``: factor on mass and inertia;
+    ``com_shift`` ``(n, 3)``: CoM shift in the body frame [m].
+    """
+
+    fraction: float
+    seed: int
+    bodies: tuple[str, ...]
+    mass_scale: FloatArray
+    com_shift: FloatArray
+
+
+def _equivalent_box(mass: float, full_inertia: FloatArray) -> FloatArray:
+    """Edges ``(3,)`` [m] of the solid box with the body's mass and principal moments."""
+    tensor = np.array([[full_inertia[0], full_inertia[3], full_inertia[4]],
+                       [full_inertia[3], full_inertia[1], full_inertia[5]],
+                       [full_inertia[4], full_inertia[5], full_inertia[2]]])
+    moments = np.linalg.eigvalsh(tensor)
+    total = moments.sum()
+    squares = 6.0 * (total - 2.0 * moments) / max(mass, 1e-9)
+    return np.sqrt(np.clip(squares, 0.0, None))
+
+
+def apply_mismatch(spec: mujoco.MjSpec, fraction: float, seed: int) -> Mismatch:
+    """Scale each body's mass (and inertia) by ``1 + N(0, fraction)`` and shift its CoM.
+
+    The shift is ``N(0, fraction × size)`` per axis, ``size`` the edges of the body's
+    equivalent inertia box. Bodies lighter than 10 g (sensor frames) are left alone. The
+    same ``seed`` gives the same robot. Factors are clipped to [0.5, 1.5].
+    """
+    if fraction < 0:
+        raise SimulationError(f"--mismatch must be ≥ 0, got {fraction}")
+    rng = np.random.default_rng(seed)
+    names: list[str] = []
+    scales: list[float] = []
+    shifts: list[FloatArray] = []
+    for body in spec.bodies:
+        if body.name == "world" or body.mass < 0.01:
+            continue
+        full = np.asarray(body.fullinertia, dtype=float)
+        if not np.any(full):
+            diag = np.asarray(body.inertia, dtype=float)
+            full = np.array([diag[0], diag[1], diag[2], 0.0, 0.0, 0.0])
+            if np.any(np.asarray(body.iquat) != np.array([1.0, 0.0, 0.0, 0.0])):
+                R = quat_wxyz_to_matrix(np.asarray(body.iquat, dtype=float))
+                tensor = R @ np.diag(diag) @ R.T
+                full = np.array([tensor[0, 0], tensor[1, 1], tensor[2, 2],
+                                 tensor[0, 1], tensor[0, 2], tensor[1, 2]])
+        scale = float(np.clip(1.0 + fraction * rng.standard_normal(), 0.5, 1.5))
+        shift = fraction * _equivalent_box(body.mass, full) * rng.standard_normal(3)
+        body.mass = body.mass * scale
+        body.fullinertia = full * scale
+        body.ipos = np.asarray(body.ipos, dtype=float) + shift
+        names.append(body.name)
+        scales.append(scale)
+        shifts.append(shift)
+    return Mismatch(fraction, seed, tuple(names), np.array(scales),
+                    np.array(shifts).reshape(-1, 3))
+
+
+def add_payload(spec: mujoco.MjSpec, payload: Payload) -> None:
+    """Weld ``payload`` to its link: a child body without joint, mass and inertia only."""
+    parent = spec.body(payload.link)
+    if parent is None:
+        raise SimulationError(f"payload link '{payload.link}' is not a body of the world")
+    if payload.mass <= 0:
+        raise SimulationError(f"payload mass must be > 0 kg, got {payload.mass}")
+    body = parent.add_body()
+    body.name = PAYLOAD_BODY
+    body.pos = [0.0, 0.0, 0.0]
+    body.explicitinertial = True
+    body.mass = payload.mass
+    body.ipos = list(payload.com)
+    body.fullinertia = list(payload.inertia)
+
+
+def build_sim_world(robot: RobotModel, *, timestep: float, mismatch: float = 0.0,
+                    mismatch_seed: int = 0, payload: Payload | None = None
+                    ) -> tuple[MujocoWorld, Mismatch | None]:
+    """The compiled world: robot, floor, sensors, then mismatch and payload as asked."""
+    from virtualskin.models.mujoco_model import build_spec, compile_world
+
+    spec, dropped = build_spec(robot, timestep=timestep)
+    applied = apply_mismatch(spec, mismatch, mismatch_seed) if mismatch > 0 else None
+    if payload is not None:
+        if payload.link not in {link.name for link in robot.links} and spec.body(
+                payload.link) is None:
+            raise SimulationError(f"payload link '{payload.link}' does not exist in "
+                                  f"{robot.name}; links: "
+                                  + ", ".join(link.name for link in robot.links))
+        add_payload(spec, payload)
+    try:
+        world = compile_world(robot, spec, dropped)
+    except ModelError as err:
+        raise SimulationError(str(err)) from err
+    return world, applied
+
+
+def apply_point_force(model: mujoco.MjModel, data: mujoco.MjData, body: int,
+                      point_world: FloatArray, force_world: FloatArray) -> None:
+    """Set ``xfrc_applied`` of ``body`` to the force ``force_world`` [N] acting at ``point_world``.
+
+    ``xfrc_applied`` is a force and a torque at the body's centre of mass (``xipos``), world
+    frame, so the torque is ``(point − xipos) × force``. Other bodies are left untouched.
+    """
+    lever = point_world - data.xipos[body]
+    data.xfrc_applied[body, 0:3] = force_world
+    data.xfrc_applied[body, 3:6] = np.array([
+        lever[1] * force_world[2] - lever[2] * force_world[1],
+        lever[2] * force_world[0] - lever[0] * force_world[2],
+        lever[0] * force_world[1] - lever[1] * force_world[0]])
+
+
+def pin_acceleration(qpos: FloatArray, qvel: FloatArray, qacc: FloatArray,
+                     index: JointIndexMap) -> FloatArray:
+    """Pinocchio ``v̇`` ``(nv,)`` from MuJoCo's ``qacc`` (free joint: world linear, body angular).
+
+    ``v_B = R_world_baseᵀ v_W`` so ``v̇_B = R_world_baseᵀ a_W − ω_B × v_B``.
+    """
+    R_world_base = quat_wxyz_to_matrix(qpos[3:7])
+    v_base = R_world_base.T @ qvel[0:3]
+    w_base = qvel[3:6]
+    lin = R_world_base.T @ qacc[0:3] - np.array([
+        w_base[1] * v_base[2] - w_base[2] * v_base[1],
+        w_base[2] * v_base[0] - w_base[0] * v_base[2],
+        w_base[0] * v_base[1] - w_base[1] * v_base[0]])
+    return np.concatenate([lin, qacc[3:6], qacc[index.mj_dof]])
+
+
+class FastStates:
+    """Per-step MuJoCo → Pinocchio state conversion for the simulation loop.
+
+    Same results as ``conventions.mujoco_to_pin_q`` / ``mujoco_to_pin_v`` (tested), without
+    their batch-shape handling, which costs more than the physics step at 1 kHz.
+    """
+
+    def __init__(self, index: JointIndexMap) -> None:
+        import mujoco
+
+        self._mju_quat2Mat = mujoco.mju_quat2Mat
+        self._mju_mat2Quat = mujoco.mju_mat2Quat
+        self.qpos_idx = np.asarray(index.mj_qpos)
+        self.dof_idx = np.asarray(index.mj_dof)
+        self._mat = np.zeros(9)
+        self._quat = np.zeros(4)
+
+    def rotation(self, quat_wxyz: FloatArray) -> FloatArray:
+        """``R`` (3, 3) of a unit quaternion w x y z."""
+        self._mju_quat2Mat(self._mat, np.ascontiguousarray(quat_wxyz, dtype=float))
+        return self._mat.reshape(3, 3).copy()
+
+    def quat_wxyz(self, R: FloatArray) -> FloatArray:
+        """Unit quaternion w x y z (w ≥ 0) of a rotation matrix."""
+        self._mju_mat2Quat(self._quat, np.ascontiguousarray(R, dtype=float).reshape(9))
+        return self._quat.copy() if self._quat[0] >= 0 else -self._quat
+
+    def vdot(self, qpos: FloatArray, qvel: FloatArray, qacc: FloatArray) -> FloatArray:
+        """Pinocchio ``v̇`` (nv,) from MuJoCo ``qacc``, as ``pin_acceleration``."""
+        R_world_base = self.rotation(qpos[3:7])
+        v_base = R_world_base.T @ qvel[0:3]
+        w = qvel[3:6]
+        lin = R_world_base.T @ qacc[0:3] - np.array([
+            w[1] * v_base[2] - w[2] * v_base[1], w[2] * v_base[0] - w[0] * v_base[2],
+            w[0] * v_base[1] - w[1] * v_base[0]])
+        return np.concatenate([lin, qacc[3:6], qacc[self.dof_idx]])
+
+    def q_v(self, qpos: FloatArray, qvel: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Pinocchio ``q`` (nq,) and ``v`` (nv,) from MuJoCo ``qpos``, ``qvel``."""
+        q = np.concatenate([qpos[0:3], qpos[4:7], qpos[3:4], qpos[self.qpos_idx]])
+        R_world_base = self.rotation(qpos[3:7])
+        v = np.concatenate([R_world_base.T @ qvel[0:3], qvel[3:6], qvel[self.dof_idx]])
+        return q, v
+
+
+def sole_box(world: MujocoWorld, robot: RobotModel) -> tuple[float, float, float, float, float]:
+    """``(x_min, x_max, y_min, y_max, z)`` [m] of the first foot's collision geoms, foot frame.
+
+    The corners of each collision geom's bounding box (``geom_aabb``) of the contact body,
+    in the body frame (spheres: the point below the centre); ``z`` is the lowest. The
+    controller's centre-of-pressure limits come from it (both feet are assumed alike).
+    """
+    import mujoco
+
+    model = world.model
+    foot = robot.config.contacts[0].frame
+    body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, foot)
+    corners: list[FloatArray] = []
+    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
+    for g in world.foot_geoms:
+        if model.geom_bodyid[g] != body:
+            continue
+        if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_SPHERE:
+            # A sphere touches the floor below its centre, not at its bounding box's rim.
+            radius = model.geom_size[g, 0]
+            corners.append((model.geom_pos[g] - np.array([0.0, 0.0, radius]))[None, :])
+            continue
+        centre, half = model.geom_aabb[g, 0:3], model.geom_aabb[g, 3:6]
+        R_body_geom = quat_wxyz_to_matrix(model.geom_quat[g])
+        local = centre + signs * half
+        corners.append(local @ R_body_geom.T + model.geom_pos[g])
+    if not corners:
+        raise SimulationError(f"contact '{robot.config.contacts[0].name}' has no collision "
+                              f"geometry on body '{foot}' to take its sole from")
+    points = np.vstack(corners)
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    return float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1]), float(lo[2])
