@@ -1,0 +1,134 @@
+"""Tracking: hysteresis, evidence accumulated over a contact beats single-sample votes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from virtualskin.errors import PipelineError
+from virtualskin.pipeline.locate import LocateResult
+from virtualskin.pipeline.track import (
+    TrackParams,
+    contact_hysteresis,
+    link_evidence,
+    run_track,
+    viterbi_links,
+)
+
+RATE = 500.0
+
+
+def _located(cost: np.ndarray, links: tuple[str, ...]) -> LocateResult:
+    n, n_links = cost.shape
+    point = np.zeros((n, n_links, 3))
+    point[..., 0] = np.arange(n_links)  # each link's point is recognizable
+    finite = np.where(np.isfinite(cost), cost, np.inf)
+    order = np.argsort(finite, axis=1)
+    best = np.where(np.isfinite(cost).any(axis=1), order[:, 0], -1)
+    with np.errstate(invalid="ignore"):
+        margin = finite[np.arange(n), order[:, 1]] - finite[np.arange(n), order[:, 0]]
+    return LocateResult(links, cost, cost * 30.0, np.zeros_like(cost), np.ones_like(cost, bool),
+                        point, point + 1.0, np.zeros_like(point), best.astype(np.int64),
+                        order[:, 1].astype(np.int64), margin)
+
+
+def test_hysteresis_thresholds_and_durations():
+    params = TrackParams(on_threshold_n=8.0, off_threshold_n=5.0, min_on_s=0.05, min_off_s=0.1)
+    t = np.arange(2000) / RATE
+    magnitude = np.zeros_like(t)
+    magnitude[500:1500] = 20.0
+    magnitude[800:820] = 3.0  # a 40 ms dip below off: shorter than min_off, stays on
+    magnitude[1700:1710] = 30.0  # a 20 ms spike: shorter than min_on, stays off
+    magnitude[1200:1300] = 6.0  # between the thresholds: stays on
+    contact = contact_hysteresis(t, magnitude, params)
+    assert not contact[:500].any() and contact[500:1500].all()
+    assert not contact[1500:].any()
+    # start dated to the first sample above on, end to the first below off
+    magnitude[1500:1560] = 4.0
+    magnitude[1560:] = 6.0
+    contact = contact_hysteresis(t, magnitude, params)
+    assert contact[1499] and not contact[1500]
+
+
+def test_evidence_beats_single_sample_votes():
+    """Gaussian torque noise (σ = 0.3 N·m on 30 rows, the same for every hypothesis, as it
+    is one δE): the true link (0) has no bias, each other a 0.15 N·m bias along its own row.
+    Single-sample winners are mostly wrong; the tracked link is right throughout."""
+    rng = np.random.default_rng(4)
+    n, rows, links = 1000, 30, 6
+    bias = np.zeros((links, rows))
+    for k in range(1, links):
+        bias[k, k] = 0.15
+    noise = rng.normal(scale=0.3, size=(n, 1, rows))
+    residual = np.linalg.norm(noise + bias, axis=2)
+    votes = np.argmin(residual, axis=1)
+    assert np.mean(votes == 0) < 0.2  # single-sample decisions are unreliable
+    assert np.bincount(votes).argmax() != 0  # and so is their plurality
+    no_gap = np.zeros_like(residual)
+    evidence = link_evidence(residual, no_gap, np.full(links, 0.01), rows - 2, TrackParams())
+    assert np.all(viterbi_links(evidence, TrackParams().switch_penalty) == 0)
+
+
+def test_viterbi_follows_a_real_switch_and_ignores_nan():
+    n = 1000
+    residual = np.full((n, 3), 1.0)
+    residual[:500, 1] = 0.0
+    residual[500:, 2] = 0.0
+    residual[100:150] = np.nan  # no location for a while: no evidence
+    gap = np.zeros_like(residual)
+    sigma_g = np.full(3, 0.01)
+    evidence = link_evidence(residual, gap, sigma_g, 30, TrackParams())
+    assert np.all(evidence[100:150] == 0.0)
+    path = viterbi_links(evidence, TrackParams().switch_penalty)
+    assert np.all(path[:500] == 1) and np.all(path[500:] == 2)
+    # a switch needs evidence: a short blip of another link does not switch
+    residual[700:702, 0] = 0.0
+    residual[700:702, 2] = 1.0
+    path = viterbi_links(link_evidence(residual, gap, sigma_g, 30, TrackParams()), 20.0)
+    assert np.all(path[500:] == 2)
+
+
+def test_gap_is_weighed_by_the_geometric_tolerance():
+    """A link whose line misses its (approximate) surface by 2 cm but explains the torques
+    beats one whose line hits but leaves a torque residual far above the noise."""
+    n = 500
+    e1 = np.stack([np.full(n, 0.03), np.full(n, 0.45)], axis=1)  # [N·m]
+    gap = np.stack([np.full(n, 0.0225), np.zeros(n)], axis=1)  # [m]
+    rng = np.random.default_rng(0)
+    e1 = np.abs(e1 + rng.normal(scale=0.005, size=e1.shape))
+    evidence = link_evidence(e1, gap, np.array([0.008, 0.008]), 30, TrackParams())
+    assert np.all(viterbi_links(evidence, 20.0) == 0)
+    # with an exact geometry model (tiny tolerance) the gap would decide the other way
+    evidence = link_evidence(e1, gap, np.array([0.0002, 0.0002]), 30, TrackParams())
+    assert np.all(viterbi_links(evidence, 20.0) == 1)
+
+
+def test_events_table_and_outputs():
+    n = 2000
+    t = np.arange(n) / RATE
+    force = np.zeros((n, 3))
+    force[400:900, 2] = 25.0
+    force[1200:1700, 0] = -15.0
+    cost = np.full((n, 3), 0.05)
+    cost[:1000, 1] = 0.001
+    cost[1000:, 2] = 0.001
+    cost[np.linalg.norm(force, axis=1) < 1.0] = np.nan
+    tracked = run_track(t, force, _located(cost, ("a", "b", "c")), TrackParams())
+    assert tracked.contact.sum() == 1000
+    assert set(tracked.link[~tracked.contact]) == {-1}
+    events = tracked.events
+    assert list(events["link"]) == ["b", "c"]
+    assert events["start"].tolist() == pytest.approx([400 / RATE, 1200 / RATE])
+    assert events["end"].tolist() == pytest.approx([899 / RATE, 1699 / RATE])
+    assert events["fz"].iloc[0] == pytest.approx(25.0)
+    assert events["force_mean_n"].iloc[1] == pytest.approx(15.0)
+    assert events["lx"].tolist() == pytest.approx([1.0, 2.0])
+    assert events["px"].tolist() == pytest.approx([2.0, 3.0])
+    assert events["samples"].tolist() == [500, 500]
+
+
+def test_bad_parameters():
+    with pytest.raises(PipelineError, match="on_threshold_n ≥ off_threshold_n"):
+        TrackParams(on_threshold_n=2.0, off_threshold_n=5.0)
+    with pytest.raises(PipelineError, match="noise_floor_nm"):
+        TrackParams(noise_floor_nm=0.0)

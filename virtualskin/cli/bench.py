@@ -1,0 +1,39 @@
+"""``vskin bench``: per-sample time of each estimator stage, the floor and the solver baseline."""
+
+from __future__ import annotations
+
+import json
+
+import click
+
+
+@click.command("bench")
+@click.option("--robot", default="g1", show_default=True, help="Built-in robot or config path.")
+@click.option("--samples", type=click.IntRange(min=100), default=2000, show_default=True,
+              help="Synthetic samples timed.")
+@click.option("--cvxpy-samples", type=click.IntRange(min=10), default=200, show_default=True,
+              help="Samples re-solved by cvxpy + Clarabel (it is slow).")
+@click.option("--repeats", type=click.IntRange(min=1), default=3, show_default=True,
+              help="Runs of each measurement; the best is kept.")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+def bench_cmd(robot: str, samples: int, cvxpy_samples: int, repeats: int,
+              as_json: bool) -> None:
+    """Time the default pipeline per sample against the floor and the cvxpy baseline."""
+    from virtualskin.pipeline.bench_pipeline import run_bench
+
+    result = run_bench(robot, samples, cvxpy_samples, repeats,
+                       log=lambda line: click.echo(line, err=True))
+    if as_json:
+        click.echo(json.dumps(result, indent=1))
+        return
+    click.echo(f"{result['robot']}: {result['samples']} samples, "
+               f"{result['searched_links']} searched links, best of {result['repeats']} "
+               "(µs/sample)")
+    for stage, value in result["stages_us_per_sample"].items():
+        click.echo(f"  {stage:20s} {value:9.1f}")
+    click.echo(f"  {'pipeline':20s} {result['pipeline_us_per_sample']:9.1f}")
+    click.echo(f"  {'floor':20s} {result['floor_us_per_sample']:9.1f}   "
+               f"pipeline / floor = {result['pipeline_over_floor']:.2f}")
+    click.echo(f"  {'accel numpy solve':20s} {result['accel_numpy_us_per_sample']:9.1f}")
+    click.echo(f"  {'accel cvxpy solve':20s} {result['accel_cvxpy_us_per_sample']:9.1f}   "
+               f"cvxpy / numpy = {result['cvxpy_over_numpy']:.0f}×")

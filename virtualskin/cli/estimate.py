@@ -1,0 +1,137 @@
+"""``vskin estimate``, ``vskin evaluate`` and ``vskin cache``: the staged estimator on a dataset."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import click
+
+VARIANT_CHOICES = ("dynamic", "static", "momentum")
+
+
+def _stderr(line: str) -> None:
+    click.echo(line, err=True)
+
+
+@click.command("estimate")
+@click.argument("dataset", type=click.Path(file_okay=False))
+@click.option("--variant", "variants", multiple=True, type=click.Choice(VARIANT_CHOICES),
+              help="Estimator variant; repeat for several [default: dynamic].")
+@click.option("--solver", type=click.Choice(("numpy", "cvxpy")), default="numpy",
+              show_default=True, help="Solver of the accel stage's least squares.")
+@click.option("--weights", type=click.Choice(("default", "paper")), default="default",
+              show_default=True, help="accel slack weights: inverse noise variances, or the "
+                                      "paper's constants.")
+@click.option("--tare", "tare_s", type=float, default=None, metavar="SECONDS",
+              help="Subtract the mean residual of the first SECONDS (force-free) "
+                   "[default: 0.5].")
+@click.option("--no-tare", is_flag=True, help="Do not tare the residual.")
+@click.option("--contact", type=click.Choice(("push", "pull")), default="push",
+              show_default=True, help="Which crossing of the line of action with the surface.")
+@click.option("--geometry", type=click.Choice(("ellipsoid", "mesh")), default="ellipsoid",
+              show_default=True, help="Link surfaces: fitted ellipsoids or exact meshes.")
+@click.option("--link", "links", multiple=True,
+              help="Search only these links (repeat); default: the robot's search links.")
+@click.option("--name", default=None, help="Label of the outputs instead of the variant.")
+@click.option("--force", is_flag=True, help="Recompute every stage.")
+@click.option("--dry-run", is_flag=True, help="Say what would be reused or computed; do nothing.")
+def estimate_cmd(dataset: str, variants: tuple[str, ...], solver: str, weights: str,
+                 tare_s: float | None, no_tare: bool, contact: str, geometry: str,
+                 links: tuple[str, ...], name: str | None, force: bool, dry_run: bool) -> None:
+    """Estimate the external force, its link and point, on every sample of DATASET.
+
+    Writes DATASET/estimates-<variant>.parquet, events-<variant>.parquet and the parameters
+    in estimates-<variant>.json; each stage's artifact is cached under DATASET/cache/.
+    """
+    from virtualskin.pipeline.estimate import estimate
+
+    if no_tare and tare_s is not None:
+        raise click.UsageError("--tare and --no-tare exclude each other")
+    tare = None if no_tare else (0.5 if tare_s is None else tare_s)
+    results = estimate(dataset, variants or ("dynamic",), solver=solver, weights=weights,
+                       tare_s=tare, contact=contact, geometry=geometry,
+                       links=links, name=name, force=force, dry_run=dry_run, log=_stderr)
+    for result in results:
+        if result.estimates is None:
+            click.echo(f"{result.label}: dry run, nothing written")
+            continue
+        click.echo(f"{result.label}: {result.estimates_path}")
+        events = result.events
+        if events is not None and len(events):
+            click.echo(events[["start", "end", "link", "force_mean_n", "px", "py", "pz"]]
+                       .to_string(index=False, float_format=lambda v: f"{v:.3f}"))
+        else:
+            click.echo("  no contact events")
+
+
+def _format(value: Any) -> str:
+    if value is None:
+        return "—"
+    if isinstance(value, float):
+        return "nan" if math.isnan(value) else f"{value:.4g}"
+    return str(value)
+
+
+METRIC_ROWS = (
+    ("force_err_median_n", "median force error [N]", "plateau_samples"),
+    ("force_rel_err_median", "median relative force error", "plateau_samples"),
+    ("direction_err_median_deg", "median direction error [deg]", "plateau_samples"),
+    ("force_mag_rms_err_n", "RMS |F| error [N]", "plateau_samples"),
+    ("link_accuracy", "link accuracy (tracked)", "plateau_samples"),
+    ("link_raw_accuracy", "link accuracy (single sample)", "plateau_samples"),
+    ("point_err_median_m", "median point error [m]", "point_samples"),
+    ("false_force_rms_n", "false force RMS [N]", "quiet_samples"),
+)
+
+
+@click.command("evaluate")
+@click.argument("dataset", type=click.Path(file_okay=False))
+@click.option("--variant", "labels", multiple=True,
+              help="Estimates to evaluate (variant or --name label; repeat) [default: dynamic].")
+def evaluate_cmd(dataset: str, labels: tuple[str, ...]) -> None:
+    """Compare DATASET's estimates with its truth; writes DATASET/metrics-<variant>.json."""
+    from virtualskin.pipeline.evaluate import evaluate_dataset
+
+    chosen = labels or ("dynamic",)
+    metrics = [evaluate_dataset(dataset, label) for label in chosen]
+    width = max(len(row[1]) for row in METRIC_ROWS)
+    click.echo(f"{'metric':{width}s}  " + "  ".join(f"{m['label']:>12s}" for m in metrics)
+               + "  samples")
+    for key, title, count in METRIC_ROWS:
+        values = "  ".join(f"{_format(m[key]):>12s}" for m in metrics)
+        click.echo(f"{title:{width}s}  {values}  {metrics[0][count]}")
+    for m in metrics:
+        click.echo(f"→ {m['path']}", err=True)
+
+
+@click.group("cache")
+def cache_group() -> None:
+    """Inspect or clear a dataset's stage cache (DATASET/cache/)."""
+
+
+@cache_group.command("list")
+@click.argument("dataset", type=click.Path(exists=True, file_okay=False))
+def cache_list_cmd(dataset: str) -> None:
+    """List the cached stage artifacts of DATASET."""
+    from virtualskin.pipeline.cache import StageCache
+
+    entries = StageCache(dataset).entries()
+    if not len(entries):
+        click.echo("cache is empty")
+        return
+    click.echo(entries.to_string(index=False))
+    corrupt = int((entries["status"] != "ok").sum())
+    total = entries["size"].sum() / 1e6
+    click.echo(f"{len(entries)} artifact(s), {total:.1f} MB"
+               + (f", {corrupt} corrupt (recomputed on the next run)" if corrupt else ""))
+
+
+@cache_group.command("clear")
+@click.argument("dataset", type=click.Path(exists=True, file_okay=False))
+def cache_clear_cmd(dataset: str) -> None:
+    """Delete every cached stage artifact of DATASET."""
+    from virtualskin.pipeline.cache import StageCache
+
+    removed = StageCache(dataset).clear()
+    click.echo(f"removed {removed} file(s)")

@@ -1,0 +1,486 @@
+"""Stage ``accel``: generalized accelerations by the weighted least squares of the paper's Eq. (3).
+
+Per sample the unknown is ``a = v̇`` (nv,), Pinocchio's convention (base linear and angular
+acceleration in B, then joints). Each row block ``k`` says ``A_k a ≈ b_k`` with a slack
+``δ_k = A_k a − b_k`` of weight ``Q_k`` (diagonal), and ``a`` minimizes ``Σ_k δ_kᵀ Q_k δ_k``:
+
+- ``eom`` (δE): ``M a = [0; τ] + Σ J_sᵀ f_s − h``, the equation of motion of the estimator
+  model (massless feet, F/T wrenches ``f_s`` at the sensor frames, see ``dynamics``);
+- ``imu`` (δI): the accelerometer, rigid-body kinematics at the IMU site S (not the base
+  origin): ``R_BSᵀ (v̇_lin + ω × v_lin + ω̇ × r + ω × (ω × r)) − R_WSᵀ g = imu_acc``;
+- ``gyro`` (δG): ``R_BSᵀ ω̇ = d/dt gyro`` (the differentiated gyro);
+- ``joints`` (δO): ``a_joints = d/dt dq`` (the differentiated joint velocities);
+- ``contact_<name>`` (δi): ``J_c a + J̇_c v = 0`` while the foot is in contact (its F/T
+  normal force above a threshold), weight 0 otherwise.
+
+``build_problem`` builds the blocks (STYLE rule 4); ``solve_numpy`` solves the normal
+equations of all samples at once, ``solve_cvxpy`` states the same problem for cvxpy +
+Clarabel (the reference, and the one that takes inequality constraints). The weights and
+the derivative filter are discussed in docs/estimator.md.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from virtualskin.errors import PipelineError
+from virtualskin.models.conventions import GRAVITY_WORLD, FloatArray, skew
+from virtualskin.pipeline import dynamics as dyn
+
+if TYPE_CHECKING:
+    from numpy.typing import NDArray
+
+    from virtualskin.models.robot import RobotModel
+    from virtualskin.pipeline.dynamics import Signals
+    from virtualskin.pipeline.state import State
+
+VERSION = "1"
+
+WEIGHT_CHOICES = ("noise", "paper")
+SOLVER_CHOICES = ("numpy", "cvxpy")
+PAPER_WEIGHTS = {"eom": 1.0, "imu": 1e4, "gyro": 1.0, "joints": 1.0, "contact": 1e4}
+"""The paper's slack weights (Sec. II-A): QδE 1, QδI 1e4, QδG 1, QδO 1, Qδi 1e4."""
+
+
+@dataclass(frozen=True)
+class AccelParams:
+    """Parameters of the ``accel`` stage.
+
+    ``weights``: ``noise`` (default: inverse noise variances below, δE nearly free) or
+    ``paper`` (the paper's constants, see ``PAPER_WEIGHTS``).
+    ``solver``: ``numpy`` (batched normal equations) or ``cvxpy`` (Clarabel, per sample).
+    ``derivative_window_s``: length of the Savitzky–Golay differentiation window [s].
+    ``derivative_polyorder``: degree of the local polynomial fit (2: exact on quadratics;
+    3 is exact on cubics but passes about 2.5 times more noise).
+    ``contact_force_threshold_n``: a foot is in contact when the world-vertical component of
+    its F/T force exceeds this [N].
+    ``sigma_imu_acc``: accelerometer white-noise standard deviation per sample [m/s²].
+    ``sigma_gyro``: gyro white-noise standard deviation per sample [rad/s].
+    ``sigma_dq``: joint-velocity white-noise standard deviation per sample [rad/s].
+    ``sigma_contact_lin``, ``sigma_contact_ang``: how far a stance foot's acceleration strays
+    from zero (compliant contact, micro-slip) [m/s², rad/s²].
+    ``sigma_eom``: standard deviation given to the equation-of-motion slack δE [N, N·m], or
+    None (default): δE free, the ``eom`` block left out. δE carries the unknown external
+    force, whose prior is uninformative: the accelerations must come from the kinematic
+    sensors alone for δE to be unbiased (docs/estimator.md). A large finite value (1e3)
+    keeps the block "nearly free"; None is its limit and skips the mass matrix.
+    """
+
+    weights: str = "noise"
+    solver: str = "numpy"
+    derivative_window_s: float = 0.1
+    derivative_polyorder: int = 2
+    contact_force_threshold_n: float = 20.0
+    sigma_imu_acc: float = 0.04
+    sigma_gyro: float = 0.0055
+    sigma_dq: float = 0.02
+    sigma_contact_lin: float = 0.05
+    sigma_contact_ang: float = 0.1
+    sigma_eom: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.weights not in WEIGHT_CHOICES:
+            raise PipelineError(f"accel weights '{self.weights}' do not exist; choices: "
+                                + ", ".join(WEIGHT_CHOICES))
+        if self.solver not in SOLVER_CHOICES:
+            raise PipelineError(f"accel solver '{self.solver}' does not exist; choices: "
+                                + ", ".join(SOLVER_CHOICES))
+        if self.derivative_polyorder < 1:
+            raise PipelineError("accel derivative_polyorder must be ≥ 1")
+        for name in ("derivative_window_s", "sigma_imu_acc", "sigma_gyro", "sigma_dq",
+                     "sigma_contact_lin", "sigma_contact_ang", "sigma_eom"):
+            if name == "sigma_eom" and self.sigma_eom is None:
+                continue
+            if not getattr(self, name) > 0:
+                raise PipelineError(f"accel {name} must be > 0, got {getattr(self, name)}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class Accel:
+    """Output of ``accel``.
+
+    ``a``: (N, nv) generalized accelerations v̇ (Pinocchio convention: base linear [m/s²]
+    and angular [rad/s²] in B, then joints [rad/s²]). ``contact``: (N, n_contacts) bool,
+    ``config.contacts`` order.
+    """
+
+    a: FloatArray
+    contact: NDArray[np.bool_]
+
+
+@dataclass(frozen=True)
+class Block:
+    """Rows ``A a[cols] ≈ b`` of one kind, weighted, over all samples.
+
+    ``A``: (N, r, w) acting on the ``w`` columns ``col_start:col_start + w`` of ``a``;
+    ``b``: (N, r); ``weight``: (N, r) diagonal of Q (0 drops a row).
+    """
+
+    name: str
+    A: FloatArray
+    b: FloatArray
+    weight: FloatArray
+    col_start: int = 0
+    identity: bool = False
+    """``A`` is the identity (a hint the numpy solver uses; ``A`` is still stored)."""
+
+    @property
+    def cols(self) -> slice:
+        return slice(self.col_start, self.col_start + self.A.shape[2])
+
+
+@dataclass(frozen=True)
+class AccelProblem:
+    """The weighted least-squares problem of every sample: ``min Σ_k ‖A_k a − b_k‖²_{Q_k}``."""
+
+    blocks: tuple[Block, ...]
+    nv: int
+
+    @property
+    def n_samples(self) -> int:
+        return int(self.blocks[0].A.shape[0])
+
+    def block(self, name: str) -> Block:
+        for blk in self.blocks:
+            if blk.name == name:
+                return blk
+        raise PipelineError(f"accel problem has no block '{name}'; blocks: "
+                            + ", ".join(b.name for b in self.blocks))
+
+    def stacked(self, sample: int) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Dense ``A`` (m, nv), ``b`` (m,), ``weight`` (m,) of one sample."""
+        rows_A, rows_b, rows_w = [], [], []
+        for blk in self.blocks:
+            A = np.zeros((blk.A.shape[1], self.nv))
+            A[:, blk.cols] = blk.A[sample]
+            rows_A.append(A)
+            rows_b.append(blk.b[sample])
+            rows_w.append(blk.weight[sample])
+        return np.vstack(rows_A), np.concatenate(rows_b), np.concatenate(rows_w)
+
+
+@dataclass(frozen=True)
+class Inequalities:
+    """Linear inequalities ``G a ≤ h`` per sample: ``G`` (N, p, nv), ``h`` (N, p)."""
+
+    G: FloatArray
+    h: FloatArray
+
+
+@dataclass(frozen=True)
+class Measurements:
+    """The kinematic measurements of Eq. (3) over samples.
+
+    ``imu_acc``: (N, 3) proper acceleration in S [m/s²]; ``gyro_rate``: (N, 3) derivative of
+    the gyro reading, in S [rad/s²]; ``joint_acc``: (N, nj) derivative of the joint
+    velocities [rad/s²]; ``contact``: (N, n_contacts) bool.
+    """
+
+    imu_acc: FloatArray
+    gyro_rate: FloatArray
+    joint_acc: FloatArray
+    contact: NDArray[np.bool_]
+
+
+# --------------------------------------------------------------------------- differentiation
+def derivative_window(dt: float, window_s: float, polyorder: int, n_samples: int) -> int:
+    """Odd number of samples of the Savitzky–Golay window for ``window_s`` [s] at period ``dt``."""
+    window = round(window_s / dt) // 2 * 2 + 1
+    window = max(window, polyorder + 1 + (polyorder % 2 == 0))
+    if window > n_samples:
+        window = n_samples if n_samples % 2 else n_samples - 1
+    if window <= polyorder:
+        raise PipelineError(f"{n_samples} samples are too few for a derivative filter of order "
+                            f"{polyorder}")
+    return window
+
+
+def savgol_derivative(x: FloatArray, dt: float, window: int, polyorder: int) -> FloatArray:
+    """Time derivative (N, k) of ``x`` (N, k) by a centred Savitzky–Golay filter.
+
+    Each sample's derivative is that of the degree-``polyorder`` polynomial fitted by least
+    squares to the ``window`` samples centred on it (asymmetric windows at the ends). It has
+    no delay (offline, non-causal), is exact for polynomials up to ``polyorder`` and
+    low-passes the rest. On a symmetric window the slope of an even order equals that of
+    the order below (order 2 = a centred local line): its bias is ``x⃛ Σk⁴/(6 Σk²) dt²``.
+    """
+    from scipy.signal import savgol_filter
+
+    return np.asarray(savgol_filter(x, window, polyorder, deriv=1, delta=dt, axis=0,
+                                    mode="interp"))
+
+
+def derivative_noise_gain(dt: float, window: int, polyorder: int) -> float:
+    """Standard deviation of the centred derivative of unit white noise [1/s]: ``‖c‖``."""
+    from scipy.signal import savgol_coeffs
+
+    return float(np.linalg.norm(savgol_coeffs(window, polyorder, deriv=1, delta=dt)))
+
+
+# --------------------------------------------------------------------------- contacts
+def contact_mask(robot: RobotModel, ft: FloatArray, R_world_sensor: FloatArray,
+                 threshold_n: float) -> NDArray[np.bool_]:
+    """Contacts in stance (N, n_contacts): the world-vertical F/T force exceeds ``threshold_n``.
+
+    ``ft``: (N, n_ft, 6) sensor wrenches (below on above, sensor frame);
+    ``R_world_sensor``: (N, n_ft, 3, 3). A contact carried by no sensor is never in stance.
+    """
+    force_world_z = np.einsum("nsj,nsj->ns", R_world_sensor[:, :, 2, :], ft[:, :, 0:3])
+    names = [s.contact for s in robot.config.ft_sensors]
+    mask = np.zeros((ft.shape[0], len(robot.config.contacts)), dtype=bool)
+    for c, contact in enumerate(robot.config.contacts):
+        for s, name in enumerate(names):
+            if name == contact.name:
+                mask[:, c] |= force_world_z[:, s] > threshold_n
+    return mask
+
+
+# --------------------------------------------------------------------------- weights
+def row_weights(params: AccelParams, dt: float, window: int) -> dict[str, FloatArray]:
+    """Diagonal weights per block kind (``eom``, ``imu``, ``gyro``, ``joints``, ``contact``).
+
+    A length-1 array is one weight for all rows of the block. ``paper``: the paper's
+    constants. ``noise``: inverse variances; the derivative rows' variances follow from the
+    sensor noise through the filter, ``σ_rate = σ · ‖c‖`` (``derivative_noise_gain``), and
+    ``eom`` is absent when ``sigma_eom`` is None (δE free).
+    """
+    if params.weights == "paper":
+        return {k: np.array([v]) for k, v in PAPER_WEIGHTS.items()}
+    gain = derivative_noise_gain(dt, window, params.derivative_polyorder)
+    weights = {
+        "imu": np.array([1.0 / params.sigma_imu_acc**2]),
+        "gyro": np.array([1.0 / (params.sigma_gyro * gain) ** 2]),
+        "joints": np.array([1.0 / (params.sigma_dq * gain) ** 2]),
+        "contact": np.concatenate([np.full(3, 1.0 / params.sigma_contact_lin**2),
+                                   np.full(3, 1.0 / params.sigma_contact_ang**2)]),
+    }
+    if params.sigma_eom is not None:
+        weights["eom"] = np.array([1.0 / params.sigma_eom**2])
+    return weights
+
+
+# --------------------------------------------------------------------------- the problem
+def build_problem(robot: RobotModel, q: FloatArray, v: FloatArray, tau_joints: FloatArray,
+                  ft: FloatArray, measurements: Measurements, weights: dict[str, FloatArray],
+                  *, bias: FloatArray | None = None, terms: dyn.FrameTerms | None = None
+                  ) -> AccelProblem:
+    """The blocks of Eq. (3) for every sample (see the module docstring).
+
+    ``q`` (N, nq), ``v`` (N, nv): the state; ``tau_joints`` (N, nj) [N·m]; ``ft`` (N, n_ft, 6);
+    ``weights``: per block kind as from ``row_weights`` (a length-1 array broadcasts over the
+    block's rows). ``bias`` (N, nv) ``h(q, v)`` and ``terms`` (frames of ``dynamics.stage_frames``,
+    with the mass matrix) are computed when not given.
+    """
+    est = dyn.estimator_model(robot)
+    nv, n = est.nv, q.shape[0]
+    frames = dyn.stage_frames(robot, est)
+    with_eom = "eom" in weights
+    if terms is None or terms.frame_ids != frames or (with_eom and terms.mass_matrix is None):
+        terms = dyn.frame_terms(est, q, v, frames, with_mass=with_eom)
+    contacts = terms.index(robot.contact_frame_ids)
+    J_c = terms.jacobian[:, contacts]
+    drift_c = terms.drift[:, contacts]
+
+    def full(kind: str, rows: int) -> FloatArray:
+        return np.broadcast_to(weights[kind], (n, rows)).astype(float)
+
+    blocks: list[Block] = []
+    if with_eom:
+        if bias is None:
+            bias = dyn.rnea(est, q, v, np.zeros_like(v))
+        if terms.mass_matrix is None:
+            raise PipelineError("accel: the eom block needs the mass matrix in 'terms'")
+        J_ft = terms.jacobian[:, terms.index(robot.ft_frame_ids)]
+        rhs = dyn.joint_torques_full(tau_joints) + dyn.jacobian_transpose_wrench(J_ft, ft) - bias
+        blocks.append(Block("eom", terms.mass_matrix, rhs, full("eom", nv)))
+
+    omega_base = v[:, 3:6]
+    if est.imu_on_base:
+        R_BS, r = est.R_base_imu, est.p_base_imu
+        A_imu = np.zeros((n, 3, 6))
+        A_imu[:, :, 0:3] = R_BS.T
+        A_imu[:, :, 3:6] = -R_BS.T @ skew(r)
+        R_world_base = dyn.R_world_base_of(q)
+        accel_drift = (np.cross(omega_base, v[:, 0:3])
+                       + np.cross(omega_base, np.cross(omega_base, r)))
+        g_imu = np.einsum("ij,nkj,k->ni", R_BS.T, R_world_base, GRAVITY_WORLD)
+        b_imu = measurements.imu_acc - accel_drift @ R_BS + g_imu
+        blocks.append(Block("imu", A_imu, b_imu, full("imu", 3), 0))
+        A_gyro = np.broadcast_to(R_BS.T, (n, 3, 3)).copy()
+        blocks.append(Block("gyro", A_gyro, measurements.gyro_rate, full("gyro", 3), 3))
+    else:
+        imu = terms.index((robot.imu_frame_id,))[0]
+        J_s = terms.jacobian[:, imu]
+        drift_s = terms.drift[:, imu]
+        v_s = np.einsum("nrv,nv->nr", J_s, v)
+        g_imu = np.einsum("nkj,k->nj", terms.R_world_frame[:, imu], GRAVITY_WORLD)
+        b_imu = (measurements.imu_acc - drift_s[:, 0:3] - np.cross(v_s[:, 3:6], v_s[:, 0:3])
+                 + g_imu)
+        blocks.append(Block("imu", J_s[:, 0:3], b_imu, full("imu", 3)))
+        blocks.append(Block("gyro", J_s[:, 3:6], measurements.gyro_rate - drift_s[:, 3:6],
+                            full("gyro", 3)))
+    nj = nv - 6
+    A_joints = np.broadcast_to(np.eye(nj), (n, nj, nj))
+    blocks.append(Block("joints", A_joints, measurements.joint_acc, full("joints", nj), 6,
+                        identity=True))
+    for c, contact in enumerate(robot.config.contacts):
+        w = full("contact", 6) * measurements.contact[:, c:c + 1]
+        blocks.append(Block(f"contact_{contact.name}", J_c[:, c], -drift_c[:, c], w))
+    return AccelProblem(tuple(blocks), nv)
+
+
+# --------------------------------------------------------------------------- solvers
+SOLVE_CHUNK = 128
+"""Samples per batch of ``solve_numpy``: small enough for the (chunk, nv, nv) arrays to stay in
+cache, large enough to amortize numpy's per-call overhead."""
+
+
+def normal_equations(problem: AccelProblem, start: int = 0, stop: int | None = None
+                     ) -> tuple[FloatArray, FloatArray]:
+    """``H = Σ A_kᵀ Q_k A_k`` (n, nv, nv) and ``g = Σ A_kᵀ Q_k b_k`` (n, nv) of samples
+    ``start:stop``."""
+    stop = problem.n_samples if stop is None else stop
+    n, nv = stop - start, problem.nv
+    H = np.zeros((n, nv, nv))
+    g = np.zeros((n, nv))
+    for blk in problem.blocks:
+        cols = blk.cols
+        weight, b = blk.weight[start:stop], blk.b[start:stop]
+        if blk.identity:
+            diag = np.arange(cols.start, cols.stop)
+            H[:, diag, diag] += weight
+            g[:, cols] += weight * b
+            continue
+        A = blk.A[start:stop]
+        weighted = A * weight[:, :, None]
+        H[:, cols, cols] += np.matmul(np.swapaxes(A, 1, 2), weighted)
+        g[:, cols] += np.einsum("nrv,nr->nv", weighted, b)
+    return H, g
+
+
+def solve_numpy(problem: AccelProblem) -> FloatArray:
+    """Solve every sample's problem by its normal equations, in cache-sized batches: (N, nv)."""
+    out = np.empty((problem.n_samples, problem.nv))
+    for start in range(0, problem.n_samples, SOLVE_CHUNK):
+        stop = min(start + SOLVE_CHUNK, problem.n_samples)
+        H, g = normal_equations(problem, start, stop)
+        try:
+            out[start:stop] = np.linalg.solve(H, g[:, :, None])[:, :, 0]
+        except np.linalg.LinAlgError as err:
+            raise PipelineError("accel: the least-squares problem is singular (a block of "
+                                "measurements is missing or weighted zero)") from err
+    return out
+
+
+class CvxpySolver:
+    """The problem of one sample as a cvxpy ``Problem`` with Parameters, compiled once.
+
+    ``sqrt(Q) A`` and ``sqrt(Q) b`` are Parameters (DPP), so re-solving another sample only
+    changes their values; Clarabel solves it (tight tolerances: it is the reference).
+    """
+
+    def __init__(self, n_rows: int, nv: int, n_ineq: int = 0) -> None:
+        import cvxpy as cp
+
+        self._cp = cp
+        self.a = cp.Variable(nv)
+        self.A_w = cp.Parameter((n_rows, nv))
+        self.b_w = cp.Parameter(n_rows)
+        constraints = []
+        self.G: Any = None
+        self.h: Any = None
+        if n_ineq:
+            self.G = cp.Parameter((n_ineq, nv))
+            self.h = cp.Parameter(n_ineq)
+            constraints.append(self.G @ self.a <= self.h)
+        self.problem = cp.Problem(cp.Minimize(cp.sum_squares(self.A_w @ self.a - self.b_w)),
+                                  constraints)
+
+    def solve(self, A: FloatArray, b: FloatArray, weight: FloatArray,
+              G: FloatArray | None = None, h: FloatArray | None = None) -> FloatArray:
+        """``a`` (nv,) of one sample: dense ``A`` (m, nv), ``b`` (m,), ``weight`` (m,)."""
+        root = np.sqrt(weight)
+        self.A_w.value = A * root[:, None]
+        self.b_w.value = b * root
+        if self.G is not None:
+            self.G.value = G
+            self.h.value = h
+        try:
+            self.problem.solve(solver=self._cp.CLARABEL, tol_gap_abs=1e-12, tol_gap_rel=1e-12,
+                               tol_feas=1e-12, tol_ktratio=1e-10, max_iter=200)
+        except self._cp.error.SolverError as err:
+            raise PipelineError(f"accel: Clarabel failed: {err}") from err
+        if self.problem.status not in ("optimal", "optimal_inaccurate") or self.a.value is None:
+            raise PipelineError(f"accel: Clarabel returned '{self.problem.status}'")
+        return np.asarray(self.a.value, dtype=float)
+
+
+def solve_cvxpy(problem: AccelProblem, inequalities: Inequalities | None = None) -> FloatArray:
+    """Solve every sample with cvxpy + Clarabel (reference; slow): ``a`` (N, nv).
+
+    ``inequalities``: optional ``G a ≤ h`` per sample (e.g. joint-acceleration bounds).
+    """
+    A0, _, _ = problem.stacked(0)
+    n_ineq = 0 if inequalities is None else int(inequalities.G.shape[1])
+    solver = CvxpySolver(A0.shape[0], problem.nv, n_ineq)
+    out = np.empty((problem.n_samples, problem.nv))
+    for k in range(problem.n_samples):
+        A, b, w = problem.stacked(k)
+        if inequalities is None:
+            out[k] = solver.solve(A, b, w)
+        else:
+            out[k] = solver.solve(A, b, w, inequalities.G[k], inequalities.h[k])
+    return out
+
+
+# --------------------------------------------------------------------------- the stage
+def measurements_from_signals(signals: Signals, contact: NDArray[np.bool_], dt: float,
+                              window: int, polyorder: int) -> Measurements:
+    """The measurements of Eq. (3): gyro and joint velocities differentiated (Savitzky–Golay)."""
+    rates = savgol_derivative(np.concatenate([signals.imu_gyro, signals.dq_joints], axis=1),
+                              dt, window, polyorder)
+    return Measurements(signals.imu_acc, rates[:, 0:3], rates[:, 3:], contact)
+
+
+def run_accel(robot: RobotModel, signals: Signals, state: State, params: AccelParams
+              ) -> Accel:
+    """The ``accel`` stage: generalized accelerations of every sample (see ``Accel``)."""
+    dyn.check_signals(robot, signals, state_shapes=(state.q.shape, state.v.shape))
+    est = dyn.estimator_model(robot)
+    dt = dyn.sample_period(signals.t)
+    window = derivative_window(dt, params.derivative_window_s, params.derivative_polyorder,
+                               signals.n_samples)
+    weights = row_weights(params, dt, window)
+    terms = dyn.frame_terms(est, state.q, state.v, dyn.stage_frames(robot, est),
+                            with_mass="eom" in weights)
+    contact = contact_mask(robot, signals.ft,
+                           terms.R_world_frame[:, terms.index(robot.ft_frame_ids)],
+                           params.contact_force_threshold_n)
+    measurements = measurements_from_signals(signals, contact, dt, window,
+                                             params.derivative_polyorder)
+    problem = build_problem(robot, state.q, state.v, signals.tau_joints, signals.ft,
+                            measurements, weights, terms=terms)
+    a = solve_numpy(problem) if params.solver == "numpy" else solve_cvxpy(problem)
+    return Accel(a=a, contact=contact)
+
+
+def static_accel(robot: RobotModel, signals: Signals, state: State, params: AccelParams
+                 ) -> Accel:
+    """The ``static`` variant's accelerations: all zero (the paper's static estimator).
+
+    Velocities stay those of the state (so ``wrench`` keeps Coriolis and centrifugal
+    terms); the contact mask is computed as in ``run_accel``.
+    """
+    dyn.check_signals(robot, signals, state_shapes=(state.q.shape, state.v.shape))
+    est = dyn.estimator_model(robot)
+    terms = dyn.frame_terms(est, state.q, state.v, dyn.stage_frames(robot, est))
+    contact = contact_mask(robot, signals.ft,
+                           terms.R_world_frame[:, terms.index(robot.ft_frame_ids)],
+                           params.contact_force_threshold_n)
+    return Accel(a=np.zeros_like(state.v), contact=contact)

@@ -1,0 +1,105 @@
+"""``vskin bench``'s measurements: per-sample time of each stage of the default pipeline on a robot.
+
+All numbers come from the same process, on the same synthetic samples (an exact static
+push, ``synthetic.static_push_dataset``, 500 Hz): each stage function is timed as the
+pipeline calls it (no cache, no file I/O), in pipeline order, so memoized kinematics shared
+by ``accel`` and ``wrench`` count once, as they do in ``estimate``. The floor and the
+cvxpy baseline come from ``bench_dynamics`` on the same configurations. Times are
+wall-clock µs per sample (``time.perf_counter``), after one warm-up run on a few samples,
+best of ``repeats`` interleaved runs.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+
+def _timed(function: Callable[[], Any]) -> tuple[Any, float]:
+    start = time.perf_counter()
+    value = function()
+    return value, time.perf_counter() - start
+
+
+def run_bench(robot_name: str = "g1", samples: int = 2000, cvxpy_samples: int = 200,
+              repeats: int = 3, log: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """Measure the pipeline (µs/sample per stage and in total), the floor and the solvers.
+
+    Each of the pipeline, the floor and the numpy solve is run ``repeats`` times,
+    interleaved, and the best run is kept (the usual defence against a loaded machine);
+    ``pipeline_us_per_sample`` is the best total run, not the sum of per-stage bests.
+    """
+    from virtualskin.models.robot import RobotModel
+    from virtualskin.pipeline import accel, bench_dynamics, dynamics, state, track, wrench
+    from virtualskin.pipeline import locate as loc
+    from virtualskin.pipeline import synthetic as syn
+
+    say = log or (lambda line: None)
+    robot = RobotModel.load(robot_name)
+    _ = robot.geometry  # built once per robot, not a per-sample cost
+    rate = 500.0
+    q0 = syn.standing_configuration(robot, seed=1)
+    link = "left_elbow_link" if "left_elbow_link" in robot.search_links else robot.search_links[-1]
+    duration = samples / rate
+    # the push covers most samples: locate skips samples without force, so a short push
+    # would flatter it
+    push = syn.inward_push(robot, link, q0, 30.0, start=0.05 * duration,
+                           end=0.95 * duration, seed=2, ramp=0.05)
+    say(f"bench: {samples} synthetic samples on {robot.name}")
+    frame = syn.static_push_dataset(robot, [push], q0, duration=duration, rate_hz=rate)
+    tare = 0.04 * duration
+
+    def pipeline(df: Any) -> dict[str, float]:
+        dynamics.clear_memo()
+        out: dict[str, float] = {}
+        signals, out["signals"] = _timed(lambda: dynamics.signals_from_frame(robot, df))
+        st, out["state"] = _timed(lambda: state.run_state(robot, signals, state.StateParams()))
+        ac, out["accel"] = _timed(lambda: accel.run_accel(robot, signals, st,
+                                                          accel.AccelParams()))
+        wr, out["wrench"] = _timed(lambda: wrench.run_wrench(
+            robot, signals, st, ac, wrench.WrenchParams(tare_s=tare)))
+        links = loc.searched_links(robot, loc.LocateParams())
+        kin, out["locate_kinematics"] = _timed(lambda: loc.kinematics(robot, st.q, links))
+        geometries = [robot.geometry[name] for name in links]
+        located, out["locate_closed_form"] = _timed(lambda: loc.locate_samples(
+            kin, wr.delta_E, wr.force_world, geometries, loc.LocateParams(), links))
+        _, out["track"] = _timed(lambda: track.run_track(signals.t, wr.force_world, located,
+                                                         track.TrackParams()))
+        return out
+
+    say("bench: warm-up")
+    pipeline(frame.iloc[:400].reset_index(drop=True))
+    q = np.tile(q0, (samples, 1))
+    v = np.zeros((samples, robot.nv))
+    runs: list[dict[str, float]] = []
+    floors: list[float] = []
+    numpy_solves: list[float] = []
+    for k in range(repeats):  # interleaved, so that load changes hit every measurement alike
+        say(f"bench: run {k + 1}/{repeats}: pipeline stages, floor, numpy solve")
+        runs.append(pipeline(frame))
+        floors.append(bench_dynamics.floor_us_per_sample(robot, q, v, samples))
+        numpy_solves.append(bench_dynamics.accel_numpy_us_per_sample(robot, q, v, samples))
+    stages = {name: min(run[name] for run in runs) / samples * 1e6 for name in runs[0]}
+    total = min(sum(run.values()) for run in runs) / samples * 1e6
+    floor = min(floors)
+    numpy_solve = min(numpy_solves)
+    say("bench: cvxpy + Clarabel per sample (compiled once)")
+    cvxpy_solve = bench_dynamics.accel_cvxpy_us_per_sample(robot, q, v, cvxpy_samples)
+    return {
+        "robot": robot.name,
+        "samples": samples,
+        "cvxpy_samples": cvxpy_samples,
+        "repeats": repeats,
+        "searched_links": len(robot.search_links),
+        "located_share": float(np.mean(push.profile(frame["t"].to_numpy()) > 0)),
+        "stages_us_per_sample": stages,
+        "pipeline_us_per_sample": total,
+        "floor_us_per_sample": floor,
+        "pipeline_over_floor": total / floor,
+        "accel_numpy_us_per_sample": numpy_solve,
+        "accel_cvxpy_us_per_sample": cvxpy_solve,
+        "cvxpy_over_numpy": cvxpy_solve / numpy_solve,
+    }

@@ -1,0 +1,441 @@
+"""Batched rigid-body dynamics for the estimation stages: the input signals and Pinocchio over samples.
+
+Three things live here, shared by ``state``, ``accel``, ``wrench`` and ``momentum``:
+
+- ``Signals``: the plain arrays a stage reads, extracted from a dataset by
+  ``signals_from_frame`` (columns of DESIGN.md, "The dataset").
+- ``EstimatorModel``: the robot's Pinocchio model with the inertia of what hangs below each
+  force/torque sensor removed. A foot F/T sensor measures the wrench between the leg and the
+  foot, so the estimator treats the foot as massless and applies the measured wrench (below
+  on above, sensor frame, about the sensor origin) at the sensor frame; this is exactly
+  equivalent to adding the foot's inertial wrench to the reading to get the ground wrench
+  (docs/estimator.md, "F/T sensors and the foot").
+- Batched kernels: RNEA over samples in C++ (``pin.ModelPool`` + ``pin.rneaInParallel``),
+  and one Python loop per stage call for what has no batched form (``crba``, frame
+  Jacobians and their drift), memoized so that ``accel`` and ``wrench`` share it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import weakref
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import pinocchio as pin
+
+from virtualskin.errors import PipelineError
+from virtualskin.models.conventions import (
+    FloatArray,
+    quat_normalize,
+    quat_wxyz_to_matrix,
+    quat_xyzw_to_wxyz,
+)
+
+if TYPE_CHECKING:
+    import pandas as pd
+
+    from virtualskin.models.robot import RobotModel
+
+VERSION = "1"
+
+FT_AXES = ("fx", "fy", "fz", "tx", "ty", "tz")
+IMU_COLUMNS = ("ax", "ay", "az", "wx", "wy", "wz", "qw", "qx", "qy", "qz")
+BASE_COLUMNS = ("px", "py", "pz", "qw", "qx", "qy", "qz", "vx", "vy", "vz", "wx", "wy", "wz")
+N_THREADS = 2
+
+
+# --------------------------------------------------------------------------- signals
+@dataclass(frozen=True)
+class Signals:
+    """The measured signals of one log, as arrays over its ``N`` samples.
+
+    ``t``: (N,) time since the first sample [s].
+    ``q_joints``, ``dq_joints``: (N, nj) joint positions [rad] and velocities [rad/s], model order.
+    ``tau_joints``: (N, nj) measured joint torques [N·m].
+    ``ft``: (N, n_ft, 6) wrench ``fx fy fz tx ty tz`` of each F/T sensor (``config.ft_sensors``
+    order) exerted by what lies below the sensor on the robot above, in the sensor frame,
+    about its origin [N, N·m]; the config's sign is already applied.
+    ``imu_acc``: (N, 3) proper acceleration ``R_WSᵀ (p̈_S − g)`` in the IMU frame S [m/s²].
+    ``imu_gyro``: (N, 3) angular velocity of S in S [rad/s].
+    ``imu_quat_wxyz``: (N, 4) orientation of S in the world, w x y z.
+    ``base``: the log's own base-state estimate (odometry) or None: ``pos`` (N, 3) p_WB [m],
+    ``quat_wxyz`` (N, 4) orientation of B in W, ``lin_vel_base`` (N, 3) linear velocity of
+    the base origin in B [m/s], ``ang_vel_base`` (N, 3) angular velocity of B in B [rad/s].
+    """
+
+    t: FloatArray
+    q_joints: FloatArray
+    dq_joints: FloatArray
+    tau_joints: FloatArray
+    ft: FloatArray
+    imu_acc: FloatArray
+    imu_gyro: FloatArray
+    imu_quat_wxyz: FloatArray
+    base: dict[str, FloatArray] | None = None
+
+    @property
+    def n_samples(self) -> int:
+        return int(self.t.shape[0])
+
+    def __post_init__(self) -> None:
+        n = self.t.shape[0]
+        shapes = {"q_joints": 2, "dq_joints": 2, "tau_joints": 2, "ft": 3, "imu_acc": 2,
+                  "imu_gyro": 2, "imu_quat_wxyz": 2}
+        for name, ndim in shapes.items():
+            value = getattr(self, name)
+            if value.ndim != ndim or value.shape[0] != n:
+                raise PipelineError(f"signals: '{name}' has shape {value.shape}, expected "
+                                    f"{ndim} dimensions with {n} samples first")
+        if self.base is not None:
+            for key, width in (("pos", 3), ("quat_wxyz", 4), ("lin_vel_base", 3),
+                               ("ang_vel_base", 3)):
+                if key not in self.base or self.base[key].shape != (n, width):
+                    raise PipelineError(f"signals: base['{key}'] must have shape ({n}, {width})")
+
+
+def _columns(df: pd.DataFrame, names: list[str], what: str) -> FloatArray:
+    missing = [c for c in names if c not in df.columns]
+    if missing:
+        prefix = names[0].split(".")[0] + "."
+        present = sorted(c for c in df.columns if str(c).startswith(prefix))
+        head = ", ".join(missing[:5]) + (", ..." if len(missing) > 5 else "")
+        if len(missing) == len(names) and not present:
+            listing = ", ".join(sorted({str(c).split(".")[0] + ".*" if "." in str(c) else str(c)
+                                        for c in df.columns}))
+            raise PipelineError(f"dataset has no {what} columns ({prefix}*); it has: {listing}")
+        raise PipelineError(f"dataset lacks {len(missing)} {what} column(s): {head}; "
+                            f"{prefix}* present: {', '.join(present[:8])}"
+                            + (", ..." if len(present) > 8 else ""))
+    values = df[names].to_numpy(dtype=float)
+    if not np.all(np.isfinite(values)):
+        bad = [c for c in names if not np.all(np.isfinite(df[c].to_numpy(dtype=float)))]
+        raise PipelineError(f"dataset has non-finite values in {what} columns: "
+                            + ", ".join(bad[:5]))
+    return values
+
+
+def signals_from_frame(robot: RobotModel, df: pd.DataFrame) -> Signals:
+    """Extract the stage inputs from a dataset table (columns of DESIGN.md, "The dataset").
+
+    Joint columns are read in the model's joint order, F/T sensors in ``config.ft_sensors``
+    order with the config's ``sign`` applied; the ``base.*`` odometry is optional (``base``
+    is None when none of its columns exist). Raises ``PipelineError`` naming what is missing.
+    """
+    if "t" not in df.columns:
+        raise PipelineError("dataset has no 't' column")
+    if len(df) < 2:
+        raise PipelineError(f"dataset has {len(df)} sample(s); the estimator needs at least 2")
+    t = df["t"].to_numpy(dtype=float)
+    if np.any(np.diff(t) <= 0):
+        raise PipelineError("dataset column 't' is not strictly increasing")
+    joints = list(robot.joint_names)
+    q_joints = _columns(df, [f"q.{j}" for j in joints], "joint position")
+    dq_joints = _columns(df, [f"dq.{j}" for j in joints], "joint velocity")
+    tau_joints = _columns(df, [f"tau.{j}" for j in joints], "joint torque")
+    sensors = robot.config.ft_sensors
+    ft = np.stack([
+        sensor.sign * _columns(df, [f"ft.{sensor.name}.{a}" for a in FT_AXES], "force/torque")
+        for sensor in sensors
+    ], axis=1) if sensors else np.zeros((len(df), 0, 6))
+    imu = _columns(df, [f"imu.{c}" for c in IMU_COLUMNS], "IMU")
+    base_names = [f"base.{c}" for c in BASE_COLUMNS]
+    base: dict[str, FloatArray] | None = None
+    if any(c in df.columns for c in base_names):
+        values = _columns(df, base_names, "base odometry")
+        base = {"pos": values[:, 0:3], "quat_wxyz": quat_normalize(values[:, 3:7]),
+                "lin_vel_base": values[:, 7:10], "ang_vel_base": values[:, 10:13]}
+    return Signals(t=t, q_joints=q_joints, dq_joints=dq_joints, tau_joints=tau_joints, ft=ft,
+                   imu_acc=imu[:, 0:3], imu_gyro=imu[:, 3:6],
+                   imu_quat_wxyz=quat_normalize(imu[:, 6:10]), base=base)
+
+
+def check_signals(robot: RobotModel, signals: Signals, *,
+                  state_shapes: tuple[tuple[int, ...], ...] = ()) -> None:
+    """Raise ``PipelineError`` unless ``signals`` (and a state's arrays) fit ``robot``."""
+    nj = robot.nv - 6
+    n_ft = len(robot.config.ft_sensors)
+    if signals.q_joints.shape[1] != nj or signals.dq_joints.shape[1] != nj \
+            or signals.tau_joints.shape[1] != nj:
+        raise PipelineError(f"signals have {signals.q_joints.shape[1]} joints; {robot.name} "
+                            f"has {nj}")
+    if signals.ft.shape[1:] != (n_ft, 6):
+        raise PipelineError(f"signals have {signals.ft.shape[1]} F/T sensors; {robot.name} has "
+                            f"{n_ft} ({', '.join(s.name for s in robot.config.ft_sensors)})")
+    for shape in state_shapes:
+        if shape[0] != signals.n_samples:
+            raise PipelineError(f"state has {shape[0]} samples, signals {signals.n_samples}: "
+                                "they come from different runs")
+
+
+def sample_period(t: FloatArray, *, jitter: float = 0.05) -> float:
+    """The median sample period of ``t`` (N,) [s]; raises when sampling is far from uniform.
+
+    ``jitter``: the largest tolerated relative deviation of a period from the median (a log
+    with gaps must be cut into segments before filtered differentiation).
+    """
+    dt = np.diff(np.asarray(t, dtype=float))
+    period = float(np.median(dt))
+    worst = float(np.max(np.abs(dt - period)) / period)
+    if worst > jitter:
+        raise PipelineError(f"samples are not uniform in time: a period deviates {worst:.0%} "
+                            f"from the median {period * 1e3:.3f} ms (tolerated {jitter:.0%}); "
+                            "split the log at its gaps")
+    return period
+
+
+# --------------------------------------------------------------------------- estimator model
+@dataclass(frozen=True)
+class EstimatorModel:
+    """The Pinocchio model the estimator uses and what it derives once per robot.
+
+    ``model``: the robot's model with the inertia below every F/T sensor removed (see the
+    module docstring); ``removed_mass``: (n_ft,) mass taken out below each sensor [kg].
+    ``imu_on_base``: whether the IMU frame is rigidly fixed to the base body; then
+    ``R_base_imu`` (3, 3) and ``p_base_imu`` (3,) [m] give its constant pose in B.
+    """
+
+    robot: RobotModel
+    model: pin.Model
+    removed_mass: FloatArray
+    imu_on_base: bool
+    R_base_imu: FloatArray
+    p_base_imu: FloatArray
+    pool: Any
+
+    @property
+    def nv(self) -> int:
+        return int(self.model.nv)
+
+    @property
+    def nq(self) -> int:
+        return int(self.model.nq)
+
+
+_ESTIMATOR_MODELS: weakref.WeakKeyDictionary[RobotModel, EstimatorModel] = (
+    weakref.WeakKeyDictionary())
+
+
+def _urdf_inertia(robot: RobotModel, link_name: str) -> pin.Inertia:
+    """The ``<inertial>`` of a URDF link as a Pinocchio inertia about the link frame."""
+    root = ET.fromstring(robot.urdf_text)
+    for link in root.findall("link"):
+        if link.get("name") != link_name:
+            continue
+        inertial = link.find("inertial")
+        if inertial is None:
+            return pin.Inertia.Zero()
+        origin = inertial.find("origin")
+        xyz = np.array([float(x) for x in (origin.get("xyz", "0 0 0") if origin is not None
+                                            else "0 0 0").split()])
+        rpy = np.array([float(x) for x in (origin.get("rpy", "0 0 0") if origin is not None
+                                            else "0 0 0").split()])
+        mass_el = inertial.find("mass")
+        mass = float(mass_el.get("value", "0")) if mass_el is not None else 0.0
+        el = inertial.find("inertia")
+        c = {k: float(el.get(k, "0")) if el is not None else 0.0
+             for k in ("ixx", "iyy", "izz", "ixy", "ixz", "iyz")}
+        inertia_com = np.array([[c["ixx"], c["ixy"], c["ixz"]],
+                                [c["ixy"], c["iyy"], c["iyz"]],
+                                [c["ixz"], c["iyz"], c["izz"]]])
+        R_link_com = pin.rpy.rpyToMatrix(rpy)
+        return pin.Inertia(mass, xyz, R_link_com @ inertia_com @ R_link_com.T)
+    raise PipelineError(f"link '{link_name}' is not in the URDF of {robot.name}")
+
+
+def _remove_inertia_below_sensors(robot: RobotModel, model: pin.Model) -> FloatArray:
+    """Edit ``model`` in place: zero or subtract the inertia below each F/T sensor.
+
+    A sensor with no ``below`` list carries the whole subtree of the body its frame belongs
+    to (G1: the ankle-roll link, the foot). A ``below`` link that is a moving body of its
+    own (its joint differs from the sensor's) is removed with its subtree; a link fused into
+    the sensor's body (iCub: the foot plate below the ankle sensor) is subtracted using its
+    URDF inertial.
+    """
+    removed = np.zeros(len(robot.config.ft_sensors))
+    zeroed: set[int] = set()
+    for i, sensor in enumerate(robot.config.ft_sensors):
+        sensor_joint = model.frames[robot.frame_id(sensor.frame)].parentJoint
+        whole: list[int] = []
+        parts: list[tuple[int, pin.Inertia]] = []
+        if not sensor.below:
+            whole.append(sensor_joint)
+        for name in sensor.below:
+            fid = robot.frame_id(name)
+            joint = model.frames[fid].parentJoint
+            own_link = next((lk for lk in robot.links if lk.joint_id == joint), None)
+            if joint != sensor_joint and own_link is not None and own_link.name == name:
+                whole.append(joint)
+            else:
+                parts.append((joint, model.frames[fid].placement.act(_urdf_inertia(robot, name))))
+        for joint in whole:
+            for sub in model.subtrees[joint]:
+                if sub in zeroed:
+                    continue
+                removed[i] += model.inertias[sub].mass
+                model.inertias[sub] = pin.Inertia.Zero()
+                zeroed.add(sub)
+        for joint, inertia in parts:
+            if joint in zeroed:
+                continue
+            params = model.inertias[joint].toDynamicParameters() - inertia.toDynamicParameters()
+            if params[0] < -1e-9:
+                raise PipelineError(f"F/T sensor '{sensor.name}': the links below it weigh more "
+                                    f"than their body {model.names[joint]}")
+            removed[i] += inertia.mass
+            model.inertias[joint] = pin.Inertia.FromDynamicParameters(params)
+    return removed
+
+
+def estimator_model(robot: RobotModel) -> EstimatorModel:
+    """The estimator's model of ``robot``, built once per robot (see ``EstimatorModel``)."""
+    cached = _ESTIMATOR_MODELS.get(robot)
+    if cached is not None:
+        return cached
+    model = pin.Model(robot.model)
+    removed = _remove_inertia_below_sensors(robot, model)
+    imu_frame = robot.model.frames[robot.imu_frame_id]
+    imu_on_base = int(imu_frame.parentJoint) == 1
+    placement = imu_frame.placement
+    est = EstimatorModel(
+        robot=robot, model=model, removed_mass=removed, imu_on_base=imu_on_base,
+        R_base_imu=np.array(placement.rotation, copy=True),
+        p_base_imu=np.array(placement.translation, copy=True),
+        pool=pin.ModelPool(model, N_THREADS),
+    )
+    _ESTIMATOR_MODELS[robot] = est
+    return est
+
+
+# --------------------------------------------------------------------------- batched kernels
+def configurations(q_base: FloatArray, q_joints: FloatArray) -> FloatArray:
+    """Pinocchio ``q`` (N, nq) from base poses ``[p (3), quat x y z w (4)]`` (N, 7) and joints."""
+    return np.concatenate([q_base, q_joints], axis=1)
+
+
+def R_world_base_of(q: FloatArray) -> FloatArray:
+    """Base orientations ``R_world_base`` (N, 3, 3) from Pinocchio configurations (N, nq)."""
+    return quat_wxyz_to_matrix(quat_xyzw_to_wxyz(q[:, 3:7]))
+
+
+def rnea(est: EstimatorModel, q: FloatArray, v: FloatArray, a: FloatArray) -> FloatArray:
+    """Inverse dynamics ``M(q) a + h(q, v)`` (N, nv) of the estimator model over samples, in C++."""
+    # (nq, N) in C order: measured faster than the Fortran-ordered equivalent (pin 4.1).
+    q_cols = np.ascontiguousarray(q.T)
+    v_cols = np.ascontiguousarray(v.T)
+    a_cols = np.ascontiguousarray(a.T)
+    tau = pin.rneaInParallel(N_THREADS, est.pool, q_cols, v_cols, a_cols)
+    return np.ascontiguousarray(np.asarray(tau).T)
+
+
+def joint_torques_full(tau_joints: FloatArray) -> FloatArray:
+    """Generalized actuation ``[0 (6), τ]`` (N, nv) from joint torques (N, nj) [N·m]."""
+    return np.concatenate([np.zeros((tau_joints.shape[0], 6)), tau_joints], axis=1)
+
+
+def jacobian_transpose_wrench(jacobian: FloatArray, wrench: FloatArray) -> FloatArray:
+    """Generalized forces ``Σ_k J_kᵀ w_k`` (N, nv) of frame wrenches.
+
+    ``jacobian``: (N, nf, 6, nv) frame Jacobians (LOCAL); ``wrench``: (N, nf, 6) wrenches in
+    those frames about their origins [N, N·m].
+    """
+    return np.einsum("nfrv,nfr->nv", jacobian, wrench)
+
+
+@dataclass(frozen=True)
+class FrameTerms:
+    """Per-sample kinematics of a few frames, and optionally the mass matrix.
+
+    ``frame_ids``: the Pinocchio frames, in the order of axis 1.
+    ``jacobian``: (N, nf, 6, nv) frame Jacobians in the frame (pin.LOCAL): spatial velocity
+    ``[linear, angular]`` of the frame in its own coordinates = ``J v``.
+    ``drift``: (N, nf, 6) spatial acceleration of the frame at zero ``v̇`` (``J̇ v``, LOCAL).
+    ``R_world_frame``: (N, nf, 3, 3); ``p_world_frame``: (N, nf, 3) [m].
+    ``mass_matrix``: (N, nv, nv) symmetric, or None when not requested.
+    """
+
+    frame_ids: tuple[int, ...]
+    jacobian: FloatArray
+    drift: FloatArray
+    R_world_frame: FloatArray
+    p_world_frame: FloatArray
+    mass_matrix: FloatArray | None
+
+    def index(self, frame_ids: tuple[int, ...]) -> list[int]:
+        """Positions along axis 1 of the given frames."""
+        return [self.frame_ids.index(f) for f in frame_ids]
+
+
+def stage_frames(robot: RobotModel, est: EstimatorModel) -> tuple[int, ...]:
+    """The frames every stage asks ``frame_terms`` for, each once: F/T sensors, contacts, and
+    the IMU if it is not on the base (the same tuple everywhere, so the memo is shared)."""
+    frames = [*robot.ft_frame_ids, *robot.contact_frame_ids]
+    if not est.imu_on_base:
+        frames.append(robot.imu_frame_id)
+    return tuple(dict.fromkeys(frames))
+
+
+_MEMO: dict[str, FrameTerms] = {}
+_MEMO_SIZE = 2
+
+
+def _digest(*arrays: FloatArray, extra: str = "") -> str:
+    h = hashlib.blake2b(digest_size=16)
+    for a in arrays:
+        c = np.ascontiguousarray(a)
+        h.update(str(c.shape).encode())
+        h.update(c.tobytes())
+    h.update(extra.encode())
+    return h.hexdigest()
+
+
+def frame_terms(est: EstimatorModel, q: FloatArray, v: FloatArray, frame_ids: tuple[int, ...],
+                *, with_mass: bool = False) -> FrameTerms:
+    """Frame Jacobians, drifts and placements (and M) over samples: one Python loop.
+
+    Per sample: ``forwardKinematics(q, v, 0)`` (placements and the drift),
+    ``computeJointJacobians`` on those placements (all joint Jacobians at once), one
+    ``getFrameJacobian``, ``getFrameAcceleration`` and ``updateFramePlacement`` per frame
+    and, with ``with_mass``, ``crba`` (≈ half the loop's time) symmetrized from its upper
+    triangle. The result of the last two calls (without M) is memoized on the inputs'
+    bytes, so ``wrench`` after ``accel`` on the same state does not pay again.
+    """
+    key = _digest(q, v, extra=f"{id(est)}{frame_ids}")
+    memo = _MEMO.get(key)
+    if memo is not None and not with_mass:
+        return memo
+    model = est.model
+    data = model.createData()
+    n, nf, nv = q.shape[0], len(frame_ids), model.nv
+    jacobian = np.empty((n, nf, 6, nv))
+    drift = np.empty((n, nf, 6))
+    T_world_frame = np.empty((n, nf, 4, 4))
+    mass = np.empty((n, nv, nv)) if with_mass else None
+    zero = np.zeros(nv)
+    local = pin.ReferenceFrame.LOCAL
+    for k in range(n):
+        pin.forwardKinematics(model, data, q[k], v[k], zero)
+        pin.computeJointJacobians(model, data)  # on the placements just computed
+        for i, fid in enumerate(frame_ids):
+            jacobian[k, i] = pin.getFrameJacobian(model, data, fid, local)
+            drift[k, i] = pin.getFrameAcceleration(model, data, fid, local).vector
+            T_world_frame[k, i] = pin.updateFramePlacement(model, data, fid).homogeneous
+        if mass is not None:
+            mass[k] = pin.crba(model, data, q[k])
+    R_world_frame = np.ascontiguousarray(T_world_frame[:, :, 0:3, 0:3])
+    p_world_frame = np.ascontiguousarray(T_world_frame[:, :, 0:3, 3])
+    if mass is not None:  # mirror the upper triangle (DESIGN: M through one symmetrization)
+        lower = np.tril_indices(nv, -1)
+        mass[:, lower[0], lower[1]] = mass[:, lower[1], lower[0]]
+    terms = FrameTerms(frame_ids, jacobian, drift, R_world_frame, p_world_frame, mass)
+    if len(_MEMO) >= _MEMO_SIZE:
+        _MEMO.pop(next(iter(_MEMO)))
+    _MEMO[key] = replace(terms, mass_matrix=None)  # M is large and only ``accel`` needs it
+    return terms
+
+
+def clear_memo() -> None:
+    """Forget memoized ``frame_terms`` results (tests, benchmarks)."""
+    _MEMO.clear()

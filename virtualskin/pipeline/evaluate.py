@@ -1,0 +1,173 @@
+"""Estimates against truth: force, direction, link and point errors over the truth plateau.
+
+The *plateau* is where the truth force is established: samples with |F_truth| ≥
+``plateau_fraction`` (95 %) of the largest |F_truth| of the contact event it belongs to (a
+maximal run of samples with a truth link), so ramps up and down are left out and each
+push of a log with several counts at its own strength. Metrics (medians unless said):
+
+- ``force_err_median_n`` [N]: |F̂ − F|; ``force_rel_err_median``: |F̂ − F| / |F|;
+  ``direction_err_median_deg`` [°]: angle between F̂ and F; ``force_mag_rms_err_n`` [N]:
+  RMS of |F̂| − |F|. F̂ is the ungated force (``fx fy fz``).
+- ``link_accuracy``: share of plateau samples whose tracked ``link`` is the truth link
+  ("" counts wrong). ``link_raw_accuracy``: the same for the single-sample ``link_raw``.
+- ``point_err_median_m`` [m]: distance between the reported point and the truth point,
+  over plateau samples with a reported point (``point_samples`` of them).
+- ``false_force_rms_n`` [N]: RMS of |F̂| over samples with no truth force, outside the tare
+  window and at least ``quiet_guard_s`` from any truth force (``quiet_samples``).
+
+Each metric comes with its sample count; a metric without samples is None.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from virtualskin.errors import PipelineError
+
+TRUTH_COLUMNS = ("truth.fx", "truth.fy", "truth.fz", "truth.px", "truth.py", "truth.pz",
+                 "truth.link")
+ESTIMATE_COLUMNS = ("t", "fx", "fy", "fz", "link", "link_raw", "px", "py", "pz", "contact")
+
+
+@dataclass(frozen=True)
+class EvaluateParams:
+    """``plateau_fraction``: share of an event's peak |F_truth| that marks the plateau.
+    ``tare_s`` [s]: initial window left out of the false-force metric (the tare's).
+    ``quiet_guard_s`` [s]: margin around truth forces also left out of it."""
+
+    plateau_fraction: float = 0.95
+    tare_s: float = 0.5
+    quiet_guard_s: float = 0.2
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def _median(values: np.ndarray) -> float | None:
+    return float(np.median(values)) if len(values) else None
+
+
+def _rms(values: np.ndarray) -> float | None:
+    return float(np.sqrt(np.mean(values**2))) if len(values) else None
+
+
+def plateau_mask(truth_force: np.ndarray, truth_link: np.ndarray, fraction: float) -> np.ndarray:
+    """``(N,)`` bool: samples at ≥ ``fraction`` of their own event's peak |F_truth|."""
+    magnitude = np.linalg.norm(truth_force, axis=1)
+    active = (truth_link != "") & (magnitude > 0)
+    mask = np.zeros(len(magnitude), dtype=bool)
+    padded = np.concatenate([[False], active, [False]]).astype(np.int8)
+    change = np.flatnonzero(np.diff(padded))
+    for start, stop in zip(change[0::2], change[1::2], strict=True):
+        peak = magnitude[start:stop].max()
+        mask[start:stop] = magnitude[start:stop] >= fraction * peak
+    return mask
+
+
+def evaluate_frames(estimates: pd.DataFrame, signals: pd.DataFrame,
+                    params: EvaluateParams | None = None) -> dict[str, Any]:
+    """The metrics (module docstring) of an estimates table against a dataset's truth."""
+    params = params or EvaluateParams()
+    missing = [c for c in TRUTH_COLUMNS if c not in signals.columns]
+    if missing:
+        raise PipelineError("the dataset has no truth to evaluate against (missing "
+                            + ", ".join(missing) + "); only simulated logs carry truth.*")
+    missing = [c for c in ESTIMATE_COLUMNS if c not in estimates.columns]
+    if missing:
+        raise PipelineError("the estimates table lacks " + ", ".join(missing))
+    if len(estimates) != len(signals) or not np.allclose(
+            estimates["t"].to_numpy(), signals["t"].to_numpy(), atol=1e-9):
+        raise PipelineError(f"estimates ({len(estimates)} rows) and dataset ({len(signals)} "
+                            "rows) are not on the same samples; rerun vskin estimate")
+    t = signals["t"].to_numpy(dtype=float)
+    truth_force = signals[["truth.fx", "truth.fy", "truth.fz"]].to_numpy(dtype=float)
+    truth_point = signals[["truth.px", "truth.py", "truth.pz"]].to_numpy(dtype=float)
+    truth_link = signals["truth.link"].fillna("").astype(str).to_numpy()
+    force = estimates[["fx", "fy", "fz"]].to_numpy(dtype=float)
+    point = estimates[["px", "py", "pz"]].to_numpy(dtype=float)
+    link = estimates["link"].fillna("").astype(str).to_numpy()
+    link_raw = estimates["link_raw"].fillna("").astype(str).to_numpy()
+
+    plateau = plateau_mask(truth_force, truth_link, params.plateau_fraction)
+    error = np.linalg.norm(force[plateau] - truth_force[plateau], axis=1)
+    truth_magnitude = np.linalg.norm(truth_force[plateau], axis=1)
+    magnitude = np.linalg.norm(force[plateau], axis=1)
+    cosine = np.einsum("ij,ij->i", force[plateau], truth_force[plateau]) / np.maximum(
+        magnitude * truth_magnitude, 1e-12)
+    direction = np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0)))
+    has_point = plateau & np.all(np.isfinite(point), axis=1) & np.all(
+        np.isfinite(truth_point), axis=1)
+    point_error = np.linalg.norm(point[has_point] - truth_point[has_point], axis=1)
+
+    touched = np.linalg.norm(truth_force, axis=1) > 0
+    near = np.zeros(len(t), dtype=bool)
+    if touched.any():
+        times = t[touched]
+        index = np.searchsorted(times, t)
+        before = np.abs(t - times[np.clip(index - 1, 0, len(times) - 1)])
+        after = np.abs(times[np.clip(index, 0, len(times) - 1)] - t)
+        near = np.minimum(before, after) <= params.quiet_guard_s
+    quiet = ~near & (t >= t[0] + params.tare_s)
+    n_plateau = int(plateau.sum())
+    return {
+        "plateau_samples": n_plateau,
+        "force_err_median_n": _median(error),
+        "force_rel_err_median": _median(error / np.maximum(truth_magnitude, 1e-12)),
+        "direction_err_median_deg": _median(direction),
+        "force_mag_rms_err_n": _rms(magnitude - truth_magnitude),
+        "link_accuracy": float(np.mean(link[plateau] == truth_link[plateau]))
+        if n_plateau else None,
+        "link_raw_accuracy": float(np.mean(link_raw[plateau] == truth_link[plateau]))
+        if n_plateau else None,
+        "point_err_median_m": _median(point_error),
+        "point_samples": int(has_point.sum()),
+        "false_force_rms_n": _rms(np.linalg.norm(force[quiet], axis=1)),
+        "quiet_samples": int(quiet.sum()),
+        "samples": len(t),
+        "params": params.to_dict(),
+    }
+
+
+def evaluate_dataset(dataset_path: str | Path, label: str = "dynamic") -> dict[str, Any]:
+    """Evaluate ``DATASET/estimates-<label>.parquet`` against the dataset's truth and write
+    ``DATASET/metrics-<label>.json``; returns the metrics (with ``label`` and ``path``).
+
+    The false-force metric leaves out the tare window the estimate used (read from
+    ``estimates-<label>.json``).
+    """
+    from virtualskin.pipeline.estimate import load
+
+    dataset = load(dataset_path)
+    directory = Path(dataset.path)
+    estimates_path = directory / f"estimates-{label}.parquet"
+    if not estimates_path.exists():
+        present = sorted(p.name[len("estimates-"):-len(".parquet")]
+                         for p in directory.glob("estimates-*.parquet"))
+        raise PipelineError(f"no estimates for '{label}' in {directory} (run vskin estimate "
+                            f"first); estimates present: {', '.join(present) or 'none'}")
+    params = EvaluateParams()
+    record_path = directory / f"estimates-{label}.json"
+    if record_path.exists():
+        try:
+            record = json.loads(record_path.read_text())
+            variant = record.get("variant", "dynamic")
+            stage = "momentum" if variant == "momentum" else "wrench"
+            tare = record["params"][stage].get("tare_s")
+            params = EvaluateParams(tare_s=float(tare) if tare is not None else 0.0)
+        except (ValueError, KeyError, TypeError) as err:
+            raise PipelineError(f"{record_path.name} is unreadable: {err}") from err
+    metrics = evaluate_frames(pd.read_parquet(estimates_path), dataset.signals, params)
+    metrics["label"] = label
+    out = directory / f"metrics-{label}.json"
+    temporary = out.with_name(f".{out.name}.tmp")
+    temporary.write_text(json.dumps(metrics, indent=1))
+    os.replace(temporary, out)
+    metrics["path"] = str(out)
+    return metrics

@@ -1,0 +1,200 @@
+"""Stage ``state``: the base pose and twist of every sample, from odometry or leg kinematics.
+
+Two sources (``StateParams.source``):
+
+- ``odometry``: the log's own base-state estimate (``base.*`` columns, nav_msgs/Odometry:
+  pose in the world, twist in the base), taken as it is.
+- ``kinematics``: no odometry. The base orientation is the IMU's, ``R_WB = R_WS R_BSᵀ``;
+  the base angular velocity is the gyro's, ``ω_B = R_BS ω_S`` (minus the IMU's motion
+  relative to the base if it is not on the base). Feet whose F/T normal force exceeds a
+  threshold are fixed to the ground: each stance foot f gives the base linear velocity
+  ``v_B = −ω_B × p_Bf − ṗ_Bf`` (all in B, ``p_Bf`` and ``ṗ_Bf`` from the joint encoders)
+  and the base position ``p_WB = p_Wf − R_WB p_Bf`` from the foot's anchor ``p_Wf``, set
+  when it touches down; stance feet are averaged. Without a stance foot the base moves on
+  at its last world velocity. The world origin is a choice: the base starts at ``x = y = 0``
+  with its lowest stance foot frame at height ``contact_frame_height_m``.
+
+``auto`` (default) takes odometry when the log has it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import pinocchio as pin
+
+from virtualskin.errors import PipelineError
+from virtualskin.models.conventions import (
+    FloatArray,
+    matrix_to_quat_wxyz,
+    quat_normalize,
+    quat_wxyz_to_matrix,
+    quat_wxyz_to_xyzw,
+)
+from virtualskin.pipeline import dynamics as dyn
+from virtualskin.pipeline.accel import contact_mask
+
+if TYPE_CHECKING:
+    from numpy.typing import NDArray
+
+    from virtualskin.models.robot import RobotModel
+    from virtualskin.pipeline.dynamics import Signals
+
+VERSION = "1"
+
+SOURCE_CHOICES = ("auto", "odometry", "kinematics")
+
+
+@dataclass(frozen=True)
+class StateParams:
+    """Parameters of the ``state`` stage.
+
+    ``source``: ``auto`` (odometry when present, else kinematics), ``odometry``, ``kinematics``.
+    ``contact_force_threshold_n``: stance when the world-vertical F/T force exceeds this [N].
+    ``contact_frame_height_m``: height of the lowest stance contact frame above the world
+    origin at the first sample [m] (kinematics only; fixes the otherwise free world origin).
+    """
+
+    source: str = "auto"
+    contact_force_threshold_n: float = 20.0
+    contact_frame_height_m: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.source not in SOURCE_CHOICES:
+            raise PipelineError(f"state source '{self.source}' does not exist; choices: "
+                                + ", ".join(SOURCE_CHOICES))
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class State:
+    """Output of ``state``: ``q`` (N, nq) and ``v`` (N, nv) in Pinocchio's convention.
+
+    ``q = [p_WB [m], quat_WB x y z w, joints [rad]]``; ``v = [linear velocity of the base
+    origin in B [m/s], angular velocity in B [rad/s], joint rates [rad/s]]``.
+    ``source``: ``odometry`` or ``kinematics``.
+    """
+
+    q: FloatArray
+    v: FloatArray
+    source: str
+
+
+def state_from_odometry(signals: Signals) -> State:
+    """The state from the log's odometry (``signals.base``)."""
+    base = signals.base
+    if base is None:
+        raise PipelineError("state source 'odometry': the dataset has no base.* columns; "
+                            "use source 'kinematics' (or 'auto')")
+    quat_xyzw = quat_wxyz_to_xyzw(quat_normalize(base["quat_wxyz"]))
+    q = np.concatenate([base["pos"], quat_xyzw, signals.q_joints], axis=1)
+    v = np.concatenate([base["lin_vel_base"], base["ang_vel_base"], signals.dq_joints], axis=1)
+    return State(q=q, v=v, source="odometry")
+
+
+def relative_kinematics(robot: RobotModel, q_joints: FloatArray, dq_joints: FloatArray,
+                        frame_ids: tuple[int, ...]) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Frames relative to the base, from the encoders alone (base fixed at the origin).
+
+    Returns ``R_base_frame`` (N, nf, 3, 3), ``p_base_frame`` (N, nf, 3) [m] and
+    ``twist_base_frame`` (N, nf, 6): velocity ``[linear of the frame origin, angular]`` of
+    each frame relative to the base, in base coordinates [m/s, rad/s].
+    """
+    model = robot.model
+    data = model.createData()
+    n, nf = q_joints.shape[0], len(frame_ids)
+    q = np.zeros((n, model.nq))
+    q[:, 6] = 1.0
+    q[:, 7:] = q_joints
+    v = np.zeros((n, model.nv))
+    v[:, 6:] = dq_joints
+    R = np.empty((n, nf, 3, 3))
+    p = np.empty((n, nf, 3))
+    twist = np.empty((n, nf, 6))
+    aligned = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+    for k in range(n):
+        pin.forwardKinematics(model, data, q[k], v[k])
+        for i, fid in enumerate(frame_ids):
+            placement = pin.updateFramePlacement(model, data, fid)
+            R[k, i] = placement.rotation
+            p[k, i] = placement.translation
+            twist[k, i] = pin.getFrameVelocity(model, data, fid, aligned).vector
+    return R, p, twist
+
+
+def state_from_kinematics(robot: RobotModel, signals: Signals, params: StateParams) -> State:
+    """The state from IMU orientation, gyro and stance-leg kinematics (module docstring)."""
+    n_ft = len(robot.ft_frame_ids)
+    frames = (robot.imu_frame_id, *robot.ft_frame_ids, *robot.contact_frame_ids)
+    R_rel, p_rel, twist_rel = relative_kinematics(robot, signals.q_joints, signals.dq_joints,
+                                                  frames)
+    R_base_imu = R_rel[:, 0]
+    R_world_imu = quat_wxyz_to_matrix(signals.imu_quat_wxyz)
+    R_world_base = R_world_imu @ np.swapaxes(R_base_imu, 1, 2)
+    omega_base = (np.einsum("nij,nj->ni", R_base_imu, signals.imu_gyro)
+                  - twist_rel[:, 0, 3:6])
+    R_world_ft = R_world_base[:, None] @ R_rel[:, 1:1 + n_ft]
+    stance = contact_mask(robot, signals.ft, R_world_ft, params.contact_force_threshold_n)
+    p_base_contact = p_rel[:, 1 + n_ft:]
+    pdot_base_contact = twist_rel[:, 1 + n_ft:, 0:3]
+    # v_B from each stance foot (N, nc, 3): 0 = v_B + ω_B × p_Bf + ṗ_Bf.
+    v_from_foot = -np.cross(omega_base[:, None, :], p_base_contact) - pdot_base_contact
+    p_world_base, v_base = _integrate_stance(signals.t, R_world_base, p_base_contact,
+                                             v_from_foot, stance, params.contact_frame_height_m)
+    quat_xyzw = quat_wxyz_to_xyzw(matrix_to_quat_wxyz(R_world_base))
+    q = np.concatenate([p_world_base, quat_xyzw, signals.q_joints], axis=1)
+    v = np.concatenate([v_base, omega_base, signals.dq_joints], axis=1)
+    return State(q=q, v=v, source="kinematics")
+
+
+def _integrate_stance(t: FloatArray, R_world_base: FloatArray, p_base_contact: FloatArray,
+                      v_from_foot: FloatArray, stance: NDArray[np.bool_], height: float
+                      ) -> tuple[FloatArray, FloatArray]:
+    """Base positions (N, 3) in W and linear velocities (N, 3) in B from anchored stance feet."""
+    n, n_c = stance.shape
+    count = stance.sum(axis=1)
+    v_base = np.zeros((n, 3))
+    has = count > 0
+    v_base[has] = (np.einsum("nc,nci->ni", stance, v_from_foot)[has] / count[has, None])
+    # Flight: hold the last stance velocity in the world frame.
+    p_world_base = np.zeros((n, 3))
+    anchors = np.full((n_c, 3), np.nan)
+    v_world_last = np.zeros(3)
+    p_foot_world0 = np.einsum("cij,cj->ci", np.broadcast_to(R_world_base[0], (n_c, 3, 3)),
+                              p_base_contact[0])
+    if stance[0].any():
+        p_world_base[0, 2] = height - float(np.min(p_foot_world0[stance[0], 2]))
+    else:
+        p_world_base[0, 2] = height - float(np.min(p_foot_world0[:, 2]))
+    for k in range(n):
+        R = R_world_base[k]
+        if k > 0:
+            p_world_base[k] = p_world_base[k - 1] + v_world_last * (t[k] - t[k - 1])
+        feet = np.flatnonzero(stance[k])
+        if feet.size:
+            foot_world = p_base_contact[k, feet] @ R.T
+            new = np.isnan(anchors[feet, 0])
+            if k > 0 and not new.all():
+                old = feet[~new]
+                p_world_base[k] = np.mean(anchors[old] - foot_world[~new], axis=0)
+            anchors[feet[new]] = p_world_base[k] + foot_world[new]
+            v_world_last = R @ v_base[k]
+        else:
+            v_base[k] = R.T @ v_world_last
+        anchors[~stance[k]] = np.nan
+    return p_world_base, v_base
+
+
+def run_state(robot: RobotModel, signals: Signals, params: StateParams) -> State:
+    """The ``state`` stage (see the module docstring)."""
+    dyn.check_signals(robot, signals)
+    source = params.source
+    if source == "auto":
+        source = "odometry" if signals.base is not None else "kinematics"
+    if source == "odometry":
+        return state_from_odometry(signals)
+    return state_from_kinematics(robot, signals, params)

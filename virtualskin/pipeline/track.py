@@ -1,0 +1,252 @@
+"""Stage ``track``: contact on/off with hysteresis on |F|, the link decided by evidence over time.
+
+Single-sample decisions are fragile: with a few tenths of N·m of noise in δE a quarter of
+the per-sample winners of a 30 N push are wrong (DESIGN.md), while the true link wins *on
+average* over the hundreds of samples a contact lasts. So this stage never votes on
+per-sample winners. Instead:
+
+1. **Contact** (``contact_hysteresis``): on when |F| stays ≥ ``on_threshold_n`` for
+   ``min_on_s``; off when it stays < ``off_threshold_n`` for ``min_off_s``. Start and end are
+   dated to the first sample of the run that confirmed them.
+2. **Link** (``viterbi_links``): within each contact, the most likely link sequence of a
+   hidden Markov model over links, found by Viterbi (offline, so the whole contact is
+   evidence). The emission of link l at sample t is a Gaussian negative log-likelihood of
+   ``locate``'s two misfits, ``e1²/2σ² + gap²/2(σ_g² + σ²·spread²)``: the torque residual
+   on the link's line (σ: noise per torque row [N·m]) and the distance of that line to the
+   link's surface model, whose tolerance is the model's own (σ_g,
+   ``locate.geometry_sigmas``) plus the noisy line's position uncertainty — that
+   is, the per-link costs accumulated over the contact, squared as a likelihood wants. Only
+   the excess over the sample's best link counts, capped at ``max_evidence`` nats so that
+   no single wild sample decides. σ is estimated per contact from the data (median over the
+   contact of the best link's ``e1² / dof``, at least ``noise_floor_nm``), so the same
+   parameters serve exact and noisy logs. A switch of link costs ``switch_penalty`` nats.
+   Samples without a location (|F| below ``locate``'s ``min_force``) carry no evidence.
+3. **Events**: one row per contact and tracked link (a contact whose link switches makes
+   several events), with means over the event's samples.
+
+Evidence is per sample (white noise: twice the rate is twice the information).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+import pandas as pd
+from numpy.typing import NDArray
+
+from virtualskin.errors import PipelineError
+from virtualskin.models.conventions import FloatArray
+from virtualskin.pipeline.locate import LocateResult
+
+VERSION = "3"
+"""Code version of the stage: bump when its output changes for the same inputs."""
+
+EVENT_COLUMNS = ("start", "end", "duration", "link", "fx", "fy", "fz", "force_mean_n",
+                 "px", "py", "pz", "lx", "ly", "lz", "cost_mean", "samples")
+"""Columns of the events table; see ``events_table``."""
+
+BoolArray = NDArray[np.bool_]
+IntArray = NDArray[np.int64]
+
+
+@dataclass(frozen=True)
+class TrackParams:
+    """Parameters of ``track``.
+
+    ``on_threshold_n``, ``off_threshold_n``: [N] hysteresis on |F| (on ≥ off).
+    ``min_on_s``, ``min_off_s``: [s] how long |F| must stay beyond a threshold to switch.
+    ``switch_penalty``: [nats] log-likelihood a change of link within a contact must earn.
+    ``max_evidence``: [nats] cap of one sample's evidence against a link.
+    ``noise_floor_nm``: [N·m] smallest torque noise σ the likelihood assumes.
+    """
+
+    on_threshold_n: float = 8.0
+    off_threshold_n: float = 5.0
+    min_on_s: float = 0.05
+    min_off_s: float = 0.1
+    switch_penalty: float = 100.0
+    max_evidence: float = 20.0
+    noise_floor_nm: float = 0.01
+
+    def __post_init__(self) -> None:
+        if not self.on_threshold_n >= self.off_threshold_n >= 0.0:
+            raise PipelineError("track needs on_threshold_n ≥ off_threshold_n ≥ 0, got "
+                                f"{self.on_threshold_n} and {self.off_threshold_n}")
+        for name in ("min_on_s", "min_off_s", "switch_penalty"):
+            if not getattr(self, name) >= 0.0:
+                raise PipelineError(f"track {name} must be ≥ 0, got {getattr(self, name)}")
+        for name in ("max_evidence", "noise_floor_nm"):
+            if not getattr(self, name) > 0.0:
+                raise PipelineError(f"track {name} must be > 0, got {getattr(self, name)}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class Track:
+    """Output of ``track`` for N samples.
+
+    ``contact (N,)`` bool; ``link (N,)`` int64 index into the locate result's ``links``
+    (−1 outside contacts, and in a contact none of whose samples could be located);
+    ``events``: one row per event (``EVENT_COLUMNS``).
+    """
+
+    contact: BoolArray
+    link: IntArray
+    events: pd.DataFrame
+
+
+def contact_hysteresis(t: FloatArray, magnitude: FloatArray, params: TrackParams) -> BoolArray:
+    """Contact flags ``(N,)`` from |F| ``(N,)`` [N] at times ``t (N,)`` [s] (see module doc)."""
+    t = np.asarray(t, dtype=float)
+    magnitude = np.nan_to_num(np.asarray(magnitude, dtype=float), nan=0.0)
+    contact = np.zeros(len(t), dtype=bool)
+    on = False
+    run_start = -1  # first sample of the current run beyond the switching threshold
+    for i in range(len(t)):
+        beyond = magnitude[i] < params.off_threshold_n if on else (
+            magnitude[i] >= params.on_threshold_n)
+        if not beyond:
+            run_start = -1
+        else:
+            if run_start < 0:
+                run_start = i
+            if t[i] - t[run_start] >= (params.min_off_s if on else params.min_on_s):
+                on = not on
+                contact[run_start: i + 1] = on
+                run_start = -1
+                continue
+        contact[i] = on
+    return contact
+
+
+def link_evidence(e1: FloatArray, gap: FloatArray, geometry_sigma: FloatArray, dof: int,
+                  params: TrackParams, spread: FloatArray | None = None) -> FloatArray:
+    """Per-sample negative log-likelihoods ``(n, L)`` [nats] of each link, relative to the
+    sample's best, over one contact.
+
+    ``e1 (n, L)`` [N·m]: torque residual on each link's line (NaN: no location);
+    ``gap (n, L)`` [m]: distance of the line to the surface; ``geometry_sigma (L,)`` [m]:
+    each link's geometric tolerance; ``dof``: degrees of freedom of ``e1²`` under noise;
+    ``spread (n, L)`` [m per N·m]: the line's position uncertainty per unit of noise (None:
+    0). Evidence ``e1²/2σ² + gap²/2(σ_g² + σ² spread²)`` minus the sample's smallest, capped
+    at ``max_evidence``, with ``σ² = max(median_t min_l e1² / dof, noise_floor²)``: a gap
+    measured from a noisy line counts less. Rows without any location are 0.
+    """
+    squared = np.where(np.isfinite(e1), e1**2, np.inf)
+    best_torque = squared.min(axis=1)
+    located = np.isfinite(best_torque)
+    if not np.any(located):
+        return np.zeros(e1.shape)
+    variance = max(float(np.median(best_torque[located])) / max(dof, 1),
+                   params.noise_floor_nm**2)
+    sigma_g = np.broadcast_to(np.asarray(geometry_sigma, dtype=float), e1.shape[1:])
+    line = 0.0 if spread is None else variance * np.nan_to_num(spread, nan=0.0) ** 2
+    with np.errstate(invalid="ignore"):
+        total = (squared / (2.0 * variance)
+                 + np.nan_to_num(gap, nan=0.0) ** 2 / (2.0 * (sigma_g**2 + line)))
+        excess = total - np.min(total, axis=1, keepdims=True)
+    evidence = np.minimum(np.where(np.isfinite(excess), excess, params.max_evidence),
+                          params.max_evidence)
+    evidence[~located] = 0.0
+    return np.asarray(evidence)
+
+
+def viterbi_links(evidence: FloatArray, switch_penalty: float) -> IntArray:
+    """The min-sum link path ``(n,)`` over per-sample evidence ``(n, L)`` [nats], each change
+    of link costing ``switch_penalty`` [nats]."""
+    n, n_links = evidence.shape
+    if n == 0:
+        return np.zeros(0, dtype=np.int64)
+    value = evidence[0].copy()
+    came_from = np.empty((n, n_links), dtype=np.int64)
+    came_from[0] = np.arange(n_links)
+    stay = np.arange(n_links)
+    for i in range(1, n):
+        best = int(np.argmin(value))
+        switch = value[best] + switch_penalty < value
+        came_from[i] = np.where(switch, best, stay)
+        value = np.where(switch, value[best] + switch_penalty, value) + evidence[i]
+    path = np.empty(n, dtype=np.int64)
+    path[-1] = int(np.argmin(value))
+    for i in range(n - 1, 0, -1):
+        path[i - 1] = came_from[i, path[i]]
+    return path
+
+
+def _segments(flags: BoolArray) -> list[tuple[int, int]]:
+    """Runs of True as ``(start, stop)`` index pairs (stop exclusive)."""
+    padded = np.concatenate([[False], flags, [False]]).astype(np.int8)
+    change = np.flatnonzero(np.diff(padded))
+    return list(zip(change[0::2].tolist(), change[1::2].tolist(), strict=True))
+
+
+def run_track(t: FloatArray, force_world: FloatArray, located: LocateResult,
+              params: TrackParams) -> Track:
+    """``track`` on N samples: ``t (N,)`` [s], ``force_world (N, 3)`` [N] (ungated, world),
+    ``located`` the ``locate`` result of the same samples."""
+    t = np.asarray(t, dtype=float)
+    force_world = np.asarray(force_world, dtype=float)
+    if force_world.shape != (len(t), 3) or len(located) != len(t):
+        raise PipelineError(f"track: t {t.shape}, force_world {force_world.shape} and locate "
+                            f"({len(located)} samples) disagree")
+    magnitude = np.linalg.norm(force_world, axis=1)
+    contact = contact_hysteresis(t, magnitude, params)
+    sigma_g = (located.geometry_sigma if len(located.geometry_sigma) == len(located.links)
+               else np.full(len(located.links), 0.01))
+    link = np.full(len(t), -1, dtype=np.int64)
+    for start, stop in _segments(contact):
+        part = located.e1[start:stop]
+        if np.isfinite(part).any():  # no location at all: no link ("")
+            spread = (located.spread[start:stop] if located.spread.shape == located.e1.shape
+                      else None)
+            evidence = link_evidence(part, located.gap[start:stop], sigma_g, located.dof,
+                                     params, spread)
+            link[start:stop] = viterbi_links(evidence, params.switch_penalty)
+    return Track(contact, link, events_table(t, force_world, located, contact, link))
+
+
+def events_table(t: FloatArray, force_world: FloatArray, located: LocateResult,
+                 contact: BoolArray, link: IntArray) -> pd.DataFrame:
+    """One row per contact event (a maximal run of samples in contact on one tracked link).
+
+    ``start``, ``end`` [s]: first and last sample times; ``duration`` [s]; ``link``;
+    ``fx fy fz`` [N]: mean world force; ``force_mean_n`` [N]: mean |F|; ``px py pz`` [m]:
+    mean point in the world; ``lx ly lz`` [m]: mean point in the link frame;
+    ``cost_mean`` [m]: mean cost of that link; ``samples``.
+    """
+    rows: list[dict[str, Any]] = []
+    keyed = np.where(contact, link, -2)
+    boundaries = np.flatnonzero(np.diff(keyed)) + 1
+    starts = np.concatenate([[0], boundaries])
+    stops = np.concatenate([boundaries, [len(t)]])
+    for start, stop in zip(starts.tolist(), stops.tolist(), strict=True):
+        if stop <= start or not contact[start]:
+            continue
+        k = int(link[start])
+        part = slice(start, stop)
+        nan = np.full((stop - start, 3), np.nan)
+        point_world = located.point_world[part, k] if k >= 0 else nan
+        point_link = located.point_link[part, k] if k >= 0 else nan
+        with np.errstate(all="ignore"):
+            mean_world = np.nanmean(point_world, axis=0) if np.isfinite(point_world).any() \
+                else np.full(3, np.nan)
+            mean_link = np.nanmean(point_link, axis=0) if np.isfinite(point_link).any() \
+                else np.full(3, np.nan)
+            costs = located.cost[part, k] if k >= 0 else nan[:, 0]
+            cost_mean = float(np.nanmean(costs)) if np.isfinite(costs).any() else np.nan
+        force = force_world[part].mean(axis=0)
+        rows.append({
+            "start": float(t[start]), "end": float(t[stop - 1]),
+            "duration": float(t[stop - 1] - t[start]), "link": located.links[k] if k >= 0 else "",
+            "fx": force[0], "fy": force[1], "fz": force[2],
+            "force_mean_n": float(np.linalg.norm(force_world[part], axis=1).mean()),
+            "px": mean_world[0], "py": mean_world[1], "pz": mean_world[2],
+            "lx": mean_link[0], "ly": mean_link[1], "lz": mean_link[2],
+            "cost_mean": cost_mean, "samples": stop - start,
+        })
+    frame = pd.DataFrame(rows, columns=list(EVENT_COLUMNS))
+    return frame.astype({"link": str, "samples": "int64"}) if len(frame) else frame
