@@ -1,0 +1,512 @@
+"""Payload identification: regressor against Pinocchio and MuJoCo, solvers, selection, errors."""
+
+from __future__ import annotations
+
+import tomllib
+
+import mujoco
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from virtualskin.errors import ModelError, PipelineError
+from virtualskin.models import conventions as cv
+from virtualskin.models.mujoco_model import build_spec, compile_world
+from virtualskin.pipeline import identify as ident
+
+# A backpack on the torso: 3 kg, CoM 10 cm behind the torso origin, a 30×25×12 cm box
+# (x depth 12 cm, y width 30 cm, z height 25 cm).
+BACKPACK_MASS = 3.0
+BACKPACK_COM = (-0.10, 0.0, 0.05)
+_DX, _DY, _DZ = 0.12, 0.30, 0.25
+BACKPACK_INERTIA = (BACKPACK_MASS / 12 * (_DY**2 + _DZ**2), BACKPACK_MASS / 12 * (_DX**2 + _DZ**2),
+                    BACKPACK_MASS / 12 * (_DX**2 + _DY**2), 0.002, -0.001, 0.0015)
+BACKPACK = ident.Payload("torso_link", BACKPACK_MASS, BACKPACK_COM, BACKPACK_INERTIA)
+
+
+def _random_state(robot, rng):
+    q = pin.neutral(robot.model).copy()
+    q[0:3] = rng.normal(size=3)
+    quat = rng.normal(size=4)
+    q[3:7] = quat / np.linalg.norm(quat)
+    lower, upper = robot.joint_limits()
+    q[7:] = rng.uniform(np.maximum(lower, -2.0), np.minimum(upper, 2.0))
+    return q, rng.normal(size=robot.nv) * 2.0, rng.normal(size=robot.nv) * 3.0
+
+
+def _trajectory(robot, rng, duration=24.0, rate=200.0, amplitude=0.4):
+    """A smooth G1 motion: sums of sines on the joints and the base orientation, base bobbing.
+
+    Returns t (N,), q (N, nq), v (N, nv), a (N, nv), consistent (v, a are exact derivatives).
+    """
+    t = np.arange(0.0, duration, 1.0 / rate)
+    n_comp = 3
+    nj = robot.nv - 6
+    freq = rng.uniform(0.15, 0.9, size=(nj + 6, n_comp))
+    phase = rng.uniform(0, 2 * np.pi, size=(nj + 6, n_comp))
+    amp = amplitude * rng.uniform(0.3, 1.0, size=(nj + 6, n_comp)) / n_comp
+    w = 2 * np.pi * freq
+    arg = w[None] * t[:, None, None] + phase[None]
+    x = np.sum(amp * np.sin(arg), axis=2)
+    dx = np.sum(amp * w * np.cos(arg), axis=2)
+    ddx = -np.sum(amp * w**2 * np.sin(arg), axis=2)
+    n = len(t)
+    q = np.zeros((n, robot.nq))
+    v = np.zeros((n, robot.nv))
+    a = np.zeros((n, robot.nv))
+    q[:, 2] = 0.75 + 0.05 * x[:, 0]
+    # Base: position bobs; orientation from roll/pitch/yaw sines. Velocities come from
+    # finite-free formulas: we only need q, v, a to be a plausible sample set, the regressor
+    # identity holds sample by sample, so v and a need not integrate q exactly for the base.
+    rpy = 0.5 * x[:, 3:6]
+    q[:, 3:7] = np.array([pin.Quaternion(pin.rpy.rpyToMatrix(*r)).coeffs() for r in rpy])
+    v[:, 0:3] = 0.3 * dx[:, 0:3]
+    v[:, 3:6] = 0.5 * dx[:, 3:6]
+    a[:, 0:3] = 0.3 * ddx[:, 0:3]
+    a[:, 3:6] = 0.5 * ddx[:, 3:6]
+    q[:, 7:] = x[:, 6:]
+    v[:, 6:] = dx[:, 6:]
+    a[:, 6:] = ddx[:, 6:]
+    return t, q, v, a
+
+
+def _residual_of(robot, payload, q, v, a):
+    reg = ident.link_regressors(robot, q, v, a, [payload.link])[payload.link]
+    return -ident.payload_generalized_force(reg, payload.params(), robot.nv)
+
+
+@pytest.fixture(scope="module")
+def motion(g1):
+    rng = np.random.default_rng(20261212)
+    return _trajectory(g1, rng, duration=16.0, rate=100.0)
+
+
+# --------------------------------------------------------------------------- parameters
+def test_parameter_order_is_pinocchios():
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        inertia = pin.Inertia.Random()
+        c = inertia.lever
+        Ic = inertia.inertia
+        six = [Ic[0, 0], Ic[1, 1], Ic[2, 2], Ic[0, 1], Ic[0, 2], Ic[1, 2]]
+        params = ident.params_from_inertial(inertia.mass, c, six)
+        np.testing.assert_allclose(params, inertia.toDynamicParameters(), rtol=1e-12, atol=1e-12)
+        mass, com, back = ident.inertial_from_params(params)
+        assert mass == pytest.approx(inertia.mass, rel=1e-12)
+        np.testing.assert_allclose(com, c, atol=1e-12)
+        np.testing.assert_allclose(back, six, atol=1e-12)
+    del rng
+
+
+def test_pseudo_inertia_is_the_second_moment_of_a_point_cloud():
+    """J = Σ m_i [x_i; 1][x_i; 1]ᵀ for point masses, and ⪰ 0 exactly for real bodies."""
+    rng = np.random.default_rng(1)
+    points = rng.normal(size=(7, 3)) * 0.2
+    masses = rng.uniform(0.1, 1.0, size=7)
+    mass = masses.sum()
+    com = masses @ points / mass
+    inertia_o = sum(m * (p @ p * np.eye(3) - np.outer(p, p)) for m, p in zip(masses, points, strict=True))
+    inertia_c = inertia_o - mass * (com @ com * np.eye(3) - np.outer(com, com))
+    params = ident.params_from_inertial(mass, com, ident.inertia_vector(inertia_c))
+    hom = np.c_[points, np.ones(7)]
+    np.testing.assert_allclose(ident.pseudo_inertia(params), (hom.T * masses) @ hom, atol=1e-12)
+    assert ident.is_physically_consistent(params)
+    # Inertia violating the triangle inequality (Izz > Ixx + Iyy) has no mass distribution.
+    bad = ident.params_from_inertial(1.0, [0, 0, 0], [0.01, 0.01, 0.05, 0, 0, 0])
+    assert not ident.is_physically_consistent(bad)
+
+
+# --------------------------------------------------------------------------- regressor
+def test_regressor_equals_pinocchio_with_the_body_appended(g1):
+    """J_Lᵀ Y_L π equals RNEA of the model with the payload appended, minus RNEA without."""
+    model = g1.model
+    link = g1.link("torso_link")
+    loaded = model.copy()
+    inertia = pin.Inertia.FromDynamicParameters(BACKPACK.params())
+    loaded.appendBodyToJoint(link.joint_id, inertia, model.frames[link.frame_id].placement)
+    d0, d1 = model.createData(), loaded.createData()
+    rng = np.random.default_rng(3)
+    states = [_random_state(g1, rng) for _ in range(20)]
+    q, v, a = (np.array(x) for x in zip(*states, strict=True))
+    reg = ident.link_regressors(g1, q, v, a, ["torso_link"])["torso_link"]
+    phi = ident.payload_generalized_force(reg, BACKPACK.params(), g1.nv)
+    for i in range(len(q)):
+        expect = pin.rnea(loaded, d1, q[i], v[i], a[i]) - pin.rnea(model, d0, q[i], v[i], a[i])
+        np.testing.assert_allclose(phi[i], expect, rtol=1e-10, atol=1e-10)
+    # The rows outside the link's support are zero (the legs do not carry the torso).
+    outside = np.setdiff1d(np.arange(g1.nv), reg.rows)
+    assert np.all(phi[:, outside] == 0.0)
+    waist = ("waist_yaw_joint", "waist_roll_joint", "waist_pitch_joint")
+    assert list(reg.rows) == [0, 1, 2, 3, 4, 5, *[6 + g1.joint_names.index(j) for j in waist]]
+
+
+def test_regressor_predicts_mujoco_inverse_dynamics_of_a_welded_payload(g1):
+    """Independent truth: MuJoCo's mj_inverse with and without a body welded to torso_link."""
+    worlds = []
+    for with_payload in (False, True):
+        spec, dropped = build_spec(g1, floor=False)
+        if with_payload:
+            body = spec.body("torso_link").add_body()
+            body.name = "backpack"
+            body.mass = BACKPACK.mass
+            body.ipos = list(BACKPACK.com)
+            body.fullinertia = list(BACKPACK.inertia)
+            body.explicitinertial = True
+        worlds.append(compile_world(g1, spec, dropped))
+    plain, loaded = worlds
+    assert loaded.model.nv == plain.model.nv
+    data_plain, data_loaded = mujoco.MjData(plain.model), mujoco.MjData(loaded.model)
+    rng = np.random.default_rng(11)
+    worst = 0.0
+    for _ in range(15):
+        q, v, _ = _random_state(g1, rng)
+        qpos = cv.pin_to_mujoco_q(q, plain.index, plain.model.nq)
+        qvel = cv.pin_to_mujoco_v(q, v, plain.index, plain.model.nv)
+        qacc = rng.normal(size=plain.model.nv) * 3.0
+        diffs = []
+        for world, data in ((plain, data_plain), (loaded, data_loaded)):
+            data.qpos[:], data.qvel[:], data.qacc[:] = qpos, qvel, qacc
+            mujoco.mj_inverse(world.model, data)
+            diffs.append(np.array(data.qfrc_inverse))
+        delta_mujoco = diffs[1] - diffs[0]
+        T = cv.velocity_map(qpos, plain.index, plain.model.nv)
+        vdot = T @ qacc
+        vdot[0:3] -= np.cross(v[3:6], v[0:3])  # v̇_pin = T q̈ + Ṫ q̇
+        reg = ident.link_regressors(g1, q[None], v[None], vdot[None], ["torso_link"])["torso_link"]
+        phi = ident.payload_generalized_force(reg, BACKPACK.params(), g1.nv)[0]
+        predicted = T.T @ phi
+        worst = max(worst, np.linalg.norm(predicted - delta_mujoco) / np.linalg.norm(delta_mujoco))
+    assert worst <= 1e-8
+
+
+# --------------------------------------------------------------------------- solvers
+def test_ols_recovers_a_synthetic_payload_to_1e_8(g1, motion):
+    t, q, v, a = motion
+    residual = _residual_of(g1, BACKPACK, q, v, a)
+    result = ident.identify_payload(g1, t, q, v, a, residual,
+                                    ident.IdentifyParams(method="ols", link="torso_link", bootstrap=0))
+    truth = BACKPACK.params()
+    assert np.max(np.abs(result.params - truth) / np.maximum(np.abs(truth), 1e-3)) <= 1e-8
+    assert result.payload.mass == pytest.approx(BACKPACK.mass, rel=1e-8)
+    np.testing.assert_allclose(result.payload.com, BACKPACK.com, atol=1e-8)
+    np.testing.assert_allclose(result.payload.inertia, BACKPACK.inertia, atol=1e-8)
+    assert result.condition_number < 200
+    assert result.heldout_rms_after <= 1e-8 * result.heldout_rms_before
+
+
+def test_wls_and_lmi_agree_with_ols_on_exact_data(g1, motion):
+    t, q, v, a = motion
+    residual = _residual_of(g1, BACKPACK, q, v, a)
+    for method in ("wls", "lmi"):
+        result = ident.identify_payload(g1, t, q, v, a, residual,
+                                        ident.IdentifyParams(method=method, link="torso_link",
+                                                             bootstrap=0))
+        np.testing.assert_allclose(result.params, BACKPACK.params(), rtol=1e-4, atol=1e-5)
+
+
+def test_lowpass_is_linear_and_keeps_slow_signals():
+    rng = np.random.default_rng(5)
+    dt = 0.002
+    t = np.arange(0, 4, dt)
+    slow = np.sin(2 * np.pi * 0.5 * t)
+    noise = rng.normal(size=t.shape)
+    f_slow = ident.lowpass(slow, dt, 5.0)
+    f_noise = ident.lowpass(noise, dt, 5.0)
+    np.testing.assert_allclose(ident.lowpass(slow + 2 * noise, dt, 5.0), f_slow + 2 * f_noise, atol=1e-12)
+    # Gaussian response at 0.5 Hz for a 5 Hz cutoff: exp(-ln2/2 (0.5/5)²) = 0.99654.
+    assert np.max(np.abs(f_slow - slow)[200:-200]) == pytest.approx(1 - 0.99654, abs=2e-4)
+    assert np.std(f_noise) < 0.2 * np.std(noise)
+
+
+def _poor_noisy_problem(g1, seed):
+    """A light payload (a 0.4 kg tablet) seen through a short, small motion with noisy δE.
+
+    Small rotations leave the inertia weakly excited, so OLS fits noise and returns an
+    inertia with no mass distribution behind it.
+    """
+    rng = np.random.default_rng(seed)
+    t, q, v, a = _trajectory(g1, rng, duration=8.0, rate=100.0, amplitude=0.08)
+    tablet = ident.Payload("torso_link", 0.4, (0.08, 0.0, 0.1), (0.002, 0.001, 0.0028, 0.0, 0.0, 0.0))
+    residual = _residual_of(g1, tablet, q, v, a)
+    residual = residual + rng.normal(size=residual.shape) * 0.6
+    return t, q, v, a, residual, tablet
+
+
+def test_lmi_is_physically_consistent_where_ols_is_not(g1):
+    t, q, v, a, residual, tablet = _poor_noisy_problem(g1, seed=8)
+    common = dict(link="torso_link", bootstrap=0, lowpass_hz=None, max_condition=1e6, min_duration_s=2.0)
+    ols = ident.identify_payload(g1, t, q, v, a, residual, ident.IdentifyParams(method="ols", **common))
+    lmi = ident.identify_payload(g1, t, q, v, a, residual, ident.IdentifyParams(method="lmi", **common))
+    assert ols.min_eig_pseudo_inertia < -1e-4          # the case: OLS has no mass distribution
+    assert any("not physically consistent" in note for note in ols.notes)
+    assert lmi.min_eig_pseudo_inertia >= -1e-7         # LMI: J(π) ⪰ 0
+    assert lmi.payload.mass > 0
+    assert not any("not physically consistent" in note for note in lmi.notes)
+    assert any("poorly determined" in note for note in lmi.notes)  # and it says so
+    # And the constraint helps: the LMI inertia about the origin is closer to the truth.
+    truth_o = ident.inertia_about_origin(tablet.params())
+    err = {r.method: np.linalg.norm(ident.inertia_about_origin(r.params) - truth_o) for r in (ols, lmi)}
+    assert err["lmi"] < err["ols"]
+
+
+def test_bounding_box_keeps_the_mass_inside(g1):
+    t, q, v, a, residual, tablet = _poor_noisy_problem(g1, seed=8)
+    box = ident.BoundingBox.parse("0.0,0.16,-0.08,0.08,0.0,0.2")
+    assert box.contains(np.array(tablet.com))
+    result = ident.identify_payload(
+        g1, t, q, v, a, residual,
+        ident.IdentifyParams(method="lmi", link="torso_link", box=box, bootstrap=0,
+                             lowpass_hz=None, max_condition=1e6, min_duration_s=2.0))
+    assert box.contains(np.array(result.payload.com), tol=1e-6)
+    J = ident.pseudo_inertia(result.params)
+    for Q in box.slab_matrices():
+        assert np.trace(J @ Q) >= -1e-7
+    assert result.min_eig_pseudo_inertia >= -1e-7
+    with pytest.raises(PipelineError, match="x0,x1"):
+        ident.BoundingBox.parse("0,1,2")
+    with pytest.raises(PipelineError, match="needs --method lmi"):
+        ident.identify_payload(g1, t, q, v, a, residual,
+                               ident.IdentifyParams(method="ols", link="torso_link", box=box))
+
+
+def test_uncertainty_covers_the_error_on_noisy_data(g1, motion):
+    t, q, v, a = motion
+    rng = np.random.default_rng(21)
+    residual = _residual_of(g1, BACKPACK, q, v, a) + rng.normal(size=(len(t), g1.nv)) * 2.0
+    result = ident.identify_payload(g1, t, q, v, a, residual,
+                                    ident.IdentifyParams(method="lmi", link="torso_link", bootstrap=60))
+    err_mass = abs(result.payload.mass - BACKPACK.mass)
+    err_com = np.abs(np.array(result.payload.com) - np.array(BACKPACK.com))
+    assert 0 < result.std["mass"][0] < 0.05
+    assert err_mass < 4 * result.std["mass"][0] + 1e-3
+    assert np.all(err_com < 4 * result.std["com"] + 1e-4)
+    assert abs(result.payload.mass - BACKPACK.mass) / BACKPACK.mass < 0.02
+    assert result.heldout_reduction > 0.5
+
+
+def _bias_columns(robot, q):
+    """Nuisance like ``bias_columns``: F/T biases at the ankles (−J_sᵀ e_k) and a base
+    linear-acceleration bias (M(q)[:, 0:3]), per sample: (N, nv, 15)."""
+    model, data = robot.model, robot.model.createData()
+    frames = [robot.frame_id("left_ankle_roll_link"), robot.frame_id("right_ankle_roll_link")]
+    out = np.zeros((len(q), robot.nv, 15))
+    for i in range(len(q)):
+        pin.computeJointJacobians(model, data, q[i])
+        for s, fid in enumerate(frames):
+            J = pin.getFrameJacobian(model, data, fid, pin.ReferenceFrame.LOCAL)
+            out[i, :, 6 * s:6 * s + 6] = -J.T
+        out[i, :, 12:15] = robot.mass_matrix(data, q[i])[:, 0:3]
+    names = [f"ft.{side}.{ax}" for side in ("left", "right") for ax in ("fx", "fy", "fz", "tx", "ty", "tz")]
+    return out, [*names, "imu.bx", "imu.by", "imu.bz"]
+
+
+def test_constant_biases_are_fitted_alongside_the_payload(g1, motion):
+    """F/T biases, an accelerometer-like bias and joint-torque offsets: exact recovery with the
+    bias model, a biased payload without it."""
+    t, q, v, a = motion
+    rng = np.random.default_rng(12)
+    nuisance, names = _bias_columns(g1, q)
+    beta = np.concatenate([rng.uniform(-1.5, 1.5, 12) * np.tile([1, 1, 1, 0.03, 0.03, 0.03], 2),
+                           rng.uniform(-0.2, 0.2, 3)])
+    offsets = rng.uniform(-0.3, 0.3, g1.nv - 6)
+    residual = _residual_of(g1, BACKPACK, q, v, a) + nuisance @ beta
+    residual[:, 6:] -= offsets  # τ_meas = τ + offset enters δE as −offset
+    common = dict(method="ols", link="torso_link", bootstrap=0)
+    fitted = ident.identify_payload(g1, t, q, v, a, residual, ident.IdentifyParams(**common),
+                                    nuisance=nuisance, nuisance_names=names)
+    np.testing.assert_allclose(fitted.params, BACKPACK.params(), rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose([fitted.biases[n] for n in names], beta, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose([fitted.biases[f"tau_offset.{j}"] for j in g1.joint_names], offsets,
+                               atol=1e-6)
+    assert fitted.heldout_rms_after < 1e-6 * fitted.heldout_rms_before
+    naive = ident.identify_payload(g1, t, q, v, a, residual,
+                                   ident.IdentifyParams(**common, biases=False))
+    assert abs(naive.payload.mass - BACKPACK.mass) > 0.02 * BACKPACK.mass
+
+
+# --------------------------------------------------------------------------- link selection
+def test_link_selection_finds_the_torso(g1, motion):
+    t, q, v, a = motion
+    rng = np.random.default_rng(4)
+    residual = _residual_of(g1, BACKPACK, q, v, a) + rng.normal(size=(len(t), g1.nv)) * 1.0
+    candidates = ("pelvis", "waist_yaw_link", "waist_roll_link", "torso_link",
+                  "left_shoulder_pitch_link", "right_shoulder_roll_link", "left_hip_pitch_link")
+    result = ident.identify_payload(
+        g1, t, q, v, a, residual,
+        ident.IdentifyParams(method="lmi", candidate_links=candidates, bootstrap=50, max_samples=2000))
+    sel = result.selection
+    assert sel is not None
+    assert sel.best == "torso_link" and result.payload.link == "torso_link"
+    assert sel.runner_up != "torso_link"
+    assert sel.confidence >= 0.95
+    assert sel.margin > 0.05
+    assert sel.explained["torso_link"] > sel.explained[sel.runner_up]
+    assert "torso_link" in sel.verdict()
+
+
+# --------------------------------------------------------------------------- errors
+def test_unknown_link_lists_the_valid_ones(g1, motion):
+    t, q, v, a = motion
+    with pytest.raises(ModelError, match="torso_link"):
+        ident.identify_payload(g1, t, q, v, a, np.zeros((len(t), g1.nv)),
+                               ident.IdentifyParams(link="torso"))
+
+
+def test_short_window_is_refused(g1, motion):
+    t, q, v, a = motion
+    n = 150  # 0.75 s at 200 Hz
+    with pytest.raises(PipelineError, match="too short"):
+        ident.identify_payload(g1, t[:n], q[:n], v[:n], a[:n], np.ones((n, g1.nv)),
+                               ident.IdentifyParams(link="torso_link"))
+
+
+def test_no_motion_is_refused_with_a_hint(g1):
+    n = 2000
+    t = np.arange(n) * 0.005
+    q = np.tile(g1.neutral_q(), (n, 1))
+    q[:, 2] = 0.75
+    v = np.zeros((n, g1.nv))
+    a = np.zeros((n, g1.nv))
+    residual = _residual_of(g1, BACKPACK, q, v, a)
+    with pytest.raises(PipelineError, match=r"no motion.*rotate"):
+        ident.identify_payload(g1, t, q, v, a, residual, ident.IdentifyParams(link="torso_link"))
+
+
+def test_ill_conditioned_motion_names_the_motion_that_would_help(g1):
+    """Yaw of the waist only: the torso turns about z alone, tilt and x/y inertia are invisible."""
+    n = 2400
+    t = np.arange(n) * 0.005
+    yaw = g1.joint_names.index("waist_yaw_joint")
+    q = np.tile(g1.neutral_q(), (n, 1))
+    q[:, 2] = 0.75
+    v = np.zeros((n, g1.nv))
+    a = np.zeros((n, g1.nv))
+    w = 2 * np.pi * 0.5
+    q[:, 7 + yaw] = 0.5 * np.sin(w * t)
+    v[:, 6 + yaw] = 0.5 * w * np.cos(w * t)
+    a[:, 6 + yaw] = -0.5 * w**2 * np.sin(w * t)
+    residual = _residual_of(g1, BACKPACK, q, v, a)
+    with pytest.raises(PipelineError, match=r"condition number .* Motion that would help: .*(rotate|tilt)"):
+        ident.identify_payload(g1, t, q, v, a, residual, ident.IdentifyParams(link="torso_link"))
+
+
+# --------------------------------------------------------------------------- output
+def test_toml_document_and_urdf_snippet(g1, motion):
+    t, q, v, a = motion
+    residual = _residual_of(g1, BACKPACK, q, v, a)
+    result = ident.identify_payload(g1, t, q, v, a, residual,
+                                    ident.IdentifyParams(method="lmi", link="torso_link", bootstrap=20))
+    doc = ident.identification_document(result, dataset="ds", truth=BACKPACK)
+    parsed = tomllib.loads(ident.to_toml(doc))
+    assert parsed["link"] == "torso_link"
+    assert parsed["mass"] == pytest.approx(BACKPACK.mass, rel=1e-4)
+    assert len(parsed["com"]) == 3 and len(parsed["inertia"]) == 6
+    for key in ("condition_number", "heldout_rms_before", "heldout_rms_after", "method", "window"):
+        assert key in parsed
+    assert len(parsed["uncertainty"]["com"]) == 3
+    assert abs(parsed["truth"]["mass_error_percent"]) < 0.01
+    assert abs(parsed["biases"]["tau_offset.waist_pitch_joint"]) < 1e-6  # exact data: no offsets
+    # The URDF snippet, added to the robot's URDF, gives the torso body exactly the payload.
+    urdf = g1.urdf_text.replace("</robot>", parsed["urdf"] + "</robot>")
+    loaded = pin.buildModelFromXML(urdf, pin.JointModelFreeFlyer())
+    jid = g1.link("torso_link").joint_id
+    added = (loaded.inertias[jid].toDynamicParameters() - g1.model.inertias[jid].toDynamicParameters())
+    np.testing.assert_allclose(added, result.params, rtol=1e-4, atol=1e-6)
+
+
+# --------------------------------------------------------------------------- command line
+def _invoke(*args):
+    from click.testing import CliRunner
+
+    from virtualskin.cli import main
+
+    return CliRunner().invoke(main, ["identify", *[str(a) for a in args]])
+
+
+def _assert_fails(result, *fragments):
+    assert result.exit_code == 1, (result.output, result.exception)
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: "), lines
+    for fragment in fragments:
+        assert fragment in lines[0], lines[0]
+
+
+@pytest.fixture(scope="module")
+def still_dataset(g1, tmp_path_factory):
+    """A robot standing still for 6 s (exact synthetic sensors): nothing can be identified."""
+    from virtualskin.pipeline.synthetic import standing_configuration, static_push_dataset, write_dataset
+
+    frame = static_push_dataset(g1, [], standing_configuration(g1, seed=2), duration=6.0, rate_hz=200.0)
+    return write_dataset(tmp_path_factory.mktemp("still") / "ds", frame, g1), frame
+
+
+def test_cli_refuses_a_link_that_does_not_exist(still_dataset, tmp_path):
+    path, _ = still_dataset
+    out = tmp_path / "payload.toml"
+    _assert_fails(_invoke(path, "--link", "torso", "-o", out), "link 'torso' does not exist", "torso_link")
+    assert not out.exists()
+
+
+def test_cli_refuses_a_window_outside_the_log(still_dataset, tmp_path):
+    path, _ = still_dataset
+    out = tmp_path / "payload.toml"
+    _assert_fails(_invoke(path, "--link", "torso_link", "--window", "2:30", "-o", out),
+                  "outside the log")
+    _assert_fails(_invoke(path, "--window", "3:1", "-o", out), "T1 must exceed T0")
+    assert not out.exists()
+
+
+def test_cli_refuses_data_without_motion_and_says_what_would_help(still_dataset, tmp_path):
+    path, _ = still_dataset
+    out = tmp_path / "payload.toml"
+    _assert_fails(_invoke(path, "--link", "torso_link", "-o", out), "no motion", "rotate the torso_link")
+    _assert_fails(_invoke(path, "--link", "torso_link", "--window", "0:2", "-o", out), "too short")
+    assert not out.exists()
+
+
+def test_cli_refuses_a_baseline_it_cannot_align(still_dataset, g1, tmp_path):
+    from virtualskin.pipeline.synthetic import standing_configuration, static_push_dataset, write_dataset
+
+    path, _ = still_dataset
+    shorter = write_dataset(tmp_path / "short", static_push_dataset(
+        g1, [], standing_configuration(g1, seed=2), duration=4.0, rate_hz=200.0), g1)
+    out = tmp_path / "payload.toml"
+    _assert_fails(_invoke(path, "--link", "torso_link", "--baseline", shorter, "-o", out),
+                  "baseline cannot be aligned")
+    _assert_fails(_invoke(path, "--method", "ols", "--box", "0,1,0,1,0,1", "-o", out), "--box needs")
+    assert not out.exists()
+
+
+def test_baseline_subtraction_interpolates_onto_the_log_clock():
+    t = np.linspace(0.0, 10.0, 1001)
+    series = ident.ResidualSeries(t, np.zeros((1001, 1)), np.zeros((1001, 1)), np.zeros((1001, 1)),
+                                  np.sin(t)[:, None] * np.ones((1, 3)))
+    t_base = np.linspace(0.0, 10.0, 401)  # another rate
+    out = ident.subtract_baseline(series, t_base, np.sin(t_base)[:, None] * np.ones((1, 3)))
+    assert np.max(np.abs(out.residual)) < 2e-3  # linear interpolation error of sin at 40 Hz
+    with pytest.raises(PipelineError, match="cannot be aligned"):
+        ident.subtract_baseline(series, t_base[:300], np.zeros((300, 3)))
+    with pytest.raises(PipelineError, match="same robot"):
+        ident.subtract_baseline(series, t_base, np.zeros((401, 4)))
+
+
+@pytest.mark.slow
+def test_simulated_backpack_end_to_end(g1, tmp_path):
+    """simulate backpack (realistic noise) → convert → vskin identify: the issue's targets."""
+    import dataclasses
+
+    from virtualskin.data.convert import convert_log
+    from virtualskin.data.sim.run import SimulationOptions, simulate
+    from virtualskin.data.sim.scenarios import builtin_scenario
+
+    scenario = builtin_scenario("backpack")
+    simulate(g1, scenario, tmp_path / "bp.mcap", SimulationOptions(noise="realistic"))
+    convert_log(tmp_path / "bp.mcap", g1, tmp_path / "bp")
+    out = tmp_path / "bp" / "payload.toml"
+    result = _invoke(tmp_path / "bp", "--link", "torso_link", "-o", out)
+    assert result.exit_code == 0, (result.output, result.exception)
+    doc = tomllib.loads(out.read_text())
+    truth = dataclasses.asdict(scenario.payload)
+    assert abs(doc["mass"] - truth["mass"]) / truth["mass"] <= 0.02
+    assert np.linalg.norm(np.array(doc["com"]) - np.array(truth["com"])) <= 0.01
+    assert doc["heldout_reduction"] >= 0.7
