@@ -1,0 +1,59 @@
+"""``vskin report`` and ``vskin reproduce``: a dataset's PDF report, and the paper's figures remade."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+FIGURE_CHOICES = ("fig4", "fig5", "fig7", "all")
+
+
+@click.command("report")
+@click.argument("dataset", type=click.Path(file_okay=False, path_type=Path))
+@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="PDF to write [default: DATASET/report.pdf].")
+@click.option("--png", "png_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Also write every page as a PNG into this folder.")
+@click.option("--variant", "variants", multiple=True,
+              help="Estimates to show (repeatable; default: every estimates-<variant>.parquet).")
+@click.option("--robot", default=None,
+              help="Robot name or config TOML (default: the one meta.json names).")
+def report_cmd(dataset: Path, output: Path | None, png_dir: Path | None,
+               variants: tuple[str, ...], robot: str | None) -> None:
+    """Write the PDF report of DATASET's estimation runs (tables, plots, one page per event)."""
+    from virtualskin.reports.report import write_report
+
+    target = output if output is not None else dataset / "report.pdf"
+    result = write_report(dataset, target, variants=variants, png_dir=png_dir, robot=robot)
+    click.echo(f"wrote {result.pdf} ({len(result.pages)} pages: {', '.join(result.pages)}) "
+               f"in {result.seconds:.1f} s")
+    if result.pngs:
+        click.echo(f"wrote {len(result.pngs)} PNGs into {png_dir}")
+
+
+@click.command("reproduce")
+@click.argument("figure", type=click.Choice(FIGURE_CHOICES))
+@click.option("-o", "--output", type=click.Path(file_okay=False, path_type=Path), required=True,
+              help="Folder for figN.png, figN.pdf, summary.md and the cached runs (DIR/runs).")
+@click.option("--quick", is_flag=True,
+              help="Shorter runs (ten links in fig4, 1.5 s holds, 200 Hz logs): < 5 min.")
+@click.option("--seed", default=0, show_default=True, type=int,
+              help="Seed of the simulations (noise and drawn contact points).")
+@click.option("--force", is_flag=True, help="Recompute every stage instead of reusing the cache.")
+def reproduce_cmd(figure: str, output: Path, quick: bool, seed: int, force: bool) -> None:
+    """Remake the paper's FIGURE (fig4, fig5, fig7 or all) on the G1, with pulls.
+
+    Runs simulate → convert → estimate (--contact pull) → evaluate → figures, and writes
+    DIR/figN.png, DIR/figN.pdf and DIR/summary.md (the numbers behind each claim). fig7
+    also runs the dynamic estimator with the paper's literal weights (--weights paper).
+    """
+    from virtualskin.reports.reproduce import FIGURES, reproduce
+
+    figures = FIGURES if figure == "all" else (figure,)
+    result = reproduce(figures, output, quick=quick, seed=seed, force=force, log=click.echo)
+    for path in result.files:
+        click.echo(f"wrote {path}")
+    for claim in result.claims:
+        click.echo(f"{claim.figure}: {claim.verdict}: {claim.statement}")
+    click.echo(f"done in {result.seconds:.0f} s")

@@ -1,0 +1,557 @@
+"""Shared plotting pieces: force, link and point error over time, 3-D event snapshots with arrows.
+
+Every function here draws on axes it is given (it never creates a figure, saves or shows),
+so the PDF report and the paper-figure reproduction compose the same pieces. Inputs are the
+dataset tables of DESIGN.md: ``estimates`` maps a variant name to its
+``estimates-<variant>.parquet`` frame (``t``, ``fx fy fz``, ``link``, ``px py pz``,
+``lx ly lz``, ``margin``, ``contact``, ...); ``signals`` is ``signals.parquet``, whose
+``truth.*`` columns exist only for simulated logs — every function accepts a dataset
+without truth and then draws the estimates alone.
+
+Arrows: every force arrow has its **tail at the contact point** and points along the force
+acting *on the robot*; a pull therefore points away from the link's surface, a push into
+it. Estimated arrows are green, true ones red (the paper's Fig. 4 and 5 colours).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import TYPE_CHECKING, Any, NamedTuple
+
+import numpy as np
+import pandas as pd
+
+from virtualskin.errors import ReportError
+from virtualskin.models.conventions import FloatArray, quat_wxyz_to_matrix
+from virtualskin.reports.robot_plot import (
+    base_pose_from_row,
+    configuration_from_row,
+    draw_robot,
+    link_poses,
+    robot_points,
+)
+
+if TYPE_CHECKING:
+    from virtualskin.models.robot import RobotModel
+
+ESTIMATE_ARROW = "tab:green"
+TRUTH_ARROW = "tab:red"
+REPORTED_LINK = "tab:orange"
+TRUE_LINK = "tab:red"
+TRUTH_LINE = "black"
+VARIANT_COLOURS = {"dynamic": "tab:blue", "static": "tab:orange", "momentum": "tab:purple"}
+_SPARE_COLOURS = ("tab:cyan", "tab:brown", "tab:olive", "tab:pink", "tab:gray")
+NO_LINK = "(none)"
+"""Row label of the link timeline for samples without a reported contact."""
+ROBUST_PERCENTILE = 99.5
+"""Time-series y axes cover this percentile of the data (see ``robust_ylim``)."""
+MAX_LINE_POINTS = 6000
+"""Time series longer than this are strided before plotting (keeps PDFs small)."""
+
+
+def variant_colour(variant: str, index: int = 0) -> str:
+    """The colour of a variant's curves: fixed for the known variants, else a spare one."""
+    return VARIANT_COLOURS.get(variant, _SPARE_COLOURS[index % len(_SPARE_COLOURS)])
+
+
+# =========================================================================== data helpers
+def has_truth(signals: pd.DataFrame | None) -> bool:
+    """Whether a signals table carries the simulation truth (``truth.fx``, ``truth.link``)."""
+    return signals is not None and {"truth.fx", "truth.fy", "truth.fz"} <= set(signals.columns)
+
+
+def _zorder(index: int, count: int) -> float:
+    """Line z-order: the first variant (the main one, ``dynamic``) on top of the others."""
+    return 2.0 + 0.1 * (count - index)
+
+
+def _stride(n: int) -> int:
+    return max(1, int(np.ceil(n / MAX_LINE_POINTS)))
+
+
+def vectors(frame: pd.DataFrame, prefix: str, names: str = "xyz") -> FloatArray:
+    """Columns ``<prefix>x <prefix>y <prefix>z`` of a frame as ``(N, 3)`` floats."""
+    columns = [f"{prefix}{c}" for c in names]
+    missing = [c for c in columns if c not in frame.columns]
+    if missing:
+        raise ReportError(f"table has no column(s) {', '.join(missing)}; columns: "
+                          + ", ".join(map(str, frame.columns)))
+    return np.asarray(frame[columns].to_numpy(dtype=float))
+
+
+def link_labels(values: pd.Series | Sequence[Any]) -> Any:
+    """Link names with ``""``/None/NaN replaced by ``NO_LINK`` (``(N,)`` object array)."""
+    array = np.asarray(pd.Series(values, dtype=object).fillna("").astype(str).to_numpy(),
+                       dtype=object)
+    array[(array == "") | (array == "nan") | (array == "None")] = NO_LINK
+    return array
+
+
+def truth_at(signals: pd.DataFrame, t: FloatArray) -> pd.DataFrame:
+    """The ``truth.*`` columns of ``signals`` at times ``t`` [s] (nearest sample), index 0..N-1.
+
+    ``signals`` is sorted by ``t`` (DESIGN.md: one row per reference-clock sample).
+    """
+    return signals_at(signals, t, [c for c in signals.columns if str(c).startswith("truth.")])
+
+
+def row_at(signals: pd.DataFrame, t: float) -> pd.Series:
+    """The signals row nearest to time ``t`` [s]."""
+    times = signals["t"].to_numpy(dtype=float)
+    return signals.iloc[int(np.argmin(np.abs(times - t)))]
+
+
+def contact_spans(t: FloatArray, active: Any) -> list[tuple[float, float]]:
+    """Maximal intervals ``[(t0, t1), ...]`` [s] over which the boolean ``active`` holds."""
+    active = np.asarray(active, dtype=bool)
+    if not active.any():
+        return []
+    edges = np.diff(np.concatenate([[0], active.astype(np.int8), [0]]))
+    starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1) - 1
+    return [(float(t[a]), float(t[b])) for a, b in zip(starts, ends, strict=True)]
+
+
+def truth_points_in_estimate_world(estimate: pd.DataFrame, signals: pd.DataFrame) -> FloatArray:
+    """``(N, 3)`` true contact points [m] at the estimate rows' times, in the estimator's world.
+
+    The truth is in the simulator's world, the estimate in the world of the robot's own
+    base estimate (``base.*``); a point on the body maps through the base:
+    ``p = R_world_base R_trueworld_baseᵀ (p_true − p_trueworld_base) + p_world_base``.
+    Without both base poses the two worlds are taken as one.
+    """
+    t = estimate["t"].to_numpy(dtype=float)
+    truth = truth_at(signals, t)
+    p_true = vectors(truth, "truth.p")
+    base_columns = [f"{b}.{c}" for b in ("base", "truth.base")
+                    for c in ("px", "py", "pz", "qw", "qx", "qy", "qz")]
+    if not set(base_columns) <= set(signals.columns):
+        return p_true
+    rows = pd.concat([truth, signals_at(signals, t, base_columns[:7])], axis=1)
+    R_w = quat_wxyz_to_matrix(vectors(rows, "base.q", "wxyz"))
+    R_t = quat_wxyz_to_matrix(vectors(rows, "truth.base.q", "wxyz"))
+    local = np.einsum("nji,nj->ni", R_t, p_true - vectors(rows, "truth.base.p"))
+    return np.asarray(np.einsum("nij,nj->ni", R_w, local) + vectors(rows, "base.p"))
+
+
+def signals_at(signals: pd.DataFrame, t: FloatArray, columns: Sequence[str]) -> pd.DataFrame:
+    """``columns`` of ``signals`` at times ``t`` [s] (nearest sample), index 0..N-1."""
+    times = signals["t"].to_numpy(dtype=float)
+    idx = np.clip(np.searchsorted(times, np.asarray(t, dtype=float)), 0, len(times) - 1)
+    prev = np.clip(idx - 1, 0, len(times) - 1)
+    rows = np.where(np.abs(times[prev] - t) <= np.abs(times[idx] - t), prev, idx)
+    return signals.iloc[rows][list(columns)].reset_index(drop=True)
+
+
+def point_error(estimate: pd.DataFrame, signals: pd.DataFrame) -> FloatArray:
+    """``(N,)`` distance [m] between the estimated and the true contact point, per estimate row.
+
+    NaN where either side reports no contact (estimate ``link`` or ``truth.link`` empty).
+    The true point is first mapped into the estimator's world
+    (``truth_points_in_estimate_world``), so a drift of the base estimate is not counted.
+    """
+    truth = truth_at(signals, estimate["t"].to_numpy(dtype=float))
+    p_true = truth_points_in_estimate_world(estimate, signals)
+    error = np.linalg.norm(vectors(estimate, "p") - p_true, axis=1)
+    both = (link_labels(estimate["link"]) != NO_LINK) & (link_labels(truth["truth.link"]) != NO_LINK)
+    return np.where(both, error, np.nan)
+
+
+def force_error(estimate: pd.DataFrame, signals: pd.DataFrame) -> FloatArray:
+    """``(N,)`` norm [N] of estimated minus true world force, per estimate row (ungated)."""
+    truth = truth_at(signals, estimate["t"].to_numpy(dtype=float))
+    return np.asarray(np.linalg.norm(vectors(estimate, "f") - vectors(truth, "truth.f"), axis=1))
+
+
+def used_links(robot: RobotModel | None, columns: Sequence[pd.Series | Sequence[Any]]) -> list[str]:
+    """The link names that occur in ``columns``, in the robot's kinematic order, then the rest."""
+    seen: set[str] = set()
+    for values in columns:
+        seen.update(str(v) for v in link_labels(values))
+    seen.discard(NO_LINK)
+    order = [link.name for link in robot.links] if robot is not None else []
+    return [n for n in order if n in seen] + sorted(seen - set(order))
+
+
+# =========================================================================== time series
+def _shade_truth(ax: Any, signals: pd.DataFrame | None) -> None:
+    if not has_truth(signals) or signals is None or "truth.link" not in signals.columns:
+        return
+    t = signals["t"].to_numpy(dtype=float)
+    for t0, t1 in contact_spans(t, link_labels(signals["truth.link"]) != NO_LINK):
+        ax.axvspan(t0, t1, color="0.5", alpha=0.12, linewidth=0)
+
+
+def robust_ylim(ax: Any, series: Sequence[Any], *, floor: float | None = None,
+                percentile: float = ROBUST_PERCENTILE) -> None:
+    """Y limits covering ``percentile`` % of the values in ``series`` (arrays), padded:
+    a start-up transient of one estimator does not flatten every other curve."""
+    values = np.concatenate([np.ravel(np.asarray(v, dtype=float)) for v in series]) \
+        if series else np.array([])
+    values = values[np.isfinite(values)]
+    if len(values) == 0:
+        return
+    lo, hi = (float(v) for v in np.percentile(values, [100 - percentile, percentile]))
+    if floor is not None:
+        lo = floor
+    pad = 0.08 * max(hi - lo, 1e-6)
+    ax.set_ylim(lo if floor is not None else lo - pad, hi + pad)
+
+
+def plot_force(axes: Sequence[Any], estimates: Mapping[str, pd.DataFrame],
+               signals: pd.DataFrame | None) -> None:
+    """Force over time on four axes: |F|, then fx, fy, fz [N], world frame.
+
+    Each variant's ungated estimate is a coloured line, the truth (if any) a black dashed
+    one; grey bands mark when a true force acts.
+    """
+    if len(axes) != 4:
+        raise ReportError(f"plot_force needs 4 axes (|F|, fx, fy, fz), got {len(axes)}")
+    truth = has_truth(signals)
+    plotted: list[list[Any]] = [[], [], [], []]
+    alpha = 1.0 if len(estimates) == 1 else 0.75
+    for k, (variant, frame) in enumerate(estimates.items()):
+        step = _stride(len(frame))
+        t = frame["t"].to_numpy(dtype=float)[::step]
+        force = vectors(frame, "f")[::step]
+        colour = variant_colour(variant, k)
+        magnitude = np.linalg.norm(force, axis=1)
+        on_top = _zorder(k, len(estimates))
+        axes[0].plot(t, magnitude, color=colour, linewidth=0.8, alpha=alpha, label=variant,
+                     zorder=on_top)
+        plotted[0].append(magnitude)
+        for i in range(3):
+            axes[i + 1].plot(t, force[:, i], color=colour, linewidth=0.8, alpha=alpha,
+                             zorder=on_top)
+            plotted[i + 1].append(force[:, i])
+    if truth and signals is not None:
+        step = _stride(len(signals))
+        t = signals["t"].to_numpy(dtype=float)[::step]
+        force = vectors(signals, "truth.f")[::step]
+        axes[0].plot(t, np.linalg.norm(force, axis=1), color=TRUTH_LINE, linestyle="--",
+                     linewidth=1.0, label="truth")
+        plotted[0].append(np.linalg.norm(force, axis=1))
+        for i in range(3):
+            axes[i + 1].plot(t, force[:, i], color=TRUTH_LINE, linestyle="--", linewidth=1.0)
+            plotted[i + 1].append(force[:, i])
+    for i, ax in enumerate(axes):
+        robust_ylim(ax, plotted[i], floor=0.0 if i == 0 else None)
+    for ax, name in zip(axes, ("|F| [N]", "fx [N]", "fy [N]", "fz [N]"), strict=True):
+        ax.set_ylabel(name)
+        ax.grid(True, linewidth=0.3)
+        _shade_truth(ax, signals)
+    axes[-1].set_xlabel("time [s]")
+    axes[0].legend(loc="upper right", fontsize="small", ncol=len(estimates) + int(truth))
+
+
+def plot_link_timeline(ax: Any, estimate: pd.DataFrame, signals: pd.DataFrame | None,
+                       order: Sequence[str], *, colour: str = "tab:blue",
+                       label: str = "reported") -> None:
+    """Reported link over time as dots on a categorical axis (link names), truth overlaid.
+
+    ``order``: the links to list on the y axis, bottom to top (``NO_LINK`` is added at the
+    bottom). The truth is a thick grey band at its link's row.
+    """
+    rows = [NO_LINK, *order]
+    index = {name: i for i, name in enumerate(rows)}
+    step = _stride(len(estimate))
+    t = estimate["t"].to_numpy(dtype=float)[::step]
+    labels = link_labels(estimate["link"])[::step]
+    y = np.array([index.get(str(n), 0) for n in labels], dtype=float)
+    if has_truth(signals) and signals is not None and "truth.link" in signals.columns:
+        tstep = _stride(len(signals))
+        tt = signals["t"].to_numpy(dtype=float)[::tstep]
+        true_y = np.array([index.get(str(n), np.nan)
+                           for n in link_labels(signals["truth.link"])[::tstep]], dtype=float)
+        true_y[true_y == 0] = np.nan
+        ax.plot(tt, true_y, color="0.35", linewidth=6, alpha=0.35, solid_capstyle="butt",
+                label="truth")
+    ax.scatter(t, y, s=3, color=colour, label=label, zorder=3, linewidths=0)
+    ax.set_yticks(range(len(rows)), rows)
+    ax.set_ylim(-0.6, len(rows) - 0.4)
+    ax.grid(True, axis="y", linewidth=0.3)
+    ax.tick_params(axis="y", labelsize="small")
+
+
+def plot_margin(ax: Any, estimates: Mapping[str, pd.DataFrame]) -> None:
+    """Margin to the runner-up link (runner-up cost − best cost) [m] over time, log scale,
+    where the variant reports a contact (elsewhere the margin means nothing)."""
+    drawn = False
+    for k, (variant, frame) in enumerate(estimates.items()):
+        if "margin" not in frame.columns:
+            continue
+        step = _stride(len(frame))
+        margin = frame["margin"].to_numpy(dtype=float)[::step]
+        reported = link_labels(frame["link"])[::step] != NO_LINK
+        margin = np.where(np.isfinite(margin) & (margin > 0) & reported, margin, np.nan)
+        ax.plot(frame["t"].to_numpy(dtype=float)[::step], margin, color=variant_colour(variant, k),
+                linewidth=0.8, label=variant, zorder=_zorder(k, len(estimates)))
+        drawn = drawn or bool(np.isfinite(margin).any())
+    if drawn:
+        ax.set_yscale("log")
+    ax.set_ylabel("margin to runner-up [m]")
+    ax.set_xlabel("time [s]")
+    ax.grid(True, linewidth=0.3)
+    if estimates:  # above the axes: the margins fill the plot
+        ax.legend(loc="lower right", bbox_to_anchor=(1.0, 1.0), fontsize="small",
+                  ncol=len(estimates), frameon=False)
+
+
+def plot_point_error(ax: Any, estimates: Mapping[str, pd.DataFrame],
+                     signals: pd.DataFrame | None) -> None:
+    """Distance between estimated and true contact point [mm] over time (truth only)."""
+    if not has_truth(signals) or signals is None:
+        ax.text(0.5, 0.5, "no truth in this dataset", transform=ax.transAxes, ha="center")
+        return
+    plotted = []
+    for k, (variant, frame) in enumerate(estimates.items()):
+        step = _stride(len(frame))
+        error = point_error(frame, signals)[::step] * 1e3
+        ax.plot(frame["t"].to_numpy(dtype=float)[::step], error, color=variant_colour(variant, k),
+                linewidth=0.9, label=variant, zorder=_zorder(k, len(estimates)))
+        plotted.append(error)
+    robust_ylim(ax, plotted, floor=0.0)
+    _shade_truth(ax, signals)
+    ax.set_ylabel("point error [mm]")
+    ax.set_xlabel("time [s]")
+    ax.grid(True, linewidth=0.3)
+    ax.legend(loc="upper right", fontsize="small", ncol=len(estimates))
+
+
+def plot_force_error(ax: Any, estimates: Mapping[str, pd.DataFrame],
+                     signals: pd.DataFrame | None) -> None:
+    """|F_estimate − F_true| [N] over time (truth only)."""
+    if not has_truth(signals) or signals is None:
+        ax.text(0.5, 0.5, "no truth in this dataset", transform=ax.transAxes, ha="center")
+        return
+    plotted = []
+    for k, (variant, frame) in enumerate(estimates.items()):
+        step = _stride(len(frame))
+        error = force_error(frame, signals)[::step]
+        ax.plot(frame["t"].to_numpy(dtype=float)[::step], error,
+                color=variant_colour(variant, k), linewidth=0.9, label=variant,
+                zorder=_zorder(k, len(estimates)))
+        plotted.append(error)
+    robust_ylim(ax, plotted, floor=0.0)
+    _shade_truth(ax, signals)
+    ax.set_ylabel("|F est − F true| [N]")
+    ax.set_xlabel("time [s]")
+    ax.grid(True, linewidth=0.3)
+    ax.legend(loc="upper right", fontsize="small", ncol=len(estimates))
+
+
+# =========================================================================== 3-D snapshots
+class Arrow(NamedTuple):
+    """A force arrow to draw: tail at ``point_world`` (3,) [m], force ``force_world`` (3,) [N]."""
+
+    point_world: FloatArray
+    force_world: FloatArray
+    colour: str
+    label: str
+
+
+class ContactView(NamedTuple):
+    """What one variant reports over a time window: the content of one snapshot panel.
+
+    ``link``: reported link ("" when none). ``point_link``: (3,) mean point in that link's
+    frame [m]. ``force_world``: (3,) mean force [N], world frame. ``t0``, ``t1`` [s].
+    """
+
+    variant: str
+    link: str
+    point_link: FloatArray
+    force_world: FloatArray
+    t0: float
+    t1: float
+
+
+class Snapshot(NamedTuple):
+    """What ``snapshot`` drew: camera azimuth [deg], the arrows (drawn frame), scale [m/N]."""
+
+    azim: float
+    arrows: tuple[Arrow, ...]
+    scale: float
+
+
+def summarize_window(variant: str, estimate: pd.DataFrame, t0: float, t1: float) -> ContactView:
+    """A variant's estimate over ``[t0, t1]`` [s]: the link reported most often (ignoring
+    no-contact samples), the mean link-frame point over the samples on that link, and the
+    mean force over the window."""
+    t = estimate["t"].to_numpy(dtype=float)
+    inside = (t >= t0) & (t <= t1)
+    if not inside.any():
+        inside = np.zeros(len(t), dtype=bool)
+        inside[int(np.argmin(np.abs(t - 0.5 * (t0 + t1))))] = True
+    window = estimate[inside]
+    labels = link_labels(window["link"])
+    reported = labels[labels != NO_LINK]
+    force = vectors(window, "f").mean(axis=0)
+    if len(reported) == 0:
+        return ContactView(variant, "", np.full(3, np.nan), force, t0, t1)
+    names, counts = np.unique(reported.astype(str), return_counts=True)
+    link = str(names[int(np.argmax(counts))])
+    on_link = labels == link
+    point = np.nanmean(vectors(window[on_link], "l"), axis=0)
+    return ContactView(variant, link, point, force, t0, t1)
+
+
+def truth_window(signals: pd.DataFrame, t0: float, t1: float
+                 ) -> tuple[str, FloatArray, FloatArray] | None:
+    """The true contact over ``[t0, t1]`` [s]: ``(link, mean point (3,) [m], mean force (3,)
+    [N])`` in the true world frame, over the samples where a true force acts; None if none."""
+    if not has_truth(signals) or "truth.link" not in signals.columns:
+        return None
+    t = signals["t"].to_numpy(dtype=float)
+    window = signals[(t >= t0) & (t <= t1)]
+    labels = link_labels(window["truth.link"])
+    active = labels != NO_LINK
+    if not active.any():
+        return None
+    names, counts = np.unique(labels[active].astype(str), return_counts=True)
+    link = str(names[int(np.argmax(counts))])
+    sel = window[labels == link]
+    return link, vectors(sel, "truth.p").mean(axis=0), vectors(sel, "truth.f").mean(axis=0)
+
+
+def true_to_drawn(row: Mapping[str, Any]) -> FloatArray:
+    """``T_drawn_trueworld`` ``(4, 4)``: maps true-world points into the frame the robot is drawn in.
+
+    The robot is drawn at the estimator's base pose (``base.*``) while ``truth.p*`` are in the
+    simulator's world; the map goes through the base: ``T_world_base · T_trueworld_base⁻¹``.
+    Identity when either base pose is missing (then the two worlds are taken as one).
+    """
+    T_world_base = base_pose_from_row(row, "base")
+    T_true_base = base_pose_from_row(row, "truth.base")
+    if T_world_base is None or T_true_base is None:
+        return np.eye(4)
+    return np.asarray(T_world_base @ np.linalg.inv(T_true_base))
+
+
+def arrow_scale(forces: Sequence[FloatArray], length: float = 0.35) -> float:
+    """Metres per newton so that the largest of ``forces`` is drawn ``length`` [m] long."""
+    largest = max((float(np.linalg.norm(f)) for f in forces if np.all(np.isfinite(f))), default=0.0)
+    return length / largest if largest > 1e-9 else 0.0
+
+
+def view_azimuth(yaw: float, offset_world: FloatArray, force_world: FloatArray) -> float:
+    """A camera azimuth [deg] that sees the contact: on the side of the robot where the point
+    lies (``offset_world``, from the base, (3,)), and across the force (arrow not foreshortened).
+
+    ``yaw``: the base's heading [rad]; candidates are every 30° around it, 15° off the
+    robot's axes (an orthographic view along a world axis collapses that axis).
+    """
+    best, best_score = np.degrees(yaw), -np.inf
+    for delta in range(-165, 180, 30):
+        azim = np.degrees(yaw) + delta
+        camera = np.array([np.cos(np.radians(azim)), np.sin(np.radians(azim)), 0.0])
+        offset = offset_world.copy()
+        offset[2] = 0
+        force = force_world / max(float(np.linalg.norm(force_world)), 1e-9)
+        score = (0.5 * float(camera @ offset) / max(float(np.linalg.norm(offset)), 0.05)
+                 - 1.0 * abs(float(camera @ force)) + 0.3 * np.cos(np.radians(delta)))
+        if score > best_score:
+            best, best_score = azim, score
+    return float(best)
+
+
+def draw_arrows(ax: Any, arrows: Sequence[Arrow], scale: float) -> None:
+    """Force arrows on a 3-D axis, tail at the contact point, ``scale`` [m/N], drawn on top."""
+    for arrow in arrows:
+        p, f = np.asarray(arrow.point_world), np.asarray(arrow.force_world) * scale
+        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(f))) or np.linalg.norm(f) < 1e-6:
+            continue
+        ax.quiver(p[0], p[1], p[2], f[0], f[1], f[2], color=arrow.colour, linewidth=2.2,
+                  arrow_length_ratio=0.22, label=arrow.label, zorder=10)
+        ax.scatter([p[0]], [p[1]], [p[2]], s=18, color=arrow.colour, edgecolors="black",
+                   linewidths=0.5, zorder=11, depthshade=False)
+
+
+def _cube(ax: Any, centre: FloatArray, half: float) -> None:
+    ax.set_xlim(centre[0] - half, centre[0] + half)
+    ax.set_ylim(centre[1] - half, centre[1] + half)
+    ax.set_zlim(centre[2] - half, centre[2] + half)
+    ax.set_box_aspect((1, 1, 1), zoom=1.1)
+
+
+def style_3d(ax: Any, fontsize: float = 7) -> None:
+    """Light 3-D axes: transparent panes, thin grid, small tick labels, labels with units."""
+    for axis in (ax.xaxis, ax.yaxis, ax.zaxis):
+        axis.set_pane_color((0.97, 0.97, 0.97, 0.6))
+    ax.set_xlabel("x [m]", labelpad=-6, fontsize=fontsize)
+    ax.set_ylabel("y [m]", labelpad=-6, fontsize=fontsize)
+    ax.set_zlabel("z [m]", labelpad=-6, fontsize=fontsize)
+    ax.tick_params(labelsize=fontsize - 1, pad=-2)
+
+
+def snapshot(ax: Any, robot: RobotModel, row: Mapping[str, Any], view: ContactView | None,
+             truth: tuple[str, FloatArray, FloatArray] | None = None, *,
+             scale: float | None = None, zoom: float | None = None,
+             mesh_points: int = 250, azim: float | None = None, elev: float = 12.0,
+             title: str | None = None) -> Snapshot:
+    """The paper's Fig. 4 panel: the robot at one dataset row with the reported link highlighted.
+
+    ``row``: a signals row (``q.*``, ``base.*`` and, in simulation, ``truth.base.*``); the
+    robot is drawn at the estimator's base pose. ``view``: the estimate (its point, in the
+    link frame, is placed on the drawn link, so the green arrow starts on that link's
+    surface). ``truth``: ``(link, point, force)`` in the true world (``truth_window``), drawn
+    red; the true link is drawn red when it differs from the reported one (orange).
+    ``scale`` [m/N] for the arrows (default: the largest arrow 0.35 m long, or 0.6 ``zoom``
+    in a close-up). ``zoom``: half-width [m] of a close-up cube centred on the contact
+    point (the estimated one, else the true one) instead of the whole robot. ``azim``
+    [deg]: camera azimuth (default: chosen to see the contact, ``view_azimuth``).
+    Returns the azimuth used and the arrows drawn (world points of the drawing).
+    """
+    q = configuration_from_row(robot, row)
+    poses = link_poses(robot, q)
+    arrows: list[Arrow] = []
+    highlight: dict[str, str] = {}
+    centre: FloatArray | None = None
+    if truth is not None:
+        true_link, true_point, true_force = truth
+        T = true_to_drawn(row)
+        point = T[:3, :3] @ true_point + T[:3, 3]
+        arrows.append(Arrow(point, T[:3, :3] @ true_force, TRUTH_ARROW, f"true ({true_link})"))
+        if true_link in robot.geometry:
+            highlight[true_link] = TRUE_LINK
+        centre = point
+    if view is not None and view.link:
+        if view.link not in poses:
+            raise ReportError(f"estimate reports link '{view.link}', which {robot.name} lacks")
+        T_world_link = poses[view.link]
+        point = T_world_link.rotation @ view.point_link + T_world_link.translation
+        arrows.append(Arrow(point, view.force_world, ESTIMATE_ARROW, f"estimate ({view.link})"))
+        if view.link in robot.geometry:
+            highlight[view.link] = REPORTED_LINK
+        if np.all(np.isfinite(point)):
+            centre = point
+    if scale is None:
+        scale = arrow_scale([a.force_world for a in arrows],
+                            0.35 if zoom is None else 0.6 * zoom)
+    close_up = zoom is not None and centre is not None and bool(np.all(np.isfinite(centre)))
+    if close_up and centre is not None and zoom is not None:
+        _cube(ax, centre, zoom)
+    else:
+        points = robot_points(robot, q)
+        tips = [np.atleast_2d(a.point_world + a.force_world * scale) for a in arrows
+                if np.all(np.isfinite(a.point_world)) and np.all(np.isfinite(a.force_world))]
+        everything = np.concatenate([points, *tips])
+        lo, hi = everything.min(axis=0) - 0.03, everything.max(axis=0) + 0.03
+        _cube(ax, (lo + hi) / 2, float(np.max(hi - lo)) / 2)
+    near = (np.asarray(centre), float(np.sqrt(3.0) * zoom)) if close_up and centre is not None \
+        and zoom is not None else None
+    draw_robot(ax, robot, q, highlight=highlight, mesh_points=mesh_points, skeleton=True,
+               resolution=28 if close_up else 16, clip=close_up, near=near)
+    draw_arrows(ax, arrows, scale)
+    ax.computed_zorder = False
+    if azim is None:
+        R_world_base = poses[robot.links[0].name].rotation
+        yaw = float(np.arctan2(R_world_base[1, 0], R_world_base[0, 0]))
+        target = arrows[-1] if arrows else None
+        azim = view_azimuth(yaw, (target.point_world - q[:3]) if target else np.zeros(3),
+                            target.force_world if target else np.zeros(3))
+    ax.view_init(elev=elev, azim=azim)
+    # orthographic: parallel arrows stay parallel, lengths compare across the figure
+    ax.set_proj_type("ortho")
+    style_3d(ax)
+    if title:
+        ax.set_title(title, fontsize=9, pad=0)
+    return Snapshot(float(azim), tuple(arrows), scale)

@@ -1,0 +1,793 @@
+"""The PDF report of one dataset's estimation runs: tables, force/link/error plots, event snapshots.
+
+``write_report(dataset, output)`` reads a dataset folder (DESIGN.md: ``signals.parquet``,
+``meta.json``, ``estimates-<variant>.parquet`` with the JSON of its parameters beside it,
+``events-<variant>.parquet``, ``metrics-<variant>.json``, ``cache/*.json``, and
+``payload.toml`` after identification) and writes an A4 multi-page PDF, one page per
+section (the summary may run over several when its tables are long):
+
+1. summary: log, robot, duration, variants and their parameters, stage cache keys, the
+   contact-event table of every variant and, with truth, the metrics table (real text,
+   TrueType fonts: ``pdftotext`` finds it);
+2. force magnitude and components over time, every variant against the truth;
+3. reported link over time (one panel per variant, truth overlaid) and margin to the
+   runner-up link;
+4. with truth: point error and force error over time;
+5. with ``payload.toml``: the identified payload against the truth, and the residual before
+   and after identification;
+6. one page per contact event of the first variant: the robot in its pose at the event's
+   mid-time, whole and close-up, the reported link highlighted, estimated (green) and true
+   (red) force arrows, tail at the contact point; one column per variant.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tomllib
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import pandas as pd
+
+from virtualskin.errors import ReportError
+from virtualskin.reports import figures as F
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
+    from virtualskin.models.robot import RobotModel
+
+A4_PORTRAIT = (8.27, 11.69)
+"""Page size [in]."""
+A4_LANDSCAPE = (11.69, 8.27)
+MAX_WARNINGS = 6
+"""Warnings of each variant's estimate listed on the summary page (the rest are counted)."""
+CLOSE_UP_M = 0.16
+"""Half-width [m] of the close-up views of the event pages."""
+VARIANT_ORDER = ("dynamic", "static", "momentum")
+"""Variants are listed in this order, then alphabetically; the first one's events get pages."""
+RC_PARAMS: Any = {
+    "pdf.fonttype": 42, "ps.fonttype": 42, "font.size": 9, "axes.titlesize": 10,
+    "axes.labelsize": 9, "legend.fontsize": 8, "xtick.labelsize": 8, "ytick.labelsize": 8,
+    "figure.dpi": 100,
+}
+"""Matplotlib settings of every report page: TrueType (searchable) text, A4-legible sizes."""
+
+
+# =========================================================================== inputs
+@dataclass(frozen=True)
+class VariantResult:
+    """One estimator variant's outputs in a dataset folder.
+
+    ``estimates``: the per-sample table; ``events``: one row per contact event (``start``,
+    ``end`` [s], ``link``, mean force ``fx fy fz`` [N] world, mean point ``px py pz`` [m]
+    world and ``lx ly lz`` [m] link frame); ``metrics``: ``metrics-<variant>.json`` (None
+    without truth or evaluation); ``params``: the JSON beside the estimates (None if absent).
+    """
+
+    name: str
+    estimates: pd.DataFrame
+    events: pd.DataFrame
+    metrics: dict[str, Any] | None
+    params: dict[str, Any] | None
+
+
+@dataclass(frozen=True)
+class ReportInputs:
+    """Everything a report shows, read from one dataset folder."""
+
+    dataset: Path
+    signals: pd.DataFrame
+    meta: dict[str, Any]
+    variants: tuple[VariantResult, ...]
+    cache_keys: tuple[tuple[str, str, str], ...] = ()
+    """``(manifest file, stage, key)`` per stage cache manifest."""
+    payload: dict[str, Any] | None = None
+    """``payload.toml`` when identification ran."""
+
+    @property
+    def truth(self) -> bool:
+        return F.has_truth(self.signals)
+
+    @property
+    def estimates(self) -> dict[str, pd.DataFrame]:
+        return {v.name: v.estimates for v in self.variants}
+
+
+EVENT_ALIASES: dict[str, tuple[str, ...]] = {
+    "start": ("start", "t_start", "t0"), "end": ("end", "t_end", "t1"), "link": ("link",),
+    **{f"{k}{c}": (f"{k}{c}", f"mean_{k}{c}", f"{k}{c}_mean")
+       for k in ("f", "p", "l") for c in "xyz"},
+}
+"""Column names of an events table accepted for each field the report uses."""
+
+
+def normalize_events(events: pd.DataFrame, source: str) -> pd.DataFrame:
+    """An events table with the columns ``start end link fx fy fz px py pz lx ly lz``
+    (and ``force_mean_n``, the mean |F| [N], when the source has it)."""
+    out = {}
+    for name, aliases in EVENT_ALIASES.items():
+        found = next((a for a in aliases if a in events.columns), None)
+        if found is None:
+            if name.startswith("p"):  # world point: not needed for the report's drawing
+                out[name] = np.full(len(events), np.nan)
+                continue
+            raise ReportError(f"{source}: events table has no column '{name}' (or "
+                              f"{', '.join(aliases[1:]) or 'alias'}); columns: "
+                              + ", ".join(map(str, events.columns)))
+        out[name] = events[found].to_numpy()
+    if "force_mean_n" in events.columns:
+        out["force_mean_n"] = events["force_mean_n"].to_numpy()
+    frame = pd.DataFrame(out)
+    frame["link"] = frame["link"].fillna("").astype(str)
+    return frame
+
+
+def _read_json(path: Path) -> dict[str, Any]:
+    try:
+        value = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        raise ReportError(f"cannot read {path}: {err}") from err
+    return value if isinstance(value, dict) else {"value": value}
+
+
+def _read_parquet(path: Path) -> pd.DataFrame:
+    try:
+        return pd.read_parquet(path)
+    except Exception as err:  # pyarrow raises a family of its own
+        raise ReportError(f"cannot read {path}: {err}") from err
+
+
+def read_signals(dataset: Path) -> tuple[pd.DataFrame, dict[str, Any]]:
+    """``signals`` and ``meta`` of a dataset folder, through ``virtualskin.data.load_dataset``
+    (which checks the schema and raises ``DataError`` naming what is wrong)."""
+    from virtualskin.data import load_dataset
+
+    loaded = load_dataset(dataset)
+    return loaded.signals, dict(loaded.meta)
+
+
+def _variant_sort_key(name: str) -> tuple[int, str]:
+    return (VARIANT_ORDER.index(name) if name in VARIANT_ORDER else len(VARIANT_ORDER), name)
+
+
+def available_variants(dataset: Path) -> list[str]:
+    """Variants with an ``estimates-<variant>.parquet`` in ``dataset``, in report order."""
+    names = [p.name[len("estimates-"):-len(".parquet")] for p in dataset.glob("estimates-*.parquet")]
+    return sorted(names, key=_variant_sort_key)
+
+
+def load_report_inputs(dataset: str | Path, variants: Sequence[str] = ()) -> ReportInputs:
+    """Read what ``write_report`` shows from a dataset folder.
+
+    ``variants``: which estimates to include (default: all, ``dynamic static momentum``
+    first). Raises ``ReportError`` when the folder is no dataset, has no estimates, or a
+    requested variant is missing (naming the available ones).
+    """
+    dataset = Path(dataset)
+    if not dataset.is_dir():
+        raise ReportError(f"dataset folder {dataset} does not exist")
+    signals, meta = read_signals(dataset)
+    available = available_variants(dataset)
+    if not available:
+        raise ReportError(f"{dataset} has no estimates-<variant>.parquet; run `vskin estimate "
+                          f"{dataset}` first")
+    chosen = list(variants) or available
+    for name in chosen:
+        if name not in available:
+            raise ReportError(f"variant '{name}' was not estimated in {dataset}; variants: "
+                              + ", ".join(available))
+    results = []
+    for name in chosen:
+        estimates = _read_parquet(dataset / f"estimates-{name}.parquet")
+        for column in ("t", "fx", "fy", "fz", "link"):
+            if column not in estimates.columns:
+                raise ReportError(f"{dataset}/estimates-{name}.parquet has no column '{column}'")
+        events_path = dataset / f"events-{name}.parquet"
+        events = (normalize_events(_read_parquet(events_path), str(events_path))
+                  if events_path.exists() else normalize_events(pd.DataFrame(
+                      {c: [] for c in ("start", "end", "link", "fx", "fy", "fz",
+                                       "lx", "ly", "lz")}), str(events_path)))
+        metrics_path = dataset / f"metrics-{name}.json"
+        params_path = dataset / f"estimates-{name}.json"
+        results.append(VariantResult(
+            name, estimates, events,
+            _read_json(metrics_path) if metrics_path.exists() else None,
+            _read_json(params_path) if params_path.exists() else None))
+    cache_keys = []
+    for manifest in sorted((dataset / "cache").glob("*.json")):
+        content = _read_json(manifest)
+        cache_keys.append((manifest.name, str(content.get("stage", manifest.stem)),
+                           str(content.get("key", content.get("cache_key", "?")))))
+    payload = None
+    payload_path = dataset / "payload.toml"
+    if payload_path.exists():
+        try:
+            payload = tomllib.loads(payload_path.read_text())
+        except (OSError, tomllib.TOMLDecodeError) as err:
+            raise ReportError(f"cannot read {payload_path}: {err}") from err
+    return ReportInputs(dataset, signals, meta, tuple(results), tuple(cache_keys), payload)
+
+
+def robot_of(meta: Mapping[str, Any]) -> str:
+    """The robot a dataset's ``meta.json`` names: its config path when that file exists,
+    else its name (``robot`` is a name or a table with ``name``/``config``)."""
+    entry = meta.get("robot")
+    if isinstance(entry, Mapping):
+        config, name = entry.get("config"), entry.get("name")
+        if isinstance(config, str) and config and Path(config).is_file():
+            return config
+        entry = name or config
+    if not isinstance(entry, str) or not entry:
+        raise ReportError("meta.json does not name the robot (key 'robot'); pass the robot "
+                          "explicitly (vskin report --robot NAME)")
+    return entry
+
+
+# =========================================================================== formatting
+def flatten(value: Any, prefix: str = "") -> list[tuple[str, Any]]:
+    """``[(dotted.key, leaf), ...]`` of a nested dict; lists of scalars stay one leaf."""
+    if isinstance(value, Mapping):
+        out: list[tuple[str, Any]] = []
+        for key, sub in value.items():
+            out.extend(flatten(sub, f"{prefix}.{key}" if prefix else str(key)))
+        return out
+    return [(prefix, value)]
+
+
+def fmt(value: Any, digits: int = 4) -> str:
+    """A short text for a table cell: numbers to ``digits`` significant figures."""
+    if value is None:
+        return "-"
+    if isinstance(value, bool | np.bool_):
+        return "yes" if value else "no"
+    if isinstance(value, int | np.integer):
+        return str(int(value))
+    if isinstance(value, float | np.floating):
+        if not np.isfinite(value):
+            return "-"
+        return f"{float(value):.{digits}g}"
+    if isinstance(value, list | tuple | np.ndarray):
+        return "[" + ", ".join(fmt(v, digits) for v in value) + "]"
+    return str(value)
+
+
+def _shorten(text: str, width: int) -> str:
+    return text if len(text) <= width else text[: width - 1] + "…"
+
+
+# =========================================================================== page flow
+class PageFlow:
+    """Lays text blocks and tables top to bottom on A4 pages, starting a page when one is full."""
+
+    def __init__(self, title: str, new_figure: Callable[[tuple[float, float]], Figure]) -> None:
+        self.title = title
+        self.new_figure = new_figure
+        self.pages: list[Figure] = []
+        self.top = 0.0
+        self.size = A4_PORTRAIT
+        self.margin = 0.55  # [in]
+        self.line = 0.155  # [in] per table row at 7.5 pt
+        self._page()
+
+    def _page(self) -> None:
+        fig = self.new_figure(self.size)
+        suffix = f" (continued, page {len(self.pages) + 1})" if self.pages else ""
+        fig.text(self.margin / self.size[0], 1 - 0.45 / self.size[1], self.title + suffix,
+                 fontsize=13, weight="bold", va="top")
+        self.pages.append(fig)
+        self.top = self.size[1] - 0.85
+
+    @property
+    def fig(self) -> Figure:
+        return self.pages[-1]
+
+    def _need(self, height: float) -> None:
+        if self.top - height < self.margin:
+            self._page()
+
+    def heading(self, text: str) -> None:
+        self._need(0.5)
+        self.top -= 0.1
+        self.fig.text(self.margin / self.size[0], self.top / self.size[1], text, fontsize=10.5,
+                      weight="bold", va="top")
+        self.top -= 0.25
+
+    def lines(self, rows: Sequence[str], fontsize: float = 8) -> None:
+        for row in rows:
+            self._need(self.line)
+            self.fig.text(self.margin / self.size[0], self.top / self.size[1], row,
+                          fontsize=fontsize, va="top")
+            self.top -= self.line * fontsize / 7.5
+
+    def table(self, header: Sequence[str], rows: Sequence[Sequence[str]],
+              widths: Sequence[float]) -> None:
+        """A ruled table; ``widths``: column shares of the text width (sum 1)."""
+        remaining = list(rows)
+        while True:
+            self._need(3 * self.line)
+            fit = max(1, int((self.top - self.margin) / self.line) - 1)
+            chunk, remaining = remaining[:fit], remaining[fit:]
+            height = self.line * (len(chunk) + 1)
+            width = self.size[0] - 2 * self.margin
+            ax = self.fig.add_axes((self.margin / self.size[0], (self.top - height) / self.size[1],
+                                    width / self.size[0], height / self.size[1]))
+            ax.axis("off")
+            from matplotlib.transforms import Bbox
+
+            cells = [list(r) for r in chunk] or [["(none)"] + [""] * (len(header) - 1)]
+            table = ax.table(cellText=cells, colLabels=list(header), colWidths=list(widths),
+                             cellLoc="left", colLoc="left", loc="upper left",
+                             bbox=Bbox.from_bounds(0, 0, 1, 1))
+            table.auto_set_font_size(False)
+            table.set_fontsize(7.5)
+            for (r, _), cell in table.get_celld().items():
+                cell.set_linewidth(0.3)
+                cell.PAD = 0.02
+                if r == 0:
+                    cell.set_facecolor("0.9")
+                    cell.get_text().set_fontweight("bold")
+            self.top -= height + 0.12
+            if not remaining:
+                return
+            self._page()
+
+
+# =========================================================================== pages
+def _new_figure(size: tuple[float, float]) -> Figure:
+    from matplotlib.figure import Figure
+
+    return Figure(figsize=size)
+
+
+def event_rows(inputs: ReportInputs, variant: VariantResult) -> list[list[str]]:
+    """The event table of one variant as text rows (with the true link when truth exists)."""
+    rows = []
+    for k, event in enumerate(variant.events.itertuples(index=False)):
+        force = np.array([event.fx, event.fy, event.fz], dtype=float)
+        point = np.array([event.lx, event.ly, event.lz], dtype=float)
+        magnitude = float(getattr(event, "force_mean_n", np.linalg.norm(force)))
+        row = [str(k + 1), f"{event.start:.2f}", f"{event.end:.2f}", str(event.link) or "-",
+               f"{magnitude:.1f}",
+               "(" + ", ".join(f"{v:+.3f}" for v in point) + ")"]
+        if inputs.truth:
+            truth = F.truth_window(inputs.signals, float(event.start), float(event.end))
+            row.append(truth[0] if truth else "(none)")
+        rows.append(row)
+    return rows
+
+
+def dataset_title(dataset: Path) -> str:
+    """The dataset's folder name, with its parent's when the name alone says little."""
+    name = dataset.resolve().name
+    return f"{dataset.resolve().parent.name}/{name}" if name in ("dataset", "data", "ds") else name
+
+
+def _meta_source(meta: Mapping[str, Any]) -> tuple[str, str]:
+    source = meta.get("source")
+    if isinstance(source, Mapping):
+        return str(source.get("path", "?")), str(source.get("sha256") or "")
+    return (str(source) if source else "?"), str(meta.get("sha256") or "")
+
+
+def stage_key_rows(inputs: ReportInputs) -> list[list[str]]:
+    """``[variant, stage, key]`` rows: each variant's stage keys from its parameter JSON,
+    or, when no variant records them, the manifests found in ``DATASET/cache``."""
+    rows = []
+    for variant in inputs.variants:
+        stages = (variant.params or {}).get("stages")
+        if isinstance(stages, Mapping):
+            rows += [[variant.name, str(stage), str(key)] for stage, key in stages.items()]
+    if not rows:
+        rows = [["(cache)", f"{stage} ({manifest})", key]
+                for manifest, stage, key in inputs.cache_keys]
+    return rows
+
+
+def summary_pages(inputs: ReportInputs, robot: RobotModel) -> list[Figure]:
+    """Page 1 (and continuations): log, robot, events, metrics, cache keys, parameters."""
+    meta, signals = inputs.meta, inputs.signals
+    t = signals["t"].to_numpy(dtype=float)
+    duration = float(t[-1] - t[0]) if len(t) else 0.0
+    rate = (len(t) - 1) / duration if duration > 0 else float("nan")
+    flow = PageFlow(f"virtualskin report: {dataset_title(inputs.dataset)}", _new_figure)
+    source, sha = _meta_source(meta)
+    robot_meta = meta.get("robot") if isinstance(meta.get("robot"), Mapping) else {}
+    robot_sha = str((robot_meta or {}).get("sha256") or "")
+    gaps = meta.get("gaps") if isinstance(meta.get("gaps"), list) else []
+    flow.heading("Log")
+    lines = [
+        f"dataset: {inputs.dataset.resolve()}",
+        f"source log: {_shorten(source, 110)}",
+        *([f"source sha256: {sha}"] if sha else []),
+        f"robot: {robot.name}, {robot.mass:.1f} kg, {len(robot.joint_names)} joints, "
+        f"{len(robot.geometry)} searched links"
+        + (f" (config sha256 {robot_sha[:16]}...)" if robot_sha else ""),
+        f"duration: {duration:.2f} s, {len(t)} samples ({rate:.0f} Hz reference clock); "
+        f"{len(gaps or [])} gap(s) in the streams",
+        "truth: " + ("yes (simulated log)" if inputs.truth else "no"),
+        "variants: " + ", ".join(v.name for v in inputs.variants),
+    ]
+    if "virtualskin_version" in meta:
+        lines.append(f"converted by virtualskin {meta['virtualskin_version']}")
+    for variant in inputs.variants:
+        warnings = list((variant.params or {}).get("warnings") or [])
+        for warning in warnings[:MAX_WARNINGS]:
+            lines.append(_shorten(f"warning ({variant.name}): {warning}", 118))
+        if len(warnings) > MAX_WARNINGS:
+            lines.append(f"... and {len(warnings) - MAX_WARNINGS} more warnings ({variant.name}) "
+                         f"in estimates-{variant.name}.json")
+    flow.lines(lines)
+    for variant in inputs.variants:
+        flow.heading(f"Contact events: {variant.name} ({len(variant.events)})")
+        header = ["#", "start [s]", "end [s]", "link", "mean |F| [N]",
+                  "mean point, link frame [m]"]
+        widths = [0.04, 0.09, 0.09, 0.25, 0.11, 0.42]
+        if inputs.truth:
+            header.append("true link")
+            widths = [0.04, 0.08, 0.08, 0.22, 0.1, 0.27, 0.21]
+        flow.table(header, event_rows(inputs, variant), widths)
+    with_metrics = [v for v in inputs.variants if v.metrics]
+    if with_metrics:
+        flow.heading("Metrics (vskin evaluate)")
+        flow.table(*_key_value_table([(v.name, v.metrics or {}) for v in with_metrics], "metric"))
+    keys = stage_key_rows(inputs)
+    if keys:
+        flow.heading("Stage cache keys")
+        flow.table(["variant", "stage", "key"], keys, [0.2, 0.25, 0.55])
+    with_params = [(v.name, (v.params or {}).get("params", v.params or {}))
+                   for v in inputs.variants]
+    flow.heading("Variants and their parameters (estimates-<variant>.json)")
+    flow.table(*_key_value_table(with_params, "parameter"))
+    return flow.pages
+
+
+def _key_value_table(tables: Sequence[tuple[str, Mapping[str, Any]]], what: str
+                     ) -> tuple[list[str], list[list[str]], list[float]]:
+    """Header, rows and widths of a table with one row per flattened key, a column per table."""
+    keys: list[str] = []
+    values = []
+    for _, table in tables:
+        flat = dict(flatten(table))
+        values.append(flat)
+        keys += [k for k in flat if k not in keys]
+    n = max(len(tables), 1)
+    rows = [[_shorten(key, 60), *(_shorten(fmt(v.get(key)), int(70 / n)) for v in values)]
+            for key in keys]
+    return [what, *(name for name, _ in tables)], rows, [0.42, *([0.58 / n] * n)]
+
+
+def _page_title(fig: Figure, text: str, subtitle: str = "") -> None:
+    import textwrap
+
+    width_in = fig.get_size_inches()[0]
+    fig.text(0.6 / width_in, 1 - 0.3 / fig.get_size_inches()[1], text, fontsize=12,
+             weight="bold", va="top")
+    if subtitle:
+        wrapped = textwrap.fill(subtitle, width=int(width_in * 15))
+        fig.text(0.6 / width_in, 1 - 0.62 / fig.get_size_inches()[1], wrapped, fontsize=8,
+                 va="top", color="0.25")
+
+
+def force_page(inputs: ReportInputs) -> Figure:
+    """Force magnitude and components over time, every variant against the truth."""
+    fig = _new_figure(A4_PORTRAIT)
+    axes = fig.subplots(4, 1, sharex=True, gridspec_kw={"height_ratios": [1.4, 1, 1, 1]})
+    F.plot_force(list(axes), inputs.estimates, inputs.signals)
+    _page_title(fig, "External force over time (world frame)",
+                "Ungated estimates; " + ("dashed: truth; grey bands: a true force acts. "
+                                         if inputs.truth else "no truth in this dataset. ")
+                + f"Y axes cover {F.ROBUST_PERCENTILE:g} % of the samples (start-up "
+                  "transients may leave the plot).")
+    fig.subplots_adjust(left=0.1, right=0.96, top=0.91, bottom=0.06, hspace=0.12)
+    return fig
+
+
+def link_page(inputs: ReportInputs, robot: RobotModel) -> Figure:
+    """Reported link over time per variant (truth overlaid) and margin to the runner-up."""
+    fig = _new_figure(A4_PORTRAIT)
+    n = len(inputs.variants)
+    truth_links = [inputs.signals["truth.link"]] if inputs.truth and \
+        "truth.link" in inputs.signals.columns else []
+    order = F.used_links(robot, [v.estimates["link"] for v in inputs.variants] + truth_links)
+    heights = [max(2.4, 0.22 * (len(order) + 1))] * n + [2.4]  # [in]-like ratios
+    axes = fig.subplots(n + 1, 1, sharex=True, gridspec_kw={"height_ratios": heights})
+    for k, (ax, variant) in enumerate(zip(axes[:-1], inputs.variants, strict=True)):
+        F.plot_link_timeline(ax, variant.estimates, inputs.signals, order,
+                             colour=F.variant_colour(variant.name, k), label=variant.name)
+        ax.set_title(f"reported link: {variant.name}", fontsize=9, loc="left")
+    F.plot_margin(axes[-1], inputs.estimates)
+    _page_title(fig, "Reported link over time",
+                "Dots: the link each variant reports after tracking"
+                + ("; grey band: the true link" if inputs.truth else "")
+                + ". Bottom: margin to the runner-up link (runner-up cost - best cost; cost = "
+                  "e1/|F| + gap, in m) while a contact is reported.")
+    fig.subplots_adjust(left=0.27, right=0.97, top=0.895, bottom=0.06, hspace=0.3)
+    return fig
+
+
+def error_page(inputs: ReportInputs) -> Figure:
+    """Point and force error over time (truth only)."""
+    fig = _new_figure(A4_PORTRAIT)
+    axes = fig.subplots(2, 1, sharex=True)
+    F.plot_point_error(axes[0], inputs.estimates, inputs.signals)
+    F.plot_force_error(axes[1], inputs.estimates, inputs.signals)
+    axes[0].set_xlabel("")
+    _page_title(fig, "Errors against the truth",
+                "Point error: distance between estimated and true point, where both report a "
+                "contact. Grey bands: a true force acts.")
+    fig.subplots_adjust(left=0.1, right=0.96, top=0.91, bottom=0.06, hspace=0.12)
+    return fig
+
+
+PAYLOAD_ROWS: tuple[tuple[str, int | None, str, str], ...] = (
+    ("mass", None, "mass", "kg"),
+    *(("com", i, f"com {a}", "m") for i, a in enumerate("xyz")),
+    *(("inertia", i, name, "kg m^2")
+      for i, name in enumerate(("ixx", "iyy", "izz", "ixy", "ixz", "iyz"))),
+)
+"""Rows of the identification table: (payload.toml key, index, label, unit); inertia about
+the CoM in the link frame (docs/identify.md)."""
+
+
+def _pick(table: Mapping[str, Any], key: str, index: int | None) -> float | None:
+    value = table.get(key)
+    if index is not None:
+        value = value[index] if isinstance(value, list) and len(value) > index else None
+    return float(value) if isinstance(value, int | float) and not isinstance(value, bool) else None
+
+
+def identification_page(inputs: ReportInputs) -> Figure:
+    """The identified payload (``payload.toml``) against the truth, residual before/after."""
+    payload = inputs.payload or {}
+    truth: Mapping[str, Any] = payload.get("truth") or {}
+    if not truth:
+        meta_truth = inputs.meta.get("truth")
+        candidate = meta_truth.get("payload") if isinstance(meta_truth, Mapping) else None
+        truth = candidate if isinstance(candidate, Mapping) else {}
+    std: Mapping[str, Any] = payload.get("uncertainty") or {}
+    fig = _new_figure(A4_PORTRAIT)
+    _page_title(fig, "Payload identification (payload.toml)",
+                "Identified against the truth (from the simulation, where known). Inertia "
+                "about the payload's CoM, link frame. Bottom: held-out residual RMS before and "
+                "after subtracting the identified payload's generalized force.")
+    selection = payload.get("selection") or {}
+    info = [f"link: {payload.get('link', '?')}"
+            + (f"  (best of the links, runner-up {selection.get('runner_up')}, confidence "
+               f"{fmt(selection.get('confidence'), 3)})" if selection else "")
+            + (f";  true link: {truth.get('link')}" if truth.get("link") else ""),
+            f"method: {payload.get('method', '?')};  window: {fmt(payload.get('window'))} s;  "
+            f"condition number {fmt(payload.get('condition_number'), 3)};  "
+            f"{fmt(payload.get('n_samples_fit'))} samples fitted, "
+            f"{fmt(payload.get('n_samples_heldout'))} held out"]
+    for k, line in enumerate(info):
+        fig.text(0.07, 0.91 - 0.018 * k, line, fontsize=8, va="top")
+    rows = []
+    for key, index, label, unit in PAYLOAD_ROWS:
+        value, true = _pick(payload, key, index), _pick(truth, key, index)
+        rows.append([label, unit, fmt(value), fmt(_pick(std, key, index), 2), fmt(true),
+                     fmt(value - true, 3) if value is not None and true is not None else "-"])
+    from matplotlib.transforms import Bbox
+
+    ax = fig.add_axes((0.07, 0.52, 0.86, 0.33))
+    ax.axis("off")
+    table = ax.table(cellText=rows, colLabels=["parameter", "unit", "identified", "± std",
+                                               "truth", "error"],
+                     colWidths=[0.2, 0.12, 0.17, 0.17, 0.17, 0.17], cellLoc="left",
+                     loc="upper left", bbox=Bbox.from_bounds(0, 0, 1, 1))
+    table.auto_set_font_size(False)
+    table.set_fontsize(8.5)
+    groups = payload.get("heldout_groups") or {}
+    names = [k[: -len("_before")] for k in groups if k.endswith("_before")]
+    pairs = [("all rows", payload.get("heldout_rms_before"), payload.get("heldout_rms_after"))]
+    pairs += [(n, groups.get(f"{n}_before"), groups.get(f"{n}_after")) for n in names]
+    bars: list[tuple[str, float, float]] = [
+        (n, float(b), float(a)) for n, b, a in pairs
+        if isinstance(b, int | float) and isinstance(a, int | float)]
+    ax = fig.add_axes((0.1, 0.08, 0.85, 0.34))
+    if bars:
+        x = np.arange(len(bars))
+        ax.bar(x - 0.2, [b for _, b, _ in bars], 0.4, color="0.6", label="before")
+        ax.bar(x + 0.2, [a for _, _, a in bars], 0.4, color="tab:blue", label="after")
+        ax.set_xticks(x, [n for n, _, _ in bars], fontsize=8)
+        ax.set_ylabel("held-out residual RMS [N or N m]")
+        reduction = payload.get("heldout_reduction")
+        ax.set_title("Residual before and after identification"
+                     + (f" ({100 * float(reduction):.1f} % reduction)"
+                        if isinstance(reduction, int | float) else ""), fontsize=9, loc="left")
+        ax.legend(fontsize=8)
+        ax.grid(True, axis="y", linewidth=0.3)
+    else:
+        ax.axis("off")
+        ax.text(0, 0.5, "payload.toml has no held-out residuals", fontsize=8)
+    return fig
+
+
+def event_views(inputs: ReportInputs, event: Any) -> list[F.ContactView]:
+    """One ``ContactView`` per variant for an event of the first variant."""
+    first = inputs.variants[0]
+    views = [F.ContactView(first.name, str(event.link),
+                           np.array([event.lx, event.ly, event.lz], dtype=float),
+                           np.array([event.fx, event.fy, event.fz], dtype=float),
+                           float(event.start), float(event.end))]
+    for variant in inputs.variants[1:]:
+        views.append(F.summarize_window(variant.name, variant.estimates, float(event.start),
+                                        float(event.end)))
+    return views
+
+
+def event_page(inputs: ReportInputs, robot: RobotModel, index: int, event: Any) -> Figure:
+    """One contact event: the robot at the event's mid-time, whole and close-up, per variant.
+
+    One variant: A4 portrait, the whole robot on top, close-up and numbers below. Several:
+    A4 landscape, one column per variant (whole, close-up, numbers).
+    """
+    views = event_views(inputs, event)
+    n = len(views)
+    t0, t1 = float(event.start), float(event.end)
+    row = F.row_at(inputs.signals, 0.5 * (t0 + t1))
+    truth = F.truth_window(inputs.signals, t0, t1) if inputs.truth else None
+    forces = [v.force_world for v in views] + ([truth[2]] if truth else [])
+    scale, close_scale = F.arrow_scale(forces), F.arrow_scale(forces, 0.6 * CLOSE_UP_M)
+    fig = _new_figure(A4_PORTRAIT if n == 1 else A4_LANDSCAPE)
+    if n == 1:
+        grid = fig.add_gridspec(2, 2, height_ratios=[1.45, 1.0], width_ratios=[1.25, 1.0],
+                                hspace=0.04, wspace=0.0, left=0.0, right=0.98, top=0.88,
+                                bottom=0.02)
+        cells = [(grid[0, :], grid[1, 0], grid[1, 1])]
+    else:
+        grid = fig.add_gridspec(3, n, height_ratios=[1.5, 1.0, 0.36], hspace=0.03, wspace=0.0,
+                                left=0.0, right=1.0, top=0.86, bottom=0.01)
+        cells = [(grid[0, k], grid[1, k], grid[2, k]) for k in range(n)]
+    azim: float | None = None  # chosen by the first column, shared by all for comparison
+    for view, (whole_cell, close_cell, text_cell) in zip(views, cells, strict=True):
+        whole = fig.add_subplot(whole_cell, projection="3d")
+        azim = F.snapshot(whole, robot, row, view, truth, scale=scale, azim=azim,
+                          title=f"{view.variant}: {view.link or 'no contact reported'}").azim
+        close = fig.add_subplot(close_cell, projection="3d")
+        F.snapshot(close, robot, row, view, truth, scale=close_scale, zoom=CLOSE_UP_M,
+                   mesh_points=700, azim=azim)
+        close.text2D(0.03, 0.97, "close-up", transform=close.transAxes, fontsize=8, va="top")
+        text = fig.add_subplot(text_cell)
+        text.axis("off")
+        text.text(0.04 if n == 1 else 0.08, 0.5 if n == 1 else 0.95, _view_text(view, truth),
+                  fontsize=8 if n == 1 else 7.5, va="center" if n == 1 else "top",
+                  family="monospace", transform=text.transAxes)
+    handles = [_legend_patch(F.ESTIMATE_ARROW, "estimated force"),
+               _legend_patch(F.REPORTED_LINK, "reported link")]
+    if truth:
+        handles.append(_legend_patch(F.TRUTH_ARROW, "true force (true link, if other)"))
+    fig.legend(handles=handles, loc="upper right", fontsize=7.5, frameon=False,
+               bbox_to_anchor=(0.99, 0.99 if n > 1 else 0.885))
+    _page_title(fig, f"Contact event {index + 1}: {event.link or '(no link)'}, {t0:.2f}-{t1:.2f} s",
+                f"Robot at t = {0.5 * (t0 + t1):.2f} s (joints q.* and base pose base.* of the "
+                f"dataset). Arrows start at the contact point (tail on the surface) and point "
+                f"along the force on the robot: a pull points out of the link, a push into it. "
+                f"Arrow scale {scale * 100:.2f} cm/N (close-up {close_scale * 100:.2f} cm/N).")
+    return fig
+
+
+def _legend_patch(colour: str, label: str) -> Any:
+    from matplotlib.lines import Line2D
+
+    return Line2D([0], [0], color=colour, linewidth=3, label=label)
+
+
+def _view_text(view: F.ContactView, truth: tuple[str, Any, Any] | None) -> str:
+    force = view.force_world
+    point = ", ".join(f"{v:+.3f}" if np.isfinite(v) else "-" for v in view.point_link)
+    lines = [f"|F| {np.linalg.norm(force):.1f} N, F (" + ", ".join(f"{v:+.1f}" for v in force)
+             + ") N world",
+             f"point ({point}) m, link frame"]
+    if truth is not None:
+        link, _, true_force = truth
+        lines += [f"truth: {link} ({'correct' if link == view.link else 'WRONG link'}),",
+                  f"  |F| {np.linalg.norm(true_force):.1f} N, "
+                  f"|F est - F true| {np.linalg.norm(force - true_force):.1f} N"]
+    return "\n".join(lines)
+
+
+# =========================================================================== writing
+@dataclass(frozen=True)
+class ReportResult:
+    """What ``write_report`` wrote: the PDF, its page names in order, the PNGs, timings [s]."""
+
+    pdf: Path
+    pages: tuple[str, ...]
+    pngs: tuple[Path, ...] = ()
+    seconds: float = 0.0
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+def report_pages(inputs: ReportInputs, robot: RobotModel) -> Iterator[tuple[str, Figure]]:
+    """``(name, figure)`` per page in order; figures are built one at a time (lazily)."""
+    for k, page in enumerate(summary_pages(inputs, robot)):
+        yield ("summary" if k == 0 else f"summary-{k + 1}"), page
+    yield "force", force_page(inputs)
+    yield "links", link_page(inputs, robot)
+    if inputs.truth:
+        yield "errors", error_page(inputs)
+    if inputs.payload is not None:
+        yield "identification", identification_page(inputs)
+    for k, event in enumerate(inputs.variants[0].events.itertuples(index=False)):
+        yield f"event-{k + 1:02d}", event_page(inputs, robot, k, event)
+
+
+def atomic_path(path: Path) -> Path:
+    """A temporary sibling of ``path`` to write first and ``os.replace`` onto it."""
+    return path.with_name(f".{path.name}.{os.getpid()}.tmp{path.suffix}")
+
+
+def save_figure(fig: Figure, path: Path, dpi: int = 150) -> None:
+    """Write one figure (format from the suffix) atomically: temp file, then rename."""
+    import matplotlib
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = atomic_path(path)
+    try:
+        with matplotlib.rc_context(RC_PARAMS):
+            fig.savefig(tmp, dpi=dpi)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def write_report(dataset: str | Path, output: str | Path, *, variants: Sequence[str] = (),
+                 png_dir: str | Path | None = None, robot: RobotModel | str | None = None,
+                 png_dpi: int = 110) -> ReportResult:
+    """Write the PDF report of a dataset folder to ``output`` (atomically), PNGs to ``png_dir``.
+
+    ``variants``: which estimates to show (default all). ``robot``: a loaded model or a robot
+    name/config path (default: the one ``meta.json`` names). ``png_dpi``: PNG resolution
+    (110 keeps A4 text sharp on screen).
+    """
+    import time
+
+    import matplotlib
+    from matplotlib.backends.backend_pdf import PdfPages
+
+    from virtualskin.models.robot import RobotModel
+
+    start = time.perf_counter()
+    inputs = load_report_inputs(dataset, variants)
+    model = robot if isinstance(robot, RobotModel) else RobotModel.load(robot or robot_of(inputs.meta))
+    output = Path(output)
+    output.parent.mkdir(parents=True, exist_ok=True)
+    png = Path(png_dir) if png_dir is not None else None
+    if png is not None:
+        png.mkdir(parents=True, exist_ok=True)
+    tmp = atomic_path(output)
+    names: list[str] = []
+    pngs: list[Path] = []
+    timings: dict[str, float] = {}
+    try:
+        with matplotlib.rc_context(RC_PARAMS), PdfPages(tmp) as pdf:
+            info = pdf.infodict()
+            info["Title"] = f"virtualskin report: {dataset_title(inputs.dataset)}"
+            info["Subject"] = "external force estimation"
+            pages = report_pages(inputs, model)
+            k = 0
+            while True:
+                t_page = time.perf_counter()
+                try:
+                    name, fig = next(pages)
+                except StopIteration:
+                    break
+                pdf.savefig(fig)
+                if png is not None:
+                    path = png / f"{k + 1:02d}-{name}.png"
+                    save_figure(fig, path, dpi=png_dpi)
+                    pngs.append(path)
+                names.append(name)
+                timings[name] = time.perf_counter() - t_page
+                k += 1
+        os.replace(tmp, output)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return ReportResult(output, tuple(names), tuple(pngs), time.perf_counter() - start, timings)
