@@ -1,0 +1,50 @@
+"""``vskin demo``: the main job end to end on the built-in G1 — simulate, convert, estimate, report."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import click
+
+
+@click.command("demo")
+@click.option("-o", "--output", "output", type=click.Path(file_okay=False, path_type=Path),
+              default=Path("out/demo"), show_default=True, help="Folder for the log, dataset, report.")
+@click.option("--robot", default="g1", show_default=True, help="Built-in robot name or config path.")
+@click.option("--seed", default=0, show_default=True, help="Noise and draws of the simulation.")
+def demo_cmd(output: Path, robot: str, seed: int) -> None:
+    """Simulate a push on the robot, convert the log, estimate, evaluate and write a PDF report."""
+    from virtualskin.data.convert import convert_log
+    from virtualskin.data.sim import SimulationOptions, load_scenario, simulate
+    from virtualskin.models.robot import RobotModel
+    from virtualskin.pipeline import estimate
+    from virtualskin.pipeline.evaluate import evaluate_dataset
+    from virtualskin.reports.report import write_report
+
+    output.mkdir(parents=True, exist_ok=True)
+    model = RobotModel.load(robot)
+    log = output / "push.mcap"
+    dataset = output / "push"
+    start = time.perf_counter()
+
+    click.echo(f"[1/5] simulate: a push on {model.name}, realistic sensors -> {log}", err=True)
+    options = SimulationOptions(noise="realistic", seed=seed, overwrite=True)
+    simulate(model, load_scenario("push"), log, options)
+    click.echo(f"[2/5] convert -> {dataset}", err=True)
+    convert_log(log, model, dataset, overwrite=True)
+    click.echo("[3/5] estimate (variants dynamic, static)", err=True)
+    estimate(dataset, ("dynamic", "static"), robot=model)
+    click.echo("[4/5] evaluate against the simulation's truth", err=True)
+    metrics = {variant: evaluate_dataset(dataset, variant) for variant in ("dynamic", "static")}
+    report = output / "report.pdf"
+    click.echo(f"[5/5] report -> {report}", err=True)
+    write_report(dataset, report, robot=model)
+
+    click.echo(f"demo done in {time.perf_counter() - start:.0f} s")
+    for variant, values in metrics.items():
+        shown = {k: values.get(k) for k in ("force_rel_err_median", "link_accuracy",
+                                            "point_err_median_m", "false_force_rms_n")}
+        click.echo(f"  {variant:8s} " + "  ".join(
+            f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in shown.items()))
+    click.echo(f"report: {report.resolve()}")
