@@ -101,3 +101,19 @@ def test_reproduce_fig7_quick_chain(tmp_path):
     second = R.reproduce(["fig7"], tmp_path, quick=True, log=lines.append)
     assert any("reused" in line for line in lines)
     assert second.seconds < first.seconds
+
+
+def test_reproduce_all_quick_cli(tmp_path):
+    """CI tier: `vskin reproduce all --quick` writes every figure and a summary with verdicts."""
+    from click.testing import CliRunner
+
+    from virtualskin.cli import main
+
+    result = CliRunner().invoke(main, ["reproduce", "all", "--quick", "-o", str(tmp_path)])
+    assert result.exit_code == 0, result.output
+    for figure in ("fig4", "fig5", "fig7"):
+        assert (tmp_path / f"{figure}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        assert (tmp_path / f"{figure}.pdf").read_bytes()[:5] == b"%PDF-"
+    summary = (tmp_path / "summary.md").read_text()
+    assert summary.count("## fig") == 3
+    assert summary.count("HELD") + summary.count("DID NOT HOLD") >= 3
