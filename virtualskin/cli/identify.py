@@ -3,26 +3,13 @@
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import click
 
 from virtualskin.errors import PipelineError
-
-
-def _atomic_write_text(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as handle:
-            handle.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+from virtualskin.files import atomic_write_text
 
 
 def _load(path: str, robot_name: str | None) -> tuple[Any, Any]:
@@ -158,7 +145,7 @@ def identify_cmd(dataset: str, link: str | None, window: str | None, baseline: s
     truth = _truth_of(data.meta)
     document = ident.identification_document(result, dataset=str(dataset), baseline=baseline,
                                              truth=truth)
-    _atomic_write_text(Path(output), ident.to_toml(document))
+    atomic_write_text(Path(output), ident.to_toml(document))
 
     if result.selection is not None:
         click.echo(f"link: {result.selection.verdict()}")

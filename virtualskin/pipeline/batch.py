@@ -43,7 +43,6 @@ import hashlib
 import json
 import os
 import socket
-import tempfile
 import time
 import traceback
 from collections import deque
@@ -54,6 +53,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from virtualskin.errors import PipelineError, VirtualSkinError
+from virtualskin.files import atomic_write
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -290,25 +290,13 @@ def params_hash(options: BatchOptions) -> str:
 
 
 # =========================================================================== files
-def _atomic_write(path: Path, write: Callable[[Path], None]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(handle)
-    try:
-        write(Path(temporary))
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
-
-
 def _write_json(path: Path, value: Any) -> None:
     text = json.dumps(value, indent=1, default=str, allow_nan=True) + "\n"
 
     def write(target: Path) -> None:
         target.write_text(text)
 
-    _atomic_write(path, write)
+    atomic_write(path, write)
 
 
 def _read_json(path: Path) -> dict[str, Any] | None:
@@ -867,9 +855,9 @@ def write_outputs(outdir: Path, results: Sequence[LogResult]) -> tuple[Path, Pat
     summary = summary_table(results)
     events = events_table(outdir, results)
     paths = (outdir / SUMMARY_PARQUET, outdir / SUMMARY_CSV, outdir / EVENTS_CSV)
-    _atomic_write(paths[0], lambda p: summary.to_parquet(p, index=False))
-    _atomic_write(paths[1], lambda p: summary.to_csv(p, index=False))
-    _atomic_write(paths[2], lambda p: events.to_csv(p, index=False))
+    atomic_write(paths[0], lambda p: summary.to_parquet(p, index=False))
+    atomic_write(paths[1], lambda p: summary.to_csv(p, index=False))
+    atomic_write(paths[2], lambda p: events.to_csv(p, index=False))
     return paths
 
 

@@ -19,8 +19,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import os
-import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -31,6 +29,7 @@ import numpy as np
 import pandas as pd
 
 from virtualskin.errors import PipelineError
+from virtualskin.files import atomic_write
 
 CACHE_DIR = "cache"
 KEY_LENGTH = 16
@@ -159,18 +158,6 @@ class StageRun:
         return f"{label}: {self.status}{reason}"
 
 
-def _atomic_write(path: Path, write: Callable[[Path], None]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    os.close(handle)
-    try:
-        write(Path(temporary))
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
-
-
 class StageCache:
     """The artifacts of one dataset's stages, under ``DATASET/cache/``.
 
@@ -270,7 +257,7 @@ class StageCache:
         """Write one artifact atomically: the Parquet file, then its manifest."""
         frame, description = encode(value)
         data_path, manifest_path = self.paths(stage, key)
-        _atomic_write(data_path, lambda p: frame.to_parquet(p, index=False))
+        atomic_write(data_path, lambda p: frame.to_parquet(p, index=False))
         manifest = {"stage": stage, "key": key, "tag": tag, "version": version,
                     "params": _canonical(params), "inputs": list(inputs),
                     "sha256": file_sha256(data_path), "rows": len(frame),
@@ -280,7 +267,7 @@ class StageCache:
         def write_manifest(path: Path) -> None:
             path.write_text(text)
 
-        _atomic_write(manifest_path, write_manifest)
+        atomic_write(manifest_path, write_manifest)
 
     def _record(self, run: StageRun) -> None:
         self.runs.append(run)

@@ -25,9 +25,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import sys
-import tempfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,6 +35,7 @@ import numpy as np
 import pandas as pd
 
 from virtualskin.errors import PipelineError
+from virtualskin.files import atomic_write, atomic_write_text
 from virtualskin.pipeline import locate as locate_stage
 from virtualskin.pipeline import track as track_stage
 from virtualskin.pipeline.cache import StageCache, StageRun, file_sha256
@@ -232,21 +231,6 @@ def fit_warnings(table: pd.DataFrame, events: pd.DataFrame) -> list[str]:
     return out
 
 
-def _atomic(path: Path, write: Callable[[Path], None]) -> None:
-    handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    os.close(handle)
-    try:
-        write(Path(temporary))
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
-
-
-def _write_text(path: Path, text: str) -> None:
-    path.write_text(text)
-
-
 def _present(value: Any) -> Any:
     if value is None:
         raise PipelineError("internal: an upstream stage returned no result")
@@ -401,9 +385,9 @@ def _run_variant(c: _Context, variant: str, label: str, state_run: StageRun, dry
               "events": len(tracked.events)}
     text = json.dumps(record, indent=1, default=str)
     events = tracked.events
-    _atomic(paths[0], lambda p: table.to_parquet(p, index=False))
-    _atomic(paths[1], lambda p: events.to_parquet(p, index=False))
-    _atomic(paths[2], lambda p: _write_text(p, text))
+    atomic_write(paths[0], lambda p: table.to_parquet(p, index=False))
+    atomic_write(paths[1], lambda p: events.to_parquet(p, index=False))
+    atomic_write_text(paths[2], text)
     c.say(f"{label}: {len(table)} samples, {int(table['contact'].sum())} in contact, "
           f"{len(events)} event(s) → {paths[0].name}, {paths[1].name}")
     return VariantResult(variant, label, table, events, *paths, tuple(warnings), runs)

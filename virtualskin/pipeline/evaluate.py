@@ -21,7 +21,6 @@ Each metric comes with its sample count; a metric without samples is None.
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -30,6 +29,7 @@ import numpy as np
 import pandas as pd
 
 from virtualskin.errors import PipelineError
+from virtualskin.files import atomic_write_text
 
 TRUTH_COLUMNS = ("truth.fx", "truth.fy", "truth.fz", "truth.px", "truth.py", "truth.pz",
                  "truth.link")
@@ -166,8 +166,6 @@ def evaluate_dataset(dataset_path: str | Path, label: str = "dynamic") -> dict[s
     metrics = evaluate_frames(pd.read_parquet(estimates_path), dataset.signals, params)
     metrics["label"] = label
     out = directory / f"metrics-{label}.json"
-    temporary = out.with_name(f".{out.name}.tmp")
-    temporary.write_text(json.dumps(metrics, indent=1))
-    os.replace(temporary, out)
+    atomic_write_text(out, json.dumps(metrics, indent=1))
     metrics["path"] = str(out)
     return metrics

@@ -18,7 +18,6 @@ Logs are numbered in the summary's order; plots name them by that number.
 
 from __future__ import annotations
 
-import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,6 +27,7 @@ import numpy as np
 import pandas as pd
 
 from virtualskin.errors import ReportError
+from virtualskin.files import atomic_write
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -358,9 +358,9 @@ def write_campaign_report(outdir: str | Path, output: str | Path,
     campaign = load_campaign(outdir)
     output = Path(output)
     output.parent.mkdir(parents=True, exist_ok=True)
-    temporary = output.with_name(f".{output.name}.{os.getpid()}.tmp.pdf")
     names: list[str] = []
-    try:
+
+    def write(temporary: Path) -> None:
         with matplotlib.rc_context(RC_PARAMS):
             built = campaign_pages(campaign)
             with PdfPages(temporary) as pdf:
@@ -371,7 +371,6 @@ def write_campaign_report(outdir: str | Path, output: str | Path,
                         continue
                     pdf.savefig(figure)
                     names.append(name)
-        os.replace(temporary, output)
-    finally:
-        temporary.unlink(missing_ok=True)
+
+    atomic_write(output, write)
     return CampaignReportResult(output, tuple(names))

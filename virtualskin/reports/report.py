@@ -23,7 +23,6 @@ section (the summary may run over several when its tables are long):
 from __future__ import annotations
 
 import json
-import os
 import tomllib
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -34,6 +33,7 @@ import numpy as np
 import pandas as pd
 
 from virtualskin.errors import ReportError
+from virtualskin.files import atomic_write
 from virtualskin.reports import figures as F
 
 if TYPE_CHECKING:
@@ -717,24 +717,15 @@ def report_pages(inputs: ReportInputs, robot: RobotModel) -> Iterator[tuple[str,
         yield f"event-{k + 1:02d}", event_page(inputs, robot, k, event)
 
 
-def atomic_path(path: Path) -> Path:
-    """A temporary sibling of ``path`` to write first and ``os.replace`` onto it."""
-    return path.with_name(f".{path.name}.{os.getpid()}.tmp{path.suffix}")
-
-
 def save_figure(fig: Figure, path: Path, dpi: int = 150) -> None:
     """Write one figure (format from the suffix) atomically: temp file, then rename."""
     import matplotlib
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = atomic_path(path)
-    try:
+    def write(target: Path) -> None:
         with matplotlib.rc_context(RC_PARAMS):
-            fig.savefig(tmp, dpi=dpi)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+            fig.savefig(target, dpi=dpi)
+
+    atomic_write(path, write)
 
 
 def write_report(dataset: str | Path, output: str | Path, *, variants: Sequence[str] = (),
@@ -761,11 +752,11 @@ def write_report(dataset: str | Path, output: str | Path, *, variants: Sequence[
     png = Path(png_dir) if png_dir is not None else None
     if png is not None:
         png.mkdir(parents=True, exist_ok=True)
-    tmp = atomic_path(output)
     names: list[str] = []
     pngs: list[Path] = []
     timings: dict[str, float] = {}
-    try:
+
+    def write(tmp: Path) -> None:
         with matplotlib.rc_context(RC_PARAMS), PdfPages(tmp) as pdf:
             info = pdf.infodict()
             info["Title"] = f"virtualskin report: {dataset_title(inputs.dataset)}"
@@ -786,8 +777,6 @@ def write_report(dataset: str | Path, output: str | Path, *, variants: Sequence[
                 names.append(name)
                 timings[name] = time.perf_counter() - t_page
                 k += 1
-        os.replace(tmp, output)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+
+    atomic_write(output, write)
     return ReportResult(output, tuple(names), tuple(pngs), time.perf_counter() - start, timings)

@@ -803,12 +803,9 @@ def summary_markdown(sections: Sequence[FigureSection], *, quick: bool, seconds:
 def write_summary(path: Path, sections: Sequence[FigureSection], *, quick: bool,
                   seconds: float) -> None:
     """Write summary.md atomically."""
-    from virtualskin.reports.report import atomic_path
+    from virtualskin.files import atomic_write_text
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = atomic_path(path)
-    tmp.write_text(summary_markdown(sections, quick=quick, seconds=seconds) + "\n")
-    tmp.replace(path)
+    atomic_write_text(path, summary_markdown(sections, quick=quick, seconds=seconds) + "\n")
 
 
 # =========================================================================== driver

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -11,6 +10,7 @@ import numpy as np
 import pinocchio as pin
 
 from virtualskin.errors import ReportError
+from virtualskin.files import atomic_write
 from virtualskin.models.conventions import (
     FloatArray,
     quat_normalize,
@@ -193,11 +193,7 @@ def plot_robot(robot: RobotModel, path: Path) -> None:
     fig.suptitle(f"{robot.name}, {robot.mass:.1f} kg, {len(robot.geometry)} searched links; "
                  f"ellipsoids {source}")
     fig.tight_layout()
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp.png")
     try:
-        fig.savefig(tmp, dpi=110)
-        os.replace(tmp, path)
+        atomic_write(path, lambda target: fig.savefig(target, dpi=110))
     finally:
         plt.close(fig)
-        if tmp.exists():
-            tmp.unlink()
