@@ -152,6 +152,31 @@ def test_numpy_solver_equals_cvxpy_clarabel_on_g1(g1, samples):
         assert rel.max() <= 1e-6
 
 
+def test_structured_solve_equals_the_dense_normal_equations():
+    """Columns only identity blocks touch are solved as a diagonal, the rest densely."""
+    rng = np.random.default_rng(23)
+    n, nv = 6, 12
+    sparse = rng.normal(size=(n, 6, nv))
+    sparse[:, :, [1, 5, 6, 7, 9, 10, 11]] = 0.0  # couples columns 0, 2, 3, 4, 8 only
+    problem = ac.AccelProblem((
+        ac.Block("base", rng.normal(size=(n, 3, 3)), rng.normal(size=(n, 3)),
+                 rng.uniform(1, 10, size=(n, 3)), col_start=2),
+        ac.Block("diag", np.broadcast_to(np.eye(nv - 2), (n, nv - 2, nv - 2)),
+                 rng.normal(size=(n, nv - 2)), rng.uniform(0.5, 2, size=(n, nv - 2)),
+                 col_start=2, identity=True),
+        ac.Block("sparse", sparse, rng.normal(size=(n, 6)), np.full((n, 6), 1e3)),
+        ac.Block("first", np.ones((n, 1, 2)), rng.normal(size=(n, 1)), np.ones((n, 1))),
+    ), nv)
+    assert ac.coupled_columns(problem).tolist() == [0, 1, 2, 3, 4, 8]
+    H, g = ac.normal_equations(problem)
+    dense = np.linalg.solve(H, g[:, :, None])[:, :, 0]
+    np.testing.assert_allclose(ac.solve_numpy(problem), dense, rtol=1e-12, atol=1e-12)
+    problem_zero = replace(problem, blocks=(*problem.blocks[:1], replace(
+        problem.blocks[1], weight=np.zeros((n, nv - 2))), *problem.blocks[2:]))
+    with pytest.raises(PipelineError, match="singular"):
+        ac.solve_numpy(problem_zero)
+
+
 def test_cvxpy_takes_inequalities():
     rng = np.random.default_rng(22)
     problem = _random_problem(rng, n=3)

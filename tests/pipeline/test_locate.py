@@ -82,6 +82,25 @@ def test_link_poses_match_pinocchio(g1):
             assert np.allclose(p[i, k], placement.translation, atol=1e-12)
 
 
+def test_jacobians_shared_with_accel_are_locates_own(g1):
+    """``locate`` reuses the joint Jacobians ``frame_terms`` memoized: the same bits."""
+    from virtualskin.pipeline import dynamics as dyn
+
+    rng = np.random.default_rng(8)
+    q = np.array([_random_q(g1, rng) for _ in range(5)])
+    v = rng.normal(size=(5, g1.nv))
+    links = tuple(g1.search_links[:3])
+    dyn.clear_memo()
+    own = loc.kinematics(g1, q, links)
+    est = dyn.estimator_model(g1)
+    dyn.frame_terms(est, q, v, dyn.stage_frames(g1, est))
+    shared = loc.kinematics(g1, q, links)
+    assert shared.J_world is dyn.world_jacobian(g1, q)
+    assert np.array_equal(shared.J_world, own.J_world)
+    assert dyn.world_jacobian(g1, q + 1e-9) is None
+    dyn.clear_memo()
+
+
 def test_recovers_every_link_and_point_exactly(g1, pushes):
     rows, _, _, _, result = pushes
     links = result.links

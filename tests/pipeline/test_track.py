@@ -69,6 +69,26 @@ def test_evidence_beats_single_sample_votes():
     assert np.all(viterbi_links(evidence, TrackParams().switch_penalty) == 0)
 
 
+def test_viterbi_equals_the_textbook_recursion():
+    rng = np.random.default_rng(5)
+    for trial in range(40):
+        n, links = int(rng.integers(1, 80)), int(rng.integers(1, 6))
+        evidence = np.round(rng.exponential(3.0, size=(n, links)))  # ties included
+        penalty = float(rng.choice([0.0, 2.0, 10.0]))
+        value, back = evidence[0].copy(), np.zeros((n, links), dtype=int)
+        for i in range(1, n):  # min over every predecessor, the first on ties
+            step = value[:, None] + penalty * (1 - np.eye(links))
+            stay_wins = step[np.arange(links), np.arange(links)] <= step.min(axis=0)
+            back[i] = np.where(stay_wins, np.arange(links), step.argmin(axis=0))
+            value = step.min(axis=0) + evidence[i]
+        path = np.empty(n, dtype=int)
+        path[-1] = value.argmin()
+        for i in range(n - 1, 0, -1):
+            path[i - 1] = back[i, path[i]]
+        found = viterbi_links(evidence, penalty)
+        assert found.tolist() == path.tolist(), trial
+
+
 def test_viterbi_follows_a_real_switch_and_ignores_nan():
     n = 1000
     residual = np.full((n, 3), 1.0)

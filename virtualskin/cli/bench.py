@@ -28,12 +28,16 @@ def bench_cmd(robot: str, samples: int, cvxpy_samples: int, repeats: int,
         return
     click.echo(f"{result['robot']}: {result['samples']} samples, "
                f"{result['searched_links']} searched links, best of {result['repeats']} "
-               "(µs/sample)")
+               "(µs/sample: wall, CPU)")
+    cpu = result["stages_cpu_us_per_sample"]
     for stage, value in result["stages_us_per_sample"].items():
-        click.echo(f"  {stage:20s} {value:9.1f}")
-    click.echo(f"  {'pipeline':20s} {result['pipeline_us_per_sample']:9.1f}")
-    click.echo(f"  {'floor':20s} {result['floor_us_per_sample']:9.1f}   "
-               f"pipeline / floor = {result['pipeline_over_floor']:.2f}")
+        click.echo(f"  {stage:20s} {value:9.1f} {cpu[stage]:9.1f}")
+    click.echo(f"  {'pipeline':20s} {result['pipeline_us_per_sample']:9.1f} "
+               f"{result['pipeline_cpu_us_per_sample']:9.1f}")
+    click.echo(f"  {'floor':20s} {result['floor_us_per_sample']:9.1f} "
+               f"{result['floor_cpu_us_per_sample']:9.1f}   "
+               f"pipeline / floor = {result['pipeline_over_floor']:.2f} "
+               f"(CPU {result['pipeline_over_floor_cpu']:.2f})")
     click.echo(f"  {'accel numpy solve':20s} {result['accel_numpy_us_per_sample']:9.1f}")
     click.echo(f"  {'accel cvxpy solve':20s} {result['accel_cvxpy_us_per_sample']:9.1f}   "
                f"cvxpy / numpy = {result['cvxpy_over_numpy']:.0f}×")

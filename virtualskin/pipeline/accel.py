@@ -341,40 +341,109 @@ SOLVE_CHUNK = 128
 cache, large enough to amortize numpy's per-call overhead."""
 
 
-def normal_equations(problem: AccelProblem, start: int = 0, stop: int | None = None
-                     ) -> tuple[FloatArray, FloatArray]:
-    """``H = Σ A_kᵀ Q_k A_k`` (n, nv, nv) and ``g = Σ A_kᵀ Q_k b_k`` (n, nv) of samples
-    ``start:stop``."""
+def coupled_columns(problem: AccelProblem) -> NDArray[np.intp]:
+    """Sorted columns of ``a`` that some non-identity block touches (a nonzero coefficient in
+    some sample): ``(c,)``. The others meet identity blocks only, so their rows and columns
+    of ``H`` are diagonal."""
+    used = np.zeros(problem.nv, dtype=bool)
+    for blk in sorted((b for b in problem.blocks if not b.identity), key=lambda b: b.A.size):
+        if not used[blk.cols].all():  # smallest first: a dense block is often not scanned
+            used[blk.cols] |= np.any(blk.A, axis=(0, 1))  # NaN counts as nonzero
+    return np.flatnonzero(used)
+
+
+def normal_equations(problem: AccelProblem, start: int = 0, stop: int | None = None,
+                     columns: NDArray[np.intp] | None = None) -> tuple[FloatArray, FloatArray]:
+    """``H = Σ A_kᵀ Q_k A_k`` (n, c, c) and ``g = Σ A_kᵀ Q_k b_k`` (n, c) of samples
+    ``start:stop``, over the sorted ``columns`` of ``a`` (default: all ``nv``).
+
+    Restricting to ``columns`` drops the other columns' coefficients: it is exact only when
+    none of them couples to ``columns`` (``coupled_columns`` and their complement)."""
     stop = problem.n_samples if stop is None else stop
-    n, nv = stop - start, problem.nv
-    H = np.zeros((n, nv, nv))
-    g = np.zeros((n, nv))
+    nv = problem.nv
+    if columns is None:
+        n = stop - start
+        H = np.zeros((n, nv, nv))
+        g = np.zeros((n, nv))
+        for blk in problem.blocks:
+            cols = blk.cols
+            weight, b = blk.weight[start:stop], blk.b[start:stop]
+            if blk.identity:
+                diag = np.arange(cols.start, cols.stop)
+                H[:, diag, diag] += weight
+                g[:, cols] += weight * b
+                continue
+            A = blk.A[start:stop]
+            weighted = A * weight[:, :, None]
+            H[:, cols, cols] += np.matmul(np.swapaxes(A, 1, 2), weighted)
+            g[:, cols] += np.einsum("nrv,nr->nv", weighted, b)
+        return H, g
+    position = np.full(nv, -1)
+    position[columns] = np.arange(len(columns))
+    n, c = stop - start, len(columns)
+    H = np.zeros((n, c, c))
+    g = np.zeros((n, c))
     for blk in problem.blocks:
-        cols = blk.cols
+        local = np.flatnonzero(position[blk.cols] >= 0)  # the block's columns kept
+        if not len(local):
+            continue
+        at = position[blk.col_start + local]  # their places in ``columns``
         weight, b = blk.weight[start:stop], blk.b[start:stop]
         if blk.identity:
-            diag = np.arange(cols.start, cols.stop)
-            H[:, diag, diag] += weight
-            g[:, cols] += weight * b
+            H[:, at, at] += weight[:, local]
+            g[:, at] += weight[:, local] * b[:, local]
             continue
         A = blk.A[start:stop]
+        if len(local) < blk.A.shape[2]:
+            contiguous = local[-1] - local[0] + 1 == len(local)
+            A = A[:, :, local[0]:local[-1] + 1] if contiguous else A[:, :, local]
         weighted = A * weight[:, :, None]
-        H[:, cols, cols] += np.matmul(np.swapaxes(A, 1, 2), weighted)
-        g[:, cols] += np.einsum("nrv,nr->nv", weighted, b)
+        if at[-1] - at[0] + 1 == len(at):  # a contiguous range: slices, no scatter
+            span = slice(int(at[0]), int(at[-1]) + 1)
+            H[:, span, span] += np.matmul(np.swapaxes(A, 1, 2), weighted)
+            g[:, span] += np.einsum("nrv,nr->nv", weighted, b)
+        else:
+            H[:, at[:, None], at] += np.matmul(np.swapaxes(A, 1, 2), weighted)
+            g[:, at] += np.einsum("nrv,nr->nv", weighted, b)
     return H, g
 
 
+def _singular() -> PipelineError:
+    return PipelineError("accel: the least-squares problem is singular (a block of "
+                         "measurements is missing or weighted zero)")
+
+
 def solve_numpy(problem: AccelProblem) -> FloatArray:
-    """Solve every sample's problem by its normal equations, in cache-sized batches: (N, nv)."""
-    out = np.empty((problem.n_samples, problem.nv))
-    for start in range(0, problem.n_samples, SOLVE_CHUNK):
-        stop = min(start + SOLVE_CHUNK, problem.n_samples)
-        H, g = normal_equations(problem, start, stop)
+    """Solve every sample's problem by its normal equations, in cache-sized batches: (N, nv).
+
+    Columns that only identity blocks touch (``coupled_columns``' complement: for the G1,
+    every joint but the legs') have a diagonal ``H``: ``a = g / h`` there, and the dense
+    solve is over the coupled columns alone — the same equations, a smaller matrix.
+    """
+    n, nv = problem.n_samples, problem.nv
+    out = np.empty((n, nv))
+    coupled = coupled_columns(problem)
+    free = np.setdiff1d(np.arange(nv), coupled)
+    if len(free):  # only identity blocks there: H diagonal
+        diagonal = np.zeros((n, nv))
+        g = np.zeros((n, nv))
+        for blk in problem.blocks:
+            if blk.identity:
+                diagonal[:, blk.cols] += blk.weight
+                g[:, blk.cols] += blk.weight * blk.b
+        if not np.all(diagonal[:, free] > 0.0):
+            raise _singular()
+        out[:, free] = g[:, free] / diagonal[:, free]
+    if not len(coupled):
+        return out
+    for start in range(0, n, SOLVE_CHUNK):
+        stop = min(start + SOLVE_CHUNK, n)
+        H, g = normal_equations(problem, start, stop,
+                                None if len(coupled) == nv else coupled)
         try:
-            out[start:stop] = np.linalg.solve(H, g[:, :, None])[:, :, 0]
+            out[start:stop, coupled] = np.linalg.solve(H, g[:, :, None])[:, :, 0]
         except np.linalg.LinAlgError as err:
-            raise PipelineError("accel: the least-squares problem is singular (a block of "
-                                "measurements is missing or weighted zero)") from err
+            raise _singular() from err
     return out
 
 

@@ -36,18 +36,24 @@ def _cycle(x: FloatArray, n: int) -> FloatArray:
 
 def floor_us_per_sample(robot: RobotModel, q: FloatArray, v: FloatArray, n: int) -> float:
     """The floor: crba + nonLinearEffects + computeJointJacobians + getJointJacobian per link."""
+    return floor_times(robot, q, v, n)[0]
+
+
+def floor_times(robot: RobotModel, q: FloatArray, v: FloatArray, n: int) -> tuple[float, float]:
+    """The floor's wall-clock and CPU (``time.process_time``) µs per sample, one run."""
     q, v = _cycle(q, n), _cycle(v, n)
     model, data = robot.model, robot.model.createData()
     joints = [robot.link(name).joint_id for name in robot.search_links]
     local = pin.ReferenceFrame.LOCAL
-    start = time.perf_counter()
+    start, start_cpu = time.perf_counter(), time.process_time()
     for k in range(n):
         pin.crba(model, data, q[k])
         pin.nonLinearEffects(model, data, q[k], v[k])
         pin.computeJointJacobians(model, data, q[k])
         for joint in joints:
             pin.getJointJacobian(model, data, joint, local)
-    return (time.perf_counter() - start) / n * 1e6
+    wall, cpu = time.perf_counter() - start, time.process_time() - start_cpu
+    return wall / n * 1e6, cpu / n * 1e6
 
 
 def bench_problem(robot: RobotModel, q: FloatArray, v: FloatArray, n: int,

@@ -5,8 +5,12 @@ push, ``synthetic.static_push_dataset``, 500 Hz): each stage function is timed a
 pipeline calls it (no cache, no file I/O), in pipeline order, so memoized kinematics shared
 by ``accel`` and ``wrench`` count once, as they do in ``estimate``. The floor and the
 cvxpy baseline come from ``bench_dynamics`` on the same configurations. Times are
-wall-clock µs per sample (``time.perf_counter``), after one warm-up run on a few samples,
-best of ``repeats`` interleaved runs.
+µs per sample, wall-clock (``time.perf_counter``) and CPU (``time.process_time``, all
+threads: the RNEA of ``wrench`` runs on ``dynamics.N_THREADS``), after one warm-up run of
+everything on a few samples, best of ``repeats`` interleaved runs. ``locate``'s Jacobians
+come from the memo ``accel`` filled (``dynamics.world_jacobian``), as in ``estimate`` when
+both stages run in one process; when ``accel`` comes from the disk cache, ``locate`` pays
+its own ``computeJointJacobians`` loop (≈ 2 µs per sample more).
 """
 
 from __future__ import annotations
@@ -18,10 +22,11 @@ from typing import Any
 import numpy as np
 
 
-def _timed(function: Callable[[], Any]) -> tuple[Any, float]:
-    start = time.perf_counter()
+def _timed(function: Callable[[], Any]) -> tuple[Any, tuple[float, float]]:
+    """``function()`` and its (wall-clock, CPU) duration [s]."""
+    start, start_cpu = time.perf_counter(), time.process_time()
     value = function()
-    return value, time.perf_counter() - start
+    return value, (time.perf_counter() - start, time.process_time() - start_cpu)
 
 
 def run_bench(robot_name: str = "g1", samples: int = 2000, cvxpy_samples: int = 200,
@@ -30,7 +35,8 @@ def run_bench(robot_name: str = "g1", samples: int = 2000, cvxpy_samples: int = 
 
     Each of the pipeline, the floor and the numpy solve is run ``repeats`` times,
     interleaved, and the best run is kept (the usual defence against a loaded machine);
-    ``pipeline_us_per_sample`` is the best total run, not the sum of per-stage bests.
+    ``pipeline_us_per_sample`` is the best total run, not the sum of per-stage bests. The
+    ``*_cpu_*`` entries are the same in CPU time (robust to other processes' load).
     """
     from virtualskin.models.robot import RobotModel
     from virtualskin.pipeline import accel, bench_dynamics, dynamics, state, track, wrench
@@ -52,9 +58,9 @@ def run_bench(robot_name: str = "g1", samples: int = 2000, cvxpy_samples: int = 
     frame = syn.static_push_dataset(robot, [push], q0, duration=duration, rate_hz=rate)
     tare = 0.04 * duration
 
-    def pipeline(df: Any) -> dict[str, float]:
+    def pipeline(df: Any) -> dict[str, tuple[float, float]]:
         dynamics.clear_memo()
-        out: dict[str, float] = {}
+        out: dict[str, tuple[float, float]] = {}
         signals, out["signals"] = _timed(lambda: dynamics.signals_from_frame(robot, df))
         st, out["state"] = _timed(lambda: state.run_state(robot, signals, state.StateParams()))
         ac, out["accel"] = _timed(lambda: accel.run_accel(robot, signals, st,
@@ -72,19 +78,25 @@ def run_bench(robot_name: str = "g1", samples: int = 2000, cvxpy_samples: int = 
 
     say("bench: warm-up")
     pipeline(frame.iloc[:400].reset_index(drop=True))
-    q = np.tile(q0, (samples, 1))
+    q = np.tile(q0, (samples, 1))  # the configuration of every pipeline sample
     v = np.zeros((samples, robot.nv))
-    runs: list[dict[str, float]] = []
-    floors: list[float] = []
+    bench_dynamics.floor_times(robot, q, v, 100)
+    bench_dynamics.accel_numpy_us_per_sample(robot, q, v, 100)
+    runs: list[dict[str, tuple[float, float]]] = []
+    floors: list[tuple[float, float]] = []
     numpy_solves: list[float] = []
     for k in range(repeats):  # interleaved, so that load changes hit every measurement alike
         say(f"bench: run {k + 1}/{repeats}: pipeline stages, floor, numpy solve")
         runs.append(pipeline(frame))
-        floors.append(bench_dynamics.floor_us_per_sample(robot, q, v, samples))
+        floors.append(bench_dynamics.floor_times(robot, q, v, samples))
         numpy_solves.append(bench_dynamics.accel_numpy_us_per_sample(robot, q, v, samples))
-    stages = {name: min(run[name] for run in runs) / samples * 1e6 for name in runs[0]}
-    total = min(sum(run.values()) for run in runs) / samples * 1e6
-    floor = min(floors)
+    per_sample = 1e6 / samples
+    stages = {name: min(run[name][0] for run in runs) * per_sample for name in runs[0]}
+    stages_cpu = {name: min(run[name][1] for run in runs) * per_sample for name in runs[0]}
+    total = min(sum(wall for wall, _ in run.values()) for run in runs) * per_sample
+    total_cpu = min(sum(cpu for _, cpu in run.values()) for run in runs) * per_sample
+    floor = min(wall for wall, _ in floors)
+    floor_cpu = min(cpu for _, cpu in floors)
     numpy_solve = min(numpy_solves)
     say("bench: cvxpy + Clarabel per sample (compiled once)")
     cvxpy_solve = bench_dynamics.accel_cvxpy_us_per_sample(robot, q, v, cvxpy_samples)
@@ -96,9 +108,13 @@ def run_bench(robot_name: str = "g1", samples: int = 2000, cvxpy_samples: int = 
         "searched_links": len(robot.search_links),
         "located_share": float(np.mean(push.profile(frame["t"].to_numpy()) > 0)),
         "stages_us_per_sample": stages,
+        "stages_cpu_us_per_sample": stages_cpu,
         "pipeline_us_per_sample": total,
         "floor_us_per_sample": floor,
         "pipeline_over_floor": total / floor,
+        "pipeline_cpu_us_per_sample": total_cpu,
+        "floor_cpu_us_per_sample": floor_cpu,
+        "pipeline_over_floor_cpu": total_cpu / floor_cpu,
         "accel_numpy_us_per_sample": numpy_solve,
         "accel_cvxpy_us_per_sample": cvxpy_solve,
         "cvxpy_over_numpy": cvxpy_solve / numpy_solve,

@@ -12,12 +12,12 @@ Three things live here, shared by ``state``, ``accel``, ``wrench`` and ``momentu
   (docs/estimator.md, "F/T sensors and the foot").
 - Batched kernels: RNEA over samples in C++ (``pin.ModelPool`` + ``pin.rneaInParallel``),
   and one Python loop per stage call for what has no batched form (``crba``, frame
-  Jacobians and their drift), memoized so that ``accel`` and ``wrench`` share it.
+  Jacobians and their drift), memoized in memory (never on disk) so that ``accel``,
+  ``wrench`` and ``locate`` (its joint Jacobians, ``world_jacobian``) share it.
 """
 
 from __future__ import annotations
 
-import hashlib
 import weakref
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, replace
@@ -117,6 +117,25 @@ def _columns(df: pd.DataFrame, names: list[str], what: str) -> FloatArray:
     return values
 
 
+def _all_columns(df: pd.DataFrame, groups: dict[str, list[str]], columns: set[Any]
+                 ) -> dict[str, FloatArray] | None:
+    """Every group's columns (N, k) in one extraction from the table, or None when one is
+    missing or holds a non-finite value (then ``_columns`` says which, group by group)."""
+    names = [name for group in groups.values() for name in group]
+    if not all(name in columns for name in names):
+        return None
+    values = df[names].to_numpy(dtype=float)
+    if not np.all(np.isfinite(values)):
+        return None
+    out, start = {}, 0
+    for key, group in groups.items():
+        # column-major, as pandas returns one group's columns: downstream reductions and
+        # products then see the same memory layout, hence give the same bits
+        out[key] = np.asfortranarray(values[:, start:start + len(group)])
+        start += len(group)
+    return out
+
+
 def signals_from_frame(robot: RobotModel, df: pd.DataFrame) -> Signals:
     """Extract the stage inputs from a dataset table (columns of DESIGN.md, "The dataset").
 
@@ -132,21 +151,31 @@ def signals_from_frame(robot: RobotModel, df: pd.DataFrame) -> Signals:
     if np.any(np.diff(t) <= 0):
         raise PipelineError("dataset column 't' is not strictly increasing")
     joints = list(robot.joint_names)
-    q_joints = _columns(df, [f"q.{j}" for j in joints], "joint position")
-    dq_joints = _columns(df, [f"dq.{j}" for j in joints], "joint velocity")
-    tau_joints = _columns(df, [f"tau.{j}" for j in joints], "joint torque")
     sensors = robot.config.ft_sensors
-    ft = np.stack([
-        sensor.sign * _columns(df, [f"ft.{sensor.name}.{a}" for a in FT_AXES], "force/torque")
-        for sensor in sensors
-    ], axis=1) if sensors else np.zeros((len(df), 0, 6))
-    imu = _columns(df, [f"imu.{c}" for c in IMU_COLUMNS], "IMU")
+    groups = {"q": [f"q.{j}" for j in joints], "dq": [f"dq.{j}" for j in joints],
+              "tau": [f"tau.{j}" for j in joints],
+              **{f"ft{i}": [f"ft.{sensor.name}.{a}" for a in FT_AXES]
+                 for i, sensor in enumerate(sensors)},
+              "imu": [f"imu.{c}" for c in IMU_COLUMNS]}
     base_names = [f"base.{c}" for c in BASE_COLUMNS]
+    columns = set(df.columns)
+    if any(c in columns for c in base_names):
+        groups["base"] = base_names
+    values = _all_columns(df, groups, columns)
+    if values is None:  # something is missing or not finite: say what, group by group
+        what = {"q": "joint position", "dq": "joint velocity", "tau": "joint torque",
+                "imu": "IMU", "base": "base odometry"}
+        values = {key: _columns(df, names, what.get(key, "force/torque"))
+                  for key, names in groups.items()}
+    q_joints, dq_joints, tau_joints = values["q"], values["dq"], values["tau"]
+    ft = np.stack([sensor.sign * values[f"ft{i}"] for i, sensor in enumerate(sensors)],
+                  axis=1) if sensors else np.zeros((len(df), 0, 6))
+    imu = values["imu"]
     base: dict[str, FloatArray] | None = None
-    if any(c in df.columns for c in base_names):
-        values = _columns(df, base_names, "base odometry")
-        base = {"pos": values[:, 0:3], "quat_wxyz": quat_normalize(values[:, 3:7]),
-                "lin_vel_base": values[:, 7:10], "ang_vel_base": values[:, 10:13]}
+    if "base" in values:
+        odometry = values["base"]
+        base = {"pos": odometry[:, 0:3], "quat_wxyz": quat_normalize(odometry[:, 3:7]),
+                "lin_vel_base": odometry[:, 7:10], "ang_vel_base": odometry[:, 10:13]}
     return Signals(t=t, q_joints=q_joints, dq_joints=dq_joints, tau_joints=tau_joints, ft=ft,
                    imu_acc=imu[:, 0:3], imu_gyro=imu[:, 3:6],
                    imu_quat_wxyz=quat_normalize(imu[:, 6:10]), base=base)
@@ -354,6 +383,10 @@ class FrameTerms:
     ``drift``: (N, nf, 6) spatial acceleration of the frame at zero ``v̇`` (``J̇ v``, LOCAL).
     ``R_world_frame``: (N, nf, 3, 3); ``p_world_frame``: (N, nf, 3) [m].
     ``mass_matrix``: (N, nv, nv) symmetric, or None when not requested.
+    ``J_world``: (N, 6, nv) Pinocchio's spatial joint Jacobian ``data.J`` (rows: linear
+    velocity of the point at the world origin, then angular velocity, world frame; every
+    column filled), a by-product of the loop that ``locate`` reuses (``world_jacobian``);
+    None when not computed.
     """
 
     frame_ids: tuple[int, ...]
@@ -362,6 +395,7 @@ class FrameTerms:
     R_world_frame: FloatArray
     p_world_frame: FloatArray
     mass_matrix: FloatArray | None
+    J_world: FloatArray | None = None
 
     def index(self, frame_ids: tuple[int, ...]) -> list[int]:
         """Positions along axis 1 of the given frames."""
@@ -377,18 +411,24 @@ def stage_frames(robot: RobotModel, est: EstimatorModel) -> tuple[int, ...]:
     return tuple(dict.fromkeys(frames))
 
 
-_MEMO: dict[str, FrameTerms] = {}
+@dataclass(frozen=True)
+class _MemoEntry:
+    est: EstimatorModel
+    frame_ids: tuple[int, ...]
+    q: FloatArray
+    v: FloatArray
+    terms: FrameTerms
+
+
+_MEMO: list[_MemoEntry] = []
 _MEMO_SIZE = 2
 
 
-def _digest(*arrays: FloatArray, extra: str = "") -> str:
-    h = hashlib.blake2b(digest_size=16)
-    for a in arrays:
-        c = np.ascontiguousarray(a)
-        h.update(str(c.shape).encode())
-        h.update(c.tobytes())
-    h.update(extra.encode())
-    return h.hexdigest()
+def _bitwise_equal(a: FloatArray, b: FloatArray) -> bool:
+    """Whether two float arrays hold the same bits (a memo hit must give the same result)."""
+    a = np.ascontiguousarray(a, dtype=float)
+    b = np.ascontiguousarray(b, dtype=float)
+    return a.shape == b.shape and bool(np.array_equal(a.view(np.int64), b.view(np.int64)))
 
 
 def frame_terms(est: EstimatorModel, q: FloatArray, v: FloatArray, frame_ids: tuple[int, ...],
@@ -396,28 +436,34 @@ def frame_terms(est: EstimatorModel, q: FloatArray, v: FloatArray, frame_ids: tu
     """Frame Jacobians, drifts and placements (and M) over samples: one Python loop.
 
     Per sample: ``forwardKinematics(q, v, 0)`` (placements and the drift),
-    ``computeJointJacobians`` on those placements (all joint Jacobians at once), one
-    ``getFrameJacobian``, ``getFrameAcceleration`` and ``updateFramePlacement`` per frame
-    and, with ``with_mass``, ``crba`` (≈ half the loop's time) symmetrized from its upper
-    triangle. The result of the last two calls (without M) is memoized on the inputs'
-    bytes, so ``wrench`` after ``accel`` on the same state does not pay again.
+    ``computeJointJacobians`` on those placements (all joint Jacobians at once, kept as
+    ``J_world``), one ``getFrameJacobian``, ``getFrameAcceleration`` and
+    ``updateFramePlacement`` per frame and, with ``with_mass``, ``crba`` (≈ half the loop's
+    time) symmetrized from its upper triangle. The result of the last two calls (without M)
+    is memoized on the inputs' bits, so ``wrench`` after ``accel`` on the same state does
+    not pay again, nor ``locate`` for ``J_world``.
     """
-    key = _digest(q, v, extra=f"{id(est)}{frame_ids}")
-    memo = _MEMO.get(key)
-    if memo is not None and not with_mass:
-        return memo
+    q = np.asarray(q, dtype=float)
+    v = np.asarray(v, dtype=float)
+    if not with_mass:
+        for entry in _MEMO:
+            if (entry.est is est and entry.frame_ids == frame_ids
+                    and _bitwise_equal(entry.q, q) and _bitwise_equal(entry.v, v)):
+                return entry.terms
     model = est.model
     data = model.createData()
     n, nf, nv = q.shape[0], len(frame_ids), model.nv
     jacobian = np.empty((n, nf, 6, nv))
     drift = np.empty((n, nf, 6))
     T_world_frame = np.empty((n, nf, 4, 4))
+    J_world = np.empty((n, 6, nv))
     mass = np.empty((n, nv, nv)) if with_mass else None
     zero = np.zeros(nv)
     local = pin.ReferenceFrame.LOCAL
     for k in range(n):
         pin.forwardKinematics(model, data, q[k], v[k], zero)
         pin.computeJointJacobians(model, data)  # on the placements just computed
+        J_world[k] = data.J
         for i, fid in enumerate(frame_ids):
             jacobian[k, i] = pin.getFrameJacobian(model, data, fid, local)
             drift[k, i] = pin.getFrameAcceleration(model, data, fid, local).vector
@@ -429,11 +475,27 @@ def frame_terms(est: EstimatorModel, q: FloatArray, v: FloatArray, frame_ids: tu
     if mass is not None:  # mirror the upper triangle (DESIGN: M through one symmetrization)
         lower = np.tril_indices(nv, -1)
         mass[:, lower[0], lower[1]] = mass[:, lower[1], lower[0]]
-    terms = FrameTerms(frame_ids, jacobian, drift, R_world_frame, p_world_frame, mass)
+    terms = FrameTerms(frame_ids, jacobian, drift, R_world_frame, p_world_frame, mass, J_world)
     if len(_MEMO) >= _MEMO_SIZE:
-        _MEMO.pop(next(iter(_MEMO)))
-    _MEMO[key] = replace(terms, mass_matrix=None)  # M is large and only ``accel`` needs it
+        _MEMO.pop(0)
+    # M is large and only ``accel`` needs it; q and v are copied so that a caller mutating
+    # its arrays cannot make a stale hit
+    _MEMO.append(_MemoEntry(est, frame_ids, q.copy(), v.copy(), replace(terms, mass_matrix=None)))
     return terms
+
+
+def world_jacobian(robot: RobotModel, q: FloatArray) -> FloatArray | None:
+    """``data.J`` (N, 6, nv) of configurations ``q`` (N, nq) if a memoized ``frame_terms`` of
+    ``robot`` computed it on the same ``q`` (bit for bit), else None.
+
+    The estimator model differs from ``robot.model`` in inertias only, so its joint Jacobians
+    are those of the robot's model (the same operations on the same placements).
+    """
+    for entry in reversed(_MEMO):
+        if (entry.est.robot is robot and entry.terms.J_world is not None
+                and _bitwise_equal(entry.q, q)):
+            return entry.terms.J_world
+    return None
 
 
 def clear_memo() -> None:

@@ -264,19 +264,25 @@ def link_poses(robot: RobotModel, q: FloatArray, links: tuple[str, ...]
 def kinematics(robot: RobotModel, q: FloatArray, links: tuple[str, ...]) -> Kinematics:
     """Spatial Jacobians and link poses for every sample: one ``computeJointJacobians`` each.
 
-    ``q``: ``(N, nq)`` Pinocchio configurations. See ``Kinematics`` for the outputs.
+    ``q``: ``(N, nq)`` Pinocchio configurations. See ``Kinematics`` for the outputs. The
+    Jacobians are those ``accel`` and ``wrench`` computed on the same ``q`` in this process
+    when still memoized (``dynamics.world_jacobian``: the same numbers), else computed here.
     """
     import pinocchio as pin
+
+    from virtualskin.pipeline import dynamics as dyn
 
     q = np.asarray(q, dtype=float)
     if q.ndim != 2 or q.shape[1] != robot.nq:
         raise PipelineError(f"q must have shape (N, {robot.nq}), got {q.shape}")
-    model = robot.model
-    data = model.createData()
-    J_world = np.empty((len(q), 6, robot.nv))
-    for i in range(len(q)):
-        pin.computeJointJacobians(model, data, q[i])
-        J_world[i] = data.J
+    J_world = dyn.world_jacobian(robot, q)
+    if J_world is None:
+        model = robot.model
+        data = model.createData()
+        J_world = np.empty((len(q), 6, robot.nv))
+        for i in range(len(q)):
+            pin.computeJointJacobians(model, data, q[i])
+            J_world[i] = data.J
     R, p = link_poses(robot, q, links)
     return Kinematics(J_world, link_support(robot, links), R, p)
 
@@ -358,6 +364,38 @@ def _solve3(A: FloatArray, b: FloatArray) -> FloatArray:
                          (c20 * b0 + c21 * b1 + c22 * b2) / det], axis=-1)
 
 
+def _cross_force(force_world: FloatArray, x: FloatArray) -> FloatArray:
+    """``F × x`` ``(n, L, 3)`` for forces ``(n, 3)`` and vectors ``(n, L, 3)``: ``np.cross``'s
+    operations in its order (the same numbers), without broadcasting ``F`` to ``x``'s shape."""
+    F0, F1, F2 = (force_world[:, None, i] for i in range(3))
+    x0, x1, x2 = x[..., 0], x[..., 1], x[..., 2]
+    out = np.empty(np.broadcast_shapes(x.shape, (len(force_world), 1, 3)))
+    out[..., 0] = F1 * x2 - F2 * x1
+    out[..., 1] = F2 * x0 - F0 * x2
+    out[..., 2] = F0 * x1 - F1 * x0
+    return out
+
+
+def _normal_matrix(gram: FloatArray, force_world: FloatArray) -> FloatArray:
+    """``N = S(F)ᵀ G S(F)`` ``(n, L, 3, 3)`` for grams ``G (n, L, 3, 3)`` and forces ``F (n, 3)``.
+
+    Column j is ``−F × (G (F × e_j))``, written out entry by entry: ``F × e_j`` has one zero
+    entry, so ``G (F × e_j)`` is two products per row; the same operations, in the same
+    order, as ``np.cross`` of ``_matvec`` (the same numbers), without their temporaries.
+    """
+    F0, F1, F2 = (force_world[:, None, i] for i in range(3))
+    normal = np.empty(gram.shape)
+    G = [[gram[..., i, k] for k in range(3)] for i in range(3)]
+    # w_j = G (F × e_j), with F × e_0 = (0, F2, −F1), F × e_1 = (−F2, 0, F0), F × e_2 = (F1, −F0, 0)
+    for j, (a, ca, b, cb) in enumerate(((1, F2, 2, F1), (2, F0, 0, F2), (0, F1, 1, F0))):
+        w0, w1, w2 = (G[i][a] * ca - G[i][b] * cb for i in range(3))
+        # column j = −F × w (np.cross's order: a1 b2 − a2 b1, a2 b0 − a0 b2, a0 b1 − a1 b0)
+        normal[..., 0, j] = -(F1 * w2 - F2 * w1)
+        normal[..., 1, j] = -(F2 * w0 - F0 * w2)
+        normal[..., 2, j] = -(F0 * w1 - F1 * w0)
+    return normal
+
+
 def solve_lines(J_world: FloatArray, support: BoolArray, delta_E: FloatArray,
                 force_world: FloatArray) -> Lines:
     """Eq. (9) for every sample and link: the least-squares line of application points.
@@ -383,16 +421,13 @@ def solve_lines(J_world: FloatArray, support: BoolArray, delta_E: FloatArray,
     gram = np.swapaxes(outer @ mask_t, 1, 2).reshape(n, -1, 3, 3)
     g = np.swapaxes((J_ang * (dE - along)[:, None, :]) @ mask_t, 1, 2)  # (n, L, 3)
     # N = S(F)ᵀ G S(F), column j = −F × (G (F × e_j)), elementwise (no batched matmul)
-    columns = _skew(force_world)  # (n, 3, 3): column j is F × e_j
-    F_b = np.broadcast_to(force_world[:, None, :], g.shape)
-    normal = np.stack([-np.cross(F_b, _matvec(gram, np.broadcast_to(
-        columns[:, None, :, j], g.shape))) for j in range(3)], axis=-1)
-    rhs = np.cross(force_world[:, None, :], g)  # −S(F)ᵀ g = F × g
+    normal = _normal_matrix(gram, force_world)
+    rhs = _cross_force(force_world, g)  # −S(F)ᵀ g = F × g
     unit = force_world / np.linalg.norm(force_world, axis=1, keepdims=True)
     scale = np.trace(normal, axis1=-2, axis2=-1)[..., None, None]
-    normal = normal + scale * (unit[:, None, :, None] * unit[:, None, None, :])
+    normal += scale * (unit[:, None, :, None] * unit[:, None, None, :])
     x0 = _solve3(normal, rhs)
-    y = np.cross(force_world[:, None, :], x0)
+    y = _cross_force(force_world, x0)
     rho_squared = (r_squared + 2.0 * _dot(y, g) + _dot(y, _matvec(gram, y)))
     # (N + λ F̂F̂ᵀ)⁻¹ = N⁺ + F̂F̂ᵀ/λ: the pseudo-inverse's trace without a decomposition
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -408,7 +443,7 @@ def residual_moment(lines: Lines, force_world: FloatArray, x_world: FloatArray) 
     ``M = G⁻¹ g + F × x``.
     """
     free = _solve3(lines.gram, lines.g)
-    return np.asarray(free + np.cross(force_world[:, None, :], x_world))
+    return np.asarray(free + _cross_force(force_world, x_world))
 
 
 class EllipsoidStack(NamedTuple):
@@ -445,28 +480,38 @@ def nearest_on_ellipsoids(stack: EllipsoidStack, points_link: FloatArray,
     """
     y = stack.to_ellipsoid(points_link)
     shape = y.shape[:-1]
-    e2_all = np.broadcast_to(stack.semi_axes**2, y.shape).reshape(-1, 3)
-    ey_all = (stack.semi_axes * y).reshape(-1, 3)
-    scale_all = e2_all.max(axis=1)
+    # one contiguous row per axis (3, M): the Newton iterations run on 1-D arrays
+    e2_0, e2_1, e2_2 = np.broadcast_to(stack.semi_axes**2, y.shape).reshape(-1, 3).T.copy()
+    ey_0, ey_1, ey_2 = (stack.semi_axes * y).reshape(-1, 3).T.copy()
+    scale = np.maximum(np.maximum(e2_0, e2_1), e2_2)
     # start left of the root: f(t) ≥ Σ (e_i y_i)² / (t + e_max²)², so f(t0) ≥ 1 at
-    t_all = np.maximum(np.sqrt(_dot(ey_all, ey_all)) - scale_all, 0.0)
+    t_all = np.maximum(np.sqrt(ey_0 * ey_0 + ey_1 * ey_1 + ey_2 * ey_2) - scale, 0.0)
     active = np.arange(len(t_all))
-    for _ in range(iterations):  # Newton on the points that still move
-        t, e2, ey = t_all[active], e2_all[active], ey_all[active]
-        denom = t[:, None] + e2
-        ratio = ey / denom
-        ratio2 = ratio * ratio
-        f = ratio2[:, 0] + ratio2[:, 1] + ratio2[:, 2] - 1.0
-        per_axis = ratio2 / denom
-        slope = -2.0 * (per_axis[:, 0] + per_axis[:, 1] + per_axis[:, 2])
+    t = t_all.copy()
+    for _ in range(iterations):  # Newton on the points that still move, kept compacted
+        d_0, d_1, d_2 = t + e2_0, t + e2_1, t + e2_2
+        r_0, r_1, r_2 = ey_0 / d_0, ey_1 / d_1, ey_2 / d_2
+        r_0 *= r_0
+        r_1 *= r_1
+        r_2 *= r_2
+        f = r_0 + r_1 + r_2 - 1.0
+        slope = -2.0 * (r_0 / d_0 + r_1 / d_1 + r_2 / d_2)
         step = np.maximum(-f / slope, 0.0)
-        t_all[active] = t + step
-        active = active[step > 1e-12 * (t + scale_all[active])]
+        moving = step > 1e-12 * (t + scale)
+        t += step
+        if moving.all():
+            continue
+        t_all[active] = t
+        active, t = active[moving], t[moving]
         if not len(active):
             break
-    t = t_all.reshape(shape)
+        e2_0, e2_1, e2_2, ey_0, ey_1, ey_2, scale = (
+            x[moving] for x in (e2_0, e2_1, e2_2, ey_0, ey_1, ey_2, scale))
+    else:
+        t_all[active] = t
+    t_all = t_all.reshape(shape)
     e2 = stack.semi_axes**2
-    return stack.to_link(e2 * y / (t[..., None] + e2))
+    return stack.to_link(e2 * y / (t_all[..., None] + e2))
 
 
 def cross_ellipsoids(stack: EllipsoidStack, P0: FloatArray, direction: FloatArray,
@@ -494,14 +539,16 @@ def cross_ellipsoids(stack: EllipsoidStack, P0: FloatArray, direction: FloatArra
     on_line = P0 + s[..., None] * direction
     point = on_line.copy()
     gap = np.zeros(a.shape)
-    if not np.all(hit):
-        miss = ~hit
+    if not np.all(hit):  # the nearest surface point of the misses only, each on its link
+        miss = np.nonzero(~hit)
+        link = np.broadcast_to(np.arange(hit.shape[-1]), hit.shape)[miss]
+        missed = on_line[miss]
         surface = nearest_on_ellipsoids(
-            EllipsoidStack(stack.center, stack.rotation, stack.semi_axes),
-            np.where(miss[..., None], on_line, stack.center + stack.semi_axes * 2.0))
-        point = np.where(miss[..., None], surface, on_line)
-        offset = on_line - surface
-        gap = np.where(miss, np.sqrt(_dot(offset, offset)), 0.0)
+            EllipsoidStack(stack.center[link], stack.rotation[link], stack.semi_axes[link]),
+            missed)
+        point[miss] = surface
+        offset = missed - surface
+        gap[miss] = np.sqrt(_dot(offset, offset))
     return point, gap, hit
 
 
@@ -673,7 +720,10 @@ def locate_samples(kin: Kinematics, delta_E: FloatArray, force_world: FloatArray
     divide = np.concatenate([np.ones(3), scale])  # rows 0:3 are not used by the fit
     delta_w = delta_E / divide
     for count, start in enumerate(range(0, len(active), params.chunk)):
-        idx = active[start: start + params.chunk]
+        chosen = active[start: start + params.chunk]
+        # a contiguous run of samples (the usual case: a push) is a slice: views, no gathers
+        idx: slice | IntArray = (slice(int(chosen[0]), int(chosen[-1]) + 1)
+                                 if chosen[-1] - chosen[0] + 1 == len(chosen) else chosen)
         if progress is not None and count % 5 == 0 and len(active) > params.chunk:
             progress(f"  locate: {start}/{len(active)} samples")
         F = force_world[idx]

@@ -157,23 +157,31 @@ def link_evidence(e1: FloatArray, gap: FloatArray, geometry_sigma: FloatArray, d
 
 def viterbi_links(evidence: FloatArray, switch_penalty: float) -> IntArray:
     """The min-sum link path ``(n,)`` over per-sample evidence ``(n, L)`` [nats], each change
-    of link costing ``switch_penalty`` [nats]."""
+    of link costing ``switch_penalty`` [nats].
+
+    With a uniform switch cost the best predecessor of a switching link is the previous
+    sample's best link, so the forward pass keeps, per sample, that link and which links
+    switched: a handful of in-place numpy calls per sample, vectorized over links.
+    """
     n, n_links = evidence.shape
     if n == 0:
         return np.zeros(0, dtype=np.int64)
+    evidence = np.ascontiguousarray(evidence, dtype=float)
     value = evidence[0].copy()
-    came_from = np.empty((n, n_links), dtype=np.int64)
-    came_from[0] = np.arange(n_links)
-    stay = np.arange(n_links)
+    best = np.zeros(n, dtype=np.int64)  # best[i]: the best link at sample i − 1
+    switched = np.zeros((n, n_links), dtype=bool)  # switched[i, l]: l came from best[i]
+    threshold = np.empty(1)
     for i in range(1, n):
-        best = int(np.argmin(value))
-        switch = value[best] + switch_penalty < value
-        came_from[i] = np.where(switch, best, stay)
-        value = np.where(switch, value[best] + switch_penalty, value) + evidence[i]
+        k = int(value.argmin())
+        best[i] = k
+        threshold[0] = value[k] + switch_penalty
+        np.less(threshold, value, out=switched[i])
+        np.minimum(value, threshold, out=value)
+        np.add(value, evidence[i], out=value)
     path = np.empty(n, dtype=np.int64)
     path[-1] = int(np.argmin(value))
     for i in range(n - 1, 0, -1):
-        path[i - 1] = came_from[i, path[i]]
+        path[i - 1] = best[i] if switched[i, path[i]] else path[i]
     return path
 
 
