@@ -15,14 +15,32 @@ import click
               help="Samples re-solved by cvxpy + Clarabel (it is slow).")
 @click.option("--repeats", type=click.IntRange(min=1), default=3, show_default=True,
               help="Runs of each measurement; the best is kept.")
+@click.option("--simulate", "simulate_s", type=click.FloatRange(min=0), default=0.0,
+              help="Also time simulating this many seconds of a push at 1 kHz (real-time ratio).")
+@click.option("--convert", "convert_s", type=click.FloatRange(min=0), default=0.0,
+              help="Also time converting synthetic 1 kHz logs of S/2 and S seconds against a "
+                   "plain rosbags AnyReader loop (messages/s, peak memory).")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
-def bench_cmd(robot: str, samples: int, cvxpy_samples: int, repeats: int,
-              as_json: bool) -> None:
+def bench_cmd(robot: str, samples: int, cvxpy_samples: int, repeats: int, simulate_s: float,
+              convert_s: float, as_json: bool) -> None:
     """Time the default pipeline per sample against the floor and the cvxpy baseline."""
     from virtualskin.pipeline.bench_pipeline import run_bench
 
     result = run_bench(robot, samples, cvxpy_samples, repeats,
                        log=lambda line: click.echo(line, err=True))
+    extra: list[str] = []
+    if simulate_s > 0:
+        result["simulate"] = _simulate_bench(robot, simulate_s)
+        sim = result["simulate"]
+        extra.append(f"  simulate {sim['duration_s']:.0f} s at 1 kHz: wall {sim['wall_s']:.2f} s "
+                     f"(ratio {sim['wall_ratio']:.2f}), CPU {sim['cpu_s']:.2f} s "
+                     f"(ratio {sim['cpu_ratio']:.2f})")
+    if convert_s > 0:
+        from virtualskin.data.bench import convert_bench
+
+        report = convert_bench(convert_s, robot=robot)
+        result["convert"] = report.as_dict()
+        extra.extend(f"  {line}" for line in report.lines())
     if as_json:
         click.echo(json.dumps(result, indent=1))
         return
@@ -41,3 +59,22 @@ def bench_cmd(robot: str, samples: int, cvxpy_samples: int, repeats: int,
     click.echo(f"  {'accel numpy solve':20s} {result['accel_numpy_us_per_sample']:9.1f}")
     click.echo(f"  {'accel cvxpy solve':20s} {result['accel_cvxpy_us_per_sample']:9.1f}   "
                f"cvxpy / numpy = {result['cvxpy_over_numpy']:.0f}×")
+    for line in extra:
+        click.echo(line)
+
+
+def _simulate_bench(robot: str, seconds: float) -> dict[str, float]:
+    """Simulate a torso push for ``seconds`` at a 1 kHz log rate; wall and CPU time."""
+    import tempfile
+    from pathlib import Path
+
+    from virtualskin.data.sim import SimulationOptions, load_scenario, simulate
+    from virtualskin.models.robot import RobotModel
+
+    model = RobotModel.load(robot)
+    with tempfile.TemporaryDirectory() as tmp:
+        result = simulate(model, load_scenario("push"), Path(tmp) / "bench.mcap",
+                          SimulationOptions(duration=seconds, noise="realistic"))
+    return {"duration_s": result.duration, "wall_s": result.wall_time,
+            "cpu_s": result.cpu_time, "wall_ratio": result.wall_time / result.duration,
+            "cpu_ratio": result.cpu_time / result.duration}

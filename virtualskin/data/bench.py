@@ -145,7 +145,6 @@ def _child(kind: str, log: Path, output: Path | None, robot: str) -> RunFigures:
 
 
 def _run_child(spec: dict[str, Any]) -> RunFigures:
-    import resource
 
     import pandas as pd  # noqa: F401 - imported before the baseline measure
     import pyarrow.parquet  # noqa: F401
@@ -156,7 +155,7 @@ def _run_child(spec: dict[str, Any]) -> RunFigures:
     model = RobotModel.load(spec["robot"])
     from rosbags.highlevel import AnyReader  # noqa: F401
 
-    base_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    base_kb = _reset_peak_rss_kb()
     cpu_started = time.process_time()
     started = time.perf_counter()
     if spec["kind"] == "convert":
@@ -166,9 +165,40 @@ def _run_child(spec: dict[str, Any]) -> RunFigures:
         messages = anyreader_loop(Path(spec["log"]))
     elapsed = time.perf_counter() - started
     cpu = time.process_time() - cpu_started
-    peak_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    peak_kb = _peak_rss_kb()
     return RunFigures(messages, elapsed, cpu, messages / elapsed, messages / max(cpu, 1e-9),
                       (peak_kb - base_kb) / 1024)
+
+
+def _reset_peak_rss_kb() -> float:
+    """Reset the kernel's peak-RSS mark (Linux ``clear_refs`` 5) and return the RSS now [kB].
+
+    Without the reset, ``ru_maxrss`` keeps the peak of the imports, which hides a smaller
+    conversion entirely; elsewhere it falls back to ``ru_maxrss``.
+    """
+    import resource
+
+    try:
+        Path("/proc/self/clear_refs").write_text("5")
+        return _status_kb("VmRSS")
+    except OSError:
+        return float(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+
+
+def _peak_rss_kb() -> float:
+    import resource
+
+    try:
+        return _status_kb("VmHWM")
+    except OSError:
+        return float(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+
+
+def _status_kb(field: str) -> float:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith(field + ":"):
+            return float(line.split()[1])
+    raise OSError(f"no {field} in /proc/self/status")
 
 
 def anyreader_loop(path: Path) -> int:
