@@ -228,15 +228,26 @@ def _dynamic_motion() -> Motion:
 
 
 def _backpack_motion() -> Motion:
-    """The exciting whole-body motion of ``backpack`` (docs/simulate.md): incommensurate
-    periods so that the torso's linear and angular accelerations span every axis."""
+    """The exciting whole-body motion of ``backpack`` (docs/simulate.md): a multi-sine
+    (Fourier-series) excitation in the manner of Swevers et al. (1997). Each torso axis sums
+    two sinusoids of incommensurate periods, the pelvis moves up and down for the mass and
+    CoM, and the arms move on their own periods, so that the torso's linear and angular
+    accelerations span every axis. Slow on purpose (torso periods ≥ 2.1 s): the kinematic
+    accelerations of ``vskin identify`` come from a 0.1 s Savitzky–Golay derivative whose
+    relative attenuation, about 2.5e-4 s² × ω², times the upper body's own inertia
+    (≈ 1 kg·m²), is read as payload inertia, so faster torso motion biases it. Peak waist
+    angles stay below 25° (limits ±30° in roll and pitch) and the CoM over the feet."""
+    deg = math.radians
     return Motion(channels=(
         Channel("pelvis_z", amplitude=0.04, period=3.1, phase=math.pi / 2, offset=-0.04),
-        Channel("pelvis_yaw", amplitude=math.radians(15.0), period=4.3),
-        Channel("pelvis_roll", amplitude=math.radians(3.0), period=2.9),
-        Channel("torso_yaw", amplitude=math.radians(25.0), period=3.7),
-        Channel("torso_pitch", amplitude=math.radians(10.0), period=2.3),
-        Channel("torso_roll", amplitude=math.radians(8.0), period=1.9, phase=1.0),
+        Channel("pelvis_yaw", amplitude=deg(15.0), period=4.3),
+        Channel("pelvis_roll", amplitude=deg(3.0), period=2.9),
+        Channel("torso_yaw", amplitude=deg(30.0), period=4.1),
+        Channel("torso_yaw", amplitude=deg(15.0), period=2.5, phase=0.7),
+        Channel("torso_pitch", amplitude=deg(14.0), period=3.7),
+        Channel("torso_pitch", amplitude=deg(7.0), period=2.1, phase=1.9),
+        Channel("torso_roll", amplitude=deg(15.0), period=3.3, phase=1.0),
+        Channel("torso_roll", amplitude=deg(7.0), period=2.3, phase=2.6),
         Channel("left_shoulder_pitch_joint", amplitude=0.5, period=1.7),
         Channel("right_shoulder_pitch_joint", amplitude=0.5, period=2.1, phase=2.0),
         Channel("left_elbow_joint", amplitude=0.3, period=1.3),
@@ -281,7 +292,7 @@ def _builtin(name: str) -> Scenario:
                                     "forces (paper Figs. 6-7)")
     if name == "backpack":
         return Scenario("backpack", motion=_backpack_motion(), payload=BACKPACK_DEFAULT,
-                        duration=20.0,
+                        duration=40.0,
                         description="3 kg payload on the torso during an exciting motion")
     raise SimulationError(f"unknown scenario '{name}'; scenarios: " + ", ".join(BUILTINS)
                           + ", or a path to a .toml file")
