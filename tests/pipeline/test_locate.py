@@ -183,8 +183,9 @@ def test_closed_form_equals_brute_force_search(g1):
     delta_E = np.array([r[2] for r in rows])
     delta_E[:, 6:] += rng.normal(scale=0.3, size=delta_E[:, 6:].shape)
     force = np.array([r[3] for r in rows])
-    result = loc.run_locate(g1, q, delta_E, force, loc.LocateParams())
-    pull = loc.run_locate(g1, q, delta_E, force, loc.LocateParams(contact="pull"))
+    # the paper's line (Eq. (9), F known) is what the brute force searches
+    result = loc.run_locate(g1, q, delta_E, force, loc.LocateParams(line="paper"))
+    pull = loc.run_locate(g1, q, delta_E, force, loc.LocateParams(line="paper", contact="pull"))
     kin = loc.kinematics(g1, q, result.links)
     lines = loc.solve_lines(kin.J_world, kin.support, delta_E, force)
     grid = np.meshgrid(np.linspace(0.01, np.pi - 0.01, 60), np.linspace(0, 2 * np.pi, 120))
@@ -361,3 +362,26 @@ def test_line_spread_predicts_the_scatter_of_noisy_lines(g1):
         across = x - np.outer(x @ unit, unit)
         empirical = np.sqrt(np.sum(np.var(across, axis=0)) / 2.0)
         assert sigma * lines.spread[0, 0] == pytest.approx(empirical, rel=0.05)
+
+
+def test_wrench_fit_spread_and_unbiased_force(g1):
+    """``line="wrench"``: with noise on every row (force rows too) the per-link fit's line
+    scatters as ``Wrenches.spread`` predicts, and an error in the force rows does not move the
+    true link's line (the force is fitted, not taken as known)."""
+    rows = _synthetic(g1, 1, seed=3)
+    rng = np.random.default_rng(0)
+    for link, q, delta_E, force, *_ in (rows[2], rows[20]):
+        n, sigma = 2000, 0.1
+        noisy = np.tile(delta_E, (n, 1)) + rng.normal(scale=sigma, size=(n, g1.nv))
+        kin = loc.kinematics(g1, np.tile(q, (n, 1)), (link,))
+        fit = loc.solve_wrenches(kin.J_world, kin.support, noisy, reference=kin.p_world_link)
+        unit = force / np.linalg.norm(force)
+        x = fit.x0[:, 0]
+        across = x - np.outer(x @ unit, unit)
+        empirical = np.sqrt(np.sum(np.var(across, axis=0)) / 2.0)
+        assert sigma * np.median(fit.spread[:, 0]) == pytest.approx(empirical, rel=0.1)
+        about_origin = loc.solve_wrenches(kin.J_world, kin.support, noisy)
+        assert np.allclose(about_origin.e1, fit.e1)  # the residual does not depend on it
+        exact = loc.solve_wrenches(kin.J_world[:1], kin.support, delta_E[None])
+        assert np.allclose(exact.force[0, 0], force, atol=1e-8)
+        assert exact.e1[0, 0] < 1e-6 and abs(exact.couple[0, 0]) < 1e-8

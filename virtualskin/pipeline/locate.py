@@ -22,6 +22,16 @@ lives) and intersects it with:
   as above, the mesh vertex nearest to it as the reported point, and that vertex's distance
   to the line as the gap [m].
 
+**Two fits of the line** (``LocateParams.line``). ``"paper"`` is Eq. (9) as above: ``F``
+taken from the wrench stage as exact, the line fitted to rows 3:nv. ``"wrench"`` (default)
+is the fair per-link fit (``solve_wrenches``): each link's own 6-D wrench ``w = (F, m)``
+fitted to ``δE ≈ J_linkᵀ w`` over all nv rows, weighted by their quiet-period noise
+(``row_scales_all``), the line ``x0 = F × m/|F|²`` along that link's ``F``, and ``e1`` the
+residual of a pure force to first order (the wrench residual plus the cost of removing the
+couple along ``F``): every hypothesis has the same degrees of freedom and fits its own
+force, instead of having the wrench stage's force error charged to its torque rows as in
+Eq. (9) — an error that, near a joint shared by parent and child, picks the wrong one.
+
 Which crossing: ``contact="push"`` (default) takes the crossing where the force *enters*
 the surface (moving along ``F`` from there goes into the body: a push); ``"pull"`` the
 one where it leaves (the force points out of the body: a pull, e.g. a rope).
@@ -67,12 +77,13 @@ if TYPE_CHECKING:
     from virtualskin.models.geometry import Ellipsoid, LinkGeometry
     from virtualskin.models.robot import RobotModel
 
-VERSION = "4"
+VERSION = "5"
 """Code version of the stage: bump when its output changes for the same inputs."""
 
 CONTACT_CHOICES = ("push", "pull")
 GEOMETRY_CHOICES = ("ellipsoid", "mesh")
 WEIGHT_CHOICES = ("noise", "uniform")
+LINE_CHOICES = ("wrench", "paper")
 MIN_QUIET_SAMPLES = 20
 """Fewer quiet samples than this and ``row_scales`` falls back to uniform weights."""
 
@@ -93,9 +104,13 @@ class LocateParams:
     estimated from the quiet samples, see ``row_scales``) or ``"uniform"`` (the paper).
     ``quiet_force_n``: [N] samples with |F| below this are the quiet ones.
     ``weight_floor``: a row's noise is taken as at least this share of the median row's.
+    ``line``: ``"wrench"`` (default: each link's 6-D wrench fitted to all nv rows, the line
+    from it, see ``solve_wrenches``) or ``"paper"`` (Eq. (9): the line fitted to rows 3:nv
+    with the force taken as known, ``solve_lines``).
     ``chunk``: samples processed at once (memory ∝ chunk · links · nv).
     """
 
+    line: str = "wrench"
     contact: str = "push"
     geometry: str = "ellipsoid"
     links: tuple[str, ...] = ()
@@ -109,6 +124,9 @@ class LocateParams:
         if self.contact not in CONTACT_CHOICES:
             raise PipelineError(f"contact '{self.contact}' is not one of: "
                                 + ", ".join(CONTACT_CHOICES))
+        if self.line not in LINE_CHOICES:
+            raise PipelineError(f"locate line '{self.line}' is not one of: "
+                                + ", ".join(LINE_CHOICES))
         if self.geometry not in GEOMETRY_CHOICES:
             raise PipelineError(f"geometry '{self.geometry}' is not one of: "
                                 + ", ".join(GEOMETRY_CHOICES))
@@ -172,7 +190,9 @@ class LocateResult:
     margin: FloatArray = field(repr=False)
     dof: int = 0
     row_scale: FloatArray = field(default_factory=lambda: np.ones(0))
-    """``(nv − 3,)`` relative noise of each residual row (RMS 1), see ``row_scales``."""
+    """Relative noise of each residual row: ``(nv − 3,)`` (rows 3:nv, RMS 1, ``row_scales``)
+    for ``line="paper"``, ``(nv,)`` (all rows, rows 3:nv RMS 1, ``row_scales_all``) for
+    ``line="wrench"``."""
     spread: FloatArray = field(default_factory=lambda: np.ones((0, 0)))
     """``(N, L)`` [m per N·m] standard deviation of each line's position per unit of torque
     noise (``Lines.spread``): ``track`` widens the gap's tolerance by ``σ · spread``."""
@@ -376,6 +396,11 @@ def _cross_force(force_world: FloatArray, x: FloatArray) -> FloatArray:
     return out
 
 
+def _cross_force_link(force: FloatArray, x: FloatArray) -> FloatArray:
+    """``F × x`` ``(n, L, 3)`` for per-link forces and vectors, both ``(n, L, 3)``."""
+    return np.asarray(np.cross(force, x))
+
+
 def _normal_matrix(gram: FloatArray, force_world: FloatArray) -> FloatArray:
     """``N = S(F)ᵀ G S(F)`` ``(n, L, 3, 3)`` for grams ``G (n, L, 3, 3)`` and forces ``F (n, 3)``.
 
@@ -444,6 +469,172 @@ def residual_moment(lines: Lines, force_world: FloatArray, x_world: FloatArray) 
     """
     free = _solve3(lines.gram, lines.g)
     return np.asarray(free + _cross_force(force_world, x_world))
+
+
+class Wrenches(NamedTuple):
+    """Each link's least-squares wrench for n samples and L links (``solve_wrenches``).
+
+    ``force (n, L, 3)`` [N] and ``moment (n, L, 3)`` [N·m, about the reference point, the world
+    origin by default]: the wrench ``w`` minimizing ``|δE − J_linkᵀ w|`` over all nv (weighted)
+    rows. ``x0 (n, L, 3)`` [m]: the point of its line of action nearest the reference point,
+    relative to it, ``F × m / |F|²`` (⊥ F).
+    ``e1 (n, L)`` [N·m]: the residual of a *pure force* on that link, to first order: the
+    wrench fit's ``|ρ|²`` plus the cost of removing the couple along F (``couple``),
+    ``c² / (∇cᵀ G⁻¹ ∇c)`` with ``c = F·m/|F|`` (the Gauss–Newton step of the constrained fit).
+    ``couple (n, L)`` [N·m]: ``F·m/|F|``, the pure couple along F (0 for a single force).
+    ``spread (n, L)`` [m per N·m]: ``√(tr(C⊥)/2)`` with ``C⊥`` the covariance, per unit of
+    (weighted) row noise, of ``x0`` across F (first order in ``w``, ``G⁻¹`` its covariance).
+    """
+
+    force: FloatArray
+    moment: FloatArray
+    x0: FloatArray
+    e1: FloatArray
+    couple: FloatArray
+    spread: FloatArray
+
+
+def solve_wrenches(J_world: FloatArray, support: BoolArray, delta_E: FloatArray,
+                   reference: FloatArray | None = None) -> Wrenches:
+    """The fair per-link fit: for every sample and link, the wrench ``w = (F, m)`` [N, N·m at
+    the world origin] that best explains ``δE ≈ J_linkᵀ w`` over **all** nv rows.
+
+    ``J_world (n, 6, nv)`` and ``delta_E (n, nv)``, both already divided by the rows' noise
+    scales (``row_scales_all``); ``support (L, nv)``. Every link hypothesis has the same six
+    parameters (the floating base makes ``J_link`` full rank), so its residual has the same
+    degrees of freedom (nv − 6, nv − 5 with the couple term), and the force error is fitted
+    by each hypothesis instead of being charged, unevenly, to the joint rows as in Eq. (9)
+    with the force taken as exact. ``G = J_link J_linkᵀ`` (6×6), ``w = G⁻¹ J_link δE``,
+    ``ρ = δE − J_linkᵀ w``. ``reference (n, L, 3)`` [m, world]: a point per link (its frame's
+    origin) about which ``moment`` and ``x0`` are expressed (``x0`` then relative to it) and
+    the line's position uncertainty ``spread`` is evaluated — near the link, where the line
+    meets the surface, not at the world origin a metre away (the direction's uncertainty
+    moves the line more the farther from the point it is evaluated at). None: the origin.
+    """
+    n = len(delta_E)
+    mask_t = support.astype(float).T  # (nv, L)
+    upper = [(i, j) for i in range(6) for j in range(i, 6)]
+    outer = np.empty((n, 21, J_world.shape[2]))  # J_i J_j, i ≤ j, by slices (no gathers)
+    row = 0
+    for i in range(6):
+        np.multiply(J_world[:, i: i + 1, :], J_world[:, i:, :], out=outer[:, row: row + 6 - i])
+        row += 6 - i
+    entries = np.ascontiguousarray(np.moveaxis(outer @ mask_t, 1, 0))  # (21, n, L)
+    G = {pair: entries[k] for k, pair in enumerate(upper)}
+    b = np.ascontiguousarray(np.moveaxis((J_world * delta_E[:, None, :]) @ mask_t, 1, 0))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        factor, inv_diag = _cholesky6(G)
+        z_b = _forward6(factor, inv_diag, list(b))
+        w = np.stack(_backward6(factor, inv_diag, z_b), axis=-1)  # (n, L, 6)
+    # |ρ|² = |δE|² − bᵀG⁻¹b (cancels to ~1e-13 |δE|²: e1 ~ 1e-7 N·m on exact data)
+    rho_squared = np.sum(delta_E * delta_E, axis=1)[:, None] - sum(v * v for v in z_b)
+    force, moment = w[..., 0:3], w[..., 3:6]
+    f2 = _dot(force, force)
+    norm = np.sqrt(f2)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        unit = force / norm[..., None]
+        # the couple along F and the first-order cost of forcing it to zero:
+        # c = F·m/|F|, ∇c = ((m − (m·F̂)F̂)/|F|, F̂), var(c) = ∇cᵀ G⁻¹ ∇c = |L⁻¹ ∇c|², with m
+        # about the world origin (G⁻¹ is the covariance of w there; c itself is invariant)
+        couple = _dot(force, moment) / norm
+        m_across = (moment - _dot(moment, unit)[..., None] * unit) / norm[..., None]
+        z = _forward6(factor, inv_diag, [*np.moveaxis(m_across, -1, 0),
+                                         *np.moveaxis(unit, -1, 0)])
+        extra = couple**2 / sum(v * v for v in z)
+        if reference is not None:  # the moment about each link's reference point
+            moment = moment - _cross(reference, force)
+        x0 = _cross(force, moment) / f2[..., None]
+        # x0 = F × m / |F|²: dx0 = (−S(m) dF + S(F) dm)/|F|² − 2 x0 (F·dF)/|F|², across F;
+        # tr(C⊥) = Σ over its 3 rows r of |L⁻¹ r|²
+        # about a reference c (m_c = m − c × F, dm_c = dm − S(c) dF, S(F) S(c) = c Fᵀ − (F·c) I):
+        # ∂x0/∂F = (−S(m) − (2 x0 + c) Fᵀ + (F·c) I)/|F|², ∂x0/∂m = S(F)/|F|² (already ⊥ F);
+        # entry by entry over (n, L) arrays (no stacks of tiny matrix products)
+        # the part along F̂ is known (x0 ⊥ F, so F̂·dx0 = −x0·dF/|F|): the rows across F of
+        # |F|² ∂x0/∂F are D_ij = −(2 x0 + c)_i F_j + F_i x0_j − S(m)_ij + δ_ij F·c; the
+        # 1/|F|² factor is taken out of the trace
+        Fc = [np.ascontiguousarray(force[..., i]) for i in range(3)]
+        mc = [np.ascontiguousarray(moment[..., i]) for i in range(3)]
+        xc = [np.ascontiguousarray(x0[..., i]) for i in range(3)]
+        lever = [2.0 * xc[i] for i in range(3)]
+        along_c = None
+        if reference is not None:
+            lever = [lever[i] + reference[..., i] for i in range(3)]
+            along_c = _dot(force, reference)
+        zero = np.zeros(norm.shape)
+        S_m = ((zero, -mc[2], mc[1]), (mc[2], zero, -mc[0]), (-mc[1], mc[0], zero))
+        S_F = ((zero, -Fc[2], Fc[1]), (Fc[2], zero, -Fc[0]), (-Fc[1], Fc[0], zero))
+        covariance_trace = np.zeros(norm.shape)
+        for i in range(3):
+            entries_i: list[FloatArray] = []
+            for j in range(3):
+                entry = Fc[i] * xc[j] - lever[i] * Fc[j]
+                if i != j:
+                    entry -= S_m[i][j]
+                elif along_c is not None:
+                    entry += along_c
+                entries_i.append(entry)
+            entries_i += [S_F[i][j] for j in range(3)]
+            for v in _forward6(factor, inv_diag, entries_i):
+                covariance_trace += v * v
+        covariance_trace /= f2 * f2
+    e1 = np.sqrt(np.maximum(rho_squared + np.nan_to_num(extra, nan=0.0), 0.0))
+    spread = np.sqrt(np.maximum(covariance_trace, 0.0) / 2.0)
+    return Wrenches(force, moment, x0, e1, couple, spread)
+
+
+def _cholesky6(G: dict[tuple[int, int], FloatArray]
+               ) -> tuple[list[list[FloatArray]], list[FloatArray]]:
+    """Cholesky factors ``L`` of stacks of symmetric positive definite 6×6 matrices, one array
+    per entry (``G[(i, j)]``, i ≤ j, each of any one shape): elementwise numpy, several times
+    faster than batched LAPACK for hundreds of thousands of tiny systems. Returns ``L[i][j]``
+    (j ≤ i) and ``1 / L[i][i]``. Singular or indefinite: NaN."""
+    factor: list[list[FloatArray]] = [[] for _ in range(6)]
+    inv_diag: list[FloatArray] = []
+    for j in range(6):  # in place: the (samples × links) temporaries are what costs
+        pivot = G[(j, j)].copy()
+        for k in range(j):
+            pivot -= factor[j][k] * factor[j][k]
+        np.sqrt(pivot, out=pivot)
+        inv_diag.append(1.0 / pivot)
+        for i in range(j + 1, 6):
+            entry = G[(j, i)].copy()
+            for k in range(j):
+                entry -= factor[i][k] * factor[j][k]
+            entry *= inv_diag[j]
+            factor[i].append(entry)
+        factor[j].append(pivot)
+    return factor, inv_diag
+
+
+def _forward6(factor: list[list[FloatArray]], inv_diag: list[FloatArray],
+              v: list[FloatArray]) -> list[FloatArray]:
+    """``L⁻¹ v`` for the factors of ``_cholesky6`` (v: six arrays)."""
+    z: list[FloatArray] = []
+    for i in range(6):
+        value = v[i] * inv_diag[i] if i == 0 else v[i] - factor[i][0] * z[0]
+        for k in range(1, i):
+            value -= factor[i][k] * z[k]
+        if i:
+            value *= inv_diag[i]
+        z.append(value)
+    return z
+
+
+def _backward6(factor: list[list[FloatArray]], inv_diag: list[FloatArray],
+               z: list[FloatArray]) -> list[FloatArray]:
+    """``L⁻ᵀ z`` for the factors of ``_cholesky6`` (z: six arrays)."""
+    x: list[FloatArray] = [np.zeros(())] * 6
+    for i in range(5, -1, -1):
+        value = z[i].copy()
+        for k in range(i + 1, 6):
+            value -= factor[k][i] * x[k]
+        value *= inv_diag[i]
+        x[i] = value
+    return x
+
+
+def _cross(a: FloatArray, b: FloatArray) -> FloatArray:
+    return np.asarray(np.cross(a, b))
 
 
 class EllipsoidStack(NamedTuple):
@@ -681,6 +872,22 @@ def row_scales(delta_E: FloatArray, force_world: FloatArray, params: LocateParam
     return np.asarray(sigma / np.sqrt(np.mean(sigma**2)))
 
 
+def row_scales_all(delta_E: FloatArray, force_world: FloatArray, params: LocateParams
+                   ) -> FloatArray:
+    """Relative noise ``(nv,)`` of all residual rows, for ``line="wrench"``: ``row_scales``'
+    rule on every row (the force rows 0:3, in N, too), normalized so that rows 3:nv have
+    RMS 1 (``e1`` stays in N·m); floored at ``weight_floor`` × the median torque row's.
+    Ones where ``row_scales`` falls back to uniform weights."""
+    uniform = np.ones(delta_E.shape[1])
+    if np.all(row_scales(delta_E, force_world, params) == 1.0):
+        return uniform
+    magnitude = np.linalg.norm(force_world, axis=1)
+    quiet = (magnitude < params.quiet_force_n) & np.all(np.isfinite(delta_E), axis=1)
+    sigma = delta_E[quiet].std(axis=0)
+    sigma = np.maximum(sigma, params.weight_floor * float(np.median(sigma[3:])))
+    return np.asarray(sigma / np.sqrt(np.mean(sigma[3:] ** 2)))
+
+
 def locate_samples(kin: Kinematics, delta_E: FloatArray, force_world: FloatArray,
                    geometries: list[LinkGeometry], params: LocateParams,
                    links: tuple[str, ...], progress: Callable[[str], None] | None = None
@@ -716,8 +923,13 @@ def locate_samples(kin: Kinematics, delta_E: FloatArray, force_world: FloatArray
     trees = ([_vertex_tree(g) for g in geometries] if params.geometry == "mesh"
              else [None] * n_links)
     stack = EllipsoidStack.of([g.ellipsoid for g in geometries])
-    scale = row_scales(delta_E, force_world, params)
-    divide = np.concatenate([np.ones(3), scale])  # rows 0:3 are not used by the fit
+    wrench = params.line == "wrench"
+    if wrench:
+        scale = row_scales_all(delta_E, force_world, params)
+        divide = scale
+    else:
+        scale = row_scales(delta_E, force_world, params)
+        divide = np.concatenate([np.ones(3), scale])  # rows 0:3 are not used by the fit
     delta_w = delta_E / divide
     for count, start in enumerate(range(0, len(active), params.chunk)):
         chosen = active[start: start + params.chunk]
@@ -728,13 +940,20 @@ def locate_samples(kin: Kinematics, delta_E: FloatArray, force_world: FloatArray
             progress(f"  locate: {start}/{len(active)} samples")
         F = force_world[idx]
         J = kin.J_world[idx] / divide  # row weights: column k of J is row k of Jᵀ
-        lines = solve_lines(J, kin.support, delta_w[idx], F)
-        unit = F / magnitude[idx, None]
         R = kin.R_world_link[idx]  # (m, L, 3, 3)
         p = kin.p_world_link[idx]
-        P0 = _matvec_t(R, lines.x0 - p)
-        d_link = _matvec_t(R, np.broadcast_to(unit[:, None, :], P0.shape))
-        e1_line = lines.e1
+        if wrench:
+            fit = solve_wrenches(J, kin.support, delta_w[idx], reference=p)
+            F_link = fit.force  # each link's own force (m, L, 3)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                unit_link = F_link / np.sqrt(_dot(F_link, F_link))[..., None]
+            x0, e1_line, line_spread = fit.x0 + p, fit.e1, fit.spread
+        else:
+            lines = solve_lines(J, kin.support, delta_w[idx], F)
+            unit_link = np.broadcast_to((F / magnitude[idx, None])[:, None, :], lines.x0.shape)
+            x0, e1_line, line_spread = lines.x0, lines.e1, lines.spread
+        P0 = _matvec_t(R, x0 - p)
+        d_link = _matvec_t(R, unit_link)
         q_link = np.empty_like(P0)
         gaps = np.empty(e1_line.shape)
         hits = np.empty(e1_line.shape, dtype=bool)
@@ -745,7 +964,10 @@ def locate_samples(kin: Kinematics, delta_E: FloatArray, force_world: FloatArray
                 q_link[:, k], gaps[:, k], hits[:, k] = cross_mesh(
                     geometries[k], P0[:, k], d_link[:, k], params.contact, trees[k])
         q_world = p + _matvec(R, q_link)
-        moment = residual_moment(lines, F, q_world)
+        if wrench:  # the fitted wrench's couple about the reported point
+            moment = fit.moment + _cross_force_link(F_link, q_world - p)
+        else:
+            moment = residual_moment(lines, F, q_world)
         cost[idx] = np.sqrt((e1_line / magnitude[idx, None]) ** 2 + gaps**2)
         e1[idx] = e1_line
         gap[idx] = gaps
@@ -753,7 +975,7 @@ def locate_samples(kin: Kinematics, delta_E: FloatArray, force_world: FloatArray
         point_link[idx] = q_link
         point_world[idx] = q_world
         moment_world[idx] = moment
-        spread[idx] = lines.spread
+        spread[idx] = line_spread
     best, runner, margin = _rank(cost)
     return LocateResult(tuple(links), cost, e1, gap, hit, point_link, point_world, moment_world,
                         best, runner, margin, dof=nv - 5, row_scale=scale, spread=spread,
