@@ -154,7 +154,7 @@ def test_fit_warnings():
     n = 100
     table = pd.DataFrame({"t": np.arange(n) * 0.01, "fx": 20.0, "fy": 0.0, "fz": 0.0,
                           "mx": 0.0, "my": 0.0, "mz": 0.0, "contact": True, "link": "a",
-                          "margin": 0.05, "runner_up": "b"})
+                          "margin": 0.05, "link_raw": "a", "runner_up": "b"})
     events = pd.DataFrame({"start": [0.0], "end": [0.99], "link": ["a"]})
     assert fit_warnings(table, events) == []
     table["mz"] = 2.0  # 10 cm × |F|
@@ -163,3 +163,9 @@ def test_fit_warnings():
     table["margin"] = 0.001
     warning = fit_warnings(table, events)[0]
     assert "ambiguous" in warning and "'b'" in warning
+    # where another link wins the sample, its runner-up is the event's own link: the rival
+    # named is the winner, never the event's link itself
+    table["link_raw"] = "c"
+    table["runner_up"] = "a"
+    warning = fit_warnings(table, events)[0]
+    assert "to 'c'" in warning and "to 'a'" not in warning

@@ -223,8 +223,15 @@ def fit_warnings(table: pd.DataFrame, events: pd.DataFrame) -> list[str]:
         inside = (t >= event.start) & (t <= event.end)
         margin = table["margin"].to_numpy()[inside]
         if np.isfinite(margin).any() and float(np.nanmedian(margin)) < AMBIGUOUS_MARGIN_M:
-            runner = table["runner_up"].to_numpy()[inside]
-            values, counts = np.unique(runner.astype(str), return_counts=True)
+            # the rival of the event's link: the raw winner where it is another link, else
+            # the runner-up (a sample's runner-up can be the tracked link itself)
+            raw = table["link_raw"].to_numpy()[inside].astype(str)
+            runner = table["runner_up"].to_numpy()[inside].astype(str)
+            rival = np.where(raw != event.link, raw, runner)
+            rival = rival[rival != event.link]
+            if rival.size == 0:
+                continue
+            values, counts = np.unique(rival, return_counts=True)
             out.append(f"event {event.start:.2f}–{event.end:.2f} s on '{event.link}' is "
                        f"ambiguous: median margin {np.nanmedian(margin) * 1000:.1f} mm to "
                        f"'{values[np.argmax(counts)]}' (degenerate line of action?)")
