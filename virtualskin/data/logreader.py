@@ -605,7 +605,45 @@ def _open_bag(path: Path, salvage: bool) -> _Backend:
     return _BagIndexedBackend(reader)
 
 
-class _BagIndexedBackend(_Backend):
+class _RosbagsBackend(_Backend):
+    """What the rosbags-backed readers share: progress, the message loop, closing.
+
+    Subclasses set ``reader``, ``topics``, ``_total`` and say which errors mean damage
+    (``_damage_errors``) and how to phrase them (``_damaged``).
+    """
+
+    reader: Any
+    _total: int
+    _done: int
+
+    def _damage_errors(self) -> tuple[type[BaseException], ...]:
+        raise NotImplementedError
+
+    def _damaged(self, err: BaseException) -> str:
+        raise NotImplementedError
+
+    def progress(self) -> float:
+        return min(1.0, self._done / self._total)
+
+    def messages(self, wanted: set[str] | None) -> Iterator[RawMessage]:
+        connections = [c for c in self.reader.connections
+                       if wanted is None or c.topic in wanted]
+        self._done = 0
+        if not connections:
+            return
+        try:
+            for connection, timestamp, data in self.reader.messages(connections):
+                self._done += 1
+                yield RawMessage(connection.topic, connection.msgtype, timestamp, data,
+                                 self.topics[connection.topic].encoding)
+        except self._damage_errors() as err:
+            raise DataError(self._damaged(err)) from err
+
+    def close(self) -> None:
+        self.reader.close()
+
+
+class _BagIndexedBackend(_RosbagsBackend):
     """An intact, indexed ROS 1 bag through rosbags (messages in log-time order)."""
 
     def __init__(self, reader: Any) -> None:
@@ -618,26 +656,13 @@ class _BagIndexedBackend(_Backend):
             self.topics[topic] = TopicInfo(topic, info.msgtype or "", "ros1", info.msgcount,
                                            ("msg", info.msgdef.data))
 
-    def progress(self) -> float:
-        return min(1.0, self._done / self._total)
-
-    def messages(self, wanted: set[str] | None) -> Iterator[RawMessage]:
+    def _damage_errors(self) -> tuple[type[BaseException], ...]:
         from rosbags.rosbag1 import ReaderError
 
-        connections = [c for c in self.reader.connections
-                       if wanted is None or c.topic in wanted]
-        self._done = 0
-        if not connections:
-            return
-        try:
-            for connection, timestamp, data in self.reader.messages(connections):
-                self._done += 1
-                yield RawMessage(connection.topic, connection.msgtype, timestamp, data, "ros1")
-        except (ReaderError, struct.error, AssertionError) as err:
-            raise DataError(f"{self.reader.path}: bag data is damaged: {err}") from err
+        return (ReaderError, struct.error, AssertionError)
 
-    def close(self) -> None:
-        self.reader.close()
+    def _damaged(self, err: BaseException) -> str:
+        return f"{self.reader.path}: bag data is damaged: {err}"
 
 
 _BAG_OP_MSGDATA, _BAG_OP_BAGHEADER, _BAG_OP_CHUNK, _BAG_OP_CONNECTION = 2, 3, 5, 7
@@ -832,7 +857,7 @@ def _open_rosbag2(path: Path, salvage: bool) -> _Backend:
     return _Rosbag2Backend(path)
 
 
-class _Rosbag2Backend(_Backend):
+class _Rosbag2Backend(_RosbagsBackend):
     """A ROS 2 bag through rosbags (sqlite3 storage, compressed bags)."""
 
     def __init__(self, path: Path) -> None:
@@ -857,27 +882,13 @@ class _Rosbag2Backend(_Backend):
             self.topics[connection.topic] = TopicInfo(connection.topic, connection.msgtype,
                                                       encoding, count, definition)
 
-    def progress(self) -> float:
-        return min(1.0, self._done / self._total)
-
-    def messages(self, wanted: set[str] | None) -> Iterator[RawMessage]:
+    def _damage_errors(self) -> tuple[type[BaseException], ...]:
         from rosbags.rosbag2 import ReaderError
 
-        connections = [c for c in self.reader.connections
-                       if wanted is None or c.topic in wanted]
-        self._done = 0
-        if not connections:
-            return
-        try:
-            for connection, timestamp, data in self.reader.messages(connections):
-                self._done += 1
-                yield RawMessage(connection.topic, connection.msgtype, timestamp, data,
-                                 self.topics[connection.topic].encoding)
-        except (ReaderError, OSError) as err:
-            raise DataError(f"ROS 2 bag {self.reader.path}: {err}") from err
+        return (ReaderError, OSError)
 
-    def close(self) -> None:
-        self.reader.close()
+    def _damaged(self, err: BaseException) -> str:
+        return f"ROS 2 bag {self.reader.path}: {err}"
 
 
 __all__ = [
