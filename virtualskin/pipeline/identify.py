@@ -316,8 +316,24 @@ def lowpass(signal: FloatArray, dt: float, cutoff_hz: float | None) -> FloatArra
     if sigma < 0.3:
         return x
     half = math.ceil(4 * sigma)
-    kernel = np.exp(-0.5 * (np.arange(-half, half + 1) / sigma) ** 2)
+    return convolve_time(x, np.exp(-0.5 * (np.arange(-half, half + 1) / sigma) ** 2))
+
+
+def convolve_time(signal: FloatArray, kernel: FloatArray) -> FloatArray:
+    """``signal`` (N, ...) convolved along axis 0 with a symmetric ``kernel`` (2h + 1,), renormalized.
+
+    Output sample ``n`` is ``Σ_m kernel[h + m] x[n + m] / Σ_m kernel[h + m]`` over the offsets
+    ``m`` that stay inside the log: a zero-phase weighted mean, linear in the samples, and
+    unchanged by a constant (the edges renormalize the truncated kernel).
+    """
+    x = np.asarray(signal, dtype=float)
+    kernel = np.asarray(kernel, dtype=float)
+    if kernel.ndim != 1 or kernel.size % 2 == 0 or not np.allclose(kernel, kernel[::-1]):
+        raise PipelineError(f"a time filter needs a symmetric kernel of odd length, got {kernel.size} taps")
+    half = kernel.size // 2
     n = x.shape[0]
+    if half == 0 or n == 0:
+        return x
     # Linear (not circular) convolution by FFT: zero-pad by the kernel's half width.
     size = 1 << math.ceil(math.log2(n + 2 * half + 1))
     spectrum = np.fft.rfft(np.concatenate([kernel[half:], np.zeros(size - 2 * half - 1), kernel[:half]]))
@@ -325,6 +341,53 @@ def lowpass(signal: FloatArray, dt: float, cutoff_hz: float | None) -> FloatArra
     num = np.fft.irfft(np.fft.rfft(flat, n=size, axis=0) * spectrum[:, None], n=size, axis=0)[:n]
     den = np.fft.irfft(np.fft.rfft(np.ones(n), n=size) * spectrum, n=size)[:n]
     return np.asarray(num / den[:, None]).reshape(x.shape)
+
+
+def derivative_kernel(dt: float, window: int, polyorder: int) -> FloatArray:
+    """The filter ``K`` (window,) that the ``accel`` stage's derivative applies to the true rate.
+
+    The centred Savitzky–Golay first derivative (``accel.savgol_derivative``; coefficients
+    ``c_k``, ``k = −h..h``, ``Σ c_k = 0``, ``Σ k c_k dt = 1``) is, summed by parts,
+    ``Σ_k c_k x_{n+k} = Σ_j K'_j (x_{n+j+1} − x_{n+j}) / dt`` with ``K'_j = −dt Σ_{k≤j} c_k``:
+    a weighted mean (``Σ K' = 1``) of the true derivative over the half-sample offsets
+    ``j + ½``. Averaging ``K'`` padded on the left and on the right puts it on whole
+    samples: ``savgol_derivative(x) ≈ convolve_time(ẋ, K)`` up to ``dt² ẍ̇/8`` (relative
+    error ~1e-5 at 1.5 Hz, 1 kHz), where ``savgol_derivative(x) − ẋ`` is ~2e-2.
+    ``dt``: sample period [s]; ``window``, ``polyorder``: those of ``accel.derivative_window``.
+    """
+    from scipy.signal import savgol_coeffs
+
+    coeffs = savgol_coeffs(window, polyorder, deriv=1, delta=dt, use="dot")
+    half_sample = -dt * np.cumsum(coeffs)[:-1]
+    return np.asarray(0.5 * (np.concatenate([[0.0], half_sample]) + np.concatenate([half_sample, [0.0]])))
+
+
+def decimated_kernel(kernel: FloatArray, pre: int) -> FloatArray:
+    """``kernel`` (2h + 1,) for a signal kept every ``pre``-th sample: taps summed over ``pre``
+    consecutive samples, centred (exact to ``O((pre dt)²)`` on smooth signals)."""
+    kernel = np.asarray(kernel, dtype=float)
+    if pre <= 1:
+        return kernel
+    half = kernel.size // 2
+    half_out = (half + pre // 2) // pre
+    offsets = np.arange(-half, half + 1)
+    out = np.zeros(2 * half_out + 1)
+    np.add.at(out, np.floor((offsets + pre // 2) / pre).astype(np.int64) + half_out, kernel)
+    return 0.5 * (out + out[::-1])
+
+
+def kernel_consistent(moving: FloatArray, still: FloatArray, kernel: FloatArray | None) -> FloatArray:
+    """``moving − still + K * still``: the acceleration part as computed, the rest filtered by ``K``.
+
+    ``moving``: (N, ...) a term of the equation of motion evaluated with the filtered
+    accelerations ``â = K * a``; ``still``: the same with zero accelerations; ``kernel``:
+    ``K`` (``derivative_kernel``), None for ``moving`` unchanged. The part linear in the
+    accelerations already carries ``K``; filtering the rest makes the whole term ``K * (term)``
+    up to the variation of ``M(q)`` (or ``J_Lᵀ``) across the filter's width.
+    """
+    if kernel is None:
+        return np.asarray(moving, dtype=float)
+    return np.asarray(moving - still + convolve_time(still, kernel))
 
 
 def time_blocks(t: FloatArray, block_s: float) -> IntArray:
@@ -849,13 +912,23 @@ def _strides(n: int, dt: float, max_samples: int) -> tuple[int, int]:
 
 
 def prepared_regressor(robot: RobotModel, q: FloatArray, v: FloatArray, a: FloatArray, link: str,
-                       dt: float, lowpass_hz: float | None, keep: IntArray, pre: int = 1) -> LinkRegressor:
+                       dt: float, lowpass_hz: float | None, keep: IntArray, pre: int = 1,
+                       kernel: FloatArray | None = None) -> LinkRegressor:
     """One link's regressor on every ``pre``-th sample, low-passed, then taken at ``keep``
-    (sample indices, multiples of ``pre``)."""
+    (sample indices, multiples of ``pre``).
+
+    ``kernel``: the filter ``K`` (at period ``dt``) that the accelerations ``a`` carry
+    (``derivative_kernel``); the regressor is then ``Y(q, v, a) − Y(q, v, 0) + K * Y(q, v, 0)``
+    (``kernel_consistent``), like the residual of ``residual_series``. None: ``Y(q, v, a)``.
+    """
     grid = np.arange(0, len(q), pre)
     full = link_regressors(robot, q[grid], v[grid], a[grid], [link])[link]
+    regressor = full.regressor
+    if kernel is not None:
+        still = link_regressors(robot, q[grid], v[grid], np.zeros((len(grid), robot.nv)), [link])[link]
+        regressor = kernel_consistent(regressor, still.regressor, decimated_kernel(kernel, pre))
     at = keep // pre
-    return full._replace(regressor=lowpass(full.regressor, dt * pre, lowpass_hz)[at],
+    return full._replace(regressor=lowpass(regressor, dt * pre, lowpass_hz)[at],
                          omega_link=full.omega_link[at])
 
 
@@ -882,8 +955,8 @@ def _bias_values(robot: RobotModel, rows: IntArray, fit: Fit, names: Sequence[st
 
 def identify_payload(robot: RobotModel, t: FloatArray, q: FloatArray, v: FloatArray, a: FloatArray,
                      residual: FloatArray, params: IdentifyParams | None = None,
-                     nuisance: FloatArray | None = None, nuisance_names: Sequence[str] = ()
-                     ) -> Identification:
+                     nuisance: FloatArray | None = None, nuisance_names: Sequence[str] = (),
+                     kernel: FloatArray | None = None) -> Identification:
     """Identify a payload from the untared residual of the equation of motion.
 
     ``t``: (N,) time [s], uniformly sampled; ``q`` (N, nq), ``v`` (N, nv), ``a`` (N, nv): the
@@ -891,6 +964,9 @@ def identify_payload(robot: RobotModel, t: FloatArray, q: FloatArray, v: FloatAr
     (N, nv) ``δE = RNEA(q, v, a) − τ − Σ J_cᵀ f_c`` [N, N·m], untared (or minus a baseline's).
     ``nuisance``: (N, nv, n_b) the change of δE per unit of each constant bias
     (``bias_columns``), named by ``nuisance_names``; used when ``params.biases``.
+    ``kernel``: the filter ``K`` the accelerations and the residual carry
+    (``ResidualSeries.kernel``, at the period of ``t``): the regressor is built the same way
+    (``prepared_regressor``). None: the plain ``Y(q, v, a)`` (accelerations taken as exact).
     The reported payload is the fit on the whole window; the held-out check cross-fits
     ``folds`` folds of interleaved ``block_s`` blocks (each predicted by a fit without it).
     """
@@ -958,7 +1034,7 @@ def identify_payload(robot: RobotModel, t: FloatArray, q: FloatArray, v: FloatAr
         b_proj = b_proj.reshape(n_keep, robot.nv)
         stats: dict[str, tuple[FloatArray, FloatArray]] = {}
         for name in candidates:
-            reg_c = prepared_regressor(robot, q, v, a, name, dt, p.lowpass_hz, keep, pre)
+            reg_c = prepared_regressor(robot, q, v, a, name, dt, p.lowpass_hz, keep, pre, kernel)
             A_c = _embed(reg_c, all_rows)
             A_proj, _ = project_out(A_c.reshape(-1, 10), np.zeros(A_c.shape[0] * robot.nv), basis)
             H_c, g_c, _ = block_statistics(A_proj.reshape(A_c.shape), b_proj, np.ones(robot.nv), blocks)
@@ -968,7 +1044,7 @@ def identify_payload(robot: RobotModel, t: FloatArray, q: FloatArray, v: FloatAr
         link = selection.best
     else:
         link = p.link
-    reg = prepared_regressor(robot, q, v, a, link, dt, p.lowpass_hz, keep, pre)
+    reg = prepared_regressor(robot, q, v, a, link, dt, p.lowpass_hz, keep, pre, kernel)
 
     rotation_rms = float(np.sqrt(np.mean(np.sum(reg.omega_link ** 2, axis=1))))
     if rotation_rms < p.min_rotation_rad_s:
@@ -1218,7 +1294,9 @@ class ResidualSeries(NamedTuple):
     """What identification reads from a log: ``t`` (N,) [s], ``q`` (N, nq), ``v`` (N, nv),
     ``a`` (N, nv) kinematic accelerations, ``residual`` (N, nv) untared δE [N, N·m];
     ``nuisance`` (N, nv, n_b): the change of δE per unit of each constant sensor bias named
-    in ``nuisance_names`` (``bias_columns``)."""
+    in ``nuisance_names`` (``bias_columns``); ``kernel``: the filter ``K`` (odd length, at the
+    period of ``t``) that ``a`` carries and that ``residual`` and ``nuisance`` were made
+    consistent with (``residual_series``), to give ``identify_payload``; None: no filter."""
 
     t: FloatArray
     q: FloatArray
@@ -1227,13 +1305,16 @@ class ResidualSeries(NamedTuple):
     residual: FloatArray
     nuisance: FloatArray | None = None
     nuisance_names: tuple[str, ...] = ()
+    kernel: FloatArray | None = None
 
     def select(self, mask: NDArray[np.bool_]) -> ResidualSeries:
         return ResidualSeries(self.t[mask], self.q[mask], self.v[mask], self.a[mask], self.residual[mask],
-                              None if self.nuisance is None else self.nuisance[mask], self.nuisance_names)
+                              None if self.nuisance is None else self.nuisance[mask], self.nuisance_names,
+                              self.kernel)
 
 
-def residual_series(robot: RobotModel, frame: Any, *, biases: bool = True) -> ResidualSeries:
+def residual_series(robot: RobotModel, frame: Any, *, biases: bool = True,
+                    consistent: bool = True) -> ResidualSeries:
     """Untared δE with kinematic accelerations from a dataset table (``signals.parquet``).
 
     Runs the ``state`` stage, the ``accel`` stage without its equation-of-motion rows
@@ -1241,7 +1322,20 @@ def residual_series(robot: RobotModel, frame: Any, *, biases: bool = True) -> Re
     joint velocities and stance contacts alone, so the payload's force is not pulled into
     them) and the ``wrench`` residual without tare. With ``biases``, also the nuisance
     columns of constant F/T and accelerometer biases (``bias_columns``).
+
+    ``consistent`` (default): every term of the equation carries the filter ``K``
+    (``derivative_kernel``) that the ``accel`` stage's Savitzky–Golay derivative puts on the
+    gyro and joint rates ("filter both sides"): the accelerometer is filtered by ``K``
+    before the ``accel`` solve, so ``â ≈ K * a``, and
+    ``δE = [RNEA(q, v, â) − RNEA(q, v, 0)] + K * [RNEA(q, v, 0) − τ − Σ J_sᵀ f_s]``
+    (``kernel_consistent``), which is ``K * δE_true`` up to the variation of ``M(q)`` across
+    the 0.1 s filter. Otherwise the measured torques and wrenches enter unfiltered against
+    low-passed accelerations and the robot's own ``M(q) (â − a)`` (~2.5e-4 s² ω² of its
+    inertial force) is read as payload. ``kernel`` is returned for ``identify_payload``.
+    ``consistent=False``: the plain ``RNEA(q, v, â) − τ − Σ J_sᵀ f_s``.
     """
+    from dataclasses import replace
+
     from virtualskin.pipeline import accel as accel_stage
     from virtualskin.pipeline import dynamics as dyn
     from virtualskin.pipeline import state as state_stage
@@ -1250,24 +1344,44 @@ def residual_series(robot: RobotModel, frame: Any, *, biases: bool = True) -> Re
     signals = dyn.signals_from_frame(robot, frame)
     state = state_stage.run_state(robot, signals, state_stage.StateParams())
     accel_params = accel_stage.AccelParams(sigma_eom=None)
+    kernel = acceleration_kernel(signals.t, accel_params) if consistent else None
+    if kernel is not None:
+        signals = replace(signals, imu_acc=convolve_time(signals.imu_acc, kernel))
     accel = accel_stage.run_accel(robot, signals, state, accel_params)
     delta = np.asarray(wrench_stage.residual(robot, signals, state, accel.a))
-    series = ResidualSeries(signals.t, state.q, state.v, accel.a, delta)
+    if kernel is not None:
+        still = np.asarray(wrench_stage.residual(robot, signals, state, np.zeros_like(accel.a)))
+        delta = kernel_consistent(delta, still, kernel)
+    series = ResidualSeries(signals.t, state.q, state.v, accel.a, delta, kernel=kernel)
     if not biases:
         return series
-    nuisance, names = bias_columns(robot, signals, state, accel.a, accel_params)
+    nuisance, names = bias_columns(robot, signals, state, accel.a, accel_params, kernel)
     return series._replace(nuisance=nuisance, nuisance_names=names)
 
 
-def bias_columns(robot: RobotModel, signals: Any, state: Any, a: FloatArray, accel_params: Any
-                 ) -> tuple[FloatArray, tuple[str, ...]]:
+def acceleration_kernel(t: FloatArray, accel_params: Any) -> FloatArray:
+    """The filter ``K`` (``derivative_kernel``) of the ``accel`` stage's derivative on a log of
+    times ``t`` (N,) [s], for ``accel_params`` (an ``accel.AccelParams``)."""
+    from virtualskin.pipeline import accel as accel_stage
+    from virtualskin.pipeline import dynamics as dyn
+
+    dt = dyn.sample_period(np.asarray(t, dtype=float))
+    window = accel_stage.derivative_window(dt, accel_params.derivative_window_s,
+                                           accel_params.derivative_polyorder, len(t))
+    return derivative_kernel(dt, window, accel_params.derivative_polyorder)
+
+
+def bias_columns(robot: RobotModel, signals: Any, state: Any, a: FloatArray, accel_params: Any,
+                 kernel: FloatArray | None = None) -> tuple[FloatArray, tuple[str, ...]]:
     """How δE (N, nv) changes per unit of each constant sensor bias: (N, nv, n_b) and names.
 
     - ``ft.<sensor>.<axis>`` [per N or N·m]: a constant bias ``e_k`` on an F/T reading (sensor
-      frame) adds ``−J_sᵀ e_k`` to δE.
+      frame) adds ``−J_sᵀ e_k`` to δE (``K * (−J_sᵀ e_k)`` with the filter ``kernel``, like
+      every measured term of ``residual_series``).
     - ``imu.b<axis>`` [per m/s²]: a constant accelerometer bias changes the kinematic
       accelerations by ``Δa_k`` (the ``accel`` stage is linear in its measurements: solved
-      again with the bias added) and δE by ``M(q) Δa_k = RNEA(q, v, a + Δa_k) − RNEA(q, v, a)``.
+      again with the bias added) and δE by ``M(q) Δa_k = RNEA(q, v, a + Δa_k) − RNEA(q, v, a)``
+      (a constant passes ``K`` unchanged, so ``signals`` may hold the filtered accelerometer).
 
     Joint-torque offsets are constant per joint row and handled by ``fit_payload`` itself.
     """
@@ -1281,6 +1395,8 @@ def bias_columns(robot: RobotModel, signals: Any, state: Any, a: FloatArray, acc
     n_ft = len(robot.ft_frame_ids)
     jac = terms.jacobian[:, terms.index(robot.ft_frame_ids)] if n_ft else np.zeros((len(a), 0, 6, robot.nv))
     columns = [-jac[:, s, k, :] for s in range(n_ft) for k in range(6)]
+    if kernel is not None:
+        columns = [convolve_time(column, kernel) for column in columns]
     names = [f"ft.{sensor.name}.{axis}" for sensor in robot.config.ft_sensors
              for axis in ("fx", "fy", "fz", "tx", "ty", "tz")]
     base = dyn.rnea(est, state.q, state.v, a)

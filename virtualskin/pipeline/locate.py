@@ -278,7 +278,9 @@ def link_poses(robot: RobotModel, q: FloatArray, links: tuple[str, ...]
         R[joint] = (R_before + np.sin(angle)[:, None, None] * (rows @ K).reshape(n, 3, 3)
                     + (1.0 - np.cos(angle))[:, None, None] * (rows @ (K @ K)).reshape(n, 3, 3))
     joints = [robot.link(name).joint_id for name in links]
-    return np.moveaxis(R[joints], 0, 1), np.moveaxis(p[joints], 0, 1)
+    # sample-major and contiguous: locate reads (samples × links) slices of these many times
+    return (np.ascontiguousarray(np.moveaxis(R[joints], 0, 1)),
+            np.ascontiguousarray(np.moveaxis(p[joints], 0, 1)))
 
 
 def kinematics(robot: RobotModel, q: FloatArray, links: tuple[str, ...]) -> Kinematics:
@@ -511,39 +513,49 @@ def solve_wrenches(J_world: FloatArray, support: BoolArray, delta_E: FloatArray,
     meets the surface, not at the world origin a metre away (the direction's uncertainty
     moves the line more the farther from the point it is evaluated at). None: the origin.
     """
-    n = len(delta_E)
+    n, nv = delta_E.shape
     mask_t = support.astype(float).T  # (nv, L)
-    upper = [(i, j) for i in range(6) for j in range(i, 6)]
-    outer = np.empty((n, 21, J_world.shape[2]))  # J_i J_j, i ≤ j, by slices (no gathers)
-    row = 0
+    # entry-major throughout: every (n, L) array below is contiguous, so the elementwise
+    # arithmetic streams through memory; one GEMM each builds the Gram entries and J δE
+    outer = np.empty((21, n, nv))  # J_i J_j, i ≤ j
+    rows = np.ascontiguousarray(np.moveaxis(J_world, 1, 0))  # (6, n, nv)
+    k = 0
     for i in range(6):
-        np.multiply(J_world[:, i: i + 1, :], J_world[:, i:, :], out=outer[:, row: row + 6 - i])
-        row += 6 - i
-    entries = np.ascontiguousarray(np.moveaxis(outer @ mask_t, 1, 0))  # (21, n, L)
+        np.multiply(rows[i], rows[i:], out=outer[k: k + 6 - i])
+        k += 6 - i
+    entries = (outer.reshape(21 * n, nv) @ mask_t).reshape(21, n, -1)
+    upper = [(i, j) for i in range(6) for j in range(i, 6)]
     G = {pair: entries[k] for k, pair in enumerate(upper)}
-    b = np.ascontiguousarray(np.moveaxis((J_world * delta_E[:, None, :]) @ mask_t, 1, 0))
+    b = ((rows * delta_E).reshape(6 * n, nv) @ mask_t).reshape(6, n, -1)
     with np.errstate(divide="ignore", invalid="ignore"):
         factor, inv_diag = _cholesky6(G)
         z_b = _forward6(factor, inv_diag, list(b))
-        w = np.stack(_backward6(factor, inv_diag, z_b), axis=-1)  # (n, L, 6)
+        w = _backward6(factor, inv_diag, z_b)  # six (n, L) arrays
     # |ρ|² = |δE|² − bᵀG⁻¹b (cancels to ~1e-13 |δE|²: e1 ~ 1e-7 N·m on exact data)
     rho_squared = np.sum(delta_E * delta_E, axis=1)[:, None] - sum(v * v for v in z_b)
-    force, moment = w[..., 0:3], w[..., 3:6]
-    f2 = _dot(force, force)
+    F, m = w[0:3], w[3:6]
+    f2 = F[0] * F[0] + F[1] * F[1] + F[2] * F[2]
     norm = np.sqrt(f2)
     with np.errstate(divide="ignore", invalid="ignore"):
-        unit = force / norm[..., None]
+        inv_norm = 1.0 / norm
+        unit = [F[i] * inv_norm for i in range(3)]
         # the couple along F and the first-order cost of forcing it to zero:
         # c = F·m/|F|, ∇c = ((m − (m·F̂)F̂)/|F|, F̂), var(c) = ∇cᵀ G⁻¹ ∇c = |L⁻¹ ∇c|², with m
         # about the world origin (G⁻¹ is the covariance of w there; c itself is invariant)
-        couple = _dot(force, moment) / norm
-        m_across = (moment - _dot(moment, unit)[..., None] * unit) / norm[..., None]
-        z = _forward6(factor, inv_diag, [*np.moveaxis(m_across, -1, 0),
-                                         *np.moveaxis(unit, -1, 0)])
+        couple = m[0] * unit[0] + m[1] * unit[1] + m[2] * unit[2]
+        m_across = [(m[i] - couple * unit[i]) * inv_norm for i in range(3)]
+        z = _forward6(factor, inv_diag, [*m_across, *unit])
         extra = couple**2 / sum(v * v for v in z)
-        if reference is not None:  # the moment about each link's reference point
-            moment = moment - _cross(reference, force)
-        x0 = _cross(force, moment) / f2[..., None]
+        c: list[FloatArray] | None = None
+        if reference is not None:  # the moment about each link's reference point, m − c × F
+            c = [np.ascontiguousarray(reference[..., i]) for i in range(3)]
+            m = [m[0] - (c[1] * F[2] - c[2] * F[1]),
+                 m[1] - (c[2] * F[0] - c[0] * F[2]),
+                 m[2] - (c[0] * F[1] - c[1] * F[0])]
+        inv_f2 = inv_norm * inv_norm
+        x0 = [(F[1] * m[2] - F[2] * m[1]) * inv_f2,  # F × m / |F|²
+              (F[2] * m[0] - F[0] * m[2]) * inv_f2,
+              (F[0] * m[1] - F[1] * m[0]) * inv_f2]
         # x0 = F × m / |F|²: dx0 = (−S(m) dF + S(F) dm)/|F|² − 2 x0 (F·dF)/|F|², across F;
         # tr(C⊥) = Σ over its 3 rows r of |L⁻¹ r|²
         # about a reference c (m_c = m − c × F, dm_c = dm − S(c) dF, S(F) S(c) = c Fᵀ − (F·c) I):
@@ -552,22 +564,19 @@ def solve_wrenches(J_world: FloatArray, support: BoolArray, delta_E: FloatArray,
         # the part along F̂ is known (x0 ⊥ F, so F̂·dx0 = −x0·dF/|F|): the rows across F of
         # |F|² ∂x0/∂F are D_ij = −(2 x0 + c)_i F_j + F_i x0_j − S(m)_ij + δ_ij F·c; the
         # 1/|F|² factor is taken out of the trace
-        Fc = [np.ascontiguousarray(force[..., i]) for i in range(3)]
-        mc = [np.ascontiguousarray(moment[..., i]) for i in range(3)]
-        xc = [np.ascontiguousarray(x0[..., i]) for i in range(3)]
-        lever = [2.0 * xc[i] for i in range(3)]
+        lever = [2.0 * x0[i] for i in range(3)]
         along_c = None
-        if reference is not None:
-            lever = [lever[i] + reference[..., i] for i in range(3)]
-            along_c = _dot(force, reference)
+        if c is not None:
+            lever = [lever[i] + c[i] for i in range(3)]
+            along_c = F[0] * c[0] + F[1] * c[1] + F[2] * c[2]
         zero = np.zeros(norm.shape)
-        S_m = ((zero, -mc[2], mc[1]), (mc[2], zero, -mc[0]), (-mc[1], mc[0], zero))
-        S_F = ((zero, -Fc[2], Fc[1]), (Fc[2], zero, -Fc[0]), (-Fc[1], Fc[0], zero))
+        S_m = ((zero, -m[2], m[1]), (m[2], zero, -m[0]), (-m[1], m[0], zero))
+        S_F = ((zero, -F[2], F[1]), (F[2], zero, -F[0]), (-F[1], F[0], zero))
         covariance_trace = np.zeros(norm.shape)
         for i in range(3):
             entries_i: list[FloatArray] = []
             for j in range(3):
-                entry = Fc[i] * xc[j] - lever[i] * Fc[j]
+                entry = F[i] * x0[j] - lever[i] * F[j]
                 if i != j:
                     entry -= S_m[i][j]
                 elif along_c is not None:
@@ -576,10 +585,11 @@ def solve_wrenches(J_world: FloatArray, support: BoolArray, delta_E: FloatArray,
             entries_i += [S_F[i][j] for j in range(3)]
             for v in _forward6(factor, inv_diag, entries_i):
                 covariance_trace += v * v
-        covariance_trace /= f2 * f2
+        covariance_trace *= inv_f2 * inv_f2
     e1 = np.sqrt(np.maximum(rho_squared + np.nan_to_num(extra, nan=0.0), 0.0))
     spread = np.sqrt(np.maximum(covariance_trace, 0.0) / 2.0)
-    return Wrenches(force, moment, x0, e1, couple, spread)
+    force, moment = np.stack(F, axis=-1), np.stack(m, axis=-1)
+    return Wrenches(force, moment, np.stack(x0, axis=-1), e1, couple, spread)
 
 
 def _cholesky6(G: dict[tuple[int, int], FloatArray]
@@ -663,17 +673,28 @@ def nearest_on_ellipsoids(stack: EllipsoidStack, points_link: FloatArray,
                           iterations: int = 30) -> FloatArray:
     """Nearest surface points ``(..., L, 3)`` [m, link frames] to points OUTSIDE the ellipsoids.
 
-    The Lagrange condition ``x_i = e_i² y_i / (t + e_i²)``, ``Σ (x_i/e_i)² = 1``, solved for
-    ``t ≥ 0`` by Newton from a lower bound of the root: the function is convex and decreasing
-    there, so the iterates rise monotonically to the root; stops when no iterate moves by more than 1e-12
-    of itself (plus the largest squared semi-axis). A batched stand-in, for points outside only, for
-    ``Ellipsoid.closest_points``, against which the tests check it.
+    ``nearest_in_principal_axes`` in each ellipsoid's frame: a batched stand-in, for points
+    outside only, for ``Ellipsoid.closest_points``, against which the tests check it.
     """
     y = stack.to_ellipsoid(points_link)
+    semi_axes = np.broadcast_to(stack.semi_axes, y.shape)
+    return stack.to_link(nearest_in_principal_axes(semi_axes, y, iterations))
+
+
+def nearest_in_principal_axes(semi_axes: FloatArray, y: FloatArray, iterations: int = 30
+                              ) -> FloatArray:
+    """Nearest surface points ``(..., 3)`` to points ``y (..., 3)`` OUTSIDE axis-aligned
+    ellipsoids centred at the origin with ``semi_axes (..., 3)`` [m] (the same shape).
+
+    The Lagrange condition ``x_i = e_i² y_i / (t + e_i²)``, ``Σ (x_i/e_i)² = 1``, solved for
+    ``t ≥ 0`` by Newton from a lower bound of the root: the function is convex and decreasing
+    there, so the iterates rise monotonically to the root; stops when no iterate moves by more
+    than 1e-12 of itself (plus the largest squared semi-axis).
+    """
     shape = y.shape[:-1]
     # one contiguous row per axis (3, M): the Newton iterations run on 1-D arrays
-    e2_0, e2_1, e2_2 = np.broadcast_to(stack.semi_axes**2, y.shape).reshape(-1, 3).T.copy()
-    ey_0, ey_1, ey_2 = (stack.semi_axes * y).reshape(-1, 3).T.copy()
+    e2_0, e2_1, e2_2 = (semi_axes**2).reshape(-1, 3).T.copy()
+    ey_0, ey_1, ey_2 = (semi_axes * y).reshape(-1, 3).T.copy()
     scale = np.maximum(np.maximum(e2_0, e2_1), e2_2)
     # start left of the root: f(t) ≥ Σ (e_i y_i)² / (t + e_max²)², so f(t0) ≥ 1 at
     t_all = np.maximum(np.sqrt(ey_0 * ey_0 + ey_1 * ey_1 + ey_2 * ey_2) - scale, 0.0)
@@ -700,9 +721,8 @@ def nearest_on_ellipsoids(stack: EllipsoidStack, points_link: FloatArray,
             x[moving] for x in (e2_0, e2_1, e2_2, ey_0, ey_1, ey_2, scale))
     else:
         t_all[active] = t
-    t_all = t_all.reshape(shape)
-    e2 = stack.semi_axes**2
-    return stack.to_link(e2 * y / (t_all[..., None] + e2))
+    e2 = semi_axes**2
+    return np.asarray(e2 * y / (t_all.reshape(shape)[..., None] + e2))
 
 
 def cross_ellipsoids(stack: EllipsoidStack, P0: FloatArray, direction: FloatArray,
@@ -711,10 +731,12 @@ def cross_ellipsoids(stack: EllipsoidStack, P0: FloatArray, direction: FloatArra
 
     Returns the surface point ``(m, L, 3)`` [m] (the push or pull crossing; for a miss, the
     surface point nearest the line's closest-approach point), the gap ``(m, L)`` [m] (0 on a
-    hit, else the distance between those two points) and the hit flags ``(m, L)``.
+    hit, else the distance between those two points) and the hit flags ``(m, L)``. Worked in
+    each ellipsoid's principal axes, back to the link frame once at the end.
     """
-    q = stack.to_ellipsoid(P0) / stack.semi_axes
-    u = stack.to_ellipsoid(direction + stack.center) / stack.semi_axes
+    y0 = stack.to_ellipsoid(P0)
+    q = y0 / stack.semi_axes
+    u = _matvec_t(stack.rotation, direction) / stack.semi_axes
     a = _dot(u, u)
     half_b = _dot(q, u)
     c = _dot(q, q) - 1.0
@@ -727,20 +749,17 @@ def cross_ellipsoids(stack: EllipsoidStack, P0: FloatArray, direction: FloatArra
         second = np.where(t != 0.0, c / t, first)
     s = np.fmin(first, second) if contact == "push" else np.fmax(first, second)
     s = np.where(hit, s, -half_b / a)  # a miss: the discriminant-zero point
-    on_line = P0 + s[..., None] * direction
-    point = on_line.copy()
+    point = y0 + s[..., None] * (u * stack.semi_axes)  # on the line, principal axes
     gap = np.zeros(a.shape)
     if not np.all(hit):  # the nearest surface point of the misses only, each on its link
         miss = np.nonzero(~hit)
         link = np.broadcast_to(np.arange(hit.shape[-1]), hit.shape)[miss]
-        missed = on_line[miss]
-        surface = nearest_on_ellipsoids(
-            EllipsoidStack(stack.center[link], stack.rotation[link], stack.semi_axes[link]),
-            missed)
+        missed = point[miss]
+        surface = nearest_in_principal_axes(stack.semi_axes[link], missed)
         point[miss] = surface
         offset = missed - surface
         gap[miss] = np.sqrt(_dot(offset, offset))
-    return point, gap, hit
+    return stack.to_link(point), gap, hit
 
 
 def _vertex_tree(geometry: LinkGeometry) -> Any:

@@ -226,35 +226,40 @@ def events_table(t: FloatArray, force_world: FloatArray, located: LocateResult,
     mean point in the world; ``lx ly lz`` [m]: mean point in the link frame;
     ``cost_mean`` [m]: mean cost of that link; ``samples``.
     """
-    rows: list[dict[str, Any]] = []
     keyed = np.where(contact, link, -2)
     boundaries = np.flatnonzero(np.diff(keyed)) + 1
-    starts = np.concatenate([[0], boundaries])
-    stops = np.concatenate([boundaries, [len(t)]])
+    starts = np.concatenate([[0], boundaries]).astype(np.int64)
+    stops = np.concatenate([boundaries, [len(t)]]).astype(np.int64)
+    chosen = (stops > starts) & contact[np.minimum(starts, len(t) - 1)] if len(t) else \
+        np.zeros(0, dtype=bool)
+    starts, stops = starts[chosen], stops[chosen]
+    columns: dict[str, list[Any]] = {name: [] for name in EVENT_COLUMNS}
+    magnitude = np.linalg.norm(force_world, axis=1)
     for start, stop in zip(starts.tolist(), stops.tolist(), strict=True):
-        if stop <= start or not contact[start]:
-            continue
         k = int(link[start])
         part = slice(start, stop)
-        nan = np.full((stop - start, 3), np.nan)
-        point_world = located.point_world[part, k] if k >= 0 else nan
-        point_link = located.point_link[part, k] if k >= 0 else nan
-        with np.errstate(all="ignore"):
-            mean_world = np.nanmean(point_world, axis=0) if np.isfinite(point_world).any() \
-                else np.full(3, np.nan)
-            mean_link = np.nanmean(point_link, axis=0) if np.isfinite(point_link).any() \
-                else np.full(3, np.nan)
-            costs = located.cost[part, k] if k >= 0 else nan[:, 0]
-            cost_mean = float(np.nanmean(costs)) if np.isfinite(costs).any() else np.nan
+        mean_world = mean_link = np.full(3, np.nan)
+        cost_mean = np.nan
+        if k >= 0:
+            with np.errstate(all="ignore"):
+                point_world = located.point_world[part, k]
+                point_link = located.point_link[part, k]
+                if np.isfinite(point_world).any():
+                    mean_world = np.nanmean(point_world, axis=0)
+                if np.isfinite(point_link).any():
+                    mean_link = np.nanmean(point_link, axis=0)
+                costs = located.cost[part, k]
+                if np.isfinite(costs).any():
+                    cost_mean = float(np.nanmean(costs))
         force = force_world[part].mean(axis=0)
-        rows.append({
-            "start": float(t[start]), "end": float(t[stop - 1]),
-            "duration": float(t[stop - 1] - t[start]), "link": located.links[k] if k >= 0 else "",
-            "fx": force[0], "fy": force[1], "fz": force[2],
-            "force_mean_n": float(np.linalg.norm(force_world[part], axis=1).mean()),
-            "px": mean_world[0], "py": mean_world[1], "pz": mean_world[2],
-            "lx": mean_link[0], "ly": mean_link[1], "lz": mean_link[2],
-            "cost_mean": cost_mean, "samples": stop - start,
-        })
-    frame = pd.DataFrame(rows, columns=list(EVENT_COLUMNS))
-    return frame.astype({"link": str, "samples": "int64"}) if len(frame) else frame
+        values = (float(t[start]), float(t[stop - 1]), float(t[stop - 1] - t[start]),
+                  located.links[k] if k >= 0 else "", *force.tolist(),
+                  float(magnitude[part].mean()), *mean_world.tolist(), *mean_link.tolist(),
+                  cost_mean, stop - start)
+        for name, value in zip(EVENT_COLUMNS, values, strict=True):
+            columns[name].append(value)
+    frame = pd.DataFrame({name: np.asarray(columns[name], dtype=float)
+                          for name in EVENT_COLUMNS if name not in ("link", "samples")})
+    frame.insert(EVENT_COLUMNS.index("link"), "link", pd.Series(columns["link"], dtype=str))
+    frame["samples"] = np.asarray(columns["samples"], dtype=np.int64)
+    return frame
