@@ -510,3 +510,69 @@ def test_simulated_backpack_end_to_end(g1, tmp_path):
     assert abs(doc["mass"] - truth["mass"]) / truth["mass"] <= 0.02
     assert np.linalg.norm(np.array(doc["com"]) - np.array(truth["com"])) <= 0.01
     assert doc["heldout_reduction"] >= 0.7
+
+
+# --------------------------------------------------------------------------- filter both sides
+def test_derivative_kernel_reproduces_the_savgol_derivative():
+    """``savgol_derivative(x) = K * ẋ``: the accel stage's derivative is a filtered true rate."""
+    from virtualskin.pipeline import accel
+
+    dt = 1e-3
+    t = np.arange(0.0, 6.0, dt)
+    omega = 2 * np.pi * np.array([0.4, 1.5, 3.0])
+    x = np.sin(omega * t[:, None] + np.array([0.3, 1.0, 2.0]))
+    rate = omega * np.cos(omega * t[:, None] + np.array([0.3, 1.0, 2.0]))
+    inside = slice(200, -200)
+    for polyorder in (2, 3, 4):
+        window = accel.derivative_window(dt, 0.1, polyorder, len(t))
+        kernel = ident.derivative_kernel(dt, window, polyorder)
+        assert kernel.shape == (window,)
+        assert kernel.sum() == pytest.approx(1.0, abs=1e-12)
+        np.testing.assert_allclose(kernel, kernel[::-1], atol=1e-15)
+        derivative = accel.savgol_derivative(x, dt, window, polyorder)
+        scale = np.max(np.abs(rate), axis=0)
+        plain = np.max(np.abs(derivative - rate)[inside], axis=0) / scale
+        filtered = np.max(np.abs(derivative - ident.convolve_time(rate, kernel))[inside], axis=0) / scale
+        assert np.all(filtered <= 1e-4), (polyorder, filtered)
+        if polyorder == 2:
+            assert plain[2] >= 1e-2  # the filter is no detail: 3 Hz loses ~9 %
+
+
+def test_decimated_kernel_filters_a_subsampled_signal_alike():
+    dt, pre = 1e-3, 5
+    t = np.arange(0.0, 6.0, dt)
+    x = np.sin(2 * np.pi * 1.5 * t)
+    kernel = ident.derivative_kernel(dt, 101, 2)
+    fine = ident.convolve_time(x, kernel)[::pre]
+    coarse = ident.convolve_time(x[::pre], ident.decimated_kernel(kernel, pre))
+    assert np.max(np.abs(fine - coarse)[40:-40]) <= 1e-4
+
+
+def _rnea_series(robot, q, v, a):
+    data = robot.model.createData()
+    return np.array([pin.rnea(robot.model, data, q[i], v[i], a[i]) for i in range(len(q))])
+
+
+def test_filtering_both_sides_keeps_the_robots_inertia_out_of_the_payload(g1):
+    """Accelerations that carry the derivative filter ``K`` (``â = K * a``) against unfiltered
+    torques leave ``M(q) (â − a)`` of the robot in δE; filtering the measured side with ``K``
+    (``kernel_consistent``) and building the regressor alike recovers the payload."""
+    rng = np.random.default_rng(7)
+    t, q, v, a = _trajectory(g1, rng, duration=16.0, rate=200.0)
+    dt = float(t[1] - t[0])
+    kernel = ident.derivative_kernel(dt, 21, 2)  # the accel stage's 0.1 s window at 200 Hz
+    a_hat = ident.convolve_time(a, kernel)
+    # What the sensors measure: the robot's inverse dynamics plus the payload's force.
+    measured = _rnea_series(g1, q, v, a) - _residual_of(g1, BACKPACK, q, v, a)
+    still = _rnea_series(g1, q, v, np.zeros_like(a)) - measured
+    plain = _rnea_series(g1, q, v, a_hat) - measured
+    consistent = ident.kernel_consistent(plain, still, kernel)
+    params = ident.IdentifyParams(method="ols", link="torso_link", bootstrap=0, biases=False)
+    truth = ident.inertia_about_origin(BACKPACK.params())[:3]
+
+    def inertia_error(residual, kernel_used):
+        result = ident.identify_payload(g1, t, q, v, a_hat, residual, params, kernel=kernel_used)
+        return np.max(np.abs(ident.inertia_about_origin(result.params)[:3] - truth) / truth)
+
+    assert inertia_error(consistent, kernel) <= 0.01
+    assert inertia_error(plain, None) >= 0.03  # 4.5 % here: the robot's M (â − a) read as payload

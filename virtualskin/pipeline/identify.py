@@ -28,7 +28,14 @@ The maths, as pure functions over arrays (the CLI reads datasets and writes file
   blocks (cross-fitted folds), and link selection by per-link fit residual with a
   bootstrap win rate.
 
-A zero-phase low-pass filter applied identically to every column of ``A`` and to ``−δE``
+Filters, "filter both sides" as in inverse-dynamics identification: the kinematic
+accelerations are Savitzky–Golay derivatives (the ``accel`` stage, 0.1 s, order 2), i.e.
+the true accelerations convolved with a kernel ``K`` (``derivative_kernel``), which shrinks
+a sinusoid of angular frequency ω by about ``2.5e-4 s² ω²``. The measured torques and
+wrenches are not differentiated, so ``residual_series`` filters them, the accelerometer and
+the acceleration-free part of the regressor with the same ``K`` (``kernel_consistent``):
+otherwise the robot's own ``M(q) (K * a − a)`` stays in δE and is read as payload inertia.
+Then a zero-phase low-pass applied identically to every column of ``A`` and to ``−δE``
 keeps ``φ = A π`` exact (it is linear in time), and removes the noise of differentiated
 accelerations from both sides.
 """
@@ -351,9 +358,11 @@ def derivative_kernel(dt: float, window: int, polyorder: int) -> FloatArray:
     ``Σ_k c_k x_{n+k} = Σ_j K'_j (x_{n+j+1} − x_{n+j}) / dt`` with ``K'_j = −dt Σ_{k≤j} c_k``:
     a weighted mean (``Σ K' = 1``) of the true derivative over the half-sample offsets
     ``j + ½``. Averaging ``K'`` padded on the left and on the right puts it on whole
-    samples: ``savgol_derivative(x) ≈ convolve_time(ẋ, K)`` up to ``dt² ẍ̇/8`` (relative
-    error ~1e-5 at 1.5 Hz, 1 kHz), where ``savgol_derivative(x) − ẋ`` is ~2e-2.
-    ``dt``: sample period [s]; ``window``, ``polyorder``: those of ``accel.derivative_window``.
+    samples: ``savgol_derivative(x) ≈ convolve_time(ẋ, K)`` up to ``dt² x⃛ / 8`` (relative
+    error ~1e-5 at 1.5 Hz and 1 kHz, where ``savgol_derivative(x) − ẋ`` is ~2e-2), except
+    within ``window // 2`` samples of the log's ends, where the derivative fits asymmetric
+    windows. ``dt``: sample period [s]; ``window``, ``polyorder``: those of
+    ``accel.derivative_window``. Returns ``K`` (window,), symmetric, summing to 1.
     """
     from scipy.signal import savgol_coeffs
 

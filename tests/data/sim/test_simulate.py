@@ -266,6 +266,54 @@ def test_push_and_pull_directions_within_45_degrees(robot: RobotModel) -> None:
             assert np.min(np.linalg.norm(vertices - ep.point_link, axis=1)) < 1e-12
 
 
+def _mujoco_ray(robot: RobotModel, link: str) -> object:
+    """MuJoCo's own ray caster on the link's union mesh alone (an independent caster)."""
+    mujoco = pytest.importorskip("mujoco")
+    geometry = robot.geometry[link]
+    spec = mujoco.MjSpec()
+    mesh = spec.add_mesh(name="m")
+    mesh.uservert = np.asarray(geometry.vertices, dtype=float).ravel().tolist()
+    mesh.userface = np.asarray(geometry.faces, dtype=np.int32).ravel().tolist()
+    mesh.inertia = mujoco.mjtMeshInertia.mjMESH_INERTIA_SHELL
+    spec.worldbody.add_body(name="b").add_geom(type=mujoco.mjtGeom.mjGEOM_MESH, meshname="m")
+    model = spec.compile()
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+
+    def first_hit(origin: np.ndarray, direction: np.ndarray) -> float:
+        geom = np.zeros(1, dtype=np.int32)
+        return float(mujoco.mj_ray(model, data, origin, direction, None, 1, -1, geom))
+    return first_hit
+
+
+@pytest.mark.parametrize(("link", "direction"), [("torso_link", "push"),
+                                                 ("left_wrist_yaw_link", "push"),
+                                                 ("pelvis", "pull")])
+def test_drawn_points_are_reachable_on_the_links_own_surface(robot: RobotModel, link: str,
+                                                             direction: str) -> None:
+    """The hand's side of the force line never crosses the link's own mesh before the point
+    (G1's torso fuses head and logo meshes around inner faces; the hand is concave):
+    checked with MuJoCo's ray caster, from 0.3 m away along the line."""
+    from virtualskin.data.sim.controller import stance_configuration
+
+    q0 = stance_configuration(robot)
+    first_hit = _mujoco_ray(robot, link)
+    import pinocchio as pin
+
+    data = robot.model.createData()
+    pin.framesForwardKinematics(robot.model, data, q0)
+    R = data.oMf[robot.link(link).frame_id].rotation
+    rng = np.random.default_rng(3)
+    blocked = 0
+    for _ in range(25):
+        ep = resolve_episode(robot, Episode(link, magnitude=10.0, direction=direction), q0, rng)
+        unit = R.T @ ep.force_world / 10.0  # link frame
+        hand = -unit if direction == "push" else unit  # where the hand comes from
+        distance = first_hit(ep.point_link + 0.3 * hand, -hand)
+        blocked += int(0.0 <= distance < 0.3 - 1e-3)
+    assert blocked == 0
+
+
 def test_given_point_is_projected_to_the_surface(robot: RobotModel) -> None:
     ep = resolve_episode(robot, Episode("torso_link", point=(0.5, 0.0, 0.1), force=(-5, 0, 0)),
                          robot.neutral_q(), np.random.default_rng(0))

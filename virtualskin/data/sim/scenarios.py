@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import tomllib
+import weakref
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -39,6 +40,12 @@ TAIL = 1.5
 OCCLUSION_REACH = 0.5
 """A surface point is hidden when another link lies within this distance [m] along its
 outward normal (the way a hand would come)."""
+DIRECTION_DRAWS = 20
+"""Draws of a push/pull direction until its line is clear of the link's own surface (the
+last draw is kept otherwise)."""
+SELF_CLEARANCE = 1e-3
+"""[m] Offset along the ray before a surface point's own-mesh occlusion test (the point's own
+face is not a crossing)."""
 RAMP = 0.8
 """Default duration [s] of a force's ramp in and of its ramp out (cosine): a person leaning
 on the robot rather than a kick, which a robot with both feet fixed could not resist."""
@@ -572,7 +579,31 @@ def _reachable(robot: RobotModel, link: str, q: FloatArray, vertices: FloatArray
         semi = 0.9 * np.asarray(ell.semi_axes)
         hit = _ray_hits_ellipsoid(p_world + 0.005 * n_world, n_world, centre, R, semi)
         ok &= ~hit
-    return ok
+    geometry = robot.geometry[link]
+    clear = _NORMAL_CLEAR.get(geometry)
+    if clear is None or len(clear) != len(vertices):  # per link, in its frame: computed once
+        clear = _clear_of_own_surface(robot, link, vertices, normals, sign=1.0)
+        _NORMAL_CLEAR[geometry] = clear
+    return ok & clear
+
+
+_NORMAL_CLEAR: weakref.WeakKeyDictionary[Any, BoolArray] = weakref.WeakKeyDictionary()
+"""Per link geometry: which vertices are clear of the link's own surface along their normal."""
+
+
+def _clear_of_own_surface(robot: RobotModel, link: str, points: FloatArray,
+                          directions: FloatArray, sign: float) -> BoolArray:
+    """Mask of surface ``points`` (link frame) from which the ray along ``sign · directions``
+    leaves the link's own mesh without crossing it again: not an inner face of a fused
+    link (G1's torso inside its head or logo), not the far wall of a concavity. A hand
+    coming along that ray could touch the point; the estimator's push/pull crossing then
+    is the point itself."""
+    if not len(points):
+        return np.zeros(0, dtype=bool)
+    unit = sign * directions / np.linalg.norm(directions, axis=1, keepdims=True)
+    crossings = robot.geometry[link].intersect_lines(points + SELF_CLEARANCE * unit, unit)
+    with np.errstate(invalid="ignore"):
+        return np.asarray(~np.any(crossings > 0.0, axis=1))
 
 
 def _cone_sample(axis: FloatArray, half_angle: float, rng: np.random.Generator) -> FloatArray:
@@ -593,9 +624,12 @@ def resolve_episode(robot: RobotModel, episode: Episode, q: FloatArray,
     """Draw the point and direction of ``episode`` for ``robot`` in configuration ``q``.
 
     The point: ``episode.point`` projected on the surface (its nearest mesh vertex), or a
-    random reachable vertex. The force: ``episode.force`` (world) as given, else
-    ``magnitude`` along a direction drawn within 45° of the inward normal (push), the
-    outward normal (pull) or anywhere (random), the normal taken at the initial pose.
+    random reachable vertex (``_reachable``: also clear of the link's own surface along its
+    normal). The force: ``episode.force`` (world) as given, else ``magnitude`` along a
+    direction drawn within 45° of the inward normal (push), the outward normal (pull) or
+    anywhere (random), the normal taken at the initial pose; push and pull directions are
+    redrawn (up to ``DIRECTION_DRAWS``) until the hand's side of the line is clear of the
+    link's own surface.
     """
     import pinocchio as pin
 
@@ -616,14 +650,23 @@ def resolve_episode(robot: RobotModel, episode: Episode, q: FloatArray,
     else:
         data = robot.model.createData()
         pin.framesForwardKinematics(robot.model, data, q)
-        n_world = data.oMf[robot.link(episode.link).frame_id].rotation @ normal
-        if episode.direction == "push":
-            unit = _cone_sample(-n_world, CONE_HALF_ANGLE, rng)
-        elif episode.direction == "pull":
-            unit = _cone_sample(n_world, CONE_HALF_ANGLE, rng)
-        else:
-            unit = rng.standard_normal(3)
-            unit /= np.linalg.norm(unit)
+        R_world_link = data.oMf[robot.link(episode.link).frame_id].rotation
+        n_world = R_world_link @ normal
+        for _ in range(DIRECTION_DRAWS):
+            if episode.direction == "push":
+                unit = _cone_sample(-n_world, CONE_HALF_ANGLE, rng)
+            elif episode.direction == "pull":
+                unit = _cone_sample(n_world, CONE_HALF_ANGLE, rng)
+            else:
+                unit = rng.standard_normal(3)
+                unit /= np.linalg.norm(unit)
+                break
+            # the hand comes along the line (push: from behind the point; pull: it leaves
+            # ahead of it): that side of the line must be clear of the link's own surface
+            sign = -1.0 if episode.direction == "push" else 1.0
+            if _clear_of_own_surface(robot, episode.link, point[None],
+                                     (R_world_link.T @ unit)[None], sign)[0]:
+                break
         force = episode.magnitude * unit
     return ResolvedEpisode(episode.link, point.copy(), force, normal.copy(), episode.start,
                            episode.hold, episode.ramp)
