@@ -110,6 +110,18 @@ def test_truth_wrench_is_zero_without_force_and_moment_about_origin(push_log: tu
     assert peak == pytest.approx(25.0, rel=1e-6)
 
 
+def test_log_starts_with_the_robot_standing_still(push_log: tuple) -> None:
+    """The unlogged warm-up settles the feet in MuJoCo's soft contacts before the first sample:
+    the base barely moves in the first 0.2 s (without it the pelvis reached 13 mm/s as it
+    sank into the contacts, and the estimated force rang for ~90 ms)."""
+    path, _ = push_log
+    odom = read_log(path)["/truth/odom"]
+    first = [m for _, m in odom[:100]]  # 0.2 s at 500 Hz, before the push starts at 0.5 s
+    speed = max(np.linalg.norm([m.twist.twist.linear.x, m.twist.twist.linear.y,
+                                m.twist.twist.linear.z]) for m in first)
+    assert speed < 2e-3
+
+
 def test_foot_forces_balance_the_external_force_when_quasi_static(
         push_log: tuple, robot: RobotModel) -> None:
     """Σ R_world_foot f_foot + F_ext ≈ 0 horizontally during the hold (1 % of the weight)."""

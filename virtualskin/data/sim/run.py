@@ -50,6 +50,8 @@ PHYSICS_MIN_HZ = 1000
 FALL_HEIGHT = 0.10
 """Pelvis height deviation [m] from nominal beyond which a run counts as a fall (the
 designed pelvis motion subtracted)."""
+WARMUP_S = 0.5
+"""[s] Simulated before the log starts (not logged): contacts and controller settle."""
 
 JOINT_STATE = "sensor_msgs/msg/JointState"
 WRENCH = "geometry_msgs/msg/WrenchStamped"
@@ -234,7 +236,9 @@ def simulate(robot: RobotModel, scenario: Scenario, output: str | Path,
     except DataError as err:
         raise SimulationError(str(err)) from err
     try:
-        for step in range(n_steps):
+        # warm-up (not logged): the feet sink into MuJoCo's soft contacts and the controller's
+        # integrators settle, so the log starts from a robot standing still
+        for step in range(-round(WARMUP_S * phys_hz), n_steps):
             t = step * dt
             mujoco.mj_step1(model, data)
             qpos = data.qpos.copy()
@@ -273,6 +277,8 @@ def simulate(robot: RobotModel, scenario: Scenario, output: str | Path,
             if max_dev > 0.5:
                 raise SimulationError(f"the robot fell at t = {t:.2f} s (pelvis "
                                       f"{qpos[2]:.2f} m, nominal {nominal_height:.2f} m)")
+            if step < 0:
+                continue
             if step % steps_per_sample == 0:
                 margin = min(margin, float(np.min(q[7:] - lower)), float(np.min(upper - q[7:])))
                 sample = step // steps_per_sample
