@@ -68,16 +68,19 @@ def pushes(g1):
     return rows, q, delta_E, force, result
 
 
-def test_link_poses_match_pinocchio(g1):
+@pytest.mark.parametrize("name", ["g1", "talos", "icub"])
+def test_link_poses_match_pinocchio(robots, name):
+    """G1: mostly identity joint placements; iCub: rotated ones; all: axes ±e_k."""
+    robot = robots[name]
     rng = np.random.default_rng(3)
-    q = np.array([_random_q(g1, rng) for _ in range(5)])
-    links = g1.search_links
-    R, p = loc.link_poses(g1, q, links)
-    data = g1.model.createData()
+    q = np.array([_random_q(robot, rng) for _ in range(5)])
+    links = robot.search_links
+    R, p = loc.link_poses(robot, q, links)
+    data = robot.model.createData()
     for i in range(len(q)):
-        pin.forwardKinematics(g1.model, data, q[i])
-        for k, name in enumerate(links):
-            placement = data.oMi[g1.link(name).joint_id]
+        pin.forwardKinematics(robot.model, data, q[i])
+        for k, link in enumerate(links):
+            placement = data.oMi[robot.link(link).joint_id]
             assert np.allclose(R[i, k], placement.rotation, atol=1e-12)
             assert np.allclose(p[i, k], placement.translation, atol=1e-12)
 

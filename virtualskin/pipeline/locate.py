@@ -220,10 +220,21 @@ def link_support(robot: RobotModel, links: tuple[str, ...]) -> BoolArray:
     return support
 
 
+_JOINT_AXES: weakref.WeakKeyDictionary[RobotModel, tuple[FloatArray, BoolArray]] = \
+    weakref.WeakKeyDictionary()
+
+
 def _joint_axes(robot: RobotModel) -> tuple[FloatArray, BoolArray]:
     """Each 1-DoF joint's axis in its own frame ``(njoints, 3)`` and whether it is prismatic,
     read from Pinocchio's LOCAL Jacobian column of the joint (so any revolute or prismatic
-    joint model works, aligned or not)."""
+    joint model works, aligned or not). Computed once per robot."""
+    known = _JOINT_AXES.get(robot)
+    if known is None:
+        known = _JOINT_AXES[robot] = _read_joint_axes(robot)
+    return known
+
+
+def _read_joint_axes(robot: RobotModel) -> tuple[FloatArray, BoolArray]:
     import pinocchio as pin
 
     model = robot.model
@@ -247,10 +258,13 @@ def _joint_axes(robot: RobotModel) -> tuple[FloatArray, BoolArray]:
 def link_poses(robot: RobotModel, q: FloatArray, links: tuple[str, ...]
                ) -> tuple[FloatArray, FloatArray]:
     """Forward kinematics batched over samples: ``R_world_link (N, L, 3, 3)``, ``p_world_link
-    (N, L, 3)`` [m] of each link's joint frame for configurations ``q (N, nq)``.
+    (N, L, 3)`` [m] of each link's joint frame for configurations ``q (N, nq)``, sample-major
+    and contiguous (``locate`` reads (samples × links) slices of them many times).
 
     numpy over samples, one joint at a time (Pinocchio's ``data.oMi`` costs ≈ 0.5 µs per
-    joint and sample to read from Python); checked against ``oMi`` in the tests.
+    joint and sample to read from Python); checked against ``oMi`` in the tests. A joint
+    about ±e_k mixes two columns of its parent's rotation (no matrix product); an identity
+    placement rotation is skipped.
     """
     from virtualskin.models.conventions import quat_wxyz_to_matrix, quat_xyzw_to_wxyz
 
@@ -262,25 +276,39 @@ def link_poses(robot: RobotModel, q: FloatArray, links: tuple[str, ...]
     R[1] = quat_wxyz_to_matrix(quat_xyzw_to_wxyz(q[:, 3:7]))
     p[1] = q[:, 0:3]
     for joint in range(2, model.njoints):
-        # every product with a constant 3×3 matrix is one GEMM over the (N·3, 3) rows
         parent = model.parents[joint]
         placement = model.jointPlacements[joint]
+        rotation = np.asarray(placement.rotation)
+        # every product with a constant 3×3 matrix is one GEMM over the (N·3, 3) rows
         rows_parent = R[parent].reshape(-1, 3)
-        R_before = (rows_parent @ np.asarray(placement.rotation)).reshape(n, 3, 3)
+        R_before = (R[parent] if np.array_equal(rotation, np.eye(3))
+                    else (rows_parent @ rotation).reshape(n, 3, 3))
         p[joint] = p[parent] + (rows_parent @ np.asarray(placement.translation)).reshape(n, 3)
         angle = q[:, model.joints[joint].idx_q]
+        axis = axes[joint]
         if prismatic[joint]:
             R[joint] = R_before
-            p[joint] += (R_before @ axes[joint]) * angle[:, None]
+            p[joint] += (R_before @ axis) * angle[:, None]
             continue
-        K = _skew(axes[joint])
+        k = int(np.argmax(np.abs(axis)))
+        if abs(axis[k]) == 1.0:  # about ±e_k (the usual URDF joint): mix two columns
+            a, b = (k + 1) % 3, (k + 2) % 3
+            cos, sin = np.cos(angle)[:, None], np.copysign(1.0, axis[k]) * np.sin(angle)[:, None]
+            R[joint][:, :, k] = R_before[:, :, k]
+            R[joint][:, :, a] = cos * R_before[:, :, a] + sin * R_before[:, :, b]
+            R[joint][:, :, b] = cos * R_before[:, :, b] - sin * R_before[:, :, a]
+            continue
+        K = _skew(axis)
         rows = R_before.reshape(-1, 3)
         R[joint] = (R_before + np.sin(angle)[:, None, None] * (rows @ K).reshape(n, 3, 3)
                     + (1.0 - np.cos(angle))[:, None, None] * (rows @ (K @ K)).reshape(n, 3, 3))
-    joints = [robot.link(name).joint_id for name in links]
-    # sample-major and contiguous: locate reads (samples × links) slices of these many times
-    return (np.ascontiguousarray(np.moveaxis(R[joints], 0, 1)),
-            np.ascontiguousarray(np.moveaxis(p[joints], 0, 1)))
+    R_out = np.empty((n, len(links), 3, 3))
+    p_out = np.empty((n, len(links), 3))
+    for column, name in enumerate(links):
+        joint = robot.link(name).joint_id
+        R_out[:, column] = R[joint]
+        p_out[:, column] = p[joint]
+    return R_out, p_out
 
 
 def kinematics(robot: RobotModel, q: FloatArray, links: tuple[str, ...]) -> Kinematics:
