@@ -167,3 +167,15 @@ def test_sample_period_rejects_gaps():
     t[50:] += 0.01
     with pytest.raises(PipelineError, match="not uniform"):
         dyn.sample_period(t)
+
+
+def test_blas_threads_limits_numpys_blas_inside_the_estimator():
+    """``estimate`` and ``vskin bench`` run numpy's BLAS on ``BLAS_THREADS`` threads."""
+    from threadpoolctl import threadpool_info
+
+    from virtualskin.pipeline import dynamics as dyn
+
+    np.ones((64, 64)) @ np.ones((64, 64))  # BLAS loaded
+    with dyn.blas_threads():
+        inside = [lib["num_threads"] for lib in threadpool_info() if lib["user_api"] == "blas"]
+    assert inside and all(n == dyn.BLAS_THREADS for n in inside)

@@ -38,6 +38,14 @@ def run_bench(robot_name: str = "g1", samples: int = 2000, cvxpy_samples: int = 
     ``pipeline_us_per_sample`` is the best total run, not the sum of per-stage bests. The
     ``*_cpu_*`` entries are the same in CPU time (robust to other processes' load).
     """
+    from virtualskin.pipeline import dynamics
+
+    with dynamics.blas_threads():  # as ``estimate`` runs
+        return _run_bench(robot_name, samples, cvxpy_samples, repeats, log)
+
+
+def _run_bench(robot_name: str, samples: int, cvxpy_samples: int, repeats: int,
+               log: Callable[[str], None] | None) -> dict[str, Any]:
     from virtualskin.models.robot import RobotModel
     from virtualskin.pipeline import accel, bench_dynamics, dynamics, state, track, wrench
     from virtualskin.pipeline import locate as loc

@@ -45,6 +45,23 @@ FT_AXES = ("fx", "fy", "fz", "tx", "ty", "tz")
 IMU_COLUMNS = ("ax", "ay", "az", "wx", "wy", "wz", "qw", "qx", "qy", "qz")
 BASE_COLUMNS = ("px", "py", "pz", "qw", "qx", "qy", "qz", "vx", "vy", "vz", "wx", "wy", "wz")
 N_THREADS = 2
+"""Threads of Pinocchio's parallel RNEA (``rnea``); batch workers set it to 1."""
+BLAS_THREADS = 1
+"""BLAS threads while the estimator runs (``blas_threads``)."""
+
+
+def blas_threads() -> Any:
+    """A context limiting numpy's BLAS to ``BLAS_THREADS`` threads (threadpoolctl).
+
+    The estimator's matrix products are small (at most nv = 35 columns, over chunks of
+    samples): extra BLAS threads buy nothing on an idle machine and stall every product when
+    another process holds a core — ``locate`` measured 24 µs/sample with one thread and
+    88 µs/sample with OpenBLAS's two while an ``identify`` ran beside it on this 2-core
+    machine. Entered by ``estimate`` (so batch workers too) and ``vskin bench``.
+    """
+    from threadpoolctl import threadpool_limits
+
+    return threadpool_limits(limits=BLAS_THREADS, user_api="blas")
 
 
 # --------------------------------------------------------------------------- signals

@@ -291,17 +291,19 @@ def estimate(dataset_path: str | Path, variants: Sequence[str] = ("dynamic",), *
     root = dataset_key(dataset, robot)
     cache = StageCache(directory, force=force, dry_run=dry_run, log=say)
 
-    state, state_key = cache.run(
-        "state", params.state.to_dict(), _dynamics_version(state_stage), [root],
-        lambda: state_stage.run_state(robot, signals, params.state), state_stage.State)
-    state_run = cache.runs[-1]
+    with dyn.blas_threads():  # small products: BLAS threads only stall (dynamics.blas_threads)
+        state, state_key = cache.run(
+            "state", params.state.to_dict(), _dynamics_version(state_stage), [root],
+            lambda: state_stage.run_state(robot, signals, params.state), state_stage.State)
+        state_run = cache.runs[-1]
 
-    context = _Context(robot, signals, state, state_key, root, params, cache, directory, say)
-    results = []
-    for variant in chosen:
-        label = (f"{name}-{variant}" if len(chosen) > 1 else name) if name else variant
-        cache.runs.clear()
-        results.append(_run_variant(context, variant, label, state_run, dry_run))
+        context = _Context(robot, signals, state, state_key, root, params, cache, directory,
+                           say)
+        results = []
+        for variant in chosen:
+            label = (f"{name}-{variant}" if len(chosen) > 1 else name) if name else variant
+            cache.runs.clear()
+            results.append(_run_variant(context, variant, label, state_run, dry_run))
     return results
 
 
