@@ -490,9 +490,8 @@ def test_baseline_subtraction_interpolates_onto_the_log_clock():
         ident.subtract_baseline(series, t_base, np.zeros((401, 4)))
 
 
-@pytest.mark.slow
-def test_simulated_backpack_end_to_end(g1, tmp_path):
-    """simulate backpack (realistic noise) → convert → vskin identify: the issue's targets."""
+def _simulated_backpack(g1, directory, *, payload=True, **options):
+    """simulate backpack (realistic noise) → convert: the dataset folder."""
     import dataclasses
 
     from virtualskin.data.convert import convert_log
@@ -500,16 +499,53 @@ def test_simulated_backpack_end_to_end(g1, tmp_path):
     from virtualskin.data.sim.scenarios import builtin_scenario
 
     scenario = builtin_scenario("backpack")
-    simulate(g1, scenario, tmp_path / "bp.mcap", SimulationOptions(noise="realistic"))
-    convert_log(tmp_path / "bp.mcap", g1, tmp_path / "bp")
-    out = tmp_path / "bp" / "payload.toml"
-    result = _invoke(tmp_path / "bp", "--link", "torso_link", "-o", out)
+    if not payload:
+        scenario = dataclasses.replace(scenario, payload=None)
+    name = f"bp{'' if payload else '-none'}"
+    simulate(g1, scenario, directory / f"{name}.mcap",
+             SimulationOptions(noise="realistic", **options))
+    convert_log(directory / f"{name}.mcap", g1, directory / name)
+    return directory / name, scenario
+
+
+def _assert_issue_bounds(doc, payload):
+    """Issue 7's bounds: mass ≤ 2 %, CoM ≤ 1 cm, diagonal inertia ≤ 30 % about the CoM and
+    ≤ 10 % about the link origin, held-out residual reduced ≥ 70 %."""
+    truth = np.asarray(ident.params_from_inertial(payload.mass, payload.com, payload.inertia))
+    assert abs(doc["mass"] - payload.mass) / payload.mass <= 0.02
+    assert np.linalg.norm(np.array(doc["com"]) - np.array(payload.com)) <= 0.01
+    about_com = np.abs(np.array(doc["inertia"][:3]) / np.array(payload.inertia[:3]) - 1.0)
+    assert np.all(about_com <= 0.30), about_com
+    origin_truth = ident.inertia_about_origin(truth)[:3]
+    about_origin = np.abs(np.array(doc["inertia_origin"][:3]) / origin_truth - 1.0)
+    assert np.all(about_origin <= 0.10), about_origin
+    assert doc["heldout_reduction"] >= 0.7
+
+
+@pytest.mark.slow
+def test_simulated_backpack_end_to_end(g1, tmp_path):
+    """simulate backpack --noise realistic → convert → vskin identify (link selected): the
+    issue's bounds."""
+    dataset, scenario = _simulated_backpack(g1, tmp_path)
+    out = dataset / "payload.toml"
+    result = _invoke(dataset, "-o", out)
     assert result.exit_code == 0, (result.output, result.exception)
     doc = tomllib.loads(out.read_text())
-    truth = dataclasses.asdict(scenario.payload)
-    assert abs(doc["mass"] - truth["mass"]) / truth["mass"] <= 0.02
-    assert np.linalg.norm(np.array(doc["com"]) - np.array(truth["com"])) <= 0.01
-    assert doc["heldout_reduction"] >= 0.7
+    assert doc["link"] == "torso_link"
+    _assert_issue_bounds(doc, scenario.payload)
+
+
+@pytest.mark.slow
+def test_simulated_backpack_with_mismatch_and_baseline(g1, tmp_path):
+    """--mismatch 0.05 and --baseline of the same mismatched robot and motion without the
+    payload: the same bounds."""
+    mismatch = {"mismatch": 0.05, "mismatch_seed": 2, "seed": 3}
+    dataset, scenario = _simulated_backpack(g1, tmp_path, **mismatch)
+    baseline, _ = _simulated_backpack(g1, tmp_path, payload=False, **mismatch)
+    out = dataset / "payload.toml"
+    result = _invoke(dataset, "--link", "torso_link", "--baseline", baseline, "-o", out)
+    assert result.exit_code == 0, (result.output, result.exception)
+    _assert_issue_bounds(tomllib.loads(out.read_text()), scenario.payload)
 
 
 # --------------------------------------------------------------------------- filter both sides
@@ -576,3 +612,38 @@ def test_filtering_both_sides_keeps_the_robots_inertia_out_of_the_payload(g1):
 
     assert inertia_error(consistent, kernel) <= 0.01
     assert inertia_error(plain, None) >= 0.03  # 4.5 % here: the robot's M (â − a) read as payload
+
+
+def test_accelerometer_bias_is_removed_from_the_regressor_too(g1, motion):
+    """A constant accelerometer bias shifts the kinematic accelerations by ``Δa b``: the bias
+    columns take ``M Δa b`` out of δE, but the regressor built from the biased ``a`` still
+    sees a payload accelerating by ``Δa b``; the passes with ``accel_response`` remove it."""
+    t, q, v, a = motion
+    bias = np.array([0.4, -0.3, 0.25])  # [m/s²], exaggerated so that the effect is plain
+    response = np.zeros((len(t), g1.nv, 3))
+    response[:, 0:3, :] = np.eye(3)  # an IMU at the base origin: the base's linear acceleration
+    a_biased = a + response @ bias
+    rnea = _rnea_series(g1, q, v, a)
+    columns = np.stack([_rnea_series(g1, q, v, a + response[:, :, k]) - rnea for k in range(3)], axis=2)
+    measured = rnea - _residual_of(g1, BACKPACK, q, v, a)
+    residual = _rnea_series(g1, q, v, a_biased) - measured
+    params = ident.IdentifyParams(method="ols", link="torso_link", bootstrap=0)
+    truth = ident.inertia_about_origin(BACKPACK.params())[:3]
+
+    def fit(accel_response):
+        return ident.identify_payload(g1, t, q, v, a_biased, residual, params, nuisance=columns,
+                                      nuisance_names=ident.IMU_BIAS_NAMES, accel_response=accel_response)
+
+    def inertia_error(result):
+        return np.max(np.abs(ident.inertia_about_origin(result.params)[:3] - truth) / truth)
+
+    once, twice = fit(None), fit(response)
+    np.testing.assert_allclose(ident.accelerometer_bias(once), bias, atol=0.05)
+    np.testing.assert_allclose(ident.accelerometer_bias(twice), bias, atol=1e-3)
+    assert inertia_error(once) >= 0.1  # 25 % here
+    assert inertia_error(twice) <= 1e-3
+    series = ident.ResidualSeries(t, q, v, a_biased, residual, columns, ident.IMU_BIAS_NAMES,
+                                  accel_response=response)
+    corrected = ident.correct_accelerometer_bias(series, bias)
+    np.testing.assert_allclose(corrected.a, a, atol=1e-12)
+    np.testing.assert_allclose(corrected.residual, _residual_of(g1, BACKPACK, q, v, a), atol=1e-9)

@@ -126,22 +126,23 @@ def identify_cmd(dataset: str, link: str | None, window: str | None, baseline: s
     if "t" not in data.signals.columns or len(data.signals) < 2:
         raise PipelineError(f"dataset {dataset} has no time column or fewer than 2 samples")
     window_s = ident.parse_window(window, data.signals["t"].to_numpy(dtype=float))
-    series = ident.residual_series(robot, data.signals, biases=biases)
-    if baseline is not None:
-        base_data, _ = _load(baseline, robot.name)
-        base_series = ident.residual_series(robot, base_data.signals, biases=False)
-        series = ident.subtract_baseline(series, base_series.t, base_series.residual)
-    mask = (series.t >= window_s[0] - 1e-12) & (series.t <= window_s[1] + 1e-12)
-    if not np.any(mask):
-        raise PipelineError(f"window {window_s[0]:g}:{window_s[1]:g} s holds no sample")
-    series = series.select(mask)
+    series = ident.residual_series(robot, data.signals, biases=biases or baseline is not None)
     params = ident.IdentifyParams(method=method, link=link, box=bounding_box,
                                   lowpass_hz=lowpass_hz if lowpass_hz > 0 else None,
                                   max_condition=max_condition, bootstrap=max(bootstrap, 0),
                                   biases=biases)
+    if baseline is not None:
+        base_data, _ = _load(baseline, robot.name)
+        base_series = ident.residual_series(robot, base_data.signals, biases=True)
+        series = ident.subtract_baseline_debiased(robot, series, base_series, params)
+    mask = (series.t >= window_s[0] - 1e-12) & (series.t <= window_s[1] + 1e-12)
+    if not np.any(mask):
+        raise PipelineError(f"window {window_s[0]:g}:{window_s[1]:g} s holds no sample")
+    series = series.select(mask)
     result = ident.identify_payload(robot, series.t, series.q, series.v, series.a, series.residual,
                                     params, nuisance=series.nuisance,
-                                    nuisance_names=series.nuisance_names)
+                                    nuisance_names=series.nuisance_names, kernel=series.kernel,
+                                    accel_response=series.accel_response)
     truth = _truth_of(data.meta)
     document = ident.identification_document(result, dataset=str(dataset), baseline=baseline,
                                              truth=truth)

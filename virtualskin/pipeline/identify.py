@@ -45,7 +45,7 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
@@ -962,11 +962,74 @@ def _bias_values(robot: RobotModel, rows: IntArray, fit: Fit, names: Sequence[st
     return out
 
 
+IMU_BIAS_NAMES: tuple[str, ...] = ("imu.bx", "imu.by", "imu.bz")
+"""Names of the accelerometer-bias nuisance columns (``bias_columns``), IMU frame."""
+
+ACCEL_BIAS_TOL = 1e-3
+"""[m/s²] The accelerometer-bias passes of ``identify_payload`` stop when a pass moves the
+bias by less than this on every axis."""
+
+ACCEL_BIAS_PASSES = 4
+"""At most this many passes after the first (each cuts the bias error by about ten)."""
+
+
 def identify_payload(robot: RobotModel, t: FloatArray, q: FloatArray, v: FloatArray, a: FloatArray,
                      residual: FloatArray, params: IdentifyParams | None = None,
                      nuisance: FloatArray | None = None, nuisance_names: Sequence[str] = (),
-                     kernel: FloatArray | None = None) -> Identification:
+                     kernel: FloatArray | None = None, accel_response: FloatArray | None = None
+                     ) -> Identification:
     """Identify a payload from the untared residual of the equation of motion.
+
+    Arguments as ``identify_once``, and ``accel_response``: (N, nv, 3) the change of ``a`` per
+    unit accelerometer bias on each IMU axis (``ResidualSeries.accel_response``). The nuisance
+    columns remove an accelerometer bias from δE, but the regressor is built from ``a``,
+    which still carries it: the payload's own acceleration is then off by a constant
+    (0.1–0.2 m/s² on the G1's BMI088), which biases the inertia (+8 to +12 % about the
+    origin on the backpack logs). With ``accel_response``, ``params.biases`` and the
+    ``imu.b*`` columns (``IMU_BIAS_NAMES``) in ``nuisance``, the fit is repeated on
+    ``a − Δa b̂`` and ``δE − N_imu b̂``, ``b̂`` the accelerometer bias fitted so far, on the
+    link of the first pass (whose ``selection`` is kept), until a pass moves ``b̂`` by less
+    than ``ACCEL_BIAS_TOL`` (at most ``ACCEL_BIAS_PASSES`` passes more; the regressor's bias
+    leaks into ``b̂``, about a tenth of the error at each pass). The ``imu.b*`` biases
+    reported are the total ``b̂``; the held-out check uses ``b̂`` from the whole window.
+    """
+    result = identify_once(robot, t, q, v, a, residual, params, nuisance, nuisance_names, kernel)
+    p = params or IdentifyParams()
+    names = list(nuisance_names)
+    if (accel_response is None or nuisance is None or not p.biases
+            or not all(name in names for name in IMU_BIAS_NAMES)):
+        return result
+    columns = nuisance[:, :, [names.index(name) for name in IMU_BIAS_NAMES]]
+    fixed = replace(p, link=result.payload.link)
+    selection = result.selection
+    bias = np.zeros(3)
+    for _ in range(ACCEL_BIAS_PASSES):
+        step = accelerometer_bias(result)
+        bias = bias + step
+        result = identify_once(robot, t, q, v, a - accel_response @ bias, residual - columns @ bias,
+                               fixed, nuisance, nuisance_names, kernel)
+        if np.max(np.abs(accelerometer_bias(result))) <= ACCEL_BIAS_TOL:
+            break
+    biases = dict(result.biases)
+    for name, value in zip(IMU_BIAS_NAMES, bias, strict=True):
+        biases[name] += float(value)
+    return replace(result, biases=biases, selection=selection)
+
+
+def accelerometer_bias(result: Identification) -> FloatArray:
+    """The fitted accelerometer bias ``(3,)`` [m/s²] (IMU frame, ``measured = true + bias``)."""
+    missing = [name for name in IMU_BIAS_NAMES if name not in result.biases]
+    if missing:
+        raise PipelineError(f"the identification fitted no accelerometer bias ({', '.join(missing)} "
+                            "missing): fit with biases and the bias columns of residual_series")
+    return np.array([result.biases[name] for name in IMU_BIAS_NAMES])
+
+
+def identify_once(robot: RobotModel, t: FloatArray, q: FloatArray, v: FloatArray, a: FloatArray,
+                  residual: FloatArray, params: IdentifyParams | None = None,
+                  nuisance: FloatArray | None = None, nuisance_names: Sequence[str] = (),
+                  kernel: FloatArray | None = None) -> Identification:
+    """Identify a payload from the untared residual of the equation of motion, in one pass.
 
     ``t``: (N,) time [s], uniformly sampled; ``q`` (N, nq), ``v`` (N, nv), ``a`` (N, nv): the
     state and the kinematic accelerations the residual was computed with; ``residual``:
@@ -1305,7 +1368,9 @@ class ResidualSeries(NamedTuple):
     ``nuisance`` (N, nv, n_b): the change of δE per unit of each constant sensor bias named
     in ``nuisance_names`` (``bias_columns``); ``kernel``: the filter ``K`` (odd length, at the
     period of ``t``) that ``a`` carries and that ``residual`` and ``nuisance`` were made
-    consistent with (``residual_series``), to give ``identify_payload``; None: no filter."""
+    consistent with (``residual_series``), to give ``identify_payload``; None: no filter;
+    ``accel_response`` (N, nv, 3): the change of ``a`` per unit accelerometer bias on each IMU
+    axis (``accelerometer_response``; with the bias columns only)."""
 
     t: FloatArray
     q: FloatArray
@@ -1315,11 +1380,13 @@ class ResidualSeries(NamedTuple):
     nuisance: FloatArray | None = None
     nuisance_names: tuple[str, ...] = ()
     kernel: FloatArray | None = None
+    accel_response: FloatArray | None = None
 
     def select(self, mask: NDArray[np.bool_]) -> ResidualSeries:
         return ResidualSeries(self.t[mask], self.q[mask], self.v[mask], self.a[mask], self.residual[mask],
                               None if self.nuisance is None else self.nuisance[mask], self.nuisance_names,
-                              self.kernel)
+                              self.kernel,
+                              None if self.accel_response is None else self.accel_response[mask])
 
 
 def residual_series(robot: RobotModel, frame: Any, *, biases: bool = True,
@@ -1330,7 +1397,8 @@ def residual_series(robot: RobotModel, frame: Any, *, biases: bool = True,
     (``sigma_eom=None``: the accelerations come from IMU, differentiated gyro, differentiated
     joint velocities and stance contacts alone, so the payload's force is not pulled into
     them) and the ``wrench`` residual without tare. With ``biases``, also the nuisance
-    columns of constant F/T and accelerometer biases (``bias_columns``).
+    columns of constant F/T and accelerometer biases (``bias_columns``) and the accelerations'
+    response to an accelerometer bias (``accelerometer_response``, for ``identify_payload``).
 
     ``consistent`` (default): every term of the equation carries the filter ``K``
     (``derivative_kernel``) that the ``accel`` stage's Savitzky–Golay derivative puts on the
@@ -1343,8 +1411,6 @@ def residual_series(robot: RobotModel, frame: Any, *, biases: bool = True,
     inertial force) is read as payload. ``kernel`` is returned for ``identify_payload``.
     ``consistent=False``: the plain ``RNEA(q, v, â) − τ − Σ J_sᵀ f_s``.
     """
-    from dataclasses import replace
-
     from virtualskin.pipeline import accel as accel_stage
     from virtualskin.pipeline import dynamics as dyn
     from virtualskin.pipeline import state as state_stage
@@ -1364,8 +1430,41 @@ def residual_series(robot: RobotModel, frame: Any, *, biases: bool = True,
     series = ResidualSeries(signals.t, state.q, state.v, accel.a, delta, kernel=kernel)
     if not biases:
         return series
-    nuisance, names = bias_columns(robot, signals, state, accel.a, accel_params, kernel)
-    return series._replace(nuisance=nuisance, nuisance_names=names)
+    response = accelerometer_response(robot, signals, state, accel.a, accel_params)
+    nuisance, names = bias_columns(robot, signals, state, accel.a, accel_params, kernel, response)
+    return series._replace(nuisance=nuisance, nuisance_names=names, accel_response=response)
+
+
+def accelerometer_response(robot: RobotModel, signals: Any, state: Any, a: FloatArray, accel_params: Any
+                           ) -> FloatArray:
+    """``Δa_k`` (N, nv, 3): the change of the kinematic accelerations ``a`` (N, nv) per unit
+    accelerometer bias [m/s²] on IMU axis ``k``; the ``accel`` stage is linear in its
+    measurements, so it is solved again with the bias added (``accel_params``: the
+    ``accel.AccelParams`` that gave ``a``)."""
+    from virtualskin.pipeline import accel as accel_stage
+
+    out = np.empty((*np.shape(a), 3))
+    for k in range(3):
+        shifted = signals.imu_acc.copy()
+        shifted[:, k] += 1.0
+        shifted_a = accel_stage.run_accel(robot, replace(signals, imu_acc=shifted), state, accel_params).a
+        out[:, :, k] = shifted_a - a
+    return out
+
+
+def correct_accelerometer_bias(series: ResidualSeries, bias: FloatArray) -> ResidualSeries:
+    """``series`` as measured by an accelerometer without ``bias`` (3,) [m/s², IMU frame]:
+    ``a − Δa bias`` and ``δE − N_imu bias`` (``accel_response`` and the ``imu.b*`` nuisance
+    columns, from ``residual_series(..., biases=True)``). For ``--baseline``: both logs come
+    from the same sensor, so δE's share of the bias cancels, but not the regressor's."""
+    names = list(series.nuisance_names)
+    if (series.accel_response is None or series.nuisance is None
+            or not all(name in names for name in IMU_BIAS_NAMES)):
+        raise PipelineError("correcting an accelerometer bias needs the accelerometer response and "
+                            "bias columns: residual_series(..., biases=True)")
+    b = np.asarray(bias, dtype=float).reshape(3)
+    columns = series.nuisance[:, :, [names.index(name) for name in IMU_BIAS_NAMES]]
+    return series._replace(a=series.a - series.accel_response @ b, residual=series.residual - columns @ b)
 
 
 def acceleration_kernel(t: FloatArray, accel_params: Any) -> FloatArray:
@@ -1381,7 +1480,8 @@ def acceleration_kernel(t: FloatArray, accel_params: Any) -> FloatArray:
 
 
 def bias_columns(robot: RobotModel, signals: Any, state: Any, a: FloatArray, accel_params: Any,
-                 kernel: FloatArray | None = None) -> tuple[FloatArray, tuple[str, ...]]:
+                 kernel: FloatArray | None = None, response: FloatArray | None = None
+                 ) -> tuple[FloatArray, tuple[str, ...]]:
     """How δE (N, nv) changes per unit of each constant sensor bias: (N, nv, n_b) and names.
 
     - ``ft.<sensor>.<axis>`` [per N or N·m]: a constant bias ``e_k`` on an F/T reading (sensor
@@ -1390,13 +1490,11 @@ def bias_columns(robot: RobotModel, signals: Any, state: Any, a: FloatArray, acc
     - ``imu.b<axis>`` [per m/s²]: a constant accelerometer bias changes the kinematic
       accelerations by ``Δa_k`` (the ``accel`` stage is linear in its measurements: solved
       again with the bias added) and δE by ``M(q) Δa_k = RNEA(q, v, a + Δa_k) − RNEA(q, v, a)``
-      (a constant passes ``K`` unchanged, so ``signals`` may hold the filtered accelerometer).
+      (a constant passes ``K`` unchanged, so ``signals`` may hold the filtered accelerometer);
+      ``response``: ``Δa`` (N, nv, 3) if already computed (``accelerometer_response``).
 
     Joint-torque offsets are constant per joint row and handled by ``fit_payload`` itself.
     """
-    from dataclasses import replace
-
-    from virtualskin.pipeline import accel as accel_stage
     from virtualskin.pipeline import dynamics as dyn
 
     est = dyn.estimator_model(robot)
@@ -1408,13 +1506,12 @@ def bias_columns(robot: RobotModel, signals: Any, state: Any, a: FloatArray, acc
         columns = [convolve_time(column, kernel) for column in columns]
     names = [f"ft.{sensor.name}.{axis}" for sensor in robot.config.ft_sensors
              for axis in ("fx", "fy", "fz", "tx", "ty", "tz")]
+    if response is None:
+        response = accelerometer_response(robot, signals, state, a, accel_params)
     base = dyn.rnea(est, state.q, state.v, a)
-    for k, axis in enumerate("xyz"):
-        shifted = signals.imu_acc.copy()
-        shifted[:, k] += 1.0
-        a_k = accel_stage.run_accel(robot, replace(signals, imu_acc=shifted), state, accel_params).a
-        columns.append(dyn.rnea(est, state.q, state.v, a_k) - base)
-        names.append(f"imu.b{axis}")
+    for k, name in enumerate(IMU_BIAS_NAMES):
+        columns.append(dyn.rnea(est, state.q, state.v, a + response[:, :, k]) - base)
+        names.append(name)
     return np.stack(columns, axis=2), tuple(names)
 
 
@@ -1444,6 +1541,25 @@ def subtract_baseline(series: ResidualSeries, t_baseline: FloatArray, residual_b
     inside = np.clip(t, tb[0], tb[-1])
     aligned = np.stack([np.interp(inside, tb, rb[:, k]) for k in range(rb.shape[1])], axis=1)
     return series._replace(residual=series.residual - aligned)
+
+
+def subtract_baseline_debiased(robot: RobotModel, series: ResidualSeries, baseline: ResidualSeries,
+                               params: IdentifyParams | None = None) -> ResidualSeries:
+    """``subtract_baseline`` of two logs of one accelerometer, its bias removed from both first.
+
+    The bias cancels in ``δE − δE_baseline`` but stays in the accelerations the regressor is
+    built from (``identify_payload``), so it is fitted on ``series`` alone (with the bias
+    columns, ``params`` otherwise; ``bootstrap`` off) and removed from both logs
+    (``correct_accelerometer_bias``). Both series need ``residual_series(..., biases=True)``.
+    """
+    subtract_baseline(series, baseline.t, baseline.residual)  # a misaligned baseline fails first
+    p = replace(params or IdentifyParams(), biases=True, bootstrap=0)
+    alone = identify_payload(robot, series.t, series.q, series.v, series.a, series.residual, p,
+                             nuisance=series.nuisance, nuisance_names=series.nuisance_names,
+                             kernel=series.kernel, accel_response=series.accel_response)
+    bias = accelerometer_bias(alone)
+    base = correct_accelerometer_bias(baseline, bias)
+    return subtract_baseline(correct_accelerometer_bias(series, bias), base.t, base.residual)
 
 
 def parse_window(text: str | None, t: FloatArray) -> tuple[float, float]:
