@@ -13,7 +13,7 @@ import click
               help="Synthetic samples timed.")
 @click.option("--cvxpy-samples", type=click.IntRange(min=10), default=200, show_default=True,
               help="Samples re-solved by cvxpy + Clarabel (it is slow).")
-@click.option("--repeats", type=click.IntRange(min=1), default=5, show_default=True,
+@click.option("--repeats", type=click.IntRange(min=1), default=10, show_default=True,
               help="Runs of each measurement; the best is kept.")
 @click.option("--simulate", "simulate_s", type=click.FloatRange(min=0), default=0.0,
               help="Also time simulating this many seconds of a push at 1 kHz (real-time ratio).")

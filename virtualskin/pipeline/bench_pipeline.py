@@ -30,7 +30,7 @@ def _timed(function: Callable[[], Any]) -> tuple[Any, tuple[float, float]]:
 
 
 def run_bench(robot_name: str = "g1", samples: int = 2000, cvxpy_samples: int = 200,
-              repeats: int = 5, log: Callable[[str], None] | None = None) -> dict[str, Any]:
+              repeats: int = 10, log: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Measure the pipeline (µs/sample per stage and in total), the floor and the solvers.
 
     Each of the pipeline, the floor and the numpy solve is run ``repeats`` times,
