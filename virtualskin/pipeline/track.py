@@ -167,17 +167,20 @@ def viterbi_links(evidence: FloatArray, switch_penalty: float) -> IntArray:
     if n == 0:
         return np.zeros(0, dtype=np.int64)
     evidence = np.ascontiguousarray(evidence, dtype=float)
-    value = evidence[0].copy()
+    values = np.empty((n, n_links))  # values[i]: the path values after sample i
+    values[0] = evidence[0]
+    value = values[0]
     best = np.zeros(n, dtype=np.int64)  # best[i]: the best link at sample i − 1
-    switched = np.zeros((n, n_links), dtype=bool)  # switched[i, l]: l came from best[i]
-    threshold = np.empty(1)
+    threshold = np.empty(n)  # threshold[i]: that link's value + the switch penalty
     for i in range(1, n):
         k = int(value.argmin())
         best[i] = k
-        threshold[0] = value[k] + switch_penalty
-        np.less(threshold, value, out=switched[i])
-        np.minimum(value, threshold, out=value)
-        np.add(value, evidence[i], out=value)
+        threshold[i] = limit = value[k] + switch_penalty
+        value = np.minimum(value, limit, out=values[i])
+        value += evidence[i]
+    # switched[i, l]: link l at sample i came from best[i] (its own path cost more)
+    switched = np.zeros((n, n_links), dtype=bool)
+    np.greater(values[:-1], threshold[1:, None], out=switched[1:])
     path = np.empty(n, dtype=np.int64)
     path[-1] = int(np.argmin(value))
     for i in range(n - 1, 0, -1):
