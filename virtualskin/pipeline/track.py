@@ -160,8 +160,9 @@ def viterbi_links(evidence: FloatArray, switch_penalty: float) -> IntArray:
     of link costing ``switch_penalty`` [nats].
 
     With a uniform switch cost the best predecessor of a switching link is the previous
-    sample's best link, so the forward pass keeps, per sample, that link and which links
-    switched: a handful of in-place numpy calls per sample, vectorized over links.
+    sample's best link, so the forward pass keeps, per sample, that link, its value plus the
+    penalty and the path values (three numpy calls per sample, vectorized over links); which
+    links switched is then one comparison over all samples.
     """
     n, n_links = evidence.shape
     if n == 0:
