@@ -36,52 +36,17 @@ def _point_force(robot, q, link, point_link, direction_link):
     return J_point.T @ force_world, force_world, data.oMi[joint].translation + offset
 
 
-def _neighbours(robot, link):
-    """The searched links whose joint is the link's nearest searched ancestor or child."""
-    model = robot.model
-    joint_of = {name: robot.link(name).joint_id for name in robot.search_links}
-
-    def searched_parent(name):
-        joint = model.parents[joint_of[name]]
-        while joint > 0 and joint not in joint_of.values():
-            joint = model.parents[joint]
-        return next((n for n, j in joint_of.items() if j == joint), None)
-
-    parent = searched_parent(link)
-    return [n for n in robot.search_links if n == parent or searched_parent(n) == link]
-
-
-def _inside_a_neighbour(robot, q, link, point_link):
-    """Whether the point lies inside the ellipsoid of an adjacent link (poses from Pinocchio's
-    ``oMi``, containment from ``Ellipsoid.contains``): a hand cannot touch it there."""
-    data = robot.model.createData()
-    pin.forwardKinematics(robot.model, data, q)
-    placement = data.oMi[robot.link(link).joint_id]
-    point_world = placement.rotation @ point_link + placement.translation
-    for other in _neighbours(robot, link):
-        pose = data.oMi[robot.link(other).joint_id]
-        local = pose.rotation.T @ (point_world - pose.translation)
-        if robot.geometry[other].ellipsoid.contains(local[None])[0]:
-            return True
-    return False
-
-
 def _synthetic(robot, n_per_link, seed):
-    """Pushes at random ellipsoid points of every searched link, pointing inward; points
-    inside an adjacent link's ellipsoid (the overlap at a joint) are drawn again: they are
-    not on the model's outer surface (``locate.occlusion_depths``)."""
+    """Pushes at random ellipsoid points of every searched link, pointing inward."""
     rng = np.random.default_rng(seed)
     rows = []
     for link in robot.search_links:
         ellipsoid = robot.geometry[link].ellipsoid
         for _ in range(n_per_link):
-            while True:
-                q = _random_q(robot, rng)
-                unit = rng.normal(size=3)
-                unit /= np.linalg.norm(unit)
-                point_link = ellipsoid.to_link(unit * ellipsoid.semi_axes)
-                if not _inside_a_neighbour(robot, q, link, point_link):
-                    break
+            q = _random_q(robot, rng)
+            unit = rng.normal(size=3)
+            unit /= np.linalg.norm(unit)
+            point_link = ellipsoid.to_link(unit * ellipsoid.semi_axes)
             normal = ellipsoid.rotation @ (unit / ellipsoid.semi_axes)
             normal /= np.linalg.norm(normal)
             direction = rng.normal(size=3)
@@ -178,46 +143,8 @@ def test_pull_takes_the_other_crossing(g1, pushes):
         assert abs(s1) < 1e-7  # the true point is the entry crossing
         expected = rows[i][5] + s2 * rows[i][6]
         assert np.allclose(pull.point_link[i, k], expected, atol=1e-7)
-    # e1 does not depend on the point along the line (the occlusion term does: other side)
-    assert np.allclose(pull.e1, push.e1, atol=1e-9, equal_nan=True)
-
-
-def test_a_point_inside_the_neighbours_ellipsoid_costs_the_approach_inside_it(g1):
-    """Exact push on waist_roll_link at an ellipsoid point inside the torso's ellipsoid (they
-    overlap at the waist pitch joint): the gap is the length of the hand's approach inside
-    the torso's ellipsoid, from ``Ellipsoid.intersect_line`` in the torso's frame; the same
-    link pushed at a point clear of its neighbours costs nothing."""
-    rng = np.random.default_rng(11)
-    link, other = "waist_roll_link", "torso_link"
-    ellipsoid, torso = g1.geometry[link].ellipsoid, g1.geometry[other].ellipsoid
-    found = {True: None, False: None}
-    while found[True] is None or found[False] is None:
-        q = _random_q(g1, rng)
-        unit = rng.normal(size=3)
-        unit /= np.linalg.norm(unit)
-        point_link = ellipsoid.to_link(unit * ellipsoid.semi_axes)
-        normal = ellipsoid.rotation @ (unit / ellipsoid.semi_axes)
-        direction = -normal / np.linalg.norm(normal)  # straight in
-        inside = _inside_a_neighbour(g1, q, link, point_link)
-        if found[inside] is None:
-            found[inside] = (q, point_link, direction)
-    links = tuple(g1.search_links)
-    k = links.index(link)
-    for inside, (q, point_link, direction) in found.items():
-        delta_E, force, point_world = _point_force(g1, q, link, point_link, direction)
-        result = loc.run_locate(g1, q[None], delta_E[None], force[None], loc.LocateParams())
-        assert result.hit[0, k] and result.e1[0, k] < 1e-6
-        if not inside:
-            assert result.gap[0, k] < 1e-9
-            continue
-        data = g1.model.createData()
-        pin.forwardKinematics(g1.model, data, q)
-        pose = data.oMi[g1.link(other).joint_id]
-        start = pose.rotation.T @ (point_world - pose.translation)
-        s1, s2 = torso.intersect_line(start, pose.rotation.T @ (-force / np.linalg.norm(force)))
-        travel = float(max(s1, s2))  # from the point back out of the torso's ellipsoid
-        assert travel > 1e-3
-        assert result.gap[0, k] == pytest.approx(travel, rel=1e-6)
+    # e1 does not depend on the point along the line: same costs
+    assert np.allclose(pull.cost, push.cost, atol=1e-9, equal_nan=True)
 
 
 def _surface_e1(robot, q, delta_E, force_world, link):

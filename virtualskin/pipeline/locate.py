@@ -36,15 +36,6 @@ Which crossing: ``contact="push"`` (default) takes the crossing where the force 
 the surface (moving along ``F`` from there goes into the body: a push); ``"pull"`` the
 one where it leaves (the force points out of the body: a pull, e.g. a rope).
 
-**Occlusion by a neighbour** (ellipsoids): the ellipsoids of a parent and its child overlap
-at their joint, and a line through the overlap crosses both. A hand cannot touch a point
-inside the other one: when a link's crossing lies inside the ellipsoid of its parent or
-child (``adjacent_links``), the length of the hand's approach inside that ellipsoid (from
-behind the point for a push, ahead of it for a pull; ``occlusion_depths``) is added to the
-gap in quadrature. It is the model's outer surface that can be touched, as the simulator
-draws its points. Near a joint, where the torque residuals of parent and child agree to
-0.1 %, this is often what tells them apart.
-
 **Cost, in metres.** ``cost = √((e1/|F|)² + gap²)``. ``e1 = |ρ|`` is the norm of the
 residual ``ρ = δE − J_Pᵀ F`` on the least-squares line over the rows ``3:nv`` (base angular
 and joint rows, all N·m, weighted by ``row_scales``, RMS 1). The first three rows (N) are
@@ -86,7 +77,7 @@ if TYPE_CHECKING:
     from virtualskin.models.geometry import Ellipsoid, LinkGeometry
     from virtualskin.models.robot import RobotModel
 
-VERSION = "6"
+VERSION = "5"
 """Code version of the stage: bump when its output changes for the same inputs."""
 
 CONTACT_CHOICES = ("push", "pull")
@@ -799,64 +790,6 @@ def cross_ellipsoids(stack: EllipsoidStack, P0: FloatArray, direction: FloatArra
     return stack.to_link(point), gap, hit
 
 
-def adjacent_links(support: BoolArray) -> IntArray:
-    """``(M, 2)`` index pairs ``(k, j)`` of searched links that are parent and child, both
-    ways: ``j``'s velocity columns are a proper subset of ``k``'s (or the reverse) with no
-    searched link between them. ``support``: ``(L, nv)`` from ``link_support``."""
-    support = np.asarray(support, dtype=bool)
-    count = support.sum(axis=1)
-    # below[k, j]: j is a proper ancestor of k (its columns a proper subset of k's)
-    below = (support[:, None, :] | ~support[None, :, :]).all(axis=2) & (count[None, :] < count[:, None])
-    pairs = []
-    for k in range(len(support)):
-        ancestors = np.flatnonzero(below[k])
-        if len(ancestors):
-            parent = int(ancestors[np.argmax(count[ancestors])])  # the nearest one
-            pairs += [(k, parent), (parent, k)]
-    return np.array(sorted(pairs), dtype=np.int64).reshape(-1, 2)
-
-
-def occlusion_depths(stack: EllipsoidStack, pairs: IntArray, point_world: FloatArray,
-                     unit_world: FloatArray, hit: BoolArray, R: FloatArray, p: FloatArray,
-                     contact: str) -> FloatArray:
-    """``(m, L)`` [m]: how far the hand would travel inside an adjacent link's ellipsoid to
-    reach each link's crossing point (0 where it does not, or where the line misses).
-
-    A hand pushes from behind the point along its line (``s < 0``; a pull, ahead of it):
-    a crossing point inside the ellipsoid of the link's parent or child cannot be touched,
-    the length of the approach inside it measures by how much. Near a joint the two
-    ellipsoids overlap and both lines may hit: this tells the outer surface from the inner.
-    ``pairs``: ``adjacent_links``; ``point_world``, ``unit_world``: ``(m, L, 3)`` each
-    link's crossing point and force direction; ``R``, ``p``: the links' poses ``(m, L, ...)``.
-    """
-    depth = np.zeros(hit.shape)
-    if not len(pairs):
-        return depth
-    # only where the link's line hits: (sample, pair) entries gathered into 1-D arrays
-    sample, pair = np.nonzero(hit[:, pairs[:, 0]])
-    if not len(sample):
-        return depth
-    k, j = pairs[pair, 0], pairs[pair, 1]
-    R_j = R[sample, j]
-    # each link's crossing and direction in its neighbour's principal axes, scaled
-    local = _matvec_t(R_j, point_world[sample, k] - p[sample, j])
-    q = _matvec_t(stack.rotation[j], local - stack.center[j]) / stack.semi_axes[j]
-    u = _matvec_t(stack.rotation[j], _matvec_t(R_j, unit_world[sample, k])) / stack.semi_axes[j]
-    a = _dot(u, u)
-    half_b = _dot(q, u)
-    c = _dot(q, q) - 1.0
-    inside = c < 0.0  # the crossing point lies inside the neighbour's ellipsoid
-    if not inside.any():
-        return depth
-    sample, k, a, half_b, c = sample[inside], k[inside], a[inside], half_b[inside], c[inside]
-    root = np.sqrt(np.maximum(half_b * half_b - a * c, 0.0))
-    # the neighbour's surface crossings s_in < 0 < s_out (metres along the unit direction):
-    # the hand comes from s_in (push) or from s_out (pull)
-    s = (-half_b - root) / a if contact == "push" else (-half_b + root) / a
-    np.maximum.at(depth, (sample, k), np.abs(s))
-    return depth
-
-
 def _vertex_tree(geometry: LinkGeometry) -> Any:
     """A KD-tree over the mesh's vertices (link frame)."""
     from scipy.spatial import cKDTree
@@ -1037,7 +970,6 @@ def locate_samples(kin: Kinematics, delta_E: FloatArray, force_world: FloatArray
     trees = ([_vertex_tree(g) for g in geometries] if params.geometry == "mesh"
              else [None] * n_links)
     stack = EllipsoidStack.of([g.ellipsoid for g in geometries])
-    pairs = adjacent_links(kin.support)
     wrench = params.line == "wrench"
     if wrench:
         scale = row_scales_all(delta_E, force_world, params)
@@ -1079,10 +1011,6 @@ def locate_samples(kin: Kinematics, delta_E: FloatArray, force_world: FloatArray
                 q_link[:, k], gaps[:, k], hits[:, k] = cross_mesh(
                     geometries[k], P0[:, k], d_link[:, k], params.contact, trees[k])
         q_world = p + _matvec(R, q_link)
-        if params.geometry == "ellipsoid":  # a crossing inside a neighbour cannot be touched
-            depth = occlusion_depths(stack, pairs, q_world, unit_link, hits, R, p,
-                                     params.contact)
-            gaps = np.sqrt(gaps * gaps + depth * depth)
         if wrench:  # the fitted wrench's couple about the reported point
             moment = fit.moment + _cross_force_link(F_link, q_world - p)
         else:
