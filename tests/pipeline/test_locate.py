@@ -388,3 +388,10 @@ def test_wrench_fit_spread_and_unbiased_force(g1):
         exact = loc.solve_wrenches(kin.J_world[:1], kin.support, delta_E[None])
         assert np.allclose(exact.force[0, 0], force, atol=1e-8)
         assert exact.e1[0, 0] < 1e-6 and abs(exact.couple[0, 0]) < 1e-8
+
+
+def test_solve_wrenches_takes_zero_samples(g1):
+    links = tuple(g1.search_links)
+    support = loc.link_support(g1, links)
+    fit = loc.solve_wrenches(np.zeros((0, 6, g1.nv)), support, np.zeros((0, g1.nv)))
+    assert fit.force.shape == (0, len(links), 3) and fit.e1.shape == (0, len(links))

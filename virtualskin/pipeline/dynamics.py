@@ -59,6 +59,7 @@ def blas_threads() -> Any:
     88 µs/sample with OpenBLAS's two while an ``identify`` ran beside it on this 2-core
     machine. Entered by ``estimate`` (so batch workers too) and ``vskin bench``.
     """
+    import scipy.linalg  # noqa: F401  (loads scipy's own OpenBLAS: limits reach loaded ones only)
     from threadpoolctl import threadpool_limits
 
     return threadpool_limits(limits=BLAS_THREADS, user_api="blas")

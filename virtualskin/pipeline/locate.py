@@ -551,10 +551,11 @@ def solve_wrenches(J_world: FloatArray, support: BoolArray, delta_E: FloatArray,
     for i in range(6):
         np.multiply(rows[i], rows[i:], out=outer[k: k + 6 - i])
         k += 6 - i
-    entries = (outer.reshape(21 * n, nv) @ mask_t).reshape(21, n, -1)
+    n_links = mask_t.shape[1]
+    entries = (outer.reshape(21 * n, nv) @ mask_t).reshape(21, n, n_links)
     upper = [(i, j) for i in range(6) for j in range(i, 6)]
     G = {pair: entries[k] for k, pair in enumerate(upper)}
-    b = ((rows * delta_E).reshape(6 * n, nv) @ mask_t).reshape(6, n, -1)
+    b = ((rows * delta_E).reshape(6 * n, nv) @ mask_t).reshape(6, n, n_links)
     with np.errstate(divide="ignore", invalid="ignore"):
         factor, inv_diag = _cholesky6(G)
         z_b = _forward6(factor, inv_diag, list(b))

@@ -238,14 +238,17 @@ def simulate(robot: RobotModel, scenario: Scenario, output: str | Path,
     try:
         # warm-up (not logged): the feet sink into MuJoCo's soft contacts and the controller's
         # integrators settle, so the log starts from a robot standing still
-        for step in range(-round(WARMUP_S * phys_hz), n_steps):
+        warmup = round(WARMUP_S * phys_hz)
+        for step in range(-warmup, n_steps):
             t = step * dt
+            if step == 0:  # the real-time ratio counts the logged steps only
+                started, started_cpu = time.perf_counter(), time.process_time()
             mujoco.mj_step1(model, data)
             qpos = data.qpos.copy()
             qvel = data.qvel.copy()
             q, v = states.q_v(qpos, qvel)
             targets = scenario.motion.targets(t, joint_index)
-            if step % options.control_decimation == 0:
+            if (step + warmup) % options.control_decimation == 0:
                 tau, _ = controller.torques(q, v, targets, vdot=vdot, foot_wrenches=ft_true,
                                             dt=dt * options.control_decimation)
                 data.ctrl[actuator] = tau
@@ -275,7 +278,8 @@ def simulate(robot: RobotModel, scenario: Scenario, output: str | Path,
             targ_z = targets.pelvis_z if targets is not None else 0.0
             max_dev = max(max_dev, abs(qpos[2] - nominal_height - targ_z))
             if max_dev > 0.5:
-                raise SimulationError(f"the robot fell at t = {t:.2f} s (pelvis "
+                when = f"t = {t:.2f} s" if t >= 0 else "the warm-up before the log"
+                raise SimulationError(f"the robot fell at {when} (pelvis "
                                       f"{qpos[2]:.2f} m, nominal {nominal_height:.2f} m)")
             if step < 0:
                 continue
