@@ -2,12 +2,14 @@
 
 Default tier: the drawing and checking logic, and one short campaign (2 pushes of 1 s on
 ~5 s logs at 500 Hz) through the whole chain with loose bounds. ``-m slow``: one test per
-target of the issue, on campaigns of ``VSKIN_ACCURACY_RUNS`` pushes (default 16) and
+target of the issue, on campaigns of ``VSKIN_ACCURACY_RUNS`` pushes (default 16; the
+realistic one ``VSKIN_ACCURACY_REALISTIC_RUNS``, default 48) and
 ``VSKIN_ACCURACY_DYNAMIC_RUNS`` seeds of the ``dynamic`` scenario (default 2); about
-4 minutes on one core. Link accuracy is nearly binary per push (a push goes to its link or
+8 minutes on one core. Link accuracy is nearly binary per push (a push goes to its link or
 to a neighbour for the whole contact), so its pooled value over n pushes has a standard
-error of about 0.4/√n: fewer than ~16 pushes make the 80 % check a coin toss (the first 10
-pushes of seed 2 give 0.83, all 16 give 0.65).
+error of about 0.4/√n: 16 pushes leave ±0.1 around the 80 % check, a coin toss near it
+(the first 16 pushes of seed 2 give 0.77, those of seeds 5 and 7 give 0.94 and 1.0), so the
+realistic campaign has 48.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ import pytest
 from virtualskin.pipeline import accuracy as acc
 
 RUNS = int(os.environ.get("VSKIN_ACCURACY_RUNS", "16"))
+REALISTIC_RUNS = int(os.environ.get("VSKIN_ACCURACY_REALISTIC_RUNS", "48"))
 DYNAMIC_RUNS = int(os.environ.get("VSKIN_ACCURACY_DYNAMIC_RUNS", "2"))
 
 
@@ -131,7 +134,7 @@ def ideal_mesh(g1, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def realistic(g1, tmp_path_factory):
-    config = acc.PushCampaignConfig(name="realistic", runs=RUNS, seed=2, noise="realistic",
+    config = acc.PushCampaignConfig(name="realistic", runs=REALISTIC_RUNS, seed=2, noise="realistic",
                                     mismatch=0.05, quiet_run=True)
     campaign = acc.run_push_campaign(g1, config, tmp_path_factory.mktemp("accuracy"))
     print("\n" + acc.format_push(campaign, acc.REALISTIC_TARGETS))
