@@ -395,3 +395,37 @@ def test_solve_wrenches_takes_zero_samples(g1):
     support = loc.link_support(g1, links)
     fit = loc.solve_wrenches(np.zeros((0, 6, g1.nv)), support, np.zeros((0, g1.nv)))
     assert fit.force.shape == (0, len(links), 3) and fit.e1.shape == (0, len(links))
+
+
+def test_exact_pushes_at_reachable_mesh_points_find_their_link(g1):
+    """Exact δE of pushes at mesh vertices the simulator could draw (``_reachable``, the
+    hand's side clear of the link's own mesh, within 45° of the inward normal, random
+    configurations): the ellipsoids pick the true link in most, the mesh in all. A guard
+    against rules that look right on ellipsoid points only (a neighbour-occlusion term took
+    the ellipsoid count from 114 to 107 of these 120)."""
+    from virtualskin.data.sim import scenarios as sc
+
+    rng = np.random.default_rng(5)
+    links = g1.search_links
+    rows = []
+    while len(rows) < 120:
+        link = links[rng.integers(len(links))]
+        q = _random_q(g1, rng)
+        vertices, normals = sc._surface(g1, link)
+        candidates = np.flatnonzero(sc._reachable(g1, link, q, vertices, normals))
+        if not len(candidates):
+            continue
+        k = rng.choice(candidates)
+        direction = sc._cone_sample(-normals[k], np.pi / 4, rng)
+        if sc._clear_of_own_surface(g1, link, vertices[k][None], direction[None], -1.0)[0]:
+            rows.append((link, q, *_point_force(g1, q, link, vertices[k], direction)))
+    q = np.array([r[1] for r in rows])
+    delta_E = np.array([r[2] for r in rows])
+    force = np.array([r[3] for r in rows])
+    truth = np.array([links.index(r[0]) for r in rows])
+    right = {}
+    for geometry in ("ellipsoid", "mesh"):
+        result = loc.run_locate(g1, q, delta_E, force, loc.LocateParams(geometry=geometry))
+        right[geometry] = int(np.sum(result.best == truth))
+    assert right["mesh"] == len(rows)
+    assert right["ellipsoid"] >= 110, right
