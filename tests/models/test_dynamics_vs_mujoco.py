@@ -7,21 +7,11 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
+from tests.states import random_state
 from virtualskin.models import conventions as cv
 from virtualskin.models.mujoco_model import build_world, full_mass_matrix
 
 N_STATES = 50
-
-
-def _random_state(robot, rng):
-    q = pin.neutral(robot.model).copy()
-    q[0:3] = rng.normal(size=3)
-    quat = rng.normal(size=4)
-    q[3:7] = quat / np.linalg.norm(quat)
-    lower, upper = robot.joint_limits()
-    q[7:] = rng.uniform(np.maximum(lower, -2.0), np.minimum(upper, 2.0))
-    v = rng.normal(size=robot.nv) * 2.0
-    return q, v
 
 
 @pytest.mark.parametrize("name", ["g1", "talos", "icub"])
@@ -34,7 +24,7 @@ def test_mass_matrix_and_bias_match_mujoco(robots, name):
     rng = np.random.default_rng(1234)
     worst_m = worst_h = 0.0
     for _ in range(N_STATES):
-        q, v = _random_state(robot, rng)
+        q, v = random_state(robot, rng)
         qpos = cv.pin_to_mujoco_q(q, world.index, model.nq)
         qvel = cv.pin_to_mujoco_v(q, v, world.index, model.nv)
         data.qpos[:] = qpos
@@ -82,7 +72,7 @@ def test_inverse_dynamics_agree_with_mujoco(g1):
     pdata = g1.model.createData()
     rng = np.random.default_rng(7)
     for _ in range(10):
-        q, v = _random_state(g1, rng)
+        q, v = random_state(g1, rng)
         qpos = cv.pin_to_mujoco_q(q, world.index, model.nq)
         qvel = cv.pin_to_mujoco_v(q, v, world.index, model.nv)
         qacc = rng.normal(size=model.nv)

@@ -9,6 +9,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
+from tests.states import random_state
 from virtualskin.errors import ModelError, PipelineError
 from virtualskin.models import conventions as cv
 from virtualskin.models.mujoco_model import build_spec, compile_world
@@ -25,13 +26,8 @@ BACKPACK = ident.Payload("torso_link", BACKPACK_MASS, BACKPACK_COM, BACKPACK_INE
 
 
 def _random_state(robot, rng):
-    q = pin.neutral(robot.model).copy()
-    q[0:3] = rng.normal(size=3)
-    quat = rng.normal(size=4)
-    q[3:7] = quat / np.linalg.norm(quat)
-    lower, upper = robot.joint_limits()
-    q[7:] = rng.uniform(np.maximum(lower, -2.0), np.minimum(upper, 2.0))
-    return q, rng.normal(size=robot.nv) * 2.0, rng.normal(size=robot.nv) * 3.0
+    q, v = random_state(robot, rng)
+    return q, v, rng.normal(size=robot.nv) * 3.0
 
 
 def _trajectory(robot, rng, duration=24.0, rate=200.0, amplitude=0.4):

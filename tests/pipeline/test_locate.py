@@ -22,18 +22,24 @@ def _random_q(robot, rng):
     return q
 
 
-def _point_force(robot, q, link, point_link, direction_link):
-    """δE = J_Pᵀ F from Pinocchio's LOCAL_WORLD_ALIGNED joint Jacobian (not data.J slicing)."""
+def _joint_jacobian(robot, q, link):
+    """The link joint's LOCAL_WORLD_ALIGNED Jacobian (6, nv) and placement ``oMi`` from
+    Pinocchio's own calls (not ``data.J`` slicing, as ``locate`` does)."""
     model = robot.model
     data = model.createData()
     pin.computeJointJacobians(model, data, q)
     joint = robot.link(link).joint_id
-    J = pin.getJointJacobian(model, data, joint, pin.LOCAL_WORLD_ALIGNED)
-    R = data.oMi[joint].rotation
+    return pin.getJointJacobian(model, data, joint, pin.LOCAL_WORLD_ALIGNED), data.oMi[joint]
+
+
+def _point_force(robot, q, link, point_link, direction_link):
+    """δE = J_Pᵀ F from Pinocchio's LOCAL_WORLD_ALIGNED joint Jacobian (not data.J slicing)."""
+    J, placement = _joint_jacobian(robot, q, link)
+    R = placement.rotation
     offset = R @ point_link
     J_point = J[0:3] - pin.skew(offset) @ J[3:6]
     force_world = MAGNITUDE * (R @ direction_link)
-    return J_point.T @ force_world, force_world, data.oMi[joint].translation + offset
+    return J_point.T @ force_world, force_world, placement.translation + offset
 
 
 def _synthetic(robot, n_per_link, seed):
@@ -149,12 +155,8 @@ def test_pull_takes_the_other_crossing(g1, pushes):
 
 def _surface_e1(robot, q, delta_E, force_world, link):
     """e1 [N·m] as a function of ellipsoid angles (θ, φ), from Pinocchio's Jacobians."""
-    model = robot.model
-    data = model.createData()
-    pin.computeJointJacobians(model, data, q)
-    joint = robot.link(link).joint_id
-    J = pin.getJointJacobian(model, data, joint, pin.LOCAL_WORLD_ALIGNED)
-    R = data.oMi[joint].rotation
+    J, placement = _joint_jacobian(robot, q, link)
+    R = placement.rotation
     ellipsoid = robot.geometry[link].ellipsoid
 
     def points(angles):

@@ -995,12 +995,13 @@ def locate_samples(kin: Kinematics, delta_E: FloatArray, force_world: FloatArray
             F_link = fit.force  # each link's own force (m, L, 3)
             with np.errstate(divide="ignore", invalid="ignore"):
                 unit_link = F_link / np.sqrt(_dot(F_link, F_link))[..., None]
-            x0, e1_line, line_spread = fit.x0 + p, fit.e1, fit.spread
+            # x0 already relative to the link's origin (the fit's reference point p)
+            offset, e1_line, line_spread = fit.x0, fit.e1, fit.spread
         else:
             lines = solve_lines(J, kin.support, delta_w[idx], F)
             unit_link = np.broadcast_to((F / magnitude[idx, None])[:, None, :], lines.x0.shape)
-            x0, e1_line, line_spread = lines.x0, lines.e1, lines.spread
-        P0 = _matvec_t(R, x0 - p)
+            offset, e1_line, line_spread = lines.x0 - p, lines.e1, lines.spread
+        P0 = _matvec_t(R, offset)
         d_link = _matvec_t(R, unit_link)
         q_link = np.empty_like(P0)
         gaps = np.empty(e1_line.shape)
@@ -1011,9 +1012,10 @@ def locate_samples(kin: Kinematics, delta_E: FloatArray, force_world: FloatArray
             for k in range(n_links):
                 q_link[:, k], gaps[:, k], hits[:, k] = cross_mesh(
                     geometries[k], P0[:, k], d_link[:, k], params.contact, trees[k])
-        q_world = p + _matvec(R, q_link)
+        q_relative = _matvec(R, q_link)  # world axes, from the link's origin
+        q_world = p + q_relative
         if wrench:  # the fitted wrench's couple about the reported point
-            moment = fit.moment + _cross_force_link(F_link, q_world - p)
+            moment = fit.moment + _cross_force_link(F_link, q_relative)
         else:
             moment = residual_moment(lines, F, q_world)
         cost[idx] = np.sqrt((e1_line / magnitude[idx, None]) ** 2 + gaps**2)

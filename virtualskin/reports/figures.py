@@ -15,7 +15,7 @@ it. Estimated arrows are green, true ones red (the paper's Fig. 4 and 5 colours)
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
@@ -299,41 +299,35 @@ def plot_margin(ax: Any, estimates: Mapping[str, pd.DataFrame]) -> None:
 def plot_point_error(ax: Any, estimates: Mapping[str, pd.DataFrame],
                      signals: pd.DataFrame | None) -> None:
     """Distance between estimated and true contact point [mm] over time (truth only)."""
-    if not has_truth(signals) or signals is None:
-        ax.text(0.5, 0.5, "no truth in this dataset", transform=ax.transAxes, ha="center")
-        return
-    plotted = []
-    for k, (variant, frame) in enumerate(estimates.items()):
-        step = _stride(len(frame))
-        error = point_error(frame, signals)[::step] * 1e3
-        ax.plot(frame["t"].to_numpy(dtype=float)[::step], error, color=variant_colour(variant, k),
-                linewidth=0.9, label=variant, zorder=_zorder(k, len(estimates)))
-        plotted.append(error)
-    robust_ylim(ax, plotted, floor=0.0)
-    _shade_truth(ax, signals)
-    ax.set_ylabel("point error [mm]")
-    ax.set_xlabel("time [s]")
-    ax.grid(True, linewidth=0.3)
-    ax.legend(loc="upper right", fontsize="small", ncol=len(estimates))
+    _plot_truth_error(ax, estimates, signals, lambda frame: point_error(frame, signals) * 1e3,
+                      "point error [mm]")
 
 
 def plot_force_error(ax: Any, estimates: Mapping[str, pd.DataFrame],
                      signals: pd.DataFrame | None) -> None:
     """|F_estimate − F_true| [N] over time (truth only)."""
+    _plot_truth_error(ax, estimates, signals, lambda frame: force_error(frame, signals),
+                      "|F est − F true| [N]")
+
+
+def _plot_truth_error(ax: Any, estimates: Mapping[str, pd.DataFrame],
+                      signals: pd.DataFrame | None,
+                      error_of: Callable[[pd.DataFrame], np.ndarray], ylabel: str) -> None:
+    """One error-against-truth curve per variant over time, truth forces shaded."""
     if not has_truth(signals) or signals is None:
         ax.text(0.5, 0.5, "no truth in this dataset", transform=ax.transAxes, ha="center")
         return
     plotted = []
     for k, (variant, frame) in enumerate(estimates.items()):
         step = _stride(len(frame))
-        error = force_error(frame, signals)[::step]
+        error = error_of(frame)[::step]
         ax.plot(frame["t"].to_numpy(dtype=float)[::step], error,
                 color=variant_colour(variant, k), linewidth=0.9, label=variant,
                 zorder=_zorder(k, len(estimates)))
         plotted.append(error)
     robust_ylim(ax, plotted, floor=0.0)
     _shade_truth(ax, signals)
-    ax.set_ylabel("|F est − F true| [N]")
+    ax.set_ylabel(ylabel)
     ax.set_xlabel("time [s]")
     ax.grid(True, linewidth=0.3)
     ax.legend(loc="upper right", fontsize="small", ncol=len(estimates))
