@@ -89,6 +89,13 @@ def _default(name: str) -> LibraryDefault:
 @click.option("--payload-link", default=None, help="Link the payload is welded to.")
 @click.option("--storage", type=LibraryChoice(_storages), default=_default("storage"),
               show_default=True, help="Storage of a rosbag2 log (mcap or sqlite3).")
+@click.option("--friction-scale", default=_default("friction_scale"), show_default=True,
+              type=NON_NEGATIVE,
+              help="Factor on every joint's Coulomb and viscous friction prior (world and "
+                   "/truth/joints).")
+@click.option("--leg-friction-scale", default=_default("leg_friction_scale"),
+              show_default=True, type=NON_NEGATIVE,
+              help="Further factor on the leg joints' friction priors (legs get both).")
 @click.option("--overwrite", is_flag=True, help="Replace an existing output.")
 def simulate_cmd(scenario: str, scenario_toml: str | None, output: str,
                  log_format: str | None, robot: str, seed: int, duration: float | None,
@@ -98,9 +105,11 @@ def simulate_cmd(scenario: str, scenario_toml: str | None, output: str,
                  payload_mode: str, payload_mass: float | None,
                  payload_com: tuple[float, float, float] | None,
                  payload_size: tuple[float, float, float] | None,
-                 payload_link: str | None, storage: str, overwrite: bool) -> None:
-    """Simulate SCENARIO (stand, push, sweep-links, thigh-directions, dynamic, backpack, or
-    a scenario .toml; a TOML may also follow the name) and write a log with /truth/* topics."""
+                 payload_link: str | None, storage: str, friction_scale: float,
+                 leg_friction_scale: float, overwrite: bool) -> None:
+    """Simulate SCENARIO (stand, push, sweep-links, thigh-directions, dynamic, backpack,
+    calibrate, calibrate-hanging, or a scenario .toml; a TOML may also follow the name) and
+    write a log with /truth/* topics."""
     from virtualskin.data.convert import robot_files
     from virtualskin.data.logs.writer import LOG_MARKER
     from virtualskin.data.sim.run import SimulationOptions, plan_run, simulate
@@ -151,7 +160,9 @@ def simulate_cmd(scenario: str, scenario_toml: str | None, output: str,
                                                              else "mcap")
     options = SimulationOptions(rate=rate, duration=duration, noise=noise, mismatch=mismatch,
                                 mismatch_seed=mismatch_seed, seed=seed, format=fmt,
-                                storage=storage, overwrite=overwrite)
+                                storage=storage, overwrite=overwrite,
+                                friction_scale=friction_scale,
+                                leg_friction_scale=leg_friction_scale)
     plan_run(model, sc, options)  # bad input refused before the progress bar
     read = [*robot_files(model), *([Path(source)] if Path(source).is_file() else [])]
     check_output(out, LOG_MARKER, overwrite=overwrite, inputs=read)  # before the progress bar

@@ -181,6 +181,7 @@ class _Conversion:
         self.messages = 0
         self.rows = 0
         self.payload: tuple[int, str] | None = None
+        self.joints_truth: str | None = None
         topics = reader.topics
         specs = stream_specs(self.config, model.joint_names, tmap, topics)
         missing = [s for s in specs if s.required and s.topic not in topics]
@@ -197,7 +198,12 @@ class _Conversion:
         self.payload_extractor = (
             build_extractor(self.payload_spec, topics[self.payload_spec.topic], reader)
             if self.payload_spec is not None else None)
-        self.column_specs = [s for s in self.specs if s.key != "truth.payload"]
+        self.joints_spec = next((s for s in self.specs if s.key == "truth.joints"), None)
+        self.joints_extractor = (
+            build_extractor(self.joints_spec, topics[self.joints_spec.topic], reader)
+            if self.joints_spec is not None else None)
+        self.column_specs = [s for s in self.specs
+                             if s.key not in ("truth.payload", "truth.joints")]
         self.extractors: dict[str, Extractor] = {
             s.key: build_extractor(s, topics[s.topic], reader, model.joint_names)
             for s in self.column_specs}
@@ -251,6 +257,9 @@ class _Conversion:
         if self.payload_spec is not None:
             topics.add(self.payload_spec.topic)
         payload_topic = self.payload_spec.topic if self.payload_spec else None
+        joints_topic = self.joints_spec.topic if self.joints_spec else None
+        if joints_topic is not None:
+            topics.add(joints_topic)
         chunk = self.chunk_messages
         count = 0
         for raw in self.reader.messages(topics):
@@ -272,6 +281,8 @@ class _Conversion:
                     buffer.add(stamp, row)
             if raw.topic == payload_topic and self.payload_extractor is not None:
                 self.payload = (raw.log_time_ns, str(self.payload_extractor(raw)[1]))
+            if raw.topic == joints_topic and self.joints_extractor is not None:
+                self.joints_truth = str(self.joints_extractor(raw)[1])
             if count % chunk == 0:
                 self._emit(final=False)
                 if self.progress is not None:
@@ -445,6 +456,8 @@ class _Conversion:
         }
         if self.payload is not None:
             meta["truth"] = {"payload": _parse_payload(self.payload[1])}
+        if self.joints_truth is not None:
+            meta["truth_joints"] = _parse_payload(self.joints_truth, "/truth/joints")
         return _json_safe(meta)
 
 
@@ -465,11 +478,11 @@ def per_topic_warnings(notes: Sequence[tuple[str, str, str, str]]) -> list[str]:
     return out
 
 
-def _parse_payload(text: str) -> Any:
+def _parse_payload(text: str, topic: str = "/truth/payload") -> Any:
     try:
         return json.loads(text)
     except json.JSONDecodeError as err:
-        raise DataError(f"/truth/payload does not hold JSON: {err}: {text[:80]!r}") from err
+        raise DataError(f"{topic} does not hold JSON: {err}: {text[:80]!r}") from err
 
 
 def _json_safe(value: Any) -> Any:

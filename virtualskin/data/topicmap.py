@@ -69,6 +69,7 @@ TRUTH_TOPICS = {
     "truth.point": "/truth/contact_point",
     "truth.link": "/truth/contact_link",
     "truth.payload": "/truth/payload",
+    "truth.joints": "/truth/joints",
 }
 
 # Roles of each stream kind, in column order, with their sizes (None: one per joint).
@@ -132,9 +133,10 @@ class StreamSpec:
     """One stream of dataset columns.
 
     ``key``: stream name (``joints``, ``imu``, ``ft.left_foot``, ``base``, ``truth.base``,
-    ``truth.force``, ``truth.point``, ``truth.link``, ``truth.payload``). ``kind``: one of
-    ``ROLES`` (``text`` holds a string). ``columns``: dataset columns it fills, in row
-    order (empty for ``truth.payload``, which goes to meta.json). ``fields``: role -> field
+    ``truth.force``, ``truth.point``, ``truth.link``, ``truth.payload``, ``truth.joints``).
+    ``kind``: one of ``ROLES`` (``text`` holds a string). ``columns``: dataset columns it
+    fills, in row order (empty for ``truth.payload`` and ``truth.joints``, which go to
+    meta.json). ``fields``: role -> field
     paths from a topic map (empty: the type's defaults). ``quat_columns``: start indices of
     w x y z quaternion blocks in the row (interpolated by slerp). ``stamp_counter``: a
     field path of an integer counter whose fit against receive time stamps the messages
@@ -306,6 +308,7 @@ def stream_specs(config: RobotConfig, joint_names: Sequence[str],
     specs.append(spec("truth.link", "text", TRUTH_TOPICS["truth.link"], (schema.TRUTH_LINK,),
                       False))
     specs.append(spec("truth.payload", "text", TRUTH_TOPICS["truth.payload"], (), False))
+    specs.append(spec("truth.joints", "text", TRUTH_TOPICS["truth.joints"], (), False))
     return specs
 
 

@@ -497,3 +497,86 @@ class BalanceController:
             except np.linalg.LinAlgError:
                 x = np.asarray(np.linalg.lstsq(Ka, ra, rcond=None)[0][:nx], dtype=float)
         return np.asarray(x, dtype=float)
+
+
+@dataclass(frozen=True)
+class TrackerGains:
+    """Gains of the joint-space tracking controller of a robot with a welded base.
+
+    ``frequency_hz``: natural frequency of the computed-torque loop (critically damped,
+    ``damping_ratio``); ``stiffness_*`` [N·m/rad] per joint group: an extra PD in torque
+    terms, so that dry friction (unknown to the nominal model) leaves a small lag
+    (``coulomb / stiffness``) even on the lightest joints.
+    """
+
+    frequency_hz: float = 4.0
+    damping_ratio: float = 1.0
+    stiffness_leg: float = 300.0
+    stiffness_waist: float = 200.0
+    stiffness_arm: float = 60.0
+    stiffness_wrist: float = 20.0
+
+
+class JointTracker:
+    """Computed-torque joint tracking for a robot whose base is welded (no balance to keep).
+
+    ``τ = RNEA(q, v, q̈_ref + kp e + kd ė)`` on the joint rows of the nominal model with the
+    base at rest (exact fixed-base inverse dynamics), plus ``k_j e + d_j ė`` per joint
+    (``TrackerGains``), clipped to the URDF effort limits. The same call signature as
+    ``BalanceController``: ``reset(q)``, then ``torques(q, v, targets)`` (posture targets
+    only; the other references and the foot arguments are ignored).
+    """
+
+    def __init__(self, robot: RobotModel, gains: TrackerGains | None = None) -> None:
+        self.robot = robot
+        self.gains = gains or TrackerGains()
+        self.model = robot.model
+        self.data = robot.model.createData()
+        self.nj = robot.nv - 6
+        g = self.gains
+        stiffness = {"wrist": g.stiffness_wrist, "arm": g.stiffness_arm,
+                     "waist": g.stiffness_waist, "leg": g.stiffness_leg}
+        self.stiffness = np.array([stiffness[_joint_group(n)] for n in robot.joint_names])
+        w = 2.0 * np.pi * g.frequency_hz
+        self.kp = w * w
+        self.kd = 2.0 * g.damping_ratio * w
+        self.effort_limit = np.asarray(robot.model.effortLimit[6:], dtype=float).copy()
+        self.effort_limit[self.effort_limit <= 0] = np.inf
+        self.q_ref = robot.neutral_q()
+        self.damping = np.zeros(self.nj)
+        self.reference_set = False
+
+    def reset(self, q: FloatArray, stance_q: FloatArray | None = None) -> None:
+        """Capture the posture reference (default ``q``) and the per-joint damping."""
+        q = np.asarray(q, dtype=float)
+        self.q_ref = np.array(q if stance_q is None else stance_q, dtype=float)
+        M = self.robot.mass_matrix(self.data, q)
+        self.damping = 2.0 * self.gains.damping_ratio * np.sqrt(
+            self.stiffness * M.diagonal()[6:])
+        self.reference_set = True
+
+    def torques(self, q: FloatArray, v: FloatArray, targets: Targets | None = None,
+                vdot: FloatArray | None = None, foot_wrenches: FloatArray | None = None,
+                dt: float = 0.001) -> tuple[FloatArray, FloatArray]:
+        """Joint torques ``(n_joints,)`` [N·m] and (no feet) an empty ``(0, 6)`` wrench array."""
+        if not self.reference_set:
+            raise RuntimeError("JointTracker.reset must be called before torques")
+        q_des = self.q_ref[7:].copy()
+        dq_des = np.zeros(self.nj)
+        ddq_des = np.zeros(self.nj)
+        if targets is not None and targets.posture is not None:
+            q_des += targets.posture
+            if targets.d_posture is not None:
+                dq_des = targets.d_posture
+            if targets.dd_posture is not None:
+                ddq_des = targets.dd_posture
+        e = q_des - q[7:]
+        de = dq_des - v[6:]
+        a = np.zeros(self.robot.nv)
+        a[6:] = ddq_des + self.kp * e + self.kd * de
+        v_fixed = np.array(v, dtype=float)
+        v_fixed[:6] = 0.0
+        tau = np.asarray(pin.rnea(self.model, self.data, q, v_fixed, a))[6:]
+        tau = tau + self.stiffness * e + self.damping * de
+        tau = np.minimum(np.maximum(tau, -self.effort_limit), self.effort_limit)
+        return tau, np.zeros((0, 6))

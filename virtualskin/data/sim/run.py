@@ -24,6 +24,7 @@ from virtualskin.data.convert import robot_files
 from virtualskin.data.sim.controller import (
     BalanceController,
     ControllerGains,
+    JointTracker,
     stance_configuration,
 )
 from virtualskin.data.sim.lowstate import (
@@ -43,9 +44,11 @@ from virtualskin.data.sim.sensors import SensorModel, noise_model
 from virtualskin.data.sim.world import (
     FastStates,
     Payload,
+    WeldedStates,
     apply_point_force,
     build_sim_world,
     foot_wrench_sensors,
+    friction_scales,
     sole_box,
 )
 from virtualskin.errors import DataError, SimulationError
@@ -73,6 +76,9 @@ FALL_HEIGHT = 0.10
 designed pelvis motion subtracted)."""
 WARMUP_S = 0.5
 """[s] Simulated before the log starts (not logged): contacts and controller settle."""
+HANG_HEIGHT = 0.5
+"""[m] A hanging scenario's pelvis is welded this far above its standing height: the feet
+cannot reach the floor in any leg pose."""
 
 JOINT_STATE = "sensor_msgs/msg/JointState"
 WRENCH = "geometry_msgs/msg/WrenchStamped"
@@ -83,7 +89,7 @@ STRING = "std_msgs/msg/String"
 
 TRUTH_TOPICS = {"odom": "/truth/odom", "wrench": "/truth/external_wrench",
                 "point": "/truth/contact_point", "link": "/truth/contact_link",
-                "payload": "/truth/payload"}
+                "payload": "/truth/payload", "joints": "/truth/joints"}
 
 
 @dataclass(frozen=True)
@@ -112,6 +118,10 @@ class SimulationOptions:
     friction: bool = True
     storage: str = "mcap"
     """Storage plugin of a ``rosbag2`` log: ``mcap`` or ``sqlite3``."""
+    friction_scale: float = 1.0
+    """Factor on every joint's Coulomb and viscous friction prior (world and truth)."""
+    leg_friction_scale: float = 1.0
+    """Further factor on the leg joints' (``world.leg_joints``) friction priors."""
 
 
 @dataclass(frozen=True)
@@ -234,6 +244,7 @@ def plan_run(robot: RobotModel, scenario: Scenario,
                               f"{options.control_decimation!r}")
     if options.mismatch < 0 or not math.isfinite(options.mismatch):
         raise SimulationError(f"--mismatch must be ≥ 0, got {options.mismatch}")
+    friction_scales(robot, options.friction_scale, options.leg_friction_scale)
     if options.format not in ("mcap", "rosbag2", "bag"):
         raise SimulationError(f"unknown log format '{options.format}'; formats: mcap, "
                               "rosbag2, bag")
@@ -271,19 +282,34 @@ def simulate(robot: RobotModel, scenario: Scenario, output: str | Path,
     output = Path(output)
 
     friction = options.friction and has_friction(robot)
+    scales = friction_scales(robot, options.friction_scale, options.leg_friction_scale)
     world, _ = build_sim_world(robot, timestep=dt, mismatch=options.mismatch,
                                mismatch_seed=options.mismatch_seed, payload=scenario.payload,
-                               joint_friction=friction)
-    model = world.model
-    data = mujoco.MjData(model)
+                               joint_friction=friction, friction_scale=scales)
     sole = sole_box(world, robot)
     q0 = stance_configuration(robot, sole_box=sole)
-    data.qpos[:] = pin_to_mujoco_q(q0, world.index, model.nq)
+    controller: BalanceController | JointTracker
+    if scenario.hanging:
+        q0[2] += HANG_HEIGHT
+        world, _ = build_sim_world(robot, timestep=dt, mismatch=options.mismatch,
+                                   mismatch_seed=options.mismatch_seed,
+                                   payload=scenario.payload, joint_friction=friction,
+                                   friction_scale=scales, welded_base=q0[0:7])
+        model = world.model
+        data = mujoco.MjData(model)
+        data.qpos[world.index.mj_qpos] = q0[7:]
+        states: FastStates = WeldedStates(world.index, q0[0:7])
+        controller = JointTracker(robot)
+    else:
+        model = world.model
+        data = mujoco.MjData(model)
+        data.qpos[:] = pin_to_mujoco_q(q0, world.index, model.nq)
+        states = FastStates(world.index)
+        controller = BalanceController(robot, ControllerGains(sole_box=sole))
     mujoco.mj_forward(model, data)
     rng = np.random.default_rng(options.seed)
     episodes = tuple(resolve_episode(robot, e, q0, rng) for e in scenario.episodes)
     bodies = [world.link_body[e.link] for e in episodes]
-    controller = BalanceController(robot, ControllerGains(sole_box=sole))
     controller.reset(q0)
     sensors = SensorModel(spec, len(robot.joint_names), len(robot.config.ft_sensors),
                           rate, int(rng.integers(2**31)))
@@ -298,9 +324,10 @@ def simulate(robot: RobotModel, scenario: Scenario, output: str | Path,
             MotorModel(len(robot.joint_names), error, spec.motor_torque, motor_seed),
             transport, tick0)
     joint_index = {name: i for i, name in enumerate(robot.joint_names)}
+    joints_json = json.dumps(joints_truth(robot, world, lowstate, sensors, scenario.hanging,
+                                          options))
 
     index = world.index
-    states = FastStates(index)
     names = list(robot.joint_names)
     ft_cfg = robot.config.ft_sensors
     ft_adr = [(world.sensor_adr[f"{site}_force"], world.sensor_adr[f"{site}_torque"])
@@ -379,11 +406,11 @@ def simulate(robot: RobotModel, scenario: Scenario, output: str | Path,
                 ft_true[k, 0:3] = -sd[fa: fa + 3]
                 ft_true[k, 3:6] = -sd[ta: ta + 3]
             targ_z = targets.pelvis_z if targets is not None else 0.0
-            max_dev = max(max_dev, abs(qpos[2] - nominal_height - targ_z))
+            max_dev = max(max_dev, abs(q[2] - nominal_height - targ_z))
             if max_dev > 0.5:
                 when = f"t = {t:.2f} s" if t >= 0 else "the warm-up before the log"
                 raise SimulationError(f"the robot fell at {when} (pelvis "
-                                      f"{qpos[2]:.2f} m, nominal {nominal_height:.2f} m)")
+                                      f"{q[2]:.2f} m, nominal {nominal_height:.2f} m)")
             if step < 0:
                 continue
             if step % steps_per_sample == 0:
@@ -405,13 +432,15 @@ def simulate(robot: RobotModel, scenario: Scenario, output: str | Path,
                                  sd[gyro_adr: gyro_adr + 3].copy(),
                                  states.rotation(sd[quat_adr: quat_adr + 4]), states.quat_wxyz)
                 _emit_truth(writer, stamp_ns, q, v, force_world, point_world, link_name,
-                            base_frame, payload_json if sample == 0 else None)
+                            base_frame, payload_json if sample == 0 else None,
+                            joints_json if sample == 0 else None)
             elif step % steps_per_sample == 0:
                 _emit(writer, stamp_ns, sensors, names, q, v, effort, ft_true * ft_sign[:, None],
                       sd[acc_adr: acc_adr + 3].copy(), sd[gyro_adr: gyro_adr + 3].copy(),
                       states.rotation(sd[quat_adr: quat_adr + 4]),
                       force_world, point_world, link_name, ft_cfg, topics, base_frame,
-                      imu_frame, payload_json if sample == 0 else None, states)
+                      imu_frame, payload_json if sample == 0 else None, states,
+                      joints_json if sample == 0 else None)
             pending += 1
             if progress is not None and pending >= report_every:
                 progress(pending)
@@ -435,7 +464,7 @@ def _emit(writer: Any, stamp_ns: int, sensors: SensorModel, names: list[str], q:
           v: FloatArray, tau: FloatArray, ft: FloatArray, accel: FloatArray, gyro: FloatArray,
           R_world_imu: FloatArray, force_world: FloatArray, point_world: FloatArray,
           link_name: str, ft_cfg: Any, topics: Any, base_frame: str, imu_frame: str,
-          payload_json: str | None, states: FastStates) -> None:
+          payload_json: str | None, states: FastStates, joints_json: str | None) -> None:
     """Write one log sample: the robot's sensors and the truth topics."""
     stamp = _stamp(stamp_ns)
     pos, vel, eff = sensors.joints(q[7:], v[6:], tau)
@@ -458,12 +487,13 @@ def _emit(writer: Any, stamp_ns: int, sensors: SensorModel, names: list[str], q:
         {"stamp": stamp, "frame_id": "odom"}, p_o, _xyzw(R_o, states), lin_o, ang_o,
         base_frame))
     _emit_truth(writer, stamp_ns, q, v, force_world, point_world, link_name, base_frame,
-                payload_json)
+                payload_json, joints_json)
 
 
 def _emit_truth(writer: Any, stamp_ns: int, q: FloatArray, v: FloatArray,
                 force_world: FloatArray, point_world: FloatArray, link_name: str,
-                base_frame: str, payload_json: str | None) -> None:
+                base_frame: str, payload_json: str | None, joints_json: str | None = None
+                ) -> None:
     """Write the truth topics of one sample (``TRUTH_TOPICS``)."""
     stamp = _stamp(stamp_ns)
     writer.write(TRUTH_TOPICS["odom"], ODOMETRY, stamp_ns, _odometry(
@@ -480,3 +510,37 @@ def _emit_truth(writer: Any, stamp_ns: int, q: FloatArray, v: FloatArray,
     writer.write(TRUTH_TOPICS["link"], STRING, stamp_ns, {"data": link_name})
     if payload_json is not None:
         writer.write(TRUTH_TOPICS["payload"], STRING, stamp_ns, {"data": payload_json})
+    if joints_json is not None:
+        writer.write(TRUTH_TOPICS["joints"], STRING, stamp_ns, {"data": joints_json})
+
+
+def joints_truth(robot: RobotModel, world: Any, lowstate: LowStatePublisher | None,
+                 sensors: SensorModel, hanging: bool, options: SimulationOptions
+                 ) -> dict[str, Any]:
+    """The ``/truth/joints`` content: per joint the parameters that map the logged torque
+    ``tau_m`` to the joint's output torque, ``tau = scale tau_m − offset − coulomb sign(q̇)
+    − viscous q̇`` (docs/simulate.md, "Truth of the joints").
+
+    A drive reporting ``tau_est`` (``[lowstate]``): ``coulomb``/``viscous`` are the world's
+    ``frictionloss``/``damping`` read back from MuJoCo's model, ``scale = 1/(1 + ε)`` with
+    ``ε`` the run's torque-constant error, offset 0. A torque sensor reads the output
+    torque itself: ``coulomb = viscous = 0``, ``scale = 1``, offset the sensor's drawn offset.
+    """
+    model = world.model
+    dofs = np.asarray(world.index.mj_dof)
+    joints: dict[str, dict[str, float]] = {}
+    for i, name in enumerate(robot.joint_names):
+        if lowstate is not None:
+            entry = {"coulomb_nm": float(model.dof_frictionloss[dofs[i]]),
+                     "viscous_nms": float(model.dof_damping[dofs[i]]),
+                     "scale": float(1.0 / (1.0 + lowstate.motors.constant_error[i])),
+                     "offset_nm": 0.0}
+        else:
+            entry = {"coulomb_nm": 0.0, "viscous_nms": 0.0, "scale": 1.0,
+                     "offset_nm": float(sensors.torque_offset[i]) if not sensors.ideal
+                     else 0.0}
+        joints[name] = entry
+    return {"joints": joints, "base": "welded" if hanging else "free",
+            "torque": "motor" if lowstate is not None else "joint",
+            "friction_scale": float(options.friction_scale),
+            "leg_friction_scale": float(options.leg_friction_scale)}

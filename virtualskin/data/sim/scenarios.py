@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
-from virtualskin.data.sim.controller import Targets
+from virtualskin.data.sim.controller import G1_STANCE, Targets
 from virtualskin.data.sim.world import BACKPACK_DEFAULT
 from virtualskin.errors import ModelError, SimulationError
 from virtualskin.models.conventions import FloatArray
@@ -126,17 +126,57 @@ class Channel:
 
 
 @dataclass(frozen=True)
+class Schedule:
+    """A reference moved between ``offset − amplitude`` and ``offset + amplitude`` with zero
+    velocity at every turn: one full cycle ``offset − amplitude cos(2π τ / T)`` at each of
+    ``periods`` [s] in turn, the sequence repeated, starting with ``periods[first]``.
+
+    ``target``: as ``Channel.target``. ``τ`` counts from the end of the motion's fade-in;
+    before it the reference rests at ``offset − amplitude`` (so the fade-in brings it there
+    from the stance). Peak speed of a cycle: ``amplitude · 2π / T``.
+    """
+
+    target: str
+    amplitude: float
+    periods: tuple[float, ...]
+    offset: float = 0.0
+    first: int = 0
+
+    @property
+    def pass_duration(self) -> float:
+        """[s] One cycle at every period."""
+        return float(sum(self.periods))
+
+    def value(self, tau: float) -> tuple[float, float, float]:
+        """The reference, its first and second derivative at ``τ`` [s] into the schedule."""
+        if tau <= 0.0 or not self.periods:
+            return self.offset - self.amplitude, 0.0, 0.0
+        n = len(self.periods)
+        order = [self.periods[(self.first + k) % n] for k in range(n)]
+        within = math.fmod(tau, self.pass_duration)
+        for period in order:
+            if within < period:
+                break
+            within -= period
+        w = 2.0 * math.pi / period
+        c, s = math.cos(w * within), math.sin(w * within)
+        a = self.amplitude
+        return self.offset - a * c, a * w * s, a * w * w * c
+
+
+@dataclass(frozen=True)
 class Motion:
-    """Reference motion: channels summed, faded in by a smoothstep over ``ramp`` [s] from
-    ``start`` [s]."""
+    """Reference motion: channels and schedules summed, faded in by a smoothstep over
+    ``ramp`` [s] from ``start`` [s]; schedules begin when the fade-in ends."""
 
     channels: tuple[Channel, ...] = ()
     start: float = SETTLE
     ramp: float = 1.0
+    schedules: tuple[Schedule, ...] = ()
 
     def targets(self, t: float, joint_index: dict[str, int]) -> Targets | None:
         """Controller references (values and two derivatives) at time ``t`` [s]."""
-        if not self.channels or t <= self.start:
+        if (not self.channels and not self.schedules) or t <= self.start:
             return None
         s = (t - self.start) / self.ramp if self.ramp > 0 else 1.0
         if s >= 1.0:
@@ -147,19 +187,25 @@ class Motion:
             dd_env = (6 - 12 * s) / self.ramp ** 2
         values: dict[str, list[float]] = {}
         posture = np.zeros((3, len(joint_index)))
+
+        def add(target: str, f: float, df: float, ddf: float) -> None:
+            triple = [env * f, d_env * f + env * df, dd_env * f + 2 * d_env * df + env * ddf]
+            if target in joint_index:
+                posture[:, joint_index[target]] += triple
+            else:
+                acc = values.setdefault(target, [0.0, 0.0, 0.0])
+                for i in range(3):
+                    acc[i] += triple[i]
+
         for ch in self.channels:
             w = 2.0 * math.pi / ch.period
             arg = w * (t - self.start) + ch.phase
             f = ch.offset + ch.amplitude * math.sin(arg)
             df = ch.amplitude * w * math.cos(arg)
             ddf = -ch.amplitude * w * w * math.sin(arg)
-            triple = [env * f, d_env * f + env * df, dd_env * f + 2 * d_env * df + env * ddf]
-            if ch.target in joint_index:
-                posture[:, joint_index[ch.target]] += triple
-            else:
-                acc = values.setdefault(ch.target, [0.0, 0.0, 0.0])
-                for i in range(3):
-                    acc[i] += triple[i]
+            add(ch.target, f, df, ddf)
+        for sch in self.schedules:
+            add(sch.target, *sch.value(t - self.start - self.ramp))
 
         def rpy(prefix: str, k: int) -> FloatArray:
             return np.array([values.get(f"{prefix}_{axis}", [0.0] * 3)[k]
@@ -199,9 +245,20 @@ class Scenario:
     sweep: Sweep | None = None
     duration: float | None = None
     description: str = ""
+    hanging: bool = False
+    """The pelvis is welded in the air (``HANG_HEIGHT`` above the stance): no free base, no
+    floor contact; a joint-space tracking controller replaces the balancing one."""
+    calibration: str | None = None
+    """``"standing"`` or ``"hanging"``: ``expand`` adds the joint calibration schedules
+    (``calibration_schedules``) of the robot."""
 
     def expand(self, robot: RobotModel) -> Scenario:
-        """The scenario with its sweep (if any) turned into episodes for ``robot``."""
+        """The scenario with its sweep (if any) turned into episodes and its calibration (if
+        any) into schedules for ``robot``."""
+        if self.calibration is not None:
+            schedules = calibration_schedules(robot, self.calibration)
+            motion = replace(self.motion, schedules=self.motion.schedules + schedules)
+            return replace(self, motion=motion, calibration=None).expand(robot)
         if self.sweep is None:
             return self
         sw = self.sweep
@@ -221,8 +278,75 @@ class Scenario:
             return self.duration
         ends = [e.end for e in self.episodes]
         if not ends:
-            return 20.0 if self.motion.channels else 5.0
+            return 20.0 if self.motion.channels or self.motion.schedules else 5.0
         return max(5.0, max(ends) + TAIL)
+
+
+# --------------------------------------------------------------------------- calibration
+CALIBRATIONS = ("standing", "hanging")
+CALIBRATION_DURATION = 34.0
+"""[s] Default length of the calibration scenarios: settle 1 s, fade-in 1 s, then four
+passes of the standing waist schedule (8 s each)."""
+LIMIT_MARGIN = 0.1
+"""[rad] Least distance of a calibration schedule's extremes to the joint's limits."""
+ARM_PERIODS = (4.0, 2.0, 1.0)
+"""[s] Periods of the arm (and, hanging, of every joint's) calibration cycles."""
+WAIST_PERIODS = (4.0, 2.5, 1.5)
+"""[s] Periods of the standing waist cycles (torso references: slower, for balance)."""
+STANDING_WAIST = (("torso_yaw", 0.3), ("torso_pitch", 0.15), ("torso_roll", 0.15))
+"""Standing: the waist moves through the controller's torso orientation references
+(amplitude [rad]); moving its joints as posture offsets would fight the torso task."""
+CALIBRATION_AMPLITUDE: dict[str, float] = {
+    "shoulder": 0.5, "elbow": 0.5, "wrist": 0.5, "waist_yaw": 0.5, "waist": 0.25,
+    "hip_pitch": 0.5, "hip_roll": 0.3, "hip_yaw": 0.4, "knee": 0.5, "ankle_pitch": 0.35,
+    "ankle_roll": 0.2}
+"""[rad] Amplitude by joint-name part (first match in this order); other joints 0.3."""
+CALIBRATION_CENTRE: dict[str, float] = {
+    "left_shoulder_roll": 0.2, "right_shoulder_roll": -0.2, "left_hip_roll": 0.15,
+    "right_hip_roll": -0.15, "knee": 0.3}
+"""[rad] Centre of the swing relative to the stance, by joint-name part (arms and legs
+away from the body, the knee more bent); others swing about the stance."""
+
+
+def _by_name(table: dict[str, float], name: str, default: float) -> float:
+    return next((v for part, v in table.items() if part in name), default)
+
+
+def calibration_schedules(robot: RobotModel, kind: str) -> tuple[Schedule, ...]:
+    """The joint calibration motion of ``robot`` (docs/simulate.md, "Calibration scenarios").
+
+    ``standing``: every arm joint (``shoulder``, ``elbow``, ``wrist`` in its name) as a
+    posture offset with ``ARM_PERIODS``, and the waist through ``STANDING_WAIST`` with
+    ``WAIST_PERIODS``. ``hanging``: every joint with ``ARM_PERIODS``. Amplitudes and
+    centres from ``CALIBRATION_AMPLITUDE`` / ``CALIBRATION_CENTRE``, then shrunk and
+    shifted to stay ``LIMIT_MARGIN`` inside the joint limits about the nominal stance. The
+    k-th joint starts its sequence at period ``k mod 3``, so that the joints are not all at
+    the same speed at once.
+    """
+    if kind not in CALIBRATIONS:
+        raise SimulationError(f"unknown calibration '{kind}'; calibrations: "
+                              + ", ".join(CALIBRATIONS))
+    lower, upper = robot.joint_limits()
+    out: list[Schedule] = []
+    for i, name in enumerate(robot.joint_names):
+        arm = any(part in name for part in ("shoulder", "elbow", "wrist"))
+        if kind == "standing" and not arm:
+            continue
+        stance = G1_STANCE.get(name, 0.0)
+        amplitude = _by_name(CALIBRATION_AMPLITUDE, name, 0.3)
+        room = 0.5 * (upper[i] - lower[i]) - LIMIT_MARGIN
+        if not room > 0:
+            continue
+        amplitude = min(amplitude, room)
+        centre = stance + _by_name(CALIBRATION_CENTRE, name, 0.0)
+        centre = min(max(centre, lower[i] + LIMIT_MARGIN + amplitude),
+                     upper[i] - LIMIT_MARGIN - amplitude)
+        out.append(Schedule(name, amplitude, ARM_PERIODS, offset=centre - stance,
+                            first=len(out) % len(ARM_PERIODS)))
+    if kind == "standing":
+        out.extend(Schedule(target, amplitude, WAIST_PERIODS, first=k % len(WAIST_PERIODS))
+                   for k, (target, amplitude) in enumerate(STANDING_WAIST))
+    return tuple(out)
 
 
 # --------------------------------------------------------------------------- built-ins
@@ -303,12 +427,21 @@ def _builtin(name: str) -> Scenario:
         return Scenario("backpack", motion=_backpack_motion(), payload=BACKPACK_DEFAULT,
                         duration=40.0,
                         description="3 kg payload on the torso during an exciting motion")
+    if name == "calibrate":
+        return Scenario("calibrate", calibration="standing", duration=CALIBRATION_DURATION,
+                        description="standing, no force: every arm and waist joint through "
+                                    "both directions at three speeds (joint calibration)")
+    if name == "calibrate-hanging":
+        return Scenario("calibrate-hanging", calibration="hanging", hanging=True,
+                        duration=CALIBRATION_DURATION,
+                        description="pelvis welded in the air, no force: every joint, legs "
+                                    "included, through both directions at three speeds")
     raise SimulationError(f"unknown scenario '{name}'; scenarios: " + ", ".join(BUILTINS)
                           + ", or a path to a .toml file")
 
 
 BUILTINS: tuple[str, ...] = ("stand", "push", "sweep-links", "thigh-directions", "dynamic",
-                             "backpack")
+                             "backpack", "calibrate", "calibrate-hanging")
 
 
 def builtin_scenario(name: str) -> Scenario:
@@ -397,7 +530,7 @@ def _episode(table: Any, where: str) -> Episode:
 def scenario_from_dict(data: dict[str, Any], name: str) -> Scenario:
     """Parse the TOML content of a scenario (schema: docs/simulate.md)."""
     _check_keys(data, {"name", "description", "duration", "episodes", "motion", "payload",
-                       "sweep"}, name)
+                       "sweep", "hanging", "calibration"}, name)
     episodes_raw = data.get("episodes", [])
     if not isinstance(episodes_raw, list):
         raise _type_error(f"{name}.episodes", "an array of tables ([[episodes]])", episodes_raw)
@@ -407,7 +540,7 @@ def scenario_from_dict(data: dict[str, Any], name: str) -> Scenario:
         m = data["motion"]
         if not isinstance(m, dict):
             raise _type_error("motion", "a table", m)
-        _check_keys(m, {"start", "ramp", "channels"}, "motion")
+        _check_keys(m, {"start", "ramp", "channels", "schedules"}, "motion")
         channels = []
         raw = m.get("channels", [])
         if not isinstance(raw, list):
@@ -423,9 +556,33 @@ def scenario_from_dict(data: dict[str, Any], name: str) -> Scenario:
                 period=_number(ch, "period", where, positive=True),
                 phase=_number(ch, "phase", where, 0.0),
                 offset=_number(ch, "offset", where, 0.0)))
+        schedules = []
+        raw = m.get("schedules", [])
+        if not isinstance(raw, list):
+            raise _type_error("motion.schedules", "an array of tables", raw)
+        for i, sch in enumerate(raw):
+            where = f"motion.schedules[{i}]"
+            if not isinstance(sch, dict):
+                raise _type_error(where, "a table", sch)
+            _check_keys(sch, {"target", "amplitude", "periods", "offset", "first"}, where)
+            periods = sch.get("periods")
+            if (not isinstance(periods, list) or not periods
+                    or not all(isinstance(p, int | float) and not isinstance(p, bool)
+                               and math.isfinite(p) and p > 0 for p in periods)):
+                raise _type_error(f"{where}.periods", "a non-empty list of periods > 0 [s]",
+                                  periods)
+            first = sch.get("first", 0)
+            if isinstance(first, bool) or not isinstance(first, int) or first < 0:
+                raise _type_error(f"{where}.first", "an integer ≥ 0", first)
+            schedules.append(Schedule(
+                target=_string(sch, "target", where),
+                amplitude=_number(sch, "amplitude", where, nonnegative=True),
+                periods=tuple(float(p) for p in periods),
+                offset=_number(sch, "offset", where, 0.0), first=first))
         motion = Motion(tuple(channels), start=_number(m, "start", "motion", SETTLE,
                                                        nonnegative=True),
-                        ramp=_number(m, "ramp", "motion", 1.0, nonnegative=True))
+                        ramp=_number(m, "ramp", "motion", 1.0, nonnegative=True),
+                        schedules=tuple(schedules))
     payload = None
     if "payload" in data:
         payload = payload_from_dict(data["payload"], "payload")
@@ -446,9 +603,17 @@ def scenario_from_dict(data: dict[str, Any], name: str) -> Scenario:
                       _number(sw, "ramp", "sweep", RAMP, nonnegative=True),
                       _number(sw, "gap", "sweep", 1.0, nonnegative=True))
     duration = _number(data, "duration", name, positive=True) if "duration" in data else None
+    hanging = data.get("hanging", False)
+    if not isinstance(hanging, bool):
+        raise _type_error(f"{name}.hanging", "true or false", hanging)
+    calibration = data.get("calibration")
+    if calibration is not None and calibration not in CALIBRATIONS:
+        raise _type_error(f"{name}.calibration", "one of " + ", ".join(CALIBRATIONS),
+                          calibration)
     return Scenario(name=_string(data, "name", name, name), episodes=episodes, motion=motion,
                     payload=payload, sweep=sweep, duration=duration,
-                    description=_string(data, "description", name, ""))
+                    description=_string(data, "description", name, ""), hanging=hanging,
+                    calibration=calibration)
 
 
 def payload_from_dict(table: Any, where: str) -> Payload:
@@ -502,11 +667,19 @@ def validate(scenario: Scenario, robot: RobotModel) -> None:
                 robot.link(link)
             except ModelError as err:
                 raise SimulationError(f"sweep.links: {err}") from err
-    for i, ch in enumerate(scenario.motion.channels):
-        if ch.target not in MOTION_TARGETS and ch.target not in robot.joint_names:
+    targets = [(f"motion.channels[{i}]", ch.target)
+               for i, ch in enumerate(scenario.motion.channels)]
+    targets += [(f"motion.schedules[{i}]", sch.target)
+                for i, sch in enumerate(scenario.motion.schedules)]
+    for where, target in targets:
+        if target not in MOTION_TARGETS and target not in robot.joint_names:
             raise SimulationError(
-                f"motion.channels[{i}].target: unknown target '{ch.target}'; targets: "
+                f"{where}.target: unknown target '{target}'; targets: "
                 + ", ".join(MOTION_TARGETS) + ", or a joint name of " + robot.name)
+        if scenario.hanging and target in MOTION_TARGETS:
+            raise SimulationError(
+                f"{where}.target: '{target}' moves the balancing controller's references; "
+                "a hanging scenario's targets are joint names of " + robot.name)
     if scenario.payload is not None and scenario.payload.link not in names:
         raise SimulationError(f"payload.link: link '{scenario.payload.link}' does not exist "
                               f"in {robot.name}; links: " + ", ".join(names))

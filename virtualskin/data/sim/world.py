@@ -8,6 +8,7 @@ robot without them, simulator-only sensors at its contact frames that are never 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -145,18 +146,65 @@ def _add_controller_sensors(spec: mujoco.MjSpec, robot: RobotModel) -> None:
             sensor.objname = site_name
 
 
+def leg_joints(robot: RobotModel) -> tuple[str, ...]:
+    """The joints on the chains from the base to the contact frames (G1: the 12 leg joints),
+    model order."""
+    model = robot.model
+    chain: set[str] = set()
+    for contact in robot.config.contacts:
+        joint = model.frames[robot.frame_id(contact.frame)].parentJoint
+        chain.update(model.names[j] for j in model.supports[joint])
+    return tuple(n for n in robot.joint_names if n in chain)
+
+
+def friction_scales(robot: RobotModel, friction_scale: float = 1.0,
+                    leg_friction_scale: float = 1.0) -> FloatArray:
+    """Factor ``(n_joints,)`` on each joint's friction priors: ``friction_scale``, times
+    ``leg_friction_scale`` on the ``leg_joints``. Both must be finite and ≥ 0."""
+    for flag, value in (("--friction-scale", friction_scale),
+                        ("--leg-friction-scale", leg_friction_scale)):
+        if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
+            raise SimulationError(f"{flag} must be a finite number ≥ 0, got {value!r}")
+    legs = set(leg_joints(robot))
+    return np.array([friction_scale * (leg_friction_scale if n in legs else 1.0)
+                     for n in robot.joint_names], dtype=float)
+
+
+def weld_base(spec: mujoco.MjSpec, robot: RobotModel, base_q: FloatArray) -> None:
+    """Remove the base's free joint and place the base at ``base_q`` ``(7,)`` (Pinocchio:
+    position [m], quaternion x y z w): the base is welded to the world there."""
+    base = spec.body(robot.config.base_link)
+    root = spec.joint("root")
+    if base is None or root is None:
+        raise SimulationError(f"{robot.name}: no free base joint to weld")
+    spec.delete(root)
+    base.pos = [float(base_q[0]), float(base_q[1]), float(base_q[2])]
+    base.quat = [float(base_q[6]), float(base_q[3]), float(base_q[4]), float(base_q[5])]
+
+
 def build_sim_world(robot: RobotModel, *, timestep: float, mismatch: float = 0.0,
                     mismatch_seed: int = 0, payload: Payload | None = None,
-                    joint_friction: bool = False) -> tuple[MujocoWorld, Mismatch | None]:
+                    joint_friction: bool = False, friction_scale: FloatArray | None = None,
+                    welded_base: FloatArray | None = None
+                    ) -> tuple[MujocoWorld, Mismatch | None]:
     """The compiled world: robot, floor, sensors, then mismatch and payload as asked.
 
     ``joint_friction``: the joints get the config's dry and viscous friction priors
-    (``mujoco_model.set_joint_friction``). A robot without F/T sensors gets the controller's
-    foot wrench sensors (``foot_wrench_sensors``).
+    (``mujoco_model.set_joint_friction``), each multiplied by ``friction_scale``
+    ``(n_joints,)`` (model order; ``friction_scales``). ``welded_base`` ``(7,)``: the base
+    is welded there (``weld_base``), the world has no free joint. A robot without F/T
+    sensors gets the controller's foot wrench sensors (``foot_wrench_sensors``).
     """
     from virtualskin.models.mujoco_model import build_spec, compile_world
 
     spec, dropped = build_spec(robot, timestep=timestep, joint_friction=joint_friction)
+    if joint_friction and friction_scale is not None:
+        for name, factor in zip(robot.joint_names, friction_scale, strict=True):
+            joint = spec.joint(name)
+            joint.frictionloss = joint.frictionloss * float(factor)
+            joint.damping = np.asarray(joint.damping, dtype=float) * float(factor)
+    if welded_base is not None:
+        weld_base(spec, robot, welded_base)
     if not robot.config.ft_sensors:
         _add_controller_sensors(spec, robot)
     applied = apply_mismatch(spec, mismatch, mismatch_seed) if mismatch > 0 else None
@@ -282,3 +330,21 @@ def sole_box(world: MujocoWorld, robot: RobotModel) -> tuple[float, float, float
     points = np.vstack(corners)
     lo, hi = points.min(axis=0), points.max(axis=0)
     return float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1]), float(lo[2])
+
+
+class WeldedStates(FastStates):
+    """``FastStates`` of a world whose base is welded at ``base_q`` ``(7,)`` (Pinocchio
+    position and quaternion x y z w): ``qpos``/``qvel`` hold the joints only, the base is at
+    rest there."""
+
+    def __init__(self, index: JointIndexMap, base_q: FloatArray) -> None:
+        super().__init__(index)
+        self.base_q = np.asarray(base_q, dtype=float).copy()
+        self._zero6 = np.zeros(6)
+
+    def vdot(self, qpos: FloatArray, qvel: FloatArray, qacc: FloatArray) -> FloatArray:
+        return np.concatenate([self._zero6, qacc[self.dof_idx]])
+
+    def q_v(self, qpos: FloatArray, qvel: FloatArray) -> tuple[FloatArray, FloatArray]:
+        return (np.concatenate([self.base_q, qpos[self.qpos_idx]]),
+                np.concatenate([self._zero6, qvel[self.dof_idx]]))
