@@ -74,13 +74,67 @@ def _finite(value: float) -> float | None:
     return None if value != value else float(value)  # NaN -> null in JSON
 
 
+def observability_summary(name_or_path: str, stance: str = "both",
+                          plot_path: Path | None = None) -> dict[str, Any]:
+    """What ``robot show --observability`` prints, as one JSON-ready dict: ``{"robot",
+    "stance", "unknown", "links": {NAME: {"observable", "condition", "confused_with",
+    "reason", ...}}}`` (``pipeline.stages.observability``); with ``plot_path``, the body
+    figure of the observable region is written there (PNG or PDF)."""
+    from virtualskin.models.robot import RobotModel
+    from virtualskin.pipeline.stages.observability import analyse
+    from virtualskin.reports.robot_plot import plot_observability
+
+    robot = RobotModel.load(name_or_path)
+    result = analyse(robot, stance)
+    if plot_path is not None:
+        plot_observability(robot, result, plot_path)
+    return {"robot": robot.name, "stance": "+".join(result.stance),
+            "unknown": list(result.unknown), "poses": result.n_poses,
+            "links": result.links_report()}
+
+
+def _print_observability(summary: dict[str, Any]) -> None:
+    links = summary["links"]
+    count = sum(1 for link in links.values() if link["observable"])
+    unknown = ", ".join(summary["unknown"]) or "none (every stance foot has F/T)"
+    click.echo(f"{summary['robot']}: stance {summary['stance'] or 'none'}; unknown foot "
+               f"wrenches: {unknown}; {summary['poses']} poses")
+    click.echo(f"  {count} of {len(links)} searched links observable")
+    click.echo(f"    {'link':28s} {'observable':10s} {'force σ/σ_τ':>11s} {'margin':>9s}  "
+               "confused with")
+    for name, link in links.items():
+        condition = "-" if link["condition"] is None else f"{link['condition']:.1f}"
+        confused = ", ".join(c or "(no contact)" for c in link["confused_with"]) or "-"
+        click.echo(f"    {name:28s} {'yes' if link['observable'] else 'NO':10s} "
+                   f"{condition:>11s} {link['margin_nm']:7.3f} N·m  {confused}")
+    click.echo("  force σ/σ_τ: force standard deviation [N] per N·m of residual noise; margin: "
+               "the closest other hypothesis leaves this much of a 20 N push (docs/without-ft.md)")
+
+
 @robot_group.command("show")
 @click.argument("robot")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 @click.option("--plot", "plot_path", type=click.Path(dir_okay=False, path_type=Path),
-              help="Draw the robot in its neutral standing pose with its ellipsoids (PNG).")
-def robot_show(robot: str, as_json: bool, plot_path: Path | None) -> None:
+              help="Draw the robot standing with its ellipsoids (FILE.png or FILE.pdf); with "
+                   "--observability, its observable region.")
+@click.option("--observability", is_flag=True,
+              help="Which links' contacts the residual can tell apart, for the robot's "
+                   "sensors and --stance (docs/without-ft.md).")
+@click.option("--stance", default="both", show_default=True,
+              help="With --observability: the feet in stance, both (double support), left, "
+                   "right, none, or contact names joined by '+'.")
+def robot_show(robot: str, as_json: bool, plot_path: Path | None, observability: bool,
+               stance: str) -> None:
     """Joints, links, sensors, mass and ellipsoid sizes of ROBOT (a built-in name or a TOML path)."""
+    if observability:
+        result = observability_summary(robot, stance, plot_path)
+        if as_json:
+            click.echo(json.dumps(result, indent=2))
+            return
+        _print_observability(result)
+        if plot_path is not None:
+            click.echo(f"  plot written to {plot_path}")
+        return
     summary = robot_summary(robot)
     if plot_path is not None:
         from virtualskin.models.robot import RobotModel

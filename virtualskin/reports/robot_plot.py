@@ -10,7 +10,7 @@ import numpy as np
 import pinocchio as pin
 
 from virtualskin.errors import ReportError
-from virtualskin.files import atomic_write
+from virtualskin.files import Marker, atomic_write, check_output
 from virtualskin.models import kinematics
 from virtualskin.models.conventions import (
     FloatArray,
@@ -18,10 +18,14 @@ from virtualskin.models.conventions import (
     quat_wxyz_to_matrix,
     quat_wxyz_to_xyzw,
 )
+from virtualskin.pipeline.stages.observability import observability_poses
 
 if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
     from virtualskin.models.geometry import Ellipsoid
     from virtualskin.models.robot import RobotModel
+    from virtualskin.pipeline.stages.observability import Observability
 
 
 def standing_configuration(robot: RobotModel) -> FloatArray:
@@ -172,28 +176,134 @@ def robot_points(robot: RobotModel, q: FloatArray) -> FloatArray:
     return np.concatenate(chunks)
 
 
-def plot_robot(robot: RobotModel, path: Path) -> None:
-    """Write a PNG of the robot standing, front and side views, with its link ellipsoids."""
-    import matplotlib
+PLOT_SUFFIXES = (".png", ".pdf")
+"""The formats of ``robot show --plot``, by file suffix."""
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+PLOT_SOFTWARE = "virtualskin"
+"""The mark of a figure virtualskin wrote: PNG ``Software`` text chunk, PDF ``/Creator``."""
 
-    q = standing_configuration(robot)
-    fig = plt.figure(figsize=(11, 7))
+
+def _is_virtualskin_figure(path: Path) -> bool:
+    """Whether ``path`` is a PNG or PDF this module wrote (its mark in the file's metadata):
+    a PNG whose first kilobytes hold a ``Software`` tEXt chunk naming virtualskin, or a PDF
+    whose info dictionary (its last 64 kB) names virtualskin as ``/Creator``."""
+    if path.is_symlink() or not path.is_file():
+        return False
+    with path.open("rb") as stream:
+        head = stream.read(4096)
+        if head.startswith(b"\x89PNG\r\n\x1a\n"):
+            return b"tEXtSoftware\x00" + PLOT_SOFTWARE.encode() in head
+        if not head.startswith(b"%PDF-"):
+            return False
+        stream.seek(max(0, path.stat().st_size - (1 << 16)))
+        return f"/Creator ({PLOT_SOFTWARE}".encode() in stream.read()
+
+
+FIGURE_MARKER = Marker("figure", f"PNG Software / PDF Creator '{PLOT_SOFTWARE}'",
+                       _is_virtualskin_figure)
+"""What ``robot show --plot`` may replace: only a figure that virtualskin wrote."""
+
+
+def save_plot(fig: Figure, path: str | Path, dpi: int = 110) -> Path:
+    """Write ``fig`` to ``path`` (PNG or PDF by suffix, ``PLOT_SUFFIXES``) with virtualskin's
+    mark, atomically (temporary file, then rename), replacing only a figure virtualskin
+    wrote (``FIGURE_MARKER``). Raises ``ReportError`` for another suffix, ``OutputError``
+    for an output it may not replace."""
+    given = Path(path)
+    suffix = given.suffix.lower()
+    if suffix not in PLOT_SUFFIXES:
+        raise ReportError(f"plot '{given}': unknown format '{given.suffix or '(none)'}'; "
+                          "choose " + " or ".join(PLOT_SUFFIXES))
+    target = check_output(given, FIGURE_MARKER, overwrite=True)
+    metadata = ({"Software": PLOT_SOFTWARE} if suffix == ".png"
+                else {"Creator": PLOT_SOFTWARE})
+
+    def write(tmp: Path) -> None:
+        fig.savefig(tmp, dpi=dpi, format=suffix[1:], metadata=metadata)
+
+    atomic_write(target, write)
+    return target
+
+
+def _two_views(robot: RobotModel, q: FloatArray, colours: Mapping[str, str] | None = None,
+               show_ellipsoids: bool = True, size: tuple[float, float] = (11, 7)) -> Figure:
+    """A figure ``size`` [in] with the robot at ``q``, front and side views (``colours``:
+    link -> colour)."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=size)
     points = robot_points(robot, q)
     for k, (elev, azim, title) in enumerate(((12, 0, "front"), (12, -90, "side"))):
         ax = fig.add_subplot(1, 2, k + 1, projection="3d")
-        draw_robot(ax, robot, q)
+        draw_robot(ax, robot, q, highlight=colours or (), show_ellipsoids=show_ellipsoids)
         set_equal_3d(ax, points)
         ax.view_init(elev=elev, azim=azim)
         ax.set_title(f"{robot.name}: {title} view")
+    return fig
+
+
+def plot_robot(robot: RobotModel, path: str | Path) -> Path:
+    """Write a figure (PNG or PDF, ``save_plot``) of the robot standing, front and side
+    views, with its link ellipsoids."""
+    q = standing_configuration(robot)
+    fig = _two_views(robot, q)
     source = "fitted to visual meshes" if robot.config.geometry == "mesh" else \
         "from URDF inertias"
     fig.suptitle(f"{robot.name}, {robot.mass:.1f} kg, {len(robot.geometry)} searched links; "
                  f"ellipsoids {source}")
     fig.tight_layout()
-    try:
-        atomic_write(path, lambda target: fig.savefig(target, dpi=110))
-    finally:
-        plt.close(fig)
+    return save_plot(fig, path)
+
+
+OBSERVABILITY_COLOURS = {
+    "observable": "tab:green",
+    "explains unobservable": "tab:orange",
+    "unobservable": "tab:red",
+}
+"""Colour of each class of link on the observability figure: observable; observable but
+explaining every contact of an unobservable link (a best fit there may be such a contact:
+G1's pelvis in double support); unobservable."""
+
+
+def observability_classes(result: Observability) -> dict[str, str]:
+    """Link -> its ``OBSERVABILITY_COLOURS`` class."""
+    observable = result.observable()
+    out = {}
+    for link in result.links:
+        if not observable[link]:
+            out[link] = "unobservable"
+        elif any(not observable[k] for k in result.explained(link)):
+            out[link] = "explains unobservable"
+        else:
+            out[link] = "observable"
+    return out
+
+
+def observability_figure(robot: RobotModel, result: Observability,
+                         size: tuple[float, float] = (11, 7)) -> Figure:
+    """The body in the analysis's standing pose (``observability_poses``' first), front and
+    side, each searched link coloured by its observability class
+    (``observability_classes``), with a legend and the stance; ``size`` [in]."""
+    from matplotlib.patches import Patch
+
+    q = observability_poses(robot, 1)[0]
+    classes = observability_classes(result)
+    colours = {link: OBSERVABILITY_COLOURS[kind] for link, kind in classes.items()}
+    figure = _two_views(robot, q, colours, show_ellipsoids=False, size=size)
+    counts = {kind: sum(1 for c in classes.values() if c == kind)
+              for kind in OBSERVABILITY_COLOURS}
+    handles = [Patch(color=colour, alpha=0.6, label=f"{kind} ({counts[kind]})")
+               for kind, colour in OBSERVABILITY_COLOURS.items()]
+    figure.legend(handles=handles, loc="lower center", ncol=3, frameon=False)
+    stance = "+".join(result.stance) or "no contact"
+    unknown = "+".join(result.unknown) or "none"
+    figure.suptitle(f"{robot.name}: observable links in stance {stance} "
+                    f"(unknown foot wrenches: {unknown}; {result.n_poses} poses)")
+    return figure
+
+
+def plot_observability(robot: RobotModel, result: Observability, path: str | Path) -> Path:
+    """Write the observability figure (``observability_figure``) to ``path`` (``save_plot``)."""
+    fig = observability_figure(robot, result)
+    fig.subplots_adjust(left=0.02, right=0.98, top=0.92, bottom=0.08, wspace=0.05)
+    return save_plot(fig, path)
