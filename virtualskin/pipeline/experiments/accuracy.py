@@ -245,6 +245,31 @@ def push_scenario(link: str, magnitude: float, hold: float, direction: str = "pu
                     description=f"{magnitude:.1f} N {direction} on {link}, {hold:.2f} s")
 
 
+PUSH_GAP = 1.5
+"""[s] from one push's end to the next one's start in a log of several pushes: longer than
+the tracker's off time and the evaluation's quiet guard, so events do not merge."""
+
+
+def pushes_scenario(name: str, pushes: Sequence[tuple[str, float, float]],
+                    direction: str = "push", ramp: float | None = None,
+                    start: float | None = None, gap: float = PUSH_GAP) -> Any:
+    """A ``Scenario`` with one push per ``(link, magnitude [N], hold [s])`` in turn, the
+    first at ``start`` [s], each next one ``gap`` [s] after the previous one ends (random
+    points and directions drawn by the simulator)."""
+    from virtualskin.data.sim.scenarios import RAMP, SETTLE, Episode, Scenario
+
+    ramp = RAMP if ramp is None else ramp
+    t = SETTLE if start is None else start
+    episodes = []
+    for link, magnitude, hold in pushes:
+        episodes.append(Episode(link=link, magnitude=magnitude, direction=direction,
+                                hold=hold, ramp=ramp, start=t))
+        t = episodes[-1].end + gap
+    return Scenario(name, episodes=tuple(episodes),
+                    description="; ".join(f"{m:.1f} N {direction} on {link}, {h:.2f} s"
+                                          for link, m, h in pushes))
+
+
 # =========================================================================== one run
 def _chain(robot: RobotModel, scenario: Any, directory: Path, sim_options: Any,
            variants: Sequence[str], geometry: str, contact: str
