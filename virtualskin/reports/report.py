@@ -43,6 +43,7 @@ from virtualskin.data.dataset import robot_entry
 from virtualskin.errors import ReportError
 from virtualskin.files import Marker, atomic_write, check_output
 from virtualskin.reports import figures as F
+from virtualskin.reports.robot_plot import events_stance, observability_page
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -853,6 +854,9 @@ def report_pages(inputs: ReportInputs, robot: RobotModel) -> Iterator[tuple[str,
         yield "errors", error_page(inputs)
     if inputs.payload is not None:
         yield "identification", identification_page(inputs)
+    body = observability_page(robot, events_stance([v.events for v in inputs.variants]))
+    if body is not None:  # a foot without F/T: the observable region (docs/without-ft.md)
+        yield "observability", body
     for k, event in enumerate(inputs.variants[0].events.itertuples(index=False)):
         yield f"event-{k + 1:02d}", event_page(inputs, robot, k, event)
 

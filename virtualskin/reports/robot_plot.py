@@ -18,7 +18,7 @@ from virtualskin.models.conventions import (
     quat_wxyz_to_matrix,
     quat_wxyz_to_xyzw,
 )
-from virtualskin.pipeline.stages.observability import observability_poses
+from virtualskin.pipeline.stages.observability import analyse, observability_poses
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -307,3 +307,37 @@ def plot_observability(robot: RobotModel, result: Observability, path: str | Pat
     fig = observability_figure(robot, result)
     fig.subplots_adjust(left=0.02, right=0.98, top=0.92, bottom=0.08, wspace=0.05)
     return save_plot(fig, path)
+
+
+def unsensed_contacts(robot: RobotModel) -> tuple[str, ...]:
+    """The robot's contacts that no F/T sensor measures (their wrenches are unknowns)."""
+    sensed = {sensor.contact for sensor in robot.config.ft_sensors}
+    return tuple(c.name for c in robot.config.contacts if c.name not in sensed)
+
+
+def events_stance(events: Sequence[Any]) -> str:
+    """The stance most events were estimated under (the events tables' ``stance`` column,
+    the first table's majority), or ``"both"`` (double support) without one."""
+    for table in events:
+        if "stance" in getattr(table, "columns", ()) and len(table):
+            counts = table["stance"].astype(str).value_counts()
+            return str(counts.index[0])
+    return "both"
+
+
+def observability_page(robot: RobotModel, stance: str = "both") -> Figure | None:
+    """The report's body page of the observable region (A4 landscape) for ``stance``, or
+    None when every contact is measured by F/T (every link observable then: nothing to
+    show)."""
+    if not unsensed_contacts(robot):
+        return None
+    result = analyse(robot, stance, point=False)
+    fig = observability_figure(robot, result, size=(11.69, 8.27))
+    hidden = [link for link, yes in result.observable().items() if not yes]
+    note = (f"Red: {len(hidden)} links whose contacts another link (or no contact) explains "
+            "exactly, the unknown foot wrenches absorbing the difference; an event there is "
+            "flagged unobservable. Orange: observable, but it explains contacts of red links. "
+            "docs/without-ft.md.")
+    fig.text(0.5, 0.035, note, ha="center", fontsize=7, color="0.25", wrap=True)
+    fig.subplots_adjust(left=0.02, right=0.98, top=0.9, bottom=0.1, wspace=0.05)
+    return fig
