@@ -246,6 +246,30 @@ def test_g1_stock_campaign_says_what_is_missing(tmp_path):
     assert not any(tmp_path.iterdir())
 
 
+def test_merge_calibrations_weighs_by_inverse_variance():
+    joints_module = pytest.importorskip("virtualskin.models.joints")
+    JointCalibration = joints_module.JointCalibration
+    names = ("a_joint", "b_joint")
+    ident_1 = np.array([[True, True, False, False], [False, False, False, False]])
+    ident_2 = np.array([[True, False, False, False], [False, True, True, False]])
+    first = JointCalibration("r", names, np.full((2, 4), 1.0), np.full((2, 4), 1.0), ident_1,
+                             meta={"dataset": "one"})
+    second = JointCalibration("r", names, np.full((2, 4), 4.0), np.full((2, 4), 2.0), ident_2,
+                              meta={"dataset": "two"})
+    merged = w.merge_calibrations([first, second])
+    # a.offset: both identified, weights 1 and 1/4: (1 + 4/4) / 1.25 = 1.6, 1σ 1/√1.25
+    assert merged.values[0, 0] == pytest.approx(1.6)
+    assert merged.std[0, 0] == pytest.approx(1.0 / math.sqrt(1.25))
+    assert merged.values[0, 1] == pytest.approx(1.0) and merged.std[0, 1] == pytest.approx(1.0)
+    assert merged.values[1, 1] == pytest.approx(4.0) and merged.std[1, 1] == pytest.approx(2.0)
+    # identified by neither: the first one's value (its prior)
+    assert merged.values[0, 3] == pytest.approx(1.0) and not merged.identifiable[0, 3]
+    assert merged.identifiable.tolist() == (ident_1 | ident_2).tolist()
+    other = JointCalibration("s", names, np.ones((2, 4)), np.ones((2, 4)), ident_1)
+    with pytest.raises(PipelineError, match="cannot merge"):
+        w.merge_calibrations([first, other])
+
+
 # --------------------------------------------------------------------------- short chain
 def test_short_campaign_on_g1_scores_real_events(g1, tmp_path):
     """One log of two pushes (torso, forearm; realistic sensors, 500 Hz) on g1 with F/T,

@@ -55,6 +55,7 @@ from virtualskin.files import atomic_write_text
 from virtualskin.pipeline.experiments.accuracy import PUSH_GAP, pushes_scenario
 
 if TYPE_CHECKING:
+    from virtualskin.models.joints import JointCalibration
     from virtualskin.models.robot import RobotModel
 
 Log = Callable[[str], None]
@@ -67,10 +68,10 @@ LEG_FRICTION_OPTION = "leg_friction_scale"
 """``SimulationOptions`` field that scales the leg joints' simulated friction."""
 CALIBRATION_SCENARIOS = ("calibrate", "calibrate-hanging")
 """The force-free scenarios the joint calibration is identified from."""
-JOINT_IDENTIFICATION = ("virtualskin.pipeline.identify.joints", "identify_joints")
+JOINT_IDENTIFICATION = ("virtualskin.pipeline.identify.joints", "identify_joints_dataset")
 """Module and function of the joint friction and torque-constant identification."""
 JOINT_CALIBRATION = ("virtualskin.models.joints", "JointCalibration")
-"""Module and class of a joint calibration (``load``, ``save``)."""
+"""Module and class of a joint calibration (``write``, ``load``)."""
 NO_FT_EVENT_COLUMNS = ("stance", "force_std_n", "unobservable", "candidates")
 """Event columns the scoring reads on a robot without F/T (``data.schema.EVENTS_COLUMNS``)."""
 
@@ -530,39 +531,99 @@ def _truth_joints(dataset: Path) -> dict[str, Any] | None:
     return value if isinstance(value, dict) else None
 
 
+def merge_calibrations(calibrations: Sequence[JointCalibration]) -> JointCalibration:
+    """One calibration from several logs' (the same robot and joints): per joint and
+    parameter the inverse-variance mean of the logs that identified it, its 1σ
+    ``1/√Σσ⁻²``; where none did, the first one's value (its prior) and 1σ."""
+    from virtualskin.models.joints import JointCalibration
+
+    first = calibrations[0]
+    for other in calibrations[1:]:
+        if other.robot != first.robot or tuple(other.joints) != tuple(first.joints):
+            raise PipelineError(f"cannot merge joint calibrations of {first.robot} and "
+                                f"{other.robot} (or of other joints)")
+    values = np.stack([np.asarray(c.values, dtype=float) for c in calibrations])
+    std = np.stack([np.asarray(c.std, dtype=float) for c in calibrations])
+    identified = np.stack([np.asarray(c.identifiable, dtype=bool) for c in calibrations])
+    weight = np.where(identified, 1.0 / np.maximum(std, 1e-12) ** 2, 0.0)
+    total = weight.sum(axis=0)
+    some = total > 0
+    merged = np.where(some, np.sum(weight * values, axis=0) / np.where(some, total, 1.0),
+                      values[0])
+    merged_std = np.where(some, 1.0 / np.sqrt(np.where(some, total, 1.0)), std[0])
+    sources = [str(c.meta.get("dataset", "")) for c in calibrations]
+    return JointCalibration(first.robot, tuple(first.joints), merged, merged_std,
+                            np.asarray(identified.any(axis=0), dtype=bool), first.sign_velocity,
+                            {"merged_from": sources})
+
+
 def calibrate_joints(robot: RobotModel, config: WithoutFtConfig, level: float | None,
                      directory: Path, seeds: tuple[int, int], log: Log | None = None
-                     ) -> tuple[Any, CalibrationRun]:
+                     ) -> tuple[JointCalibration, CalibrationRun]:
     """Simulate the calibration scenarios (``CALIBRATION_SCENARIOS``, ``seeds``) on the
     campaign's simulated robot at leg friction ``level``, convert them, identify the joints
-    and write ``directory/joints.toml``; the calibration and its record."""
+    of each (``identify_joints_dataset``), merge (``merge_calibrations``) and write
+    ``directory/joints.toml``; the calibration and its record (each log's errors against
+    its own truth)."""
     from virtualskin.data.convert import convert_log
     from virtualskin.data.sim import load_scenario, simulate
+    from virtualskin.pipeline.identify.joints import identify_joints_dataset
 
     say = log or (lambda line: None)
     begin = time.perf_counter()
-    module, function = JOINT_IDENTIFICATION
-    identify = getattr(importlib.import_module(module), function)
+    directory.mkdir(parents=True, exist_ok=True)
     datasets: list[Path] = []
+    fits: list[JointCalibration] = []
+    errors: dict[str, Any] = {}
     for name, seed in zip(CALIBRATION_SCENARIOS, seeds, strict=True):
         scenario = load_scenario(name)
         if config.calibration_duration is not None:
             scenario = replace(scenario, duration=config.calibration_duration)
         log_path, dataset = directory / f"{name}.mcap", directory / name
-        directory.mkdir(parents=True, exist_ok=True)
         simulate(robot, scenario, log_path, _options(config, seed, level))
         convert_log(log_path, robot, dataset, overwrite=True)
+        found = identify_joints_dataset(dataset, robot=robot)
         datasets.append(dataset)
-    calibration = identify(datasets, robot=robot)
+        fits.append(found.fit.calibration)
+        errors[name] = _error_medians(found.errors, found.fit.calibration)
+    calibration = merge_calibrations(fits)
     joints_path = directory / "joints.toml"
-    calibration.save(joints_path)
+    calibration.write(joints_path)
     run = CalibrationRun(level, seeds, [str(d) for d in datasets], str(joints_path),
                          time.perf_counter() - begin,
-                         {"coulomb_nm": dict(zip(robot.joint_names,
+                         {"coulomb_nm": dict(zip(calibration.joints,
                                                  np.asarray(calibration.coulomb_nm).tolist(),
-                                                 strict=False))})
+                                                 strict=True)),
+                          "errors_vs_own_truth": errors})
     say(f"  calibration (leg friction {level}): {joints_path} [{run.seconds:.0f} s]")
     return calibration, run
+
+
+def _push_truth_errors(calibration: JointCalibration, dataset: Path
+                       ) -> dict[str, float | None] | None:
+    """The calibration's median errors against a push log's own truth (its simulated
+    world; None when the log has no ``truth_joints``)."""
+    from virtualskin.data.dataset import read_meta
+    from virtualskin.pipeline.identify.joints import errors_against_truth, truth_joints
+
+    truth = truth_joints(read_meta(dataset))
+    return _error_medians(errors_against_truth(calibration, truth), calibration) if truth \
+        else None
+
+
+def _error_medians(errors: dict[str, dict[str, float]], calibration: JointCalibration
+                   ) -> dict[str, float | None]:
+    """Median |relative error| of Coulomb, viscous and scale over the joints whose parameter
+    the calibration identified (``PARAMETERS`` order of ``identifiable``)."""
+    from virtualskin.models.joints import PARAMETERS
+
+    out: dict[str, float | None] = {}
+    for parameter in ("coulomb", "viscous", "scale"):
+        k = PARAMETERS.index(parameter)
+        values = [abs(errors[j][parameter]) for i, j in enumerate(calibration.joints)
+                  if j in errors and parameter in errors[j] and calibration.identifiable[i, k]]
+        out[parameter] = float(np.median(values)) if values else None
+    return out
 
 
 def _run_log(robot: RobotModel, config: WithoutFtConfig, pushes: list[tuple[str, float]],
@@ -631,7 +692,7 @@ def run_without_ft_campaign(config: WithoutFtConfig, workdir: str | Path,
         levels = [nominal] + [s for s in config.leg_friction_scales
                               if is_target and s != nominal]
         for li, level in enumerate(levels):
-            joints = None
+            joints, record = None, None
             if is_target and config.calibrate and not robot.config.ft_sensors:
                 base = config.seed * 1000 + 900 + 2 * li
                 joints, record = calibrate_joints(robot, config, level,
@@ -668,6 +729,10 @@ def run_without_ft_campaign(config: WithoutFtConfig, workdir: str | Path,
                                  dataset=str(chain.dataset))
                     campaign.runs.append(run)
                     campaign.scores.extend(scores)
+                    if joints is not None and record is not None \
+                            and "errors_vs_push_truth" not in record.summary:
+                        record.summary["errors_vs_push_truth"] = _push_truth_errors(
+                            joints, chain.dataset)
                     say(f"  {robot.name} level {level} {group.name} log {index} (seed {seed}): "
                         + ", ".join(f"{s.link}->{s.event_link or '∅'}"
                                     f"{'?' if s.unobservable else ''}" for s in scores)
@@ -787,6 +852,11 @@ def format_without_ft(result: WithoutFtCampaign, bars: WithoutFtBars | None = No
     for cal in result.calibrations:
         lines.append(f"  calibration level {_fmt(cal.level)}: seeds {list(cal.seeds)}, "
                      f"{cal.joints_path} [{cal.seconds:.0f} s]")
+        own = cal.summary.get("errors_vs_own_truth", {})
+        against = dict(own, push=cal.summary.get("errors_vs_push_truth"))
+        for where, medians in against.items():
+            text = ", ".join(f"{k} {_pct(v)}" for k, v in (medians or {}).items()) or "no truth"
+            lines.append(f"    median |error| vs the {where} log's truth: {text}")
     lines += ["", "| robot | level | group | seed | link | F [N] | event link | "
               "unobservable (candidates) | stance | force error | force_std_n [N] | "
               "events | confident wrong |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
