@@ -6,7 +6,8 @@ kinematic accelerations, bias columns), ``filters`` ("filter both sides", low-pa
 ``regressor`` (``J_Lᵀ Y_L``), ``fit`` (OLS, WLS, LMI with sensor biases), ``uncertainty``
 (covariance, block bootstrap), ``selection`` (which link), ``excitation`` (what motion would
 help), ``identification`` (the whole fit and its checks), ``baseline`` (a log without the
-payload) and ``document`` (``payload.toml``). The inertia maths is ``virtualskin.models.inertia``.
+payload) and ``document`` (``payload.toml``); ``joints`` fits joint friction and torque
+constants (``vskin identify --joints``). The inertia maths is ``virtualskin.models.inertia``.
 """
 
 from virtualskin.models.inertia import (
@@ -64,6 +65,19 @@ from virtualskin.pipeline.identify.identification import (
     identify_once,
     identify_payload,
 )
+from virtualskin.pipeline.identify.joints import (
+    SUPPORTS,
+    JointFit,
+    JointIdentifyParams,
+    JointIdentifyResult,
+    JointSeries,
+    fit_joints,
+    free_rows,
+    identify_joints_dataset,
+    joint_series,
+    support_of,
+    truth_joints,
+)
 from virtualskin.pipeline.identify.regressor import (
     REGRESSOR_RATE_HZ,
     LinkRegressor,
@@ -101,6 +115,8 @@ from virtualskin.pipeline.identify.uncertainty import (
 
 __all__ = [
     "ACCEL_BIAS_PASSES", "ACCEL_BIAS_TOL", "IMU_BIAS_NAMES", "METHODS", "PARAM_NAMES", "REGRESSOR_RATE_HZ",
+    "SUPPORTS", "JointFit", "JointIdentifyParams", "JointIdentifyResult", "JointSeries", "fit_joints",
+    "free_rows", "identify_joints_dataset", "joint_series", "support_of", "truth_joints",
     "BoundingBox", "Fit", "Identification", "IdentifyParams", "IdentifyResult", "LinkRegressor",
     "LinkSelection", "LmiProblem", "Method", "Payload", "ResidualSeries", "Window",
     "acceleration_kernel", "accelerometer_bias", "accelerometer_response", "bias_columns",
