@@ -185,12 +185,21 @@ ESTIMATE_MOMENT_COLUMNS: tuple[str, ...] = ("mx", "my", "mz")
 # =========================================================================== events
 EVENTS_COLUMNS: tuple[str, ...] = (
     "start", "end", "duration", "link", "fx", "fy", "fz", "force_mean_n",
-    "px", "py", "pz", "lx", "ly", "lz", "cost_mean", "samples")
+    "px", "py", "pz", "lx", "ly", "lz", "cost_mean", "samples",
+    "stance", "force_std_n", "unobservable", "candidates")
 """Columns of ``events-<label>.parquet``, in order, one row per contact event (a maximal
 run of samples in contact on one tracked link):
 
 ``start``, ``end`` [s] first and last sample times; ``duration`` [s]; ``link`` (string);
 ``fx fy fz`` [N] mean force, world frame; ``force_mean_n`` [N] mean |F|; ``px py pz`` [m]
 mean point, world frame; ``lx ly lz`` [m] mean point, link frame; ``cost_mean`` [m] mean
-cost of that link; ``samples`` (int64) the samples of the event.
+cost of that link; ``samples`` (int64) the samples of the event; ``stance`` (string) the
+contacts in stance the event was estimated under, joined by ``+`` in the config's order
+(``left_foot+right_foot``, ``left_foot``, ``""`` for none; the majority over the event);
+``force_std_n`` [N] 1σ of the event's mean force ``(fx, fy, fz)`` as a vector norm (the
+root of its covariance's trace: the white part averaged over the event's effective
+samples, the friction band not averaged), so ``|mean − true| ≤ 2 force_std_n`` is the 2σ
+check; ``unobservable`` (bool) the event's link cannot be told apart from others;
+``candidates`` (string) the links that explain it as well, ``;``-joined (``""`` when
+observable).
 """

@@ -143,6 +143,9 @@ class RobotConfig:
     lowstate: LowStateConfig | None = None
     description: str = ""
     source: Path | None = None
+    friction_coefficient: float = 0.5
+    """Coulomb friction coefficient μ [1] of the feet on the ground: the friction pyramid of
+    the foot wrenches that the estimator fits when a foot has no F/T sensor."""
     sha256: str = ""
 
     def armature_of(self, joint: str) -> float:
@@ -266,9 +269,11 @@ CONFIG_SCHEMA = tables.Table(
      "topics": tables.Table({"joint_states": _NAME, "imu": _NAME, "odom": _NAME},
                             defaults={"joint_states": "/joint_states", "imu": "/imu",
                                       "odom": "/odom"}),
-     "joint_torque": JOINT_TORQUE_SCHEMA, "lowstate": LOWSTATE_SCHEMA},
+     "joint_torque": JOINT_TORQUE_SCHEMA, "lowstate": LOWSTATE_SCHEMA,
+     "friction_coefficient": tables.Number(low=0.0, open_low=True, unit="1")},
     required=("name", "urdf", "base_link", "imu_frame", "contacts"),
     defaults={"description": "", "geometry": "mesh", "search_links": (), "exclude_links": (),
+              "friction_coefficient": 0.5,
               "ft_sensors": [], "armature": {}, "topics": {"joint_states": "/joint_states",
                                                            "imu": "/imu", "odom": "/odom"}})
 """The robot config's schema (docs/robot-config.md): every key, type and range, at every level."""
@@ -338,6 +343,7 @@ def parse_config(data: dict[str, Any], relative_to: Path, source: Path | None = 
         joint_torque=_joint_torque(table.get("joint_torque")),
         lowstate=lowstate,
         source=source,
+        friction_coefficient=table["friction_coefficient"],
     )
 
 

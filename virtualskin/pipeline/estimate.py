@@ -272,11 +272,12 @@ def estimate(dataset_path: str | Path, variants: Sequence[str] = ("dynamic",), *
     dataset = load(dataset_path)
     directory = Path(dataset.path)
     robot = robot if robot is not None else robot_of(dataset.meta)
-    if not robot.config.ft_sensors:  # until stance-foot wrenches can be fitted as unknowns
-        raise PipelineError(f"robot '{robot.name}' has no force/torque sensors: its foot "
-                            "wrenches are not measured, so its external forces cannot be "
-                            "estimated yet (converting and inspecting its logs work, and "
-                            f"`vskin report {dataset_path}` shows its signals)")
+    unsensed = [c.name for c in robot.config.contacts
+                if all(s.contact != c.name for s in robot.config.ft_sensors)]
+    if unsensed and "momentum" in chosen:  # the observer needs every foot wrench measured
+        raise PipelineError(f"variant 'momentum' needs an F/T sensor at every foot; robot "
+                            f"'{robot.name}' has none at {', '.join(unsensed)}: use the "
+                            "variants dynamic or static, which fit those foot wrenches")
     for stages in graphs.values():  # bad parameters (link names) fail before any work
         for stage in stages:
             if stage.key_extra is not None:

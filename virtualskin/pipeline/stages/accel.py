@@ -29,7 +29,7 @@ import numpy as np
 from virtualskin.errors import PipelineError
 from virtualskin.models.conventions import GRAVITY_WORLD, FloatArray, skew
 from virtualskin.pipeline import dynamics as dyn
-from virtualskin.pipeline.stages.stance import contact_mask
+from virtualskin.pipeline.stages.stance import contact_mask, contact_rules
 
 if TYPE_CHECKING:
     from numpy.typing import NDArray
@@ -493,6 +493,21 @@ def solve_cvxpy(problem: AccelProblem, inequalities: Inequalities | None = None)
 
 
 # --------------------------------------------------------------------------- the stage
+def stance_of(robot: RobotModel, signals: Signals, state: State, terms: dyn.FrameTerms,
+              params: AccelParams) -> NDArray[np.bool_]:
+    """The contacts in stance (N, n_contacts) that get foot constraints: a foot with an F/T
+    sensor when its world-vertical force exceeds ``contact_force_threshold_n``
+    (``stance.contact_mask``), any other foot where the state's stance mask says so (the
+    kinematic rule, computed once by ``state``)."""
+    contact = contact_mask(robot, signals.ft,
+                           terms.R_world_frame[:, terms.index(robot.ft_frame_ids)],
+                           params.contact_force_threshold_n)
+    kinematic = [c for c, rule in enumerate(contact_rules(robot)) if rule != "ft"]
+    if kinematic and state.stance.shape == contact.shape:
+        contact[:, kinematic] = state.stance[:, kinematic]
+    return contact
+
+
 def measurements_from_signals(signals: Signals, contact: NDArray[np.bool_], dt: float,
                               window: int, polyorder: int) -> Measurements:
     """The measurements of Eq. (3): gyro and joint velocities differentiated (Savitzky–Golay)."""
@@ -514,9 +529,7 @@ def run_accel(robot: RobotModel, signals: Signals, state: State, params: AccelPa
                                signals.n_samples)
     weights = row_weights(params, dt, window)
     terms = shared.frames(with_mass="eom" in weights)
-    contact = contact_mask(robot, signals.ft,
-                           terms.R_world_frame[:, terms.index(robot.ft_frame_ids)],
-                           params.contact_force_threshold_n)
+    contact = stance_of(robot, signals, state, terms, params)
     measurements = measurements_from_signals(signals, contact, dt, window,
                                              params.derivative_polyorder)
     problem = build_problem(robot, state.q, state.v, signals.tau_joints, signals.ft,
@@ -534,7 +547,5 @@ def static_accel(robot: RobotModel, signals: Signals, state: State, params: Acce
     """
     dyn.check_signals(robot, signals, state_shapes=(state.q.shape, state.v.shape))
     terms = dyn.state_terms(robot, state.q, state.v, state_terms).frames()
-    contact = contact_mask(robot, signals.ft,
-                           terms.R_world_frame[:, terms.index(robot.ft_frame_ids)],
-                           params.contact_force_threshold_n)
+    contact = stance_of(robot, signals, state, terms, params)
     return Accel(a=np.zeros_like(state.v), contact=contact)

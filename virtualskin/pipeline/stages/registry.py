@@ -80,6 +80,17 @@ def _locate_geometry_key(robot: RobotModel, params: locate_stage.LocateParams) -
     return ["geometry:" + locate_stage.geometry_key([robot.geometry[name] for name in links])]
 
 
+def _event_noise(robot: RobotModel, output: wrench.Wrench) -> track.EventNoise | None:
+    """The events' stance and force uncertainty from the wrench stage's output (None when it
+    carries none: ``momentum``)."""
+    n = len(output.force_world)
+    if output.force_std_white.shape != (n,) or output.stance.shape[0] != n:
+        return None
+    return track.EventNoise(output.stance, tuple(c.name for c in robot.config.contacts),
+                            output.force_std_white, output.force_std_band,
+                            output.noise_correlation)
+
+
 STAGES: dict[str, Stage] = {stage.name: stage for stage in (
     Stage("state", "state", (SIGNALS,), "state", state.State,
           lambda c, p: state.run_state(c.robot, c.signals, p), state.__name__),
@@ -103,11 +114,13 @@ STAGES: dict[str, Stage] = {stage.name: stage for stage in (
           lambda c, p: locate_stage.run_locate(
               c.robot, c.outputs["state"].q, c.outputs["wrench"].delta_E,
               c.outputs["wrench"].force_world, p, progress=c.progress,
-              state_terms=c.state_terms),
+              state_terms=c.state_terms, stance=c.outputs["wrench"].stance,
+              noise=c.outputs["wrench"].noise()),
           locate_stage.__name__, tag="label", key_extra=_locate_geometry_key),
     Stage("track", "track", (SIGNALS, "wrench", "locate"), "track", track.Track,
           lambda c, p: track.run_track(c.signals.t, c.outputs["wrench"].force_world,
-                                       c.outputs["locate"], p),
+                                       c.outputs["locate"], p,
+                                       _event_noise(c.robot, c.outputs["wrench"])),
           track.__name__, tag="label"),
 )}
 """Every stage by name."""

@@ -28,6 +28,7 @@ import pinocchio as pin
 
 from virtualskin.errors import PipelineError
 from virtualskin.models.conventions import (
+    BoolArray,
     FloatArray,
     matrix_to_quat_wxyz,
     quat_normalize,
@@ -84,24 +85,30 @@ class State:
 
     ``q = [p_WB [m], quat_WB x y z w, joints [rad]]``; ``v = [linear velocity of the base
     origin in B [m/s], angular velocity in B [rad/s], joint rates [rad/s]]``.
-    ``source``: ``odometry`` or ``kinematics``.
+    ``source``: ``odometry`` or ``kinematics``. ``stance`` (N, n_contacts): the contacts in
+    stance (``stages.stance.stance_mask``: the F/T rule for sensed feet, the kinematic rule
+    otherwise), computed once here for every later stage (``accel``, ``wrench``).
     """
 
     q: FloatArray
     v: FloatArray
     source: str
+    stance: BoolArray = field(default_factory=lambda: np.zeros((0, 0), dtype=bool))
 
 
-def state_from_odometry(signals: Signals) -> State:
-    """The state from the log's odometry (``signals.base``)."""
+def state_from_odometry(robot: RobotModel, signals: Signals, params: StateParams) -> State:
+    """The state from the log's odometry (``signals.base``), stance from ``stance_mask``."""
     base = signals.base
     if base is None:
         raise PipelineError("state source 'odometry': the dataset has no base.* columns; "
                             "use source 'kinematics' (or 'auto')")
-    quat_xyzw = quat_wxyz_to_xyzw(quat_normalize(base["quat_wxyz"]))
+    quat_wxyz = quat_normalize(base["quat_wxyz"])
+    quat_xyzw = quat_wxyz_to_xyzw(quat_wxyz)
     q = np.concatenate([base["pos"], quat_xyzw, signals.q_joints], axis=1)
     v = np.concatenate([base["lin_vel_base"], base["ang_vel_base"], signals.dq_joints], axis=1)
-    return State(q=q, v=v, source="odometry")
+    stance = stance_mask(StanceInputs(robot, signals, quat_wxyz_to_matrix(quat_wxyz),
+                                      params.contact_force_threshold_n), params.stance)
+    return State(q=q, v=v, source="odometry", stance=stance)
 
 
 def relative_kinematics(robot: RobotModel, q_joints: FloatArray, dq_joints: FloatArray,
@@ -164,7 +171,7 @@ def state_from_kinematics(robot: RobotModel, signals: Signals, params: StatePara
     quat_xyzw = quat_wxyz_to_xyzw(matrix_to_quat_wxyz(R_world_base))
     q = np.concatenate([p_world_base, quat_xyzw, signals.q_joints], axis=1)
     v = np.concatenate([v_base, omega_base, signals.dq_joints], axis=1)
-    return State(q=q, v=v, source="kinematics")
+    return State(q=q, v=v, source="kinematics", stance=stance)
 
 
 def _integrate_stance(t: FloatArray, R_world_base: FloatArray, p_base_contact: FloatArray,
@@ -212,5 +219,5 @@ def run_state(robot: RobotModel, signals: Signals, params: StateParams) -> State
     if source == "auto":
         source = "odometry" if signals.base is not None else "kinematics"
     if source == "odometry":
-        return state_from_odometry(signals)
+        return state_from_odometry(robot, signals, params)
     return state_from_kinematics(robot, signals, params)

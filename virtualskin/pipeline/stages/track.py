@@ -22,7 +22,11 @@ per-sample winners. Instead:
    parameters serve exact and noisy logs. A switch of link costs ``switch_penalty`` nats.
    Samples without a location (|F| below ``locate``'s ``min_force``) carry no evidence.
 3. **Events**: one row per contact and tracked link (a contact whose link switches makes
-   several events), with means over the event's samples.
+   several events), with means over the event's samples, the stance it was estimated
+   under (the majority) and the 1σ of its mean force ``force_std_n`` (``EventNoise``): the
+   white part of the per-sample force variance averaged and divided by the event's
+   effective samples (samples / the noise's correlation time), plus the mean friction-band
+   variance, not divided (a bias does not average out); the root of the sum, a vector norm.
 
 Evidence is per sample (white noise: twice the rate is twice the information).
 """
@@ -73,6 +77,40 @@ class TrackParams:
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+
+@dataclass(frozen=True)
+class EventNoise:
+    """What the events need from ``wrench`` besides the force: ``stance (N, n_contacts)``,
+    ``contacts`` their names, ``white (N,)`` and ``band (N,)`` [N] the per-sample 1σ of the
+    force from white noise and from the friction band, ``correlation`` [samples] the
+    white noise's correlation time."""
+
+    stance: BoolArray
+    contacts: tuple[str, ...]
+    white: FloatArray
+    band: FloatArray
+    correlation: float = 1.0
+
+    def stance_name(self, part: slice) -> str:
+        """The majority stance over ``part`` as ``+``-joined contact names."""
+        rows = self.stance[part]
+        if rows.size == 0:
+            return ""
+        patterns, counts = np.unique(rows, axis=0, return_counts=True)
+        chosen = patterns[int(np.argmax(counts))]
+        return "+".join(name for name, on in zip(self.contacts, chosen, strict=True) if on)
+
+    def force_std(self, part: slice) -> float:
+        """1σ [N] of the mean force over ``part`` (see the module docstring)."""
+        white, band = self.white[part], self.band[part]
+        if white.size == 0 or not (np.isfinite(white).any() or np.isfinite(band).any()):
+            return float("nan")
+        effective = max(white.size / max(self.correlation, 1.0), 1.0)
+        with np.errstate(all="ignore"):
+            variance = (float(np.nanmean(white**2)) / effective
+                        + float(np.nanmean(band**2)))
+        return float(np.sqrt(variance))
 
 
 @dataclass(frozen=True)
@@ -187,9 +225,10 @@ def _segments(flags: BoolArray) -> list[tuple[int, int]]:
 
 
 def run_track(t: FloatArray, force_world: FloatArray, located: LocateResult,
-              params: TrackParams) -> Track:
+              params: TrackParams, noise: EventNoise | None = None) -> Track:
     """``track`` on N samples: ``t (N,)`` [s], ``force_world (N, 3)`` [N] (ungated, world),
-    ``located`` the ``locate`` result of the same samples."""
+    ``located`` the ``locate`` result of the same samples; ``noise``: the events' stance and
+    force uncertainty (None: empty stance, NaN ``force_std_n``)."""
     t = np.asarray(t, dtype=float)
     force_world = np.asarray(force_world, dtype=float)
     if force_world.shape != (len(t), 3) or len(located) != len(t):
@@ -208,17 +247,20 @@ def run_track(t: FloatArray, force_world: FloatArray, located: LocateResult,
             evidence = link_evidence(part, located.gap[start:stop], sigma_g, located.dof,
                                      params, spread)
             link[start:stop] = viterbi_links(evidence, params.switch_penalty)
-    return Track(contact, link, events_table(t, force_world, located, contact, link))
+    return Track(contact, link, events_table(t, force_world, located, contact, link, noise))
 
 
 def events_table(t: FloatArray, force_world: FloatArray, located: LocateResult,
-                 contact: BoolArray, link: IntArray) -> pd.DataFrame:
+                 contact: BoolArray, link: IntArray, noise: EventNoise | None = None
+                 ) -> pd.DataFrame:
     """One row per contact event (a maximal run of samples in contact on one tracked link).
 
     ``start``, ``end`` [s]: first and last sample times; ``duration`` [s]; ``link``;
     ``fx fy fz`` [N]: mean world force; ``force_mean_n`` [N]: mean |F|; ``px py pz`` [m]:
     mean point in the world; ``lx ly lz`` [m]: mean point in the link frame;
-    ``cost_mean`` [m]: mean cost of that link; ``samples``.
+    ``cost_mean`` [m]: mean cost of that link; ``samples``; ``stance``, ``force_std_n``
+    (``EventNoise``), ``unobservable`` (False) and ``candidates`` (``""``): the observability
+    of the link is decided elsewhere.
     """
     keyed = np.where(contact, link, -2)
     boundaries = np.flatnonzero(np.diff(keyed)) + 1
@@ -249,11 +291,14 @@ def events_table(t: FloatArray, force_world: FloatArray, located: LocateResult,
         values = (float(t[start]), float(t[stop - 1]), float(t[stop - 1] - t[start]),
                   located.links[k] if k >= 0 else "", *force.tolist(),
                   float(magnitude[part].mean()), *mean_world.tolist(), *mean_link.tolist(),
-                  cost_mean, stop - start)
+                  cost_mean, stop - start,
+                  noise.stance_name(part) if noise is not None else "",
+                  noise.force_std(part) if noise is not None else float("nan"), False, "")
         for name, value in zip(EVENTS_COLUMNS, values, strict=True):
             columns[name].append(value)
-    frame = pd.DataFrame({name: np.asarray(columns[name], dtype=float)
-                          for name in EVENTS_COLUMNS if name not in ("link", "samples")})
-    frame.insert(EVENTS_COLUMNS.index("link"), "link", pd.Series(columns["link"], dtype=str))
-    frame["samples"] = np.asarray(columns["samples"], dtype=np.int64)
-    return frame
+    typed: dict[str, Any] = {"link": str, "samples": np.int64, "stance": str,
+                             "unobservable": bool, "candidates": str}
+    return pd.DataFrame({name: (pd.Series(columns[name], dtype=typed[name]) if name in typed
+                                and typed[name] is str else
+                                np.asarray(columns[name], dtype=typed.get(name, float)))
+                         for name in EVENTS_COLUMNS})

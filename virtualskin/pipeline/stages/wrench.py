@@ -13,18 +13,39 @@ external force) is subtracted from every sample, in generalized coordinates, bef
 wrench is formed. The median, because a log often starts with a settling transient (feet
 landing, derivative filters starting up) that biases a mean: on a simulated push with ideal
 sensors the mean tare leaves a 1.8 N error where the median leaves 0.001 N.
+
+**Feet without a sensor** (``feet``). Each stance foot without an F/T sensor (stance: the
+state's ``stance`` mask) adds a 6-D wrench unknown at its contact frame, so δE keeps the
+ground wrench of those feet and the floating-base rows no longer give the external force.
+Instead every searched link's wrench is fitted jointly with the foot unknowns over all nv
+rows, weighted by the noise model (``noise``: white noise from the tare window, projected
+off the foot columns, plus the joints' friction band), and ``force_world`` /
+``moment_world`` are the wrench of the best hypothesis (the smallest pure-force residual
+``e1``, ``locate.solve_wrenches``) at every sample. Where that fit's foot wrenches break a
+physical limit (``fz ≥ 0``, the friction pyramid, the centre of pressure in the sole), the
+``limit_hypotheses`` best hypotheses are refitted with the limits (``feet.ConstrainedFit``)
+and the best of those is taken. The tare is the median, over the tare window, of the
+residual the feet cannot explain (``δE`` projected off the foot columns), in generalized
+coordinates. ``force_std_white`` / ``force_std_band`` give the 1σ of the force under the
+chosen hypothesis (root of the covariance's trace [N]) from the white noise and from the
+friction band. With every foot sensed nothing of this runs: δE, the force and the moment
+are those of the formula above, bit for bit.
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from virtualskin.errors import PipelineError
-from virtualskin.models.conventions import FloatArray
+from virtualskin.models.conventions import BoolArray, FloatArray, IntArray
+from virtualskin.models.kinematics import link_support
 from virtualskin.pipeline import dynamics as dyn
+from virtualskin.pipeline.stages import feet as feet_model
+from virtualskin.pipeline.stages import noise as noise_model
+from virtualskin.pipeline.stages.locate.lines import solve_wrenches
 
 if TYPE_CHECKING:
     from virtualskin.models.robot import RobotModel
@@ -45,13 +66,38 @@ class WrenchParams:
     ``tare_s``: length of the initial window whose residual is subtracted [s], or None for
     no tare. The window must be shorter than the log.
     ``tare_statistic``: ``median`` (default, robust to a start-up transient) or ``mean``.
+    ``noise``: the noise model's parameters (friction band). ``quiet_force_n`` [N]: with
+    every foot sensed, the samples with |F| below this are the quiet ones of the force's
+    noise. ``limits``: ``violations`` (refit with the feet's physical limits where the
+    unconstrained fit breaks one) or ``off``; ``limit_hypotheses``: how many of the best
+    hypotheses are refitted; ``chunk``: samples fitted at once. ``contact_chi2``: without a
+    sensor at some stance foot, a sample has an external force only when its best link
+    lowers the weighted squared residual of the feet alone by more than this many times the
+    rows' noise variance (22.5: the 99.9 % point of χ² with 6 degrees of freedom); else
+    "no contact", force 0.
     """
 
     tare_s: float | None = TARE_S
     tare_statistic: str = "median"
+    noise: noise_model.NoiseParams = field(default_factory=noise_model.NoiseParams)
+    quiet_force_n: float = 3.0
+    limits: str = "violations"
+    limit_hypotheses: int = 3
+    chunk: int = 256
+    contact_chi2: float = 22.5
 
     def __post_init__(self) -> None:
         check_tare(self.tare_s, self.tare_statistic)
+        if self.limits not in LIMIT_CHOICES:
+            raise PipelineError(f"wrench limits '{self.limits}' is not one of: "
+                                + ", ".join(LIMIT_CHOICES))
+        if self.limit_hypotheses < 1 or self.chunk < 1:
+            raise PipelineError("wrench limit_hypotheses and chunk must be >= 1, got "
+                                f"{self.limit_hypotheses} and {self.chunk}")
+        if not self.contact_chi2 >= 0:
+            raise PipelineError(f"contact_chi2 must be >= 0, got {self.contact_chi2}")
+        if not self.quiet_force_n > 0:
+            raise PipelineError(f"quiet_force_n must be > 0 N, got {self.quiet_force_n}")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -65,12 +111,44 @@ class Wrench:
     joints. ``force_world``: (N, 3) total external force in the world frame [N].
     ``moment_world``: (N, 3) total external moment about the world origin, world frame [N·m].
     ``tare``: (nv,) the residual offset that was subtracted (zeros without tare).
+    ``stance`` (N, n_contacts): the contacts in stance (the state's mask).
+    ``foot_wrench`` (N, n_contacts, 6): the fitted wrench of each unsensed stance foot under
+    the chosen hypothesis, contact frame, about its origin [N, N·m] (zeros elsewhere).
+    ``hypothesis`` (N,): the chosen link, an index into ``links`` (−1: the force is the
+    floating-base rows', every foot sensed). ``force_std_white``, ``force_std_band`` (N,)
+    [N]: per-sample 1σ (root of the trace of the covariance) of ``force_world`` from the
+    white noise and from the friction band. ``noise_white`` (nv,), ``noise_band`` (N, nv),
+    ``noise_correlation``: the noise model (``noise.NoiseModel``, via ``noise()``).
     """
 
     delta_E: FloatArray
     force_world: FloatArray
     moment_world: FloatArray
     tare: FloatArray
+    stance: BoolArray = field(default_factory=lambda: np.zeros((0, 0), dtype=bool))
+    foot_wrench: FloatArray = field(default_factory=lambda: np.zeros((0, 0, 6)))
+    hypothesis: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    force_std_white: FloatArray = field(default_factory=lambda: np.zeros(0))
+    force_std_band: FloatArray = field(default_factory=lambda: np.zeros(0))
+    noise_white: FloatArray = field(default_factory=lambda: np.zeros(0))
+    noise_band: FloatArray = field(default_factory=lambda: np.zeros((0, 0)))
+    noise_correlation: float = 1.0
+    noise_floor: float = 0.1
+    links: tuple[str, ...] = ()
+    unsensed: bool = False
+    """Some contact has no F/T sensor: ``δE`` holds its foot wrench (``locate`` fits it)."""
+
+    def noise(self) -> noise_model.NoiseModel | None:
+        """The noise model (None when this output carries none, e.g. ``momentum``'s)."""
+        if self.noise_white.shape != (self.delta_E.shape[1],):
+            return None
+        band = (self.noise_band if self.noise_band.shape == self.delta_E.shape
+                else np.zeros(self.delta_E.shape))
+        return noise_model.NoiseModel(self.noise_white, band, self.noise_correlation,
+                                      self.noise_floor)
+
+
+LIMIT_CHOICES = ("violations", "off")
 
 
 TARE_STATISTICS = ("median", "mean")
@@ -133,13 +211,143 @@ def run_wrench(robot: RobotModel, signals: Signals, state: State, accel: Accel |
     """The ``wrench`` stage; ``accel`` None means zero accelerations (the ``static`` variant).
 
     ``state_terms``: the run's frame terms of ``state`` (computed here when not given).
+    With a contact no F/T sensor carries: ``unsensed_wrench`` (module docstring).
     """
     shapes = (state.q.shape, state.v.shape) + (() if accel is None else (accel.a.shape,))
     dyn.check_signals(robot, signals, state_shapes=shapes)
     a = np.zeros_like(state.v) if accel is None else accel.a
-    delta = residual(robot, signals, state, a, state_terms)
+    shared = dyn.state_terms(robot, state.q, state.v, state_terms)
+    delta = residual(robot, signals, state, a, shared)
+    if feet_model.unsensed_contacts(robot):
+        return unsensed_wrench(robot, signals, state, delta, params, shared)
     offset = tare_offset(signals.t, delta, params.tare_s, params.tare_statistic)
     delta = delta - offset
     force_world, moment_world = wrench_from_residual(state, delta)
+    std_white, white, correlation = _sensed_force_noise(signals.t, delta, force_world, params)
+    n = len(delta)
     return Wrench(delta_E=delta, force_world=force_world, moment_world=moment_world,
-                  tare=offset)
+                  tare=offset, stance=_stance(robot, state, n),
+                  foot_wrench=np.zeros((n, len(robot.config.contacts), 6)),
+                  hypothesis=np.full(n, -1, dtype=np.int64),
+                  force_std_white=np.full(n, std_white), force_std_band=np.zeros(n),
+                  noise_white=white, noise_band=np.zeros_like(delta),
+                  noise_correlation=correlation)
+
+
+def _stance(robot: RobotModel, state: State, n: int) -> BoolArray:
+    n_c = len(robot.config.contacts)
+    return state.stance if state.stance.shape == (n, n_c) else np.zeros((n, n_c), dtype=bool)
+
+
+def _window(t: FloatArray, params: WrenchParams) -> BoolArray:
+    """The tare window (the quiet period of the noise model): ``TARE_S`` without a tare."""
+    length = params.tare_s if params.tare_s is not None else TARE_S
+    return np.asarray(t < t[0] + length)
+
+
+def _sensed_force_noise(t: FloatArray, delta: FloatArray, force_world: FloatArray,
+                        params: WrenchParams) -> tuple[float, FloatArray, float]:
+    """Every foot sensed: the force is δE's rows 0:3, so its per-sample 1σ [N] is the root of
+    the summed quiet-period variances of those rows (rotation-invariant); also the white
+    noise of every row (nv,) [N, N·m] and the correlation time over the tare window."""
+    quiet = np.linalg.norm(force_world, axis=1) < params.quiet_force_n
+    sigma = noise_model.quiet_row_sigma(delta, quiet, "noise", params.noise.weight_floor)
+    if sigma is None:
+        return 0.0, np.zeros(delta.shape[1]), 1.0
+    window = _window(t, params)
+    correlation = noise_model.correlation_samples(delta[window, 0:3])
+    return float(np.sqrt(np.sum(sigma[0:3] ** 2))), sigma, correlation
+
+
+def unsensed_wrench(robot: RobotModel, signals: Signals, state: State, delta: FloatArray,
+                    params: WrenchParams, shared: dyn.StateTerms) -> Wrench:
+    """The ``wrench`` stage when some stance foot has no sensor (module docstring).
+
+    ``delta`` (N, nv): the untared residual (sensed feet subtracted).
+    """
+    n, nv = delta.shape
+    contacts = feet_model.unsensed_contacts(robot)
+    stance = _stance(robot, state, n)
+    unknown = stance[:, list(contacts)]
+    if not unknown.any() and not robot.config.ft_sensors:
+        raise PipelineError(f"robot '{robot.name}' has no force/torque sensors and no foot is "
+                            "ever in stance in this log (stage state's stance rule, "
+                            "docs/estimator.md): the ground wrench cannot be separated from an "
+                            "external force, so virtualskin cannot estimate it")
+    terms = shared.frames()
+    columns = feet_model.foot_columns(
+        feet_model.contact_jacobians(robot, terms.jacobian, terms.frame_ids, contacts), unknown)
+    # --- tare and white noise over the tare window, unweighted projections
+    window = _window(signals.t, params)
+    basis = feet_model.foot_basis(columns[window])
+    projected = feet_model.project_out(basis, delta[window])
+    offset = np.zeros(nv)
+    if params.tare_s is not None:
+        tare_offset(signals.t, delta, params.tare_s, params.tare_statistic)  # checks the window
+        offset = (np.asarray(np.mean(projected, axis=0)) if params.tare_statistic == "mean"
+                  else np.asarray(np.median(projected, axis=0)))
+    quiet = projected - feet_model.project_out(basis, np.broadcast_to(offset, projected.shape))
+    white = noise_model.projected_row_sigma(quiet, feet_model.complement(basis),
+                                            params.noise.weight_floor)
+    band = noise_model.joint_band(robot, signals.dq_joints, params.noise)
+    correlation = noise_model.correlation_samples(quiet / np.where(white > 0, white, 1.0))
+    model = noise_model.NoiseModel(white, band, correlation, params.noise.weight_floor)
+    delta = delta - offset
+    # --- every searched link, jointly with the feet, per chunk
+    links = tuple(robot.search_links)
+    support = link_support(robot, links)
+    J_world = shared.world_jacobian()
+    scale = model.scales()
+    unit = float(np.sqrt(np.mean((model.sigma() / scale)[:, 3:] ** 2)))  # weighted rows' noise
+    force = np.full((n, 3), np.nan)
+    moment = np.full((n, 3), np.nan)
+    foot = np.zeros((n, len(robot.config.contacts), 6))
+    best = np.full(n, -1, dtype=np.int64)
+    std_white = np.full(n, np.nan)
+    std_band = np.full(n, np.nan)
+    constrained = feet_model.ConstrainedFit(feet_model.foot_limits(robot), nv)
+    limits = feet_model.foot_limits(robot)
+    for start in range(0, n, params.chunk):
+        idx = slice(start, min(start + params.chunk, n))
+        s = scale[idx]
+        J_w = J_world[idx] / s[:, None, :]
+        A_w = columns[idx] / s[:, :, None]
+        d_w = delta[idx] / s
+        basis = feet_model.foot_basis(A_w)
+        fit = solve_wrenches(J_w, support, d_w, nuisance=basis)
+        feet_only = np.sum(feet_model.project_out(basis, d_w) ** 2, axis=1)  # e0², no link
+        e1 = np.where(np.isfinite(fit.e1), fit.e1, np.inf)
+        order = np.argsort(e1, axis=1)
+        chosen = order[:, 0]
+        rows = np.arange(len(chosen))
+        J_link = J_w * support[chosen][:, None, :]
+        hyp = feet_model.fit_hypothesis(J_link, A_w, d_w)
+        F = fit.force[rows, chosen]
+        M = fit.moment[rows, chosen]
+        feet_fit = hyp.feet
+        if params.limits == "violations":
+            bad = np.flatnonzero(feet_model.violations(feet_fit, unknown[idx], limits))
+            for i in bad:
+                best_cost, pick = np.inf, None
+                for link in order[i, :params.limit_hypotheses]:
+                    w, f, cost = constrained.solve(J_w[i] * support[link][None, :], A_w[i],
+                                                   d_w[i], unknown[start + i])
+                    if cost < best_cost:
+                        best_cost, pick = cost, (link, w, f)
+                if pick is not None:
+                    chosen[i], w, feet_fit[i] = pick[0], pick[1], pick[2]
+                    F[i], M[i] = w[0:3], w[3:6]
+        # no contact: the best link does not beat the feet alone by more than noise
+        quiet = feet_only - e1[rows, chosen] ** 2 <= params.contact_chi2 * unit**2
+        F[quiet], M[quiet], chosen[quiet] = 0.0, 0.0, -1
+        gain = hyp.gain[:, 0:3, :] / s[:, None, :]  # raw rows → force [N per N·m]
+        std_white[idx] = np.sqrt(np.einsum("niv,v->n", gain**2, white**2))
+        std_band[idx] = np.sqrt(np.einsum("niv,nv->n", gain**2, band[idx] ** 2))
+        force[idx], moment[idx], best[idx] = F, M, chosen
+        for slot, c in enumerate(contacts):
+            foot[idx, c] = feet_fit[:, 6 * slot: 6 * slot + 6]
+    return Wrench(delta_E=delta, force_world=force, moment_world=moment, tare=offset,
+                  stance=stance, foot_wrench=foot, hypothesis=best, force_std_white=std_white,
+                  force_std_band=std_band, noise_white=white, noise_band=band,
+                  noise_correlation=correlation, noise_floor=params.noise.weight_floor,
+                  links=links, unsensed=True)

@@ -78,6 +78,12 @@ from virtualskin.models.geometry.ellipsoid import (
     matvec3_t,
 )
 from virtualskin.models.kinematics import link_poses, link_support
+from virtualskin.pipeline.stages.feet import (
+    contact_jacobians,
+    foot_basis,
+    foot_columns,
+    unsensed_contacts,
+)
 from virtualskin.pipeline.stages.locate.algebra import cross_force_link
 from virtualskin.pipeline.stages.locate.lines import (
     Lines,
@@ -107,12 +113,33 @@ if TYPE_CHECKING:
     from virtualskin.models.geometry import LinkGeometry
     from virtualskin.models.robot import RobotModel
     from virtualskin.pipeline.dynamics import StateTerms
+    from virtualskin.pipeline.stages.noise import NoiseModel
 
-__all__ = ["CONTACT_CHOICES", "GEOMETRY_CHOICES", "LINE_CHOICES", "WEIGHT_CHOICES",
-           "Kinematics", "Lines", "LocateParams", "LocateResult", "Wrenches", "geometry_key",
-           "kinematics", "link_cost", "locate_samples", "rank_links", "residual_moment",
-           "row_scales", "row_scales_all", "run_locate", "searched_links", "solve_lines",
-           "solve_wrenches"]
+__all__ = [
+    "CONTACT_CHOICES",
+    "GEOMETRY_CHOICES",
+    "LINE_CHOICES",
+    "WEIGHT_CHOICES",
+    "Kinematics",
+    "Lines",
+    "LocateParams",
+    "LocateResult",
+    "UnknownFeet",
+    "Wrenches",
+    "geometry_key",
+    "kinematics",
+    "link_cost",
+    "locate_samples",
+    "rank_links",
+    "residual_moment",
+    "row_scales",
+    "row_scales_all",
+    "run_locate",
+    "searched_links",
+    "solve_lines",
+    "solve_wrenches",
+    "unknown_feet",
+]
 
 
 @dataclass(frozen=True)
@@ -199,8 +226,8 @@ def kinematics(robot: RobotModel, q: FloatArray, links: tuple[str, ...],
 
 def locate_samples(kin: Kinematics, delta_E: FloatArray, force_world: FloatArray,
                    geometries: list[LinkGeometry], params: LocateParams,
-                   links: tuple[str, ...], progress: Callable[[str], None] | None = None
-                   ) -> LocateResult:
+                   links: tuple[str, ...], progress: Callable[[str], None] | None = None,
+                   feet: UnknownFeet | None = None) -> LocateResult:
     """The pure closed form over arrays (see the module docstring).
 
     ``kin``: ``Kinematics`` of N samples, L links; ``delta_E (N, nv)`` [N, N·m] generalized
@@ -209,6 +236,11 @@ def locate_samples(kin: Kinematics, delta_E: FloatArray, force_world: FloatArray
     Rows 3:nv of ``δE`` and ``Jᵀ`` are divided by ``row_scales`` first (weighted least
     squares); ``e1`` and ``cost`` are norms of the weighted residual, in N·m and m for
     uniform weights (the scales have RMS 1).
+
+    ``feet``: the columns of stance feet without a sensor and the noise model's row scales
+    (``UnknownFeet``): each link's wrench is then fitted jointly with those foot wrenches
+    (``solve_wrenches``' ``nuisance``), rows divided by the per-sample scales instead of
+    ``row_scales_all``; ``line="wrench"`` only.
     """
     delta_E = np.asarray(delta_E, dtype=float)
     force_world = np.asarray(force_world, dtype=float)
@@ -233,7 +265,17 @@ def locate_samples(kin: Kinematics, delta_E: FloatArray, force_world: FloatArray
              else [None] * n_links)
     stack = EllipsoidStack.of([g.ellipsoid for g in geometries])
     wrench = params.line == "wrench"
-    if wrench:
+    if feet is not None and not wrench:
+        raise PipelineError("locate line 'paper' takes the force from the floating-base rows, "
+                            "which a foot without an F/T sensor does not leave free; use "
+                            "line 'wrench'")
+    dof = nv - 5
+    divide: FloatArray
+    if feet is not None:
+        divide = feet.scales
+        scale = np.median(divide, axis=0)
+        dof = nv - 5 - int(np.median(feet.unknowns))
+    elif wrench:
         scale = row_scales_all(delta_E, force_world, params)
         divide = scale
     else:
@@ -248,18 +290,25 @@ def locate_samples(kin: Kinematics, delta_E: FloatArray, force_world: FloatArray
         if progress is not None and count % 5 == 0 and len(active) > params.chunk:
             progress(f"  locate: {start}/{len(active)} samples")
         F = force_world[idx]
-        J = kin.J_world[idx] / divide  # row weights: column k of J is row k of Jᵀ
+        if feet is not None:  # per-sample row weights, and the unknown feet
+            J = kin.J_world[idx] / divide[idx][:, None, :]
+            nuisance = foot_basis(feet.columns[idx] / divide[idx][:, :, None])
+            delta_idx = delta_w[idx]
+        else:
+            J = kin.J_world[idx] / divide  # row weights: column k of J is row k of Jᵀ
+            nuisance = None
+            delta_idx = delta_w[idx]
         R = kin.R_world_link[idx]  # (m, L, 3, 3)
         p = kin.p_world_link[idx]
         if wrench:
-            fit = solve_wrenches(J, kin.support, delta_w[idx], reference=p)
+            fit = solve_wrenches(J, kin.support, delta_idx, reference=p, nuisance=nuisance)
             F_link = fit.force  # each link's own force (m, L, 3)
             with np.errstate(divide="ignore", invalid="ignore"):
                 unit_link = F_link / np.sqrt(dot3(F_link, F_link))[..., None]
             # x0 already relative to the link's origin (the fit's reference point p)
             offset, e1_line, line_spread = fit.x0, fit.e1, fit.spread
         else:
-            lines = solve_lines(J, kin.support, delta_w[idx], F)
+            lines = solve_lines(J, kin.support, delta_idx, F)
             unit_link = np.broadcast_to((F / magnitude[idx, None])[:, None, :], lines.x0.shape)
             offset, e1_line, line_spread = lines.x0 - p, lines.e1, lines.spread
         P0 = matvec3_t(R, offset)
@@ -289,7 +338,7 @@ def locate_samples(kin: Kinematics, delta_E: FloatArray, force_world: FloatArray
         spread[idx] = line_spread
     best, runner, margin = rank_links(cost)
     return LocateResult(tuple(links), cost, e1, gap, hit, point_link, point_world, moment_world,
-                        best, runner, margin, dof=nv - 5, row_scale=scale, spread=spread,
+                        best, runner, margin, dof=dof, row_scale=scale, spread=spread,
                         geometry_sigma=geometry_sigmas(geometries, params))
 
 
@@ -307,11 +356,47 @@ def searched_links(robot: RobotModel, params: LocateParams) -> tuple[str, ...]:
 
 def run_locate(robot: RobotModel, q: FloatArray, delta_E: FloatArray, force_world: FloatArray,
                params: LocateParams, progress: Callable[[str], None] | None = None,
-               state_terms: StateTerms | None = None) -> LocateResult:
+               state_terms: StateTerms | None = None, stance: BoolArray | None = None,
+               noise: NoiseModel | None = None) -> LocateResult:
     """``locate`` on N samples: ``q (N, nq)``, ``delta_E (N, nv)`` [N, N·m], ``force_world
-    (N, 3)`` [N] world frame. Kinematics, then ``locate_samples``."""
+    (N, 3)`` [N] world frame. Kinematics, then ``locate_samples``.
+
+    ``stance (N, n_contacts)`` and ``noise``: the wrench stage's stance mask and noise model;
+    with a contact no F/T sensor carries, its stance-foot wrenches are fitted with each link's
+    (``unknown_feet``)."""
     links = searched_links(robot, params)
     geometry = robot.geometry
     geometries = [geometry[name] for name in links]
     kin = kinematics(robot, q, links, state_terms)
-    return locate_samples(kin, delta_E, force_world, geometries, params, links, progress)
+    feet = None
+    if (unsensed_contacts(robot) and stance is not None and noise is not None
+            and stance.shape == (len(q), len(robot.config.contacts))):
+        feet = unknown_feet(robot, q, stance, noise, state_terms)
+    return locate_samples(kin, delta_E, force_world, geometries, params, links, progress,
+                          feet)
+
+
+@dataclass(frozen=True)
+class UnknownFeet:
+    """The stance feet without a sensor, for ``locate_samples``: ``columns (N, nv, 6 k)``
+    (``feet.foot_columns``), ``scales (N, nv)`` the rows' relative noise
+    (``NoiseModel.scales``), ``unknowns (N,)`` the foot unknowns
+    in stance per sample."""
+
+    columns: FloatArray
+    scales: FloatArray
+    unknowns: IntArray
+
+
+def unknown_feet(robot: RobotModel, q: FloatArray, stance: BoolArray, noise: NoiseModel,
+                 state_terms: StateTerms | None = None) -> UnknownFeet:
+    """``UnknownFeet`` from the stance mask (N, n_contacts) and the noise model."""
+    from virtualskin.pipeline import dynamics as dyn
+
+    contacts = unsensed_contacts(robot)
+    terms = (state_terms.check(robot, q) if state_terms is not None
+             else dyn.state_terms(robot, q, np.zeros((len(q), robot.nv)))).frames()
+    chosen = stance[:, list(contacts)]
+    columns = foot_columns(contact_jacobians(robot, terms.jacobian, terms.frame_ids, contacts),
+                           chosen)
+    return UnknownFeet(columns, noise.scales(), 6 * chosen.sum(axis=1).astype(np.int64))

@@ -10,9 +10,7 @@ from virtualskin.models.conventions import BoolArray, FloatArray
 from virtualskin.models.geometry.ellipsoid import dot3, matvec3
 from virtualskin.pipeline.stages.locate.algebra import cross_force, solve3, trace_inverse3
 from virtualskin.pipeline.stages.locate.params import LocateParams
-
-MIN_QUIET_SAMPLES = 20
-"""Fewer quiet samples than this and ``row_scales`` falls back to uniform weights."""
+from virtualskin.pipeline.stages.noise import quiet_row_sigma
 
 
 class Lines(NamedTuple):
@@ -126,8 +124,18 @@ class Wrenches(NamedTuple):
     spread: FloatArray
 
 
+NUISANCE_RIDGE = 1e-10
+"""Relative ridge added to a link's Gram matrix, once the foot columns are projected out,
+where it is numerically singular (a pivot² below ``SINGULAR_PIVOT`` of its diagonal entry):
+a leg link is rank deficient then (the feet explain part of its wrench), and its fit takes
+the smallest wrench in the unidentifiable directions instead of failing."""
+
+SINGULAR_PIVOT = 1e-9
+
+
 def solve_wrenches(J_world: FloatArray, support: BoolArray, delta_E: FloatArray,
-                   reference: FloatArray | None = None) -> Wrenches:
+                   reference: FloatArray | None = None,
+                   nuisance: FloatArray | None = None) -> Wrenches:
     """The fair per-link fit: for every sample and link, the wrench ``w = (F, m)`` [N, N·m at
     the world origin] that best explains ``δE ≈ J_linkᵀ w`` over **all** nv rows.
 
@@ -142,6 +150,14 @@ def solve_wrenches(J_world: FloatArray, support: BoolArray, delta_E: FloatArray,
     the line's position uncertainty ``spread`` is evaluated — near the link, where the line
     meets the surface, not at the world origin a metre away (the direction's uncertainty
     moves the line more the farther from the point it is evaluated at). None: the origin.
+
+    ``nuisance (n, nv, m)``: orthonormal columns (zero columns allowed) of further unknowns
+    fitted jointly with every link's wrench, in the same weighted rows: the wrenches of
+    stance feet without a sensor (``feet.foot_basis``). By Frisch–Waugh the link's wrench
+    is the fit of the residual and the link's columns projected on their complement,
+    ``P⊥ = I − Q Qᵀ``: ``G = J P⊥ Jᵀ = J Jᵀ − (J Q)(J Q)ᵀ``, ``b = J δE − (J Q)(Qᵀ δE)`` and
+    ``|ρ|² = |δE|² − |Qᵀ δE|² − bᵀ G⁻¹ b``, with a relative ridge ``NUISANCE_RIDGE`` where
+    ``G`` is singular.
     """
     n, nv = delta_E.shape
     mask_t = support.astype(float).T  # (nv, L)
@@ -158,12 +174,29 @@ def solve_wrenches(J_world: FloatArray, support: BoolArray, delta_E: FloatArray,
     upper = [(i, j) for i in range(6) for j in range(i, 6)]
     G = {pair: entries[k] for k, pair in enumerate(upper)}
     b = ((rows * delta_E).reshape(6 * n, nv) @ mask_t).reshape(6, n, n_links)
+    projected = np.zeros((n, 1))
+    if nuisance is not None:
+        m_cols = nuisance.shape[2]
+        basis = np.ascontiguousarray(np.moveaxis(nuisance, 2, 0))  # (m, n, nv)
+        JQ = ((rows[:, None] * basis[None]).reshape(6 * m_cols * n, nv) @ mask_t
+              ).reshape(6, m_cols, n, n_links)
+        projected = np.einsum("mnv,nv->nm", basis, delta_E)  # Qᵀ δE (n, m)
+        G = {(i, j): G[(i, j)] - np.einsum("cnl,cnl->nl", JQ[i], JQ[j]) for i, j in upper}
+        b = b - np.einsum("icnl,nc->inl", JQ, projected)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            trial, _ = _cholesky6(G)
+            singular = np.zeros(G[(0, 0)].shape, dtype=bool)
+            for i in range(6):
+                singular |= ~(trial[i][i] ** 2 > SINGULAR_PIVOT * np.abs(G[(i, i)]))
+        ridge = np.where(singular, NUISANCE_RIDGE * sum(G[(i, i)] for i in range(6)) / 6.0, 0.0)
+        G = {(i, j): G[(i, j)] + ridge if i == j else G[(i, j)] for i, j in upper}
     with np.errstate(divide="ignore", invalid="ignore"):
         factor, inv_diag = _cholesky6(G)
         z_b = _forward6(factor, inv_diag, list(b))
         w = _backward6(factor, inv_diag, z_b)  # six (n, L) arrays
     # |ρ|² = |δE|² − bᵀG⁻¹b (cancels to ~1e-13 |δE|²: e1 ~ 1e-7 N·m on exact data)
-    rho_squared = np.sum(delta_E * delta_E, axis=1)[:, None] - sum(v * v for v in z_b)
+    rho_squared = (np.sum(delta_E * delta_E, axis=1)[:, None]
+                   - np.sum(projected * projected, axis=1)[:, None] - sum(v * v for v in z_b))
     F, m = w[0:3], w[3:6]
     f2 = F[0] * F[0] + F[1] * F[1] + F[2] * F[2]
     norm = np.sqrt(f2)
@@ -280,27 +313,18 @@ def row_scales(delta_E: FloatArray, force_world: FloatArray, params: LocateParam
 
     ``weights="noise"``: the standard deviation of each row of ``δE`` over the quiet samples
     (|F| < ``quiet_force_n``: no external force, so δE is noise), floored at
-    ``weight_floor`` × the median row's. Uniform (ones) for ``weights="uniform"``, with fewer
-    than ``MIN_QUIET_SAMPLES`` quiet samples, or when δE is exact (median noise ≤ 1e-9 N·m).
-    Dividing the rows by these scales makes the least squares of Eq. (9) a weighted one:
-    a row that carries more noise (e.g. the base rows, through the foot F/T sensors) counts
-    less, and every link hypothesis absorbs the same share of noise — without it, the
-    hypothesis whose fit lies in the noisier rows wins on noise alone.
+    ``weight_floor`` × the median row's (``noise.quiet_row_sigma``). Uniform (ones) for
+    ``weights="uniform"``, with fewer than ``MIN_QUIET_SAMPLES`` quiet samples, or when δE is
+    exact (median noise ≤ 1e-9 N·m). Dividing the rows by these scales makes the least
+    squares of Eq. (9) a weighted one: a row that carries more noise (e.g. the base rows,
+    through the foot F/T sensors) counts less, and every link hypothesis absorbs the same
+    share of noise — without it, the hypothesis whose fit lies in the noisier rows wins on
+    noise alone.
     """
-    rows = delta_E.shape[1] - 3
-    uniform = np.ones(rows)
-    if params.weights == "uniform":
-        return uniform
-    magnitude = np.linalg.norm(force_world, axis=1)
-    quiet = (magnitude < params.quiet_force_n) & np.all(np.isfinite(delta_E), axis=1)
-    if quiet.sum() < MIN_QUIET_SAMPLES:
-        return uniform
-    sigma = delta_E[quiet, 3:].std(axis=0)
-    typical = float(np.median(sigma))
-    if not typical > 1e-9:
-        return uniform
-    sigma = np.maximum(sigma, params.weight_floor * typical)
-    return np.asarray(sigma / np.sqrt(np.mean(sigma**2)))
+    sigma = _quiet_sigma(delta_E, force_world, params)
+    if sigma is None:
+        return np.ones(delta_E.shape[1] - 3)
+    return np.asarray(sigma[3:] / np.sqrt(np.mean(sigma[3:] ** 2)))
 
 
 def row_scales_all(delta_E: FloatArray, force_world: FloatArray, params: LocateParams
@@ -309,11 +333,14 @@ def row_scales_all(delta_E: FloatArray, force_world: FloatArray, params: LocateP
     rule on every row (the force rows 0:3, in N, too), normalized so that rows 3:nv have
     RMS 1 (``e1`` stays in N·m); floored at ``weight_floor`` × the median torque row's.
     Ones where ``row_scales`` falls back to uniform weights."""
-    uniform = np.ones(delta_E.shape[1])
-    if np.all(row_scales(delta_E, force_world, params) == 1.0):
-        return uniform
-    magnitude = np.linalg.norm(force_world, axis=1)
-    quiet = (magnitude < params.quiet_force_n) & np.all(np.isfinite(delta_E), axis=1)
-    sigma = delta_E[quiet].std(axis=0)
-    sigma = np.maximum(sigma, params.weight_floor * float(np.median(sigma[3:])))
+    sigma = _quiet_sigma(delta_E, force_world, params)
+    if sigma is None:
+        return np.ones(delta_E.shape[1])
     return np.asarray(sigma / np.sqrt(np.mean(sigma[3:] ** 2)))
+
+
+def _quiet_sigma(delta_E: FloatArray, force_world: FloatArray, params: LocateParams
+                 ) -> FloatArray | None:
+    magnitude = np.linalg.norm(force_world, axis=1)
+    return quiet_row_sigma(delta_E, magnitude < params.quiet_force_n, params.weights,
+                           params.weight_floor)

@@ -1,0 +1,225 @@
+"""The noise-weighted residual model: per-row white noise from a quiet period and the joints' friction band.
+
+Built once per estimate by ``wrench`` and read by ``wrench``'s own fits, by ``locate`` and by
+the events' force uncertainty. Two parts, per row of the generalized residual ``δE`` (nv):
+
+- **white** ``(nv,)`` [N, N·m]: the standard deviation of the residual over a quiet period.
+  With every foot wrench measured the quiet period is every sample with |F| below a
+  threshold and the standard deviation is taken row by row (``quiet_row_sigma``, the rule
+  ``locate`` has always used). Without a foot sensor the residual holds the unknown foot
+  wrenches, so the rows are first projected on the complement of the foot columns and the
+  per-row variances are recovered from the projected residual's mean squares, which are a
+  known non-negative mix of them (``projected_row_sigma``, non-negative least squares).
+- **friction band** ``(N, nv)`` [N·m], joint rows only (``friction_band``): torques from motor
+  current include the gearbox friction. At standstill (``|q̇| < standstill_rad_s``) it is
+  unknown within ±Coulomb, a uniform band whose 1σ is ``C/√3``. Moving and uncompensated,
+  it is a bias of ``C sign(q̇) + b q̇`` of the priors' size (1σ ``(C + b|q̇|)/√3``);
+  moving and compensated by a joint calibration (``friction_compensated``), its remainder is
+  left to the white part. The band is a bias: it does not average over a contact.
+
+``NoiseModel.sigma()`` is the per-sample 1σ of every row ``√(white² + band²)`` (N, nv);
+``NoiseModel.scales()`` the same, floored, relative to the torque rows' RMS: the row
+scales that ``wrench`` and ``locate`` divide their rows by (``e1`` stays in N·m).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from virtualskin.errors import PipelineError
+from virtualskin.models.conventions import BoolArray, FloatArray
+
+if TYPE_CHECKING:
+    from virtualskin.models.robot import RobotModel
+
+MIN_QUIET_SAMPLES = 20
+"""Fewer quiet samples than this and the row scales fall back to uniform weights."""
+
+WEIGHT_MODES = ("noise", "uniform")
+
+
+@dataclass(frozen=True)
+class NoiseParams:
+    """Parameters of the noise model (a field of ``WrenchParams``, so they enter its key).
+
+    ``coulomb_nm``: per joint Coulomb friction amplitude [N·m] in the robot's joint order, or
+    None: the robot config's ``[joint_torque]`` priors when ``source = "motor_current"``,
+    zeros for torque sensors. ``friction_compensated``: a joint calibration has removed the
+    moving friction (``estimate --joints``). ``standstill_rad_s``: a joint slower than this
+    is at standstill [rad/s]. ``weight_floor``: a row's white noise is taken as at least
+    this share of the median torque row's.
+    """
+
+    coulomb_nm: tuple[float, ...] | None = None
+    friction_compensated: bool = False
+    standstill_rad_s: float = 0.02
+    weight_floor: float = 0.1
+
+    def __post_init__(self) -> None:
+        if self.coulomb_nm is not None:
+            values = tuple(float(c) for c in self.coulomb_nm)
+            if not all(np.isfinite(c) and c >= 0.0 for c in values):
+                raise PipelineError(f"coulomb_nm must be finite numbers >= 0 N·m, got "
+                                    f"{self.coulomb_nm}")
+            object.__setattr__(self, "coulomb_nm", values)
+        if not isinstance(self.friction_compensated, bool):
+            raise PipelineError(f"friction_compensated = {self.friction_compensated!r} must be "
+                                "true or false")
+        if not (np.isfinite(self.standstill_rad_s) and self.standstill_rad_s >= 0.0):
+            raise PipelineError(f"standstill_rad_s must be >= 0, got {self.standstill_rad_s}")
+        if not 0.0 < self.weight_floor <= 1.0:
+            raise PipelineError(f"noise weight_floor must be in (0, 1], got {self.weight_floor}")
+
+    def to_dict(self) -> dict[str, Any]:
+        out = asdict(self)
+        out["coulomb_nm"] = None if self.coulomb_nm is None else list(self.coulomb_nm)
+        return out
+
+
+@dataclass(frozen=True)
+class NoiseModel:
+    """The noise of the residual rows (module docstring).
+
+    ``white (nv,)`` [N, N·m]: 1σ of each row's white noise. ``band (N, nv)`` [N·m]: 1σ of the
+    friction band per sample (0 on the base rows). ``correlation``: samples per independent
+    noise sample (integrated autocorrelation time, ≥ 1): a mean over n samples has the
+    white variance divided by ``n / correlation``.
+    """
+
+    white: FloatArray
+    band: FloatArray
+    correlation: float = 1.0
+    floor: float = 0.1
+    """In ``scales``, a row's 1σ is taken as at least this share of the sample's median
+    torque row's (the fit's conditioning: near-exact rows beside friction-band rows)."""
+
+    def sigma(self) -> FloatArray:
+        """1σ of every row and sample, ``√(white² + band²)`` (N, nv) [N, N·m]."""
+        return np.asarray(np.sqrt(self.white[None, :] ** 2 + self.band**2))
+
+    def scales(self) -> FloatArray:
+        """Relative row scales (N, nv) that the fits divide their rows by: ``sigma()``,
+        floored per sample at ``floor`` × its median torque row, divided by the RMS of the
+        torque rows 3:nv over the log (so that a weighted residual stays in N·m). Ones where
+        every row is exact."""
+        sigma = self.sigma()
+        typical = np.median(sigma[:, 3:], axis=1, keepdims=True)
+        sigma = np.maximum(sigma, self.floor * typical)
+        sigma = np.where(typical > 1e-12, sigma, 1.0)
+        unit = float(np.sqrt(np.mean(sigma[:, 3:] ** 2)))
+        return np.asarray(sigma / (unit if unit > 1e-12 else 1.0))
+
+
+# =========================================================================== white noise
+def quiet_row_sigma(delta_E: FloatArray, quiet: BoolArray, weights: str, floor: float
+                    ) -> FloatArray | None:
+    """Relative noise ``(nv,)`` of every residual row over the ``quiet`` samples, normalized
+    so that rows 3:nv have RMS 1, each row floored at ``floor`` × the median torque row's.
+
+    None (uniform weights) for ``weights="uniform"``, with fewer than ``MIN_QUIET_SAMPLES``
+    quiet samples, or when δE is exact (median torque-row noise ≤ 1e-9 N·m). This is the rule
+    of ``locate``'s ``row_scales`` / ``row_scales_all`` (quiet: |F| below ``quiet_force_n``).
+    """
+    if weights not in WEIGHT_MODES:
+        raise PipelineError(f"weights '{weights}' is not one of: " + ", ".join(WEIGHT_MODES))
+    if weights == "uniform":
+        return None
+    quiet = quiet & np.all(np.isfinite(delta_E), axis=1)
+    if quiet.sum() < MIN_QUIET_SAMPLES:
+        return None
+    sigma = delta_E[quiet].std(axis=0)
+    typical = float(np.median(sigma[3:]))
+    if not typical > 1e-9:
+        return None
+    return np.asarray(np.maximum(sigma, floor * typical))
+
+
+def projected_row_sigma(projected: FloatArray, complement: FloatArray, floor: float
+                        ) -> FloatArray:
+    """Per-row white noise ``(nv,)`` [N, N·m] from residuals projected off the foot columns.
+
+    ``projected (n, nv)``: ``P⊥ r`` over quiet samples, ``complement (n, nv, nv)``: the
+    projectors ``P⊥``. With independent row noise ``Σ = diag(σ²)``, ``E[(P⊥ r)_i²] =
+    Σ_j (P⊥_ij)² σ_j²``: the mean squares are a known non-negative mix of the variances,
+    solved by non-negative least squares. Rows that the feet absorb entirely are not
+    identifiable (σ 0 there): every row is floored at ``floor`` × the median torque row's.
+    Zeros when the residual is exact (median ≤ 1e-9 N·m).
+    """
+    from scipy.optimize import nnls
+
+    nv = projected.shape[1]
+    if projected.shape[0] == 0:
+        return np.zeros(nv)
+    mean_squares = np.mean(projected**2, axis=0)
+    mix = np.mean(complement**2, axis=0)
+    variance, _ = nnls(mix, mean_squares)
+    sigma = np.sqrt(np.maximum(variance, 0.0))
+    typical = float(np.median(sigma[3:]))
+    if not typical > 1e-9:
+        return np.zeros(nv)
+    return np.asarray(np.maximum(sigma, floor * typical))
+
+
+def correlation_samples(projected: FloatArray, max_lag: int = 200) -> float:
+    """Integrated autocorrelation time ``1 + 2 Σ_k ρ_k`` [samples] of the rows of
+    ``projected (n, nv)`` (each summed to its first non-positive lag; median over the rows
+    that carry noise), at least 1."""
+    n = projected.shape[0]
+    if n < 4:
+        return 1.0
+    x = projected - projected.mean(axis=0)
+    var = np.sum(x * x, axis=0)
+    times = []
+    for j in np.flatnonzero(var > 1e-18 * max(float(var.max()), 1e-300)):
+        total = 1.0
+        for lag in range(1, min(max_lag, n - 1)):
+            rho = float(np.dot(x[:-lag, j], x[lag:, j]) / var[j])
+            if rho <= 0.0:
+                break
+            total += 2.0 * rho
+        times.append(total)
+    return float(max(np.median(times), 1.0)) if times else 1.0
+
+
+# =========================================================================== friction band
+def friction_priors(robot: RobotModel, params: NoiseParams) -> tuple[FloatArray, FloatArray]:
+    """Coulomb [N·m] and viscous [N·m·s/rad] amplitudes (nj,) in the robot's joint order.
+
+    ``params.coulomb_nm`` when given (one per joint), else the config's priors for torques
+    from motor current, zeros for torque sensors. Viscous: the config's priors for motor
+    current, zeros otherwise.
+    """
+    joints = robot.joint_names
+    torque = robot.config.joint_torque
+    from_current = torque.source == "motor_current"
+    viscous = np.array([torque.viscous_of(j) if from_current else 0.0 for j in joints])
+    if params.coulomb_nm is not None:
+        if len(params.coulomb_nm) != len(joints):
+            raise PipelineError(f"coulomb_nm has {len(params.coulomb_nm)} values; {robot.name} "
+                                f"has {len(joints)} joints ({', '.join(joints)})")
+        return np.asarray(params.coulomb_nm, dtype=float), viscous
+    coulomb = np.array([torque.coulomb_of(j) if from_current else 0.0 for j in joints])
+    return coulomb, viscous
+
+
+def friction_band(dq_joints: FloatArray, coulomb: FloatArray, viscous: FloatArray,
+                  params: NoiseParams) -> FloatArray:
+    """1σ of the friction torque that the measured torques leave unknown (N, nj) [N·m].
+
+    At standstill ``C/√3`` (uniform within ±C); moving, ``(C + b|q̇|)/√3`` uncompensated and
+    0 compensated (module docstring).
+    """
+    speed = np.abs(np.asarray(dq_joints, dtype=float))
+    still = speed < params.standstill_rad_s
+    moving = 0.0 if params.friction_compensated else coulomb[None, :] + viscous[None, :] * speed
+    return np.asarray(np.where(still, coulomb[None, :], moving) / np.sqrt(3.0))
+
+
+def joint_band(robot: RobotModel, dq_joints: FloatArray, params: NoiseParams) -> FloatArray:
+    """The friction band on all nv rows (N, nv) [N·m]: zeros on the base rows."""
+    coulomb, viscous = friction_priors(robot, params)
+    band = friction_band(dq_joints, coulomb, viscous, params)
+    return np.concatenate([np.zeros((band.shape[0], 6)), band], axis=1)
