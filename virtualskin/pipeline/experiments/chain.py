@@ -131,14 +131,19 @@ def estimate_and_evaluate(dataset: str | Path, estimations: Sequence[Estimation]
     return Tail(tuple(results), metrics, tuple(seconds), time.perf_counter() - start)
 
 
-def stamp_key(scenario: Scenario, options: SimulationOptions, robot: RobotModel) -> str:
-    """The key of a run's log and dataset: scenario, options, robot, version and code."""
+def stamp_key(scenario: Scenario, options: SimulationOptions, robot: RobotModel,
+              convert_rate_hz: float | None = None) -> str:
+    """The key of a run's log and dataset: scenario, options, robot, version and code (and
+    the conversion's uniform clock [Hz], when one is given)."""
     from virtualskin import __version__
 
-    text = json.dumps({"scenario": repr(scenario), "options": asdict(options),
-                       "robot": robot.config.sha256 or robot.name,
-                       "code": code_version(*SIMULATION_MODULES), "version": __version__},
-                      sort_keys=True, default=str)
+    record: dict[str, Any] = {"scenario": repr(scenario), "options": asdict(options),
+                              "robot": robot.config.sha256 or robot.name,
+                              "code": code_version(*SIMULATION_MODULES),
+                              "version": __version__}
+    if convert_rate_hz is not None:
+        record["convert_rate_hz"] = convert_rate_hz
+    text = json.dumps(record, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
@@ -153,15 +158,16 @@ def _read_stamp(path: Path) -> dict[str, Any]:
 def run_chain(robot: RobotModel, scenario: Scenario, directory: str | Path,
               options: SimulationOptions, estimations: Sequence[Estimation], *,
               log_name: str = "log.mcap", dataset_name: str = "dataset", reuse: bool = False,
-              force: bool = False, log: Log | None = None, on_step: OnStep | None = None
-              ) -> ChainResult:
+              force: bool = False, log: Log | None = None, on_step: OnStep | None = None,
+              convert_rate_hz: float | None = None) -> ChainResult:
     """Simulate ``scenario`` into ``directory/log_name``, convert it into
     ``directory/dataset_name``, run the ``estimations`` and evaluate them against the truth.
 
     ``reuse``: keep the log and the dataset when ``stamp.json`` holds the current
     ``stamp_key`` (and write it after a simulation). ``force``: simulate and recompute
     every stage. ``log``: the estimator's progress lines (None: silent). ``on_step``: called
-    with each step's name before it runs.
+    with each step's name before it runs. ``convert_rate_hz``: convert onto a uniform clock
+    of this rate [Hz] (``convert_log``'s ``rate_hz``; None: the log's own stamps).
     """
     from virtualskin.data.convert import convert_log
     from virtualskin.data.sim import simulate
@@ -171,7 +177,7 @@ def run_chain(robot: RobotModel, scenario: Scenario, directory: str | Path,
     directory.mkdir(parents=True, exist_ok=True)
     log_path, dataset = directory / log_name, directory / dataset_name
     stamp_path = directory / STAMP_FILE
-    key = stamp_key(scenario, options, robot) if reuse else ""
+    key = stamp_key(scenario, options, robot, convert_rate_hz) if reuse else ""
     stamp = _read_stamp(stamp_path) if reuse else {}
     fresh = (reuse and not force and stamp.get("key") == key and log_path.exists()
              and (dataset / "signals.parquet").exists())
@@ -182,7 +188,7 @@ def run_chain(robot: RobotModel, scenario: Scenario, directory: str | Path,
         simulation = simulate(robot, scenario, log_path, options)
         step("convert")
         start = time.perf_counter()
-        convert_log(log_path, robot, dataset, overwrite=True)
+        convert_log(log_path, robot, dataset, rate_hz=convert_rate_hz, overwrite=True)
         convert_s = time.perf_counter() - start
         stamp = {"key": key, "scenario": scenario.name, "fell": bool(simulation.fell),
                  "simulated_s": float(simulation.duration),

@@ -524,6 +524,15 @@ def _options(config: WithoutFtConfig, seed: int, level: float | None) -> Any:
                              mismatch_seed=config.seed, seed=seed, overwrite=True, **friction)
 
 
+def uniform_clock(robot: RobotModel, config: WithoutFtConfig) -> float | None:
+    """[Hz] The clock a log is converted onto: a LowState robot's log rate (its messages
+    are stamped on receipt, with jitter, drops and stalls, which the estimator's uniform
+    sample period refuses: ``vskin convert --rate``), None (the log's stamps) otherwise."""
+    from virtualskin.data.sim.run import log_rate
+
+    return log_rate(robot, config.rate) if robot.config.lowstate is not None else None
+
+
 def _truth_joints(dataset: Path) -> dict[str, Any] | None:
     from virtualskin.data.dataset import read_meta
 
@@ -581,7 +590,8 @@ def calibrate_joints(robot: RobotModel, config: WithoutFtConfig, level: float | 
             scenario = replace(scenario, duration=config.calibration_duration)
         log_path, dataset = directory / f"{name}.mcap", directory / name
         simulate(robot, scenario, log_path, _options(config, seed, level))
-        convert_log(log_path, robot, dataset, overwrite=True)
+        convert_log(log_path, robot, dataset, rate_hz=uniform_clock(robot, config),
+                    overwrite=True)
         found = identify_joints_dataset(dataset, robot=robot)
         datasets.append(dataset)
         fits.append(found.fit.calibration)
@@ -646,7 +656,7 @@ def _run_log(robot: RobotModel, config: WithoutFtConfig, pushes: list[tuple[str,
         try:
             chain = run_chain(robot, scenario, directory, _options(config, seed, level),
                               [estimation], log_name="pushes.mcap", dataset_name="pushes",
-                              force=True)
+                              force=True, convert_rate_hz=uniform_clock(robot, config))
         except SimulationError as err:
             bad = next((p[0] for p in drawn if f"link '{p[0]}' has no surface point" in
                         str(err)), None)
