@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import pytest
 from rosbags.highlevel import AnyReader
@@ -32,8 +33,9 @@ def test_calibrate_hanging_with_friction_levels_publishes_them_in_the_truth(
     assert result.exit_code == 0, result.output
     with AnyReader([out], default_typestore=reference_typestore("cdr")) as reader:
         connections = [c for c in reader.connections if c.topic == "/truth/joints"]
-        (truth,) = [json.loads(reader.deserialize(raw, c.msgtype).data)
-                    for c, _, raw in reader.messages(connections=connections)]
+        messages: list[Any] = [reader.deserialize(raw, c.msgtype)
+                               for c, _, raw in reader.messages(connections=connections)]
+    (truth,) = [json.loads(m.data) for m in messages]
     joints = truth["joints"]
     assert truth["base"] == "welded"
     assert (truth["friction_scale"], truth["leg_friction_scale"]) == (0.5, 0.0)

@@ -102,8 +102,9 @@ def _truth_message(path: Path) -> tuple[int, dict[str, Any]]:
     """The number of ``/truth/joints`` messages in the log and the first one's JSON."""
     with AnyReader([path], default_typestore=reference_typestore("cdr")) as reader:
         connections = [c for c in reader.connections if c.topic == "/truth/joints"]
-        texts = [reader.deserialize(raw, c.msgtype).data
-                 for c, _, raw in reader.messages(connections=connections)]
+        messages: list[Any] = [reader.deserialize(raw, c.msgtype)
+                               for c, _, raw in reader.messages(connections=connections)]
+    texts = [m.data for m in messages]
     return len(texts), json.loads(texts[0])
 
 
@@ -158,7 +159,7 @@ def test_schedule_turns_at_rest_and_its_derivatives_are_the_finite_differences()
         assert abs(df) < 1e-6 and abs(dg) < 1e-6
     h = 1e-6
     for tau in np.linspace(0.05, 7.0, 40):
-        f0, df, ddf = sch.value(tau)
+        _, df, ddf = sch.value(tau)
         fp, dfp, _ = sch.value(tau + h)
         fm, dfm, _ = sch.value(tau - h)
         if any(abs(tau - t) < 1e-3 for t in (1.0, 1.5, 3.5, 4.5, 5.0, 7.0)):
@@ -280,7 +281,7 @@ def test_calibrate_stands_and_moves_every_arm_and_waist_joint_at_three_speeds(
                           ("torso_pitch", "waist_pitch_joint")):
         s = next(x for x in schedules if x.target == target)
         _assert_speed_levels(standing.probe["qvel"][:, index[joint]], s, 0.7, 1.6)
-    for i, name in enumerate(stock.joint_names):
+    for name in stock.joint_names:
         entry = standing.truth["joints"][name]
         assert entry["coulomb_nm"] == stock.config.joint_torque.coulomb_of(name)
         assert entry["viscous_nms"] == stock.config.joint_torque.viscous_of(name)
@@ -309,4 +310,6 @@ def test_bad_friction_scales_are_refused_before_the_run(stock: RobotModel, field
                                                         value: float) -> None:
     flag = "--" + field_name.replace("_", "-")
     with pytest.raises(SimulationError, match=f"{flag} must be a finite number ≥ 0"):
-        plan_run(stock, load_scenario("calibrate"), SimulationOptions(**{field_name: value}))
+        plan_run(stock, load_scenario("calibrate"),
+                 SimulationOptions(friction_scale=value) if field_name == "friction_scale"
+                 else SimulationOptions(leg_friction_scale=value))
