@@ -55,6 +55,12 @@ def test_double_support_without_ft_hides_the_legs(stock, double):
     assert 0.1 < double.residual_wrench[-1, legs].min() and double.residual_wrench[-1, legs].max() < 10
     pelvis_point = double.residual_point[double.links.index("pelvis"), legs]
     assert 1e-3 < pelvis_point.min() and pelvis_point.max() < 1.5
+    # the point-force model confuses only leg links with leg links (knee and ankle pitch
+    # pushes, 2 and 1 identifiable directions, match a point force on the hip yaw link)
+    point = double.explains_point & ~np.eye(len(double.links), dtype=bool)
+    assert not point[:, [double.links.index(k) for k in double.links if k not in LEGS]].any()
+    assert point[double.links.index("left_hip_yaw_link"), double.links.index("left_knee_link")]
+    assert all(double.links[h] in LEGS for h, _ in zip(*np.nonzero(point), strict=True))
     # leg forces are not determined; the upper body's are, 5-30 N per N·m
     condition = dict(zip(double.links, double.condition, strict=True))
     assert all(np.isinf(condition[link]) for link in LEGS)

@@ -321,6 +321,12 @@ class Observability:
         return np.asarray(self.residual_wrench <= self.tol_nm)
 
     @property
+    def explains_point(self) -> BoolArray:
+        """``(L, L)``: a point force on h's surface explains every contact on k (the point-force
+        model's verdict, same threshold; the diagonal True, False where not computed)."""
+        return np.asarray(np.nan_to_num(self.residual_point, nan=np.inf) <= self.tol_nm)
+
+    @property
     def margin(self) -> FloatArray:
         """``(L,)`` [N·m]: for each link k the smallest ``residual_wrench`` over the other
         hypotheses (0 where one explains it): how far the closest impostor stays."""
@@ -388,6 +394,8 @@ class Observability:
                                      else None),
                        "confused_with": list(confusable[link]),
                        "margin_nm": float(self.margin[k]),
+                       "point_confused_with": [h for j, h in enumerate(self.links)
+                                               if j != k and self.explains_point[j, k]],
                        "separation_point_nm": _finite(self.separation_point[k]),
                        "reason": self.reason(link)}
                 for k, link in enumerate(self.links)}
