@@ -1,30 +1,116 @@
-"""A robot without foot F/T sensors converts, but estimate refuses it, naming the robot."""
+"""Robots without foot F/T: estimate fits the stance-foot wrenches as unknowns.
+
+Against MuJoCo's truth: a simulated ``g1-stock`` push (LowState, torques from the motor
+model; ideal sensors and no joint friction, so the answer is known to a fraction of a N),
+a one-sensor suite (the golden ``g1`` log with the right foot's F/T sensor removed), and a
+hanging robot (no foot ever in stance), which must say that it cannot estimate.
+"""
 
 from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+import pandas as pd
 import pytest
 
+from virtualskin.data.schema import EVENTS_COLUMNS
 from virtualskin.errors import PipelineError
 
 GOLDEN_LOG = Path(__file__).parents[1] / "golden" / "push.mcap"
 G1_TOML = (Path(__file__).parents[2] / "virtualskin/models/configs/g1.toml").read_text()
 
 
-def test_estimate_refuses_a_robot_without_ft_sensors(tmp_path: Path) -> None:
+def _truth_mean(dataset: Path, event: pd.Series) -> np.ndarray:
+    signals = pd.read_parquet(dataset / "signals.parquet")
+    t = signals["t"].to_numpy()
+    inside = (t >= event["start"]) & (t <= event["end"])
+    return np.asarray(signals.loc[inside, ["truth.fx", "truth.fy", "truth.fz"]].mean())
+
+
+@pytest.fixture(scope="module")
+def stock_push(tmp_path_factory) -> Path:
+    from virtualskin.data import convert_log
+    from virtualskin.data.sim import SimulationOptions, simulate
+    from virtualskin.data.sim.scenarios import Episode, Scenario
+    from virtualskin.models.robot import RobotModel
+
+    robot = RobotModel.load("g1-stock")
+    folder = tmp_path_factory.mktemp("stock")
+    log = folder / "push.mcap"
+    scenario = Scenario("push", episodes=(Episode("torso_link", magnitude=20.0, start=0.8,
+                                                  ramp=0.3, hold=1.0),), duration=2.8)
+    simulate(robot, scenario, log, SimulationOptions(noise="ideal", friction_scale=0.0))
+    dataset = folder / "ds"
+    convert_log(log, robot, dataset, rate_hz=500.0)
+    return dataset
+
+
+def test_g1_stock_push_is_found_with_unknown_foot_wrenches(stock_push: Path) -> None:
+    from virtualskin.pipeline.estimate import estimate
+
+    (result,) = estimate(stock_push, ("dynamic",), log=None)
+    events = result.events
+    assert list(events.columns) == list(EVENTS_COLUMNS)
+    assert list(events["link"]) == ["torso_link"]
+    event = events.iloc[0]
+    error = np.linalg.norm(event[["fx", "fy", "fz"]].to_numpy(dtype=float)
+                           - _truth_mean(stock_push, event))
+    assert error < 1.0
+    assert event["stance"] == "left_foot+right_foot"
+    assert np.isfinite(event["force_std_n"]) and event["force_std_n"] > 0.0
+    assert not event["unobservable"] and event["candidates"] == ""
+
+
+def test_momentum_is_refused_without_foot_sensors(stock_push: Path) -> None:
+    from virtualskin.pipeline.estimate import estimate
+
+    with pytest.raises(PipelineError, match="variant 'momentum' needs an F/T sensor"):
+        estimate(stock_push, ("momentum",), log=None)
+
+
+def test_a_mixed_suite_fits_only_the_unsensed_foot(tmp_path: Path) -> None:
+    """The golden g1 push with the right foot's sensor removed: the left foot's wrench is
+    measured, the right one's fitted; the elbow push is still found, within 2 N."""
     from virtualskin.data import convert_log
     from virtualskin.models.robot import RobotModel
     from virtualskin.pipeline.estimate import estimate
 
-    head, _, rest = G1_TOML.partition("[[ft_sensors]]")
-    text = head + "[[contacts]]" + rest.split("[[contacts]]", 1)[1]
-    config = tmp_path / "nofoot.toml"
-    config.write_text(text.replace('name = "g1"', 'name = "nofoot"', 1))
+    head, first, rest = G1_TOML.partition("[[ft_sensors]]")
+    second = rest.index("[[ft_sensors]]")
+    text = head + first + rest[:second] + rest[rest.index("[[contacts]]"):]
+    config = tmp_path / "onefoot.toml"
+    config.write_text(text.replace('name = "g1"', 'name = "onefoot"', 1))
     robot = RobotModel.load(config)
-    assert robot.config.ft_sensors == ()
+    assert [s.contact for s in robot.config.ft_sensors] == ["left_foot"]
     dataset = tmp_path / "ds"
-    convert_log(GOLDEN_LOG, robot, dataset)  # converting stays allowed
-    with pytest.raises(PipelineError, match="robot 'nofoot' has no force/torque sensors"):
+    convert_log(GOLDEN_LOG, robot, dataset)
+    (result,) = estimate(dataset, ("dynamic",), log=None, robot=robot)
+    events = result.events
+    assert "left_elbow_link" in set(events["link"])
+    main = events.iloc[int(np.argmax(events["samples"].to_numpy()))]
+    assert main["link"] == "left_elbow_link"
+    error = np.linalg.norm(main[["fx", "fy", "fz"]].to_numpy(dtype=float)
+                           - _truth_mean(dataset, main))
+    assert error < 2.0
+    assert main["stance"] == "left_foot+right_foot"
+
+
+def test_no_force_sensor_and_no_stance_cannot_be_estimated(tmp_path: Path) -> None:
+    """A hanging g1-stock (pelvis welded in the air): neither F/T nor a stance foot, so one
+    clear PipelineError and no output."""
+    from virtualskin.data import convert_log
+    from virtualskin.data.sim import SimulationOptions, simulate
+    from virtualskin.data.sim.scenarios import load_scenario
+    from virtualskin.models.robot import RobotModel
+    from virtualskin.pipeline.estimate import estimate
+
+    robot = RobotModel.load("g1-stock")
+    log = tmp_path / "hang.mcap"
+    simulate(robot, load_scenario("calibrate-hanging"), log,
+             SimulationOptions(noise="ideal", duration=1.0))
+    dataset = tmp_path / "ds"
+    convert_log(log, robot, dataset, rate_hz=500.0)
+    with pytest.raises(PipelineError, match="no foot is ever in stance"):
         estimate(dataset, ("dynamic",), log=None)
     assert not list(dataset.glob("estimates-*"))

@@ -41,6 +41,11 @@ if TYPE_CHECKING:
 BASIS_RTOL = 1e-9
 """Singular values of the weighted foot columns below this share of the largest are dropped."""
 
+CLARABEL_TOLERANCES = {"tol_gap_abs": 1e-12, "tol_gap_rel": 1e-12, "tol_feas": 1e-12,
+                       "tol_ktratio": 1e-10}
+"""Clarabel's stopping tolerances for the foot-wrench fit (tighter than its defaults: the
+fit is small and its unconstrained answer must match numpy's)."""
+
 LIMIT_TOLERANCE = 1e-6
 """A limit is violated when it is exceeded by more than this share of the foot's |f_z| + 1 N."""
 
@@ -287,7 +292,7 @@ class ConstrainedFit:
         X.value = np.concatenate([J_link.T, columns[:, keep]], axis=1)
         y.value = delta
         try:
-            problem.solve(solver=cp.CLARABEL)
+            problem.solve(solver=cp.CLARABEL, **CLARABEL_TOLERANCES)
         except cp.error.SolverError as err:
             raise PipelineError(f"the constrained foot-wrench fit failed: {err}") from err
         if theta.value is None:

@@ -1,0 +1,100 @@
+"""The noise model: per-row white noise behind unknown feet, the friction band, locate's quiet rule."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from virtualskin.errors import PipelineError
+from virtualskin.models.robot import RobotModel
+from virtualskin.pipeline import dynamics as dyn
+from virtualskin.pipeline.stages import feet, noise
+from virtualskin.pipeline.stages.locate import LocateParams, row_scales, row_scales_all
+
+
+@pytest.fixture(scope="module")
+def stock() -> RobotModel:
+    return RobotModel.load("g1-stock")
+
+
+def test_projected_row_sigma_recovers_the_rows_noise_behind_the_feet(stock):
+    """Known per-row σ, foot wrenches that change every sample: the feet are projected out,
+    and the non-negative least squares gives back σ (within 10 %) on the rows the feet do
+    not absorb; the absorbed ones are floored, not zero."""
+    n = 3000
+    rng = np.random.default_rng(0)
+    q = np.tile(stock.neutral_q(), (n, 1))
+    q[:, 2] = 0.75
+    q[:, 7:] += rng.normal(0.0, 0.02, (n, stock.nv - 6))
+    terms = dyn.StateTerms(dyn.estimator_model(stock), q, np.zeros((n, stock.nv))).frames()
+    columns = feet.foot_columns(
+        feet.contact_jacobians(stock, terms.jacobian, terms.frame_ids,
+                               feet.unsensed_contacts(stock)), np.ones((n, 2), dtype=bool))
+    sigma = rng.uniform(0.1, 1.0, stock.nv)
+    delta = (np.einsum("nvm,nm->nv", columns, rng.normal(0.0, 100.0, (n, 12)))
+             + rng.normal(size=(n, stock.nv)) * sigma)
+    basis = feet.foot_basis(columns)
+    projected = feet.project_out(basis, delta)
+    got = noise.projected_row_sigma(projected, feet.complement(basis), floor=0.1)
+    mix = np.mean(feet.complement(basis) ** 2, axis=0)
+    seen = np.diag(mix) > 0.5  # rows mostly outside the feet's span
+    assert seen.sum() >= 15
+    np.testing.assert_allclose(got[seen], sigma[seen], rtol=0.1)
+    assert np.all(got >= 0.1 * np.median(got[3:]) - 1e-12)
+    # exact data: zeros, not a division by zero
+    assert np.all(noise.projected_row_sigma(0.0 * projected, feet.complement(basis), 0.1) == 0)
+
+
+def test_the_friction_band(stock):
+    params = noise.NoiseParams()
+    coulomb, viscous = noise.friction_priors(stock, params)
+    j = stock.joint_names.index("left_knee_joint")
+    assert coulomb[j] == 2.4 and viscous[j] == 0.24
+    dq = np.zeros((3, stock.nv - 6))
+    dq[1, j], dq[2, j] = 1.0, -2.0
+    band = noise.friction_band(dq, coulomb, viscous, params)
+    root3 = np.sqrt(3.0)
+    assert band[0, j] == pytest.approx(2.4 / root3)  # standstill: ±C
+    assert band[1, j] == pytest.approx((2.4 + 0.24) / root3)  # moving, uncompensated
+    assert band[2, j] == pytest.approx((2.4 + 0.48) / root3)
+    compensated = noise.friction_band(dq, coulomb, viscous,
+                                      noise.NoiseParams(friction_compensated=True))
+    assert compensated[0, j] == pytest.approx(2.4 / root3) and compensated[1, j] == 0.0
+    full = noise.joint_band(stock, dq, params)
+    assert full.shape == (3, stock.nv) and np.all(full[:, 0:6] == 0.0)
+    # torque sensors: no band; an explicit amplitude per joint overrides the priors
+    g1 = RobotModel.load("g1")
+    assert np.all(noise.friction_priors(g1, params)[0] == 0.0)
+    given = noise.NoiseParams(coulomb_nm=(1.0,) * (stock.nv - 6))
+    assert np.all(noise.friction_priors(g1, given)[0] == 1.0)
+    with pytest.raises(PipelineError, match="coulomb_nm has 2 values"):
+        noise.friction_priors(stock, noise.NoiseParams(coulomb_nm=(1.0, 2.0)))
+    with pytest.raises(PipelineError, match="coulomb_nm"):
+        noise.NoiseParams(coulomb_nm=(-1.0,))
+
+
+def test_locate_row_scales_are_the_shared_quiet_rule():
+    """``row_scales``/``row_scales_all`` are ``quiet_row_sigma`` normalized (one rule)."""
+    rng = np.random.default_rng(1)
+    n, nv = 400, 12
+    delta = rng.normal(size=(n, nv)) * np.linspace(0.2, 2.0, nv)
+    force = np.zeros((n, 3))
+    force[300:] = 30.0
+    params = LocateParams()
+    sigma = noise.quiet_row_sigma(delta, np.linalg.norm(force, axis=1) < params.quiet_force_n,
+                                  "noise", params.weight_floor)
+    assert sigma is not None
+    np.testing.assert_allclose(row_scales_all(delta, force, params),
+                               sigma / np.sqrt(np.mean(sigma[3:] ** 2)), rtol=1e-12)
+    np.testing.assert_allclose(row_scales(delta, force, params),
+                               sigma[3:] / np.sqrt(np.mean(sigma[3:] ** 2)), rtol=1e-12)
+
+
+def test_scales_keep_exact_rows_conditioned():
+    """Near-exact rows beside friction-band rows are floored at a share of the median."""
+    white = np.array([1e-6] * 6 + [1e-6] * 4)
+    band = np.zeros((2, 10))
+    band[:, 6:] = 1.0
+    scales = noise.NoiseModel(white, band, floor=0.1).scales()
+    assert scales[:, 0:6].min() == pytest.approx(0.1 * scales[:, 6:].max())
+    assert np.all(noise.NoiseModel(np.zeros(10), np.zeros((2, 10))).scales() == 1.0)
