@@ -42,7 +42,8 @@ def test_inspect_lists_topics_and_the_robot_s_expectations(logs: dict[str, Path]
     assert "present (geometry_msgs/msg/WrenchStamped)" in out
     summary = json.loads(run("inspect", logs["mcap"], "--json", "--robot", "g1").stdout)
     assert summary["topics"]["/imu"]["count"] == 2500
-    assert all(s["present"] for s in summary["robot"]["streams"])
+    assert all(s["present"] for s in summary["robot"]["streams"]
+               if s["stream"] != "truth.joints")  # the synthetic log has no joint truth
 
 
 def test_inspect_reports_damage(logs: dict[str, Path], tmp_path: Path) -> None:

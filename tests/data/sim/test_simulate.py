@@ -540,7 +540,7 @@ def test_bag_formats_are_readable(robot: RobotModel, tmp_path: Path, fmt: str,
             topics = {c.topic for c in reader.connections}
             count = reader.message_count
     assert TOPICS <= topics
-    assert count == 20 * len(TOPICS)
+    assert count == 20 * len(TOPICS) + 1  # and /truth/joints, once
 
 
 @pytest.mark.parametrize("args, needle", [

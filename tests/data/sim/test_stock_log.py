@@ -49,9 +49,11 @@ def test_stock_log_has_lowstate_and_truth_only(
         ideal_push: tuple[Path, dict[str, np.ndarray], LowStates]) -> None:
     _, probe, log = ideal_push
     expected = {"/lowstate", *(TRUTH_TOPICS[k] for k in ("odom", "wrench", "point", "link"))}
-    assert set(log.topics) == expected  # no /joint_states, /imu, /odom, /ft/*
+    # no /joint_states, /imu, /odom, /ft/*; /truth/joints once
+    assert set(log.topics) == expected | {TRUTH_TOPICS["joints"]}
     n = len(probe["samples"])
     assert n == 500 and all(log.topics[t] == n for t in expected)
+    assert log.topics[TRUTH_TOPICS["joints"]] == 1
     assert np.all(log.mode_pr == 0) and np.all(log.mode_machine == 5)
     assert np.all(log.mode[:, :29] == 1) and not np.any(log.mode[:, 29:])
     assert log.q.shape[1] == MOTOR_SLOTS
