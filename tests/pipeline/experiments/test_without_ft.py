@@ -270,6 +270,27 @@ def test_merge_calibrations_weighs_by_inverse_variance():
         w.merge_calibrations([first, other])
 
 
+def test_calibration_step_on_g1_stock(tmp_path):
+    """The calibration step on short calibration logs (8 s each, one pass of the motion):
+    a joints.toml for g1-stock that loads back, Coulomb within the issue's 15 % (median
+    over identified joints) against each log's own truth."""
+    stock = RobotModel.load("g1-stock")
+    config = w.WithoutFtConfig(calibration_duration=8.0, leg_friction_scales=())
+    missing = [m for m in w.missing_requirements(stock, config) if "estimate" not in m]
+    if missing:
+        pytest.skip("missing " + "; ".join(missing))
+    from virtualskin.models.joints import JointCalibration
+
+    calibration, record = w.calibrate_joints(stock, config, None, tmp_path / "cal", (5, 6))
+    loaded = JointCalibration.load(record.joints_path, stock)
+    assert loaded.joints == calibration.joints == stock.joint_names
+    assert np.allclose(loaded.values, calibration.values)
+    for name in w.CALIBRATION_SCENARIOS:
+        medians = record.summary["errors_vs_own_truth"][name]
+        assert medians["coulomb"] is not None and medians["coulomb"] <= 0.15, (name, medians)
+    assert record.seeds == (5, 6) and len(record.datasets) == 2
+
+
 # --------------------------------------------------------------------------- short chain
 def test_short_campaign_on_g1_scores_real_events(g1, tmp_path):
     """One log of two pushes (torso, forearm; realistic sensors, 500 Hz) on g1 with F/T,
