@@ -53,7 +53,7 @@ def test_the_friction_band(stock):
     dq = np.zeros((3, stock.nv - 6))
     dq[1, j], dq[2, j] = 1.0, -2.0
     band = noise.friction_band(dq, coulomb, viscous, params)
-    root3 = np.sqrt(3.0)
+    root3 = 1.0  # band_fraction 1: the bound is the 1σ
     assert band[0, j] == pytest.approx(2.4 / root3)  # standstill: ±C
     assert band[1, j] == pytest.approx((2.4 + 0.24) / root3)  # moving, uncompensated
     assert band[2, j] == pytest.approx((2.4 + 0.48) / root3)
@@ -69,6 +69,9 @@ def test_the_friction_band(stock):
     assert np.all(noise.friction_priors(g1, given)[0] == 1.0)
     with pytest.raises(PipelineError, match="coulomb_nm has 2 values"):
         noise.friction_priors(stock, noise.NoiseParams(coulomb_nm=(1.0, 2.0)))
+    uniform = noise.friction_band(dq, coulomb, viscous,
+                                  noise.NoiseParams(band_fraction=1 / np.sqrt(3.0)))
+    assert uniform[0, j] == pytest.approx(2.4 / np.sqrt(3.0))
     with pytest.raises(PipelineError, match="coulomb_nm"):
         noise.NoiseParams(coulomb_nm=(-1.0,))
 

@@ -291,12 +291,18 @@ class ConstrainedFit:
                               ).astype(int) if any(pattern) else np.zeros(0, dtype=int)
         X.value = np.concatenate([J_link.T, columns[:, keep]], axis=1)
         y.value = delta
-        try:
-            problem.solve(solver=cp.CLARABEL, **CLARABEL_TOLERANCES)
-        except cp.error.SolverError as err:
-            raise PipelineError(f"the constrained foot-wrench fit failed: {err}") from err
-        if theta.value is None:
-            raise PipelineError(f"the constrained foot-wrench fit failed: {problem.status}")
+        failure = ""
+        for options in (CLARABEL_TOLERANCES, {}):  # tight first, Clarabel's own if that stalls
+            try:
+                problem.solve(solver=cp.CLARABEL, **options)
+            except cp.error.SolverError as err:
+                failure = str(err)
+                continue
+            if theta.value is not None and problem.status in ("optimal", "optimal_inaccurate"):
+                break
+            failure = str(problem.status)
+        else:
+            raise PipelineError(f"the constrained foot-wrench fit failed: {failure}")
         feet = np.zeros(columns.shape[1])
         feet[keep] = theta.value[6:]
         rest = delta - X.value @ theta.value

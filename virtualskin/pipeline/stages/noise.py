@@ -12,10 +12,12 @@ the events' force uncertainty. Two parts, per row of the generalized residual ``
   known non-negative mix of them (``projected_row_sigma``, non-negative least squares).
 - **friction band** ``(N, nv)`` [N·m], joint rows only (``friction_band``): torques from motor
   current include the gearbox friction. At standstill (``|q̇| < standstill_rad_s``) it is
-  unknown within ±Coulomb, a uniform band whose 1σ is ``C/√3``. Moving and uncompensated,
-  it is a bias of ``C sign(q̇) + b q̇`` of the priors' size (1σ ``(C + b|q̇|)/√3``);
-  moving and compensated by a joint calibration (``friction_compensated``), its remainder is
-  left to the white part. The band is a bias: it does not average over a contact.
+  unknown within ±Coulomb (dry friction holds any torque up to C). Moving and
+  uncompensated, it is a bias of ``C sign(q̇) + b q̇`` of the priors' size; moving and
+  compensated by a joint calibration (``friction_compensated``), its remainder is left to
+  the white part. The band's 1σ is ``band_fraction`` × that bound (default 1: after a
+  motion dry friction rests at its bound, not uniformly inside it). The band is a bias: it
+  does not average over a contact.
 
 ``NoiseModel.sigma()`` is the per-sample 1σ of every row ``√(white² + band²)`` (N, nv);
 ``NoiseModel.scales()`` the same, floored, relative to the torque rows' RMS: the row
@@ -50,13 +52,16 @@ class NoiseParams:
     zeros for torque sensors. ``friction_compensated``: a joint calibration has removed the
     moving friction (``estimate --joints``). ``standstill_rad_s``: a joint slower than this
     is at standstill [rad/s]. ``weight_floor``: a row's white noise is taken as at least
-    this share of the median torque row's.
+    this share of the median torque row's. ``band_fraction``: the band's 1σ as a share of
+    its bound (``C``, or ``C + b|q̇|``): 1 (default) because dry friction, once a joint has
+    moved, rests at or near its bound; ``1/√3`` would be a uniform within the bound.
     """
 
     coulomb_nm: tuple[float, ...] | None = None
     friction_compensated: bool = False
     standstill_rad_s: float = 0.02
     weight_floor: float = 0.1
+    band_fraction: float = 1.0
 
     def __post_init__(self) -> None:
         if self.coulomb_nm is not None:
@@ -70,6 +75,8 @@ class NoiseParams:
                                 "true or false")
         if not (np.isfinite(self.standstill_rad_s) and self.standstill_rad_s >= 0.0):
             raise PipelineError(f"standstill_rad_s must be >= 0, got {self.standstill_rad_s}")
+        if not (np.isfinite(self.band_fraction) and self.band_fraction >= 0.0):
+            raise PipelineError(f"band_fraction must be >= 0, got {self.band_fraction}")
         if not 0.0 < self.weight_floor <= 1.0:
             raise PipelineError(f"noise weight_floor must be in (0, 1], got {self.weight_floor}")
 
@@ -209,13 +216,13 @@ def friction_band(dq_joints: FloatArray, coulomb: FloatArray, viscous: FloatArra
                   params: NoiseParams) -> FloatArray:
     """1σ of the friction torque that the measured torques leave unknown (N, nj) [N·m].
 
-    At standstill ``C/√3`` (uniform within ±C); moving, ``(C + b|q̇|)/√3`` uncompensated and
-    0 compensated (module docstring).
+    ``band_fraction`` × the bound: at standstill ``C`` (unknown within ±C); moving,
+    ``C + b|q̇|`` uncompensated and 0 compensated (module docstring).
     """
     speed = np.abs(np.asarray(dq_joints, dtype=float))
     still = speed < params.standstill_rad_s
     moving = 0.0 if params.friction_compensated else coulomb[None, :] + viscous[None, :] * speed
-    return np.asarray(np.where(still, coulomb[None, :], moving) / np.sqrt(3.0))
+    return np.asarray(np.where(still, coulomb[None, :], moving) * params.band_fraction)
 
 
 def joint_band(robot: RobotModel, dq_joints: FloatArray, params: NoiseParams) -> FloatArray:

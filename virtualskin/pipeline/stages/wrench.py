@@ -330,8 +330,11 @@ def unsensed_wrench(robot: RobotModel, signals: Signals, state: State, delta: Fl
             for i in bad:
                 best_cost, pick = np.inf, None
                 for link in order[i, :params.limit_hypotheses]:
-                    w, f, cost = constrained.solve(J_w[i] * support[link][None, :], A_w[i],
-                                                   d_w[i], unknown[start + i])
+                    try:
+                        w, f, cost = constrained.solve(J_w[i] * support[link][None, :],
+                                                       A_w[i], d_w[i], unknown[start + i])
+                    except PipelineError:  # the solver stalled: keep the unconstrained fit
+                        continue
                     if cost < best_cost:
                         best_cost, pick = cost, (link, w, f)
                 if pick is not None:
