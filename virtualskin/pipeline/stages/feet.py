@@ -211,6 +211,21 @@ def fit_hypothesis(J_link: FloatArray, columns: FloatArray, delta: FloatArray) -
     return HypothesisFit(theta[:, 0:6], theta[:, 6:], np.sum(rest * rest, axis=1), gain)
 
 
+SEPARABLE_RTOL = 1e-8
+"""A hypothesis is separable from the feet when the joint columns' smallest singular value
+exceeds this share of the largest."""
+
+
+def separable(J_link: FloatArray, columns: FloatArray, stance: BoolArray) -> bool:
+    """Whether one sample's link wrench (``J_link (6, nv)``) and the stance feet's wrenches
+    (``columns (nv, 6 k)``, ``stance (k,)``) are jointly identifiable: a leg link the feet
+    partly span is not, and limits on its foot wrenches would only move them into it."""
+    keep = [6 * c + j for c, on in enumerate(stance) if on for j in range(6)]
+    X = np.concatenate([J_link.T, columns[:, keep]], axis=1)
+    values = np.linalg.svd(X, compute_uv=False)
+    return bool(values[-1] > SEPARABLE_RTOL * values[0])
+
+
 # =========================================================================== limits
 def limit_rows(limits: FootLimits) -> list[tuple[FloatArray, FloatArray]]:
     """Per unknown foot, the linear limits ``C f ≤ 0`` on its wrench ``f`` (6,) as ``(C, slack)``
@@ -325,5 +340,5 @@ def link_jacobian(J_world: FloatArray, support: BoolArray) -> FloatArray:
 
 __all__ = ["BASIS_RTOL", "ConstrainedFit", "FootLimits", "HypothesisFit", "Sole", "complement",
            "contact_jacobians", "fit_hypothesis", "foot_basis", "foot_columns", "foot_limits",
-           "limit_rows", "link_jacobian", "project_out", "sole_of", "unsensed_contacts",
-           "violations"]
+           "limit_rows", "link_jacobian", "project_out", "separable", "sole_of",
+           "unsensed_contacts", "violations"]

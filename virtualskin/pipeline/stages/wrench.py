@@ -23,9 +23,10 @@ off the foot columns, plus the joints' friction band), and ``force_world`` /
 ``moment_world`` are the wrench of the best hypothesis (the smallest pure-force residual
 ``e1``, ``locate.solve_wrenches``) at every sample. Where that fit's foot wrenches break a
 physical limit (``fz ≥ 0``, the friction pyramid, the centre of pressure in the sole), the
-``limit_hypotheses`` best hypotheses are refitted with the limits (``feet.ConstrainedFit``)
-and the best of those is taken. The tare is the median, over the tare window, of the
-residual the feet cannot explain (``δE`` projected off the foot columns), in generalized
+``limit_hypotheses`` best hypotheses whose wrench the feet cannot absorb (``feet.separable``)
+are refitted with the limits (``feet.ConstrainedFit``) and the best of those is taken (not
+where the best one is such a link: limits would only move foot wrench into it). The tare
+is the median, over the tare window, of the residual the feet cannot explain (``δE`` projected off the foot columns), in generalized
 coordinates. ``force_std_white`` / ``force_std_band`` give the 1σ of the force under the
 chosen hypothesis (root of the covariance's trace [N]) from the white noise and from the
 friction band. With every foot sensed nothing of this runs: δE, the force and the moment
@@ -325,14 +326,24 @@ def unsensed_wrench(robot: RobotModel, signals: Signals, state: State, delta: Fl
         F = fit.force[rows, chosen]
         M = fit.moment[rows, chosen]
         feet_fit = hyp.feet
+        # no contact: the best link does not beat the feet alone by more than noise
+        quiet = feet_only - e1[rows, chosen] ** 2 <= params.contact_chi2 * unit**2
+        F[quiet], M[quiet], chosen[quiet] = 0.0, 0.0, -1
+        if quiet.any():  # the feet alone carry the residual there
+            feet_fit[quiet] = feet_model.fit_hypothesis(
+                np.zeros_like(J_link[quiet]), A_w[quiet], d_w[quiet]).feet
         if params.limits == "violations":
-            bad = np.flatnonzero(feet_model.violations(feet_fit, unknown[idx], limits))
+            bad = np.flatnonzero(feet_model.violations(feet_fit, unknown[idx], limits) & ~quiet)
             for i in bad:
+                if not feet_model.separable(J_link[i], A_w[i], unknown[start + i]):
+                    continue  # the best link absorbs foot wrenches: nothing to constrain
                 best_cost, pick = np.inf, None
                 for link in order[i, :params.limit_hypotheses]:
+                    J_i = J_w[i] * support[link][None, :]
+                    if not feet_model.separable(J_i, A_w[i], unknown[start + i]):
+                        continue  # its wrench absorbs foot wrenches: the limits say nothing
                     try:
-                        w, f, cost = constrained.solve(J_w[i] * support[link][None, :],
-                                                       A_w[i], d_w[i], unknown[start + i])
+                        w, f, cost = constrained.solve(J_i, A_w[i], d_w[i], unknown[start + i])
                     except PipelineError:  # the solver stalled: keep the unconstrained fit
                         continue
                     if cost < best_cost:
@@ -340,9 +351,6 @@ def unsensed_wrench(robot: RobotModel, signals: Signals, state: State, delta: Fl
                 if pick is not None:
                     chosen[i], w, feet_fit[i] = pick[0], pick[1], pick[2]
                     F[i], M[i] = w[0:3], w[3:6]
-        # no contact: the best link does not beat the feet alone by more than noise
-        quiet = feet_only - e1[rows, chosen] ** 2 <= params.contact_chi2 * unit**2
-        F[quiet], M[quiet], chosen[quiet] = 0.0, 0.0, -1
         gain = hyp.gain[:, 0:3, :] / s[:, None, :]  # raw rows → force [N per N·m]
         std_white[idx] = np.sqrt(np.einsum("niv,v->n", gain**2, white**2))
         std_band[idx] = np.sqrt(np.einsum("niv,nv->n", gain**2, band[idx] ** 2))
