@@ -23,14 +23,15 @@ off the foot columns, plus the joints' friction band), and ``force_world`` /
 ``moment_world`` are the wrench of the best hypothesis (the smallest pure-force residual
 ``e1``, ``locate.solve_wrenches``) at every sample. Where that fit's foot wrenches break a
 physical limit (``fz ≥ 0``, the friction pyramid, the centre of pressure in the sole), the
-``limit_hypotheses`` best hypotheses whose wrench the feet cannot absorb (``feet.separable``)
-are refitted with the limits (``feet.ConstrainedFit``) and the best of those is taken (not
-where the best one is such a link: limits would only move foot wrench into it). The tare
-is the median, over the tare window, of the residual the feet cannot explain (``δE`` projected off the foot columns), in generalized
-coordinates. ``force_std_white`` / ``force_std_band`` give the 1σ of the force under the
-chosen hypothesis (root of the covariance's trace [N]) from the white noise and from the
-friction band. With every foot sensed nothing of this runs: δE, the force and the moment
-are those of the formula above, bit for bit.
+``limit_hypotheses`` best hypotheses whose wrench the feet cannot absorb
+(``feet.separable``) are refitted with the limits (``feet.ConstrainedFit``) and the best of
+those is taken (not where the best one is such a link: limits would only move foot wrench
+into it). The tare is the median, over the tare window, of the residual the feet cannot
+explain (``δE`` projected off the foot columns), in generalized coordinates.
+``force_std_white`` / ``force_std_band`` give the 1σ of the force under the chosen
+hypothesis (root of the covariance's trace [N]) from the white noise and from the friction
+band. With every foot sensed nothing of this runs: δE, the force and the moment are those of
+the formula above, bit for bit.
 """
 
 from __future__ import annotations
