@@ -6,6 +6,9 @@ velocities are read after ``mj_step1``; the controller computes torques from tha
 external force is set in ``xfrc_applied``; ``mj_step2`` computes accelerations and the
 acceleration-stage sensors (accelerometer, F/T) of that same instant, then integrates. A log
 sample therefore holds one consistent instant: state, applied torque, force, sensors.
+A hanging scenario welds the base in the air (no free joint) and drives the joints with the
+``JointTracker`` instead of the balancing controller (docs/simulate.md, "Calibration
+scenarios").
 """
 
 from __future__ import annotations
