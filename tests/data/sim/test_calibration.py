@@ -313,3 +313,22 @@ def test_bad_friction_scales_are_refused_before_the_run(stock: RobotModel, field
         plan_run(stock, load_scenario("calibrate"),
                  SimulationOptions(friction_scale=value) if field_name == "friction_scale"
                  else SimulationOptions(leg_friction_scale=value))
+
+
+def test_a_toml_scenario_can_hang_and_schedule(stock: RobotModel, tmp_path: Path) -> None:
+    path = tmp_path / "mine.toml"
+    path.write_text('hanging = true\n[[motion.schedules]]\ntarget = "left_knee_joint"\n'
+                    'amplitude = 0.3\nperiods = [2.0, 1.0]\noffset = 0.4\nfirst = 1\n')
+    sc = load_scenario(path)
+    assert sc.hanging and sc.motion.schedules == (
+        Schedule("left_knee_joint", 0.3, (2.0, 1.0), offset=0.4, first=1),)
+    plan_run(stock, sc, SimulationOptions())
+    path.write_text('hanging = true\n[[motion.schedules]]\ntarget = "torso_yaw"\n'
+                    'amplitude = 0.3\nperiods = [2.0]\n')
+    with pytest.raises(SimulationError, match="a hanging scenario's targets are joint names"):
+        plan_run(stock, load_scenario(path), SimulationOptions())
+    path.write_text('[[motion.schedules]]\ntarget = "left_knee_joint"\namplitude = 0.3\n'
+                    'periods = [2.0, 0.0]\n')
+    with pytest.raises(SimulationError, match=r"motion.schedules\[0\].periods must be a "
+                                              "non-empty list of periods > 0"):
+        load_scenario(path)
