@@ -30,7 +30,7 @@ def estimated(tmp_path_factory, g1):
 
 
 def _assert_same(got: pd.DataFrame, want: pd.DataFrame, what: str) -> None:
-    assert list(got.columns) == list(want.columns), what
+    assert list(got.columns)[:len(want.columns)] == list(want.columns), what  # new columns go last
     assert len(got) == len(want), what
     for column in want.columns:
         a, b = got[column].to_numpy(), want[column].to_numpy()
