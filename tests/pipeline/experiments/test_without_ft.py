@@ -317,7 +317,23 @@ def test_short_campaign_on_g1_scores_real_events(g1, tmp_path):
     summary = campaign.summary("g1", None, "mixed")
     assert summary.correct == 1.0 and summary.wrong_confident == 0
     assert summary.false_events == 0
-    assert summary.within_2sigma is None  # g1's events carry no force_std_n (yet)
+    # the scores again, from the files the chain wrote: the event's mean force against the
+    # truth averaged over the event's samples
+    from virtualskin.data import load_dataset
+
+    signals = load_dataset(run.dataset).signals
+    events = pd.read_parquet(f"{run.dataset}/events-dynamic.parquet")
+    assert len(events) == 2
+    t = signals["t"].to_numpy()
+    for score, (_, event) in zip(campaign.scores, events.iterrows(), strict=True):
+        inside = (t >= event["start"]) & (t <= event["end"])
+        truth = signals.loc[inside, ["truth.fx", "truth.fy", "truth.fz"]].to_numpy().mean(axis=0)
+        error = np.linalg.norm(event[["fx", "fy", "fz"]].to_numpy(dtype=float) - truth)
+        assert score.force_rel_err == pytest.approx(error / np.linalg.norm(truth), rel=1e-9)
+        if "force_std_n" in events.columns:
+            assert score.within_2sigma == (error <= 2 * event["force_std_n"])
+        else:
+            assert score.within_2sigma is None
     saved = json.loads((tmp_path / "short" / "campaign.json").read_text())
     assert len(saved["scores"]) == 2 and saved["summaries"][0]["group"] == "mixed"
     text = w.format_without_ft(campaign, w.WithoutFtBars(
