@@ -203,11 +203,12 @@ def _has_option(name: str) -> bool:
 
 
 def _estimate_takes_joints() -> bool:
+    """Whether ``estimate`` takes ``joints=`` (a keyword of its own or a choice)."""
     import inspect
 
-    from virtualskin.pipeline.estimate import estimate
+    from virtualskin.pipeline.estimate import CHOICES, estimate
 
-    return "joints" in inspect.signature(estimate).parameters
+    return "joints" in inspect.signature(estimate).parameters or "joints" in CHOICES
 
 
 def missing_requirements(robot: RobotModel, config: WithoutFtConfig) -> list[str]:
@@ -477,6 +478,18 @@ class WithoutFtCampaign:
     scores: list[EpisodeScore]
     calibrations: list[CalibrationRun] = field(default_factory=list)
     seconds: float = 0.0
+    target: str = ""
+    """The target robot's name ("": ``config.robot``)."""
+    reference: str = ""
+    """The reference robot's name ("": ``config.reference``)."""
+
+    @property
+    def target_name(self) -> str:
+        return self.target or _robot_name(self.config.robot)
+
+    @property
+    def reference_name(self) -> str:
+        return self.reference or _robot_name(self.config.reference)
 
     def summary(self, robot: str, level: float | None, group: str) -> GroupSummary:
         """The pooled scores of one (robot, leg friction level, group)."""
@@ -492,7 +505,8 @@ class WithoutFtCampaign:
         return [self.summary(*key) for key in keys]
 
     def to_dict(self) -> dict[str, Any]:
-        return {"config": self.config.to_dict(), "seconds": self.seconds,
+        return {"config": self.config.to_dict(), "target": self.target_name,
+                "reference": self.reference_name, "seconds": self.seconds,
                 "summaries": [asdict(s) for s in self.summaries()],
                 "calibrations": [asdict(c) for c in self.calibrations],
                 "runs": [asdict(r) for r in self.runs],
@@ -500,11 +514,10 @@ class WithoutFtCampaign:
 
 
 # =========================================================================== running
-def nominal_level(robot: RobotModel, config: WithoutFtConfig) -> float | None:
-    """The leg friction level every group of ``robot`` runs at: 1 on the target robot when
+def nominal_level(is_target: bool, config: WithoutFtConfig) -> float | None:
+    """The leg friction level every group of a robot runs at: 1 on the target robot when
     the sweep is on, None (the simulator's default world) otherwise."""
-    return 1.0 if robot.name == _robot_name(config.robot) and config.leg_friction_scales \
-        else None
+    return 1.0 if is_target and config.leg_friction_scales else None
 
 
 def _robot_name(spec: str) -> str:
@@ -693,12 +706,13 @@ def run_without_ft_campaign(config: WithoutFtConfig, workdir: str | Path,
     root = Path(workdir) / config.name
     root.mkdir(parents=True, exist_ok=True)
     begin = time.perf_counter()
-    campaign = WithoutFtCampaign(config, [], [])
+    campaign = WithoutFtCampaign(config, [], [], target=target.name,
+                                 reference=robots[-1].name if config.reference else "")
     draws = {g.name: draw_group(g.links(target), config.episodes, config.magnitude,
                                 config.seed, gi) for gi, g in enumerate(config.groups)}
     for robot in robots:
         is_target = robot is target
-        nominal = nominal_level(robot, config)
+        nominal = nominal_level(is_target, config)
         levels = [nominal] + [s for s in config.leg_friction_scales
                               if is_target and s != nominal]
         for li, level in enumerate(levels):
@@ -761,7 +775,7 @@ def check_without_ft(result: WithoutFtCampaign, bars: WithoutFtBars | None = Non
     configured; no log fell."""
     bars = bars or WithoutFtBars()
     c = result.config
-    target = _robot_name(c.robot)
+    target = result.target_name
     levels = [r.level for r in result.runs if r.robot == target]
     nominal = levels[0] if levels else None
     misses: list[str] = []
@@ -794,7 +808,7 @@ def check_without_ft(result: WithoutFtCampaign, bars: WithoutFtBars | None = Non
              f"{target} leg: {s.wrong_confident} events name a wrong link confidently "
              f"(of {s.episodes} episodes)")
     if c.reference:
-        need(any(r.robot == _robot_name(c.reference) for r in result.runs),
+        need(any(r.robot == result.reference_name for r in result.runs),
              f"no side-by-side run on {c.reference}")
     swept = {r.level for r in result.runs if r.robot == target and r.group == c.sweep_group}
     need(all(level in swept for level in c.leg_friction_scales),
@@ -836,7 +850,7 @@ def format_without_ft(result: WithoutFtCampaign, bars: WithoutFtBars | None = No
                      f"{_pct(s.within_2sigma)} ({s.sigma_events}) | "
                      f"{s.wrong_confident} | {s.unobservable} | {s.absent} | "
                      f"{s.false_events} |")
-    target = _robot_name(c.robot)
+    target = result.target_name
     sweep = [s for s in result.summaries() if s.robot == target and s.group == c.sweep_group]
     if len(sweep) > 1:
         lines += ["", f"{c.sweep_group} median force error against the leg friction level "
