@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import math
 import os
+from dataclasses import replace
 
 import numpy as np
 import pandas as pd
@@ -133,6 +134,10 @@ def test_summarize_known_answers():
     assert s.force_rel_err_median == pytest.approx(0.2)  # of 0.05, 0.1, 0.2, 0.3, 1
     assert s.within_2sigma == pytest.approx(3 / 4) and s.sigma_events == 4
     assert s.wrong_confident == 1 and s.unobservable == 1 and s.false_events == 3
+    assert s.force_std_median_n is None
+    sigmas = [replace(x, force_std_n=v) for x, v in zip(scores, (1.0, 4.0, 2.0, None, None),
+                                                         strict=True)]
+    assert w.summarize(sigmas).force_std_median_n == pytest.approx(2.0)
 
 
 def _campaign(arm=(0.9, 0.1), trunk=(0.9, True), leg_wrong=0, fell=False, reference=True):
@@ -165,6 +170,7 @@ def test_check_without_ft_names_each_missed_bar():
     text = w.format_without_ft(good)
     assert "all hold" in text and "| g1-stock | 1 | arm | 10 |" in text
     assert "median force error against the leg friction level" in text
+    assert "| arm | 90 % | 100 % | 10 % | 5 % |" in text  # side by side with g1
     misses = w.check_without_ft(_campaign(arm=(0.7, 0.3), trunk=(0.7, False), leg_wrong=2,
                                           fell=True, reference=False))
     assert len(misses) == 7, misses

@@ -401,7 +401,8 @@ class GroupSummary:
     """A group's pooled scores (module docstring): ``episodes``; ``with_event``; ``correct``
     share; ``force_rel_err_median`` (no event: error 1); ``within_2sigma`` share of events
     with a ``force_std_n`` (``sigma_events`` of them; None: none); ``wrong_confident`` events;
-    ``unobservable`` and ``absent`` episodes; ``false_events`` of the group's logs."""
+    ``unobservable`` and ``absent`` episodes; ``false_events`` of the group's logs;
+    ``force_std_median_n``."""
 
     robot: str
     level: float | None
@@ -416,6 +417,8 @@ class GroupSummary:
     unobservable: int
     absent: int
     false_events: int = 0
+    force_std_median_n: float | None = None
+    """[N] median ``force_std_n`` of the episodes' events (None: none carries one)."""
 
 
 def summarize(scores: Sequence[EpisodeScore], robot: str = "", level: float | None = None,
@@ -424,6 +427,7 @@ def summarize(scores: Sequence[EpisodeScore], robot: str = "", level: float | No
     n = len(scores)
     errors = [s.force_rel_err if s.force_rel_err is not None else 1.0 for s in scores]
     checked = [s.within_2sigma for s in scores if s.within_2sigma is not None]
+    sigmas = [s.force_std_n for s in scores if s.force_std_n is not None]
     return GroupSummary(
         robot=robot, level=level, group=group, episodes=n,
         with_event=sum(s.events > 0 for s in scores),
@@ -434,7 +438,8 @@ def summarize(scores: Sequence[EpisodeScore], robot: str = "", level: float | No
         wrong_confident=sum(s.wrong_confident for s in scores),
         unobservable=sum(s.events > 0 and s.unobservable for s in scores),
         absent=sum(s.events == 0 for s in scores),
-        false_events=false_events)
+        false_events=false_events,
+        force_std_median_n=float(np.median(sigmas)) if sigmas else None)
 
 
 # =========================================================================== results
@@ -842,15 +847,32 @@ def format_without_ft(result: WithoutFtCampaign, bars: WithoutFtBars | None = No
              f"{result.seconds:.0f} s",
              "",
              "| robot | leg friction | group | episodes | correct link | median force error "
-             "| within 2σ | confident wrong | unobservable | absent | false events |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| within 2σ | median force_std_n | confident wrong | unobservable | absent "
+             "| false events |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for s in result.summaries():
         lines.append(f"| {s.robot} | {_fmt(s.level)} | {s.group} | {s.episodes} | "
                      f"{_pct(s.correct)} | {_pct(s.force_rel_err_median)} | "
                      f"{_pct(s.within_2sigma)} ({s.sigma_events}) | "
+                     f"{_fmt(s.force_std_median_n)} N | "
                      f"{s.wrong_confident} | {s.unobservable} | {s.absent} | "
                      f"{s.false_events} |")
     target = result.target_name
+    reference = result.reference_name if c.reference else ""
+    if reference and any(r.robot == reference for r in result.runs):
+        lines += ["", "side by side, the same pushes (what the missing F/T costs):", "",
+                  f"| group | correct {target} | correct {reference} | force error {target} "
+                  f"| force error {reference} |", "|---|---|---|---|---|"]
+        for group in c.groups:
+            mine = [s for s in result.summaries()
+                    if s.robot == target and s.group == group.name][:1]
+            theirs = [s for s in result.summaries()
+                      if s.robot == reference and s.group == group.name][:1]
+            if mine and theirs:
+                a, b = mine[0], theirs[0]
+                lines.append(f"| {group.name} | {_pct(a.correct)} | {_pct(b.correct)} | "
+                             f"{_pct(a.force_rel_err_median)} | "
+                             f"{_pct(b.force_rel_err_median)} |")
     sweep = [s for s in result.summaries() if s.robot == target and s.group == c.sweep_group]
     if len(sweep) > 1:
         lines += ["", f"{c.sweep_group} median force error against the leg friction level "
