@@ -20,6 +20,7 @@ import pandas as pd
 import pytest
 
 from virtualskin.errors import PipelineError
+from virtualskin.files import OutputError
 from virtualskin.models.robot import RobotModel
 from virtualskin.pipeline.experiments import accuracy as acc
 from virtualskin.pipeline.experiments import without_ft as w
@@ -287,6 +288,13 @@ def test_calibration_step_on_g1_stock(tmp_path):
         pytest.skip("missing " + "; ".join(missing))
     from virtualskin.models.joints import JointCalibration
 
+    planted = tmp_path / "planted" / "joints.toml"  # not a calibration: never replaced
+    planted.parent.mkdir()
+    planted.write_text("my notes\n")
+    with pytest.raises(OutputError, match=r"joints\.toml"):  # before anything is simulated
+        w.calibrate_joints(stock, config, None, planted.parent, (5, 6))
+    assert planted.read_text() == "my notes\n"
+    assert sorted(p.name for p in planted.parent.iterdir()) == ["joints.toml"]
     calibration, record = w.calibrate_joints(stock, config, None, tmp_path / "cal", (5, 6))
     loaded = JointCalibration.load(record.joints_path, stock)
     assert loaded.joints == calibration.joints == stock.joint_names

@@ -590,15 +590,18 @@ def calibrate_joints(robot: RobotModel, config: WithoutFtConfig, level: float | 
     """Simulate the calibration scenarios (``CALIBRATION_SCENARIOS``, ``seeds``) on the
     campaign's simulated robot at leg friction ``level``, convert them, identify the joints
     of each (``identify_joints_dataset``), merge (``merge_calibrations``) and write
-    ``directory/joints.toml``; the calibration and its record (each log's errors against
-    its own truth)."""
+    ``directory/joints.toml`` (replacing only a calibration virtualskin wrote); the
+    calibration and its record (each log's errors against its own truth)."""
     from virtualskin.data.convert import convert_log
     from virtualskin.data.sim import load_scenario, simulate
+    from virtualskin.files import check_output
+    from virtualskin.models.joints import JOINTS_MARKER
     from virtualskin.pipeline.identify.joints import identify_joints_dataset
 
     say = log or (lambda line: None)
     begin = time.perf_counter()
     directory.mkdir(parents=True, exist_ok=True)
+    joints_path = check_output(directory / "joints.toml", JOINTS_MARKER, overwrite=True)
     datasets: list[Path] = []
     fits: list[JointCalibration] = []
     errors: dict[str, Any] = {}
@@ -615,7 +618,6 @@ def calibrate_joints(robot: RobotModel, config: WithoutFtConfig, level: float | 
         fits.append(found.fit.calibration)
         errors[name] = _error_medians(found.errors, found.fit.calibration)
     calibration = merge_calibrations(fits)
-    joints_path = directory / "joints.toml"
     calibration.write(joints_path)
     run = CalibrationRun(level, seeds, [str(d) for d in datasets], str(joints_path),
                          time.perf_counter() - begin,
