@@ -78,12 +78,16 @@ def _stderr(line: str) -> None:
 @click.option("--link", "links", multiple=True,
               help="Search only these links (repeat); default: the robot's search links.")
 @click.option("--name", default=None, help="Label of the outputs instead of the variant.")
+@click.option("--joints", "joints_file", type=click.Path(dir_okay=False), default=None, metavar="FILE",
+              help="A joint calibration (vskin identify --joints) to correct the measured joint "
+                   "torques with: offset, friction and torque-constant scale per joint.")
 @click.option("--force", is_flag=True, help="Recompute every stage.")
 @click.option("--dry-run", is_flag=True, help="Say what would be reused or computed; do nothing.")
 @click.pass_context
 def estimate_cmd(ctx: click.Context, dataset: str, variants: tuple[str, ...], solver: str,
                  weights: str, tare_s: float, no_tare: bool, contact: str, geometry: str,
-                 links: tuple[str, ...], name: str | None, force: bool, dry_run: bool) -> None:
+                 links: tuple[str, ...], name: str | None, joints_file: str | None, force: bool,
+                 dry_run: bool) -> None:
     """Estimate the external force, its link and point, on every sample of DATASET.
 
     Writes DATASET/estimates-<variant>.parquet, events-<variant>.parquet and the parameters
@@ -94,6 +98,8 @@ def estimate_cmd(ctx: click.Context, dataset: str, variants: tuple[str, ...], so
     if no_tare and ctx.get_parameter_source("tare_s") is not ParameterSource.DEFAULT:
         raise click.UsageError("--tare and --no-tare exclude each other")
     chosen: dict[str, Any] = {"variants": variants} if variants else {}  # none: the default
+    if joints_file is not None:
+        chosen["joints"] = _joint_calibration(dataset, joints_file)
     results = estimate(dataset, **chosen, solver=solver, weights=weights,
                        tare_s=None if no_tare else tare_s, contact=contact, geometry=geometry,
                        links=links, name=name, force=force, dry_run=dry_run, log=_stderr)
@@ -108,6 +114,17 @@ def estimate_cmd(ctx: click.Context, dataset: str, variants: tuple[str, ...], so
                        .to_string(index=False, float_format=lambda v: f"{v:.3f}"))
         else:
             click.echo("  no contact events")
+
+
+def _joint_calibration(dataset: str, path: str) -> Any:
+    """The calibration in ``path`` checked against the robot ``dataset``'s meta.json names
+    (``JointCalibration.load``: another robot's file or missing joints are errors)."""
+    from virtualskin.data.dataset import read_meta, robot_entry
+    from virtualskin.models.joints import JointCalibration
+    from virtualskin.models.robot import RobotModel
+
+    robot = RobotModel.load(robot_entry(read_meta(dataset)))
+    return JointCalibration.load(path, robot)
 
 
 def _format(value: Any) -> str:

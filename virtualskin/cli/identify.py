@@ -1,4 +1,4 @@
-"""``vskin identify``: a payload's mass, centre of mass and inertia from a log's persistent residual."""
+"""``vskin identify``: a payload's inertia from a persistent residual, or (``--joints``) joint friction."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ from typing import Any
 
 import click
 
-from virtualskin.cli.params import LibraryChoice, LibraryDefault
+from virtualskin.cli.params import POSITIVE, LibraryChoice, LibraryDefault
 
 
 def _methods() -> tuple[str, ...]:
@@ -117,6 +117,82 @@ def result_table(result: Any, truth: Any | None) -> str:
     return "\n".join(lines)
 
 
+def _supports() -> tuple[str, ...]:
+    from virtualskin.pipeline.identify import SUPPORTS
+
+    return SUPPORTS
+
+
+def _joint_default(name: str) -> LibraryDefault:
+    """The library's default of ``JointIdentifyParams``'s field ``name``."""
+
+    def read() -> Any:
+        from virtualskin.pipeline.identify import JointIdentifyParams
+
+        return getattr(JointIdentifyParams(), name)
+
+    return LibraryDefault(read)
+
+
+JOINT_TRUTH_KEYS = (("coulomb", "coulomb_nm"), ("viscous", "viscous_nms"), ("scale", "scale"))
+
+
+def joints_table(calibration: Any, truth: dict[str, dict[str, float]] | None) -> str:
+    """The per-joint table of ``vskin identify --joints``: each parameter ± 1σ, a ``*`` when the
+    motion identified it (else the prior is kept), the flags ``OCVS`` (offset, Coulomb,
+    viscous, scale; ``-`` where not identifiable) and, with a truth, the relative errors."""
+    header = (f"{'joint':28s} {'offset [Nm]':>15s} {'coulomb [Nm]':>15s} {'viscous [Nms]':>15s} "
+              f"{'scale':>15s} {'ident':>5s}")
+    if truth:
+        header += f" {'coulomb err':>11s} {'viscous err':>11s} {'scale err':>9s}"
+    lines = [header]
+    for i, joint in enumerate(calibration.joints):
+        cells = [f"{calibration.values[i, k]:+8.3f}±{calibration.std[i, k]:<5.3f}"
+                 + ("*" if calibration.identifiable[i, k] else " ") for k in range(4)]
+        flags = "".join(letter if calibration.identifiable[i, k] else "-" for k, letter in enumerate("OCVS"))
+        line = f"{joint:28s} " + " ".join(f"{c:>15s}" for c in cells) + f" {flags:>5s}"
+        if truth:
+            true = truth.get(joint, {})
+            errors = []
+            for k, (_, key) in zip((1, 2, 3), JOINT_TRUTH_KEYS, strict=True):
+                value = true.get(key)
+                if value is None or abs(value) < 1e-12:
+                    errors.append("-")
+                else:
+                    errors.append(f"{100 * (calibration.values[i, k] / value - 1):+.1f} %")
+            line += f" {errors[0]:>11s} {errors[1]:>11s} {errors[2]:>9s}"
+        lines.append(line)
+    return "\n".join(lines)
+
+
+def identify_joints_command(dataset: str, window: tuple[float | None, float | None] | None,
+                            robot_name: str | None, output: str, support: str, sign_velocity: float,
+                            lowpass_hz: float) -> None:
+    """``vskin identify --joints``: fit, print the table, write ``joints.toml`` safely."""
+    from pathlib import Path
+
+    from virtualskin.files import check_output
+    from virtualskin.models.joints import JOINTS_MARKER
+    from virtualskin.pipeline.identify import JointIdentifyParams, identify_joints_dataset
+
+    inputs = [p for p in Path(dataset).iterdir() if p.is_file()] if Path(dataset).is_dir() else [dataset]
+    target = check_output(output, JOINTS_MARKER, overwrite=True, inputs=inputs)
+    params = JointIdentifyParams(sign_velocity=sign_velocity, support=support,
+                                 lowpass_hz=lowpass_hz if lowpass_hz > 0 else None)
+    result = identify_joints_dataset(dataset, robot=robot_name, window=window, params=params)
+    fit = result.fit
+    click.echo(f"support: {fit.support} ({fit.rows_per_sample} rows per sample, {fit.n_samples} samples); "
+               f"residual RMS {fit.residual_rms_before:.4g} -> {fit.residual_rms_after:.4g} N·m")
+    click.echo(joints_table(fit.calibration, result.truth))
+    click.echo("* identified (else the prior is kept); OCVS: offset, Coulomb, viscous, scale")
+    for joint, why in fit.reasons.items():
+        click.echo(f"not identified: {joint}: " + "; ".join(f"{p} ({r})" for p, r in why.items()))
+    for note in fit.notes:
+        click.echo(f"note: {note}")
+    fit.calibration.write(target)
+    click.echo(f"wrote {output}")
+
+
 @click.command("identify")
 @click.argument("dataset", type=click.Path(exists=True, file_okay=False))
 @click.option("--link", default=None, help="Link the payload is fixed to (default: the link that "
@@ -141,14 +217,45 @@ def result_table(result: Any, truth: Any | None) -> str:
                    "accelerometer biases (the fit then uses every DoF row). Default: on "
                    "without --baseline, off with it (the baseline cancels them).")
 @click.option("--robot", "robot_name", default=None, help="Robot config (default: the dataset's).")
+@click.option("--joints", is_flag=True,
+              help="Identify joint friction and torque constants instead of a payload, from a "
+                   "force-free calibration log (vskin simulate calibrate / calibrate-hanging).")
+@click.option("--support", type=LibraryChoice(_supports), default=_joint_default("support"),
+              show_default=True, help="--joints: feet (standing) or weld (hanging); auto reads the log.")
+@click.option("--sign-velocity", type=POSITIVE, default=_joint_default("sign_velocity"),
+              show_default=True, metavar="RAD_S",
+              help="--joints: velocity scale of the smoothed sign tanh(dq / v) [rad/s].")
 @click.option("-o", "--output", type=click.Path(dir_okay=False), required=True,
-              help="The payload TOML to write.")
-def identify_cmd(dataset: str, link: str | None, window: tuple[float | None, float | None] | None,
+              help="The payload TOML to write (with --joints: the joints.toml).")
+@click.pass_context
+def identify_cmd(ctx: click.Context, dataset: str, link: str | None,
+                 window: tuple[float | None, float | None] | None,
                  baseline: str | None, method: str, box: Any, lowpass_hz: float, max_condition: float,
-                 bootstrap: int, biases: bool | None, robot_name: str | None, output: str) -> None:
-    """Identify a payload (mass, CoM, inertia) rigidly fixed on a link from DATASET."""
+                 bootstrap: int, biases: bool | None, robot_name: str | None, joints: bool, support: str,
+                 sign_velocity: float, output: str) -> None:
+    """Identify a payload (mass, CoM, inertia) rigidly fixed on a link from DATASET; with
+    --joints, each joint's torque offset, Coulomb and viscous friction and torque-constant scale."""
+    from click.core import ParameterSource
+
     from virtualskin.pipeline.identify import METHODS, identify_dataset, write_document
 
+    def given(name: str) -> bool:
+        return ctx.get_parameter_source(name) not in (ParameterSource.DEFAULT, None)
+
+    if joints:
+        payload_only = [f"--{name.replace('_', '-')}" for name in
+                        ("link", "baseline", "method", "box", "max_condition", "bootstrap", "biases")
+                        if given(name)]
+        if payload_only:
+            raise click.UsageError(f"{', '.join(payload_only)} apply to payload identification, not --joints")
+        joint_lowpass = lowpass_hz if given("lowpass_hz") else _joint_default("lowpass_hz")()
+        identify_joints_command(dataset, window, robot_name, output, support, sign_velocity,
+                                joint_lowpass or 0.0)
+        return
+    joint_only = [f"--{name.replace('_', '-')}" for name in ("support", "sign_velocity")
+                  if given(name)]
+    if joint_only:
+        raise click.UsageError(f"{', '.join(joint_only)} need --joints")
     if box is not None and not METHODS[method].constrained:
         raise click.UsageError(f"--box needs --method lmi (got {method})")
     outcome = identify_dataset(dataset, robot=robot_name, link=link, window=window, baseline=baseline,

@@ -9,8 +9,8 @@ with ``w_s`` the unknown wrenches of the supports: the stance feet of a standing
 the weld of a hanging one (on the base rows only). The fit keeps the rows no support's
 wrench reaches (``free_rows``: every joint row of a hanging robot; the waist and arm rows of
 a standing G1), the same rows at every sample, so that filtering commutes with the
-selection; what is left is linear in the four parameters of every joint and, optionally (``inertia_prior``),
-in the ten inertial parameters of every body with a Gaussian prior around the model's.
+selection; what is left is linear in the four parameters of every joint. The model's
+inertia is trusted: the scale is confounded with mass (docs/identify.md says how much).
 Both sides are filtered alike: the accelerations carry the ``accel`` stage's derivative
 kernel ``K`` (``filters.derivative_kernel``), so the measured terms get ``K`` too, then one
 zero-phase low-pass (``filters.lowpass``) goes on every column.
@@ -22,8 +22,9 @@ what ``vskin identify --joints`` runs.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
+from itertools import pairwise
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, NamedTuple
 
@@ -56,6 +57,9 @@ SUPPORTS: tuple[str, ...] = ("auto", "feet", "weld")
 ``weld``: the base is welded (a hanging log: the base rows are dropped); ``auto``: ``weld``
 when the log says so or its IMU is still (``support_of``), else ``feet``."""
 OFFSET, COULOMB, VISCOUS, SCALE = range(4)
+STICK_SHARE = 0.01
+"""A joint's row is left out of the fit where more than this share of its filter window is
+slower than ``stick_speed`` (its friction there is anything within ±Coulomb)."""
 
 
 @dataclass(frozen=True)
@@ -65,9 +69,7 @@ class JointIdentifyParams:
     ``sign_velocity`` [rad/s]: of ``sign_smooth``. ``lowpass_hz`` [Hz]: the zero-phase low-pass
     of both sides (None: off). ``max_samples``: samples of the fit grid (the log is
     decimated to at most this many after filtering). ``support``: one of ``SUPPORTS``.
-    ``inertia_prior``: relative 1σ of the model's inertial parameters (0: the model's
-    inertia is trusted; > 0: every body's ten parameters are fitted alongside, with this
-    Gaussian prior, so that mass uncertainty enters the scale's 1σ). ``min_independence``:
+    ``min_independence``:
     a parameter whose unit-norm column keeps less than this fraction of its norm once the
     other columns are projected out is not identifiable. ``min_speed`` [rad/s] and
     ``min_direction_fraction``: Coulomb and viscous need the joint's RMS speed above
@@ -77,11 +79,11 @@ class JointIdentifyParams:
     the larger of its value and its prior is not identifiable.
     """
 
-    sign_velocity: float = 0.02
+    sign_velocity: float = 0.01
+    stick_speed: float = 0.05
     lowpass_hz: float | None = 4.0
     max_samples: int = 3000
     support: str = "auto"
-    inertia_prior: float = 0.0
     min_independence: float = 0.02
     min_speed: float = 0.05
     min_direction_fraction: float = 0.05
@@ -95,8 +97,6 @@ class JointIdentifyParams:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise PipelineError(f"{name} must be a positive number, got {value}")
-        if not (math.isfinite(self.inertia_prior) and self.inertia_prior >= 0):
-            raise PipelineError(f"inertia_prior must be ≥ 0, got {self.inertia_prior}")
         if self.max_samples < 10:
             raise PipelineError(f"max_samples must be ≥ 10, got {self.max_samples}")
 
@@ -156,6 +156,13 @@ def _base_orientation(robot: RobotModel, signals: Signals) -> FloatArray:
     return np.asarray(quat_wxyz_to_matrix(signals.imu_quat_wxyz) @ np.swapaxes(R_rel[:, 0], 1, 2))
 
 
+def mean_rotation(R: FloatArray) -> FloatArray:
+    """The rotation (3, 3) nearest to the mean of ``R`` (N, 3, 3) (chordal mean, by SVD)."""
+    u, _, vt = np.linalg.svd(np.mean(R, axis=0))
+    d = np.sign(np.linalg.det(u @ vt))
+    return np.asarray(u @ np.diag([1.0, 1.0, d]) @ vt)
+
+
 def support_of(meta: Mapping[str, Any], signals: Signals) -> str:
     """``weld`` for a log whose base is welded, else ``feet``: ``meta.json`` saying so
     (``support`` = ``weld``; the simulator's ``truth_joints.base`` = ``welded``; a
@@ -187,14 +194,16 @@ def joint_series(robot: RobotModel, signals: Signals, support: str) -> JointSeri
     rows (``sigma_eom=None``, kinematic: IMU, differentiated gyro and joint velocities,
     stance contacts), the accelerometer first filtered by the derivative kernel ``K`` so
     every row describes ``K * a`` (as ``series.residual_series``). ``weld``: the base at
-    rest with the IMU's orientation; joint accelerations from the ``accel`` stage's
-    Savitzky–Golay derivative of the joint velocities (which carries ``K``).
+    rest; joint accelerations from the ``accel`` stage's
+    Savitzky–Golay derivative of the joint velocities (which carries ``K``). The welded base
+    does not turn, so its orientation is the mean of the IMU's over the log (``mean_rotation``:
+    the IMU's noise and drift stay out of the gravity torques).
     """
     accel_params = accel_stage.AccelParams(sigma_eom=None)
     kernel = acceleration_kernel(signals.t, accel_params)
     if support == "weld":
         n = signals.n_samples
-        R_world_base = _base_orientation(robot, signals)
+        R_world_base = np.broadcast_to(mean_rotation(_base_orientation(robot, signals)), (n, 3, 3))
         q = np.concatenate([np.zeros((n, 3)), quat_wxyz_to_xyzw(matrix_to_quat_wxyz(R_world_base)),
                             signals.q_joints], axis=1)
         v = np.concatenate([np.zeros((n, 6)), signals.dq_joints], axis=1)
@@ -217,13 +226,12 @@ class _Grid(NamedTuple):
     """The fit's samples: ``samples`` (K,) indices into the log; ``target`` (K, m) RNEA on the
     ``m`` rows no support reaches (``free_rows``); ``features`` (K, m, nj, 4) per-joint columns
     [−1, −sign, −dq, τ_m] (filtered);
-    ``inertial`` (K, m, 10 nb) inertial regressor or None; ``instrument`` (K, m, nj): the
+    ``instrument`` (K, m, nj): the
     scale columns' instruments, the model's joint torques (``RNEA`` on the rows)."""
 
     samples: NDArray[np.int64]
     target: FloatArray
     features: FloatArray
-    inertial: FloatArray | None
     instrument: FloatArray
 
 
@@ -249,8 +257,8 @@ def _filtered(x: FloatArray, kernel: FloatArray | None, dt: float, lowpass_hz: f
     return lowpass(x, dt, lowpass_hz)
 
 
-def _build_grid(robot: RobotModel, series: JointSeries, params: JointIdentifyParams) -> _Grid:
-    """Filter both sides, decimate to at most ``max_samples``, keep the rows no support reaches.
+def _build_grid(robot: RobotModel, series: JointSeries, params: JointIdentifyParams, pre: int) -> _Grid:
+    """Filter both sides, keep every ``pre``-th sample and the rows no support reaches.
 
     The rows are the same at every sample, so the filters commute with the selection and the
     filtered equation holds exactly (up to ``M(q)`` varying across the filter's width).
@@ -259,7 +267,6 @@ def _build_grid(robot: RobotModel, series: JointSeries, params: JointIdentifyPar
     data = model.createData()
     n, nv = len(series.t), model.nv
     dt = dyn.sample_period(series.t)
-    pre = max(1, math.ceil(n / params.max_samples))
     index = np.arange(0, n, pre, dtype=np.int64)
     kernel_grid = None if series.kernel is None else decimated_kernel(series.kernel, pre)
     rows = free_rows(robot, series.support)
@@ -272,21 +279,18 @@ def _build_grid(robot: RobotModel, series: JointSeries, params: JointIdentifyPar
                          series.tau_m[:, rows - 6]], axis=2)  # PARAMETERS order
     measured = _filtered(measured, series.kernel, dt, params.lowpass_hz)[index]
     measured[:, :, :SCALE] *= -1.0
+    # a row whose filter window holds a slow sample (stiction: friction anywhere within ±Coulomb)
+    # is left out: the share of slow samples in the window, filtered like the equation
+    slow = _filtered((np.abs(dq) < params.stick_speed).astype(float), series.kernel, dt, params.lowpass_hz)
+    moving_rows = (slow[index] <= STICK_SHARE).astype(float)
     k = len(index)
     moving = np.empty((k, nv))
     still = np.empty((k, nv))
-    with_inertia = params.inertia_prior > 0
-    nb = model.njoints - 1
-    y_moving = np.empty((k, len(rows), 10 * nb)) if with_inertia else None
-    y_still = np.empty((k, len(rows), 10 * nb)) if with_inertia else None
     zero = np.zeros(nv)
     for i, sample in enumerate(index):
         q, v, a = series.q[sample], series.v[sample], series.a[sample]
         moving[i] = pin.rnea(model, data, q, v, a)
         still[i] = pin.rnea(model, data, q, v, zero)
-        if y_moving is not None and y_still is not None:
-            y_moving[i] = pin.computeJointTorqueRegressor(model, data, q, v, a)[rows]
-            y_still[i] = pin.computeJointTorqueRegressor(model, data, q, v, zero)[rows]
     grid_dt = dt * pre
 
     def consistent(m: FloatArray, s: FloatArray) -> FloatArray:
@@ -294,29 +298,27 @@ def _build_grid(robot: RobotModel, series: JointSeries, params: JointIdentifyPar
         return lowpass(out, grid_dt, params.lowpass_hz)
 
     target = consistent(moving[:, rows], still[:, rows])
-    inertial = None if y_moving is None or y_still is None else consistent(y_moving, y_still)
     nj = nv - 6
     features = np.zeros((k, len(rows), nj, 4))
-    features[:, np.arange(len(rows)), rows - 6, :] = measured
+    features[:, np.arange(len(rows)), rows - 6, :] = measured * moving_rows[:, :, None]
     instrument = np.zeros((k, len(rows), nj))
-    instrument[:, np.arange(len(rows)), rows - 6] = target
-    return _Grid(index, target, features, inertial, instrument)
+    instrument[:, np.arange(len(rows)), rows - 6] = target * moving_rows
+    return _Grid(index, target * moving_rows, features, instrument)
 
 
-def _independence(A: FloatArray) -> FloatArray:
-    """Per column of ``A`` (M, p): the fraction of its norm orthogonal to the other columns
-    (``1 / sqrt([(ÃᵀÃ)⁻¹]_ii)`` on unit-norm columns; 0 for a zero column)."""
-    norms = np.linalg.norm(A, axis=0)
-    ok = norms > 0
-    out = np.zeros(A.shape[1])
+def _independence_from_gram(gram: FloatArray) -> FloatArray:
+    """Per column of a design given by its Gram matrix ``AᵀA`` (p, p): the fraction of its
+    norm orthogonal to the other columns (``1 / sqrt([(ÃᵀÃ)⁻¹]_ii)`` on unit-norm columns;
+    0 for a zero column)."""
+    d = np.sqrt(np.clip(np.diag(gram), 0.0, None))
+    out = np.zeros(len(d))
+    ok = d > 0
     if not np.any(ok):
         return out
-    As = A[:, ok] / norms[ok]
-    gram = As.T @ As
-    evals, evecs = np.linalg.eigh(gram)
+    normed = gram[np.ix_(ok, ok)] / np.outer(d[ok], d[ok])
+    evals, evecs = np.linalg.eigh(normed)
     floor = max(float(evals[-1]), 1e-300) * 1e-14
-    inv_diag = np.sum(evecs ** 2 / np.maximum(evals, floor), axis=1)
-    out[ok] = 1.0 / np.sqrt(inv_diag)
+    out[ok] = 1.0 / np.sqrt(np.sum(evecs ** 2 / np.maximum(evals, floor), axis=1))
     return out
 
 
@@ -344,72 +346,64 @@ class _Solution(NamedTuple):
     inflation: float
 
 
-def _solve(grid: _Grid, free: NDArray[np.bool_], prior: FloatArray, inertia_std: FloatArray | None,
-           sigma_hint: float | None) -> _Solution:
-    """Instrumental-variable least squares of the free parameters (``free`` (nj, 4)), the others
-    at ``prior`` (nj, 4); with ``inertia_std`` (10 nb,) [σ per parameter], the inertial
-    corrections too, under a Gaussian prior of that width scaled to the residual's σ
-    (``sigma_hint``).
+def _denoised(grid: _Grid) -> FloatArray:
+    """The scale columns (K, m, nj) with the sensor noise taken out: each joint's measured-torque
+    column projected on its instruments, the model's torque and its own offset, sign and
+    velocity columns (two-stage least squares; all on the joint's own rows)."""
+    out = np.zeros(grid.instrument.shape)
+    for j in range(grid.instrument.shape[2]):
+        W = np.concatenate([grid.instrument[:, :, j, None], grid.features[:, :, j, :SCALE]], axis=2)
+        W = W.reshape(-1, W.shape[2])
+        a = grid.features[:, :, j, SCALE].reshape(-1)
+        norms = np.linalg.norm(W, axis=0)
+        if not np.any(norms > 0):
+            continue
+        W = W[:, norms > 0] / norms[norms > 0]
+        coef, *_ = np.linalg.lstsq(W, a, rcond=None)
+        out[:, :, j] = (W @ coef).reshape(out.shape[:2])
+    return out
+
+
+def _solve(grid: _Grid, free: NDArray[np.bool_], prior: FloatArray) -> _Solution:
+    """Two-stage least squares of the free parameters (``free`` (nj, 4)), the others at
+    ``prior`` (nj, 4).
 
     The scale's column is the measured torque, noise included: plain least squares would
     shrink the scale by ``noise² / (noise² + signal²)`` of what the other columns leave of it
-    (errors in variables; 10 % on a wrist). Its instrument is the model's torque
-    (``_Grid.instrument``), correlated with the signal and not with the sensor noise; every
-    other column is its own instrument.
+    (errors in variables; 10 % on a wrist). So the fit runs on the column as its instruments
+    explain it (``_denoised``: the model's torque and the joint's friction columns, correlated
+    with the signal and not with the sensor noise), the residual on the measured one. The
+    covariance is ``σ² τ (DᵀD)⁻¹``: the residual's σ, inflated by its correlation time ``τ``
+    in samples (``_integrated_time``; the rows are low-passed, hence correlated).
     """
     k, m, nj, _ = grid.features.shape
     features = grid.features.reshape(k * m, nj * 4)
-    instruments = np.array(grid.features, copy=True)
-    instruments[..., SCALE] = grid.instrument
-    instruments = instruments.reshape(k * m, nj * 4)
+    design = np.array(grid.features, copy=True)
+    design[..., SCALE] = _denoised(grid)
+    design = design.reshape(k * m, nj * 4)
     flat_free = free.reshape(-1)
     b = grid.target.reshape(k * m) - features[:, ~flat_free] @ prior.reshape(-1)[~flat_free]
-    blocks_a, blocks_z = [features[:, flat_free]], [instruments[:, flat_free]]
-    n_free = blocks_a[0].shape[1]
-    prior_rows = None
-    if inertia_std is not None and grid.inertial is not None:
-        Y = grid.inertial.reshape(k * m, -1)
-        used = np.flatnonzero((np.linalg.norm(Y, axis=0) > 0) & (inertia_std > 0))
-        blocks_a.append(Y[:, used])
-        blocks_z.append(Y[:, used])
-        prior_rows = np.zeros((len(used), n_free + len(used)))
-        diagonal = (np.arange(len(used)), n_free + np.arange(len(used)))
-        prior_rows[diagonal] = (sigma_hint or 1.0) / inertia_std[used]
-    A = np.concatenate(blocks_a, axis=1)
-    Z = np.concatenate(blocks_z, axis=1)
+    A, D = features[:, flat_free], design[:, flat_free]
     if A.shape[1] == 0:
         rms = float(np.sqrt(np.mean(b ** 2)))
         return _Solution(prior.copy(), np.zeros((nj, 4)), np.full((nj, 4), np.nan), rms, 1.0)
-    scale = np.linalg.norm(Z, axis=0)
-    if prior_rows is not None:
-        scale = np.sqrt(scale ** 2 + np.sum(prior_rows ** 2, axis=0))
+    scale = np.linalg.norm(D, axis=0)
     scale[scale == 0] = 1.0
-    As, Zs = A / scale, Z / scale
-    normal = Zs.T @ As
-    gram = Zs.T @ Zs
-    if prior_rows is not None:
-        P = prior_rows / scale
-        normal = normal + P.T @ P
-    normal_inv = np.linalg.pinv(normal, rcond=1e-12)
-    x = normal_inv @ (Zs.T @ b) / scale
+    Ds = D / scale
+    x_s, *_ = np.linalg.lstsq(Ds, b, rcond=None)
+    x = x_s / scale
     residual = A @ x - b
     dof = max(len(b) - A.shape[1], 1)
     sigma2 = float(residual @ residual) / dof
     inflation = _integrated_time(residual.reshape(k, m), max_lag=max(k // 4, 2))
-    if prior_rows is not None:  # posterior: the data's information (less its correlation) and the prior's
-        cov_s = sigma2 * np.linalg.pinv(gram / inflation + P.T @ P, rcond=1e-12)
-        design = np.concatenate([Zs, P])
-    else:
-        cov_s = sigma2 * inflation * normal_inv @ gram @ normal_inv.T
-        design = Zs
-    var = np.diag(cov_s) / scale ** 2
-    independence = _independence(design)
+    gram = Ds.T @ Ds
+    var = sigma2 * inflation * np.diag(np.linalg.pinv(gram, rcond=1e-12, hermitian=True)) / scale ** 2
     theta = prior.copy().reshape(-1)
-    theta[flat_free] = x[:n_free]
+    theta[flat_free] = x
     cov_diag = np.zeros(nj * 4)
-    cov_diag[flat_free] = var[:n_free]
+    cov_diag[flat_free] = var
     ind = np.full(nj * 4, np.nan)
-    ind[flat_free] = independence[:n_free]
+    ind[flat_free] = _independence_from_gram(gram)
     return _Solution(theta.reshape(nj, 4), cov_diag.reshape(nj, 4), ind.reshape(nj, 4),
                      float(np.sqrt(np.mean(residual ** 2))), inflation)
 
@@ -437,21 +431,14 @@ def _unidentified(solution: _Solution, free: NDArray[np.bool_], prior: FloatArra
     return out
 
 
-def inertia_prior_std(robot: RobotModel, relative: float) -> FloatArray:
-    """1σ (10 nb,) of every body's ten inertial parameters (Pinocchio's order) under a
-    relative uncertainty ``relative``: ``relative × |π_i|``, with floors ``relative × m × 2 cm``
-    for the first moments and ``relative × m × (2 cm)²`` for the inertia (a body's parameter
-    that is zero in the model can still be wrong)."""
-    out = []
-    for body in range(1, robot.model.njoints):
-        pi = np.asarray(robot.model.inertias[body].toDynamicParameters())
-        mass = abs(float(pi[0]))
-        floor = np.array([0.0, *[mass * 0.02] * 3, *[mass * 0.02 ** 2] * 6])
-        out.append(relative * np.maximum(np.abs(pi), floor))
-    return np.concatenate(out)
+def _concatenate(grids: Sequence[_Grid]) -> _Grid:
+    """One grid from several segments' (their samples one after the other)."""
+    return _Grid(np.concatenate([g.samples for g in grids]), np.concatenate([g.target for g in grids]),
+                 np.concatenate([g.features for g in grids]), np.concatenate([g.instrument for g in grids]))
 
 
-def fit_joints(robot: RobotModel, series: JointSeries, params: JointIdentifyParams = JointIdentifyParams(),
+def fit_joints(robot: RobotModel, series: JointSeries | Sequence[JointSeries],
+               params: JointIdentifyParams = JointIdentifyParams(),
                *, prior: JointCalibration | None = None, meta: Mapping[str, Any] | None = None) -> JointFit:
     """Per-joint offset, Coulomb, viscous and scale from a force-free log (module docstring).
 
@@ -462,14 +449,19 @@ def fit_joints(robot: RobotModel, series: JointSeries, params: JointIdentifyPara
     ``max_relative_std``) fixed too. ``meta``: provenance written with the calibration.
     """
     nj = robot.nv - 6
-    if series.tau_m.shape != (len(series.t), nj):
-        raise PipelineError(f"tau_m must be (N, {nj}), got {series.tau_m.shape}")
-    if len(series.t) < 50:
-        raise PipelineError(f"{len(series.t)} samples are too few to identify joints (at least 50)")
+    segments = [series] if isinstance(series, JointSeries) else list(series)
+    for segment in segments:
+        if segment.tau_m.shape != (len(segment.t), nj):
+            raise PipelineError(f"tau_m must be (N, {nj}), got {segment.tau_m.shape}")
+    total = sum(len(segment.t) for segment in segments)
+    if total < 50:
+        raise PipelineError(f"{total} samples are too few to identify joints (at least 50)")
+    if len({segment.support for segment in segments}) != 1:
+        raise PipelineError("the segments of one fit must share their support")
     prior = (prior or JointCalibration.prior(robot, params.sign_velocity)).for_robot(robot)
     prior_values = prior.values.copy()
     names = robot.joint_names
-    dq = series.dq
+    dq = np.concatenate([segment.dq for segment in segments])
     rms_speed = np.sqrt(np.mean(dq ** 2, axis=0))
     fast = 3 * params.sign_velocity
     both_ways = (np.minimum(np.mean(dq > fast, axis=0), np.mean(dq < -fast, axis=0))
@@ -480,24 +472,31 @@ def fit_joints(robot: RobotModel, series: JointSeries, params: JointIdentifyPara
     def mark(j: int, p: int, reason: str) -> None:
         reasons.setdefault(names[j], {}).setdefault(PARAMETERS[p], reason)
 
-    grid = _build_grid(robot, series, params)
-    inertia_std = inertia_prior_std(robot, params.inertia_prior) if params.inertia_prior > 0 else None
+    pre = max(1, math.ceil(total / params.max_samples))
+    grid = _concatenate([_build_grid(robot, segment, params, pre) for segment in segments])
     free = np.ones((nj, 4), dtype=bool)
-    # a joint no projected row reaches cannot be identified at all
-    reach = np.sqrt(np.mean(np.sum(grid.features[:, :, :, OFFSET] ** 2, axis=1), axis=0))
-    for j in np.flatnonzero(reach < 1e-6):
-        for p in range(4):
-            free[j, p] = False
-            mark(int(j), p, "the supports' unknown wrenches reach this joint's row")
+    # a joint whose row the supports' wrenches reach cannot be identified at all
+    kept = set((free_rows(robot, segments[0].support) - 6).tolist())
+    for joint in range(nj):
+        if joint not in kept:
+            free[joint] = False
+            for p in range(4):
+                mark(joint, p, "the supports' unknown wrenches reach this joint's row")
     for j in np.flatnonzero(~exercised):
         for p in (COULOMB, VISCOUS):
             if free[j, p]:
                 free[j, p] = False
                 mark(int(j), p, f"not exercised (RMS speed {rms_speed[j]:.3g} rad/s, or one direction "
                            "too rarely)")
-    base = _solve(grid, np.zeros_like(free), prior_values, None, None)
-    sigma_hint = base.residual_rms
-    solution = _solve(grid, free, prior_values, inertia_std, sigma_hint)
+    # a joint never faster than stick_speed has no row left (its torque is anything within ±Coulomb)
+    rows_left = np.sum(grid.features[:, :, :, OFFSET] ** 2, axis=(0, 1))
+    for j in np.flatnonzero(rows_left == 0):
+        for p in range(4):
+            if free[j, p]:
+                free[j, p] = False
+                mark(int(j), p, f"never faster than {params.stick_speed:g} rad/s long enough (stiction)")
+    base = _solve(grid, np.zeros_like(free), prior_values)
+    solution = _solve(grid, free, prior_values)
     # the scale first: a joint whose torque is mostly its own friction confounds scale and
     # friction; with the scale fixed, friction is identified in the drive's units
     for kinds in ((SCALE,), (OFFSET, COULOMB, VISCOUS)):
@@ -508,22 +507,24 @@ def fit_joints(robot: RobotModel, series: JointSeries, params: JointIdentifyPara
             for (joint, parameter), reason in drop.items():
                 free[joint, parameter] = False
                 mark(joint, parameter, reason)
-            solution = _solve(grid, free, prior_values, inertia_std, sigma_hint)
+            solution = _solve(grid, free, prior_values)
     std = np.sqrt(solution.cov_diag)
     std = np.where(free, std, prior.std)
-    fit_meta = {"support": series.support, "samples": len(grid.samples),
+    support = segments[0].support
+    fit_meta = {"support": support, "samples": len(grid.samples),
                 "rows_per_sample": int(grid.target.shape[1]), "lowpass_hz": params.lowpass_hz or 0.0,
-                "inertia_prior": params.inertia_prior, "residual_rms_before": base.residual_rms,
+                "stick_speed": params.stick_speed, "residual_rms_before": base.residual_rms,
                 "residual_rms_after": solution.residual_rms, "sigma_inflation": solution.inflation,
-                "window": [float(series.t[0]), float(series.t[-1])]} | dict(meta or {})
+                "window": [float(segments[0].t[0]), float(segments[-1].t[-1])],
+                "segments": len(segments)} | dict(meta or {})
     calibration = JointCalibration(robot.name, tuple(names), solution.theta, std, free,
                                    params.sign_velocity, fit_meta)
     notes = []
-    if series.support == "feet":
+    if support == "feet":
         notes.append("standing log: the feet's wrenches are unknown and reach the base and leg rows, "
                      "so the leg joints keep their prior (use a hanging log for them)")
     return JointFit(calibration, solution.independence, rms_speed, reasons, base.residual_rms,
-                    solution.residual_rms, solution.inflation, series.support, len(grid.samples),
+                    solution.residual_rms, solution.inflation, support, len(grid.samples),
                     int(grid.target.shape[1]), tuple(notes))
 
 
@@ -575,6 +576,36 @@ def errors_against_truth(calibration: JointCalibration, truth: Mapping[str, Mapp
     return out
 
 
+MIN_SEGMENT_S = 1.0
+"""[s] Stretches between the log's gaps shorter than this are left out of the fit."""
+
+
+def segments_of(t: FloatArray, gap: float = 1.5, min_s: float = MIN_SEGMENT_S) -> list[slice]:
+    """The stretches of ``t`` (N,) [s] between gaps (a period above ``gap`` × the median),
+    each at least ``min_s`` long: the filters run within a stretch."""
+    dt = np.diff(np.asarray(t, dtype=float))
+    if dt.size == 0:
+        return []
+    cuts = np.flatnonzero(dt > gap * float(np.median(dt))) + 1
+    bounds = [0, *cuts.tolist(), len(t)]
+    return [slice(a, b) for a, b in pairwise(bounds)
+            if b - a >= 2 and t[b - 1] - t[a] >= min_s]
+
+
+def slice_signals(signals: Signals, part: slice, *, uniform: bool = False) -> Signals:
+    """The samples ``part`` of ``signals``; ``uniform``: their times replaced by a uniform
+    grid at the median period from the first (a stretch between gaps whose stamps jitter,
+    e.g. receive times, is taken as sampled uniformly: the filters count samples)."""
+    base = None if signals.base is None else {k: v[part] for k, v in signals.base.items()}
+    t = signals.t[part]
+    if uniform and len(t) > 1:
+        t = t[0] + np.arange(len(t)) * float(np.median(np.diff(t)))
+    return replace(signals, t=t, q_joints=signals.q_joints[part],
+                   dq_joints=signals.dq_joints[part], tau_joints=signals.tau_joints[part],
+                   ft=signals.ft[part], imu_acc=signals.imu_acc[part], imu_gyro=signals.imu_gyro[part],
+                   imu_quat_wxyz=signals.imu_quat_wxyz[part], base=base)
+
+
 def identify_joints_dataset(dataset: Dataset | str | Path, *, robot: RobotModel | str | None = None,
                             window: tuple[float | None, float | None] | None = None,
                             params: JointIdentifyParams = JointIdentifyParams()) -> JointIdentifyResult:
@@ -588,13 +619,16 @@ def identify_joints_dataset(dataset: Dataset | str | Path, *, robot: RobotModel 
     model = robot if isinstance(robot, RobotModel) else RobotModel.load(robot or robot_entry(data.meta))
     signals = dyn.signals_from_frame(model, data.signals)
     t0, t1 = resolve_window(window, signals.t)
+    inside = np.flatnonzero((signals.t >= t0 - 1e-12) & (signals.t <= t1 + 1e-12))
+    if len(inside) < 50:
+        raise PipelineError(f"window {t0:g}:{t1:g} s holds {len(inside)} samples; at least 50 needed")
+    signals = slice_signals(signals, slice(int(inside[0]), int(inside[-1]) + 1))
     support = params.support if params.support != "auto" else support_of(data.meta, signals)
-    series = joint_series(model, signals, support)
-    mask = (series.t >= t0 - 1e-12) & (series.t <= t1 + 1e-12)
-    if int(mask.sum()) < 50:
-        raise PipelineError(f"window {t0:g}:{t1:g} s holds {int(mask.sum())} samples; at least 50 needed")
-    series = series.select(mask)
-    fit = fit_joints(model, series, params, meta={"dataset": name})
+    segments = [joint_series(model, slice_signals(signals, part, uniform=True), support)
+                for part in segments_of(signals.t)]
+    if not segments:
+        raise PipelineError(f"dataset {name} has no stretch of {MIN_SEGMENT_S:g} s without a gap")
+    fit = fit_joints(model, segments, params, meta={"dataset": name})
     truth = truth_joints(data.meta)
     errors = errors_against_truth(fit.calibration, truth) if truth else {}
     return JointIdentifyResult(fit, truth, name, errors)
