@@ -194,3 +194,20 @@ def test_late_samples_are_dropped_on_arrival_whatever_the_finalization() -> None
 def test_aligner_needs_one_clock() -> None:
     with pytest.raises(ValueError, match="exactly one"):
         Aligner({}, [], "ref", 100.0, 0)
+
+
+def test_fill_gaps_adds_evenly_spaced_rows_inside_gaps_only() -> None:
+    from virtualskin.data.align import FILL_MAX_PERIODS, fill_gaps
+
+    period = 2_000_000  # 2 ms
+    times = np.array([0, 1, 2, 5, 6, 6 + FILL_MAX_PERIODS + 10], dtype=np.int64) * period
+    filled = fill_gaps(times, None, float(period))
+    # the 3-period step gets two rows; the step beyond FILL_MAX_PERIODS stays a gap
+    assert filled.tolist() == [0, period, 2 * period, 3 * period, 4 * period, 5 * period,
+                               6 * period, times[-1]]
+    # across a chunk boundary: the gap between the last emitted row and the chunk
+    later = fill_gaps(np.array([10 * period], dtype=np.int64), 7 * period, float(period))
+    assert later.tolist() == [8 * period, 9 * period, 10 * period]
+    # no period yet, or no gap: unchanged
+    assert fill_gaps(times, None, None) is times
+    assert fill_gaps(times[:3], None, float(period)).tolist() == times[:3].tolist()

@@ -142,7 +142,7 @@ def test_g1_stock_converts_without_a_map_in_every_format(stock_logs, tmp_path):
         [np.cos(0.2 * t), 0 * t, 0 * t, np.sin(0.2 * t)], 1), atol=1e-6)  # w x y z
     streams = ds.meta["streams"]
     assert streams["joints"]["decoder"] == streams["imu"]["decoder"] == "layout"
-    assert streams["joints"]["stamp_source"] == "log_time"
+    assert streams["joints"]["stamp_source"] == "tick (fitted counter)"  # the config's time
     for fmt in ("sqlite3", "bag"):
         other = datasets[fmt].signals
         assert list(other.columns) == list(ds.signals.columns)
@@ -295,7 +295,12 @@ def test_tick_stamps_remove_the_receive_jitter(tmp_path):
     assert abs(steps.mean() / PERIOD_NS - 1) < 5e-4  # the fitted period, from 300 messages
     assert np.diff(T0 + np.arange(N) * PERIOD_NS + jitter).std() > 3e5  # what it was [ns]
     assert result.meta["streams"]["joints"]["stamp_source"] == "tick (fitted counter)"
-    received = convert_log(log, "g1-stock", tmp_path / "ds2").meta
+    configs = Path(__file__).parents[2] / "virtualskin/models/configs"
+    text = (configs / "g1-stock.toml").read_text()
+    receive = tmp_path / "g1-receive.toml"  # the config's time = "receive": the log's time
+    receive.write_text(text.replace('time = "tick"', 'time = "receive"').replace(
+        'name = "g1-stock"', 'name = "g1-receive"', 1))
+    received = convert_log(log, str(receive), tmp_path / "ds2").meta
     assert received["streams"]["joints"]["stamp_source"] == "log_time"
 
 

@@ -49,7 +49,7 @@ def test_g1_stock_sensor_suite(stock):
     assert config.lowstate is not None
     assert config.lowstate.type == "unitree_hg/msg/LowState"
     assert (config.lowstate.mode_pr, config.lowstate.mode_machine) == (0, 5)
-    assert config.lowstate.rate_hz == 500.0 and config.lowstate.time == "receive"
+    assert config.lowstate.rate_hz == 500.0 and config.lowstate.time == "tick"
     # The motor order of LowState is G1JointIndex, which is also the URDF's joint order.
     assert list(config.lowstate.motors) == [f"{n}_joint" for n in G1_JOINT_INDEX]
     assert config.lowstate.motors == stock.joint_names
@@ -102,7 +102,7 @@ def _write(tmp_path: Path, old: str, new: str) -> Path:
     ("mode_machine = 5", "mode_machine = 300", r"mode_machine must be in \[0, 255\], got 300"),
     ("mode_machine = 5", "mode_machine = true", r"mode_machine must be an integer, got True"),
     ("rate_hz = 500.0", "rate_hz = 0.0", r"rate_hz must be > 0 Hz, got 0\.0"),
-    ('time = "receive"', 'time = "ticks"', r"time is 'ticks' \(did you mean tick\?\)"),
+    ('time = "tick"', 'time = "ticks"', r"time is 'ticks' \(did you mean tick\?\)"),
     ('topic = "/lowstate"', 'topc = "/lowstate"', r"unknown field 'topc' \(did you mean topic"),
     ('mode_machine = 5\n', '', r"missing field 'mode_machine'"),
     ('    "waist_yaw_joint",', '    "left_knee_joint",',

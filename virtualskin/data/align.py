@@ -27,6 +27,11 @@ IntArray = NDArray[np.int64]
 FloatArray = NDArray[np.float64]
 MAX_GAPS_KEPT = 100
 """Gaps a stream lists individually (``StreamStats.gaps``); later ones are only counted."""
+GAP_FACTOR = 1.5
+"""A step longer than this many median periods is a gap."""
+FILL_MAX_PERIODS = 50
+"""The reference clock is filled across gaps of at most this many periods (``fill_gaps``);
+longer ones stay gaps of the clock (the estimator asks for the log to be split there)."""
 CHUNK_ROWS = 2048
 """Rows of the clock resampled and written at a time (one Parquet row group at most)."""
 MAX_RATE_FACTOR = 10.0
@@ -294,7 +299,7 @@ class StreamBuffer:
         period = stats.period_ns
         if not period or period <= 0:
             return
-        big = np.flatnonzero(dts > 1.5 * period)
+        big = np.flatnonzero(dts > GAP_FACTOR * period)
         for i in big:
             missing = max(1, round(float(dts[i]) / period) - 1)
             stats.gap_count += 1
@@ -319,6 +324,37 @@ class StreamBuffer:
 
 
 # --------------------------------------------------------------------------- the aligner
+def fill_gaps(times: IntArray, previous_ns: int | None, period_ns: float | None) -> IntArray:
+    """The reference clock ``times`` [ns] with rows added inside its gaps.
+
+    A step longer than ``GAP_FACTOR`` × the median ``period_ns`` (the gap rule of
+    ``StreamStats``) and at most ``FILL_MAX_PERIODS`` periods gets ``round(step / period) − 1`` evenly spaced rows, so that the clock
+    stays uniform where the reference dropped messages: the estimator's filters need uniform
+    samples, and every stream is interpolated onto the added rows as onto any other (the
+    gaps stay listed in ``meta.json``). ``previous_ns``: the last row already emitted.
+    """
+    if period_ns is None or not period_ns > 0 or len(times) == 0:
+        return times
+    joined = times if previous_ns is None else np.concatenate([[previous_ns], times])
+    steps = np.diff(joined)
+    big = np.flatnonzero((steps > GAP_FACTOR * period_ns)
+                         & (steps <= FILL_MAX_PERIODS * period_ns))
+    if big.size == 0:
+        return times
+    pieces = []
+    last = 0
+    for i in big.tolist():
+        pieces.append(joined[last: i + 1])
+        count = max(1, round(float(steps[i]) / period_ns)) - 1
+        if count > 0:
+            fraction = np.arange(1, count + 1, dtype=np.float64) / (count + 1)
+            pieces.append(joined[i] + np.round(fraction * float(steps[i])).astype(np.int64))
+        last = i + 1
+    pieces.append(joined[last:])
+    filled = np.concatenate(pieces).astype(np.int64)
+    return filled if previous_ns is None else filled[1:]
+
+
 class Aligner:
     """Emits rows on the reference clock as soon as every required stream brackets them.
 
@@ -405,11 +441,13 @@ class Aligner:
         if limit < start:
             return np.empty(0, np.int64)
         if self.reference is not None:
-            t = self.streams[self.reference].t
+            reference = self.streams[self.reference]
+            t = reference.t
             keep = (t >= start) & (t <= limit)
             if self.last_row_ns is not None:
                 keep &= t > self.last_row_ns
-            return t[keep][: self.chunk_rows]
+            return fill_gaps(t[keep][: self.chunk_rows], self.last_row_ns,
+                             reference.stats.period_ns)[: self.chunk_rows]
         assert self.rate_hz is not None
         if self._grid_start is None:
             self._check_rate()
