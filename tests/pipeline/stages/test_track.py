@@ -152,3 +152,45 @@ def test_bad_parameters():
         TrackParams(on_threshold_n=2.0, off_threshold_n=5.0)
     with pytest.raises(PipelineError, match="noise_floor_nm"):
         TrackParams(noise_floor_nm=0.0)
+
+
+def _standing(robot, n: int) -> np.ndarray:
+    from virtualskin.pipeline.stages.observability import observability_poses
+
+    return np.repeat(observability_poses(robot, 1), n, axis=0)
+
+
+@pytest.mark.parametrize("link, stance, flagged", [
+    ("torso_link", "left_foot+right_foot", False),  # observable without foot F/T
+    ("left_elbow_link", "left_foot+right_foot", False),
+    ("pelvis", "left_foot+right_foot", True),  # explains every leg contact: never confident
+    ("left_knee_link", "left_foot+right_foot", True),
+    # its foot lifted, the left leg is observable again, but a left-leg wrench with the right
+    # foot's can still explain a contact on the right ankle pitch link, which is not
+    ("left_knee_link", "right_foot", True),
+    ("left_elbow_link", "right_foot", False),
+    ("", "left_foot+right_foot", False),  # no link: nothing to flag
+])
+def test_events_are_flagged_by_observability(link: str, stance: str, flagged: bool) -> None:
+    import pandas as pd
+
+    from virtualskin.models.robot import RobotModel
+    from virtualskin.pipeline.stages.observability import confusable
+    from virtualskin.pipeline.stages.track import flag_observability
+
+    robot = RobotModel.load("g1-stock")
+    t = np.arange(50) / RATE
+    q = _standing(robot, len(t))
+    events = pd.DataFrame({"start": [0.01], "end": [0.08], "link": [link], "stance": [stance],
+                           "unobservable": [False], "candidates": [""]})
+    out = flag_observability(events, robot, t, q)
+    assert bool(out["unobservable"].iloc[0]) is flagged
+    candidates = out["candidates"].iloc[0].split(";") if flagged else []
+    if flagged:  # the event's link first, then links the data cannot tell from it
+        expected = {h for h in confusable(robot, stance, q[:1])[link] if h}
+        assert candidates[0] == link and set(candidates[1:]) <= expected - {link}
+        rival = "right_ankle_pitch_link" if stance == "right_foot" else "right_hip_pitch_link"
+        assert rival in candidates  # double support: the collinear hip-pitch axes
+    # the same link on the robot with foot F/T: never flagged
+    g1_events = flag_observability(events, RobotModel.load("g1"), t, q)
+    assert not g1_events["unobservable"].any()

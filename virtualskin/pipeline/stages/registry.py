@@ -117,10 +117,11 @@ STAGES: dict[str, Stage] = {stage.name: stage for stage in (
               state_terms=c.state_terms, stance=c.outputs["wrench"].stance,
               noise=c.outputs["wrench"].noise()),
           locate_stage.__name__, tag="label", key_extra=_locate_geometry_key),
-    Stage("track", "track", (SIGNALS, "wrench", "locate"), "track", track.Track,
+    Stage("track", "track", (SIGNALS, "state", "wrench", "locate"), "track", track.Track,
           lambda c, p: track.run_track(c.signals.t, c.outputs["wrench"].force_world,
                                        c.outputs["locate"], p,
-                                       _event_noise(c.robot, c.outputs["wrench"])),
+                                       _event_noise(c.robot, c.outputs["wrench"]),
+                                       c.robot, c.outputs["state"].q),
           track.__name__, tag="label"),
 )}
 """Every stage by name."""

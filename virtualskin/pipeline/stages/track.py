@@ -34,7 +34,7 @@ Evidence is per sample (white noise: twice the rate is twice the information).
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pandas as pd
@@ -42,7 +42,14 @@ import pandas as pd
 from virtualskin.data.schema import EVENTS_COLUMNS
 from virtualskin.errors import PipelineError
 from virtualskin.models.conventions import BoolArray, FloatArray, IntArray
+from virtualskin.pipeline.stages import observability
 from virtualskin.pipeline.stages.locate import LocateResult
+
+if TYPE_CHECKING:
+    from virtualskin.models.robot import RobotModel
+
+OBSERVABILITY_POSES = 3
+"""Samples of an event at which ``flag_observability`` tests what can explain its link."""
 
 
 @dataclass(frozen=True)
@@ -225,10 +232,12 @@ def _segments(flags: BoolArray) -> list[tuple[int, int]]:
 
 
 def run_track(t: FloatArray, force_world: FloatArray, located: LocateResult,
-              params: TrackParams, noise: EventNoise | None = None) -> Track:
+              params: TrackParams, noise: EventNoise | None = None,
+              robot: RobotModel | None = None, q: FloatArray | None = None) -> Track:
     """``track`` on N samples: ``t (N,)`` [s], ``force_world (N, 3)`` [N] (ungated, world),
     ``located`` the ``locate`` result of the same samples; ``noise``: the events' stance and
-    force uncertainty (None: empty stance, NaN ``force_std_n``)."""
+    force uncertainty (None: empty stance, NaN ``force_std_n``); ``robot`` and the state's
+    ``q (N, nq)``: the events' observability (``flag_observability``; None: not flagged)."""
     t = np.asarray(t, dtype=float)
     force_world = np.asarray(force_world, dtype=float)
     if force_world.shape != (len(t), 3) or len(located) != len(t):
@@ -247,7 +256,50 @@ def run_track(t: FloatArray, force_world: FloatArray, located: LocateResult,
             evidence = link_evidence(part, located.gap[start:stop], sigma_g, located.dof,
                                      params, spread)
             link[start:stop] = viterbi_links(evidence, params.switch_penalty)
-    return Track(contact, link, events_table(t, force_world, located, contact, link, noise))
+    events = events_table(t, force_world, located, contact, link, noise)
+    if robot is not None and q is not None:
+        events = flag_observability(events, robot, t, q)
+    return Track(contact, link, events)
+
+
+def flag_observability(events: pd.DataFrame, robot: RobotModel, t: FloatArray, q: FloatArray,
+                       poses: int = OBSERVABILITY_POSES) -> pd.DataFrame:
+    """``events`` with ``unobservable`` and ``candidates`` decided by ``observability``.
+
+    An event is flagged when its stance leaves a foot wrench unknown and its link, or a link
+    the data cannot tell from it (``observability.confusable`` at ``poses`` of the event's
+    own samples, ``q (N, nq)`` at times ``t (N,)`` [s]), is unobservable: a leg contact, and
+    the pelvis, which explains every leg contact. Links whose contacts the unknown foot
+    wrenches alone explain are no rivals: such a contact leaves no residual, so no event. ``candidates``: the event's link and the
+    links confusable with it, ``;``-joined; ``unobservable`` events never name a confident
+    link. Events without a link or whose stance has no unknown foot keep False / ``""``.
+    """
+    out = events.copy()
+    flags = np.zeros(len(out), dtype=bool)
+    candidates = [""] * len(out)
+    for i, event in enumerate(out.itertuples(index=False)):
+        if not event.link or not observability.unknown_contacts(
+                robot, observability.stance_contacts(robot, str(event.stance))):
+            continue
+        inside = np.flatnonzero((t >= event.start) & (t <= event.end))
+        if inside.size == 0:
+            continue
+        chosen = inside[np.linspace(0, inside.size - 1, min(poses, inside.size)).astype(int)]
+        verdict = observability.analyse(robot, str(event.stance), q[chosen], point=False)
+        if event.link not in verdict.links:
+            continue
+        confusable = verdict.confusable()
+        observable = verdict.observable()
+        # a contact the feet alone explain leaves no residual, so it makes no event: such
+        # links are no rivals (every hypothesis 'explains' them with a zero wrench)
+        rivals = [h for h in confusable[event.link] if h != observability.NO_CONTACT
+                  and observability.NO_CONTACT not in verdict.explained_by(h)]
+        if not observable[event.link] or any(not observable[h] for h in rivals):
+            flags[i] = True
+            candidates[i] = ";".join([event.link, *[h for h in rivals if h != event.link]])
+    out["unobservable"] = flags
+    out["candidates"] = pd.Series(candidates, dtype=str, index=out.index)
+    return out
 
 
 def events_table(t: FloatArray, force_world: FloatArray, located: LocateResult,
