@@ -56,6 +56,7 @@ from virtualskin.pipeline.stages.wrench import TARE_S, WrenchParams
 
 if TYPE_CHECKING:
     from virtualskin.data import Dataset
+    from virtualskin.models.joints import JointCalibration
     from virtualskin.models.robot import RobotModel
 
 VARIANTS = tuple(_VARIANT_GRAPHS)
@@ -234,7 +235,7 @@ def estimate(dataset_path: str | Path, variants: Sequence[str] = ("dynamic",), *
              params: EstimateParams | None = None, name: str | None = None,
              force: bool = False, dry_run: bool = False, robot: RobotModel | None = None,
              threads: int = dyn.RNEA_THREADS, log: Callable[[str], None] | None = _stderr,
-             **choices: Any) -> list[VariantResult]:
+             joints: JointCalibration | None = None, **choices: Any) -> list[VariantResult]:
     """Run the estimator on a dataset; what ``vskin estimate`` does.
 
     ``variants``: any of ``VARIANTS`` (repeats allowed, run once each). ``params``: every
@@ -244,7 +245,11 @@ def estimate(dataset_path: str | Path, variants: Sequence[str] = ("dynamic",), *
     what would be reused or computed, compute and write nothing. ``robot``: a
     ``RobotModel`` overriding the dataset's. ``threads``: threads of Pinocchio's parallel
     RNEA (numpy's BLAS is held to one thread meanwhile: ``dynamics.blas_threads``).
-    ``log``: receives progress lines (stage status, warnings); default stderr. Returns one
+    ``log``: receives progress lines (stage status, warnings); default stderr. ``joints``: a
+    joint calibration (``vskin identify --joints``, ``JointCalibration.load``) for the
+    dataset's robot: the measured torques are corrected by it (``JointCalibration.correct``)
+    before every stage, and the noise model takes its Coulomb amplitudes as the standstill
+    friction band, with the moving friction compensated (``with_joints``). Returns one
     ``VariantResult`` per variant.
     """
     chosen = list(dict.fromkeys(variants))
@@ -284,15 +289,33 @@ def estimate(dataset_path: str | Path, variants: Sequence[str] = ("dynamic",), *
                 stage.key_extra(robot, getattr(params, stage.params))
 
     signals = dyn.signals_from_frame(robot, dataset.signals)  # validates the columns
+    root = dataset_key(dataset, robot)
+    if joints is not None:
+        joints = joints.for_robot(robot)  # another robot's, or joints missing: ModelError
+        signals, params = with_joints(signals, params, joints)
+        root = f"{root}+joints:{joints.digest()[:16]}"
     run = _Run(robot, signals, params, StageCache(directory, force=force, dry_run=dry_run,
                                                    log=say),
-               dyn.estimator_model(robot, threads), say, dataset_key(dataset, robot))
+               dyn.estimator_model(robot, threads), say, root)
     with dyn.blas_threads():  # small products: BLAS threads only stall (dynamics.blas_threads)
         results = []
         for variant in chosen:
             results.append(_run_variant(run, variant, labels[variant], graphs[variant], directory,
                                         dry_run))
     return results
+
+
+def with_joints(signals: dyn.Signals, params: EstimateParams, joints: JointCalibration
+                ) -> tuple[dyn.Signals, EstimateParams]:
+    """The signals with the joint output torques ``joints.correct(τ_m, q̇)`` and the
+    parameters whose noise model takes the calibration's Coulomb amplitudes as the friction
+    band, the moving friction compensated (``stages.noise.NoiseParams``). ``joints`` in the
+    robot's joint order (``JointCalibration.for_robot``)."""
+    corrected = replace(signals, tau_joints=joints.correct(signals.tau_joints,
+                                                           signals.dq_joints))
+    noise = replace(params.wrench.noise, coulomb_nm=tuple(float(c) for c in joints.coulomb_nm),
+                    friction_compensated=True)
+    return corrected, replace(params, wrench=replace(params.wrench, noise=noise))
 
 
 class _Run:
