@@ -185,8 +185,11 @@ def identify_joints_command(dataset: str, window: tuple[float | None, float | No
                f"residual RMS {fit.residual_rms_before:.4g} -> {fit.residual_rms_after:.4g} N·m")
     click.echo(joints_table(fit.calibration, result.truth))
     click.echo("* identified (else the prior is kept); OCVS: offset, Coulomb, viscous, scale")
+    grouped: dict[str, list[str]] = {}
     for joint, why in fit.reasons.items():
-        click.echo(f"not identified: {joint}: " + "; ".join(f"{p} ({r})" for p, r in why.items()))
+        grouped.setdefault("; ".join(f"{p} ({r})" for p, r in why.items()), []).append(joint)
+    for reason, names in grouped.items():
+        click.echo(f"not identified: {', '.join(names)}: {reason}")
     for note in fit.notes:
         click.echo(f"note: {note}")
     fit.calibration.write(target)
