@@ -314,14 +314,17 @@ def test_simulated_hanging_short(short_hanging, stock):
 def test_simulated_calibration_full_length(tmp_path, stock):
     """Full length (34 s each) ``calibrate-hanging`` and ``calibrate`` on g1-stock: Coulomb
     within 15 % and scale within 3 % on every identified joint; viscous within 15 % on at
-    least 80 % of them (the rest: see ``test_simulated_viscous_all_joints``)."""
+    least 80 % of them (hanging: all joints; standing: the arms, the waist's rows carrying
+    the base acceleration's errors, docs/identify.md; the rest: see
+    ``test_simulated_viscous_all_joints``)."""
     for scenario in ("calibrate-hanging", "calibrate"):
         result = identify_joints_dataset(simulated(tmp_path, scenario, None))
         cal = result.fit.calibration
         missed = bars(result, list(cal.joints))
         assert not missed["coulomb"] and not missed["scale"], (scenario, missed)
-        exercised = int(cal.identifiable[:, VISCOUS].sum())
-        assert len(missed["viscous"]) <= 0.2 * exercised, (scenario, missed)
+        judged = [j for i, j in enumerate(cal.joints) if cal.identifiable[i, VISCOUS]
+                  and (scenario == "calibrate-hanging" or "waist" not in j)]
+        assert len(set(missed["viscous"]) & set(judged)) <= 0.2 * len(judged), (scenario, missed)
 
 
 @pytest.mark.slow
