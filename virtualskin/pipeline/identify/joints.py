@@ -69,8 +69,9 @@ class JointIdentifyParams:
     ``sign_velocity`` [rad/s]: of ``sign_smooth``. ``lowpass_hz`` [Hz]: the zero-phase low-pass
     of both sides (None: off). ``max_samples``: samples of the fit grid (the log is
     decimated to at most this many after filtering). ``support``: one of ``SUPPORTS``.
-    ``min_independence``:
-    a parameter whose unit-norm column keeps less than this fraction of its norm once the
+    ``stick_speed`` [rad/s]: a joint's row is left out where its filter window holds more
+    than ``STICK_SHARE`` of samples slower than this (stiction). ``min_independence``: a
+    parameter whose unit-norm column keeps less than this fraction of its norm once the
     other columns are projected out is not identifiable. ``min_speed`` [rad/s] and
     ``min_direction_fraction``: Coulomb and viscous need the joint's RMS speed above
     ``min_speed`` and, in each direction, this fraction of the samples faster than
@@ -130,10 +131,10 @@ class JointFit:
     ``independence`` (nj, 4): per parameter the fraction of its unit-norm column left once the
     others are projected out (NaN: not fitted); ``rms_speed`` (nj,) [rad/s];
     ``reasons``: why each unidentifiable parameter is (``{joint: {parameter: reason}}``);
-    ``residual_rms_before`` / ``_after``: RMS of the projected rows with the priors and the
-    fit [N·m and N mixed]; ``sigma_inflation``: the residual's integrated autocorrelation
+    ``residual_rms_before`` / ``_after``: RMS of the fitted rows with the priors and with the
+    fit [N·m]; ``sigma_inflation``: the residual's integrated autocorrelation
     time in grid samples (the white-noise covariance is multiplied by it); ``support``;
-    ``n_samples``: grid samples; ``rows_per_sample``: projected rows per sample."""
+    ``n_samples``: grid samples; ``rows_per_sample``: fitted rows per sample (``free_rows``)."""
 
     calibration: JointCalibration
     independence: FloatArray
