@@ -91,9 +91,11 @@ def test_estimate_joints_missing_joints_is_one_error(hanging, stock, tmp_path):
     assert "right_elbow_joint" in line
 
 
-@pytest.mark.xfail(strict=True, reason="lead wires estimate(joints=)")
 def test_estimate_joints_is_passed_to_the_estimator(hanging, stock, tmp_path):
+    """The calibration reaches ``estimate(joints=)``: accepted for the dataset's robot (a dry
+    run: nothing is computed or written)."""
     dataset, _ = hanging
     JointCalibration.prior(stock).write(tmp_path / "j.toml")
     result = run_cli("estimate", dataset, "--joints", tmp_path / "j.toml", "--dry-run")
     assert result.exit_code == 0, result.stderr
+    assert "dry run, nothing written" in result.output
