@@ -46,7 +46,7 @@ def test_a_joint_message_stamped_2_s_back_is_dropped_as_late(g1: RobotModel,
     late = _on("/joint_states", result.warnings)
     assert len(late) == 2  # one per rule: the late drop and the gap
     assert any("1 message stamped more than 0.5 s before the newest" in w for w in late)
-    assert result.rows == 2999  # the joint clock lost the dropped sample's row
+    assert result.rows == 3000  # the clock is filled across the hole (align.fill_gaps)
 
 
 def test_a_log_whose_stamps_all_run_backwards_keeps_the_window_and_says_so(

@@ -64,7 +64,7 @@ def test_a_robot_with_ft_sensors_gets_their_page(g1, tmp_path):
 
 
 def test_cli_report_and_estimate_on_a_stock_dataset(stock_dataset, tmp_path):
-    """`report` works; `estimate` refuses, saying why and pointing to the report."""
+    """`report` works; `estimate --variant momentum` refuses, saying why."""
     from virtualskin.cli import main
     from virtualskin.pipeline.estimate import estimate
 
@@ -79,11 +79,9 @@ def test_cli_report_and_estimate_on_a_stock_dataset(stock_dataset, tmp_path):
                                "--robot", config])
     assert bad.exit_code == 1 and bad.output.count("error:") == 1
     assert "has no estimates-<variant>.parquet" in bad.output
-    with pytest.raises(PipelineError) as refused:
-        estimate(dataset, ("dynamic",), robot=robot, log=None)
-    message = str(refused.value)
-    assert "has no force/torque sensors" in message and "foot wrenches are not measured" in message
-    assert "vskin report" in message
+    with pytest.raises(PipelineError) as refused:  # the fixture's robot has no stance rule
+        estimate(dataset, ("momentum",), robot=robot, log=None)
+    assert "variant 'momentum' needs an F/T sensor at every foot" in str(refused.value)
     with pytest.raises(ReportError, match="variant 'static' cannot be shown"):
         load_report_inputs(dataset, ["static"])
 
@@ -113,7 +111,7 @@ def test_envelope_keeps_spikes_and_euler_angles_are_zyx():
 @pytest.mark.parametrize("scenario", ["stand", "push"])
 def test_a_simulated_stock_g1_log_is_shown(scenario, tmp_path):
     """Issue 14's check: a stock G1 log (LowState, no F/T, no odometry) of a quiet stand and
-    of a push, simulated, converted and shown in `vskin report`; `estimate` says why not."""
+    of a push, simulated, converted and shown in `vskin report`, then estimated."""
     from virtualskin.cli import main
 
     runner = CliRunner()
@@ -131,7 +129,9 @@ def test_a_simulated_stock_g1_log_is_shown(scenario, tmp_path):
                     "no F/T, no odometry, truth", "/lowstate", "unitree_hg/msg/LowState",
                     "Joint torques", "left_hip_pitch ... left_ankle_roll", "IMU"):
         assert heading in text, heading
-    refused = runner.invoke(main, ["estimate", str(dataset)])
-    assert refused.exit_code == 1 and refused.output.count("error:") == 1
-    assert "no force/torque sensors" in refused.output and "vskin report" in refused.output
-    assert not list(dataset.glob("estimates-*"))
+    estimated = runner.invoke(main, ["estimate", str(dataset)])  # the feet fitted as unknowns
+    assert estimated.exit_code == 0, estimated.output
+    assert (dataset / "estimates-dynamic.parquet").is_file()
+    again = runner.invoke(main, ["report", str(dataset), "-o", str(out)])  # its own PDF
+    assert again.exit_code == 0, again.output
+    assert "observability" in again.output  # the body page of what the skin can tell apart

@@ -457,11 +457,11 @@ def signals_only_lines(inputs: ReportInputs, robot: RobotModel) -> list[str]:
     n_ft = len({c.split(".")[1] for c in columns if c.startswith("ft.")})
     lines = [f"{inputs.dataset.name} has no estimates-<variant>.parquet: the pages below show "
              "the recorded streams."]
+    lines += [f"`vskin estimate {inputs.dataset}` computes them."]
     if not robot.config.ft_sensors:
-        lines += [f"robot {robot.name} has no force/torque sensors: its foot wrenches are not "
-                  "measured, so `vskin estimate` cannot run on it yet."]
-    else:
-        lines += [f"`vskin estimate {inputs.dataset}` computes them."]
+        lines += [f"robot {robot.name} has no force/torque sensors: its stance feet's wrenches "
+                  "are fitted with each contact (docs/without-ft.md), and `vskin robot show "
+                  f"{robot.name} --observability` says which links it can tell apart."]
     lines += [f"streams: {len(robot.joint_names)} joints (q, dq, tau), IMU"
               + (f", {n_ft} F/T sensor(s)" if n_ft else ", no F/T")
               + (", odometry" if "base.px" in columns else ", no odometry")
