@@ -84,7 +84,8 @@ def test_score_episodes_known_answers():
     assert a1.force_rel_err == pytest.approx(0.1)
     assert a1.force_std_n == pytest.approx(1.5) and a1.within_2sigma is True
     assert a1.stance == "left_foot+right_foot" and a1.magnitude == pytest.approx(20.0)
-    assert not b.correct and b.unobservable and b.candidates == "B;C"
+    assert not b.correct and b.unobservable and b.candidates == "B;C" and b.among_candidates
+    assert not a1.among_candidates
     assert b.wrong_confident == 0
     assert b.force_rel_err == pytest.approx(0.5)  # |(0, 0, 5)| / 10
     assert b.within_2sigma is False  # 5 N > 2 × 1 N
@@ -136,6 +137,7 @@ def test_summarize_known_answers():
     assert s.within_2sigma == pytest.approx(3 / 4) and s.sigma_events == 4
     assert s.wrong_confident == 1 and s.unobservable == 1 and s.false_events == 3
     assert s.force_std_median_n is None
+    assert s.among_candidates == 0  # the unobservable one has no candidates
     sigmas = [replace(x, force_std_n=v) for x, v in zip(scores, (1.0, 4.0, 2.0, None, None),
                                                          strict=True)]
     assert w.summarize(sigmas).force_std_median_n == pytest.approx(2.0)

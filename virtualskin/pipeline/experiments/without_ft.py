@@ -339,6 +339,11 @@ class EpisodeScore:
         """Its event names the truth link and is not flagged unobservable."""
         return self.event_link == self.link and not self.unobservable
 
+    @property
+    def among_candidates(self) -> bool:
+        """Its event is flagged unobservable and its candidates include the truth link."""
+        return self.unobservable and self.link in self.candidates.split(";")
+
 
 def _column(events: pd.DataFrame, name: str, default: Any) -> np.ndarray:
     if name in events.columns:
@@ -402,7 +407,7 @@ class GroupSummary:
     share; ``force_rel_err_median`` (no event: error 1); ``within_2sigma`` share of events
     with a ``force_std_n`` (``sigma_events`` of them; None: none); ``wrong_confident`` events;
     ``unobservable`` and ``absent`` episodes; ``false_events`` of the group's logs;
-    ``force_std_median_n``."""
+    ``force_std_median_n``; ``among_candidates`` (unobservable, the truth a candidate)."""
 
     robot: str
     level: float | None
@@ -419,6 +424,8 @@ class GroupSummary:
     false_events: int = 0
     force_std_median_n: float | None = None
     """[N] median ``force_std_n`` of the episodes' events (None: none carries one)."""
+    among_candidates: int = 0
+    """Episodes whose event is unobservable with the truth link among its candidates."""
 
 
 def summarize(scores: Sequence[EpisodeScore], robot: str = "", level: float | None = None,
@@ -439,7 +446,8 @@ def summarize(scores: Sequence[EpisodeScore], robot: str = "", level: float | No
         unobservable=sum(s.events > 0 and s.unobservable for s in scores),
         absent=sum(s.events == 0 for s in scores),
         false_events=false_events,
-        force_std_median_n=float(np.median(sigmas)) if sigmas else None)
+        force_std_median_n=float(np.median(sigmas)) if sigmas else None,
+        among_candidates=sum(s.among_candidates for s in scores))
 
 
 # =========================================================================== results
@@ -849,15 +857,16 @@ def format_without_ft(result: WithoutFtCampaign, bars: WithoutFtBars | None = No
              f"{result.seconds:.0f} s",
              "",
              "| robot | leg friction | group | episodes | correct link | median force error "
-             "| within 2σ | median force_std_n | confident wrong | unobservable | absent "
-             "| false events |",
+             "| within 2σ | median force_std_n | confident wrong | unobservable (truth a "
+             "candidate) | absent | false events |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for s in result.summaries():
         lines.append(f"| {s.robot} | {_fmt(s.level)} | {s.group} | {s.episodes} | "
                      f"{_pct(s.correct)} | {_pct(s.force_rel_err_median)} | "
                      f"{_pct(s.within_2sigma)} ({s.sigma_events}) | "
                      f"{_fmt(s.force_std_median_n)} N | "
-                     f"{s.wrong_confident} | {s.unobservable} | {s.absent} | "
+                     f"{s.wrong_confident} | {s.unobservable} ({s.among_candidates}) | "
+                     f"{s.absent} | "
                      f"{s.false_events} |")
     target = result.target_name
     reference = result.reference_name if c.reference else ""
