@@ -137,3 +137,28 @@ def test_creep_of_the_soft_dry_friction(stock: RobotModel) -> None:
     assert worst["tuned"] < 2e-3
     assert np.all(np.sign(tuned) == 1.0)  # it creeps along the load
 
+
+
+def test_torque_constant_errors_belong_to_the_robot_not_the_run(stock: RobotModel,
+                                                                tmp_path: Path) -> None:
+    """Two runs of one simulated robot (same --mismatch-seed, other --seed) share their drives'
+    torque constants, as a calibration log and a push log of one robot must; another
+    --mismatch-seed is another robot."""
+    from virtualskin.data import convert_log
+    from virtualskin.data.sim.scenarios import load_scenario
+
+    def scales(seed: int, mismatch_seed: int) -> np.ndarray:
+        path = tmp_path / f"r{seed}-{mismatch_seed}.mcap"
+        simulate(stock, load_scenario("stand"), path,
+                 SimulationOptions(duration=0.3, seed=seed, mismatch_seed=mismatch_seed))
+        meta = convert_log(path, stock, tmp_path / f"d{seed}-{mismatch_seed}").meta
+        joints = meta["truth_joints"]["joints"]
+        return np.array([joints[name]["scale"] for name in stock.joint_names])
+
+    one, same_robot, other_robot = scales(1, 7), scales(2, 7), scales(1, 8)
+    np.testing.assert_array_equal(one, same_robot)
+    assert np.max(np.abs(one - other_robot)) > 0.01  # σ 5 %: another robot's drives
+    a = MotorModel(29, 0.05, 0.1, seed=1, error_seed=7)
+    b = MotorModel(29, 0.05, 0.1, seed=2, error_seed=7)
+    np.testing.assert_array_equal(a.constant_error, b.constant_error)
+    assert not np.array_equal(a.tau_est(np.ones(29)), b.tau_est(np.ones(29)))  # noise per run

@@ -26,6 +26,9 @@ if TYPE_CHECKING:
 
 ERROR_CLIP_SIGMAS = 3.0
 """Torque-constant errors are drawn from a normal distribution clipped at this many σ."""
+TORQUE_CONSTANT_STREAM = 0x4B74
+"""Second seed word of the torque-constant draw (``MotorModel(error_seed=)``): a stream of
+its own beside the mass mismatch's draws from the same ``--mismatch-seed``."""
 CREEP_AVERAGE_S = 0.2
 """[s] The creep velocity is the mean joint velocity over the last this many seconds."""
 
@@ -66,13 +69,18 @@ class MotorModel:
     ``n_joints``: number of drives; ``torque_constant_error``: relative 1σ of each drive's
     torque constant (the config's ``[joint_torque] torque_constant_error``; 0: exact);
     ``noise``: white current-sensing noise per sample, expressed at the joint [N·m] (0:
-    none); ``seed``: seeds the generator (``numpy.random.default_rng``).
+    none); ``seed``: seeds the noise generator (``numpy.random.default_rng``);
+    ``error_seed``: seeds the torque-constant errors, a property of the simulated robot's
+    drives, not of a run (``simulate`` passes ``--mismatch-seed``, so that a calibration log
+    and a push log of one robot share them); None: drawn from ``seed`` too.
     """
 
-    def __init__(self, n_joints: int, torque_constant_error: float, noise: float, seed: int
-                 ) -> None:
+    def __init__(self, n_joints: int, torque_constant_error: float, noise: float, seed: int,
+                 error_seed: int | None = None) -> None:
         self.rng = np.random.default_rng(seed)
-        draw = np.clip(self.rng.standard_normal(n_joints), -ERROR_CLIP_SIGMAS,
+        errors = self.rng if error_seed is None else np.random.default_rng(
+            [error_seed, TORQUE_CONSTANT_STREAM])
+        draw = np.clip(errors.standard_normal(n_joints), -ERROR_CLIP_SIGMAS,
                        ERROR_CLIP_SIGMAS)
         self.constant_error: FloatArray = torque_constant_error * draw
         """Relative error ``ε`` ``(n_joints,)`` of each drive's torque constant."""

@@ -324,7 +324,8 @@ def simulate(robot: RobotModel, scenario: Scenario, output: str | Path,
         tick0 = int(transport.rng.integers(*TICK_START_MS))
         lowstate = LowStatePublisher(
             robot.config.lowstate, robot.joint_names, sensors,
-            MotorModel(len(robot.joint_names), error, spec.motor_torque, motor_seed),
+            MotorModel(len(robot.joint_names), error, spec.motor_torque, motor_seed,
+                       error_seed=options.mismatch_seed),
             transport, tick0)
     joint_index = {name: i for i, name in enumerate(robot.joint_names)}
     joints_json = json.dumps(joints_truth(robot, world, lowstate, sensors, scenario.hanging,
