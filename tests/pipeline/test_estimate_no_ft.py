@@ -114,3 +114,38 @@ def test_no_force_sensor_and_no_stance_cannot_be_estimated(tmp_path: Path) -> No
     with pytest.raises(PipelineError, match="no foot is ever in stance"):
         estimate(dataset, ("dynamic",), log=None)
     assert not list(dataset.glob("estimates-*"))
+
+
+def test_a_joint_calibration_corrects_the_torques_and_sets_the_band() -> None:
+    """``with_joints``: the measured torques become ``scale τ − offset − C sign − b q̇``; the
+    noise band takes |C| (an identified Coulomb of −0.001 N·m on a frictionless joint is no
+    error) with the moving friction compensated."""
+    import numpy as np
+
+    from virtualskin.models.joints import JointCalibration
+    from virtualskin.models.robot import RobotModel
+    from virtualskin.pipeline import dynamics as dyn
+    from virtualskin.pipeline.estimate import EstimateParams, with_joints
+
+    robot = RobotModel.load("g1-stock")
+    prior = JointCalibration.prior(robot)
+    values = prior.values.copy()
+    values[:, 0] = 0.1  # offset
+    values[3, 1] = -0.001  # a Coulomb a hair below zero
+    values[:, 3] = 0.95  # scale
+    joints = JointCalibration(prior.robot, prior.joints, values, prior.std,
+                              prior.identifiable, prior.sign_velocity, prior.meta)
+    n, nj = 5, len(robot.joint_names)
+    rng = np.random.default_rng(0)
+    tau, dq = rng.normal(size=(n, nj)), rng.normal(size=(n, nj))
+    signals = dyn.Signals(t=np.arange(n) * 0.002, q_joints=np.zeros((n, nj)), dq_joints=dq,
+                          tau_joints=tau, ft=np.zeros((n, 0, 6)), imu_acc=np.zeros((n, 3)),
+                          imu_gyro=np.zeros((n, 3)), imu_quat_wxyz=np.tile([1.0, 0, 0, 0], (n, 1)),
+                          base=None)
+    corrected, params = with_joints(signals, EstimateParams(), joints)
+    expected = (0.95 * tau - 0.1 - values[:, 1] * np.tanh(dq / joints.sign_velocity)
+                - values[:, 2] * dq)
+    np.testing.assert_allclose(corrected.tau_joints, expected, rtol=0, atol=1e-12)
+    assert params.wrench.noise.friction_compensated
+    assert params.wrench.noise.coulomb_nm[3] == 0.001
+    np.testing.assert_allclose(params.wrench.noise.coulomb_nm, np.abs(values[:, 1]))

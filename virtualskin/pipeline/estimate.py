@@ -313,7 +313,10 @@ def with_joints(signals: dyn.Signals, params: EstimateParams, joints: JointCalib
     robot's joint order (``JointCalibration.for_robot``)."""
     corrected = replace(signals, tau_joints=joints.correct(signals.tau_joints,
                                                            signals.dq_joints))
-    noise = replace(params.wrench.noise, coulomb_nm=tuple(float(c) for c in joints.coulomb_nm),
+    # an identified Coulomb may come out a hair below zero on a joint without friction: the
+    # band is an amplitude, |C| ≥ 0 (the correction keeps the signed estimate)
+    noise = replace(params.wrench.noise,
+                    coulomb_nm=tuple(abs(float(c)) for c in joints.coulomb_nm),
                     friction_compensated=True)
     return corrected, replace(params, wrench=replace(params.wrench, noise=noise))
 
