@@ -238,26 +238,19 @@ def test_config_refuses_bad_values():
         w.WithoutFtConfig(magnitude=(25.0, 15.0))
 
 
-def test_g1_stock_campaign_says_what_is_missing(tmp_path):
-    """Until every step exists the campaign stops before simulating, naming each missing
-    piece; with F/T and no sweep nothing is missing."""
+def test_every_step_of_the_campaign_exists():
+    """The campaign checks before simulating that every step it needs exists (the
+    estimator without F/T, the calibration scenarios and identification, the friction
+    options): on both robots nothing is missing."""
     g1 = RobotModel.load("g1")
     assert w.missing_requirements(g1, w.WithoutFtConfig(robot="g1", leg_friction_scales=())
                                   ) == []
-    config = w.WithoutFtConfig(episodes=1, per_log=1)
-    missing = w.missing_requirements(RobotModel.load("g1-stock"), config)
-    if not missing:
-        pytest.skip("g1-stock has every step the campaign needs")
-    with pytest.raises(PipelineError, match="cannot run yet: missing") as info:
-        w.run_without_ft_campaign(config, tmp_path)
-    for what in missing:
-        assert what in str(info.value)
-    assert not any(tmp_path.iterdir())
+    assert w.missing_requirements(RobotModel.load("g1-stock"), w.WithoutFtConfig()) == []
 
 
 def test_merge_calibrations_weighs_by_inverse_variance():
-    joints_module = pytest.importorskip("virtualskin.models.joints")
-    JointCalibration = joints_module.JointCalibration
+    from virtualskin.models.joints import JointCalibration
+
     names = ("a_joint", "b_joint")
     ident_1 = np.array([[True, True, False, False], [False, False, False, False]])
     ident_2 = np.array([[True, False, False, False], [False, True, True, False]])
@@ -285,9 +278,6 @@ def test_calibration_step_on_g1_stock(tmp_path):
     over identified joints) against each log's own truth."""
     stock = RobotModel.load("g1-stock")
     config = w.WithoutFtConfig(calibration_duration=8.0, leg_friction_scales=())
-    missing = [m for m in w.missing_requirements(stock, config) if "estimate" not in m]
-    if missing:
-        pytest.skip("missing " + "; ".join(missing))
     from virtualskin.models.joints import JointCalibration
 
     planted = tmp_path / "planted" / "joints.toml"  # not a calibration: never replaced
@@ -362,9 +352,6 @@ def test_short_campaign_on_g1_scores_real_events(g1, tmp_path):
 # --------------------------------------------------------------------------- the bars
 @pytest.mark.slow
 def test_without_ft_campaign_meets_the_bars(tmp_path_factory):
-    missing = w.missing_requirements(RobotModel.load("g1-stock"), w.WithoutFtConfig())
-    if missing:
-        pytest.skip("g1-stock estimation is not complete: missing " + "; ".join(missing))
     config = w.WithoutFtConfig(episodes=EPISODES)
     campaign = w.run_without_ft_campaign(config, tmp_path_factory.mktemp("without-ft"),
                                          log=print)

@@ -114,7 +114,8 @@ class WithoutFtConfig:
     ``calibrate``: calibrate the target's joints first (``calibration_duration`` [s] per
     scenario, None: the scenario's); ``leg_friction_scales``: the levels swept for
     ``sweep_group`` on the target (1 is the nominal level every group runs at; empty: no
-    sweep).
+    sweep); ``friction_scale``: every joint's simulated friction × this, in every log (0:
+    frictionless drives, what the friction costs).
     """
 
     name: str = "without-ft"
@@ -137,6 +138,7 @@ class WithoutFtConfig:
     calibration_duration: float | None = None
     leg_friction_scales: tuple[float, ...] = (0.0, 0.5, 1.0, 2.0)
     sweep_group: str = "trunk"
+    friction_scale: float = 1.0
 
     def __post_init__(self) -> None:
         if self.episodes < 1 or self.per_log < 1:
@@ -150,6 +152,8 @@ class WithoutFtConfig:
         if self.leg_friction_scales and self.sweep_group not in names:
             raise PipelineError(f"sweep_group '{self.sweep_group}' is not a group; groups: "
                                 + ", ".join(names))
+        if not (math.isfinite(self.friction_scale) and self.friction_scale >= 0.0):
+            raise PipelineError(f"friction_scale {self.friction_scale} must be finite and ≥ 0")
         bad = [s for s in self.leg_friction_scales if not (math.isfinite(s) and s >= 0.0)]
         if bad:
             raise PipelineError(f"leg friction scales must be finite and ≥ 0, got {bad}")
@@ -546,6 +550,8 @@ def _options(config: WithoutFtConfig, seed: int, level: float | None) -> Any:
     friction: dict[str, Any] = {}
     if level is not None and (level != 1.0 or _has_option(LEG_FRICTION_OPTION)):
         friction[LEG_FRICTION_OPTION] = level
+    if config.friction_scale != 1.0:
+        friction["friction_scale"] = config.friction_scale
     return SimulationOptions(rate=config.rate, noise=config.noise, mismatch=config.mismatch,
                              mismatch_seed=config.seed, seed=seed, overwrite=True, **friction)
 
