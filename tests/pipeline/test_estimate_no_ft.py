@@ -146,6 +146,19 @@ def test_a_joint_calibration_corrects_the_torques_and_sets_the_band() -> None:
     expected = (0.95 * tau - 0.1 - values[:, 1] * np.tanh(dq / joints.sign_velocity)
                 - values[:, 2] * dq)
     np.testing.assert_allclose(corrected.tau_joints, expected, rtol=0, atol=1e-12)
-    assert params.wrench.noise.friction_compensated
+    assert params.wrench.noise.friction_compensated == tuple(
+        bool(c) for c in prior.identifiable[:, 1] & prior.identifiable[:, 2])
+    identified = prior.identifiable.copy()
+    identified[:, 1:3] = True
+    identified[0, 2] = False  # the first joint's viscous friction not identified
+    partly = JointCalibration(prior.robot, prior.joints, values, prior.std, identified,
+                              prior.sign_velocity, prior.meta)
+    _, params = with_joints(signals, EstimateParams(), partly)
+    assert params.wrench.noise.friction_compensated == (False,) + (True,) * (nj - 1)
+    from virtualskin.pipeline.stages.noise import friction_band
+
+    moving = np.full((1, nj), 1.0)  # every joint sliding at 1 rad/s
+    band = friction_band(moving, np.ones(nj), np.full(nj, 0.5), params.wrench.noise)
+    np.testing.assert_allclose(band[0], [1.5] + [0.0] * (nj - 1))  # C + b|q̇| where unknown
     assert params.wrench.noise.coulomb_nm[3] == 0.001
     np.testing.assert_allclose(params.wrench.noise.coulomb_nm, np.abs(values[:, 1]))

@@ -33,6 +33,7 @@ from virtualskin.data import schema
 from virtualskin.data.dataset import CHECKSUMS, robot_entry, table_checksums
 from virtualskin.errors import PipelineError
 from virtualskin.files import atomic_write, atomic_write_text
+from virtualskin.models.joints import PARAMETERS
 from virtualskin.pipeline import dynamics as dyn
 from virtualskin.pipeline.cache import StageCache, StageRun, code_version, file_sha256, stage_key
 from virtualskin.pipeline.stages.accel import AccelParams
@@ -249,7 +250,8 @@ def estimate(dataset_path: str | Path, variants: Sequence[str] = ("dynamic",), *
     joint calibration (``vskin identify --joints``, ``JointCalibration.load``) for the
     dataset's robot: the measured torques are corrected by it (``JointCalibration.correct``)
     before every stage, and the noise model takes its Coulomb amplitudes as the standstill
-    friction band, with the moving friction compensated (``with_joints``). Returns one
+    friction band, with the moving friction compensated where it identified it
+    (``with_joints``). Returns one
     ``VariantResult`` per variant.
     """
     chosen = list(dict.fromkeys(variants))
@@ -309,15 +311,20 @@ def with_joints(signals: dyn.Signals, params: EstimateParams, joints: JointCalib
                 ) -> tuple[dyn.Signals, EstimateParams]:
     """The signals with the joint output torques ``joints.correct(τ_m, q̇)`` and the
     parameters whose noise model takes the calibration's Coulomb amplitudes as the friction
-    band, the moving friction compensated (``stages.noise.NoiseParams``). ``joints`` in the
+    band, the moving friction compensated on the joints whose Coulomb and viscous friction
+    it identified (``stages.noise.NoiseParams``). ``joints`` in the
     robot's joint order (``JointCalibration.for_robot``)."""
     corrected = replace(signals, tau_joints=joints.correct(signals.tau_joints,
                                                            signals.dq_joints))
     # an identified Coulomb may come out a hair below zero on a joint without friction: the
     # band is an amplitude, |C| ≥ 0 (the correction keeps the signed estimate)
+    # moving friction is compensated only where the calibration identified it; elsewhere
+    # (e.g. the legs of a standing calibration, kept at their priors) it stays in the band
+    identified = (joints.identifiable[:, PARAMETERS.index("coulomb")]
+                  & joints.identifiable[:, PARAMETERS.index("viscous")])
     noise = replace(params.wrench.noise,
                     coulomb_nm=tuple(abs(float(c)) for c in joints.coulomb_nm),
-                    friction_compensated=True)
+                    friction_compensated=tuple(bool(c) for c in identified))
     return corrected, replace(params, wrench=replace(params.wrench, noise=noise))
 
 

@@ -50,15 +50,16 @@ class NoiseParams:
     ``coulomb_nm``: per joint Coulomb friction amplitude [N·m] in the robot's joint order, or
     None: the robot config's ``[joint_torque]`` priors when ``source = "motor_current"``,
     zeros for torque sensors. ``friction_compensated``: a joint calibration has removed the
-    moving friction (``estimate --joints``). ``standstill_rad_s``: a joint slower than this
-    is at standstill [rad/s]. ``weight_floor``: a row's white noise is taken as at least
-    this share of the median torque row's. ``band_fraction``: the band's 1σ as a share of
+    moving friction (``estimate --joints``): one flag for every joint, or one per joint
+    (the joints whose Coulomb and viscous friction it identified). ``standstill_rad_s``: a
+    joint slower than this is at standstill [rad/s]. ``weight_floor``: a row's white noise
+    is taken as at least this share of the median torque row's. ``band_fraction``: the band's 1σ as a share of
     its bound (``C``, or ``C + b|q̇|``): 1 (default) because dry friction, once a joint has
     moved, rests at or near its bound; ``1/√3`` would be a uniform within the bound.
     """
 
     coulomb_nm: tuple[float, ...] | None = None
-    friction_compensated: bool = False
+    friction_compensated: bool | tuple[bool, ...] = False
     standstill_rad_s: float = 0.02
     weight_floor: float = 0.1
     band_fraction: float = 1.0
@@ -70,9 +71,15 @@ class NoiseParams:
                 raise PipelineError(f"coulomb_nm must be finite numbers >= 0 N·m, got "
                                     f"{self.coulomb_nm}")
             object.__setattr__(self, "coulomb_nm", values)
-        if not isinstance(self.friction_compensated, bool):
-            raise PipelineError(f"friction_compensated = {self.friction_compensated!r} must be "
-                                "true or false")
+        compensated = self.friction_compensated
+        if isinstance(compensated, list | tuple):
+            if not all(isinstance(c, bool | np.bool_) for c in compensated):
+                raise PipelineError(f"friction_compensated = {compensated!r} must be true or "
+                                    "false, or one of them per joint")
+            object.__setattr__(self, "friction_compensated", tuple(bool(c) for c in compensated))
+        elif not isinstance(compensated, bool):
+            raise PipelineError(f"friction_compensated = {compensated!r} must be true or false, "
+                                "or one of them per joint")
         if not (np.isfinite(self.standstill_rad_s) and self.standstill_rad_s >= 0.0):
             raise PipelineError(f"standstill_rad_s must be >= 0, got {self.standstill_rad_s}")
         if not (np.isfinite(self.band_fraction) and self.band_fraction >= 0.0):
@@ -221,7 +228,9 @@ def friction_band(dq_joints: FloatArray, coulomb: FloatArray, viscous: FloatArra
     """
     speed = np.abs(np.asarray(dq_joints, dtype=float))
     still = speed < params.standstill_rad_s
-    moving = 0.0 if params.friction_compensated else coulomb[None, :] + viscous[None, :] * speed
+    compensated = np.broadcast_to(np.asarray(params.friction_compensated, dtype=bool),
+                                  coulomb.shape)
+    moving = np.where(compensated[None, :], 0.0, coulomb[None, :] + viscous[None, :] * speed)
     return np.asarray(np.where(still, coulomb[None, :], moving) * params.band_fraction)
 
 
