@@ -208,6 +208,9 @@ def test_fill_gaps_adds_evenly_spaced_rows_inside_gaps_only() -> None:
     # across a chunk boundary: the gap between the last emitted row and the chunk
     later = fill_gaps(np.array([10 * period], dtype=np.int64), 7 * period, float(period))
     assert later.tolist() == [8 * period, 9 * period, 10 * period]
+    # jitter is not a drop: a 1.6- or 2.5-period step is left alone
+    jitter = np.array([0, 1.6 * period, 4.1 * period], dtype=np.int64)
+    assert fill_gaps(jitter, None, float(period)).tolist() == jitter.tolist()
     # no period yet, or no gap: unchanged
     assert fill_gaps(times, None, None) is times
     assert fill_gaps(times[:3], None, float(period)).tolist() == times[:3].tolist()

@@ -47,6 +47,7 @@ def test_a_joint_message_stamped_2_s_back_is_dropped_as_late(g1: RobotModel,
     assert len(late) == 2  # one per rule: the late drop and the gap
     assert any("1 message stamped more than 0.5 s before the newest" in w for w in late)
     assert result.rows == 3000  # the clock is filled across the hole (align.fill_gaps)
+    assert result.meta["clock"]["filled_rows"] == 1
 
 
 def test_a_log_whose_stamps_all_run_backwards_keeps_the_window_and_says_so(

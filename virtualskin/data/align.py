@@ -29,9 +29,11 @@ MAX_GAPS_KEPT = 100
 """Gaps a stream lists individually (``StreamStats.gaps``); later ones are only counted."""
 GAP_FACTOR = 1.5
 """A step longer than this many median periods is a gap."""
-FILL_MAX_PERIODS = 50
+FILL_MAX_PERIODS = 20
 """The reference clock is filled across gaps of at most this many periods (``fill_gaps``);
 longer ones stay gaps of the clock (the estimator asks for the log to be split there)."""
+FILL_TOLERANCE = 0.25
+"""A step is filled only within this share of a period of a whole number of periods."""
 CHUNK_ROWS = 2048
 """Rows of the clock resampled and written at a time (one Parquet row group at most)."""
 MAX_RATE_FACTOR = 10.0
@@ -327,28 +329,30 @@ class StreamBuffer:
 def fill_gaps(times: IntArray, previous_ns: int | None, period_ns: float | None) -> IntArray:
     """The reference clock ``times`` [ns] with rows added inside its gaps.
 
-    A step longer than ``GAP_FACTOR`` × the median ``period_ns`` (the gap rule of
-    ``StreamStats``) and at most ``FILL_MAX_PERIODS`` periods gets ``round(step / period) − 1`` evenly spaced rows, so that the clock
-    stays uniform where the reference dropped messages: the estimator's filters need uniform
-    samples, and every stream is interpolated onto the added rows as onto any other (the
-    gaps stay listed in ``meta.json``). ``previous_ns``: the last row already emitted.
+    A step of k = 2 … ``FILL_MAX_PERIODS`` median periods ``period_ns`` (within
+    ``FILL_TOLERANCE`` of a period: dropped messages, not jitter) gets k − 1 evenly spaced
+    rows, so that the clock stays uniform where the reference dropped messages: the
+    estimator's filters need uniform samples, and every stream is interpolated onto the
+    added rows as onto any other (the gaps stay listed in ``meta.json``, and
+    ``meta.json["clock"]["filled_rows"]`` counts the rows added). ``previous_ns``: the last
+    row already emitted.
     """
     if period_ns is None or not period_ns > 0 or len(times) == 0:
         return times
     joined = times if previous_ns is None else np.concatenate([[previous_ns], times])
     steps = np.diff(joined)
-    big = np.flatnonzero((steps > GAP_FACTOR * period_ns)
-                         & (steps <= FILL_MAX_PERIODS * period_ns))
+    multiple = np.round(steps / period_ns)
+    big = np.flatnonzero((multiple >= 2) & (multiple <= FILL_MAX_PERIODS)
+                         & (np.abs(steps - multiple * period_ns) <= FILL_TOLERANCE * period_ns))
     if big.size == 0:
         return times
     pieces = []
     last = 0
     for i in big.tolist():
         pieces.append(joined[last: i + 1])
-        count = max(1, round(float(steps[i]) / period_ns)) - 1
-        if count > 0:
-            fraction = np.arange(1, count + 1, dtype=np.float64) / (count + 1)
-            pieces.append(joined[i] + np.round(fraction * float(steps[i])).astype(np.int64))
+        count = int(multiple[i]) - 1
+        fraction = np.arange(1, count + 1, dtype=np.float64) / (count + 1)
+        pieces.append(joined[i] + np.round(fraction * float(steps[i])).astype(np.int64))
         last = i + 1
     pieces.append(joined[last:])
     filled = np.concatenate(pieces).astype(np.int64)
@@ -380,6 +384,8 @@ class Aligner:
         self.last_row_ns: int | None = None
         self.first_row_ns: int | None = None
         self._grid_start: int | None = None
+        self.filled_rows = 0
+        """Rows the reference clock gained inside its gaps (``fill_gaps``)."""
         self._grid_next = 0
 
     def start_ns(self) -> int | None:
@@ -446,8 +452,11 @@ class Aligner:
             keep = (t >= start) & (t <= limit)
             if self.last_row_ns is not None:
                 keep &= t > self.last_row_ns
-            return fill_gaps(t[keep][: self.chunk_rows], self.last_row_ns,
-                             reference.stats.period_ns)[: self.chunk_rows]
+            chosen = t[keep][: self.chunk_rows]
+            times = fill_gaps(chosen, self.last_row_ns,
+                              reference.stats.period_ns)[: self.chunk_rows]
+            self.filled_rows += int(np.count_nonzero(~np.isin(times, chosen)))
+            return times
         assert self.rate_hz is not None
         if self._grid_start is None:
             self._check_rate()

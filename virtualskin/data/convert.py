@@ -448,6 +448,7 @@ class _Conversion:
                                          if s.key == self.reference_key), None),
                 "rate_hz": self.rate_hz, "t0_stamp_ns": first, "rows": self.rows,
                 "duration_s": (last - first) / 1e9,
+                "filled_rows": self.aligner.filled_rows,
             },
             "columns": columns,
             "streams": streams,
