@@ -312,7 +312,8 @@ def with_joints(signals: dyn.Signals, params: EstimateParams, joints: JointCalib
     """The signals with the joint output torques ``joints.correct(τ_m, q̇)`` and the
     parameters whose noise model takes the calibration's Coulomb amplitudes as the friction
     band, the moving friction compensated on the joints whose Coulomb and viscous friction
-    it identified (``stages.noise.NoiseParams``). ``joints`` in the
+    it identified, and its 1σ of the scale and friction as biases in the band
+    (``stages.noise.NoiseParams``, ``calibration_band``). ``joints`` in the
     robot's joint order (``JointCalibration.for_robot``)."""
     corrected = replace(signals, tau_joints=joints.correct(signals.tau_joints,
                                                            signals.dq_joints))
@@ -322,9 +323,13 @@ def with_joints(signals: dyn.Signals, params: EstimateParams, joints: JointCalib
     # (e.g. the legs of a standing calibration, kept at their priors) it stays in the band
     identified = (joints.identifiable[:, PARAMETERS.index("coulomb")]
                   & joints.identifiable[:, PARAMETERS.index("viscous")])
+    std = {name: tuple(float(v) for v in joints.std[:, PARAMETERS.index(name)])
+           for name in ("coulomb", "viscous", "scale")}
     noise = replace(params.wrench.noise,
                     coulomb_nm=tuple(abs(float(c)) for c in joints.coulomb_nm),
-                    friction_compensated=tuple(bool(c) for c in identified))
+                    friction_compensated=tuple(bool(c) for c in identified),
+                    scale_std=std["scale"], coulomb_std_nm=std["coulomb"],
+                    viscous_std_nms=std["viscous"])
     return corrected, replace(params, wrench=replace(params.wrench, noise=noise))
 
 

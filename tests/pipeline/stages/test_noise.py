@@ -101,3 +101,30 @@ def test_scales_keep_exact_rows_conditioned():
     scales = noise.NoiseModel(white, band, floor=0.1).scales()
     assert scales[:, 0:6].min() == pytest.approx(0.1 * scales[:, 6:].max())
     assert np.all(noise.NoiseModel(np.zeros(10), np.zeros((2, 10))).scales() == 1.0)
+
+
+def test_calibration_band_known_answer() -> None:
+    """The torque scale's 1σ times the torque change since the tare, and a calibration's
+    friction 1σ where it compensates a moving joint, in quadrature; nothing for a robot with
+    torque sensors and no calibration (its torque constant is exact)."""
+    import numpy as np
+
+    from virtualskin.models.robot import RobotModel
+    from virtualskin.pipeline.stages.noise import NoiseParams, calibration_band, joint_band
+
+    stock, g1 = RobotModel.load("g1-stock"), RobotModel.load("g1")
+    nj = len(stock.joint_names)
+    dq = np.zeros((2, nj))
+    dq[1] = 1.0  # sample 1: every joint sliding at 1 rad/s
+    tau_change = np.full((2, nj), 10.0)
+    prior = calibration_band(stock, dq, tau_change, NoiseParams())
+    np.testing.assert_allclose(prior, 0.05 * 10.0)  # the config's torque_constant_error
+    calibrated = NoiseParams(friction_compensated=True, scale_std=(0.01,) * nj,
+                             coulomb_std_nm=(0.03,) * nj, viscous_std_nms=(0.04,) * nj)
+    band = calibration_band(stock, dq, tau_change, calibrated)
+    np.testing.assert_allclose(band[0], 0.1)  # still: only the scale's part
+    np.testing.assert_allclose(band[1], np.sqrt(0.1**2 + 0.03**2 + 0.04**2))
+    assert not calibration_band(g1, dq, tau_change, NoiseParams()).any()
+    rows = joint_band(stock, dq, calibrated, tau_change)
+    assert rows.shape == (2, 6 + nj) and not rows[:, :6].any()
+    np.testing.assert_allclose(rows[1, 6:], band[1])  # compensated: no friction band moving

@@ -15,7 +15,9 @@ the events' force uncertainty. Two parts, per row of the generalized residual ``
   unknown within ±Coulomb (dry friction holds any torque up to C). Moving and
   uncompensated, it is a bias of ``C sign(q̇) + b q̇`` of the priors' size; moving and
   compensated by a joint calibration (``friction_compensated``), its remainder is left to
-  the white part. The band's 1σ is ``band_fraction`` × that bound (default 1: after a
+  the calibration's 1σ (``calibration_band``). The torque scale's 1σ (a calibration's, or the
+  config's ``torque_constant_error``) times the change of the torque since the tare adds
+  to it. The band's 1σ is ``band_fraction`` × that bound (default 1: after a
   motion dry friction rests at its bound, not uniformly inside it). The band is a bias: it
   does not average over a contact.
 
@@ -53,13 +55,20 @@ class NoiseParams:
     moving friction (``estimate --joints``): one flag for every joint, or one per joint
     (the joints whose Coulomb and viscous friction it identified). ``standstill_rad_s``: a
     joint slower than this is at standstill [rad/s]. ``weight_floor``: a row's white noise
-    is taken as at least this share of the median torque row's. ``band_fraction``: the band's 1σ as a share of
+    is taken as at least this share of the median torque row's. ``scale_std``: per joint
+    relative 1σ of the torque scale (None: the config's ``torque_constant_error``);
+    ``coulomb_std_nm`` [N·m], ``viscous_std_nms`` [N·m·s/rad]: per joint 1σ of a
+    calibration's compensated friction (None: 0); all three are biases in the band
+    (``calibration_band``). ``band_fraction``: the band's 1σ as a share of
     its bound (``C``, or ``C + b|q̇|``): 1 (default) because dry friction, once a joint has
     moved, rests at or near its bound; ``1/√3`` would be a uniform within the bound.
     """
 
     coulomb_nm: tuple[float, ...] | None = None
     friction_compensated: bool | tuple[bool, ...] = False
+    scale_std: tuple[float, ...] | None = None
+    coulomb_std_nm: tuple[float, ...] | None = None
+    viscous_std_nms: tuple[float, ...] | None = None
     standstill_rad_s: float = 0.02
     weight_floor: float = 0.1
     band_fraction: float = 1.0
@@ -80,6 +89,14 @@ class NoiseParams:
         elif not isinstance(compensated, bool):
             raise PipelineError(f"friction_compensated = {compensated!r} must be true or false, "
                                 "or one of them per joint")
+        for name in ("scale_std", "coulomb_std_nm", "viscous_std_nms"):
+            values = getattr(self, name)
+            if values is None:
+                continue
+            numbers = tuple(float(v) for v in values)
+            if not all(np.isfinite(v) and v >= 0.0 for v in numbers):
+                raise PipelineError(f"{name} must be finite numbers >= 0, got {values}")
+            object.__setattr__(self, name, numbers)
         if not (np.isfinite(self.standstill_rad_s) and self.standstill_rad_s >= 0.0):
             raise PipelineError(f"standstill_rad_s must be >= 0, got {self.standstill_rad_s}")
         if not (np.isfinite(self.band_fraction) and self.band_fraction >= 0.0):
@@ -89,7 +106,11 @@ class NoiseParams:
 
     def to_dict(self) -> dict[str, Any]:
         out = asdict(self)
-        out["coulomb_nm"] = None if self.coulomb_nm is None else list(self.coulomb_nm)
+        for name in ("coulomb_nm", "scale_std", "coulomb_std_nm", "viscous_std_nms"):
+            value = getattr(self, name)
+            out[name] = None if value is None else list(value)
+        if isinstance(self.friction_compensated, tuple):
+            out["friction_compensated"] = list(self.friction_compensated)
         return out
 
 
@@ -234,8 +255,49 @@ def friction_band(dq_joints: FloatArray, coulomb: FloatArray, viscous: FloatArra
     return np.asarray(np.where(still, coulomb[None, :], moving) * params.band_fraction)
 
 
-def joint_band(robot: RobotModel, dq_joints: FloatArray, params: NoiseParams) -> FloatArray:
-    """The friction band on all nv rows (N, nv) [N·m]: zeros on the base rows."""
+def _per_joint(robot: RobotModel, values: tuple[float, ...] | None, default: float,
+               name: str) -> FloatArray:
+    joints = robot.joint_names
+    if values is None:
+        return np.full(len(joints), default)
+    if len(values) != len(joints):
+        raise PipelineError(f"{name} has {len(values)} values; {robot.name} has {len(joints)} "
+                            "joints")
+    return np.asarray(values, dtype=float)
+
+
+def calibration_band(robot: RobotModel, dq_joints: FloatArray, tau_change: FloatArray,
+                     params: NoiseParams) -> FloatArray:
+    """1σ (N, nj) [N·m] of what the torque scale and a calibration's compensation leave
+    unknown: ``√((σ_s |Δτ|)² + (σ_C² + (σ_b q̇)²) [moving, compensated])``.
+
+    ``tau_change`` (N, nj) [N·m]: the measured torques less their value at the tare (a
+    scale error of the torque at the tare is in the tare), ``σ_s`` the relative 1σ of the
+    torque scale (``scale_std``, else the config's ``torque_constant_error``: 0 for torque
+    sensors), ``σ_C``, ``σ_b`` the calibration's 1σ of its Coulomb and viscous friction,
+    counted where it compensates a moving joint. A bias, like the friction band.
+    """
+    torque = robot.config.joint_torque
+    scale = _per_joint(robot, params.scale_std, torque.torque_constant_error, "scale_std")
+    coulomb = _per_joint(robot, params.coulomb_std_nm, 0.0, "coulomb_std_nm")
+    viscous = _per_joint(robot, params.viscous_std_nms, 0.0, "viscous_std_nms")
+    speed = np.abs(np.asarray(dq_joints, dtype=float))
+    compensated = np.broadcast_to(np.asarray(params.friction_compensated, dtype=bool),
+                                  scale.shape)
+    moving = (speed >= params.standstill_rad_s) & compensated[None, :]
+    variance = ((scale[None, :] * np.asarray(tau_change, dtype=float)) ** 2
+                + np.where(moving, coulomb[None, :] ** 2 + (viscous[None, :] * speed) ** 2,
+                           0.0))
+    return np.asarray(np.sqrt(variance))
+
+
+def joint_band(robot: RobotModel, dq_joints: FloatArray, params: NoiseParams,
+               tau_change: FloatArray | None = None) -> FloatArray:
+    """The band on all nv rows (N, nv) [N·m], zeros on the base rows: the friction band and,
+    with ``tau_change`` (N, nj) [N·m] (the torques less their tare value), the torque scale's
+    and a calibration's (``calibration_band``), added in quadrature."""
     coulomb, viscous = friction_priors(robot, params)
     band = friction_band(dq_joints, coulomb, viscous, params)
+    if tau_change is not None:
+        band = np.sqrt(band**2 + calibration_band(robot, dq_joints, tau_change, params) ** 2)
     return np.concatenate([np.zeros((band.shape[0], 6)), band], axis=1)

@@ -270,9 +270,10 @@ def flag_observability(events: pd.DataFrame, robot: RobotModel, t: FloatArray, q
     the data cannot tell from it (``observability.confusable`` at ``poses`` of the event's
     own samples, ``q (N, nq)`` at times ``t (N,)`` [s]), is unobservable: a leg contact, and
     the pelvis, which explains every leg contact. Links whose contacts the unknown foot
-    wrenches alone explain are no rivals: such a contact leaves no residual, so no event. ``candidates``: the event's link and the
-    links confusable with it, ``;``-joined; ``unobservable`` events never name a confident
-    link. Events without a link or whose stance has no unknown foot keep False / ``""``.
+    wrenches alone explain are no rivals: such a contact leaves no residual, so no event.
+    ``candidates``: the event's link and the links confusable with it, ``;``-joined;
+    ``unobservable`` events never name a confident link. Events without a link or whose
+    stance has no unknown foot keep False / ``""``.
     """
     out = events.copy()
     flags = np.zeros(len(out), dtype=bool)

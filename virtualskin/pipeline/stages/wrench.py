@@ -291,7 +291,9 @@ def unsensed_wrench(robot: RobotModel, signals: Signals, state: State, delta: Fl
     quiet = projected - feet_model.project_out(basis, np.broadcast_to(offset, projected.shape))
     white = noise_model.projected_row_sigma(quiet, feet_model.complement(basis),
                                             params.noise.weight_floor)
-    band = noise_model.joint_band(robot, signals.dq_joints, params.noise)
+    tau = signals.tau_joints  # a torque-scale error at the tare is in the tare
+    tau_change = tau - (np.median(tau[window], axis=0) if params.tare_s is not None else 0.0)
+    band = noise_model.joint_band(robot, signals.dq_joints, params.noise, tau_change)
     correlation = noise_model.correlation_samples(quiet / np.where(white > 0, white, 1.0))
     model = noise_model.NoiseModel(white, band, correlation, params.noise.weight_floor)
     delta = delta - offset
