@@ -135,3 +135,25 @@ def test_prior_is_the_config(stock):
     assert prior.values[i].tolist() == [0.0, 2.4, 0.24, 1.0]
     assert prior.std[i, PARAMETERS.index("scale")] == 0.05
     assert not prior.identifiable.any()
+
+
+@pytest.mark.parametrize("column, value, message", [
+    (3, -1.0, r"torque scale outside \[0\.5, 2\] for"),
+    (3, 3.0, r"torque scale outside \[0\.5, 2\] for"),
+    (2, -5.0, r"negative viscous friction"),
+])
+def test_physically_impossible_values_are_refused(column: int, value: float, message: str
+                                                  ) -> None:
+    from virtualskin.models.joints import JointCalibration
+    from virtualskin.models.robot import RobotModel
+
+    prior = JointCalibration.prior(RobotModel.load("g1-stock"))
+    values = prior.values.copy()
+    values[4, column] = value
+    with pytest.raises(ModelError, match=message) as info:
+        JointCalibration(prior.robot, prior.joints, values, prior.std, prior.identifiable,
+                         prior.sign_velocity, prior.meta)
+    assert prior.joints[4] in str(info.value)
+    values[4, column] = -0.001 if column == 2 else 0.97  # a hair below zero, percents: fine
+    JointCalibration(prior.robot, prior.joints, values, prior.std, prior.identifiable,
+                     prior.sign_velocity, prior.meta)

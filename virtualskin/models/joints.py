@@ -40,9 +40,14 @@ PARAMETERS: tuple[str, ...] = ("offset", "coulomb", "viscous", "scale")
 """The four parameters of a joint, in the order of ``values`` and ``std`` columns."""
 UNITS: Mapping[str, str] = {"offset": "nm", "coulomb": "nm", "viscous": "nms", "scale": ""}
 """The unit suffix of each parameter's key in the file (``offset_nm``, ``viscous_nms``, ``scale``)."""
-DEFAULT_SIGN_VELOCITY = 0.02
+DEFAULT_SIGN_VELOCITY = 0.01
 """[rad/s] Default ``sign_velocity`` of ``sign_smooth``."""
 MAX_FILE_BYTES = 1 << 20
+SCALE_RANGE = (0.5, 2.0)
+"""A torque scale outside this range is refused: not a calibration of a working drive."""
+VISCOUS_SLACK_NMS = 0.05
+"""[N·m·s/rad] A viscous friction below minus this is refused (an identification of a
+frictionless joint may come out a hair below zero; a clearly negative one drives it)."""
 
 
 def sign_smooth(dq: FloatArray, sign_velocity: float) -> FloatArray:
@@ -101,6 +106,19 @@ class JointCalibration:
         negative = [f"{self.joints[i]}.{PARAMETERS[k]}" for i, k in zip(*np.nonzero(std < 0), strict=True)]
         if negative:
             raise ModelError(f"joint calibration of {self.robot}: negative 1σ of " + ", ".join(negative[:6]))
+        scale = values[:, PARAMETERS.index("scale")]
+        wild = [self.joints[i] for i in np.flatnonzero(~((scale >= SCALE_RANGE[0])
+                                                           & (scale <= SCALE_RANGE[1])))]
+        if wild:
+            raise ModelError(f"joint calibration of {self.robot}: torque scale outside "
+                             f"[{SCALE_RANGE[0]:g}, {SCALE_RANGE[1]:g}] for " + ", ".join(wild[:6])
+                             + " (a drive's torque constant is off by percents, not by factors)")
+        viscous = values[:, PARAMETERS.index("viscous")]
+        reverse = [self.joints[i] for i in np.flatnonzero(viscous < -VISCOUS_SLACK_NMS)]
+        if reverse:
+            raise ModelError(f"joint calibration of {self.robot}: negative viscous friction "
+                             f"(< −{VISCOUS_SLACK_NMS:g} N·m·s/rad, it would drive the joint) "
+                             "for " + ", ".join(reverse[:6]))
         if not (math.isfinite(self.sign_velocity) and self.sign_velocity > 0):
             raise ModelError(f"joint calibration of {self.robot}: sign_velocity_rads must be a "
                              f"positive finite number, got {self.sign_velocity}")

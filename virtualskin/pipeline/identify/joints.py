@@ -40,7 +40,7 @@ from virtualskin.models.conventions import (
     quat_wxyz_to_matrix,
     quat_wxyz_to_xyzw,
 )
-from virtualskin.models.joints import PARAMETERS, JointCalibration, sign_smooth
+from virtualskin.models.joints import DEFAULT_SIGN_VELOCITY, PARAMETERS, JointCalibration, sign_smooth
 from virtualskin.models.robot import RobotModel
 from virtualskin.pipeline import dynamics as dyn
 from virtualskin.pipeline.identify.filters import convolve_time, decimated_kernel, lowpass
@@ -80,7 +80,7 @@ class JointIdentifyParams:
     the larger of its value and its prior is not identifiable.
     """
 
-    sign_velocity: float = 0.01
+    sign_velocity: float = DEFAULT_SIGN_VELOCITY
     stick_speed: float = 0.05
     lowpass_hz: float | None = 4.0
     max_samples: int = 3000
