@@ -69,3 +69,13 @@ def test_bad_inputs_one_error_line(tmp_path):
     line = one_error_line(run_cli("robot", "show", "g1", "--plot", tmp_path / "g1.svg"))
     assert ".svg" in line and ".png" in line and ".pdf" in line
     assert not (tmp_path / "g1.svg").exists()
+
+
+def test_stance_without_observability_is_a_usage_error() -> None:
+    from click.testing import CliRunner
+
+    from virtualskin.cli import main
+
+    result = CliRunner().invoke(main, ["robot", "show", "g1", "--stance", "left"])
+    assert result.exit_code == 1 and result.output.count("error:") == 1
+    assert "--stance applies to --observability only" in result.output

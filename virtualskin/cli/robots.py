@@ -120,12 +120,15 @@ def _print_observability(summary: dict[str, Any]) -> None:
 @click.option("--observability", is_flag=True,
               help="Which links' contacts the residual can tell apart, for the robot's "
                    "sensors and --stance (docs/without-ft.md).")
-@click.option("--stance", default="both", show_default=True,
-              help="With --observability: the feet in stance, both (double support), left, "
-                   "right, none, or contact names joined by '+'.")
+@click.option("--stance", default=None,
+              help="With --observability: the feet in stance, both (double support, the "
+                   "default), left, right, none, or contact names joined by '+'.")
 def robot_show(robot: str, as_json: bool, plot_path: Path | None, observability: bool,
-               stance: str) -> None:
+               stance: str | None) -> None:
     """Joints, links, sensors, mass and ellipsoid sizes of ROBOT (a built-in name or a TOML path)."""
+    if stance is not None and not observability:
+        raise click.UsageError("--stance applies to --observability only")
+    stance = "both" if stance is None else stance
     if observability:
         result = observability_summary(robot, stance, plot_path)
         if as_json:
