@@ -76,7 +76,10 @@ class WrenchParams:
     sensor at some stance foot, a sample has an external force only when its best link
     lowers the weighted squared residual of the feet alone by more than this many times the
     rows' noise variance (22.5: the 99.9 % point of χ² with 6 degrees of freedom); else
-    "no contact", force 0.
+    "no contact", force 0. It is a threshold, not an exact test: the pure-force residual
+    has 5 degrees of freedom, it is the best of the searched links (with 28, a quiet sample
+    passes with about 1 % probability), and the friction band is a bias; the contact
+    hysteresis of ``track`` removes single samples.
     """
 
     tare_s: float | None = TARE_S
@@ -352,6 +355,10 @@ def unsensed_wrench(robot: RobotModel, signals: Signals, state: State, delta: Fl
                     if cost < best_cost:
                         best_cost, pick = cost, (link, w, f)
                 if pick is not None:
+                    if pick[0] != chosen[i]:  # another link: its own gain for force_std
+                        J_new = J_w[i: i + 1] * support[pick[0]][None, None, :]
+                        hyp.gain[i] = feet_model.fit_hypothesis(
+                            J_new, A_w[i: i + 1], d_w[i: i + 1]).gain[0]
                     chosen[i], w, feet_fit[i] = pick[0], pick[1], pick[2]
                     F[i], M[i] = w[0:3], w[3:6]
         gain = hyp.gain[:, 0:3, :] / s[:, None, :]  # raw rows → force [N per N·m]
