@@ -256,7 +256,9 @@ def test_merge_calibrations_weighs_by_inverse_variance():
     ident_2 = np.array([[True, False, False, False], [False, True, True, False]])
     first = JointCalibration("r", names, np.full((2, 4), 1.0), np.full((2, 4), 1.0), ident_1,
                              meta={"dataset": "one"})
-    second = JointCalibration("r", names, np.full((2, 4), 4.0), np.full((2, 4), 2.0), ident_2,
+    values_2 = np.full((2, 4), 4.0)
+    values_2[:, 3] = 1.2  # a torque scale stays within [0.5, 2]
+    second = JointCalibration("r", names, values_2, np.full((2, 4), 2.0), ident_2,
                               meta={"dataset": "two"})
     merged = w.merge_calibrations([first, second])
     # a.offset: both identified, weights 1 and 1/4: (1 + 4/4) / 1.25 = 1.6, 1σ 1/√1.25
