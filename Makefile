@@ -19,7 +19,7 @@ test: $(STAMP)
 	$(BIN)/ruff check virtualskin tests
 	$(BIN)/mypy
 	$(BIN)/lint-imports
-	$(BIN)/pytest -q
+	$(BIN)/pytest -q -n 2 --dist loadfile
 
 bench: $(STAMP)
 	$(BIN)/vskin bench
