@@ -29,6 +29,7 @@ import tomli_w
 from virtualskin.errors import DataError, ModelError
 from virtualskin.files import Marker, atomic_write
 from virtualskin.models.conventions import FloatArray
+from virtualskin.models.tables import plain
 
 if TYPE_CHECKING:
     from virtualskin.models.robot import RobotModel
@@ -208,7 +209,7 @@ class JointCalibration:
         doc: dict[str, Any] = {"format": JOINTS_FORMAT, "version": JOINTS_VERSION, "robot": self.robot,
                                "sign_velocity_rads": float(self.sign_velocity), "joints": joints}
         if self.meta:
-            doc["fit"] = _plain(self.meta)
+            doc["fit"] = plain(self.meta)
         return doc
 
     def to_toml(self) -> str:
@@ -333,18 +334,3 @@ def _is_joints_file(path: Path) -> bool:
 
 JOINTS_MARKER = Marker("joint calibration", f'TOML with format = "{JOINTS_FORMAT}"', _is_joints_file)
 """Recognises a ``joints.toml`` virtualskin wrote (``files.check_output``)."""
-
-
-def _plain(value: Any) -> Any:
-    """``value`` with numpy scalars and arrays as Python values, None entries dropped (TOML)."""
-    if isinstance(value, Mapping):
-        return {str(key): _plain(item) for key, item in value.items() if item is not None}
-    if isinstance(value, np.ndarray | list | tuple):
-        return [_plain(item) for item in list(value)]
-    if isinstance(value, np.bool_):
-        return bool(value)
-    if isinstance(value, np.integer):
-        return int(value)
-    if isinstance(value, np.floating):
-        return float(value)
-    return value

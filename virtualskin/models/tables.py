@@ -269,3 +269,21 @@ class Entries:
             raise _type_fail(self, value, path, where, error)
         return {key: self.kind.check(item, _child(path, key, self.sections), where, error)
                 for key, item in value.items()}
+
+
+def plain(value: Any) -> Any:
+    """``value`` made TOML-ready: numpy scalars and arrays as Python numbers and lists, keys as
+    strings, None entries of tables dropped (TOML has no null)."""
+    import numpy as np  # heavy: `vskin --help` reads this module's neighbours without numpy
+
+    if isinstance(value, Mapping):
+        return {str(key): plain(item) for key, item in value.items() if item is not None}
+    if isinstance(value, np.ndarray | list | tuple):
+        return [plain(item) for item in list(value)]
+    if isinstance(value, np.bool_):
+        return bool(value)
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, np.floating):
+        return float(value)
+    return value

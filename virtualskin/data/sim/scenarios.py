@@ -499,6 +499,23 @@ def _check_keys(table: dict[str, Any], allowed: set[str], where: str) -> None:
                                                              f"'{unknown[0]}'", sorted(allowed)))
 
 
+def _table_array(table: dict[str, Any], key: str, where: str, allowed: set[str]
+                 ) -> list[tuple[str, dict[str, Any]]]:
+    """The tables of the optional array ``table[key]`` (``[[where.key]]``), each with its
+    place ``where.key[i]`` for messages, its keys checked against ``allowed``."""
+    raw = table.get(key, [])
+    if not isinstance(raw, list):
+        raise _type_error(f"{where}.{key}", "an array of tables", raw)
+    out = []
+    for i, item in enumerate(raw):
+        place = f"{where}.{key}[{i}]"
+        if not isinstance(item, dict):
+            raise _type_error(place, "a table", item)
+        _check_keys(item, allowed, place)
+        out.append((place, item))
+    return out
+
+
 def _direction(value: str, where: str) -> str:
     if value not in DIRECTIONS:
         raise SimulationError(f"{where}.direction: unknown direction '{value}'; directions: "
@@ -542,14 +559,8 @@ def scenario_from_dict(data: dict[str, Any], name: str) -> Scenario:
             raise _type_error("motion", "a table", m)
         _check_keys(m, {"start", "ramp", "channels", "schedules"}, "motion")
         channels = []
-        raw = m.get("channels", [])
-        if not isinstance(raw, list):
-            raise _type_error("motion.channels", "an array of tables", raw)
-        for i, ch in enumerate(raw):
-            where = f"motion.channels[{i}]"
-            if not isinstance(ch, dict):
-                raise _type_error(where, "a table", ch)
-            _check_keys(ch, {"target", "amplitude", "period", "phase", "offset"}, where)
+        for where, ch in _table_array(m, "channels", "motion",
+                                      {"target", "amplitude", "period", "phase", "offset"}):
             channels.append(Channel(
                 target=_string(ch, "target", where),
                 amplitude=_number(ch, "amplitude", where),
@@ -557,14 +568,8 @@ def scenario_from_dict(data: dict[str, Any], name: str) -> Scenario:
                 phase=_number(ch, "phase", where, 0.0),
                 offset=_number(ch, "offset", where, 0.0)))
         schedules = []
-        raw = m.get("schedules", [])
-        if not isinstance(raw, list):
-            raise _type_error("motion.schedules", "an array of tables", raw)
-        for i, sch in enumerate(raw):
-            where = f"motion.schedules[{i}]"
-            if not isinstance(sch, dict):
-                raise _type_error(where, "a table", sch)
-            _check_keys(sch, {"target", "amplitude", "periods", "offset", "first"}, where)
+        for where, sch in _table_array(m, "schedules", "motion",
+                                       {"target", "amplitude", "periods", "offset", "first"}):
             periods = sch.get("periods")
             if (not isinstance(periods, list) or not periods
                     or not all(isinstance(p, int | float) and not isinstance(p, bool)

@@ -11,6 +11,7 @@ import tomli_w
 
 from virtualskin.files import atomic_write_text
 from virtualskin.models.inertia import Payload, inertia_about_origin
+from virtualskin.models.tables import plain
 from virtualskin.pipeline.identify.identification import Identification
 
 
@@ -103,24 +104,9 @@ def identification_document(result: Identification, *, dataset: str = "", baseli
     return doc
 
 
-def _plain(value: Any) -> Any:
-    """``value`` with numpy scalars and arrays as Python numbers and lists, None entries dropped."""
-    if isinstance(value, Mapping):
-        return {key: _plain(item) for key, item in value.items() if item is not None}
-    if isinstance(value, list | tuple | np.ndarray):
-        return [_plain(item) for item in list(value)]
-    if isinstance(value, np.bool_):
-        return bool(value)
-    if isinstance(value, np.integer):
-        return int(value)
-    if isinstance(value, np.floating):
-        return float(value)
-    return value
-
-
 def to_toml(document: Mapping[str, Any]) -> str:
     """``document`` (``identification_document``) as TOML text; the URDF snippet stays multi-line."""
-    return tomli_w.dumps(_plain(document), multiline_strings=True)
+    return tomli_w.dumps(plain(document), multiline_strings=True)
 
 
 def write_document(path: str | Path, document: Mapping[str, Any]) -> None:
