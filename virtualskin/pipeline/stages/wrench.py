@@ -222,7 +222,15 @@ def run_wrench(robot: RobotModel, signals: Signals, state: State, accel: Accel |
     dyn.check_signals(robot, signals, state_shapes=shapes)
     a = np.zeros_like(state.v) if accel is None else accel.a
     shared = dyn.state_terms(robot, state.q, state.v, state_terms)
-    delta = residual(robot, signals, state, a, shared)
+    return wrench_of_residual(robot, signals, state, residual(robot, signals, state, a, shared),
+                              params, shared)
+
+
+def wrench_of_residual(robot: RobotModel, signals: Signals, state: State, delta: FloatArray,
+                       params: WrenchParams, shared: dyn.StateTerms) -> Wrench:
+    """The stage's output from the untared residual ``delta`` (N, nv) [N, N·m]: tare, force,
+    noise model (the part of ``run_wrench`` after the residual, for stages that form the
+    residual otherwise)."""
     if feet_model.unsensed_contacts(robot):
         return unsensed_wrench(robot, signals, state, delta, params, shared)
     offset = tare_offset(signals.t, delta, params.tare_s, params.tare_statistic)
