@@ -37,8 +37,12 @@ from __future__ import annotations
 import re
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 from virtualskin.errors import DataError
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 DATASET_FORMAT = "virtualskin-dataset"
 """``meta.json["format"]`` of every dataset."""
@@ -186,7 +190,8 @@ ESTIMATE_MOMENT_COLUMNS: tuple[str, ...] = ("mx", "my", "mz")
 EVENTS_COLUMNS: tuple[str, ...] = (
     "start", "end", "duration", "link", "fx", "fy", "fz", "force_mean_n",
     "px", "py", "pz", "lx", "ly", "lz", "cost_mean", "samples",
-    "stance", "force_std_n", "unobservable", "candidates")
+    "stance", "force_std_n", "unobservable", "candidates",
+    "link_probability", "runner_up", "runner_up_probability", "ambiguous", "link_set")
 """Columns of ``events-<label>.parquet``, in order, one row per contact event (a maximal
 run of samples in contact on one tracked link):
 
@@ -201,5 +206,35 @@ root of its covariance's trace: the white part averaged over the event's effecti
 samples, the friction band not averaged), so ``|mean − true| ≤ 2 force_std_n`` is the 2σ
 check; ``unobservable`` (bool) the event's link cannot be told apart from others;
 ``candidates`` (string) the links that explain it as well, ``;``-joined (``""`` when
-observable).
+observable); ``link_probability`` [0, 1] the posterior probability of ``link`` among the
+searched links (uniform prior, the evidence of the event's samples counted with their
+effective number; NaN when the event has no link); ``runner_up`` (string) the second most
+probable link (``""`` if none); ``runner_up_probability`` its posterior (NaN if none);
+``ambiguous`` (bool) ``link_probability`` below the track's ``confidence``: the event says
+"A or B" rather than one link; ``link_set`` (string) the smallest set of links, most
+probable first and ``;``-joined, whose posteriors sum to at least ``confidence`` (just
+``link`` when not ambiguous, ``""`` when no link). ``link`` stays the most probable link.
+Tables written before these five columns existed lack them; readers take NaN / ``""`` /
+False (``EVENTS_DEFAULTS``).
 """
+
+EVENTS_POSTERIOR_COLUMNS: tuple[str, ...] = (
+    "link_probability", "runner_up", "runner_up_probability", "ambiguous", "link_set")
+"""The events' posterior columns (the last five of ``EVENTS_COLUMNS``)."""
+
+EVENTS_DEFAULTS: dict[str, Any] = {
+    "link_probability": float("nan"), "runner_up": "", "runner_up_probability": float("nan"),
+    "ambiguous": False, "link_set": ""}
+"""The value a reader takes for a posterior column that an older events table lacks."""
+
+
+def with_event_defaults(events: pd.DataFrame) -> pd.DataFrame:
+    """``events`` with every column of ``EVENTS_COLUMNS`` that an older table lacks added at
+    its default (``EVENTS_DEFAULTS``; the columns it has are kept as they are, in order)."""
+    missing = [c for c in EVENTS_POSTERIOR_COLUMNS if c not in events.columns]
+    if not missing:
+        return events
+    out = events.copy()
+    for name in missing:
+        out[name] = EVENTS_DEFAULTS[name]
+    return out

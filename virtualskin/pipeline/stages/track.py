@@ -346,11 +346,13 @@ def events_table(t: FloatArray, force_world: FloatArray, located: LocateResult,
                   float(magnitude[part].mean()), *mean_world.tolist(), *mean_link.tolist(),
                   cost_mean, stop - start,
                   noise.stance_name(part) if noise is not None else "",
-                  noise.force_std(part) if noise is not None else float("nan"), False, "")
+                  noise.force_std(part) if noise is not None else float("nan"), False, "",
+                  float("nan"), "", float("nan"), False, "")
         for name, value in zip(EVENTS_COLUMNS, values, strict=True):
             columns[name].append(value)
     typed: dict[str, Any] = {"link": str, "samples": np.int64, "stance": str,
-                             "unobservable": bool, "candidates": str}
+                             "unobservable": bool, "candidates": str, "runner_up": str,
+                             "ambiguous": bool, "link_set": str}
     return pd.DataFrame({name: (pd.Series(columns[name], dtype=typed[name]) if name in typed
                                 and typed[name] is str else
                                 np.asarray(columns[name], dtype=typed.get(name, float)))
