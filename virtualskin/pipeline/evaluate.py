@@ -16,10 +16,31 @@ push of a log with several counts at its own strength. Metrics (medians unless s
   window and at least ``quiet_guard_s`` from any truth force (``quiet_samples``).
 
 Each metric comes with its sample count; a metric without samples is None.
+
+Episodes and events (``evaluate_frames(..., events=)``, the events table of the same run):
+
+- An *episode* is a maximal run of samples with the same non-empty truth link. Its ``link``
+  is the majority of the estimates' per-sample ``link`` over its plateau ("" — no contact —
+  takes part; a tie goes to the link seen first on the plateau). Its ``link_set``,
+  ``probability`` and ``ambiguous`` are those of the event covering most of its plateau
+  samples (a tie goes to the earlier event); an episode no event covers has probability
+  None, is not ambiguous and its set is its ``link``. ``right_strict``: ``link`` is the
+  truth link and the episode is not ambiguous ("A or B" counts wrong); ``right_set``: the
+  truth link is in ``link_set``. ``episodes`` holds ``count``, ``strict`` and ``set`` (the
+  shares right, None without episodes), ``ambiguous_share`` and ``per_episode``.
+- ``reliability``: ten bins of ``link_probability``, [0, 0.1), …, [0.9, 1.0], each with its
+  ``events``, the ``right`` ones, their ``fraction`` and ``mean_probability`` (None when
+  empty). An event is right when its ``link`` is the truth link held by most of its samples
+  that have one (a tie goes to the truth link seen first); events without any truth link
+  over them are false contacts, left out of the bins and counted as ``false_events``.
+- Events tables written before the confidence columns (no ``link_probability``) evaluate as
+  probability NaN, not ambiguous, set = {``link``}; events with a NaN probability stay out
+  of the bins (``unrated_events`` counts them).
 """
 
 from __future__ import annotations
 
+import itertools
 import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -37,6 +58,11 @@ from virtualskin.pipeline.stages.wrench import TARE_S
 
 TRUTH_COLUMNS = (*schema.TRUTH_FORCE_COLUMNS, *schema.TRUTH_POINT_COLUMNS, schema.TRUTH_LINK)
 """The truth columns a dataset needs to be evaluated (``data.schema``)."""
+EVENT_COLUMNS = ("start", "end", "link")
+"""The events columns episodes and reliability need; ``link_probability``, ``ambiguous``
+and ``link_set`` are read when present (old tables lack them)."""
+RELIABILITY_BINS = 10
+"""Bins of ``link_probability`` in the reliability table, each 1/10 wide."""
 ESTIMATE_COLUMNS = (schema.TIME, *schema.ESTIMATE_FORCE_COLUMNS, "link", "link_raw",
                     *schema.ESTIMATE_POINT_COLUMNS, "contact")
 """The estimates columns the metrics read (``data.schema.ESTIMATES_COLUMNS``)."""
@@ -77,9 +103,128 @@ def plateau_mask(truth_force: np.ndarray, truth_link: np.ndarray, fraction: floa
     return mask
 
 
+def _first_majority(values: np.ndarray) -> str:
+    """The most frequent string of ``values`` (a tie goes to the one seen first; "" if none)."""
+    if not len(values):
+        return ""
+    names, first, counts = np.unique(values, return_index=True, return_counts=True)
+    best = counts == counts.max()
+    return str(names[best][np.argmin(first[best])])
+
+
+def _runs(labels: np.ndarray) -> list[tuple[int, int]]:
+    """``[start, stop)`` index ranges of the maximal runs of one non-empty label."""
+    change = np.flatnonzero(labels[1:] != labels[:-1]) + 1
+    bounds = np.concatenate([[0], change, [len(labels)]])
+    return [(int(a), int(b)) for a, b in itertools.pairwise(bounds)
+            if b > a and labels[a] != ""]
+
+
+def event_confidence(events: pd.DataFrame) -> pd.DataFrame:
+    """``events`` with ``link_probability`` (float), ``ambiguous`` (bool) and ``link_set``
+    (str) filled in the way an events table without them (written before they existed)
+    reads: probability NaN, not ambiguous, set = the link."""
+    missing = [c for c in EVENT_COLUMNS if c not in events.columns]
+    if missing:
+        raise PipelineError("the events table lacks " + ", ".join(missing))
+    out = events.copy()
+    out["link"] = out["link"].fillna("").astype(str)
+    if "link_probability" in out.columns:
+        out["link_probability"] = pd.to_numeric(out["link_probability"]).astype(float)
+    else:
+        out["link_probability"] = np.nan
+    if "ambiguous" in out.columns:
+        out["ambiguous"] = out["ambiguous"].fillna(False).astype(bool)
+    else:
+        out["ambiguous"] = False
+    if "link_set" in out.columns:
+        sets = out["link_set"].fillna("").astype(str)
+        out["link_set"] = sets.where(sets != "", out["link"])
+    else:
+        out["link_set"] = out["link"]
+    return out
+
+
+def _optional(value: float) -> float | None:
+    return float(value) if np.isfinite(value) else None
+
+
+def episode_metrics(t: np.ndarray, truth_link: np.ndarray, plateau: np.ndarray,
+                    link: np.ndarray, events: pd.DataFrame | None) -> dict[str, Any]:
+    """The ``episodes`` metrics (module docstring): ``t`` [s] (N,), ``truth_link`` (N,),
+    ``plateau`` (N,) bool, ``link`` (N,) the estimates' tracked link, ``events`` as
+    ``event_confidence`` returns it (or None: no events)."""
+    starts = events["start"].to_numpy(dtype=float) if events is not None else np.zeros(0)
+    ends = events["end"].to_numpy(dtype=float) if events is not None else np.zeros(0)
+    rows = []
+    for a, b in _runs(truth_link):
+        on = np.flatnonzero(plateau[a:b]) + a
+        if not len(on):
+            continue
+        truth = str(truth_link[a])
+        majority = _first_majority(link[on])
+        covered = ((t[on][None, :] >= starts[:, None] - 1e-9)
+                   & (t[on][None, :] <= ends[:, None] + 1e-9)).sum(axis=1)
+        if events is not None and len(covered) and covered.max() > 0:
+            event = events.iloc[int(np.argmax(covered))]
+            link_set = str(event["link_set"])
+            probability = _optional(float(event["link_probability"]))
+            ambiguous = bool(event["ambiguous"])
+        else:
+            link_set, probability, ambiguous = majority, None, False
+        rows.append({"truth_link": truth, "start": float(t[a]), "end": float(t[b - 1]),
+                     "link": majority, "link_set": link_set, "probability": probability,
+                     "right_strict": majority == truth and not ambiguous,
+                     "right_set": truth in link_set.split(";"), "ambiguous": ambiguous})
+    count = len(rows)
+
+    def share(key: str) -> float | None:
+        return float(np.mean([row[key] for row in rows])) if count else None
+
+    return {"count": count, "strict": share("right_strict"), "set": share("right_set"),
+            "ambiguous_share": share("ambiguous"), "per_episode": rows}
+
+
+def reliability_table(t: np.ndarray, truth_link: np.ndarray,
+                      events: pd.DataFrame | None) -> tuple[list[dict[str, Any]], int, int]:
+    """The ``reliability`` bins (module docstring), the number of false events and of
+    events without a probability, from ``t`` [s] (N,), ``truth_link`` (N,) and ``events``
+    as ``event_confidence`` returns it."""
+    edges = np.arange(RELIABILITY_BINS + 1) / RELIABILITY_BINS
+    probability: list[float] = []
+    right: list[bool] = []
+    false_events = unrated = 0
+    for event in (events.itertuples(index=False) if events is not None else ()):
+        inside = (t >= event.start - 1e-9) & (t <= event.end + 1e-9)
+        truths = truth_link[inside]
+        truths = truths[truths != ""]
+        if not len(truths):
+            false_events += 1
+            continue
+        if not np.isfinite(event.link_probability):
+            unrated += 1
+            continue
+        probability.append(float(event.link_probability))
+        right.append(event.link == _first_majority(truths))
+    p = np.asarray(probability, dtype=float)
+    ok = np.asarray(right, dtype=bool)
+    index = np.clip(np.searchsorted(edges, p, side="right") - 1, 0, RELIABILITY_BINS - 1)
+    bins = []
+    for k in range(RELIABILITY_BINS):
+        member = index == k
+        n = int(member.sum())
+        bins.append({"low": float(edges[k]), "high": float(edges[k + 1]), "events": n,
+                     "right": int(ok[member].sum()),
+                     "fraction": float(ok[member].mean()) if n else None,
+                     "mean_probability": float(p[member].mean()) if n else None})
+    return bins, false_events, unrated
+
+
 def evaluate_frames(estimates: pd.DataFrame, signals: pd.DataFrame,
-                    params: EvaluateParams | None = None) -> dict[str, Any]:
-    """The metrics (module docstring) of an estimates table against a dataset's truth."""
+                    params: EvaluateParams | None = None,
+                    events: pd.DataFrame | None = None) -> dict[str, Any]:
+    """The metrics (module docstring) of an estimates table (and the events table of the
+    same run, for episodes and reliability) against a dataset's truth."""
     params = params or EvaluateParams()
     missing = [c for c in TRUTH_COLUMNS if c not in signals.columns]
     if missing:
@@ -122,6 +267,8 @@ def evaluate_frames(estimates: pd.DataFrame, signals: pd.DataFrame,
         near = np.minimum(before, after) <= params.quiet_guard_s
     quiet = ~near & (t >= t[0] + params.tare_s)
     n_plateau = int(plateau.sum())
+    rated = event_confidence(events) if events is not None else None
+    reliability, false_events, unrated = reliability_table(t, truth_link, rated)
     return {
         "plateau_samples": n_plateau,
         "force_err_median_n": _median(error),
@@ -137,6 +284,11 @@ def evaluate_frames(estimates: pd.DataFrame, signals: pd.DataFrame,
         "false_force_rms_n": _rms(np.linalg.norm(force[quiet], axis=1)),
         "quiet_samples": int(quiet.sum()),
         "samples": len(t),
+        "episodes": episode_metrics(t, truth_link, plateau, link, rated),
+        "reliability": reliability,
+        "events": len(events) if events is not None else 0,
+        "false_events": false_events,
+        "unrated_events": unrated,
         "params": params.to_dict(),
     }
 
@@ -146,7 +298,8 @@ def evaluate_dataset(dataset_path: str | Path, label: str = "dynamic") -> dict[s
     ``DATASET/metrics-<label>.json``; returns the metrics (with ``label`` and ``path``).
 
     The false-force metric leaves out the tare window the estimate used (read from
-    ``estimates-<label>.json``).
+    ``estimates-<label>.json``); episodes and reliability read ``events-<label>.parquet``
+    (without it, no episode is covered by an event and the bins are empty).
     """
     dataset = load_dataset(dataset_path)
     directory = Path(dataset.path)
@@ -165,7 +318,9 @@ def evaluate_dataset(dataset_path: str | Path, label: str = "dynamic") -> dict[s
             params = EvaluateParams(tare_s=float(tare) if tare is not None else 0.0)
         except (ValueError, KeyError, TypeError, PipelineError) as err:
             raise PipelineError(f"{record_path.name} is unreadable: {err}") from err
-    metrics = evaluate_frames(pd.read_parquet(estimates_path), dataset.signals, params)
+    events_path = schema.events_path(directory, label)
+    events = pd.read_parquet(events_path) if events_path.exists() else None
+    metrics = evaluate_frames(pd.read_parquet(estimates_path), dataset.signals, params, events)
     metrics["label"] = label
     out = schema.metrics_path(directory, label)
     atomic_write_text(out, json.dumps(metrics, indent=1))
