@@ -31,6 +31,12 @@ def _noise_models() -> tuple[str, ...]:
     return tuple(NOISE_MODELS)
 
 
+def _ideal_sensors() -> tuple[str, ...]:
+    from virtualskin.data.sim.sensors import IDEAL_SENSORS
+
+    return tuple(IDEAL_SENSORS)
+
+
 def _directions() -> tuple[str, ...]:
     from virtualskin.data.sim.scenarios import DIRECTIONS
 
@@ -64,6 +70,10 @@ def _default(name: str) -> LibraryDefault:
               help="Simulated time [s] (default: the scenario's).")
 @click.option("--noise", type=LibraryChoice(_noise_models), default=_default("noise"),
               show_default=True, help="Sensor model.")
+@click.option("--ideal-sensor", "ideal_sensors", type=LibraryChoice(_ideal_sensors),
+              multiple=True,
+              help="Keep this sensor exact whatever --noise says (repeatable); the other "
+                   "sensors' noise stays the same for one --seed.")
 @click.option("--mismatch", default=_default("mismatch"), show_default=True, type=NON_NEGATIVE,
               help="Relative std of the simulated link masses (and CoM shifts) vs the URDF.")
 @click.option("--mismatch-seed", default=_default("mismatch_seed"), show_default=True, type=int,
@@ -99,7 +109,7 @@ def _default(name: str) -> LibraryDefault:
 @click.option("--overwrite", is_flag=True, help="Replace an existing output.")
 def simulate_cmd(scenario: str, scenario_toml: str | None, output: str,
                  log_format: str | None, robot: str, seed: int, duration: float | None,
-                 noise: str, mismatch: float, mismatch_seed: int, rate: float,
+                 noise: str, ideal_sensors: tuple[str, ...], mismatch: float, mismatch_seed: int, rate: float,
                  link: str | None, magnitude: float | None, start: float | None,
                  hold: float | None, ramp: float | None, direction: str | None,
                  payload_mode: str, payload_mass: float | None,
@@ -158,7 +168,9 @@ def simulate_cmd(scenario: str, scenario_toml: str | None, output: str,
     fmt = log_format or {".mcap": "mcap", ".bag": "bag"}.get(out.suffix,
                                                              "rosbag2" if not out.suffix
                                                              else "mcap")
-    options = SimulationOptions(rate=rate, duration=duration, noise=noise, mismatch=mismatch,
+    options = SimulationOptions(rate=rate, duration=duration, noise=noise,
+                                ideal_sensors=tuple(dict.fromkeys(ideal_sensors)),
+                                mismatch=mismatch,
                                 mismatch_seed=mismatch_seed, seed=seed, format=fmt,
                                 storage=storage, overwrite=overwrite,
                                 friction_scale=friction_scale,

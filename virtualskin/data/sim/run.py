@@ -43,7 +43,7 @@ from virtualskin.data.sim.motors import (
     motor_torque,
 )
 from virtualskin.data.sim.scenarios import ResolvedEpisode, Scenario, resolve_episode, validate
-from virtualskin.data.sim.sensors import SensorModel, noise_model
+from virtualskin.data.sim.sensors import SensorModel, noise_model, with_ideal_sensors
 from virtualskin.data.sim.world import (
     FastStates,
     Payload,
@@ -100,7 +100,8 @@ class SimulationOptions:
     """Options of one run (CLI flags of ``vskin simulate``; defaults in docs/simulate.md).
 
     ``rate``: log rate [Hz]; ``duration`` [s] (``None``: the scenario's);
-    ``noise``: ``"ideal"`` or ``"realistic"``; ``mismatch``: relative std of the simulated
+    ``noise``: ``"ideal"`` or ``"realistic"``; ``ideal_sensors``: sensors kept exact whatever
+    ``noise`` says (keys of ``sensors.IDEAL_SENSORS``); ``mismatch``: relative std of the simulated
     bodies' masses (and CoM shift per body size); ``seed``: noise and draws;
     ``mismatch_seed``: the simulated robot; ``format``: ``mcap``, ``rosbag2`` or ``bag``.
     ``rate`` ``None``: the robot's publishing rate (``log_rate``). ``friction``: simulate
@@ -111,6 +112,7 @@ class SimulationOptions:
     rate: float | None = None
     duration: float | None = None
     noise: str = "realistic"
+    ideal_sensors: tuple[str, ...] = ()
     mismatch: float = 0.0
     mismatch_seed: int = 0
     seed: int = 0
@@ -236,7 +238,7 @@ def plan_run(robot: RobotModel, scenario: Scenario,
     options = replace(options, rate=rate)
     scenario = scenario.expand(robot)
     validate(scenario, robot)
-    noise_model(options.noise)
+    with_ideal_sensors(noise_model(options.noise), options.ideal_sensors)
     duration = options.duration if options.duration is not None else scenario.end_time()
     if not duration > 0:
         raise SimulationError(f"--duration must be > 0 s, got {duration}")
@@ -277,7 +279,7 @@ def simulate(robot: RobotModel, scenario: Scenario, output: str | Path,
     plan = plan_run(robot, scenario, options)
     scenario, options = plan.scenario, plan.options
     rate = log_rate(robot, options.rate)
-    spec = noise_model(options.noise)
+    spec = with_ideal_sensors(noise_model(options.noise), options.ideal_sensors)
     phys_hz, steps_per_sample = plan.physics_hz, plan.steps_per_sample
     dt = 1.0 / phys_hz
     n_samples = plan.samples
@@ -319,7 +321,8 @@ def simulate(robot: RobotModel, scenario: Scenario, output: str | Path,
     lowstate: LowStatePublisher | None = None
     if robot.config.lowstate is not None:
         motor_seed, transport_seed = (int(x) for x in rng.integers(2**31, size=2))
-        error = robot.config.joint_torque.torque_constant_error if not sensors.ideal else 0.0
+        error = (robot.config.joint_torque.torque_constant_error * spec.torque_constant
+                 if not sensors.ideal else 0.0)
         transport = Transport(transport_model(options.noise), transport_seed)
         tick0 = int(transport.rng.integers(*TICK_START_MS))
         lowstate = LowStatePublisher(

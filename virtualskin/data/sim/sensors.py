@@ -9,7 +9,8 @@ from is in docs/simulate.md. White noise given by a datasheet as a noise density
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from collections.abc import Iterable
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
@@ -63,6 +64,7 @@ class NoiseSpec:
     odom_tilt: float = 0.0
     odom_linear: float = 0.0
     odom_angular: float = 0.0
+    torque_constant: float = 0.0
 
     def accel_sigma(self, rate: float) -> float:
         """Per-sample accelerometer noise [m/s²] at the log rate ``rate`` [Hz]."""
@@ -118,6 +120,7 @@ REALISTIC = NoiseSpec(
     odom_tilt=0.1 * DEG,
     odom_linear=0.01,
     odom_angular=0.014 * DEG * np.sqrt(500.0),
+    torque_constant=1.0,
 )
 
 NOISE_MODELS: dict[str, NoiseSpec] = {"ideal": IDEAL, "realistic": REALISTIC}
@@ -129,6 +132,43 @@ def noise_model(name: str) -> NoiseSpec:
         raise SimulationError(f"unknown noise model '{name}'; models: "
                               + ", ".join(NOISE_MODELS))
     return NOISE_MODELS[name]
+
+
+IDEAL_SENSORS: dict[str, tuple[str, ...]] = {
+    "joint_torque": ("joint_torque", "joint_torque_offset", "motor_torque", "torque_constant"),
+    "joint_velocity": ("joint_velocity",),
+    "encoders": ("joint_position", "encoder_bits"),
+    "ft": ("ft_force", "ft_torque", "ft_force_bias", "ft_torque_bias"),
+    "imu_acc": ("accel_density", "accel_bias"),
+    "gyro": ("gyro_density", "gyro_bias"),
+    "imu_orientation": ("orientation_tilt", "orientation_yaw", "orientation_yaw_walk"),
+    "odometry": ("odom_position", "odom_position_walk", "odom_yaw_walk", "odom_tilt",
+                 "odom_linear", "odom_angular"),
+}
+"""Per sensor of ``--ideal-sensor``, the ``NoiseSpec`` fields that are zero when it is exact."""
+
+
+def _zero(value: object) -> object:
+    """The zero of a ``NoiseSpec`` field's value (a tuple keeps its length)."""
+    if isinstance(value, tuple):
+        return tuple(0.0 for _ in value)
+    return type(value)(0)  # type: ignore[call-arg]
+
+
+def with_ideal_sensors(spec: NoiseSpec, sensors: Iterable[str]) -> NoiseSpec:
+    """``spec`` with the named sensors (keys of ``IDEAL_SENSORS``) exact: their noise, bias,
+    quantization and random walk zero. The other fields and the name stay, so a
+    ``SensorModel`` of the result draws the same random numbers as one of ``spec`` (a zero
+    field multiplies its draw): the other sensors' readings are identical for one seed.
+    The error lists the choices."""
+    names = list(sensors)
+    unknown = [name for name in names if name not in IDEAL_SENSORS]
+    if unknown:
+        raise SimulationError(f"unknown ideal sensor '{unknown[0]}'; sensors: "
+                              + ", ".join(IDEAL_SENSORS))
+    values = {f.name: getattr(spec, f.name) for f in fields(spec)}
+    zeros = {key: _zero(values[key]) for name in names for key in IDEAL_SENSORS[name]}
+    return replace(spec, **zeros)  # type: ignore[arg-type]
 
 
 def _small_rotation(x: float, y: float, z: float) -> FloatArray:
