@@ -8,6 +8,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from tests.cli_helpers import run_cli
 from virtualskin.errors import PipelineError
 from virtualskin.pipeline import estimate
 from virtualskin.pipeline.evaluate import (
@@ -213,3 +214,25 @@ def test_episodes_of_an_estimated_push(g1, tmp_path):
     assert rated + metrics["unrated_events"] == 1
     if rated:  # events with a link posterior: an exact push is named with confidence
         assert metrics["reliability"][-1]["events"] == 1
+
+    printed = run_cli("evaluate", dataset)
+    assert printed.exit_code == 0, printed.stderr
+    lines = printed.output.splitlines()
+    assert any(line.split()[:4] == ["episodes", "right", "(strict)", "1"] for line in lines)
+    assert any(line.split()[:4] == ["episodes", "right", "(set)", "1"] for line in lines)
+    assert any(line.split()[:4] == ["episodes", '"A', 'or', 'B"'] for line in lines)
+    # the events of a run that rates its link as "A or B" at 0.62, written as track does
+    events = pd.read_parquet(dataset / "events-dynamic.parquet")
+    events = events.assign(link_probability=0.62, runner_up="left_wrist_roll_link",
+                           runner_up_probability=0.38, ambiguous=True,
+                           link_set="left_elbow_link;left_wrist_roll_link")
+    events.to_parquet(dataset / "events-dynamic.parquet")
+    printed = run_cli("evaluate", dataset)
+    assert printed.exit_code == 0, printed.stderr
+    rows = {line.split("  ")[0].strip(): line.split()[-4:] for line in printed.output.splitlines()
+            if line.startswith("[")}
+    assert len(rows) == 10 and rows["[0.6, 0.7)"] == ["1", "1", "1", "0.62"]
+    assert rows["[0.9, 1.0]"] == ["0", "0", "—", "—"]
+    strict = next(line for line in printed.output.splitlines() if "(strict)" in line)
+    assert strict.split()[3] == "0"  # "A or B" counts wrong strictly
+    assert "1 event(s) with a link probability, 0 false, 0 without one" in printed.output

@@ -163,8 +163,37 @@ def evaluate_cmd(dataset: str, labels: tuple[str, ...]) -> None:
     for key, title, count in METRIC_ROWS:
         values = "  ".join(f"{_format(m[key]):>12s}" for m in metrics)
         click.echo(f"{title:{width}s}  {values}  {metrics[0][count]}")
+    for key, title in EPISODE_ROWS:
+        values = "  ".join(f"{_format(m['episodes'][key]):>12s}" for m in metrics)
+        click.echo(f"{title:{width}s}  {values}  {metrics[0]['episodes']['count']}")
+    for m in metrics:
+        _echo_reliability(m)
     for m in metrics:
         click.echo(f"→ {m['path']}", err=True)
+
+
+EPISODE_ROWS = (
+    ("strict", "episodes right (strict)"),
+    ("set", "episodes right (set)"),
+    ("ambiguous_share", "episodes \"A or B\""),
+)
+
+
+def _echo_reliability(metrics: dict[str, Any]) -> None:
+    """The reliability table of one label: of its events named with probability in a bin,
+    the fraction right (``pipeline.evaluate``)."""
+    rated = sum(b["events"] for b in metrics["reliability"])
+    click.echo(f"\nreliability [{metrics['label']}]: {rated} event(s) with a link probability, "
+               f"{metrics['false_events']} false, {metrics['unrated_events']} without one")
+    if not rated:
+        return
+    click.echo(f"{'probability':12s}  {'events':>6s}  {'right':>5s}  {'fraction':>8s}  "
+               f"{'mean p':>6s}")
+    for b in metrics["reliability"]:
+        close = "]" if b["high"] >= 1.0 else ")"
+        click.echo(f"{'[' + format(b['low'], '.1f') + ', ' + format(b['high'], '.1f') + close:12s}"
+                   f"  {b['events']:6d}  {b['right']:5d}  {_format(b['fraction']):>8s}  "
+                   f"{_format(b['mean_probability']):>6s}")
 
 
 @click.group("cache")
