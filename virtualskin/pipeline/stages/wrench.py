@@ -47,6 +47,7 @@ from virtualskin.models.kinematics import link_support
 from virtualskin.pipeline import dynamics as dyn
 from virtualskin.pipeline.stages import feet as feet_model
 from virtualskin.pipeline.stages import noise as noise_model
+from virtualskin.pipeline.stages import posture
 from virtualskin.pipeline.stages.locate.lines import solve_wrenches
 
 if TYPE_CHECKING:
@@ -79,7 +80,10 @@ class WrenchParams:
     "no contact", force 0. It is a threshold, not an exact test: the pure-force residual
     has 5 degrees of freedom, it is the best of the searched links (with 28, a quiet sample
     passes with about 1 % probability), and the friction band is a bias; the contact
-    hysteresis of ``track`` removes single samples.
+    hysteresis of ``track`` removes single samples. ``baseline``: what is subtracted from δE
+    besides (or instead of) the tare, with every foot sensed (``posture.BaselineParams``:
+    the local baseline around each contact, the base-parameter model of mass mismatch);
+    nothing of it runs without a tare (``tare_s`` None).
     """
 
     tare_s: float | None = TARE_S
@@ -90,6 +94,7 @@ class WrenchParams:
     limit_hypotheses: int = 3
     chunk: int = 256
     contact_chi2: float = 22.5
+    baseline: posture.BaselineParams = field(default_factory=posture.BaselineParams)
 
     def __post_init__(self) -> None:
         check_tare(self.tare_s, self.tare_statistic)
@@ -123,7 +128,8 @@ class Wrench:
     floating-base rows', every foot sensed). ``force_std_white``, ``force_std_band`` (N,)
     [N]: per-sample 1σ (root of the trace of the covariance) of ``force_world`` from the
     white noise and from the friction band. ``noise_white`` (nv,), ``noise_band`` (N, nv),
-    ``noise_correlation``: the noise model (``noise.NoiseModel``, via ``noise()``).
+    ``noise_correlation``, ``noise_covariance`` (nv, nv) and ``noise_tau`` (nv,) (empty: none,
+    diagonal): the noise model (``noise.NoiseModel``, via ``noise()``).
     """
 
     delta_E: FloatArray
@@ -139,6 +145,8 @@ class Wrench:
     noise_band: FloatArray = field(default_factory=lambda: np.zeros((0, 0)))
     noise_correlation: float = 1.0
     noise_floor: float = 0.1
+    noise_covariance: FloatArray = field(default_factory=lambda: np.zeros((0, 0)))
+    noise_tau: FloatArray = field(default_factory=lambda: np.zeros(0))
     links: tuple[str, ...] = ()
     unsensed: bool = False
     """Some contact has no F/T sensor: ``δE`` holds its foot wrench (``locate`` fits it)."""
@@ -149,8 +157,11 @@ class Wrench:
             return None
         band = (self.noise_band if self.noise_band.shape == self.delta_E.shape
                 else np.zeros(self.delta_E.shape))
+        nv = self.delta_E.shape[1]
+        covariance = self.noise_covariance if self.noise_covariance.shape == (nv, nv) else None
+        tau = self.noise_tau if self.noise_tau.shape == (nv,) else None
         return noise_model.NoiseModel(self.noise_white, band, self.noise_correlation,
-                                      self.noise_floor)
+                                      self.noise_floor, covariance, tau)
 
 
 LIMIT_CHOICES = ("violations", "off")
@@ -223,20 +234,48 @@ def run_wrench(robot: RobotModel, signals: Signals, state: State, accel: Accel |
     a = np.zeros_like(state.v) if accel is None else accel.a
     shared = dyn.state_terms(robot, state.q, state.v, state_terms)
     return wrench_of_residual(robot, signals, state, residual(robot, signals, state, a, shared),
-                              params, shared)
+                              params, shared, a)
+
+
+def corrected_residual(robot: RobotModel, t: FloatArray, state: State, delta: FloatArray,
+                       params: WrenchParams, shared: dyn.StateTerms, a: FloatArray | None
+                       ) -> tuple[FloatArray, FloatArray]:
+    """Every foot sensed: ``delta`` (N, nv) minus the posture model (if on), minus the tare,
+    with the local baseline instead of the tare on the first pass's contacts (if
+    ``local``); and the tare (nv,). ``t`` (N,) [s]; ``a`` (N, nv) or None (zeros)."""
+    choice = params.baseline
+    offset = tare_offset(t, delta, params.tare_s, params.tare_statistic)
+    if params.tare_s is None or (choice.method == "tare" and choice.posture == "off"):
+        return delta - offset, offset
+    if choice.posture == "base-parameters":
+        acc = np.zeros_like(state.v) if a is None else a
+        free = posture.force_free_mask(t, np.linalg.norm(delta[:, 0:3] - offset[0:3], axis=1),
+                                       choice)
+        bias = posture.fit_posture_bias(robot, state.q, state.v, acc, delta, free, choice.ridge,
+                                        fit_samples=choice.fit_samples, est=shared.est)
+        delta = delta - bias.predict(state.q, state.v, acc)
+        offset = tare_offset(t, delta, params.tare_s, params.tare_statistic)
+    out = delta - offset
+    if choice.method == "local":
+        segments = posture.contact_segments(t, np.linalg.norm(out[:, 0:3], axis=1), choice)
+        local, covered = posture.local_baseline(t, delta, segments, choice)
+        out[covered] = delta[covered] - local[covered]
+    return out, offset
 
 
 def wrench_of_residual(robot: RobotModel, signals: Signals, state: State, delta: FloatArray,
-                       params: WrenchParams, shared: dyn.StateTerms) -> Wrench:
-    """The stage's output from the untared residual ``delta`` (N, nv) [N, N·m]: tare, force,
-    noise model (the part of ``run_wrench`` after the residual, for stages that form the
-    residual otherwise)."""
+                       params: WrenchParams, shared: dyn.StateTerms,
+                       a: FloatArray | None = None) -> Wrench:
+    """The stage's output from the untared residual ``delta`` (N, nv) [N, N·m]: tare and
+    baseline, force, noise model (the part of ``run_wrench`` after the residual, for stages
+    that form the residual otherwise). ``a`` (N, nv): the accelerations the residual used,
+    for the posture model's regressor (None: zeros, the static form)."""
     if feet_model.unsensed_contacts(robot):
         return unsensed_wrench(robot, signals, state, delta, params, shared)
-    offset = tare_offset(signals.t, delta, params.tare_s, params.tare_statistic)
-    delta = delta - offset
+    delta, offset = corrected_residual(robot, signals.t, state, delta, params, shared, a)
     force_world, moment_world = wrench_from_residual(state, delta)
-    std_white, white, correlation = _sensed_force_noise(signals.t, delta, force_world, params)
+    std_white, white, correlation, covariance, tau = _sensed_force_noise(signals.t, delta,
+                                                                         force_world, params)
     n = len(delta)
     return Wrench(delta_E=delta, force_world=force_world, moment_world=moment_world,
                   tare=offset, stance=_stance(robot, state, n),
@@ -244,7 +283,7 @@ def wrench_of_residual(robot: RobotModel, signals: Signals, state: State, delta:
                   hypothesis=np.full(n, -1, dtype=np.int64),
                   force_std_white=np.full(n, std_white), force_std_band=np.zeros(n),
                   noise_white=white, noise_band=np.zeros_like(delta),
-                  noise_correlation=correlation)
+                  noise_correlation=correlation, noise_covariance=covariance, noise_tau=tau)
 
 
 def _stance(robot: RobotModel, state: State, n: int) -> BoolArray:
@@ -259,17 +298,19 @@ def _window(t: FloatArray, params: WrenchParams) -> BoolArray:
 
 
 def _sensed_force_noise(t: FloatArray, delta: FloatArray, force_world: FloatArray,
-                        params: WrenchParams) -> tuple[float, FloatArray, float]:
+                        params: WrenchParams
+                        ) -> tuple[float, FloatArray, float, FloatArray, FloatArray]:
     """Every foot sensed: the force is δE's rows 0:3, so its per-sample 1σ [N] is the root of
-    the summed quiet-period variances of those rows (rotation-invariant); also the white
-    noise of every row (nv,) [N, N·m] and the correlation time over the tare window."""
-    quiet = np.linalg.norm(force_world, axis=1) < params.quiet_force_n
-    sigma = noise_model.quiet_row_sigma(delta, quiet, "noise", params.noise.weight_floor)
-    if sigma is None:
-        return 0.0, np.zeros(delta.shape[1]), 1.0
-    window = _window(t, params)
-    correlation = noise_model.correlation_samples(delta[window, 0:3])
-    return float(np.sqrt(np.sum(sigma[0:3] ** 2))), sigma, correlation
+    the summed force-free variances of those rows (rotation-invariant); also the white noise
+    of every row (nv,) [N, N·m], the whitened residual's correlation time [samples], the
+    row covariance (nv, nv) and each row's τ (nv,) (``noise.white_noise``; empty arrays
+    when the residual is exact)."""
+    white = noise_model.white_noise(t, delta, np.linalg.norm(force_world, axis=1),
+                                    params.quiet_force_n, _window(t, params), params.noise)
+    if white is None:
+        return 0.0, np.zeros(delta.shape[1]), 1.0, np.zeros((0, 0)), np.zeros(0)
+    return (float(np.sqrt(np.sum(white.white[0:3] ** 2))), white.white, white.correlation,
+            white.covariance, white.tau)
 
 
 def unsensed_wrench(robot: RobotModel, signals: Signals, state: State, delta: FloatArray,
