@@ -128,3 +128,116 @@ def test_calibration_band_known_answer() -> None:
     rows = joint_band(stock, dq, calibrated, tau_change)
     assert rows.shape == (2, 6 + nj) and not rows[:, :6].any()
     np.testing.assert_allclose(rows[1, 6:], band[1])  # compensated: no friction band moving
+
+
+def _ar1_rows(n: int, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rows x_t = φ x_{t−1} + e_t with per-row φ and correlated innovations (covariance Q):
+    the stationary covariance is ``Q_ij / (1 − φ_i φ_j)`` and row i's integrated
+    autocorrelation time ``(1 + φ_i) / (1 − φ_i)`` (the known answers)."""
+    from scipy.signal import lfilter
+
+    rng = np.random.default_rng(seed)
+    m = 12
+    phi = rng.uniform(0.5, 0.95, m)  # τ from 3 to 39 samples
+    A = rng.normal(size=(m, m))
+    Q = A @ A.T / m + 0.2 * np.eye(m)
+    innovations = rng.normal(size=(n, m)) @ np.linalg.cholesky(Q).T
+    x = np.column_stack([lfilter([1.0], [1.0, -phi[j]], innovations[:, j]) for j in range(m)])
+    return x, Q / (1.0 - np.outer(phi, phi)), (1.0 + phi) / (1.0 - phi)
+
+
+def test_white_noise_recovers_a_known_covariance_and_correlation_times():
+    """AR(1) rows with a known covariance and per-row τ, interrupted by a 'contact' (|F|
+    10 N for 5 s): the force-free stretches outside it and its guard band give Σ within
+    3 % (Frobenius), every row's τ within 20 %, and the whitened residual unit covariance."""
+    n = 100_000
+    x, covariance, tau = _ar1_rows(n, seed=3)
+    t = np.arange(n) * 1e-3
+    force = np.zeros(n)
+    force[40_000:45_000] = 10.0
+    params = noise.NoiseParams(weight_floor=1e-3)
+    got = noise.white_noise(t, x, force, 3.0, t < 0.5, params)
+    assert got is not None and got.source == "force-free"
+    assert got.samples == n - 5000 - 2 * 300  # the contact and 0.3 s on either side
+    error = np.linalg.norm(got.covariance - covariance) / np.linalg.norm(covariance)
+    assert error < 0.03
+    np.testing.assert_allclose(got.tau, tau, rtol=0.2)
+    np.testing.assert_allclose(got.white, np.sqrt(np.diag(got.covariance)))
+    W = noise.whitener_of(got.covariance)
+    assert W is not None
+    np.testing.assert_allclose(W @ got.covariance @ W.T, np.eye(12), atol=1e-9)
+    assert 0.0 <= got.shrinkage < 0.05  # 95 000 samples: hardly any shrinkage
+    # the whitened components are AR mixtures: their mean τ lies within the rows' range
+    assert tau.min() * 0.8 < got.correlation < tau.max() * 1.2
+    # the plain sample covariance would be the same here; a fixed shrinkage is honoured
+    fixed = noise.white_noise(t, x, force, 3.0, t < 0.5, noise.NoiseParams(
+        weight_floor=1e-3, shrinkage=0.5))
+    assert fixed is not None and fixed.shrinkage == 0.5
+    np.testing.assert_allclose(np.diag(fixed.covariance), np.diag(got.covariance))
+    off = ~np.eye(12, dtype=bool)
+    np.testing.assert_allclose(fixed.covariance[off], 0.5 * got.covariance[off] / (
+        1.0 - got.shrinkage), rtol=1e-9)
+
+
+def test_shrinkage_grows_when_samples_are_few():
+    """Independent rows (true correlation 0): with 60 samples the sample correlations are
+    noise and the estimated shrinkage takes most of them away; the shrunk covariance is
+    better conditioned than the sample covariance and closer to the truth (identity)."""
+    rng = np.random.default_rng(4)
+    x = rng.normal(size=(60, 30))
+    x -= x.mean(axis=0)
+    shrunk, lam = noise.shrunk_covariance(x, effective=60.0)
+    sample = x.T @ x / 59.0
+    assert lam > 0.5
+    assert np.linalg.cond(shrunk) < 0.2 * np.linalg.cond(sample)
+    assert np.linalg.norm(shrunk - np.eye(30)) < np.linalg.norm(sample - np.eye(30))
+    # correlated samples count less: the same data said to hold 10 independent samples
+    assert noise.shrunk_covariance(x, effective=10.0)[1] == 1.0 or (
+        noise.shrunk_covariance(x, effective=10.0)[1] > lam)
+
+
+def test_force_free_stretches_and_the_tare_fallback():
+    t = np.arange(1000) * 0.01  # 10 s at 100 Hz
+    force = np.zeros(1000)
+    force[300:400] = 12.0  # a contact from 3 s to 4 s
+    force[600] = np.nan  # a sample without a force counts as not quiet
+    free = noise.force_free(t, force, 3.0, 0.245)
+    assert not free[276:424].any() and free[275] and free[424]
+    assert not free[576:625].any() and free[575] and free[625]
+    assert noise.run_lengths(free).tolist() == [276, 152, 375]
+    assert noise.force_free(t, np.zeros(1000), 3.0, 0.245).all()
+    # the force-free samples fewer than the tare window: the tare window is used
+    rng = np.random.default_rng(0)
+    delta = rng.normal(size=(1000, 10))
+    loud = np.full(1000, 20.0)
+    loud[:30] = 0.0
+    got = noise.white_noise(t, delta, loud, 3.0, t < 0.5, noise.NoiseParams())
+    assert got is not None and got.source == "tare window" and got.samples == 50
+    # an exact residual has no white noise model
+    assert noise.white_noise(t, 0.0 * delta, force, 3.0, t < 0.5, noise.NoiseParams()) is None
+
+
+def test_noise_model_whitener_and_effective_samples():
+    """``whitener`` whitens the full covariance (else the diagonal of ``white``);
+    ``effective_samples`` divides by the correlation time; an old artifact without a
+    covariance still gives a (diagonal) model."""
+    rng = np.random.default_rng(2)
+    A = rng.normal(size=(8, 8))
+    covariance = A @ A.T + 0.5 * np.eye(8)
+    white = np.sqrt(np.diag(covariance))
+    model = noise.NoiseModel(white, np.zeros((3, 8)), 4.0, covariance=covariance)
+    W = model.whitener()
+    assert W is not None and np.allclose(np.triu(W, 1), 0.0)
+    np.testing.assert_allclose(W @ covariance @ W.T, np.eye(8), atol=1e-10)
+    assert model.effective_samples(400) == pytest.approx(100.0)
+    assert model.effective_samples(2) == 1.0 and model.effective_samples(0) == 0.0
+    diagonal = noise.NoiseModel(white, np.zeros((3, 8)))
+    np.testing.assert_allclose(diagonal.whitener(), np.diag(1.0 / white))
+    assert noise.NoiseModel(np.zeros(8), np.zeros((3, 8))).whitener() is None
+    from virtualskin.pipeline.stages.wrench import Wrench
+
+    old = Wrench(delta_E=np.zeros((3, 8)), force_world=np.zeros((3, 3)),
+                 moment_world=np.zeros((3, 3)), tare=np.zeros(8), noise_white=white)
+    got = old.noise()
+    assert got is not None and got.covariance is None and got.tau is None
+    np.testing.assert_allclose(got.white_covariance(), np.diag(white**2))

@@ -34,7 +34,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from virtualskin.errors import PipelineError
-from virtualskin.models.conventions import BoolArray, FloatArray
+from virtualskin.models.conventions import BoolArray, FloatArray, IntArray
 
 if TYPE_CHECKING:
     from virtualskin.models.robot import RobotModel
@@ -62,6 +62,10 @@ class NoiseParams:
     (``calibration_band``). ``band_fraction``: the band's 1σ as a share of
     its bound (``C``, or ``C + b|q̇|``): 1 (default) because dry friction, once a joint has
     moved, rests at or near its bound; ``1/√3`` would be a uniform within the bound.
+    ``guard_s`` [s]: a sample is force-free only this far from every sample whose |F| reaches
+    the quiet threshold (``force_free``). ``shrinkage``: the weight of the diagonal target in
+    the shrunk covariance (``shrunk_covariance``), in [0, 1], or None (default) for the
+    Ledoit–Wolf-type intensity estimated from the data.
     """
 
     coulomb_nm: tuple[float, ...] | None = None
@@ -72,6 +76,8 @@ class NoiseParams:
     standstill_rad_s: float = 0.02
     weight_floor: float = 0.1
     band_fraction: float = 1.0
+    guard_s: float = 0.3
+    shrinkage: float | None = None
 
     def __post_init__(self) -> None:
         if self.coulomb_nm is not None:
@@ -103,6 +109,11 @@ class NoiseParams:
             raise PipelineError(f"band_fraction must be >= 0, got {self.band_fraction}")
         if not 0.0 < self.weight_floor <= 1.0:
             raise PipelineError(f"noise weight_floor must be in (0, 1], got {self.weight_floor}")
+        if not (np.isfinite(self.guard_s) and self.guard_s >= 0.0):
+            raise PipelineError(f"noise guard_s must be >= 0 s, got {self.guard_s}")
+        if self.shrinkage is not None and not 0.0 <= self.shrinkage <= 1.0:
+            raise PipelineError(f"noise shrinkage must be in [0, 1] (or None: estimated), got "
+                                f"{self.shrinkage}")
 
     def to_dict(self) -> dict[str, Any]:
         out = asdict(self)
@@ -119,9 +130,13 @@ class NoiseModel:
     """The noise of the residual rows (module docstring).
 
     ``white (nv,)`` [N, N·m]: 1σ of each row's white noise. ``band (N, nv)`` [N·m]: 1σ of the
-    friction band per sample (0 on the base rows). ``correlation``: samples per independent
-    noise sample (integrated autocorrelation time, ≥ 1): a mean over n samples has the
-    white variance divided by ``n / correlation``.
+    friction band per sample (0 on the base rows). ``correlation`` [samples]: the effective
+    integrated autocorrelation time (≥ 1) of the whitened residual, the mean over its
+    components: a mean over n samples has the white covariance divided by
+    ``effective_samples(n) = n / correlation``. ``covariance (nv, nv)`` [N², N·m², N²·m]
+    or None: the white part's full row covariance (``white_noise``), whose diagonal is
+    ``white²``; None (an older artifact, or feet without a sensor) means ``diag(white²)``.
+    ``tau (nv,)`` or None: each row's own integrated autocorrelation time [samples].
     """
 
     white: FloatArray
@@ -130,6 +145,8 @@ class NoiseModel:
     floor: float = 0.1
     """In ``scales``, a row's 1σ is taken as at least this share of the sample's median
     torque row's (the fit's conditioning: near-exact rows beside friction-band rows)."""
+    covariance: FloatArray | None = None
+    tau: FloatArray | None = None
 
     def sigma(self) -> FloatArray:
         """1σ of every row and sample, ``√(white² + band²)`` (N, nv) [N, N·m]."""
@@ -140,12 +157,53 @@ class NoiseModel:
         floored per sample at ``floor`` × its median torque row, divided by the RMS of the
         torque rows 3:nv over the log (so that a weighted residual stays in N·m). Ones where
         every row is exact."""
+        sigma = self._floored()
+        unit = float(np.sqrt(np.mean(sigma[:, 3:] ** 2)))
+        return np.asarray(sigma / (unit if unit > 1e-12 else 1.0))
+
+    def scale_unit(self) -> float:
+        """[N·m] what ``scales`` divides by: the RMS of the floored torque rows' 1σ (a
+        weighted residual is measured in it); NaN where every row is exact."""
+        unit = float(np.sqrt(np.mean(self._floored()[:, 3:] ** 2)))
+        return unit if unit > 1e-12 and bool(np.any(self.sigma() > 1e-12)) else float("nan")
+
+    def _floored(self) -> FloatArray:
         sigma = self.sigma()
         typical = np.median(sigma[:, 3:], axis=1, keepdims=True)
         sigma = np.maximum(sigma, self.floor * typical)
-        sigma = np.where(typical > 1e-12, sigma, 1.0)
-        unit = float(np.sqrt(np.mean(sigma[:, 3:] ** 2)))
-        return np.asarray(sigma / (unit if unit > 1e-12 else 1.0))
+        return np.asarray(np.where(typical > 1e-12, sigma, 1.0))
+
+    def white_covariance(self) -> FloatArray:
+        """The white part's row covariance (nv, nv): ``covariance``, else ``diag(white²)``."""
+        if self.covariance is not None and self.covariance.shape == (self.white.size,) * 2:
+            return np.asarray(self.covariance)
+        return np.diag(self.white**2)
+
+    def whitener(self) -> FloatArray | None:
+        """``W`` (nv, nv) with ``W Σ Wᵀ = I`` for ``Σ = white_covariance()``: the inverse of
+        its lower Cholesky factor (lower triangular). None when ``Σ`` is not positive
+        definite (an exact residual: white noise 0)."""
+        return whitener_of(self.white_covariance())
+
+    def effective_samples(self, n: int | float) -> float:
+        """Independent samples worth ``n`` correlated ones: ``n / correlation`` (at most n,
+        at least min(n, 1))."""
+        n = float(n)
+        if n <= 0.0:
+            return 0.0
+        return max(n / max(self.correlation, 1.0), min(n, 1.0))
+
+
+def whitener_of(covariance: FloatArray) -> FloatArray | None:
+    """``L⁻¹`` (nv, nv) for ``covariance = L Lᵀ`` (lower Cholesky), or None when it is not
+    positive definite."""
+    try:
+        factor = np.linalg.cholesky(covariance)
+    except np.linalg.LinAlgError:
+        return None
+    from scipy.linalg import solve_triangular
+
+    return np.asarray(solve_triangular(factor, np.eye(len(factor)), lower=True))
 
 
 # =========================================================================== white noise
@@ -217,6 +275,181 @@ def correlation_samples(projected: FloatArray, max_lag: int = 200) -> float:
             total += 2.0 * rho
         times.append(total)
     return float(max(np.median(times), 1.0)) if times else 1.0
+
+
+# =========================================================================== full covariance
+TAU_WINDOW = 5.0
+"""Sokal's automatic window: the autocorrelation sum stops at the first lag M ≥ this × τ(M)."""
+
+MAX_LAG = 2000
+"""[samples] longest lag of the autocorrelation sums (2 s at 1 kHz)."""
+
+
+@dataclass(frozen=True)
+class WhiteNoise:
+    """The white part of the noise model from a log's force-free stretches (``white_noise``).
+
+    ``white (nv,)`` [N, N·m]: each row's 1σ, floored; ``covariance (nv, nv)``: the shrunk,
+    floored row covariance (its diagonal ``white²``); ``tau (nv,)`` [samples]: each row's
+    integrated autocorrelation time; ``correlation`` [samples]: the mean of the whitened
+    components' (``NoiseModel.correlation``); ``shrinkage``: the diagonal target's weight;
+    ``samples``: how many samples were used; ``source``: ``"force-free"`` or
+    ``"tare window"`` (the fallback).
+    """
+
+    white: FloatArray
+    covariance: FloatArray
+    tau: FloatArray
+    correlation: float
+    shrinkage: float
+    samples: int
+    source: str
+
+
+def force_free(t: FloatArray, force_norm: FloatArray, threshold: float, guard_s: float
+               ) -> BoolArray:
+    """The samples (N,) whose |F| (N,) [N] is below ``threshold`` [N] and that lie more than
+    ``guard_s`` [s] from every sample where it is not (NaN counts as not below): the log's
+    own force-free stretches, without the ramps of a contact that stay under the threshold."""
+    t = np.asarray(t, dtype=float)
+    loud = ~(np.asarray(force_norm, dtype=float) < threshold)
+    if not loud.any():
+        return np.asarray(~loud)
+    t_loud = t[loud]
+    index = np.searchsorted(t_loud, t)
+    after = t_loud[np.minimum(index, len(t_loud) - 1)] - t
+    before = t - t_loud[np.maximum(index - 1, 0)]
+    after = np.where(index < len(t_loud), after, np.inf)
+    before = np.where(index > 0, before, np.inf)
+    return np.asarray(~loud & (np.minimum(np.abs(after), np.abs(before)) > guard_s))
+
+
+def run_lengths(mask: BoolArray) -> IntArray:
+    """Lengths of the runs of consecutive True samples of ``mask`` (N,), in order."""
+    padded = np.concatenate([[False], np.asarray(mask, dtype=bool), [False]])
+    edges = np.flatnonzero(np.diff(padded.astype(np.int8)))
+    return np.asarray(edges[1::2] - edges[0::2], dtype=np.int64)
+
+
+def integrated_times(x: FloatArray, lengths: IntArray, window: float = TAU_WINDOW,
+                     max_lag: int = MAX_LAG) -> FloatArray:
+    """Integrated autocorrelation time ``τ = 1 + 2 Σ_{k≤M} ρ_k`` [samples] of every column of
+    ``x (n, m)`` (zero-mean), the rows being consecutive runs of ``lengths`` samples (no lag
+    crosses from one run into the next).
+
+    ``ρ_k``: the autocovariance at lag k pooled over the runs (each lag divided by its own
+    number of pairs) over the lag-0 one, by FFT. ``M``: Sokal's automatic window, the first
+    lag with ``M ≥ window · τ(M)`` (the sum beyond it is mostly noise). At least 1: a mean is
+    never credited with more independent samples than it has (a differentiated noise's τ is
+    below 1 in theory).
+    """
+    n, m = x.shape
+    times = np.ones(m)
+    lengths = np.asarray(lengths, dtype=np.int64)
+    if n < 4 or len(lengths) == 0 or int(lengths.sum()) != n:
+        return times
+    lags = int(min(max_lag, int(lengths.max()) - 1))
+    if lags < 1:
+        return times
+    total = np.zeros((lags + 1, m))
+    pairs = np.zeros(lags + 1)
+    start = 0
+    for length in lengths:
+        part = x[start: start + length]
+        start += int(length)
+        size = int(2 ** np.ceil(np.log2(max(2 * length, 2))))
+        spectrum = np.fft.rfft(part, size, axis=0)
+        covariance = np.fft.irfft(spectrum * np.conj(spectrum), size, axis=0)
+        count = min(int(length), lags + 1)
+        total[:count] += covariance[:count]
+        pairs[:count] += length - np.arange(count)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        acov = total / pairs[:, None]
+        rho = acov[1:] / acov[0]
+    rho = np.nan_to_num(rho, nan=0.0)
+    tau = 1.0 + 2.0 * np.cumsum(rho, axis=0)  # τ(M) for M = 1..lags
+    reach = np.arange(1, lags + 1)[:, None] >= window * tau
+    first = np.where(reach.any(axis=0), np.argmax(reach, axis=0), lags - 1)
+    chosen = tau[first, np.arange(m)]
+    noisy = acov[0] > 1e-18 * max(float(np.max(acov[0])), 1e-300)
+    return np.asarray(np.where(noisy, np.maximum(chosen, 1.0), 1.0))
+
+
+def shrunk_covariance(x: FloatArray, effective: float, shrinkage: float | None = None
+                      ) -> tuple[FloatArray, float]:
+    """The row covariance (m, m) of zero-mean samples ``x (n, m)`` shrunk towards its diagonal,
+    and the shrinkage λ used: ``D^½ ((1 − λ) R + λ I) D^½`` (R the sample correlation matrix,
+    D its variances, which shrinkage leaves alone).
+
+    ``shrinkage`` None: the Ledoit–Wolf-type intensity for this target (Schäfer & Strimmer
+    2005, target "D"): ``λ = Σ_{i≠j} Var(r_ij) / Σ_{i≠j} r_ij²``, clipped to [0, 1], with
+    ``Var(r_ij)`` the sample variance of the products of the standardized rows over n,
+    multiplied by ``n / effective`` (correlated samples: ``effective`` of them independent).
+    Rows without noise keep a zero row and column.
+    """
+    n, m = x.shape
+    variance = np.sum(x * x, axis=0) / max(n - 1, 1)
+    sigma = np.sqrt(variance)
+    noisy = sigma > 0.0
+    z = np.where(noisy, x / np.where(noisy, sigma, 1.0), 0.0)
+    R = z.T @ z / max(n - 1, 1)
+    if shrinkage is None:
+        products = (z * z).T @ (z * z)  # Σ_t z_ti² z_tj²
+        mean = z.T @ z / n
+        spread = (products - n * mean**2) * n / max(n - 1, 1) ** 3
+        spread *= n / max(effective, 1.0)
+        off = ~np.eye(m, dtype=bool)
+        denominator = float(np.sum(R[off] ** 2))
+        lam = float(np.clip(np.sum(spread[off]) / denominator, 0.0, 1.0)) if (
+            denominator > 0.0) else 1.0
+    else:
+        lam = float(shrinkage)
+    shrunk = (1.0 - lam) * R
+    shrunk[np.diag_indices(m)] = np.where(noisy, 1.0, 0.0)
+    return np.asarray(shrunk * np.outer(sigma, sigma)), lam
+
+
+def white_noise(t: FloatArray, delta_E: FloatArray, force_norm: FloatArray, threshold: float,
+                fallback: BoolArray, params: NoiseParams) -> WhiteNoise | None:
+    """The white part of the noise model (``WhiteNoise``) from the tared residual
+    ``delta_E (N, nv)`` [N, N·m] of a log whose every foot is sensed.
+
+    Samples: the force-free stretches (``force_free``: |F| (N,) [N] below ``threshold``,
+    ``params.guard_s`` away from any sample above it), or the ``fallback`` mask (the tare
+    window) when they are fewer than it holds. Per row the standard deviation about the
+    samples' mean, floored at ``params.weight_floor`` × the median torque row's (the floor
+    scales a row and its column of the covariance, correlations kept); the covariance
+    shrunk towards its diagonal (``shrunk_covariance``, with ``n / mean τ`` effective
+    samples); each row's τ (``integrated_times``, runs of consecutive samples); the
+    correlation of the whitened residual ``W x`` (mean of its components' τ). None with
+    fewer than ``MIN_QUIET_SAMPLES`` samples or an exact residual (median torque-row σ
+    ≤ 1e-9 N·m).
+    """
+    finite = np.all(np.isfinite(delta_E), axis=1)
+    chosen = force_free(t, force_norm, threshold, params.guard_s) & finite
+    source = "force-free"
+    if chosen.sum() < max(int(np.sum(fallback & finite)), MIN_QUIET_SAMPLES):
+        chosen, source = fallback & finite, "tare window"
+    n = int(chosen.sum())
+    if n < MIN_QUIET_SAMPLES:
+        return None
+    x = delta_E[chosen] - delta_E[chosen].mean(axis=0)
+    sigma = np.sqrt(np.sum(x * x, axis=0) / max(n - 1, 1))
+    typical = float(np.median(sigma[3:]))
+    if not typical > 1e-9:
+        return None
+    lengths = run_lengths(chosen)
+    tau = integrated_times(x, lengths)
+    covariance, lam = shrunk_covariance(x, n / float(np.mean(tau)), params.shrinkage)
+    floored = np.maximum(sigma, params.weight_floor * typical)
+    gain = floored / np.where(sigma > 0.0, sigma, 1.0)
+    covariance = covariance * np.outer(gain, gain)
+    covariance[np.diag_indices_from(covariance)] = floored**2
+    W = whitener_of(covariance)
+    correlation = 1.0
+    if W is not None:
+        correlation = max(float(np.mean(integrated_times(x @ W.T, lengths))), 1.0)
+    return WhiteNoise(floored, covariance, tau, correlation, lam, n, source)
 
 
 # =========================================================================== friction band
