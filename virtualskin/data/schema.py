@@ -214,8 +214,8 @@ probable link (``""`` if none); ``runner_up_probability`` its posterior (NaN if 
 "A or B" rather than one link; ``link_set`` (string) the smallest set of links, most
 probable first and ``;``-joined, whose posteriors sum to at least ``confidence`` (just
 ``link`` when not ambiguous, ``""`` when no link). ``link`` stays the most probable link.
-Tables written before these five columns existed lack them; readers take NaN / ``""`` /
-False (``EVENTS_DEFAULTS``).
+Tables written before these five columns existed lack them; readers take them as NaN,
+``""``, NaN, False and the link (``with_event_defaults``).
 """
 
 EVENTS_POSTERIOR_COLUMNS: tuple[str, ...] = (
@@ -224,17 +224,19 @@ EVENTS_POSTERIOR_COLUMNS: tuple[str, ...] = (
 
 EVENTS_DEFAULTS: dict[str, Any] = {
     "link_probability": float("nan"), "runner_up": "", "runner_up_probability": float("nan"),
-    "ambiguous": False, "link_set": ""}
-"""The value a reader takes for a posterior column that an older events table lacks."""
+    "ambiguous": False}
+"""The value a reader takes for a posterior column that an older events table lacks
+(``link_set``: the event's link)."""
 
 
 def with_event_defaults(events: pd.DataFrame) -> pd.DataFrame:
-    """``events`` with every column of ``EVENTS_COLUMNS`` that an older table lacks added at
-    its default (``EVENTS_DEFAULTS``; the columns it has are kept as they are, in order)."""
+    """``events`` with each posterior column that an older table lacks added at its default
+    (``EVENTS_DEFAULTS``, ``link_set`` the link); a table that has them is returned as is."""
     missing = [c for c in EVENTS_POSTERIOR_COLUMNS if c not in events.columns]
     if not missing:
         return events
     out = events.copy()
     for name in missing:
-        out[name] = EVENTS_DEFAULTS[name]
+        out[name] = (out["link"].fillna("").astype(str) if name == "link_set"
+                     else EVENTS_DEFAULTS[name])
     return out

@@ -2,15 +2,22 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 
+from virtualskin.data import schema
 from virtualskin.errors import PipelineError
 from virtualskin.pipeline.stages.locate import LocateResult
 from virtualskin.pipeline.stages.track import (
+    EventNoise,
     TrackParams,
     contact_hysteresis,
+    effective_evidence,
+    event_posterior,
     link_evidence,
+    link_posterior,
     run_track,
     viterbi_links,
 )
@@ -194,3 +201,163 @@ def test_events_are_flagged_by_observability(link: str, stance: str, flagged: bo
     # the same link on the robot with foot F/T: never flagged
     g1_events = flag_observability(events, RobotModel.load("g1"), t, q)
     assert not g1_events["unobservable"].any()
+
+
+# =========================================================================== link posterior
+def _two_links(y: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``e1 (n, 2)``: the distance of each sample ``y (n, d)`` to each link's prediction."""
+    return np.stack([np.linalg.norm(y - a, axis=1), np.linalg.norm(y - b, axis=1)], axis=1)
+
+
+def test_posterior_is_the_gaussian_likelihood_ratio_for_independent_samples() -> None:
+    """Two links predicting ``a`` and ``b`` in 4 torque rows, white noise of known σ: the
+    posterior of ``a`` is the exact likelihood ratio of the two Gaussian models (scipy)."""
+    from scipy.stats import multivariate_normal
+
+    rng = np.random.default_rng(11)
+    sigma, n = 0.2, 300
+    a, b = np.array([0.0, 0.0, 0.0, 0.0]), np.array([0.02, -0.01, 0.0, 0.015])
+    params = TrackParams(bias_ratio=0.0, max_evidence=1e9)
+    for truth in (a, b):
+        y = truth + rng.normal(scale=sigma, size=(n, 4))
+        evidence = link_evidence(_two_links(y, a, b), np.zeros((n, 2)), np.full(2, 0.01), 4,
+                                 params, variance=sigma**2)
+        posterior = link_posterior(evidence, effective_evidence(float(n), 0.0))
+        log_a = multivariate_normal(a, sigma**2 * np.eye(4)).logpdf(y).sum()
+        log_b = multivariate_normal(b, sigma**2 * np.eye(4)).logpdf(y).sum()
+        exact = 1.0 / (1.0 + np.exp(log_b - log_a))
+        assert posterior[0] == pytest.approx(exact, rel=1e-9, abs=1e-12)
+        assert posterior.sum() == pytest.approx(1.0)
+        assert 0.02 < exact < 0.98 or truth is b  # a case that is not trivially decided
+
+
+def _ar1(rng: np.random.Generator, shape: tuple[int, ...], rho: float) -> np.ndarray:
+    """Unit-variance AR(1) noise along axis 1 of ``shape``."""
+    out = rng.normal(size=shape)
+    scale = np.sqrt(1.0 - rho**2)
+    for i in range(1, shape[1]):
+        out[:, i] = rho * out[:, i - 1] + scale * out[:, i]
+    return out
+
+
+def _reliability(stated: np.ndarray, right: np.ndarray, edges: tuple[float, ...]
+                 ) -> list[tuple[int, float, float]]:
+    out = []
+    for low, high in itertools.pairwise(edges):
+        inside = (stated >= low) & (stated < high)
+        out.append((int(inside.sum()), float(right[inside].mean()),
+                    float(stated[inside].mean())))
+    return out
+
+
+def test_effective_samples_calibrate_the_posterior_of_correlated_noise() -> None:
+    """AR(1) noise (ρ = 0.9: correlation time (1 + ρ)/(1 − ρ) = 19 samples) on 3 rows,
+    two links 0.02–0.6 σ apart, the truth drawn at random: with the noise's correlation time
+    the stated probability of the chosen link matches its Monte-Carlo frequency of being
+    right in every bin; counting the samples as independent it is overconfident."""
+    rng = np.random.default_rng(12)
+    trials, n, rho = 2000, 400, 0.9
+    tau = (1.0 + rho) / (1.0 - rho)
+    distance = rng.uniform(0.02, 0.6, size=trials)
+    truth = rng.integers(0, 2, size=trials)
+    noise = _ar1(rng, (trials, n, 3), rho)
+    params = TrackParams(bias_ratio=0.0, max_evidence=1e9)
+    stated = {1.0: np.empty(trials), tau: np.empty(trials)}
+    right = {1.0: np.empty(trials, bool), tau: np.empty(trials, bool)}
+    for i in range(trials):
+        a, b = np.zeros(3), np.array([distance[i], 0.0, 0.0])
+        y = (a if truth[i] == 0 else b) + noise[i]
+        evidence = link_evidence(_two_links(y, a, b), np.zeros((n, 2)), np.full(2, 0.01), 3,
+                                 params, variance=1.0)
+        for correlation in stated:
+            noise_model = EventNoise(np.ones((n, 1), bool), ("foot",), np.ones(n),
+                                     np.zeros(n), correlation)
+            posterior = event_posterior(evidence, noise_model, slice(0, n), params)
+            stated[correlation][i] = posterior.max()
+            right[correlation][i] = int(np.argmax(posterior)) == truth[i]
+    edges = (0.5, 0.7, 0.9, 1.01)
+    for count, fraction, mean in _reliability(stated[tau], right[tau], edges):
+        assert count >= 300
+        assert abs(fraction - mean) < 0.05, (count, fraction, mean)
+    naive = _reliability(stated[1.0], right[1.0], edges)
+    assert max(mean - fraction for count, fraction, mean in naive if count >= 50) > 0.15
+
+
+def test_the_bias_share_caps_what_an_event_counts() -> None:
+    """``n_eff / (1 + n_eff · bias)``: a mean's variance σ²/n_eff + bias·σ² (a bias does
+    not average), so an event counts at most 1/bias samples, however long."""
+    assert effective_evidence(100.0, 0.0) == pytest.approx(100.0)
+    assert effective_evidence(100.0, 0.25) == pytest.approx(100.0 / 26.0)
+    assert effective_evidence(1e9, 0.25) == pytest.approx(4.0, rel=1e-6)
+    assert effective_evidence(0.0, 0.25) == 0.0
+    band = EventNoise(np.ones((4, 1), bool), ("foot",), np.full(4, 1.0), np.full(4, 1.0), 2.0)
+    assert band.bias_share(slice(0, 4)) == pytest.approx(0.5)
+    assert band.effective_samples(4) == pytest.approx(2.0)
+    assert band.effective_samples(1) == pytest.approx(1.0)
+
+
+def test_events_carry_posterior_runner_up_and_link_set() -> None:
+    """A clear event names its link alone; one whose two best links explain the data
+    equally says "A or B"; a contact without a location has no posterior."""
+    n = 3000
+    t = np.arange(n) / RATE
+    force = np.zeros((n, 3))
+    force[200:900, 2] = 20.0
+    force[1200:1900, 2] = 20.0
+    force[2200:2900, 2] = 20.0
+    rng = np.random.default_rng(3)
+    cost = np.abs(rng.normal(0.05, 0.002, size=(n, 3)))
+    cost[200:900, 0] = np.abs(rng.normal(0.001, 0.0003, size=700))  # clearly a
+    cost[1200:1900, 1:] = np.abs(rng.normal(0.01, 0.002, size=(700, 2)))  # b or c
+    cost[2200:2900] = np.nan  # in contact, never located
+    cost[np.linalg.norm(force, axis=1) < 1.0] = np.nan
+    params = TrackParams(confidence=0.8)
+    events = run_track(t, force, _located(cost, ("a", "b", "c")), params).events
+    clear, tied, none = (events.iloc[i] for i in range(3))
+    assert clear["link"] == "a" and clear["link_probability"] > 0.99
+    assert not clear["ambiguous"] and clear["link_set"] == "a"
+    assert clear["runner_up"] in ("b", "c") and clear["runner_up_probability"] < 0.01
+    assert tied["link"] in ("b", "c") and tied["ambiguous"]
+    assert 0.3 < tied["link_probability"] < 0.8
+    assert tied["runner_up"] == ({"b", "c"} - {tied["link"]}).pop()
+    assert tied["link_set"] == f"{tied['link']};{tied['runner_up']}"
+    assert (tied["link_probability"] + tied["runner_up_probability"]
+            == pytest.approx(1.0, abs=1e-3))
+    assert none["link"] == "" and np.isnan(none["link_probability"])
+    assert none["runner_up"] == "" and none["link_set"] == "" and not none["ambiguous"]
+    assert list(events.columns) == list(schema.EVENTS_COLUMNS)
+    assert events["ambiguous"].dtype == bool
+    assert events["link_probability"].dtype == float
+
+
+def test_events_posterior_columns_round_trip(tmp_path) -> None:
+    """Written and read back, the posterior columns keep their values and types; a table
+    written before them reads with the defaults (``schema.with_event_defaults``)."""
+    import pandas as pd
+
+    n = 1000
+    t = np.arange(n) / RATE
+    force = np.zeros((n, 3))
+    force[100:900, 0] = 12.0
+    cost = np.full((n, 2), 0.05)
+    cost[:, 1] = 0.001
+    cost[np.linalg.norm(force, axis=1) < 1.0] = np.nan
+    events = run_track(t, force, _located(cost, ("a", "b")), TrackParams()).events
+    path = tmp_path / "events-dynamic.parquet"
+    events.to_parquet(path, index=False)
+    back = pd.read_parquet(path)
+    pd.testing.assert_frame_equal(back, events)
+    old = back.drop(columns=list(schema.EVENTS_POSTERIOR_COLUMNS))
+    old.to_parquet(path, index=False)
+    read = schema.with_event_defaults(pd.read_parquet(path))
+    assert list(read.columns) == list(schema.EVENTS_COLUMNS)
+    assert np.isnan(read["link_probability"].iloc[0]) and not read["ambiguous"].iloc[0]
+    assert read["link_set"].iloc[0] == "b" and read["runner_up"].iloc[0] == ""
+    assert schema.with_event_defaults(events) is events
+
+
+def test_bad_posterior_parameters() -> None:
+    with pytest.raises(PipelineError, match="confidence must be in"):
+        TrackParams(confidence=0.0)
+    with pytest.raises(PipelineError, match="bias_ratio"):
+        TrackParams(bias_ratio=-0.1)

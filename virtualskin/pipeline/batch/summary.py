@@ -6,7 +6,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from virtualskin.data.schema import EVENTS_COLUMNS
+from virtualskin.data.schema import EVENTS_COLUMNS, with_event_defaults
 from virtualskin.errors import PipelineError
 from virtualskin.files import atomic_write
 from virtualskin.pipeline.batch.records import STATUS_OK, LogResult
@@ -80,6 +80,7 @@ def events_table(outdir: Path, results: Sequence[LogResult]) -> pd.DataFrame:
                 events = pd.read_parquet(path)
             except (OSError, ValueError) as err:
                 raise PipelineError(f"cannot read {path}: {err}") from err
+            events = with_event_defaults(events)  # a table written before its posterior
             events.insert(0, "variant", label)
             events.insert(0, "dataset", result.job.name)
             events.insert(0, "path", str(result.job.path))

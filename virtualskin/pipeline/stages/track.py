@@ -51,6 +51,9 @@ if TYPE_CHECKING:
 OBSERVABILITY_POSES = 3
 """Samples of an event at which ``flag_observability`` tests what can explain its link."""
 
+BIAS_RATIO = 0.25
+"""Default ``TrackParams.bias_ratio`` (fitted: docs/estimator-locate.md, "Link posterior")."""
+
 
 @dataclass(frozen=True)
 class TrackParams:
@@ -61,6 +64,12 @@ class TrackParams:
     ``switch_penalty``: [nats] log-likelihood a change of link within a contact must earn.
     ``max_evidence``: [nats] cap of one sample's evidence against a link.
     ``noise_floor_nm``: [N·m] smallest torque noise σ the likelihood assumes.
+    ``confidence``: an event whose link's posterior is below this is ``ambiguous`` and names
+    the smallest set of links whose posteriors reach it (``link_set``).
+    ``bias_ratio``: variance of the residual's part that does not average over a contact
+    (biases: posture, F/T, model), relative to its per-sample variance, beyond the friction
+    band the noise model carries; it caps the effective samples of an event's evidence
+    (``effective_evidence``). Fitted on simulated g1 campaigns (docs/estimator-locate.md).
     """
 
     on_threshold_n: float = 8.0
@@ -70,6 +79,8 @@ class TrackParams:
     switch_penalty: float = 100.0
     max_evidence: float = 20.0
     noise_floor_nm: float = 0.01
+    confidence: float = 0.8
+    bias_ratio: float = BIAS_RATIO
 
     def __post_init__(self) -> None:
         if not self.on_threshold_n >= self.off_threshold_n >= 0.0:
@@ -81,6 +92,10 @@ class TrackParams:
         for name in ("max_evidence", "noise_floor_nm"):
             if not getattr(self, name) > 0.0:
                 raise PipelineError(f"track {name} must be > 0, got {getattr(self, name)}")
+        if not 0.0 < self.confidence <= 1.0:
+            raise PipelineError(f"track confidence must be in (0, 1], got {self.confidence}")
+        if not (np.isfinite(self.bias_ratio) and self.bias_ratio >= 0.0):
+            raise PipelineError(f"track bias_ratio must be ≥ 0, got {self.bias_ratio}")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -108,12 +123,27 @@ class EventNoise:
         chosen = patterns[int(np.argmax(counts))]
         return "+".join(name for name, on in zip(self.contacts, chosen, strict=True) if on)
 
+    def effective_samples(self, n: int) -> float:
+        """Independent samples [count] in a mean over ``n`` consecutive samples: ``n`` over the
+        correlation time, at least 1 (0 for ``n = 0``)."""
+        return 0.0 if n <= 0 else max(n / max(self.correlation, 1.0), 1.0)
+
+    def bias_share(self, part: slice) -> float:
+        """The friction band's share of the per-sample force variance over ``part``:
+        ``mean(band²) / mean(white² + band²)`` (0 when unknown), the part that does not
+        average."""
+        with np.errstate(all="ignore"):
+            band = float(np.nanmean(self.band[part] ** 2)) if self.band[part].size else 0.0
+            white = float(np.nanmean(self.white[part] ** 2)) if self.white[part].size else 0.0
+        total = band + white
+        return band / total if np.isfinite(total) and total > 0.0 else 0.0
+
     def force_std(self, part: slice) -> float:
         """1σ [N] of the mean force over ``part`` (see the module docstring)."""
         white, band = self.white[part], self.band[part]
         if white.size == 0 or not (np.isfinite(white).any() or np.isfinite(band).any()):
             return float("nan")
-        effective = max(white.size / max(self.correlation, 1.0), 1.0)
+        effective = self.effective_samples(white.size)
         with np.errstate(all="ignore"):
             variance = (float(np.nanmean(white**2)) / effective
                         + float(np.nanmean(band**2)))
@@ -159,7 +189,8 @@ def contact_hysteresis(t: FloatArray, magnitude: FloatArray, params: TrackParams
 
 
 def link_evidence(e1: FloatArray, gap: FloatArray, geometry_sigma: FloatArray, dof: int,
-                  params: TrackParams, spread: FloatArray | None = None) -> FloatArray:
+                  params: TrackParams, spread: FloatArray | None = None,
+                  variance: float | None = None) -> FloatArray:
     """Per-sample negative log-likelihoods ``(n, L)`` [nats] of each link, relative to the
     sample's best, over one contact.
 
@@ -169,15 +200,17 @@ def link_evidence(e1: FloatArray, gap: FloatArray, geometry_sigma: FloatArray, d
     ``spread (n, L)`` [m per N·m]: the line's position uncertainty per unit of noise (None:
     0). Evidence ``e1²/2σ² + gap²/2(σ_g² + σ² spread²)`` minus the sample's smallest, capped
     at ``max_evidence``, with ``σ² = max(median_t min_l e1² / dof, noise_floor²)``: a gap
-    measured from a noisy line counts less. Rows without any location are 0.
+    measured from a noisy line counts less (``variance`` [N²·m²]: a known σ² instead). Rows
+    without any location are 0.
     """
     squared = np.where(np.isfinite(e1), e1**2, np.inf)
     best_torque = squared.min(axis=1)
     located = np.isfinite(best_torque)
     if not np.any(located):
         return np.zeros(e1.shape)
-    variance = max(float(np.median(best_torque[located])) / max(dof, 1),
-                   params.noise_floor_nm**2)
+    if variance is None:
+        variance = max(float(np.median(best_torque[located])) / max(dof, 1),
+                       params.noise_floor_nm**2)
     sigma_g = np.broadcast_to(np.asarray(geometry_sigma, dtype=float), e1.shape[1:])
     line = 0.0 if spread is None else variance * np.nan_to_num(spread, nan=0.0) ** 2
     with np.errstate(invalid="ignore"):
@@ -188,6 +221,46 @@ def link_evidence(e1: FloatArray, gap: FloatArray, geometry_sigma: FloatArray, d
                           params.max_evidence)
     evidence[~located] = 0.0
     return np.asarray(evidence)
+
+
+def effective_evidence(effective: float, bias: float) -> float:
+    """How many samples' worth [count] an event's mean evidence counts: ``n_eff / (1 + n_eff ·
+    bias)``, from ``effective`` independent samples ``n_eff`` and the ``bias`` share of the
+    per-sample variance that does not average (the variance of a mean is ``σ²/n_eff +
+    bias·σ²``). 0 when there is no sample."""
+    if not effective > 0.0:
+        return 0.0
+    return float(effective / (1.0 + effective * max(bias, 0.0)))
+
+
+def link_posterior(evidence: FloatArray, weight: float) -> FloatArray:
+    """The posterior ``(L,)`` over links of an event from the per-sample evidence ``(n, L)``
+    [nats] of its located samples (``link_evidence``): uniform prior, log-likelihood of link l
+    ``−weight · mean_t evidence[t, l]`` (``weight``: ``effective_evidence``). NaN without a
+    sample."""
+    evidence = np.asarray(evidence, dtype=float)
+    if evidence.shape[0] == 0:
+        return np.full(evidence.shape[1], np.nan)
+    log_likelihood = -weight * evidence.mean(axis=0)
+    log_likelihood -= log_likelihood.max()
+    likelihood = np.exp(log_likelihood)
+    return np.asarray(likelihood / likelihood.sum())
+
+
+def link_set(probability: FloatArray, links: tuple[str, ...], confidence: float) -> list[str]:
+    """The smallest set of ``links``, most probable first, whose posteriors ``(L,)`` sum to at
+    least ``confidence`` (all links with a probability, if even they do not)."""
+    order = np.argsort(-probability, kind="stable")
+    chosen = []
+    total = 0.0
+    for k in order.tolist():
+        if not np.isfinite(probability[k]):
+            break
+        chosen.append(links[k])
+        total += float(probability[k])
+        if total >= confidence - 1e-12:
+            break
+    return chosen
 
 
 def viterbi_links(evidence: FloatArray, switch_penalty: float) -> IntArray:
@@ -224,6 +297,21 @@ def viterbi_links(evidence: FloatArray, switch_penalty: float) -> IntArray:
     return path
 
 
+def _most_probable(path: IntArray, evidence: FloatArray) -> IntArray:
+    """``path (n,)`` with each run of one link relabelled to the most probable link of its
+    located samples (least summed ``evidence (n, L)``, NaN rows left out): the posterior's
+    argmax, which is the Viterbi link except, rarely, on a run that a switch delimits."""
+    out = path.copy()
+    boundaries = np.flatnonzero(np.diff(path)) + 1
+    for start, stop in zip([0, *boundaries.tolist()], [*boundaries.tolist(), len(path)],
+                           strict=True):
+        rows = evidence[start:stop]
+        rows = rows[np.isfinite(rows).all(axis=1)]
+        if rows.shape[0]:
+            out[start:stop] = int(np.argmin(rows.sum(axis=0)))
+    return out
+
+
 def _segments(flags: BoolArray) -> list[tuple[int, int]]:
     """Runs of True as ``(start, stop)`` index pairs (stop exclusive)."""
     padded = np.concatenate([[False], flags, [False]]).astype(np.int8)
@@ -248,15 +336,19 @@ def run_track(t: FloatArray, force_world: FloatArray, located: LocateResult,
     sigma_g = (located.geometry_sigma if len(located.geometry_sigma) == len(located.links)
                else np.full(len(located.links), 0.01))
     link = np.full(len(t), -1, dtype=np.int64)
+    evidence = np.full(located.e1.shape, np.nan)  # NaN: not in a contact or not located
     for start, stop in _segments(contact):
         part = located.e1[start:stop]
         if np.isfinite(part).any():  # no location at all: no link ("")
             spread = (located.spread[start:stop] if located.spread.shape == located.e1.shape
                       else None)
-            evidence = link_evidence(part, located.gap[start:stop], sigma_g, located.dof,
-                                     params, spread)
-            link[start:stop] = viterbi_links(evidence, params.switch_penalty)
-    events = events_table(t, force_world, located, contact, link, noise)
+            values = link_evidence(part, located.gap[start:stop], sigma_g, located.dof,
+                                   params, spread)
+            path = viterbi_links(values, params.switch_penalty)
+            values[~np.isfinite(part).any(axis=1)] = np.nan
+            evidence[start:stop] = values
+            link[start:stop] = _most_probable(path, values)
+    events = events_table(t, force_world, located, contact, link, noise, evidence, params)
     if robot is not None and q is not None:
         events = flag_observability(events, robot, t, q)
     return Track(contact, link, events)
@@ -303,8 +395,24 @@ def flag_observability(events: pd.DataFrame, robot: RobotModel, t: FloatArray, q
     return out
 
 
+def event_posterior(evidence: FloatArray, noise: EventNoise | None, part: slice,
+                    params: TrackParams) -> FloatArray:
+    """The posterior ``(L,)`` over links of the event ``part`` from the per-sample evidence
+    ``(N, L)`` (NaN rows: not located): its located samples' mean evidence, counted with
+    ``effective_evidence`` of their effective number (``noise``; None: independent samples)
+    and the bias share ``params.bias_ratio`` + the friction band's (``EventNoise.bias_share``).
+    """
+    rows = evidence[part]
+    rows = rows[np.isfinite(rows).all(axis=1)]
+    n = rows.shape[0]
+    effective = noise.effective_samples(n) if noise is not None else float(n)
+    bias = params.bias_ratio + (noise.bias_share(part) if noise is not None else 0.0)
+    return link_posterior(rows, effective_evidence(effective, bias))
+
+
 def events_table(t: FloatArray, force_world: FloatArray, located: LocateResult,
-                 contact: BoolArray, link: IntArray, noise: EventNoise | None = None
+                 contact: BoolArray, link: IntArray, noise: EventNoise | None = None,
+                 evidence: FloatArray | None = None, params: TrackParams | None = None
                  ) -> pd.DataFrame:
     """One row per contact event (a maximal run of samples in contact on one tracked link).
 
@@ -313,7 +421,10 @@ def events_table(t: FloatArray, force_world: FloatArray, located: LocateResult,
     mean point in the world; ``lx ly lz`` [m]: mean point in the link frame;
     ``cost_mean`` [m]: mean cost of that link; ``samples``; ``stance``, ``force_std_n``
     (``EventNoise``), ``unobservable`` (False) and ``candidates`` (``""``): the observability
-    of the link is decided elsewhere.
+    of the link is decided elsewhere. With the per-sample ``evidence (N, L)`` [nats] (NaN: not
+    located) and ``params``: ``link_probability``, ``runner_up``, ``runner_up_probability``,
+    ``ambiguous`` and ``link_set`` from ``event_posterior`` (without: NaN, ``""``, NaN,
+    False, ``""``; and so for an event without a link or a located sample).
     """
     keyed = np.where(contact, link, -2)
     boundaries = np.flatnonzero(np.diff(keyed)) + 1
@@ -340,6 +451,18 @@ def events_table(t: FloatArray, force_world: FloatArray, located: LocateResult,
                 costs = located.cost[part, k]
                 if np.isfinite(costs).any():
                     cost_mean = float(np.nanmean(costs))
+        posterior: tuple[Any, ...] = (float("nan"), "", float("nan"), False, "")
+        if k >= 0 and evidence is not None and params is not None:
+            probability = event_posterior(evidence, noise, part, params)
+            if np.isfinite(probability[k]):
+                rivals = np.where(np.arange(len(probability)) == k, -np.inf, probability)
+                other = int(np.argmax(rivals)) if len(probability) > 1 else -1
+                ambiguous = bool(probability[k] < params.confidence)
+                members = link_set(probability, located.links, params.confidence)
+                posterior = (float(probability[k]), located.links[other] if other >= 0 else "",
+                             float(probability[other]) if other >= 0 else float("nan"),
+                             ambiguous,
+                             ";".join(members) if ambiguous else located.links[k])
         force = force_world[part].mean(axis=0)
         values = (float(t[start]), float(t[stop - 1]), float(t[stop - 1] - t[start]),
                   located.links[k] if k >= 0 else "", *force.tolist(),
@@ -347,7 +470,7 @@ def events_table(t: FloatArray, force_world: FloatArray, located: LocateResult,
                   cost_mean, stop - start,
                   noise.stance_name(part) if noise is not None else "",
                   noise.force_std(part) if noise is not None else float("nan"), False, "",
-                  float("nan"), "", float("nan"), False, "")
+                  *posterior)
         for name, value in zip(EVENTS_COLUMNS, values, strict=True):
             columns[name].append(value)
     typed: dict[str, Any] = {"link": str, "samples": np.int64, "stance": str,
