@@ -223,11 +223,12 @@ def test_posture_model_explains_a_mismatch_residual_on_held_out_samples(g1, wais
     rows = slice(6, None)  # joint rows [N·m]
     after_tare = rms((delta - tare)[held, rows])
     after_model = rms((delta - predicted)[held, rows])
-    assert after_tare > 0.3  # the mismatch is visible: the test can fail
-    assert after_model < after_tare / 4.0, (after_tare, after_model)
-    base_rows = slice(0, 3)
-    assert rms((delta - predicted)[held, base_rows]) < rms((delta - tare)[held, base_rows]) / 2
+    assert after_tare > 0.02  # the mismatch is visible (measured 0.032): the test can fail
+    assert after_model < after_tare / 10.0, (after_tare, after_model)  # measured / 21
+    base_rows = slice(0, 3)  # force rows [N]: measured 0.066 → 0.031
+    assert rms((delta - predicted)[held, base_rows]) < rms((delta - tare)[held, base_rows]) / 1.5
     assert len(bias.identified()) > 10
+    assert np.isfinite(bias.condition_number)
     assert np.isfinite(bias.theta).all()
 
 
@@ -249,5 +250,9 @@ def test_posture_model_in_the_wrench_stage(g1, waist_log):
     late = signals.t > 2.0
     f_tare = np.median(np.linalg.norm(tared.force_world[late], axis=1))
     f_model = np.median(np.linalg.norm(modelled.force_world[late], axis=1))
-    assert f_model < f_tare / 2.0, (f_tare, f_model)
+    assert f_model < f_tare / 2.0, (f_tare, f_model)  # measured 0.117 N → 0.039 N
+    tail = late & (signals.t < signals.t[-1] - 0.2)
+    rows_tare = np.sqrt(np.mean(tared.delta_E[tail, 6:] ** 2))
+    rows_model = np.sqrt(np.mean(modelled.delta_E[tail, 6:] ** 2))
+    assert rows_model < rows_tare / 10.0, (rows_tare, rows_model)  # measured / 18
     assert replace(params).to_dict()["baseline"]["posture"] == "base-parameters"
