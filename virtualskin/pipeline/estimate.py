@@ -195,7 +195,8 @@ def estimates_table(t: np.ndarray, force_world: np.ndarray, located: LocateResul
 
 
 def fit_warnings(table: pd.DataFrame, events: pd.DataFrame) -> list[str]:
-    """Warnings about the fit: a large residual moment, ambiguous events."""
+    """Warnings about the fit: a large residual moment, ambiguous events (the posterior's
+    "A or B", else a small median margin to the runner-up)."""
     out: list[str] = []
     on = table["contact"].to_numpy() & (table["link"].to_numpy() != "")
     if np.any(on):
@@ -209,6 +210,11 @@ def fit_warnings(table: pd.DataFrame, events: pd.DataFrame) -> list[str]:
                        "applied moment, or a link that is not searched?)")
     t = table["t"].to_numpy()
     for event in events.itertuples(index=False):
+        if bool(getattr(event, "ambiguous", False)):  # the posterior says "A or B"
+            out.append(f"event {event.start:.2f}–{event.end:.2f} s is ambiguous: "
+                       f"'{event.link}' has probability {event.link_probability:.2f}, "
+                       f"the data say {' or '.join(repr(k) for k in event.link_set.split(';'))}")
+            continue
         inside = (t >= event.start) & (t <= event.end)
         margin = table["margin"].to_numpy()[inside]
         if np.isfinite(margin).any() and float(np.nanmedian(margin)) < AMBIGUOUS_MARGIN_M:

@@ -361,3 +361,21 @@ def test_bad_posterior_parameters() -> None:
         TrackParams(confidence=0.0)
     with pytest.raises(PipelineError, match="bias_ratio"):
         TrackParams(bias_ratio=-0.1)
+
+
+def test_estimate_warns_of_an_ambiguous_event() -> None:
+    """``estimate``'s warnings name an "A or B" event with its probability and its set."""
+    import pandas as pd
+
+    from virtualskin.pipeline.estimate import fit_warnings
+
+    n = 100
+    table = pd.DataFrame({"t": np.arange(n) * 0.01, "fx": 20.0, "fy": 0.0, "fz": 0.0,
+                          "mx": 0.0, "my": 0.0, "mz": 0.0, "contact": True, "link": "a",
+                          "margin": 0.05, "link_raw": "a", "runner_up": "b"})
+    events = pd.DataFrame({"start": [0.0], "end": [0.99], "link": ["a"],
+                           "link_probability": [0.55], "ambiguous": [True],
+                           "link_set": ["a;b"]})
+    (warning,) = fit_warnings(table, events)
+    assert "ambiguous" in warning and "0.55" in warning and "'a' or 'b'" in warning
+    assert fit_warnings(table, events.assign(ambiguous=False, link_set="a")) == []
