@@ -9,7 +9,8 @@ variants).
 
 Variants (``VARIANTS``, graphs of stages): ``dynamic`` (the paper: accelerations from stage
 ``accel``), ``static`` (accelerations zero, the paper's comparison), ``momentum`` (the
-generalized-momentum observer instead of ``accel`` + ``wrench``). A stage whose key is the
+generalized-momentum observer instead of ``accel`` + ``wrench``), ``fused`` (the dynamic and
+static residuals combined row by row, ``stages.fused``). A stage whose key is the
 same for several variants (``state``; ``accel`` for ``dynamic`` only) runs once.
 
 The estimates and events tables' columns, with units and frames, are named once in
@@ -37,6 +38,7 @@ from virtualskin.models.joints import PARAMETERS
 from virtualskin.pipeline import dynamics as dyn
 from virtualskin.pipeline.cache import StageCache, StageRun, code_version, file_sha256, stage_key
 from virtualskin.pipeline.stages.accel import AccelParams
+from virtualskin.pipeline.stages.fused import FusedParams
 from virtualskin.pipeline.stages.locate import LocateParams, LocateResult
 from virtualskin.pipeline.stages.momentum import MomentumParams
 from virtualskin.pipeline.stages.registry import (
@@ -87,12 +89,14 @@ class EstimateParams:
     accel: AccelParams = field(default_factory=AccelParams)
     wrench: WrenchParams = field(default_factory=WrenchParams)
     momentum: MomentumParams = field(default_factory=MomentumParams)
+    fused: FusedParams = field(default_factory=FusedParams)
     locate: LocateParams = field(default_factory=LocateParams)
     track: TrackParams = field(default_factory=TrackParams)
 
     def to_dict(self) -> dict[str, Any]:
         return {name: getattr(self, name).to_dict()
-                for name in ("state", "accel", "wrench", "momentum", "locate", "track")}
+                for name in ("state", "accel", "wrench", "momentum", "fused", "locate",
+                             "track")}
 
 
 def make_params(*, solver: str = "numpy", weights: str | None = None,
@@ -107,6 +111,7 @@ def make_params(*, solver: str = "numpy", weights: str | None = None,
         state=base.state, accel=accel,
         wrench=replace(base.wrench, tare_s=tare_s),
         momentum=replace(base.momentum, tare_s=tare_s),
+        fused=replace(base.fused, wrench=replace(base.fused.wrench, tare_s=tare_s)),
         locate=LocateParams(contact=contact, geometry=geometry, links=tuple(links)),
         track=base.track)
 
@@ -291,6 +296,10 @@ def estimate(dataset_path: str | Path, variants: Sequence[str] = ("dynamic",), *
         raise PipelineError(f"variant 'momentum' needs an F/T sensor at every foot; robot "
                             f"'{robot.name}' has none at {', '.join(unsensed)}: use the "
                             "variants dynamic or static, which fit those foot wrenches")
+    if unsensed and "fused" in chosen:  # its force-free samples are read off the base rows
+        raise PipelineError(f"variant 'fused' needs an F/T sensor at every foot; robot "
+                            f"'{robot.name}' has none at {', '.join(unsensed)}: use the "
+                            "variants dynamic or static, which fit those foot wrenches")
     for stages in graphs.values():  # bad parameters (link names) fail before any work
         for stage in stages:
             if stage.key_extra is not None:
@@ -336,7 +345,9 @@ def with_joints(signals: dyn.Signals, params: EstimateParams, joints: JointCalib
                     friction_compensated=tuple(bool(c) for c in identified),
                     scale_std=std["scale"], coulomb_std_nm=std["coulomb"],
                     viscous_std_nms=std["viscous"])
-    return corrected, replace(params, wrench=replace(params.wrench, noise=noise))
+    return corrected, replace(params, wrench=replace(params.wrench, noise=noise),
+                              fused=replace(params.fused,
+                                            wrench=replace(params.fused.wrench, noise=noise)))
 
 
 class _Run:

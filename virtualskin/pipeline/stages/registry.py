@@ -4,8 +4,9 @@ A ``Stage`` names the slot it fills (``provides``), the slots it reads (``inputs
 cache-key order; ``signals`` is the dataset itself), its parameters (a field of
 ``EstimateParams``), its output type and its run function. A variant is a tuple of stage
 names; each stage's inputs are the slots filled by the stages before it in that tuple, so
-``momentum`` (which provides ``wrench``) replaces ``accel`` + ``wrench``, and
-``accel-static`` (zero accelerations) replaces ``accel``.
+``momentum`` (which provides ``wrench``) replaces ``accel`` + ``wrench``,
+``accel-static`` (zero accelerations) replaces ``accel``, and ``wrench-fused`` (which
+provides ``wrench`` from the dynamic and static residuals combined) replaces ``wrench``.
 
 ``estimate`` iterates ``VARIANTS[variant]``; the CLI's choices are the keys of
 ``VARIANTS`` and of the parameter registries below, the same names as the library's.
@@ -18,7 +19,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 from virtualskin.errors import PipelineError
-from virtualskin.pipeline.stages import accel, momentum, state, track, wrench
+from virtualskin.pipeline.stages import accel, fused, momentum, state, track, wrench
 from virtualskin.pipeline.stages import locate as locate_stage
 
 if TYPE_CHECKING:
@@ -106,6 +107,10 @@ STAGES: dict[str, Stage] = {stage.name: stage for stage in (
           lambda c, p: wrench.run_wrench(c.robot, c.signals, c.outputs["state"],
                                          c.outputs["accel"], p, c.state_terms),
           wrench.__name__, tag="variant"),
+    Stage("wrench-fused", "wrench", (SIGNALS, "state", "accel"), "fused", wrench.Wrench,
+          lambda c, p: fused.run_fused(c.robot, c.signals, c.outputs["state"],
+                                       c.outputs["accel"], p, c.state_terms),
+          fused.__name__, tag="variant"),
     Stage("momentum", "wrench", (SIGNALS, "state"), "momentum", wrench.Wrench,
           lambda c, p: momentum.run_momentum(c.robot, c.signals, c.outputs["state"], p,
                                              c.state_terms),
@@ -130,10 +135,13 @@ VARIANTS: dict[str, tuple[str, ...]] = {
     "dynamic": ("state", "accel", "wrench", "locate", "track"),
     "static": ("state", "accel-static", "wrench", "locate", "track"),
     "momentum": ("state", "momentum", "locate", "track"),
+    "fused": ("state", "accel", "wrench-fused", "locate", "track"),
 }
 """The estimator variants as graphs of stages: ``dynamic`` (the paper: accelerations from
 ``accel``), ``static`` (accelerations zero, the paper's comparison), ``momentum`` (the
-generalized-momentum observer instead of ``accel`` + ``wrench``)."""
+generalized-momentum observer instead of ``accel`` + ``wrench``), ``fused`` (each residual
+row combined from the dynamic and static residuals by their error variances,
+``stages.fused``)."""
 
 SOLVER_CHOICES = accel.SOLVER_CHOICES
 """The ``accel`` solvers: ``numpy`` (batched normal equations), ``cvxpy`` (Clarabel)."""
