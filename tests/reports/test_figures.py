@@ -98,3 +98,21 @@ def test_camera_faces_the_contact():
     # contact on the robot's left (+y), force along x: the camera sits on the +y side
     azim = F.view_azimuth(0.0, np.array([0.0, 0.3, 0.0]), np.array([1.0, 0.0, 0.0]))
     assert np.sin(np.radians(azim)) > 0.5
+
+
+def test_reliability_diagram_draws_the_bins():
+    bins = [{"low": k / 10, "high": (k + 1) / 10, "events": 0, "right": 0, "fraction": None,
+             "mean_probability": None} for k in range(10)]
+    bins[5] = {**bins[5], "events": 4, "right": 1, "fraction": 0.25, "mean_probability": 0.55}
+    bins[9] = {**bins[9], "events": 40, "right": 38, "fraction": 0.95, "mean_probability": 0.97}
+    assert [b["low"] for b in F.rated_bins(bins)] == [0.5, 0.9]
+    fig = Figure()
+    ax, counts = fig.subplots(2, 1)
+    F.plot_reliability(ax, counts, {"dynamic": bins})
+    diagonal, line = ax.get_lines()
+    np.testing.assert_allclose(diagonal.get_xydata(), [[0, 0], [1, 1]])
+    np.testing.assert_allclose(line.get_xydata(), [[0.55, 0.25], [0.97, 0.95]])
+    assert [t.get_text() for t in ax.texts] == ["1/4", "38/40"]
+    heights = [p.get_height() for p in counts.patches]
+    assert heights == [0, 0, 0, 0, 0, 4, 0, 0, 0, 40]
+    assert [t.get_text() for t in ax.get_legend().get_texts()] == ["calibrated", "dynamic"]

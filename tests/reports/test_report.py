@@ -116,3 +116,53 @@ def test_cli_report(dataset_no_truth, tmp_path):
                                "nope"])
     assert bad.exit_code == 1
     assert "error: variant 'nope' was not estimated" in bad.output
+
+
+@pytest.fixture(scope="module")
+def rated(dataset, tmp_path_factory):
+    """The one-variant dataset whose events carry link probabilities (the knee pull "A or
+    B"), evaluated by ``pipeline.evaluate`` as ``vskin evaluate`` would."""
+    import pandas as pd
+
+    from virtualskin.pipeline.evaluate import EvaluateParams, evaluate_frames
+
+    folder = tmp_path_factory.mktemp("rated") / "ds"
+    shutil.copytree(dataset, folder)
+    events = pd.read_parquet(folder / "events-dynamic.parquet").assign(
+        link_probability=[0.97, 0.55], runner_up=["pelvis", "left_hip_yaw_link"],
+        runner_up_probability=[0.02, 0.4], ambiguous=[False, True],
+        link_set=["torso_link", "left_knee_link;left_hip_yaw_link"])
+    events.to_parquet(folder / "events-dynamic.parquet")
+    metrics = evaluate_frames(pd.read_parquet(folder / "estimates-dynamic.parquet"),
+                              pd.read_parquet(folder / "signals.parquet"),
+                              EvaluateParams(tare_s=0.0), events)
+    (folder / "metrics-dynamic.json").write_text(json.dumps(metrics))
+    return folder, metrics
+
+
+def test_report_shows_episodes_reliability_and_a_or_b(rated, g1, tmp_path):
+    folder, metrics = rated
+    assert metrics["episodes"]["strict"] == 0.5 and metrics["episodes"]["set"] == 1.0
+    inputs = load_report_inputs(folder)
+    pages = {}
+    for name, figure in report_pages(inputs, g1):  # built lazily: stop before the events
+        pages[name] = figure
+        if name == "reliability":
+            break
+    summary = [name for name in pages if name.startswith("summary")]
+    assert [n for n in pages if n not in summary] == ["force", "links", "errors", "reliability"]
+    for name in summary:
+        save_figure(pages[name], tmp_path / f"{name}.pdf")
+    text = "\n".join(pdf_text(tmp_path / f"{name}.pdf") for name in summary)
+    for expected in ("p(link)", "0.97", "0.55", "left_knee_link or left_hip_yaw_link",
+                     "Episodes: majority link on the plateau", "right (strict)",
+                     "right (set)", "50 %", "100 %", "Episodes: dynamic",
+                     "Reliability: dynamic", "[0.5, 0.6)", "[0.9, 1.0]", "fraction right"):
+        assert expected in text, expected
+    assert "per_episode" not in text  # the nested lists are tables, not metrics rows
+    save_figure(pages["reliability"], tmp_path / "reliability.pdf")
+    diagram = pdf_text(tmp_path / "reliability.pdf")
+    assert "Reliability of the link probability" in diagram
+    assert "stated link probability" in diagram and "1/1" in diagram
+    # events without probabilities (the other tests' tables) get no diagram: their pages
+    # are summary, force, links, errors and the events (test_report_pages_text_and_pngs)

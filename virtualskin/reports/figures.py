@@ -333,6 +333,48 @@ def _plot_truth_error(ax: Any, estimates: Mapping[str, pd.DataFrame],
     ax.legend(loc="upper right", fontsize="small", ncol=len(estimates))
 
 
+def rated_bins(reliability: Sequence[Mapping[str, Any]]) -> list[Mapping[str, Any]]:
+    """The bins of a ``reliability`` table (``metrics-<label>.json``) that hold events."""
+    return [b for b in reliability if int(b.get("events") or 0) > 0]
+
+
+def plot_reliability(ax: Any, counts_ax: Any | None,
+                     tables: Mapping[str, Sequence[Mapping[str, Any]]]) -> None:
+    """Reliability diagram: per variant, each bin's mean stated link probability against the
+    fraction of its events that were right, the bin's event count beside its point, and the
+    diagonal of a calibrated estimator; ``counts_ax`` (optional) gets the events per bin as
+    bars. ``tables`` maps a variant to its ``reliability`` bins (``pipeline.evaluate``)."""
+    ax.plot([0, 1], [0, 1], color="0.5", linestyle="--", linewidth=0.8, label="calibrated")
+    width = 0.8 / max(len(tables), 1) / 10
+    for k, (variant, bins) in enumerate(tables.items()):
+        colour = variant_colour(variant, k)
+        rated = rated_bins(bins)
+        x = [float(b["mean_probability"]) for b in rated]
+        y = [float(b["fraction"]) for b in rated]
+        ax.plot(x, y, marker="o", color=colour, linewidth=0.9, markersize=4, label=variant)
+        for b, xi, yi in zip(rated, x, y, strict=True):
+            ax.annotate(f"{b['right']}/{b['events']}", (xi, yi), textcoords="offset points",
+                        xytext=(4, -9 - 8 * k), fontsize=6.5, color=colour)
+        if counts_ax is not None:
+            low = np.array([float(b["low"]) for b in bins])
+            counts_ax.bar(low + 0.01 + k * width, [int(b["events"]) for b in bins], width=width,
+                          align="edge", color=colour, label=variant)
+    ax.set_xlim(0, 1)
+    ax.set_ylim(-0.02, 1.05)
+    ax.set_xlabel("stated link probability (bin mean)")
+    ax.set_ylabel("fraction of events right")
+    ax.set_aspect("equal")
+    ax.grid(True, linewidth=0.3)
+    ax.legend(loc="upper left", fontsize="small")
+    if counts_ax is not None:
+        counts_ax.set_xlim(0, 1)
+        counts_ax.set_xticks(np.arange(11) / 10)
+        counts_ax.set_xlabel("link probability bin")
+        counts_ax.set_ylabel("events")
+        counts_ax.yaxis.get_major_locator().set_params(integer=True)
+        counts_ax.grid(True, axis="y", linewidth=0.3)
+
+
 # =========================================================================== 3-D snapshots
 class Arrow(NamedTuple):
     """A force arrow to draw: tail at ``point_world`` (3,) [m], force ``force_world`` (3,) [N]."""

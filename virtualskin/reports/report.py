@@ -7,12 +7,16 @@
 section (the summary may run over several when its tables are long):
 
 1. summary: log, robot, duration, variants and their parameters, stage cache keys, the
-   contact-event table of every variant and, with truth, the metrics table (real text,
+   contact-event table of every variant (an ambiguous event's link as "A or B", with its
+   link probability) and, with truth, the metrics table, the episode accuracy (strict,
+   set, share of "A or B", one row per episode) and the reliability table (real text,
    TrueType fonts: searchable);
 2. force magnitude and components over time, every variant against the truth;
 3. reported link over time (one panel per variant, truth overlaid) and margin to the
    runner-up link;
-4. with truth: point error and force error over time;
+4. with truth: point error and force error over time; where events carry a link
+   probability, the reliability diagram (stated probability against fraction right per
+   bin, the bin counts, the diagonal);
 5. with ``payload.toml``: the identified payload against the truth, and the residual before
    and after identification;
 6. one page per contact event of the first variant: the robot in its pose at the event's
@@ -42,6 +46,7 @@ from virtualskin import __version__
 from virtualskin.data.dataset import robot_entry
 from virtualskin.errors import ReportError
 from virtualskin.files import Marker, atomic_write, check_output
+from virtualskin.pipeline.evaluate import event_confidence
 from virtualskin.reports import figures as F
 from virtualskin.reports.robot_plot import events_stance, observability_page
 
@@ -115,9 +120,16 @@ EVENT_ALIASES: dict[str, tuple[str, ...]] = {
 """Column names of an events table accepted for each field the report uses."""
 
 
+CONFIDENCE_COLUMNS = ("link_probability", "ambiguous", "link_set")
+"""The events' confidence columns the report shows (``pipeline.evaluate.event_confidence``
+fills them for tables written before they existed)."""
+
+
 def normalize_events(events: pd.DataFrame, source: str) -> pd.DataFrame:
     """An events table with the columns ``start end link fx fy fz px py pz lx ly lz``
-    (and ``force_mean_n``, the mean |F| [N], when the source has it)."""
+    (and ``force_mean_n``, the mean |F| [N], when the source has it), and
+    ``link_probability``, ``ambiguous`` and ``link_set`` (NaN, False and the link when the
+    source predates them)."""
     out = {}
     for name, aliases in EVENT_ALIASES.items():
         found = next((a for a in aliases if a in events.columns), None)
@@ -133,7 +145,8 @@ def normalize_events(events: pd.DataFrame, source: str) -> pd.DataFrame:
         out["force_mean_n"] = events["force_mean_n"].to_numpy()
     frame = pd.DataFrame(out)
     frame["link"] = frame["link"].fillna("").astype(str)
-    return frame
+    confidence = events[[c for c in CONFIDENCE_COLUMNS if c in events.columns]]
+    return event_confidence(pd.concat([frame, confidence.reset_index(drop=True)], axis=1))
 
 
 def _read_json(path: Path) -> dict[str, Any]:
@@ -287,7 +300,7 @@ class PageFlow:
             self._page()
 
     def heading(self, text: str) -> None:
-        self._need(0.5)
+        self._need(0.5 + 2 * self.line)  # a heading starts a page rather than end one
         self.top -= 0.1
         self.fig.text(self.margin / self.size[0], self.top / self.size[1], text, fontsize=10.5,
                       weight="bold", va="top")
@@ -340,6 +353,14 @@ def _new_figure(size: tuple[float, float]) -> Figure:
     return Figure(figsize=size)
 
 
+def event_link_text(event: Any) -> str:
+    """An event's link as the report writes it: "A or B" (its ``link_set``, most probable
+    first) when it is ambiguous, "-" when it has none."""
+    if bool(event.ambiguous) and str(event.link_set):
+        return " or ".join(str(event.link_set).split(";"))
+    return str(event.link) or "-"
+
+
 def event_rows(inputs: ReportInputs, variant: VariantResult) -> list[list[str]]:
     """The event table of one variant as text rows (with the true link when truth exists)."""
     rows = []
@@ -347,8 +368,8 @@ def event_rows(inputs: ReportInputs, variant: VariantResult) -> list[list[str]]:
         force = np.array([event.fx, event.fy, event.fz], dtype=float)
         point = np.array([event.lx, event.ly, event.lz], dtype=float)
         magnitude = float(getattr(event, "force_mean_n", np.linalg.norm(force)))
-        row = [str(k + 1), f"{event.start:.2f}", f"{event.end:.2f}", str(event.link) or "-",
-               f"{magnitude:.1f}",
+        row = [str(k + 1), f"{event.start:.2f}", f"{event.end:.2f}", event_link_text(event),
+               fmt(float(event.link_probability), 2), f"{magnitude:.1f}",
                "(" + ", ".join(f"{v:+.3f}" for v in point) + ")"]
         if inputs.truth:
             truth = F.truth_window(inputs.signals, float(event.start), float(event.end))
@@ -429,17 +450,20 @@ def summary_pages(inputs: ReportInputs, robot: RobotModel) -> list[Figure]:
         return flow.pages
     for variant in inputs.variants:
         flow.heading(f"Contact events: {variant.name} ({len(variant.events)})")
-        header = ["#", "start [s]", "end [s]", "link", "mean |F| [N]",
+        header = ["#", "start [s]", "end [s]", "link", "p(link)", "mean |F| [N]",
                   "mean point, link frame [m]"]
-        widths = [0.04, 0.09, 0.09, 0.25, 0.11, 0.42]
+        widths = [0.04, 0.08, 0.08, 0.3, 0.07, 0.11, 0.32]
         if inputs.truth:
             header.append("true link")
-            widths = [0.04, 0.08, 0.08, 0.22, 0.1, 0.27, 0.21]
+            widths = [0.04, 0.07, 0.07, 0.27, 0.06, 0.1, 0.22, 0.17]
         flow.table(header, event_rows(inputs, variant), widths)
     with_metrics = [v for v in inputs.variants if v.metrics]
     if with_metrics:
         flow.heading("Metrics (vskin evaluate)")
-        flow.table(*_key_value_table([(v.name, v.metrics or {}) for v in with_metrics], "metric"))
+        flow.table(*_key_value_table([(v.name, {k: m for k, m in (v.metrics or {}).items()
+                                                if k not in EPISODE_KEYS})
+                                      for v in with_metrics], "metric"))
+        episode_tables(flow, with_metrics)
     keys = stage_key_rows(inputs)
     if keys:
         flow.heading("Stage cache keys")
@@ -449,6 +473,79 @@ def summary_pages(inputs: ReportInputs, robot: RobotModel) -> list[Figure]:
     flow.heading("Variants and their parameters (estimates-<variant>.json)")
     flow.table(*_key_value_table(with_params, "parameter"))
     return flow.pages
+
+
+EPISODE_KEYS = ("episodes", "reliability")
+"""Keys of ``metrics-<label>.json`` shown as their own tables, not in the metrics table."""
+
+
+def _share(value: Any) -> str:
+    return "-" if value is None else f"{100 * float(value):.0f} %"
+
+
+def episode_tables(flow: PageFlow, variants: Sequence[VariantResult]) -> None:
+    """The episode accuracy of each variant (strict, set, share of "A or B"), its episodes
+    one per row, and its reliability table where events carry a link probability."""
+    scored = [v for v in variants if isinstance((v.metrics or {}).get("episodes"), Mapping)]
+    if not scored:
+        return
+    flow.heading("Episodes: majority link on the plateau")
+    flow.lines(["strict: \"A or B\" counts wrong; set: right when the true link is A or B; "
+                "\"A or B\": the share of episodes reported so"])
+    rows = []
+    for v in scored:
+        episodes, metrics = (v.metrics or {})["episodes"], v.metrics or {}
+        rows.append([v.name, fmt(episodes.get("count")), _share(episodes.get("strict")),
+                     _share(episodes.get("set")), _share(episodes.get("ambiguous_share")),
+                     fmt(metrics.get("false_events"))])
+    flow.table(["variant", "episodes", "right (strict)", "right (set)", "\"A or B\"",
+                "false events"], rows, [0.2, 0.14, 0.17, 0.17, 0.16, 0.16])
+    for v in scored:
+        per_episode = (v.metrics or {})["episodes"].get("per_episode") or []
+        if per_episode:
+            flow.heading(f"Episodes: {v.name}")
+            flow.table(["true link", "start [s]", "end [s]", "reported", "p(link)", "strict",
+                        "set"],
+                       [[str(e["truth_link"]), f"{e['start']:.2f}", f"{e['end']:.2f}",
+                         " or ".join(str(e["link_set"]).split(";")) if e["ambiguous"]
+                         else (str(e["link"]) or "-"), fmt(e["probability"], 2),
+                         fmt(bool(e["right_strict"])), fmt(bool(e["right_set"]))]
+                        for e in per_episode],
+                       [0.22, 0.08, 0.08, 0.36, 0.08, 0.09, 0.09])
+    for v in scored:
+        bins = (v.metrics or {}).get("reliability") or []
+        if F.rated_bins(bins):
+            flow.heading(f"Reliability: {v.name} (events by stated link probability)")
+            flow.table(["link probability", "events", "right", "fraction right",
+                        "mean probability"],
+                       [[f"[{b['low']:.1f}, {b['high']:.1f}" + ("]" if b["high"] >= 1 else ")"),
+                         fmt(b["events"]), fmt(b["right"]), fmt(b["fraction"], 3),
+                         fmt(b["mean_probability"], 3)] for b in bins],
+                       [0.24, 0.19, 0.19, 0.19, 0.19])
+
+
+def reliability_tables(inputs: ReportInputs) -> dict[str, list[Mapping[str, Any]]]:
+    """Each variant's ``reliability`` bins, for the variants whose events carry a link
+    probability (empty when none does)."""
+    return {v.name: list((v.metrics or {}).get("reliability") or [])
+            for v in inputs.variants
+            if F.rated_bins((v.metrics or {}).get("reliability") or [])}
+
+
+def reliability_page(inputs: ReportInputs) -> Figure:
+    """Reliability diagram: stated link probability against the fraction of events right."""
+    fig = _new_figure(A4_PORTRAIT)
+    grid = fig.add_gridspec(2, 1, height_ratios=[3, 1], hspace=0.3)
+    ax, counts = fig.add_subplot(grid[0]), fig.add_subplot(grid[1])
+    F.plot_reliability(ax, counts, reliability_tables(inputs))
+    _page_title(fig, "Reliability of the link probability",
+                "Events binned by the probability they state for their link (bins of 0.1); "
+                "each point: the bin's mean probability against the fraction of its events "
+                "whose link is the true link of most of their samples (right/events beside "
+                "it). Dashed: calibrated. Bottom: events per bin. False contacts (no truth "
+                "link) are left out.")
+    fig.subplots_adjust(left=0.12, right=0.95, top=0.9, bottom=0.06)
+    return fig
 
 
 def signals_only_lines(inputs: ReportInputs, robot: RobotModel) -> list[str]:
@@ -852,6 +949,8 @@ def report_pages(inputs: ReportInputs, robot: RobotModel) -> Iterator[tuple[str,
     yield "links", link_page(inputs, robot)
     if inputs.truth:
         yield "errors", error_page(inputs)
+    if reliability_tables(inputs):
+        yield "reliability", reliability_page(inputs)
     if inputs.payload is not None:
         yield "identification", identification_page(inputs)
     body = observability_page(robot, events_stance([v.events for v in inputs.variants]))
