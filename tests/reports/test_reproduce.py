@@ -117,3 +117,27 @@ def test_reproduce_all_quick_cli(tmp_path):
     summary = (tmp_path / "summary.md").read_text()
     assert summary.count("## fig") == 3
     assert summary.count("HELD") + summary.count("DID NOT HOLD") >= 3
+
+
+def test_summary_gives_each_runs_episode_accuracy(canned, g1, tmp_path):
+    """The summary's claim list and section carry the episodes of ``vskin evaluate``."""
+    from virtualskin.pipeline.evaluate import EvaluateParams, evaluate_frames
+
+    one, _ = canned
+    events = pd.read_parquet(one.dataset / "events-dynamic.parquet").assign(
+        link_probability=[0.97, 0.55], ambiguous=[False, True],
+        link_set=["torso_link", "left_knee_link;left_hip_yaw_link"])
+    metrics = evaluate_frames(one.estimates["dynamic"], one.signals,
+                              EvaluateParams(tare_s=0.0), events)
+    run = R.RunData("fig4", one.dataset, one.signals, one.estimates, metrics={
+        "dynamic": metrics, "old": {"link_accuracy": 0.9}})
+    line = 'dynamic: episodes right strict 1/2 (50 %), set 2/2 (100 %); "A or B" 1/2 (50 %)'
+    assert R.episode_lines(run.metrics) == (line,)
+    section, _ = R.figure_section("fig4", g1, run)
+    R.write_summary(tmp_path / "summary.md", [section], quick=True, seconds=1.0)
+    text = (tmp_path / "summary.md").read_text()
+    claims = text[text.index("## Claims"):text.index("## fig4")]
+    assert f"- **fig4: {R.EPISODES_CLAIM}:** {line}." in claims
+    assert f"- {line}" in text[text.index("## fig4"):]
+    # canned runs without metrics have no episode lines
+    assert R.figure_section("fig4", g1, one)[0].episodes == ()

@@ -21,7 +21,8 @@ stamp of what made them (``experiments.chain.run_chain``: scenario, options, rob
 the estimator's stages by its own stage cache; a second run reuses them all. The analysis
 functions (``fig4_results``, ``fig5_results``, ``fig7_results``, the ``*_claims`` and
 ``*_figure`` functions, ``write_summary``) take plain tables, so they run on canned data
-too.
+too. Beside each figure's claims, summary.md gives its run's episode accuracy per label
+(``vskin evaluate``: strict, set and the share of "A or B", ``episode_lines``).
 """
 
 from __future__ import annotations
@@ -392,6 +393,27 @@ def with_evaluation(results: pd.DataFrame, metrics: Mapping[str, Mapping[str, An
     return out
 
 
+def episode_lines(metrics: Mapping[str, Mapping[str, Any]]) -> tuple[str, ...]:
+    """Per evaluated label, its episode accuracy as a line of text: episodes right strict
+    ("A or B" wrong) and set (right when the truth is in it), and the share of "A or B"
+    (``vskin evaluate``'s ``episodes``; labels without them are left out)."""
+    lines = []
+    for label, values in metrics.items():
+        episodes = values.get("episodes")
+        if not isinstance(episodes, Mapping) or not episodes.get("count"):
+            continue
+        n = int(episodes["count"])
+
+        def part(key: str, what: str, episodes: Mapping[str, Any] = episodes, n: int = n) -> str:
+            share = float(episodes.get(key) or 0.0)
+            return f"{what} {round(share * n)}/{n} ({100 * share:.0f} %)"
+
+        ambiguous = part("ambiguous_share", '"A or B"')
+        lines.append(f"{label}: episodes right {part('strict', 'strict')}, "
+                     f"{part('set', 'set')}; {ambiguous}")
+    return tuple(lines)
+
+
 # =========================================================================== claims
 @dataclass(frozen=True)
 class Claim:
@@ -732,6 +754,13 @@ class FigureSection:
     columns: tuple[tuple[str, str, str], ...]
     notes: tuple[str, ...] = ()
     setup: str = ""
+    episodes: tuple[str, ...] = ()
+    """``episode_lines`` of the figure's run (empty for canned data without metrics)."""
+
+
+EPISODES_CLAIM = ("episode accuracy, majority link on the plateau (`vskin evaluate`; strict: "
+                  "an \"A or B\" event counts wrong; set: right when the truth is A or B)")
+"""How summary.md introduces each figure's episode lines."""
 
 
 def summary_markdown(sections: Sequence[FigureSection], *, quick: bool, seconds: float) -> str:
@@ -744,12 +773,18 @@ def summary_markdown(sections: Sequence[FigureSection], *, quick: bool, seconds:
         for claim in section.claims:
             lines.append(f"- **{section.figure}: {claim.statement}: {claim.verdict.upper()}.** "
                          f"{claim.evidence}")
+        if section.episodes:
+            lines.append(f"- **{section.figure}: {EPISODES_CLAIM}:** "
+                         + "; ".join(section.episodes) + ".")
     lines.append("")
     for section in sections:
         lines += [f"## {section.figure}: {section.title}", ""]
         if section.setup:
             lines += [section.setup, ""]
         lines += [_markdown_table(section.results, section.columns), ""]
+        if section.episodes:
+            lines += [f"Episodes ({EPISODES_CLAIM}):", "",
+                      *(f"- {line}" for line in section.episodes), ""]
         for note in section.notes:
             lines.append(f"Note: {note}")
         if section.notes:
@@ -807,7 +842,7 @@ def figure_section(figure: str, robot: RobotModel, run: RunData) -> tuple[Figure
     else:
         raise ReportError(f"figure '{figure}' does not exist; figures: " + ", ".join(FIGURES))
     return FigureSection(figure, TITLES[figure], results, tuple(claims), columns, run.notes,
-                         SETUPS[figure]), fig
+                         SETUPS[figure], episode_lines(run.metrics)), fig
 
 
 def _is_reproduction(path: Path) -> bool:
