@@ -154,7 +154,7 @@ def test_reliability_bins_on_known_tables():
     assert bins[5]["fraction"] == 0.5 and bins[5]["mean_probability"] == pytest.approx(0.525)
     assert bins[9]["fraction"] == 1.0 and bins[9]["mean_probability"] == 1.0
     assert bins[0]["fraction"] is None and bins[0]["mean_probability"] is None
-    assert metrics["false_events"] == 1 and metrics["events"] == 6
+    assert metrics["false_events"] == 1 and "events" not in metrics  # batch's own column
     assert metrics["unrated_events"] == 0
 
 
@@ -189,7 +189,7 @@ def test_old_events_tables_still_evaluate():
     assert metrics["unrated_events"] == 5 and metrics["false_events"] == 1
     # no events table at all: the same episodes' links, none covered
     bare = evaluate_frames(estimates, signals, EvaluateParams(tare_s=0.5))
-    assert bare["episodes"]["strict"] == 0.5 and bare["events"] == 0
+    assert bare["episodes"]["strict"] == 0.5 and bare["unrated_events"] == 0
     with pytest.raises(PipelineError, match="lacks end"):
         evaluate_frames(estimates, signals, None, events.drop(columns=["end"]))
 
@@ -209,7 +209,7 @@ def test_episodes_of_an_estimated_push(g1, tmp_path):
     (row,) = episodes["per_episode"]
     assert row["truth_link"] == row["link"] == "left_elbow_link"
     assert abs(row["start"] - push.start) < 0.01 and abs(row["end"] - push.end) < 0.01
-    assert metrics["false_events"] == 0 and metrics["events"] == 1
+    assert metrics["false_events"] == 0
     rated = sum(b["events"] for b in metrics["reliability"])
     assert rated + metrics["unrated_events"] == 1
     if rated:  # events with a link posterior: an exact push is named with confidence
