@@ -33,10 +33,11 @@ def test_simple_hypotheses_error_matches_phi(d: float) -> None:
     s_white = whiten @ s
     distance, _ = bayes.set_distances(rival, s_white[:, None])
     assert np.sqrt(distance[0]) == pytest.approx(d, rel=1e-9)
-    result = bayes.glrt_accuracy(s_white, [truth, rival], 0, 40_000, np.random.default_rng(0))
+    results = bayes.accuracies(s_white, [truth, rival], 0, 40_000, np.random.default_rng(0))
     expected = float(ndtr(-d / 2))
     assert float(bayes.pairwise_error(d)) == pytest.approx(expected)
-    assert abs((1 - result.accuracy) - expected) < 3 * result.stderr
+    for result in results.values():  # one member each: both rules are the nearest mean
+        assert abs((1 - result.accuracy) - expected) < 3 * result.stderr
 
 
 def test_composite_hypotheses_with_a_shared_nuisance_direction() -> None:
@@ -53,9 +54,10 @@ def test_composite_hypotheses_with_a_shared_nuisance_direction() -> None:
     s[0] = 0.0
     truth = bayes.members(u[None, :, None], whiten, offsets=s[None])
     rival = bayes.members(u[None, :, None], whiten, offsets=(s + separation)[None])
-    result = bayes.glrt_accuracy(s + 3.0 * u, [truth, rival], 0, 40_000,
-                                 np.random.default_rng(1))
-    assert abs((1 - result.accuracy) - float(ndtr(-d / 2))) < 3 * result.stderr
+    results = bayes.accuracies(s + 3.0 * u, [truth, rival], 0, 40_000,
+                               np.random.default_rng(1))
+    for result in results.values():
+        assert abs((1 - result.accuracy) - float(ndtr(-d / 2))) < 3 * result.stderr
 
 
 def _ellipsoid_point(center: np.ndarray, axes: np.ndarray, angles: np.ndarray) -> np.ndarray:

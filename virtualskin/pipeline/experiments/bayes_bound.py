@@ -8,14 +8,17 @@ its plateau as ``evaluate.plateau_mask``) computes with ``stages.bayes``:
 
 - the contact's signature ``s``: the mean over the plateau of ``J_kᵀ(q_t) [F_t; x_t × F_t]``
   (truth force and point, estimated poses, every ``SIGNATURE_STRIDE``-th sample);
-- ``Σ_mean`` from the noise model over the plateau (``bayes.contact_noise``);
+- ``Σ_mean`` from the noise model over the plateau and the estimate's tare window
+  (``bayes.contact_noise``);
 - every searched link's hypothesis set at the plateau's middle pose: a force at any of its
   surface points (``geometry="mesh"``: the mesh's distinct vertices, at most
   ``max_points`` of them, a seeded subsample; ``"ellipsoid"``: ``max_points`` Fibonacci
   points of its ellipsoid), and without geometry its 6-D wrench span;
 - the nearest rival and its whitened distance ``d``, the pairwise error ``Φ(−d/2)``, and the
-  Monte-Carlo accuracy of the GLRT among the searched links (``draws`` draws; links whose
-  noise-free distance exceeds ``PRUNE_D`` are left out of the draws: they never win);
+  Monte-Carlo accuracy among the searched links of the Bayes rule (``accuracy``, the bound)
+  and of the GLRT (``accuracy_glrt``), ``draws`` draws (links whose noise-free distance
+  exceeds ``PRUNE_D`` are left out of the draws: they never win); the same without
+  geometry (``accuracy_wrench``: 6-D spans, Bayes rule);
 - diagnostics: ``self_d`` (the distance of ``s`` to its own link's sampled set: what the
   surface sampling costs, 0 for a perfect sampling), ``white_share`` (the white term's
   share of the noise along the discriminant to the nearest rival; the rest is bias), and
@@ -24,7 +27,7 @@ its plateau as ``evaluate.plateau_mask``) computes with ``stages.bayes``:
   residual's mean error is larger than the model says).
 
 ``format_bounds`` renders them as a table per parent/child pair with the campaign's
-expected accuracy bound (the sum of the episodes' GLRT accuracies) and the issue's bar.
+expected accuracy bound (the sum of the episodes' Bayes-rule accuracies) and the issue's bar.
 Run as ``python -m virtualskin.pipeline.experiments.bayes_bound DATASET [--label L]``.
 """
 
@@ -90,6 +93,7 @@ class EpisodeBound:
     pairwise_error: float
     accuracy: float
     accuracy_se: float
+    accuracy_glrt: float
     runner_up: str
     rival_wrench: str
     d_wrench: float
@@ -257,6 +261,7 @@ def episode_bounds(dataset: str | Path, label: str, robot: RobotModel, *,
         raise PipelineError(f"{directory} has no simulation truth ({', '.join(missing)}): the "
                             "bound needs the truth contacts")
     state, wrench = _outputs(directory, label)
+    tare_samples, tare_statistic = _tare(directory, label, signals[schema.TIME].to_numpy())
     model = wrench.noise()
     if model is None:
         raise PipelineError(f"estimate '{label}' of {directory} carries no noise model (a "
@@ -281,7 +286,7 @@ def episode_bounds(dataset: str | Path, label: str, robot: RobotModel, *,
     pooled = (np.mean([c[5] ** 2 for c in chosen], axis=0) if chosen else np.zeros(0))
     out = []
     for link, first, last, rows, s, realized in chosen:
-        contact = bayes.contact_noise(model, rows)
+        contact = bayes.contact_noise(model, rows, tare_samples, tare_statistic)
         if noise == "realized":  # the model's white term, the rest of the realized error as bias
             excess = np.maximum(pooled - np.diag(contact.white_mean), 0.0)
             contact = bayes.ContactNoise(contact.covariance, contact.effective_samples,
@@ -291,6 +296,17 @@ def episode_bounds(dataset: str | Path, label: str, robot: RobotModel, *,
                             float(signals[schema.TIME].iloc[first]),
                             float(signals[schema.TIME].iloc[last - 1])))
     return out
+
+
+def _tare(directory: Path, label: str, t: FloatArray) -> tuple[int, str]:
+    """Samples of the tare window and its statistic, from the estimate's parameters (the
+    wrench stage's; 0 samples without a tare)."""
+    record = json.loads(schema.params_path(directory, label).read_text(encoding="utf-8"))
+    wrench = record.get("params", {}).get("wrench", {})
+    tare_s = wrench.get("tare_s")
+    if tare_s is None:
+        return 0, "median"
+    return int(np.sum(t < t[0] + float(tare_s))), str(wrench.get("tare_statistic", "median"))
 
 
 def _signature(robot: RobotModel, link: str, rows: np.ndarray, state: State,
@@ -324,22 +340,8 @@ def _episode(robot: RobotModel, links: tuple[str, ...], link: str, rows: np.ndar
     # every link's sets at the plateau's middle pose
     middle = int(rows[len(rows) // 2])
     q_mid = state.q[middle: middle + 1]
-    columns = pose_columns(robot, q_mid, links, (), 1)[0]
     nuisance = _nuisance(robot, state, wrench, model, middle)
-    R, p = link_poses(robot, q_mid, links)
-    hypotheses, spans = [], []
-    for h, surface in enumerate(surfaces):
-        # a force at a sampled point, the point free along its tangent plane with a prior
-        # of the sampling's spacing (the surface between the samples)
-        points_world = surface.points @ R[0, h].T + p[0, h]
-        cols = bayes.point_columns(columns.wrench[h], points_world)
-        force = bayes.best_forces(cols, whiten, s)
-        tangents = np.einsum("ij,pjk->pik", R[0, h], tangent_basis(surface.normals))
-        cols = np.concatenate([cols, bayes.tangent_columns(columns.wrench[h], force, tangents)],
-                              axis=2)
-        prior = np.array([0.0, 0.0, 0.0, 1.0, 1.0]) / max(surface.spacing, 1e-6)
-        hypotheses.append(bayes.members(cols, whiten, nuisance=nuisance, prior=prior))
-        spans.append(bayes.members(columns.wrench[h][None], whiten, nuisance=nuisance))
+    hypotheses, spans = link_hypotheses(robot, q_mid[0], links, surfaces, whiten, s, nuisance)
     s_free = _project(s_white, whiten, nuisance)
     d_points = np.array([np.sqrt(bayes.set_distances(m, s_free[:, None])[0][0])
                          for m in hypotheses])
@@ -349,25 +351,53 @@ def _episode(robot: RobotModel, links: tuple[str, ...], link: str, rows: np.ndar
     rival_d, rival = _nearest(d_points, k)
     rival_wd, rival_w = _nearest(d_spans, k)
     chosen = [h for h in range(len(links)) if h == k or d_points[h] <= PRUNE_D]
-    glrt = bayes.glrt_accuracy(s_free, [hypotheses[h] for h in chosen], chosen.index(k),
-                               draws, rng)
-    wins = glrt.wins.copy()
+    result = bayes.accuracies(s_free, [hypotheses[h] for h in chosen], chosen.index(k),
+                              draws, rng)
+    best = result["bayes"]
+    wins = best.wins.copy()
     wins[chosen.index(k)] = -1
     runner = links[chosen[int(np.argmax(wins))]] if len(chosen) > 1 else ""
-    glrt_w = bayes.glrt_accuracy(s_free, spans, k, draws, rng)
+    result_w = bayes.accuracies(s_free, spans, k, draws, rng)
     separation = _separation(hypotheses[rival], s_free, whiten) if rival >= 0 else s
     majority = _majority(estimated[rows])
     return EpisodeBound(
         truth_link=link, start=start, end=end, samples=len(rows),
         n_eff=float(noise.effective_samples), rival=links[rival] if rival >= 0 else "",
         d=rival_d, pairwise_error=float(bayes.pairwise_error(rival_d)),
-        accuracy=glrt.accuracy, accuracy_se=glrt.stderr, runner_up=runner,
+        accuracy=best.accuracy, accuracy_se=best.stderr,
+        accuracy_glrt=result["glrt"].accuracy, runner_up=runner,
         rival_wrench=links[rival_w] if rival_w >= 0 else "", d_wrench=rival_wd,
         pairwise_error_wrench=float(bayes.pairwise_error(rival_wd)),
-        accuracy_wrench=glrt_w.accuracy, self_d=self_d,
+        accuracy_wrench=result_w["bayes"].accuracy, self_d=self_d,
         white_share=bayes.white_share(noise, separation), realized_chi2=realized_chi2,
         parent_child=parent_child(robot, link, links[rival]) if rival >= 0 else False,
         estimated_link=majority)
+
+
+def link_hypotheses(robot: RobotModel, q: FloatArray, links: Sequence[str],
+                    surfaces: Sequence[Surface], whiten: FloatArray, s: FloatArray,
+                    nuisance: FloatArray | None = None
+                    ) -> tuple[list[bayes.Members], list[bayes.Members]]:
+    """Each link's hypothesis set at the pose ``q (nq,)``, whitened by ``whiten`` (nv, nv):
+    with geometry (a force at any sampled point of its ``surfaces`` entry, the point free
+    along the surface's tangent plane with a Gaussian prior of the sampling's spacing, the
+    plane's columns linearized about the force that best explains ``s (nv,)`` there), and
+    without (its 6-D wrench span). ``nuisance (nv, m)``: raw columns every set shares."""
+    columns = pose_columns(robot, np.asarray(q, dtype=float)[None], tuple(links), (), 1)[0]
+    R, p = link_poses(robot, np.asarray(q, dtype=float)[None], tuple(links))
+    hypotheses, spans = [], []
+    prior_free = np.zeros(3)
+    for h, surface in enumerate(surfaces):
+        points_world = surface.points @ R[0, h].T + p[0, h]
+        cols = bayes.point_columns(columns.wrench[h], points_world)
+        force = bayes.best_forces(cols, whiten, s)
+        tangents = np.einsum("ij,pjk->pik", R[0, h], tangent_basis(surface.normals))
+        cols = np.concatenate([cols, bayes.tangent_columns(columns.wrench[h], force, tangents)],
+                              axis=2)
+        prior = np.concatenate([prior_free, np.full(2, 1.0 / max(surface.spacing, 1e-6))])
+        hypotheses.append(bayes.members(cols, whiten, nuisance=nuisance, prior=prior))
+        spans.append(bayes.members(columns.wrench[h][None], whiten, nuisance=nuisance))
+    return hypotheses, spans
 
 
 def _nuisance(robot: RobotModel, state: State, wrench: Wrench, model: Any, sample: int
@@ -439,7 +469,8 @@ def format_bounds(bounds: Sequence[EpisodeBound]) -> str:
         groups.setdefault(pair_name(bound), []).append(bound)
     order = sorted(groups, key=lambda name: (not groups[name][0].parent_child, name))
     header = (f"{'truth link':<26} {'rival':<26} {'n':>5} {'n_eff':>6} {'d':>6} "
-              f"{'Φ(-d/2)':>8} {'GLRT':>6} {'±':>5} {'d_6D':>6} {'GLRT_6D':>7} {'white':>5} "
+              f"{'Φ(-d/2)':>8} {'bayes':>6} {'±':>5} {'GLRT':>6} {'d_6D':>6} {'bay_6D':>6} "
+              f"{'white':>5} "
               f"{'χ²/nv':>6} {'self_d':>6} {'estimate':<26}")
     lines = []
     for name in order:
@@ -450,17 +481,19 @@ def format_bounds(bounds: Sequence[EpisodeBound]) -> str:
             lines.append(
                 f"{b.truth_link:<26} {b.rival:<26} {b.samples:>5d} {b.n_eff:>6.0f} "
                 f"{b.d:>6.2f} {b.pairwise_error:>8.3f} {b.accuracy:>6.3f} {b.accuracy_se:>5.3f} "
-                f"{b.d_wrench:>6.2f} {b.accuracy_wrench:>7.3f} {b.white_share:>5.2f} "
+                f"{b.accuracy_glrt:>6.3f} {b.d_wrench:>6.2f} {b.accuracy_wrench:>6.3f} "
+                f"{b.white_share:>5.2f} "
                 f"{b.realized_chi2:>6.1f} {b.self_d:>6.2f} {b.estimated_link or '-':<26}{mark}")
     total = float(sum(b.accuracy for b in bounds))
     total_w = float(sum(b.accuracy_wrench for b in bounds))
+    total_g = float(sum(b.accuracy_glrt for b in bounds))
     right = sum(b.right for b in bounds)
     count = len(bounds)
     share = total / count
     lines.append("")
-    lines.append(f"expected episodes right, GLRT bound with geometry: {total:.1f} / {count} "
-                 f"({share:.1%}); without geometry (6-D spans): {total_w:.1f} / {count} "
-                 f"({total_w / count:.1%})")
+    lines.append(f"expected episodes right, Bayes bound with geometry: {total:.1f} / {count} "
+                 f"({share:.1%}); GLRT: {total_g:.1f}; without geometry (6-D spans): "
+                 f"{total_w:.1f} / {count} ({total_w / count:.1%})")
     lines.append(f"measured (the estimate's plateau majority): {right} / {count} "
                  f"({right / count:.1%}); bar: {campaign_bar(share):.1%}")
     return "\n".join([header, *lines])

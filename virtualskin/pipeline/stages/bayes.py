@@ -5,12 +5,16 @@ A contact is a link ``k``, a point ``x`` on its surface and a force ``F`` (world
 leaves. Over a contact of ``n`` samples the mean residual is ``s + e`` with ``e ~ N(0,
 Σ_mean)``, ``Σ_mean = Σ_white / n_eff + Σ_bias`` (``ContactNoise``, built from the noise model
 by ``contact_noise``): the white part averages over the effective number of independent
-samples, the bias part does not. Everything below works in the *whitened* rows
-``L⁻¹ r`` (``Σ_mean = L Lᵀ``, ``whitener``), where the noise is ``N(0, I)``.
+samples, the bias part does not (the band, and the tare's own error: the residual less
+a statistic of a short initial window, whose noise every later sample shares).
+Everything below works in the *whitened* rows ``L⁻¹ r`` (``Σ_mean = L Lᵀ``, ``whitener``),
+where the noise is ``N(0, I)``.
 
 **Hypotheses.** A link ``h``'s hypothesis set is a pure force at any point ``y`` of its
-surface (sampled: ellipsoid points or mesh vertices) with any force ``f``:
-``{J_hᵀ [I; S(y)] f}``. Per point it is a 3-D subspace (``point_columns``), and the distance
+surface (sampled: ellipsoid points or points on the mesh's faces) with any force ``f``:
+``{J_hᵀ [I; S(y)] f}``. Per point it is a 3-D subspace (``point_columns``), widened by
+the point's two tangent steps (``tangent_columns``, under a Gaussian prior of the
+sampling's spacing: the surface between the samples), and the distance
 of a residual to the set is the smallest, over the points, of its distance to that
 subspace (brute force over the points, the force by weighted linear least squares:
 ``set_distances``). Without the geometry a link's set is its whole 6-D wrench span
@@ -22,16 +26,19 @@ smaller, the bound weaker. A member can carry an offset (``Member``: an affine s
 set; the binary Bayes error between the simple hypothesis ``s`` and the nearest member of
 the rival's set, equal priors, is ``Φ(−d/2)`` (``pairwise_error``).
 
-**Many links.** ``glrt_accuracy`` draws ``e`` from ``Σ_mean`` (Monte Carlo) and decides
-by the minimum distance to each searched link's set (the generalized likelihood ratio:
-each composite hypothesis is represented by its best member). For composite hypotheses
-this GLRT is the practical optimum; the exact Bayes rule would integrate each link's
-likelihood over a prior of its points and forces, and differs from the GLRT only by the
-volume factors of those integrals (Laplace: the GLRT drops a term of the order of the
-log-determinant of each set's local information, small next to ``d²`` when the sets
-are well separated, and equal for sets of the same dimension). The accuracy returned is
-therefore the GLRT's, a close stand-in for the Bayes accuracy, with its Monte-Carlo
-standard error.
+**Many links.** ``accuracies`` draws ``e`` from ``Σ_mean`` (Monte Carlo) and decides
+among the searched links by two rules (``RULES``). ``glrt``: the minimum distance to each
+link's set (the generalized likelihood ratio, each composite hypothesis represented by
+its best member), the practical rule for composite hypotheses. ``bayes``: the exact Bayes
+rule for a prior of equal link probabilities, the point uniform over each link's sampled
+surface (a mixture of Gaussians of the sampling's spacing about the samples) and a flat
+prior on the force: the largest marginal likelihood, which integrates each link's
+likelihood over its points and forces. Per member that integral is Gaussian (the members
+are linear), so the rule is the GLRT's distances plus each member's log volume
+(``Members.log_weight``): the GLRT drops those volume terms, and can lose to a rule
+that keeps them (a rival whose set reaches the residual only through a sliver of its
+surface holds little prior mass there). Bayes' rule is optimal on average over its
+prior; for one fixed contact it is the accuracy the optimal rule reaches there.
 """
 
 from __future__ import annotations
@@ -53,7 +60,7 @@ RIDGE = 1e-12
 a row without noise would otherwise make every distance infinite."""
 
 DRAW_CHUNK = 256
-"""Monte-Carlo draws evaluated at once in ``glrt_accuracy`` (memory ∝ points · 3 · chunk)."""
+"""Monte-Carlo draws evaluated at once in ``accuracies`` (memory ∝ members · columns · chunk)."""
 
 
 # =========================================================================== noise of a mean
@@ -91,18 +98,33 @@ class ContactNoise:
         return np.asarray(self.white_mean + self.bias_covariance)
 
 
-def contact_noise(model: NoiseModel, samples: BoolArray | IntArray) -> ContactNoise:
+TARE_EFFICIENCY = {"mean": 1.0, "median": np.pi / 2.0}
+"""Variance of a tare statistic over n independent Gaussian samples, in units of σ²/n (the
+median's asymptotic π/2)."""
+
+
+def contact_noise(model: NoiseModel, samples: BoolArray | IntArray, tare_samples: int = 0,
+                  tare_statistic: str = "median") -> ContactNoise:
     """``ContactNoise`` of the mean over ``samples`` (a mask (N,) or indices) from the noise
     model: ``Σ_white = diag(white²)``, ``n_eff = n / correlation``, ``Σ_bias`` the band's
-    mean square over the samples on the diagonal (a bias per row, rows independent). The
-    one place that reads the noise model's fields."""
+    mean square over the samples on the diagonal (a bias per row, rows independent) plus
+    the tare's own error when the residual was tared over ``tare_samples`` samples with
+    ``tare_statistic``: ``TARE_EFFICIENCY × Σ_white / (tare_samples / correlation)``, the
+    same for every sample of the contact, so a bias of its mean. The one place that reads
+    the noise model's fields."""
     band = np.asarray(model.band)[samples]
     n = len(band)
     if n == 0:
         raise PipelineError("contact noise: the contact has no samples")
+    if tare_statistic not in TARE_EFFICIENCY:
+        raise PipelineError(f"tare statistic '{tare_statistic}' is not one of: "
+                            + ", ".join(TARE_EFFICIENCY))
+    correlation = max(float(model.correlation), 1.0)
     covariance = np.diag(np.asarray(model.white, dtype=float) ** 2)
     bias = np.diag(np.mean(band**2, axis=0))
-    return ContactNoise(covariance, n / max(float(model.correlation), 1.0), bias)
+    if tare_samples > 0:
+        bias = bias + TARE_EFFICIENCY[tare_statistic] * covariance * correlation / tare_samples
+    return ContactNoise(covariance, n / correlation, bias)
 
 
 def whitener(covariance: FloatArray) -> FloatArray:
@@ -162,10 +184,15 @@ class Members:
     """One hypothesis set as ``P`` affine members ``offset + span(basis)``, whitened rows.
 
     ``basis (P, nv, c)``: orthonormal columns of each member (c may be 0); ``offset (P, nv)``:
-    its offset (zeros for the linear sets of link hypotheses)."""
+    its offset (zeros for the linear sets of link hypotheses). ``log_weight (P,)``: the
+    log of the member's share of the marginal likelihood beside ``−D/2`` (``members``):
+    ``−½ log det(ÃᵀÃ)`` of its parameters' information, the log of its prior's
+    normalization and ``−log P`` (each member a ``1/P`` share of the hypothesis' prior).
+    """
 
     basis: FloatArray
     offset: FloatArray
+    log_weight: FloatArray
 
     def __len__(self) -> int:
         return int(self.basis.shape[0])
@@ -181,7 +208,14 @@ def members(columns: FloatArray, whiten: FloatArray, offsets: FloatArray | None 
     ``prior (P, c)`` or ``(c,)``: a Gaussian prior on the member's parameters, ``1/σ`` per
     parameter (0: free): the distance becomes ``min_θ |r − o − Aθ|² + Σ (θ_j/σ_j)²``, the
     QR of ``A`` stacked over ``diag(1/σ)``, whose top nv rows serve as the basis (the
-    formula of ``member_distances`` holds for them: the stacked residual is zero below)."""
+    formula of ``member_distances`` holds for them: the stacked residual is zero below).
+
+    The marginal likelihood of a residual under the member, its free parameters under a
+    flat prior and the others under the Gaussian one, is ``exp(−D/2 + log_weight)`` up to
+    factors of 2π and of the flat prior's density, the same for every hypothesis with as
+    many free and as many Gaussian parameters (Laplace's formula, exact for a linear
+    member: ``∫ exp(−|r − Aθ|²/2) N(θ_g; 0, σ²) dθ = exp(−D/2) (2π)^{c/2}
+    det(ÃᵀÃ)^{−½} Π 1/(√(2π) σ_j)``)."""
     columns = np.asarray(columns, dtype=float)
     white = np.einsum("ij,pjc->pic", whiten, columns)
     count, nv = columns.shape[0], columns.shape[1]
@@ -191,16 +225,21 @@ def members(columns: FloatArray, whiten: FloatArray, offsets: FloatArray | None 
         q_nuisance = orthonormal(whiten @ nuisance)
         white = white - q_nuisance[None] @ (q_nuisance.T[None] @ white)
         offset = offset - (offset @ q_nuisance) @ q_nuisance.T
+    share = np.full(count, -np.log(count))
     if white.shape[2] == 0:
-        return Members(white, offset)
+        return Members(white, offset, share)
+    log_prior = np.zeros(count)
     if prior is not None:
         weights = np.broadcast_to(np.asarray(prior, dtype=float), (count, white.shape[2]))
         rows = weights[:, :, None] * np.eye(white.shape[2])[None]
         white = np.concatenate([white, rows], axis=1)
+        log_prior = np.sum(np.log(np.where(weights > 0, weights, 1.0)), axis=1)
     q, r = np.linalg.qr(white)
     diagonal = np.abs(np.diagonal(r, axis1=1, axis2=2))
     keep = diagonal > 1e-10 * np.maximum(diagonal.max(axis=1, keepdims=True), 1e-300)
-    return Members(np.asarray(q[:, :nv] * keep[:, None, :]), offset)
+    log_det = np.sum(np.log(np.where(keep, diagonal, 1.0)), axis=1)  # ½ log det(ÃᵀÃ)
+    return Members(np.asarray(q[:, :nv] * keep[:, None, :]), offset,
+                   np.asarray(share + log_prior - log_det))
 
 
 def tangent_columns(wrench_columns: FloatArray, force_world: FloatArray,
@@ -271,11 +310,30 @@ def pairwise_error(d: FloatArray | float) -> FloatArray:
 
 
 # =========================================================================== many links
+def glrt_score(distances: FloatArray, hypothesis: Members) -> FloatArray:
+    """The generalized likelihood ``−min_y D_y`` (M,) of each draw under a hypothesis, from
+    its members' squared distances ``(P, M)``."""
+    return np.asarray(-distances.min(axis=0))
+
+
+def bayes_score(distances: FloatArray, hypothesis: Members) -> FloatArray:
+    """The log marginal likelihood ``log Σ_y exp(−D_y/2 + w_y)`` (M,) of each draw, the
+    members' prior shares and volumes ``w`` (``Members.log_weight``) included."""
+    from scipy.special import logsumexp
+
+    return np.asarray(logsumexp(-0.5 * distances + hypothesis.log_weight[:, None], axis=0))
+
+
+RULES = {"glrt": glrt_score, "bayes": bayes_score}
+"""The decision rules ``accuracies`` evaluates: the hypothesis of the largest score wins.
+``bayes`` is the Bayes rule (equal link priors, the members' priors within each link), the
+optimum on average over that prior; ``glrt`` the generalized likelihood ratio."""
+
+
 @dataclass(frozen=True)
-class GlrtResult:
-    """``glrt_accuracy``'s result: ``accuracy`` (share of draws where the truth's set is the
-    nearest), ``stderr`` its Monte-Carlo standard error, ``wins (H,)`` draws won by each
-    hypothesis, ``draws``."""
+class Accuracy:
+    """One rule's Monte-Carlo result: ``accuracy`` (share of draws where the truth wins),
+    ``stderr`` its standard error, ``wins (H,)`` draws won by each hypothesis, ``draws``."""
 
     accuracy: float
     stderr: float
@@ -283,22 +341,46 @@ class GlrtResult:
     draws: int
 
 
-def glrt_accuracy(signature_white: FloatArray, hypotheses: Sequence[Members], truth: int,
-                  draws: int, rng: np.random.Generator) -> GlrtResult:
-    """Monte-Carlo accuracy of the minimum-distance (GLRT) rule among ``hypotheses`` for
-    residuals ``signature_white + z``, ``z ~ N(0, I)`` (whitened rows), the truth being
-    hypothesis ``truth``. Ties go to the lower index."""
-    if not 0 <= truth < len(hypotheses):
-        raise PipelineError(f"truth index {truth} is not among {len(hypotheses)} hypotheses")
+def decide(residuals: FloatArray, hypotheses: Sequence[Members]) -> dict[str, IntArray]:
+    """Per rule of ``RULES``, the winning hypothesis ``(M,)`` for residuals ``(nv, M)``
+    (whitened). Ties go to the lower index."""
+    scores: dict[str, list[FloatArray]] = {rule: [] for rule in RULES}
+    for hypothesis in hypotheses:
+        distances = member_distances(hypothesis, residuals)
+        for rule, score in RULES.items():
+            scores[rule].append(score(distances, hypothesis))
+    return {rule: np.asarray(np.argmax(np.stack(values), axis=0))
+            for rule, values in scores.items()}
+
+
+def accuracies(signature_white: FloatArray | Sequence[FloatArray],
+               hypotheses: Sequence[Members], truth: int | Sequence[int], draws: int,
+               rng: np.random.Generator) -> dict[str, Accuracy]:
+    """Monte-Carlo accuracy of every rule of ``RULES`` among ``hypotheses`` for residuals
+    ``signature_white + z``, ``z ~ N(0, I)`` (whitened rows), the truth being hypothesis
+    ``truth``. Several signatures (and one truth each) are drawn from in turn, equally
+    often: the accuracy over a set of contacts."""
+    signatures = np.atleast_2d(np.asarray(signature_white, dtype=float))
+    truths = np.atleast_1d(np.asarray(truth, dtype=np.int64))
+    if len(truths) != len(signatures):
+        raise PipelineError(f"{len(signatures)} signatures but {len(truths)} truths")
+    if np.any(truths < 0) or np.any(truths >= len(hypotheses)):
+        raise PipelineError(f"truth {truths.tolist()} is not among {len(hypotheses)} "
+                            "hypotheses")
     if draws < 1:
         raise PipelineError(f"draws must be ≥ 1, got {draws}")
-    s = np.asarray(signature_white, dtype=float)
-    wins = np.zeros(len(hypotheses), dtype=np.int64)
+    wins = {rule: np.zeros(len(hypotheses), dtype=np.int64) for rule in RULES}
+    right = dict.fromkeys(RULES, 0)
     for start in range(0, draws, DRAW_CHUNK):
         m = min(DRAW_CHUNK, draws - start)
-        r = s[:, None] + rng.standard_normal((len(s), m))
-        best = np.stack([set_distances(h, r)[0] for h in hypotheses])  # (H, m)
-        wins += np.bincount(np.argmin(best, axis=0), minlength=len(hypotheses))
-    accuracy = float(wins[truth] / draws)
-    return GlrtResult(accuracy, float(np.sqrt(accuracy * (1.0 - accuracy) / draws)), wins,
-                      draws)
+        which = (start + np.arange(m)) % len(signatures)
+        r = signatures[which].T + rng.standard_normal((signatures.shape[1], m))
+        for rule, winner in decide(r, hypotheses).items():
+            wins[rule] += np.bincount(winner, minlength=len(hypotheses))
+            right[rule] += int(np.sum(winner == truths[which]))
+    out = {}
+    for rule in RULES:
+        accuracy = right[rule] / draws
+        out[rule] = Accuracy(accuracy, float(np.sqrt(accuracy * (1.0 - accuracy) / draws)),
+                             wins[rule], draws)
+    return out
