@@ -406,3 +406,143 @@ def test_exact_pushes_at_reachable_mesh_points_find_their_link(g1):
         right[geometry] = int(np.sum(result.best == truth))
     assert right["mesh"] == len(rows)
     assert right["ellipsoid"] >= 110, right
+
+
+def test_full_covariance_fit_is_the_whitened_least_squares(g1):
+    """``solve_wrenches`` with a precision equals an explicit fit of ``W δE ≈ W J_linkᵀ w``
+    (numpy's lstsq on the whitened rows), and the residual is its whitened norm."""
+    rng = np.random.default_rng(12)
+    q = _random_q(g1, rng)
+    links = g1.search_links
+    kin = loc.kinematics(g1, q[None], links)
+    A = rng.normal(size=(g1.nv, g1.nv))
+    covariance = A @ A.T / g1.nv + 0.1 * np.eye(g1.nv)
+    W = np.linalg.inv(np.linalg.cholesky(covariance))
+    delta = rng.normal(size=(1, g1.nv))
+    fit = loc.solve_wrenches(kin.J_world, kin.support, delta, precision=W.T @ W)
+    for k in (0, 7, len(links) - 1):
+        J_link = kin.J_world[0] * kin.support[k][None, :]  # (6, nv)
+        w, *_ = np.linalg.lstsq(W @ J_link.T, W @ delta[0], rcond=None)
+        np.testing.assert_allclose(fit.force[0, k], w[0:3], rtol=1e-7, atol=1e-9)
+        np.testing.assert_allclose(fit.moment[0, k], w[3:6], rtol=1e-7, atol=1e-9)
+        rho = W @ (delta[0] - J_link.T @ w)
+        assert fit.e1[0, k] >= np.linalg.norm(rho) - 1e-9  # plus the couple's cost
+        assert fit.e1[0, k] ** 2 == pytest.approx(np.sum(rho**2) + fit.couple[0, k] ** 2
+                                                  / _couple_variance(W, J_link, w), rel=1e-6)
+
+
+def _couple_variance(W, J_link, w):
+    """``∇cᵀ G⁻¹ ∇c`` of the couple along F, ``c = F·m/|F|``, for the whitened Gram."""
+    F, m = w[0:3], w[3:6]
+    unit = F / np.linalg.norm(F)
+    couple = m @ unit
+    grad = np.concatenate([(m - couple * unit) / np.linalg.norm(F), unit])
+    G = (W @ J_link.T).T @ (W @ J_link.T)
+    return grad @ np.linalg.solve(G, grad)
+
+
+def test_covariance_weights_keep_exact_answers(g1, pushes):
+    """With an arbitrary correlated noise on the quiet samples the exact pushes are still
+    recovered, and ``e1 / noise_unit`` is the residual in σ."""
+    rows, q, delta_E, force, _ = pushes
+    links = g1.search_links
+    kin = loc.kinematics(g1, q, links)
+    geometries = [g1.geometry[name] for name in links]
+    rng = np.random.default_rng(1)
+    quiet = 200
+    A = rng.normal(size=(g1.nv, g1.nv))
+    noisy = np.concatenate([rng.normal(size=(quiet, g1.nv)) @ A.T * 0.1, delta_E])
+    forces = np.concatenate([np.zeros((quiet, 3)), force])
+    first = np.zeros(quiet, dtype=int)  # the quiet samples: the first posture's kinematics
+    kin_all = loc.Kinematics(np.concatenate([kin.J_world[first], kin.J_world]), kin.support,
+                             np.concatenate([kin.R_world_link[first], kin.R_world_link]),
+                             np.concatenate([kin.p_world_link[first], kin.p_world_link]))
+    result = loc.locate_samples(kin_all, noisy, forces, geometries,
+                                loc.LocateParams(weights="covariance"), links)
+    true_index = np.array([links.index(r[0]) for r in rows])
+    i = np.arange(len(rows)) + quiet
+    error = np.linalg.norm(result.point_world[i, true_index] - np.array([r[4] for r in rows]),
+                           axis=1)
+    assert error.max() < 1e-7 and result.cost[i, true_index].max() < 1e-6
+    assert np.all(result.best[i] == true_index)
+    assert result.row_scale.shape == (g1.nv,)
+    assert np.sqrt(np.mean(result.row_scale[3:] ** 2)) == pytest.approx(1.0)
+    # noise_unit: the torque rows' RMS 1σ of the quiet samples
+    sigma = noisy[:quiet].std(axis=0, ddof=1)
+    assert result.noise_unit == pytest.approx(np.sqrt(np.mean(sigma[3:] ** 2)), rel=1e-9)
+    diagonal = loc.locate_samples(kin_all, noisy, forces, geometries, loc.LocateParams(),
+                                  links)
+    assert diagonal.noise_unit == pytest.approx(result.noise_unit, rel=0.02)
+
+
+def test_full_covariance_finds_the_link_more_often_under_correlated_noise(g1):
+    """Noise like the residual's in motion: ``M(q) S_a M(q)`` (an acceleration error through
+    the mass matrix, correlated across rows) plus independent torque and F/T noise. A 10 N
+    push on every searched link, 12 noisy samples each, both weightings estimated from the
+    same 1000 quiet samples (|F| below 3 N): the generalized least squares names the true
+    link on more samples than the diagonal weights (measured: 0.41 against 0.35)."""
+    rng = np.random.default_rng(5)
+    q = g1.neutral_q()
+    q[2] = 0.75
+    nv = g1.nv
+    data = g1.model.createData()
+    M = pin.crba(g1.model, data, q)
+    M = np.triu(M) + np.triu(M, 1).T
+    S_a = np.diag(np.r_[np.full(6, 0.02), np.full(nv - 6, 1.0)]) ** 2  # [m/s², rad/s²]²
+    D = np.diag(np.r_[np.full(3, 0.5), np.full(3, 0.1), np.full(nv - 6, 0.2)] ** 2)
+    L = np.linalg.cholesky(M @ S_a @ M + D)
+    links = g1.search_links
+    geometries = [g1.geometry[name] for name in links]
+    quiet, draws = 1000, 12
+    kin = loc.kinematics(g1, np.tile(q, (quiet + draws, 1)), links)
+    right = {"noise": 0, "covariance": 0}
+    for k, link in enumerate(links):
+        ellipsoid = g1.geometry[link].ellipsoid
+        unit = rng.normal(size=3)
+        unit /= np.linalg.norm(unit)
+        normal = ellipsoid.rotation @ (unit / ellipsoid.semi_axes)
+        exact, _, _ = _point_force(g1, q, link, ellipsoid.to_link(unit * ellipsoid.semi_axes),
+                                   -normal / np.linalg.norm(normal))
+        delta = rng.normal(size=(quiet + draws, nv)) @ L.T
+        delta[quiet:] += exact / 3.0  # 10 N
+        force = delta[:, 0:3].copy()  # the base rows (the base frame is the world's here)
+        for weights in right:
+            result = loc.locate_samples(kin, delta, force, geometries,
+                                        loc.LocateParams(weights=weights), links)
+            right[weights] += int(np.sum(result.best[quiet:] == k))
+    total = draws * len(links)
+    gls, diagonal = right["covariance"] / total, right["noise"] / total
+    assert gls > diagonal + 0.03, (gls, diagonal)
+
+
+@pytest.mark.slow
+def test_full_covariance_on_a_simulated_realistic_push(g1, tmp_path):
+    """MuJoCo truth: three 10 N pushes on links of the parent/child pairs that the hard
+    campaign misses, standing, realistic sensors, 5 % mass mismatch. The share of plateau
+    samples whose best link is the truth with the full covariance against the diagonal
+    weights (measured 0.539 and 0.544: standing, the residual's rows are nearly uncorrelated,
+    docs/estimator.md): the generalized least squares is not worse by more than 0.03."""
+    import dataclasses
+
+    from virtualskin.data import convert_log
+    from virtualskin.data.sim import SimulationOptions, simulate
+    from virtualskin.data.sim.scenarios import Episode, Scenario
+    from virtualskin.pipeline.estimate import estimate, make_params
+    from virtualskin.pipeline.evaluate import evaluate_dataset
+
+    episodes = (Episode("left_hip_roll_link", magnitude=10.0, start=0.8, ramp=0.3, hold=1.5),
+                Episode("right_shoulder_yaw_link", magnitude=10.0, start=3.4, ramp=0.3,
+                        hold=1.5),
+                Episode("waist_roll_link", magnitude=10.0, start=6.0, ramp=0.3, hold=1.5))
+    simulate(g1, Scenario("push", episodes=episodes, duration=8.6), tmp_path / "push.mcap",
+             SimulationOptions(noise="realistic", mismatch=0.05, seed=11, mismatch_seed=2))
+    dataset = tmp_path / "ds"
+    convert_log(tmp_path / "push.mcap", g1, dataset)
+    share = {}
+    for weights in ("noise", "covariance"):
+        params = make_params()
+        params = dataclasses.replace(params, locate=dataclasses.replace(params.locate,
+                                                                        weights=weights))
+        estimate(dataset, ("dynamic",), params=params, name=weights, robot=g1, log=None)
+        share[weights] = evaluate_dataset(dataset, weights)["link_raw_accuracy"]
+    assert share["noise"] > 0.3 and share["covariance"] > share["noise"] - 0.03, share

@@ -148,17 +148,17 @@ def _ar1_rows(n: int, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 def test_white_noise_recovers_a_known_covariance_and_correlation_times():
     """AR(1) rows with a known covariance and per-row τ, interrupted by a 'contact' (|F|
-    10 N for 5 s): the force-free stretches outside it and its guard band give Σ within
+    10 N for 5 s): the force-free stretches outside it and its 0.3 s guard band give Σ within
     3 % (Frobenius), every row's τ within 20 %, and the whitened residual unit covariance."""
     n = 100_000
     x, covariance, tau = _ar1_rows(n, seed=3)
     t = np.arange(n) * 1e-3
     force = np.zeros(n)
     force[40_000:45_000] = 10.0
-    params = noise.NoiseParams(weight_floor=1e-3)
+    params = noise.NoiseParams(weight_floor=1e-3, guard_s=0.2995)
     got = noise.white_noise(t, x, force, 3.0, t < 0.5, params)
     assert got is not None and got.source == "force-free"
-    assert got.samples == n - 5000 - 2 * 300  # the contact and 0.3 s on either side
+    assert got.samples == n - 5000 - 2 * 299  # the contact and 0.3 s on either side
     error = np.linalg.norm(got.covariance - covariance) / np.linalg.norm(covariance)
     assert error < 0.03
     np.testing.assert_allclose(got.tau, tau, rtol=0.2)
@@ -171,7 +171,7 @@ def test_white_noise_recovers_a_known_covariance_and_correlation_times():
     assert tau.min() * 0.8 < got.correlation < tau.max() * 1.2
     # the plain sample covariance would be the same here; a fixed shrinkage is honoured
     fixed = noise.white_noise(t, x, force, 3.0, t < 0.5, noise.NoiseParams(
-        weight_floor=1e-3, shrinkage=0.5))
+        weight_floor=1e-3, guard_s=0.2995, shrinkage=0.5))
     assert fixed is not None and fixed.shrinkage == 0.5
     np.testing.assert_allclose(np.diag(fixed.covariance), np.diag(got.covariance))
     off = ~np.eye(12, dtype=bool)

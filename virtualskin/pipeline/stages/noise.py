@@ -76,7 +76,7 @@ class NoiseParams:
     standstill_rad_s: float = 0.02
     weight_floor: float = 0.1
     band_fraction: float = 1.0
-    guard_s: float = 0.3
+    guard_s: float = 0.1
     shrinkage: float | None = None
 
     def __post_init__(self) -> None:

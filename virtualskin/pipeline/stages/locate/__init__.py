@@ -86,11 +86,14 @@ from virtualskin.pipeline.stages.feet import (
 )
 from virtualskin.pipeline.stages.locate.algebra import cross_force_link
 from virtualskin.pipeline.stages.locate.lines import (
+    CovarianceWeights,
     Lines,
     Wrenches,
+    covariance_weights,
     residual_moment,
     row_scales,
     row_scales_all,
+    row_unit,
     solve_lines,
     solve_wrenches,
 )
@@ -120,12 +123,14 @@ __all__ = [
     "GEOMETRY_CHOICES",
     "LINE_CHOICES",
     "WEIGHT_CHOICES",
+    "CovarianceWeights",
     "Kinematics",
     "Lines",
     "LocateParams",
     "LocateResult",
     "UnknownFeet",
     "Wrenches",
+    "covariance_weights",
     "geometry_key",
     "kinematics",
     "link_cost",
@@ -184,14 +189,18 @@ class LocateResult:
     dof: int = 0
     row_scale: FloatArray = field(default_factory=lambda: np.ones(0))
     """Relative noise of each residual row: ``(nv − 3,)`` (rows 3:nv, RMS 1, ``row_scales``)
-    for ``line="paper"``, ``(nv,)`` (all rows, rows 3:nv RMS 1, ``row_scales_all``) for
-    ``line="wrench"``."""
+    for ``line="paper"``, ``(nv,)`` (all rows, rows 3:nv RMS 1, ``row_scales_all``; with
+    ``weights="covariance"`` the diagonal of the covariance's) for ``line="wrench"``."""
     spread: FloatArray = field(default_factory=lambda: np.ones((0, 0)))
     """``(N, L)`` [m per N·m] standard deviation of each line's position per unit of torque
     noise (``Lines.spread``): ``track`` widens the gap's tolerance by ``σ · spread``."""
     geometry_sigma: FloatArray = field(default_factory=lambda: np.ones(0))
     """``(L,)`` [m] how far, typically, a true contact point lies off each link's surface
     model (``geometry_sigmas``); ``track`` weighs the gap with it."""
+    noise_unit: float = float("nan")
+    """[N·m] the RMS of the torque rows' white 1σ in which the weighted ``e1`` is measured:
+    ``e1 / noise_unit`` is the residual in units of σ (``√χ²`` with ``dof`` degrees of
+    freedom under white noise); NaN when unknown (uniform weights, an exact residual)."""
     """Residual rows minus the line's two parameters (``nv − 3 − 2``): the degrees of
     freedom of ``|ρ|²`` under noise, used by ``track`` to estimate the noise level."""
 
@@ -227,7 +236,8 @@ def kinematics(robot: RobotModel, q: FloatArray, links: tuple[str, ...],
 def locate_samples(kin: Kinematics, delta_E: FloatArray, force_world: FloatArray,
                    geometries: list[LinkGeometry], params: LocateParams,
                    links: tuple[str, ...], progress: Callable[[str], None] | None = None,
-                   feet: UnknownFeet | None = None) -> LocateResult:
+                   feet: UnknownFeet | None = None,
+                   noise: NoiseModel | None = None) -> LocateResult:
     """The pure closed form over arrays (see the module docstring).
 
     ``kin``: ``Kinematics`` of N samples, L links; ``delta_E (N, nv)`` [N, N·m] generalized
@@ -241,6 +251,12 @@ def locate_samples(kin: Kinematics, delta_E: FloatArray, force_world: FloatArray
     (``UnknownFeet``): each link's wrench is then fitted jointly with those foot wrenches
     (``solve_wrenches``' ``nuisance``), rows divided by the per-sample scales instead of
     ``row_scales_all``; ``line="wrench"`` only.
+
+    ``weights="covariance"`` (``line="wrench"``, every foot sensed): generalized least squares
+    with the rows' full covariance (``covariance_weights``: ``noise``'s, the wrench stage's
+    model, else estimated from the quiet samples of ``delta_E``); ``e1`` is then
+    ``u √(ρᵀ Σ⁻¹ ρ)`` [N·m], ``u`` the torque rows' RMS 1σ (``LocateResult.noise_unit``).
+    The paper line and unknown feet keep their diagonal weights.
     """
     delta_E = np.asarray(delta_E, dtype=float)
     force_world = np.asarray(force_world, dtype=float)
@@ -271,7 +287,14 @@ def locate_samples(kin: Kinematics, delta_E: FloatArray, force_world: FloatArray
                             "line 'wrench'")
     dof = nv - 5
     divide: FloatArray
-    if feet is not None:
+    precision: FloatArray | None = None
+    weights = (covariance_weights(delta_E, force_world, params, noise)
+               if wrench and feet is None and params.weights == "covariance" else None)
+    full = weights is not None
+    if weights is not None:
+        precision, scale, unit = weights.precision, weights.scale, weights.unit
+        divide = np.ones(nv)
+    elif feet is not None:
         divide = feet.scales
         scale = np.median(divide, axis=0)
         dof = nv - 5 - int(np.median(feet.unknowns))
@@ -281,7 +304,9 @@ def locate_samples(kin: Kinematics, delta_E: FloatArray, force_world: FloatArray
     else:
         scale = row_scales(delta_E, force_world, params)
         divide = np.concatenate([np.ones(3), scale])  # rows 0:3 are not used by the fit
-    delta_w = delta_E / divide
+    if not full:
+        unit = _unit(delta_E, force_world, params, feet, noise)
+    delta_w = delta_E if full else delta_E / divide
     for count, start in enumerate(range(0, len(active), params.chunk)):
         chosen = active[start: start + params.chunk]
         # a contiguous run of samples (the usual case: a push) is a slice: views, no gathers
@@ -290,7 +315,11 @@ def locate_samples(kin: Kinematics, delta_E: FloatArray, force_world: FloatArray
         if progress is not None and count % 5 == 0 and len(active) > params.chunk:
             progress(f"  locate: {start}/{len(active)} samples")
         F = force_world[idx]
-        if feet is not None:  # per-sample row weights, and the unknown feet
+        if full:  # the full precision enters the fit itself
+            J = kin.J_world[idx]
+            nuisance = None
+            delta_idx = delta_w[idx]
+        elif feet is not None:  # per-sample row weights, and the unknown feet
             J = kin.J_world[idx] / divide[idx][:, None, :]
             nuisance = foot_basis(feet.columns[idx] / divide[idx][:, :, None])
             delta_idx = delta_w[idx]
@@ -301,7 +330,8 @@ def locate_samples(kin: Kinematics, delta_E: FloatArray, force_world: FloatArray
         R = kin.R_world_link[idx]  # (m, L, 3, 3)
         p = kin.p_world_link[idx]
         if wrench:
-            fit = solve_wrenches(J, kin.support, delta_idx, reference=p, nuisance=nuisance)
+            fit = solve_wrenches(J, kin.support, delta_idx, reference=p, nuisance=nuisance,
+                                 precision=precision)
             F_link = fit.force  # each link's own force (m, L, 3)
             with np.errstate(divide="ignore", invalid="ignore"):
                 unit_link = F_link / np.sqrt(dot3(F_link, F_link))[..., None]
@@ -339,7 +369,18 @@ def locate_samples(kin: Kinematics, delta_E: FloatArray, force_world: FloatArray
     best, runner, margin = rank_links(cost)
     return LocateResult(tuple(links), cost, e1, gap, hit, point_link, point_world, moment_world,
                         best, runner, margin, dof=dof, row_scale=scale, spread=spread,
-                        geometry_sigma=geometry_sigmas(geometries, params))
+                        geometry_sigma=geometry_sigmas(geometries, params), noise_unit=unit)
+
+
+def _unit(delta_E: FloatArray, force_world: FloatArray, params: LocateParams,
+          feet: UnknownFeet | None, noise: NoiseModel | None) -> float:
+    """[N·m] the unit of a diagonally weighted ``e1`` (``LocateResult.noise_unit``): what the
+    row scales were divided by; NaN for uniform weights or an exact residual."""
+    if params.weights == "uniform":
+        return float("nan")
+    if feet is not None:
+        return noise.scale_unit() if noise is not None else float("nan")
+    return row_unit(delta_E, force_world, params)
 
 
 def searched_links(robot: RobotModel, params: LocateParams) -> tuple[str, ...]:
@@ -373,7 +414,7 @@ def run_locate(robot: RobotModel, q: FloatArray, delta_E: FloatArray, force_worl
             and stance.shape == (len(q), len(robot.config.contacts))):
         feet = unknown_feet(robot, q, stance, noise, state_terms)
     return locate_samples(kin, delta_E, force_world, geometries, params, links, progress,
-                          feet)
+                          feet, noise)
 
 
 @dataclass(frozen=True)

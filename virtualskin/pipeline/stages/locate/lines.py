@@ -2,15 +2,24 @@
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
+from virtualskin.errors import PipelineError
 from virtualskin.models.conventions import BoolArray, FloatArray
 from virtualskin.models.geometry.ellipsoid import dot3, matvec3
 from virtualskin.pipeline.stages.locate.algebra import cross_force, solve3, trace_inverse3
 from virtualskin.pipeline.stages.locate.params import LocateParams
-from virtualskin.pipeline.stages.noise import quiet_row_sigma
+from virtualskin.pipeline.stages.noise import (
+    NoiseParams,
+    quiet_row_sigma,
+    white_noise,
+    whitener_of,
+)
+
+if TYPE_CHECKING:
+    from virtualskin.pipeline.stages.noise import NoiseModel
 
 
 class Lines(NamedTuple):
@@ -135,7 +144,8 @@ SINGULAR_PIVOT = 1e-9
 
 def solve_wrenches(J_world: FloatArray, support: BoolArray, delta_E: FloatArray,
                    reference: FloatArray | None = None,
-                   nuisance: FloatArray | None = None) -> Wrenches:
+                   nuisance: FloatArray | None = None,
+                   precision: FloatArray | None = None) -> Wrenches:
     """The fair per-link fit: for every sample and link, the wrench ``w = (F, m)`` [N, N·m at
     the world origin] that best explains ``δE ≈ J_linkᵀ w`` over **all** nv rows.
 
@@ -158,7 +168,50 @@ def solve_wrenches(J_world: FloatArray, support: BoolArray, delta_E: FloatArray,
     ``P⊥ = I − Q Qᵀ``: ``G = J P⊥ Jᵀ = J Jᵀ − (J Q)(J Q)ᵀ``, ``b = J δE − (J Q)(Qᵀ δE)`` and
     ``|ρ|² = |δE|² − |Qᵀ δE|² − bᵀ G⁻¹ b``, with a relative ridge ``NUISANCE_RIDGE`` where
     ``G`` is singular.
+
+    ``precision (nv, nv)``: generalized least squares instead, with the rows' full relative
+    precision ``P = Σ⁻¹`` (``covariance_weights``; ``J_world`` and ``delta_E`` then NOT
+    divided by any scale): the fit of ``W δE ≈ W J_linkᵀ w`` for a whitener ``W`` (``WᵀW =
+    P``), formed without ``W``: with ``S`` the link's support, ``G = J_S P_SS J_Sᵀ``,
+    ``b = J_S (P δE)_S`` and ``|ρ|²_P = δEᵀ P δE − bᵀ G⁻¹ b`` (``P_SS`` the block of ``P``
+    on the support: the link's Jacobian rows vanish elsewhere). Not with ``nuisance``.
     """
+    if precision is not None:
+        if nuisance is not None:
+            raise PipelineError("solve_wrenches: a full precision and nuisance columns are not "
+                                "supported together")
+        G, b, base = _precision_normal(J_world, support, delta_E, precision)
+    else:
+        G, b, base = _diagonal_normal(J_world, support, delta_E, nuisance)
+    return _wrench_tail(G, b, base, reference)
+
+
+def _precision_normal(J_world: FloatArray, support: BoolArray, delta_E: FloatArray,
+                      precision: FloatArray
+                      ) -> tuple[dict[tuple[int, int], FloatArray], FloatArray, FloatArray]:
+    """``solve_wrenches``' Gram entries (i ≤ j, each (n, L)), ``b (6, n, L)`` and the
+    residual's weighted square before the fit (n, 1) under a full precision (its docstring)."""
+    n, nv = delta_E.shape
+    n_links = support.shape[0]
+    rows = np.ascontiguousarray(np.moveaxis(J_world, 1, 0))  # (6, n, nv)
+    weighted = delta_E @ precision  # (P δE)ᵀ per sample, P symmetric
+    b = ((rows * weighted).reshape(6 * n, nv) @ support.astype(float).T).reshape(6, n, n_links)
+    base = np.sum(delta_E * weighted, axis=1)[:, None]
+    gram = np.empty((n_links, n, 6, 6))
+    for link in range(n_links):
+        columns = np.flatnonzero(support[link])
+        J_S = np.ascontiguousarray(J_world[:, :, columns])  # (n, 6, s)
+        PJ = J_S @ precision[np.ix_(columns, columns)]  # (n, 6, s), P_SS symmetric
+        gram[link] = J_S @ np.swapaxes(PJ, 1, 2)  # (n, 6, 6), batched
+    G = {(i, j): np.ascontiguousarray(gram[:, :, i, j].T) for i in range(6) for j in range(i, 6)}
+    return G, b, base
+
+
+def _diagonal_normal(J_world: FloatArray, support: BoolArray, delta_E: FloatArray,
+                     nuisance: FloatArray | None
+                     ) -> tuple[dict[tuple[int, int], FloatArray], FloatArray, FloatArray]:
+    """``solve_wrenches``' Gram entries, ``b`` and pre-fit square for rows already divided by
+    their scales, the nuisance columns projected out (its docstring)."""
     n, nv = delta_E.shape
     mask_t = support.astype(float).T  # (nv, L)
     # entry-major throughout: every (n, L) array below is contiguous, so the elementwise
@@ -190,13 +243,21 @@ def solve_wrenches(J_world: FloatArray, support: BoolArray, delta_E: FloatArray,
                 singular |= ~(trial[i][i] ** 2 > SINGULAR_PIVOT * np.abs(G[(i, i)]))
         ridge = np.where(singular, NUISANCE_RIDGE * sum(G[(i, i)] for i in range(6)) / 6.0, 0.0)
         G = {(i, j): G[(i, j)] + ridge if i == j else G[(i, j)] for i, j in upper}
+    base = (np.sum(delta_E * delta_E, axis=1)[:, None]
+            - np.sum(projected * projected, axis=1)[:, None])
+    return G, b, base
+
+
+def _wrench_tail(G: dict[tuple[int, int], FloatArray], b: FloatArray, base: FloatArray,
+                 reference: FloatArray | None) -> Wrenches:
+    """``solve_wrenches`` from its normal equations: the wrench, the pure-force residual, the
+    line and its spread (its docstring); ``base (n, 1)``: the weighted |δE|² before the fit."""
     with np.errstate(divide="ignore", invalid="ignore"):
         factor, inv_diag = _cholesky6(G)
         z_b = _forward6(factor, inv_diag, list(b))
         w = _backward6(factor, inv_diag, z_b)  # six (n, L) arrays
     # |ρ|² = |δE|² − bᵀG⁻¹b (cancels to ~1e-13 |δE|²: e1 ~ 1e-7 N·m on exact data)
-    rho_squared = (np.sum(delta_E * delta_E, axis=1)[:, None]
-                   - np.sum(projected * projected, axis=1)[:, None] - sum(v * v for v in z_b))
+    rho_squared = base - sum(v * v for v in z_b)
     F, m = w[0:3], w[3:6]
     f2 = F[0] * F[0] + F[1] * F[1] + F[2] * F[2]
     norm = np.sqrt(f2)
@@ -339,8 +400,62 @@ def row_scales_all(delta_E: FloatArray, force_world: FloatArray, params: LocateP
     return np.asarray(sigma / np.sqrt(np.mean(sigma[3:] ** 2)))
 
 
+def row_unit(delta_E: FloatArray, force_world: FloatArray, params: LocateParams) -> float:
+    """[N·m] the RMS of the torque rows' quiet-sample 1σ that ``row_scales`` and
+    ``row_scales_all`` divide by (a weighted ``e1`` is measured in it); NaN where they fall
+    back to uniform weights."""
+    sigma = _quiet_sigma(delta_E, force_world, params)
+    return float("nan") if sigma is None else float(np.sqrt(np.mean(sigma[3:] ** 2)))
+
+
 def _quiet_sigma(delta_E: FloatArray, force_world: FloatArray, params: LocateParams
                  ) -> FloatArray | None:
     magnitude = np.linalg.norm(force_world, axis=1)
-    return quiet_row_sigma(delta_E, magnitude < params.quiet_force_n, params.weights,
+    weights = "noise" if params.weights == "covariance" else params.weights
+    return quiet_row_sigma(delta_E, magnitude < params.quiet_force_n, weights,
                            params.weight_floor)
+
+
+class CovarianceWeights(NamedTuple):
+    """The rows' full relative precision for ``weights="covariance"`` (``covariance_weights``).
+
+    ``precision (nv, nv)``: ``P = Σ_rel⁻¹`` with ``Σ_rel = Σ / u²``; ``scale (nv,)``: the rows'
+    relative 1σ ``√diag Σ_rel`` (rows 3:nv RMS 1, as ``row_scales_all``); ``unit`` [N·m]:
+    ``u``, the RMS of the torque rows' 1σ ``√mean(diag Σ[3:])``. A residual's weighted norm
+    ``√(ρᵀ P ρ) = u √(ρᵀ Σ⁻¹ ρ)`` is then in N·m (torque-row equivalent), and divided by
+    ``unit`` in units of σ.
+    """
+
+    precision: FloatArray
+    scale: FloatArray
+    unit: float
+
+
+def covariance_weights(delta_E: FloatArray, force_world: FloatArray, params: LocateParams,
+                       noise: NoiseModel | None = None) -> CovarianceWeights | None:
+    """``CovarianceWeights`` from the noise model's full row covariance (``NoiseModel.
+    covariance``, the wrench stage's, from the log's force-free stretches), else estimated
+    here the same way from the samples with |F| below ``quiet_force_n`` (no guard band:
+    ``locate`` has no time axis). None (uniform weights) where neither exists or the
+    covariance is singular (an exact residual)."""
+    covariance = None
+    if noise is not None and noise.covariance is not None:
+        covariance = np.asarray(noise.covariance, dtype=float)
+    if covariance is None or covariance.shape != (delta_E.shape[1],) * 2:
+        n = len(delta_E)
+        white = white_noise(np.arange(n, dtype=float), delta_E,
+                            np.linalg.norm(force_world, axis=1), params.quiet_force_n,
+                            np.zeros(n, dtype=bool),
+                            NoiseParams(weight_floor=params.weight_floor, guard_s=0.0))
+        if white is None:
+            return None
+        covariance = white.covariance
+    unit_squared = float(np.mean(np.diag(covariance)[3:]))
+    if not unit_squared > 0.0:
+        return None
+    relative = covariance / unit_squared
+    W = whitener_of(relative)
+    if W is None:
+        return None
+    return CovarianceWeights(np.asarray(W.T @ W), np.sqrt(np.diag(relative)),
+                             float(np.sqrt(unit_squared)))

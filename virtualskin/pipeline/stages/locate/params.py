@@ -12,7 +12,7 @@ CONTACT_CHOICES = ("push", "pull")
 GEOMETRY_CHOICES = ("ellipsoid", "mesh")
 
 
-WEIGHT_CHOICES = ("noise", "uniform")
+WEIGHT_CHOICES = ("noise", "uniform", "covariance")
 
 
 LINE_CHOICES = ("wrench", "paper")
@@ -27,7 +27,9 @@ class LocateParams:
     ``links``: links to search (names); empty: the robot's ``search_links``.
     ``min_force``: [N] below this |F| no location is attempted (NaN outputs, no link).
     ``weights``: ``"noise"`` (rows of the residual weighted by the inverse of their noise,
-    estimated from the quiet samples, see ``row_scales``) or ``"uniform"`` (the paper).
+    estimated from the quiet samples, see ``row_scales``), ``"uniform"`` (the paper) or
+    ``"covariance"`` (``line="wrench"`` with every foot sensed: generalized least squares
+    with the rows' full covariance, ``covariance_weights``; elsewhere as ``"noise"``).
     ``quiet_force_n``: [N] samples with |F| below this are the quiet ones.
     ``weight_floor``: a row's noise is taken as at least this share of the median row's.
     ``line``: ``"wrench"`` (default: each link's 6-D wrench fitted to all nv rows, the line
