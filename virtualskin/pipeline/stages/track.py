@@ -27,8 +27,15 @@ per-sample winners. Instead:
    white part of the per-sample force variance averaged and divided by the event's
    effective samples (samples / the noise's correlation time), plus the mean friction-band
    variance, not divided (a bias does not average out); the root of the sum, a vector norm.
-
-Evidence is per sample (white noise: twice the rate is twice the information).
+4. **Posterior** (``event_posterior``): the Viterbi evidence summed over samples as if they
+   were independent is overconfident (the residual's noise is correlated, and biased over a
+   contact). Each event's posterior over the searched links takes the mean per-sample
+   evidence ``ē_l`` of its located samples and counts it as ``w = n_eff / (1 + n_eff·b)``
+   samples (``effective_evidence``): ``n_eff`` the effective samples (the noise's
+   correlation time), ``b`` the share of the per-sample variance that is a bias over the
+   event (``bias_ratio`` + the friction band's share); ``p(l) ∝ exp(−w·ē_l)`` (uniform
+   prior). The event's ``link`` is its argmax, ``ambiguous`` when its probability is below
+   ``confidence``, with the smallest ``link_set`` reaching ``confidence``.
 """
 
 from __future__ import annotations
