@@ -144,13 +144,10 @@ def test_report_shows_episodes_reliability_and_a_or_b(rated, g1, tmp_path):
     folder, metrics = rated
     assert metrics["episodes"]["strict"] == 0.5 and metrics["episodes"]["set"] == 1.0
     inputs = load_report_inputs(folder)
-    pages = {}
-    for name, figure in report_pages(inputs, g1):  # built lazily: stop before the events
-        pages[name] = figure
-        if name == "reliability":
-            break
+    pages = dict(report_pages(inputs, g1))
     summary = [name for name in pages if name.startswith("summary")]
-    assert [n for n in pages if n not in summary] == ["force", "links", "errors", "reliability"]
+    assert [n for n in pages if n not in summary] == ["force", "links", "errors", "reliability",
+                                                      "event-01", "event-02"]
     for name in summary:
         save_figure(pages[name], tmp_path / f"{name}.pdf")
     text = "\n".join(pdf_text(tmp_path / f"{name}.pdf") for name in summary)
@@ -164,5 +161,8 @@ def test_report_shows_episodes_reliability_and_a_or_b(rated, g1, tmp_path):
     diagram = pdf_text(tmp_path / "reliability.pdf")
     assert "Reliability of the link probability" in diagram
     assert "stated link probability" in diagram and "1/1" in diagram
+    save_figure(pages["event-02"], tmp_path / "event.pdf")
+    assert ("Contact event 2: left_knee_link or left_hip_yaw_link (p = 0.55)"
+            in pdf_text(tmp_path / "event.pdf"))
     # events without probabilities (the other tests' tables) get no diagram: their pages
     # are summary, force, links, errors and the events (test_report_pages_text_and_pngs)

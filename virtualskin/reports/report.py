@@ -800,7 +800,10 @@ def event_page(inputs: ReportInputs, robot: RobotModel, index: int, event: Any) 
         handles.append(_legend_patch(F.TRUTH_ARROW, "true force (true link, if other)"))
     fig.legend(handles=handles, loc="upper right", fontsize=7.5, frameon=False,
                bbox_to_anchor=(0.99, 0.99 if n > 1 else 0.885))
-    _page_title(fig, f"Contact event {index + 1}: {event.link or '(no link)'}, {t0:.2f}-{t1:.2f} s",
+    named = event_link_text(event) if event.link else "(no link)"
+    probability = (f" (p = {float(event.link_probability):.2f})"
+                   if np.isfinite(float(event.link_probability)) else "")
+    _page_title(fig, f"Contact event {index + 1}: {named}{probability}, {t0:.2f}-{t1:.2f} s",
                 f"Robot at t = {0.5 * (t0 + t1):.2f} s (joints q.* and base pose base.* of the "
                 f"dataset). Arrows start at the contact point (tail on the surface) and point "
                 f"along the force on the robot: a pull points out of the link, a push into it. "
