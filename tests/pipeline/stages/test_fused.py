@@ -230,7 +230,8 @@ def test_quiet_windows_interpolate_across_a_contact():
     params = fu.FusedParams(rule="quiet-windows",
                             wrench=replace(fu.FusedParams().wrench, tare_s=None))
     fusion = fu.fuse(t, dynamic, static, params)
-    guard = (t >= 6.0 - params.guard_s + 0.05) & (t < 8.0 + params.guard_s - 0.05)
+    guard_s = params.wrench.noise.guard_s
+    guard = (t >= 6.0 - guard_s + 0.05) & (t < 8.0 + guard_s - 0.05)
     assert not fusion.force_free[guard].any()
     assert fusion.force_free[(t < 5.5) | (t > 8.5)].all()
     inside = (t >= 6.5) & (t < 7.5)  # windows with no force-free sample: interpolated
@@ -241,8 +242,11 @@ def test_force_free_rule_and_window_mean():
     t = np.arange(0.0, 2.0, 0.01)
     force = np.zeros((len(t), 3))
     force[(t >= 1.0) & (t < 1.2), 2] = 10.0
-    quiet = fu.force_free(t, force, 3.0, smooth_s=0.0, guard_s=0.3)
-    np.testing.assert_array_equal(quiet, (t < 1.0 - 0.3 - 1e-9) | (t > 1.19 + 0.3 + 1e-9))
+    quiet = fu.force_free(t, force, 3.0, smooth_s=0.0, guard_s=0.305)
+    np.testing.assert_array_equal(quiet, (t < 0.695) | (t > 1.495))
+    # averaged over 0.1 s (11 samples), the force reaches 3 N from 0.98 s to 1.21 s
+    smoothed = fu.force_free(t, force, 3.0, smooth_s=0.1, guard_s=0.305)
+    np.testing.assert_array_equal(smoothed, (t < 0.675) | (t > 1.515))
     mean, count = fu.window_mean(t, np.arange(len(t), dtype=float), 0.1)
     assert count[100] == 11 and mean[100] == pytest.approx(100.0)
     assert count[0] == 6 and mean[0] == pytest.approx(2.5)
@@ -254,7 +258,7 @@ def test_force_free_rule_and_window_mean():
     ("window_s", 0.0, "window_s"),
     ("window_s", float("nan"), "window_s"),
     ("smooth_s", -0.1, "smooth_s"),
-    ("guard_s", float("inf"), "guard_s"),
+    ("smooth_s", float("inf"), "smooth_s"),
     ("min_quiet_share", 0.0, "min_quiet_share"),
     ("min_quiet_share", 1.5, "min_quiet_share"),
 ])

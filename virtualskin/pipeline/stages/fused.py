@@ -31,15 +31,17 @@ is the ``rule`` (``RULES``):
   interpolated in time across windows with less than ``min_quiet_share`` of them
   force-free (contacts).
 
-**Force-free samples**: the dynamic residual's force ``|δE_d[0:3]|`` (tared as ``wrench``
-tares), averaged over ``smooth_s``, below ``quiet_force_n`` of the wrench parameters, and at
-least ``guard_s`` from any sample above it. With fewer than ``noise.MIN_QUIET_SAMPLES`` of
-them the tare window (which ``wrench`` assumes force-free) is used; without a tare that is
-an error. Both residuals are tared (as ``wrench`` tares) before they are combined, since their
-offsets differ (an accelerometer bias is in ``D``) and the weights change with time; the
-moments are those of the tared residuals, about zero. ``δE_f`` then goes through
-``wrench.wrench_of_residual`` (its tare, now about zero; the force; the noise model). Every foot needs an F/T
-sensor (the force-free rule reads the base rows).
+**Force-free samples**: the noise model's rule (``noise.force_free``: below ``quiet_force_n``
+of the wrench parameters, more than the noise parameters' ``guard_s`` from any sample above
+it) on the dynamic residual's force ``|δE_d[0:3]|`` (tared as ``wrench`` tares) averaged
+over ``smooth_s``, whose accelerometer noise would otherwise cross the threshold now and
+then. With fewer than ``noise.MIN_QUIET_SAMPLES`` of them the tare window (which ``wrench``
+assumes force-free) is used; without a tare that is an error. Both residuals are tared (as
+``wrench`` tares) before they are combined, since their offsets differ (an accelerometer
+bias is in ``D``) and the weights change with time; the moments are those of the tared
+residuals, about zero. ``δE_f`` then goes through ``wrench.wrench_of_residual`` (its tare,
+now about zero; the force; the noise model). Every foot needs an F/T sensor (the
+force-free rule reads the base rows).
 """
 
 from __future__ import annotations
@@ -76,8 +78,7 @@ class FusedParams:
     ``quiet_force_n`` [N], which is also the force-free threshold here). ``rule``: how the
     weights' moments are estimated (``RULES``). ``window_s`` [s]: the window of the local
     moments. ``smooth_s`` [s]: the force is averaged over this before the force-free
-    threshold (0: not averaged). ``guard_s`` [s]: a force-free sample is at least this far
-    from any sample above the threshold. ``min_quiet_share``: ``quiet-windows`` interpolates
+    threshold (0: not averaged). ``min_quiet_share``: ``quiet-windows`` interpolates
     across windows with less than this share of force-free samples. ``margin``: ``motion``
     counts the inertial term only where the window's mean square exceeds ``σ_u²`` by this
     many of its standard errors.
@@ -87,7 +88,6 @@ class FusedParams:
     rule: str = "motion"
     window_s: float = 1.0
     smooth_s: float = 0.1
-    guard_s: float = 0.3
     min_quiet_share: float = 0.25
     margin: float = 2.0
 
@@ -97,10 +97,8 @@ class FusedParams:
                                 + ", ".join(RULES))
         if not (np.isfinite(self.window_s) and self.window_s > 0):
             raise PipelineError(f"fused window_s must be a number > 0 s, got {self.window_s}")
-        for name in ("smooth_s", "guard_s"):
-            value = getattr(self, name)
-            if not (np.isfinite(value) and value >= 0):
-                raise PipelineError(f"fused {name} must be a number >= 0 s, got {value}")
+        if not (np.isfinite(self.smooth_s) and self.smooth_s >= 0):
+            raise PipelineError(f"fused smooth_s must be a number >= 0 s, got {self.smooth_s}")
         if not (np.isfinite(self.margin) and self.margin >= 0):
             raise PipelineError(f"fused margin must be a number >= 0, got {self.margin}")
         if not 0.0 < self.min_quiet_share <= 1.0:
@@ -149,14 +147,12 @@ def window_mean(t: FloatArray, x: FloatArray, window_s: float, mask: BoolArray |
 
 def force_free(t: FloatArray, force: FloatArray, threshold_n: float, smooth_s: float,
                guard_s: float) -> BoolArray:
-    """(N,) the samples whose force ``force`` (N, 3) [N], averaged over ``smooth_s`` [s], is
-    below ``threshold_n`` [N] and stays so within ``guard_s`` [s] of them."""
+    """(N,) the noise model's force-free samples (``noise.force_free``: below
+    ``threshold_n`` [N], more than ``guard_s`` [s] from any sample that is not) of the force
+    ``force`` (N, 3) [N] averaged over ``smooth_s`` [s] (0: not averaged)."""
     magnitude = (np.linalg.norm(window_mean(t, force, smooth_s)[0], axis=1) if smooth_s > 0
                  else np.linalg.norm(force, axis=1))
-    loud = magnitude >= threshold_n
-    if guard_s > 0:
-        loud = window_mean(t, loud.astype(float), 2 * guard_s)[0] > 0
-    return np.asarray(~loud)
+    return noise_model.force_free(t, magnitude, threshold_n, guard_s)
 
 
 def square_correlation(x: FloatArray, max_lag: int = MAX_LAG) -> FloatArray:
@@ -235,13 +231,13 @@ def fuse(t: FloatArray, dynamic: FloatArray, static: FloatArray, params: FusedPa
     dynamic = dynamic - wrench_stage.tare_offset(t, dynamic, wrench.tare_s,
                                                  wrench.tare_statistic)
     quiet = force_free(t, dynamic[:, 0:3], wrench.quiet_force_n, params.smooth_s,
-                       params.guard_s)
+                       wrench.noise.guard_s)
     if quiet.sum() < noise_model.MIN_QUIET_SAMPLES:
         if wrench.tare_s is None:
             raise PipelineError(
                 f"variant fused: fewer than {noise_model.MIN_QUIET_SAMPLES} force-free samples "
-                f"(|F| < {wrench.quiet_force_n:g} N, {params.guard_s:g} s from any larger "
-                "force) and no tare window to take instead: the weights of the dynamic and "
+                f"(|F| < {wrench.quiet_force_n:g} N, {wrench.noise.guard_s:g} s from any "
+                "larger force) and no tare window to take instead: the weights of the dynamic and "
                 "static residuals cannot be estimated; use the variant dynamic or static")
         quiet = np.asarray(t < t[0] + wrench.tare_s)
     difference = dynamic - static
