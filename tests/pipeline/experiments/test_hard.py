@@ -117,6 +117,7 @@ def test_pooling_counts_evaluates_episodes_per_link_and_sums_the_bins(two_seeds)
     assert v.strict == pytest.approx(4 / 6)
     assert v.set == pytest.approx(5 / 6)
     assert v.ambiguous_share == pytest.approx(1 / 6)
+    assert v.majority == pytest.approx(5 / 6)  # the ambiguous pelvis counts here
     assert v.per_link == {"torso_link": {"right": 2, "total": 2, "strict": 1.0},
                           "left_knee_link": {"right": 1, "total": 2, "strict": 0.5},
                           "pelvis": {"right": 1, "total": 2, "strict": 0.5}}
@@ -149,7 +150,7 @@ def test_bars_and_tables(two_seeds):
     assert any("fell: seeds 2" in m for m in misses)
     assert not any("force" in m for m in misses)  # 8 %
     text = hard.format_hard(campaign, hard.HardBars())
-    assert "| dynamic | 4 / 6 (66.7 %) | 83.3 % | 16.7 % | 0.75 | 4 cm | 8 % |" in text
+    assert "| dynamic | 4 / 6 (66.7 %) | 83.3 % | 16.7 % | 83.3 % | 0.75 | 4 cm | 8 % |" in text
     assert "| left_knee_link | 1 / 2 |" in text
     assert "| [0.9, 1.0] | 5 | 5 | 1 | 0.93 |" in text
     assert "Bars (dynamic): MISSED" in text

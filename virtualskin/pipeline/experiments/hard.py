@@ -12,10 +12,12 @@ Scores are ``vskin evaluate``'s, read from each dataset's ``metrics-<label>.json
 recomputed: its ``episodes`` (an episode per contact, its majority link on the plateau,
 strict and set) and ``reliability`` bins, and its plateau medians ``point_err_median_m`` and
 ``force_rel_err_median``. Pooled over the seeds (``HardVariant``): episode accuracy strict
-and set and the ambiguous share over all episodes, strict accuracy per truth link, the
-share of plateau samples right (``link_accuracy`` weighted by ``plateau_samples``), the
-point and force medians as the median of the per-log medians (one log per seed: its own),
-and the reliability table with each bin's events and right ones summed. ``check_hard``
+and set and the ambiguous share over all episodes, the share whose majority link is the
+truth link whether reported ambiguous or not (``majority``: the score of issue 16's first
+table, from the same per-episode rows), strict accuracy per truth link, the share of
+plateau samples right (``link_accuracy`` weighted by ``plateau_samples``), the point and
+force medians as the median of the per-log medians (one log per seed: its own), and the
+reliability table with each bin's events and right ones summed. ``check_hard``
 lists the issue's bars (``HardBars``) a result misses; ``format_hard`` renders markdown
 tables. Everything lives in ``workdir/<name>/`` (one folder per seed, ``seed-<seed>/``);
 ``campaign.json`` records the result (written atomically). A log whose ``stamp.json``
@@ -181,7 +183,8 @@ class HardRun:
 
 @dataclass
 class HardVariant:
-    """One variant pooled over the seeds (module docstring). ``per_link``: truth link →
+    """One variant pooled over the seeds (module docstring). ``majority``: the share of
+    episodes whose ``link`` is the truth link, ambiguous or not. ``per_link``: truth link →
     ``{"right", "total", "strict"}``; ``reliability``: the summed bins; ``rows``: every
     episode of ``metrics["episodes"]["per_episode"]`` with its ``seed``."""
 
@@ -189,6 +192,7 @@ class HardVariant:
     strict: float | None
     set: float | None
     ambiguous_share: float | None
+    majority: float | None
     plateau_right: float | None
     point_err_median_m: float | None
     force_rel_err_median: float | None
@@ -268,6 +272,7 @@ def pool_variant(metrics: Mapping[int, Mapping[str, Any]]) -> HardVariant:
     return HardVariant(
         episodes=n, strict=share("right_strict"), set=share("right_set"),
         ambiguous_share=share("ambiguous"),
+        majority=float(np.mean([r["link"] == r["truth_link"] for r in rows])) if n else None,
         plateau_right=right / samples if samples else None,
         point_err_median_m=_median([m.get("point_err_median_m") for m in metrics.values()]),
         force_rel_err_median=_median([m.get("force_rel_err_median")
@@ -362,13 +367,14 @@ def format_hard(campaign: HardCampaign, bars: HardBars | None = None) -> str:
              + ", ".join(map(str, c.seeds)) + f"; noise {c.noise}, ideal sensors: {exact}; "
              f"mismatch {c.mismatch:g}; geometry {c.geometry}; {c.rate:g} Hz; "
              f"{campaign.seconds:.0f} s", "",
-             "| variant | episodes right (strict) | set | ambiguous | plateau samples right "
-             "| point (median) | force (median) |",
-             "|---|---|---|---|---|---|---|"]
+             "| variant | episodes right (strict) | set | ambiguous | majority link right "
+             "| plateau samples right | point (median) | force (median) |",
+             "|---|---|---|---|---|---|---|---|"]
     for name, v in campaign.variants.items():
         right = sum(bool(r["right_strict"]) for r in v.rows)
         lines.append(f"| {name} | {right} / {v.episodes} ({_fmt(v.strict, 100)} %) | "
                      f"{_fmt(v.set, 100)} % | {_fmt(v.ambiguous_share, 100)} % | "
+                     f"{_fmt(v.majority, 100)} % | "
                      f"{_fmt(v.plateau_right, 1, 2)} | {_fmt(v.point_err_median_m, 100, 2)} cm | "
                      f"{_fmt(v.force_rel_err_median, 100, 2)} % |")
     names = list(campaign.variants)
