@@ -241,3 +241,20 @@ def test_noise_model_whitener_and_effective_samples():
     got = old.noise()
     assert got is not None and got.covariance is None and got.tau is None
     np.testing.assert_allclose(got.white_covariance(), np.diag(white**2))
+
+
+def test_pair_times_are_bartletts_factor():
+    """Independent AR(1) columns φ_i, φ_j: the variance of their sample covariance is
+    inflated by ``(1 + φ_i φ_j) / (1 − φ_i φ_j)`` (Bartlett), within 20 %; a white column
+    paired with a correlated one is not inflated."""
+    from scipy.signal import lfilter
+
+    rng = np.random.default_rng(6)
+    n = 100_000
+    phi = np.array([0.0, 0.5, 0.8, 0.9])
+    x = np.column_stack([lfilter([1.0], [1.0, -p], rng.normal(size=n)) for p in phi])
+    x -= x.mean(axis=0)
+    got = noise.autocorrelation(x, np.array([n])).pair_times()
+    product = np.outer(phi, phi)
+    np.testing.assert_allclose(got, (1.0 + product) / (1.0 - product), rtol=0.2)
+    assert np.all(got[0, 1:] < 1.1)

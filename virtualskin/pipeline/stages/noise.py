@@ -29,7 +29,7 @@ scales that ``wrench`` and ``locate`` divide their rows by (``e1`` stays in N·m
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
@@ -343,14 +343,44 @@ def integrated_times(x: FloatArray, lengths: IntArray, window: float = TAU_WINDO
     never credited with more independent samples than it has (a differentiated noise's τ is
     below 1 in theory).
     """
+    return autocorrelation(x, lengths, window, max_lag).tau
+
+
+class Autocorrelation(NamedTuple):
+    """``autocorrelation``'s result: ``rho (K, m)`` at lags 1..K, ``windows (m,)`` each
+    column's Sokal window M (≥ 1) and ``tau (m,)`` its integrated time (≥ 1)."""
+
+    rho: FloatArray
+    windows: IntArray
+    tau: FloatArray
+
+    def pair_times(self) -> FloatArray:
+        """``(m, m)`` [samples]: ``1 + 2 Σ_{k ≤ min(M_i, M_j)} ρ_i(k) ρ_j(k)`` (at least 1),
+        Bartlett's factor by which correlated samples inflate the variance of the sample
+        covariance of columns i and j (independent columns: that of a white column with a
+        correlated one is not inflated)."""
+        m = len(self.tau)
+        if self.rho.shape[0] == 0:
+            return np.ones((m, m))
+        reach = int(self.windows.max())
+        sums = np.cumsum(self.rho[:reach, :, None] * self.rho[:reach, None, :], axis=0)
+        lags = np.minimum(self.windows[:, None], self.windows[None, :]) - 1
+        pairs = sums[lags, np.arange(m)[:, None], np.arange(m)[None, :]]
+        return np.asarray(np.maximum(1.0 + 2.0 * pairs, 1.0))
+
+
+def autocorrelation(x: FloatArray, lengths: IntArray, window: float = TAU_WINDOW,
+                    max_lag: int = MAX_LAG) -> Autocorrelation:
+    """The pooled autocorrelation of the columns of ``x`` and their windows and integrated
+    times (``integrated_times``)."""
     n, m = x.shape
-    times = np.ones(m)
+    none = Autocorrelation(np.zeros((0, m)), np.ones(m, dtype=np.int64), np.ones(m))
     lengths = np.asarray(lengths, dtype=np.int64)
     if n < 4 or len(lengths) == 0 or int(lengths.sum()) != n:
-        return times
+        return none
     lags = int(min(max_lag, int(lengths.max()) - 1))
     if lags < 1:
-        return times
+        return none
     total = np.zeros((lags + 1, m))
     pairs = np.zeros(lags + 1)
     start = 0
@@ -372,11 +402,13 @@ def integrated_times(x: FloatArray, lengths: IntArray, window: float = TAU_WINDO
     first = np.where(reach.any(axis=0), np.argmax(reach, axis=0), lags - 1)
     chosen = tau[first, np.arange(m)]
     noisy = acov[0] > 1e-18 * max(float(np.max(acov[0])), 1e-300)
-    return np.asarray(np.where(noisy, np.maximum(chosen, 1.0), 1.0))
+    rho = np.where(noisy[None, :], rho, 0.0)
+    return Autocorrelation(rho, np.asarray(first + 1, dtype=np.int64),
+                           np.asarray(np.where(noisy, np.maximum(chosen, 1.0), 1.0)))
 
 
-def shrunk_covariance(x: FloatArray, effective: float, shrinkage: float | None = None
-                      ) -> tuple[FloatArray, float]:
+def shrunk_covariance(x: FloatArray, effective: float | FloatArray,
+                      shrinkage: float | None = None) -> tuple[FloatArray, float]:
     """The row covariance (m, m) of zero-mean samples ``x (n, m)`` shrunk towards its diagonal,
     and the shrinkage λ used: ``D^½ ((1 − λ) R + λ I) D^½`` (R the sample correlation matrix,
     D its variances, which shrinkage leaves alone).
@@ -384,7 +416,8 @@ def shrunk_covariance(x: FloatArray, effective: float, shrinkage: float | None =
     ``shrinkage`` None: the Ledoit–Wolf-type intensity for this target (Schäfer & Strimmer
     2005, target "D"): ``λ = Σ_{i≠j} Var(r_ij) / Σ_{i≠j} r_ij²``, clipped to [0, 1], with
     ``Var(r_ij)`` the sample variance of the products of the standardized rows over n,
-    multiplied by ``n / effective`` (correlated samples: ``effective`` of them independent).
+    multiplied by ``n / effective`` (correlated samples: ``effective`` of them independent;
+    a number, or one per pair of rows (m, m)).
     Rows without noise keep a zero row and column.
     """
     n, m = x.shape
@@ -397,7 +430,7 @@ def shrunk_covariance(x: FloatArray, effective: float, shrinkage: float | None =
         products = (z * z).T @ (z * z)  # Σ_t z_ti² z_tj²
         mean = z.T @ z / n
         spread = (products - n * mean**2) * n / max(n - 1, 1) ** 3
-        spread *= n / max(effective, 1.0)
+        spread *= n / np.maximum(effective, 1.0)
         off = ~np.eye(m, dtype=bool)
         denominator = float(np.sum(R[off] ** 2))
         lam = float(np.clip(np.sum(spread[off]) / denominator, 0.0, 1.0)) if (
@@ -419,11 +452,11 @@ def white_noise(t: FloatArray, delta_E: FloatArray, force_norm: FloatArray, thre
     window) when they are fewer than it holds. Per row the standard deviation about the
     samples' mean, floored at ``params.weight_floor`` × the median torque row's (the floor
     scales a row and its column of the covariance, correlations kept); the covariance
-    shrunk towards its diagonal (``shrunk_covariance``, with ``n / mean τ`` effective
-    samples); each row's τ (``integrated_times``, runs of consecutive samples); the
-    correlation of the whitened residual ``W x`` (mean of its components' τ). None with
-    fewer than ``MIN_QUIET_SAMPLES`` samples or an exact residual (median torque-row σ
-    ≤ 1e-9 N·m).
+    shrunk towards its diagonal (``shrunk_covariance``, with ``n / τ_ij`` effective samples
+    per pair of rows, ``Autocorrelation.pair_times``); each row's τ (``integrated_times``,
+    runs of consecutive samples); the correlation of the whitened residual ``W x`` (mean
+    of its components' τ). None with fewer than ``MIN_QUIET_SAMPLES`` samples or an exact
+    residual (median torque-row σ ≤ 1e-9 N·m).
     """
     finite = np.all(np.isfinite(delta_E), axis=1)
     chosen = force_free(t, force_norm, threshold, params.guard_s) & finite
@@ -439,8 +472,9 @@ def white_noise(t: FloatArray, delta_E: FloatArray, force_norm: FloatArray, thre
     if not typical > 1e-9:
         return None
     lengths = run_lengths(chosen)
-    tau = integrated_times(x, lengths)
-    covariance, lam = shrunk_covariance(x, n / float(np.mean(tau)), params.shrinkage)
+    correlated = autocorrelation(x, lengths)
+    tau = correlated.tau
+    covariance, lam = shrunk_covariance(x, n / correlated.pair_times(), params.shrinkage)
     floored = np.maximum(sigma, params.weight_floor * typical)
     gain = floored / np.where(sigma > 0.0, sigma, 1.0)
     covariance = covariance * np.outer(gain, gain)
