@@ -46,12 +46,16 @@ import pandas as pd
 
 from virtualskin.data import schema
 from virtualskin.errors import PipelineError
+from virtualskin.files import atomic_write_text
 from virtualskin.models.conventions import FloatArray
 from virtualskin.models.kinematics import link_poses
 from virtualskin.pipeline import dynamics as dyn
 from virtualskin.pipeline.cache import StageCache, decode
+from virtualskin.pipeline.estimate import VARIANTS, estimate, load, robot_of
 from virtualskin.pipeline.evaluate import EvaluateParams, plateau_mask
 from virtualskin.pipeline.stages import bayes
+from virtualskin.pipeline.stages.feet import unsensed_contacts
+from virtualskin.pipeline.stages.locate import unknown_feet
 from virtualskin.pipeline.stages.observability import pose_columns
 from virtualskin.pipeline.stages.state import State
 from virtualskin.pipeline.stages.wrench import Wrench
@@ -137,8 +141,6 @@ def stage_output(directory: Path, label: str, stage: str, cls: type[Any]) -> Any
 def _outputs(directory: Path, label: str) -> tuple[State, Wrench]:
     """State and wrench of the estimate ``label``; estimated first (default parameters)
     when the label is a variant and its artifacts are missing."""
-    from virtualskin.pipeline.estimate import VARIANTS, estimate
-
     try:
         return (stage_output(directory, label, "state", State),
                 stage_output(directory, label, "wrench", Wrench))
@@ -250,8 +252,6 @@ def episode_bounds(dataset: str | Path, label: str, robot: RobotModel, *,
     ``seed``). ``noise``: ``"model"`` (``Σ_mean`` of the noise model) or ``"realized"``
     (per row, the larger of the model's white term and the mean square over the episodes of
     the realized mean error ``mean(δE) − s``: a diagnostic that uses the truth)."""
-    from virtualskin.pipeline.estimate import load
-
     data = load(dataset)
     directory = Path(data.path)
     signals = data.signals
@@ -404,9 +404,6 @@ def _nuisance(robot: RobotModel, state: State, wrench: Wrench, model: Any, sampl
               ) -> FloatArray | None:
     """Raw columns (nv, m) of the stance feet without a sensor at ``sample`` (None when
     every foot is sensed): unknowns every hypothesis shares."""
-    from virtualskin.pipeline.stages.feet import unsensed_contacts
-    from virtualskin.pipeline.stages.locate import unknown_feet
-
     if not unsensed_contacts(robot) or wrench.stance.shape[0] != len(state.q):
         return None
     q = state.q[sample: sample + 1]
@@ -502,9 +499,6 @@ def format_bounds(bounds: Sequence[EpisodeBound]) -> str:
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m virtualskin.pipeline.experiments.bayes_bound DATASET``: print the table
     (and with ``--json PATH`` write the episodes' bounds there)."""
-    from virtualskin.files import atomic_write_text
-    from virtualskin.pipeline.estimate import load, robot_of
-
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("dataset")
     parser.add_argument("--label", default="dynamic")
