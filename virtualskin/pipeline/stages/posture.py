@@ -22,9 +22,10 @@ identification (issue 20):
   rank by the relative tolerance ``BASE_TOLERANCE`` on |R|'s diagonal), dropping the bodies
   the estimator model has emptied (below the F/T sensors, whose wrench is measured).
   ``fit_posture_bias`` fits ``δE ≈ Y_b θ + c`` on force-free samples by ridge regression
-  towards θ = 0 (the URDF), rows weighted by their white noise (the median absolute first
-  difference), columns scaled to unit RMS, ``c`` a per-row constant (sensor offsets) that is
-  not regularized. Only the parameter directions the motion excites on those samples are
+  towards θ = 0 (the URDF): rows weighted by their spread over the fit samples, a prior 1σ
+  of ``prior_fraction`` × each parameter's size, the prior's weight chosen by fitting one
+  half of the samples and predicting the other; ``c`` a per-row constant (sensor offsets)
+  that is not regularized. Only the parameter directions the motion excites on those samples are
   determined; the ridge keeps the others at the URDF (``PostureBias.identified``: each
   column's resolution, the diagonal of ``(G + λ)⁻¹ G``). ``PostureBias.predict`` evaluates
   ``Y_b θ`` as the difference of two RNEAs (the model and the model with ``θ`` added), so it
@@ -61,6 +62,11 @@ BASE_TOLERANCE = 1e-8
 the ones before it."""
 BASE_SAMPLES = 40
 """Random states whose stacked regressor decides the base columns."""
+RIDGE_GRID = tuple(float(x) for x in 10.0 ** np.arange(-2.0, 4.01, 0.5))
+"""Ridge weights the automatic choice tries (``ridge`` None)."""
+CV_FOLDS = 2
+"""Contiguous blocks of the fit samples, alternately in the two folds of the ridge choice
+(2: the first and the second half, so that the choice tests extrapolation in time)."""
 RESOLVED = 0.5
 """A column counts as identified when its resolution (diagonal of ``(G + λ)⁻¹ G``) is at
 least this."""
@@ -75,9 +81,13 @@ class BaselineParams:
     the widening of a contact on each side, kept out of the windows; ``statistic``:
     ``median`` or ``mean`` over a window. ``on_threshold_n``, ``off_threshold_n`` [N],
     ``min_on_s``, ``min_off_s`` [s]: the first pass's hysteresis (``track``'s rule).
-    ``posture``: ``off`` or ``base-parameters`` (module docstring); ``ridge``: the ridge
-    weight relative to the fit's mean diagonal (columns at unit RMS); ``fit_samples``: at
-    most this many force-free samples (evenly spaced) enter the fit.
+    ``posture``: ``off`` or ``base-parameters`` (module docstring); ``prior_fraction``: the
+    prior 1σ of each parameter error as a share of the parameter's size
+    (``parameter_scales``); ``ridge``: the weight of that prior against the noise-weighted
+    rows (1: the Bayesian weight if the rows' noise were white), or None: chosen from
+    ``RIDGE_GRID`` by two-fold cross-validation over alternate blocks of the force-free
+    samples in time (``fit_posture_bias``); ``fit_samples``: at most this many force-free
+    samples (evenly spaced) enter the fit.
     """
 
     method: str = "tare"
@@ -89,7 +99,8 @@ class BaselineParams:
     min_on_s: float = 0.05
     min_off_s: float = 0.1
     posture: str = "off"
-    ridge: float = 1e-3
+    prior_fraction: float = 0.1
+    ridge: float | None = None
     fit_samples: int = 2000
 
     def __post_init__(self) -> None:
@@ -103,7 +114,10 @@ class BaselineParams:
             raise PipelineError(f"baseline window_s must be > 0 s, got {self.window_s}")
         if not self.guard_s >= 0:
             raise PipelineError(f"baseline guard_s must be >= 0 s, got {self.guard_s}")
-        if not self.ridge > 0:
+        if not self.prior_fraction > 0:
+            raise PipelineError(f"baseline prior_fraction must be > 0, got "
+                                f"{self.prior_fraction}")
+        if self.ridge is not None and not self.ridge > 0:
             raise PipelineError(f"baseline ridge must be > 0, got {self.ridge}")
         if self.fit_samples < 10:
             raise PipelineError(f"baseline fit_samples must be >= 10, got {self.fit_samples}")
@@ -250,7 +264,8 @@ class PostureBias:
     kg·m²]; ``offset (nv,)``: the fit's per-row constant [N, N·m]; ``condition_number``: of
     the weighted, column-scaled regressor over the fit samples (without the ridge; inf when
     some base column is not excited at all); ``resolution (p,)``: diagonal of
-    ``(G + λ)⁻¹ G`` (1: determined by the data, 0: held at the URDF by the ridge).
+    ``(G + λ)⁻¹ G`` (1: determined by the data, 0: held at the URDF by the ridge);
+    ``ridge``: the relative ridge weight used.
     """
 
     base: BaseParameters
@@ -259,6 +274,7 @@ class PostureBias:
     condition_number: float
     resolution: FloatArray
     est: dyn.EstimatorModel
+    ridge: float = 0.0
 
     def identified(self) -> tuple[str, ...]:
         """Names of the columns the data determine (resolution ≥ ``RESOLVED``)."""
@@ -299,25 +315,51 @@ def _regressor_predict(model: pin.Model, q: FloatArray, v: FloatArray, a: FloatA
                      @ full for i in range(len(q))])
 
 
+def parameter_scales(model: pin.Model) -> FloatArray:
+    """The size of each of the regressor's ``10·(njoints − 1)`` parameters (joint frame):
+    the body's mass for ``m``; mass × (|CoM| + radius of gyration) for ``mx, my, mz``
+    [kg·m]; the trace of the inertia about the joint origin for every inertia entry
+    [kg·m²]. Zeros for an empty body."""
+    out = np.zeros(10 * (model.njoints - 1))
+    for j in range(1, model.njoints):
+        inertia = model.inertias[j]
+        mass = float(inertia.mass)
+        if mass <= 0:
+            continue
+        lever = float(np.linalg.norm(inertia.lever))
+        radius = float(np.sqrt(max(np.trace(inertia.inertia), 0.0) / mass))
+        params = inertia.toDynamicParameters()
+        trace = float(params[4] + params[6] + params[9])
+        out[10 * (j - 1): 10 * j] = [mass, *[mass * (lever + radius)] * 3, *[trace] * 6]
+    return out
+
+
 def row_noise(residual: FloatArray) -> FloatArray:
-    """Per-row white-noise level ``(nv,)`` of ``residual (n, nv)``: the median absolute first
-    difference / (0.6745 √2), floored at 1e-6 of the largest (slow signals do not count)."""
+    """Per-row scale ``(nv,)`` of ``residual (n, nv)``: its standard deviation over the
+    samples, floored at 1e-6 of the largest. Conservative: what the model should explain
+    counts as noise too, and correlated noise (the differentiated accelerations) is not
+    underrated as a white-noise estimate from differences would underrate it."""
     if len(residual) < 3:
         return np.ones(residual.shape[1])
-    sigma = np.median(np.abs(np.diff(residual, axis=0)), axis=0) / (0.6745 * np.sqrt(2.0))
+    sigma = np.std(residual, axis=0)
     top = float(np.max(sigma))
     return np.asarray(np.maximum(sigma, 1e-6 * top if top > 0 else 1.0))
 
 
 def fit_posture_bias(robot: RobotModel, q: FloatArray, v: FloatArray, a: FloatArray,
-                     residual: FloatArray, mask: BoolArray, ridge: float = 1e-3, *,
-                     fit_samples: int = 2000, est: dyn.EstimatorModel | None = None,
+                     residual: FloatArray, mask: BoolArray, ridge: float | None = None, *,
+                     prior_fraction: float = 0.1, fit_samples: int = 2000,
+                     est: dyn.EstimatorModel | None = None,
                      base: BaseParameters | None = None) -> PostureBias:
     """Fit the base-parameter error to ``residual (N, nv)`` [N, N·m] on ``mask (N,)`` (the
     force-free samples) at states ``q (N, nq)``, ``v``, ``a (N, nv)`` (module docstring).
 
-    ``ridge``: weight towards θ = 0 relative to the mean diagonal of the scaled normal
-    matrix; ``fit_samples``: at most this many masked samples, evenly spaced.
+    The prior: each base parameter's error is ``N(0, (prior_fraction · scale)²)``
+    (``parameter_scales``). ``ridge``: the prior's weight against the rows weighted by
+    their white noise, or None: the weight of ``RIDGE_GRID`` with the smallest held-out
+    error when ``CV_FOLDS`` contiguous blocks of the samples alternate between two folds,
+    each fitted on the other. ``fit_samples``: at most this many masked samples, evenly
+    spaced.
     """
     est = dyn.estimator_model(robot, threads=1) if est is None else est
     base = BaseParameters.of(robot, est) if base is None else base
@@ -334,18 +376,42 @@ def fit_posture_bias(robot: RobotModel, q: FloatArray, v: FloatArray, a: FloatAr
     Y = (Y - Y.mean(axis=0, keepdims=True)) / sigma[None, :, None]  # constant per row: c
     b = ((r - r.mean(axis=0, keepdims=True)) / sigma[None, :]).reshape(-1)
     A = Y.reshape(-1, p)
-    scale = np.sqrt(np.mean(A**2, axis=0))
-    live = scale > 1e-12 * max(float(scale.max()), 1e-300)
-    scale = np.where(live, scale, 1.0)
-    A = A / scale[None, :]
+    scale = prior_fraction * parameter_scales(est.model)[base.columns]
+    A = A * scale[None, :]  # θ in prior standard deviations
     G = A.T @ A
-    lam = ridge * float(np.trace(G)) / p
+    ridge = choose_ridge(A, b, nv) if ridge is None else ridge
+    lam = ridge
     eig = np.linalg.eigvalsh(G)
-    condition = (float(np.sqrt(eig[-1] / eig[0])) if eig[0] > 1e-12 * eig[-1] and live.all()
+    condition = (float(np.sqrt(eig[-1] / eig[0])) if eig[0] > 1e-12 * eig[-1]
                  else float("inf"))
     regularized = G + lam * np.eye(p)
-    theta = np.linalg.solve(regularized, A.T @ b) / scale
+    theta = np.linalg.solve(regularized, A.T @ b) * scale
     resolution = np.diag(np.linalg.solve(regularized, G))
     bias = PostureBias(base, theta, np.zeros(nv), condition, resolution, est)
     offset = np.asarray(np.mean(r - bias.predict(q[picked], v[picked], a[picked]), axis=0))
-    return PostureBias(base, theta, offset, condition, resolution, est)
+    return PostureBias(base, theta, offset, condition, resolution, est, ridge)
+
+
+def choose_ridge(A: FloatArray, b: FloatArray, rows: int) -> float:
+    """The relative ridge weight of ``RIDGE_GRID`` that predicts held-out samples best:
+    ``A (n·rows, p)`` and ``b (n·rows,)`` the scaled fit, ``rows`` per sample; the samples
+    form ``CV_FOLDS`` contiguous blocks, alternately in two folds."""
+    n = len(b) // rows
+    fold = (np.arange(n) * CV_FOLDS // max(n, 1)) % 2
+    fold_rows = np.repeat(fold, rows)
+    parts = []
+    for k in (0, 1):
+        A_k, b_k = A[fold_rows == k], b[fold_rows == k]
+        G_k = A_k.T @ A_k
+        eig, V = np.linalg.eigh(G_k)
+        parts.append((A_k, b_k, np.maximum(eig, 0.0), V, V.T @ (A_k.T @ b_k)))
+    errors = []
+    for ridge in RIDGE_GRID:
+        total = 0.0
+        for k in (0, 1):
+            _, _, eig, V, proj = parts[k]
+            theta = V @ (proj / (eig + ridge))
+            A_o, b_o = parts[1 - k][0], parts[1 - k][1]
+            total += float(np.sum((A_o @ theta - b_o) ** 2))
+        errors.append(total)
+    return RIDGE_GRID[int(np.argmin(errors))]

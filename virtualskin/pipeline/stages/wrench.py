@@ -252,6 +252,7 @@ def corrected_residual(robot: RobotModel, t: FloatArray, state: State, delta: Fl
         free = posture.force_free_mask(t, np.linalg.norm(delta[:, 0:3] - offset[0:3], axis=1),
                                        choice)
         bias = posture.fit_posture_bias(robot, state.q, state.v, acc, delta, free, choice.ridge,
+                                        prior_fraction=choice.prior_fraction,
                                         fit_samples=choice.fit_samples, est=shared.est)
         delta = delta - bias.predict(state.q, state.v, acc)
         offset = tare_offset(t, delta, params.tare_s, params.tare_statistic)
