@@ -520,7 +520,7 @@ def test_full_covariance_on_a_simulated_realistic_push(g1, tmp_path):
     """MuJoCo truth: three 10 N pushes on links of the parent/child pairs that the hard
     campaign misses, standing, realistic sensors, 5 % mass mismatch. The share of plateau
     samples whose best link is the truth with the full covariance against the diagonal
-    weights (measured 0.539 and 0.544: standing, the residual's rows are nearly uncorrelated,
+    weights (measured 0.544 and 0.544: standing, the residual's rows are nearly uncorrelated,
     docs/estimator.md): the generalized least squares is not worse by more than 0.03."""
     import dataclasses
 
