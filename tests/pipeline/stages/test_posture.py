@@ -256,3 +256,39 @@ def test_posture_model_in_the_wrench_stage(g1, waist_log):
     rows_model = np.sqrt(np.mean(modelled.delta_E[tail, 6:] ** 2))
     assert rows_model < rows_tare / 10.0, (rows_tare, rows_model)  # measured / 18
     assert replace(params).to_dict()["baseline"]["posture"] == "base-parameters"
+
+
+def test_local_baseline_on_a_short_realistic_push(tmp_path, g1):
+    """A 10 N push on the elbow, realistic sensors, 5 % mismatch (MuJoCo): the local
+    baseline's error of the plateau-mean force is no larger than the tare's (measured 0.145
+    against 0.204 N on this seed; 0.26 / 0.28 and 0.11 / 0.11 N on seeds 1 and 3); the
+    per-sample error is the sensors' noise either way (≈ 1.4 N)."""
+    from virtualskin.data import convert_log, load_dataset, schema
+    from virtualskin.data.sim import SimulationOptions, simulate
+    from virtualskin.data.sim.scenarios import Episode, Scenario
+    from virtualskin.pipeline.stages.accel import AccelParams, run_accel
+    from virtualskin.pipeline.stages.state import StateParams, run_state
+
+    scenario = Scenario("short", episodes=(Episode("left_elbow_link", magnitude=10.0,
+                                                   start=1.2, ramp=0.4, hold=1.0),),
+                        duration=4.5)
+    simulate(g1, scenario, tmp_path / "log.mcap",
+             SimulationOptions(noise="realistic", mismatch=0.05, mismatch_seed=7, seed=2))
+    convert_log(tmp_path / "log.mcap", g1, tmp_path / "ds", rate_hz=RATE)
+    dataset = load_dataset(tmp_path / "ds")
+    signals = dyn.signals_from_frame(g1, dataset.signals)
+    state = run_state(g1, signals, StateParams())
+    shared = dyn.state_terms(g1, state.q, state.v)
+    accel = run_accel(g1, signals, state, AccelParams(), shared)
+    truth = dataset.signals[list(schema.TRUTH_FORCE_COLUMNS)].to_numpy()
+    magnitude = np.linalg.norm(truth, axis=1)
+    plateau = magnitude >= 0.95 * magnitude.max()
+    errors = {}
+    for method in ("tare", "local"):
+        params = wr.WrenchParams(baseline=posture.BaselineParams(method=method))
+        error = wr.run_wrench(g1, signals, state, accel, params, shared).force_world - truth
+        errors[method] = (float(np.linalg.norm(error[plateau].mean(axis=0))),
+                          float(np.median(np.linalg.norm(error[plateau], axis=1))))
+    assert errors["local"][0] <= errors["tare"][0], errors
+    assert errors["local"][0] < 0.3, errors
+    assert errors["local"][1] < 2.0 and errors["tare"][1] < 2.0, errors
