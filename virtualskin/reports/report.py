@@ -353,6 +353,15 @@ def _new_figure(size: tuple[float, float]) -> Figure:
     return Figure(figsize=size)
 
 
+LINK_CELL = 44
+"""Characters of an event's link ("A or B") in the event tables (longer ones end in "…")."""
+
+
+def probability_text(value: Any) -> str:
+    """A link probability for a table cell: two decimals, "-" when there is none."""
+    return f"{float(value):.2f}" if value is not None and np.isfinite(float(value)) else "-"
+
+
 def event_link_text(event: Any) -> str:
     """An event's link as the report writes it: "A or B" (its ``link_set``, most probable
     first) when it is ambiguous, "-" when it has none."""
@@ -368,8 +377,9 @@ def event_rows(inputs: ReportInputs, variant: VariantResult) -> list[list[str]]:
         force = np.array([event.fx, event.fy, event.fz], dtype=float)
         point = np.array([event.lx, event.ly, event.lz], dtype=float)
         magnitude = float(getattr(event, "force_mean_n", np.linalg.norm(force)))
-        row = [str(k + 1), f"{event.start:.2f}", f"{event.end:.2f}", event_link_text(event),
-               fmt(float(event.link_probability), 2), f"{magnitude:.1f}",
+        row = [str(k + 1), f"{event.start:.2f}", f"{event.end:.2f}",
+               _shorten(event_link_text(event), LINK_CELL), probability_text(
+                   event.link_probability), f"{magnitude:.1f}",
                "(" + ", ".join(f"{v:+.3f}" for v in point) + ")"]
         if inputs.truth:
             truth = F.truth_window(inputs.signals, float(event.start), float(event.end))
@@ -451,11 +461,11 @@ def summary_pages(inputs: ReportInputs, robot: RobotModel) -> list[Figure]:
     for variant in inputs.variants:
         flow.heading(f"Contact events: {variant.name} ({len(variant.events)})")
         header = ["#", "start [s]", "end [s]", "link", "p(link)", "mean |F| [N]",
-                  "mean point, link frame [m]"]
-        widths = [0.04, 0.08, 0.08, 0.3, 0.07, 0.11, 0.32]
+                  "mean point (link) [m]"]
+        widths = [0.03, 0.065, 0.065, 0.43, 0.06, 0.1, 0.25]
         if inputs.truth:
             header.append("true link")
-            widths = [0.04, 0.07, 0.07, 0.27, 0.06, 0.1, 0.22, 0.17]
+            widths = [0.03, 0.065, 0.065, 0.3, 0.06, 0.1, 0.2, 0.18]
         flow.table(header, event_rows(inputs, variant), widths)
     with_metrics = [v for v in inputs.variants if v.metrics]
     if with_metrics:
@@ -507,11 +517,12 @@ def episode_tables(flow: PageFlow, variants: Sequence[VariantResult]) -> None:
             flow.table(["true link", "start [s]", "end [s]", "reported", "p(link)", "strict",
                         "set"],
                        [[str(e["truth_link"]), f"{e['start']:.2f}", f"{e['end']:.2f}",
-                         " or ".join(str(e["link_set"]).split(";")) if e["ambiguous"]
-                         else (str(e["link"]) or "-"), fmt(e["probability"], 2),
+                         _shorten(" or ".join(str(e["link_set"]).split(";")) if e["ambiguous"]
+                                  else (str(e["link"]) or "-"), 3 * LINK_CELL // 2),
+                         probability_text(e["probability"]),
                          fmt(bool(e["right_strict"])), fmt(bool(e["right_set"]))]
                         for e in per_episode],
-                       [0.22, 0.08, 0.08, 0.36, 0.08, 0.09, 0.09])
+                       [0.19, 0.07, 0.07, 0.43, 0.06, 0.09, 0.09])
     for v in scored:
         bins = (v.metrics or {}).get("reliability") or []
         if F.rated_bins(bins):
