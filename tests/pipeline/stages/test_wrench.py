@@ -128,3 +128,23 @@ def test_median_tare_ignores_a_start_up_transient():
     np.testing.assert_allclose(mean, [0.5 + 4.8, -0.2 + 4.8, 0.1 + 4.8])
     with pytest.raises(PipelineError, match="choices: median, mean"):
         wr.WrenchParams(tare_statistic="mode")
+
+
+def test_zero_phase_lowpass_keeps_a_slow_push_and_cuts_white_noise():
+    """Known answer: a 10 N cosine-ramped push (0.8 s ramps) plus white noise of 1 N per
+    sample at 1 kHz; the 5 Hz zero-phase low-pass leaves the push within 0.05 N (no delay)
+    and divides the noise by more than 5 (a 2nd-order Butterworth passes about 1/√100 of
+    white noise's bandwidth)."""
+    t = np.arange(0.0, 6.0, 1e-3)
+    up = np.clip((t - 1.0) / 0.8, 0.0, 1.0)
+    down = np.clip((4.6 - t) / 0.8, 0.0, 1.0)
+    push = 10.0 * np.minimum(0.5 - 0.5 * np.cos(np.pi * up), 0.5 - 0.5 * np.cos(np.pi * down))
+    noise = np.random.default_rng(4).normal(0.0, 1.0, (len(t), 2))
+    smoothed = wr.zero_phase_lowpass(t, push[:, None] + noise, 5.0)
+    clean = wr.zero_phase_lowpass(t, np.tile(push[:, None], (1, 2)), 5.0)
+    inner = (t > 0.5) & (t < 5.5)
+    assert np.max(np.abs(clean[inner] - push[inner, None])) < 0.05
+    assert np.std((smoothed - clean)[inner]) < 1.0 / 5.0
+    np.testing.assert_array_equal(wr.zero_phase_lowpass(t, noise, 600.0), noise)  # ≥ Nyquist
+    with pytest.raises(PipelineError, match="smooth_hz"):
+        wr.WrenchParams(smooth_hz=0.0)

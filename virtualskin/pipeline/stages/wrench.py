@@ -83,7 +83,10 @@ class WrenchParams:
     hysteresis of ``track`` removes single samples. ``baseline``: what is subtracted from δE
     besides (or instead of) the tare, with every foot sensed (``posture.BaselineParams``:
     the local baseline around each contact, the base-parameter model of mass mismatch);
-    nothing of it runs without a tare (``tare_s`` None).
+    nothing of it runs without a tare (``tare_s`` None). ``smooth_hz`` [Hz]: with every foot
+    sensed, a zero-phase low-pass of δE (Butterworth, order ``SMOOTH_ORDER``, forward and
+    backward) after the baseline, or None (default): it trades bandwidth for white noise,
+    and the noise model, estimated on the smoothed quiet samples, counts its correlation.
     """
 
     tare_s: float | None = TARE_S
@@ -95,6 +98,7 @@ class WrenchParams:
     chunk: int = 256
     contact_chi2: float = 22.5
     baseline: posture.BaselineParams = field(default_factory=posture.BaselineParams)
+    smooth_hz: float | None = None
 
     def __post_init__(self) -> None:
         check_tare(self.tare_s, self.tare_statistic)
@@ -106,6 +110,9 @@ class WrenchParams:
                                 f"{self.limit_hypotheses} and {self.chunk}")
         if not self.contact_chi2 >= 0:
             raise PipelineError(f"contact_chi2 must be >= 0, got {self.contact_chi2}")
+        if self.smooth_hz is not None and not self.smooth_hz > 0:
+            raise PipelineError(f"wrench smooth_hz must be > 0 Hz (or None), got "
+                                f"{self.smooth_hz}")
         if not self.quiet_force_n > 0:
             raise PipelineError(f"quiet_force_n must be > 0 N, got {self.quiet_force_n}")
 
@@ -237,6 +244,27 @@ def run_wrench(robot: RobotModel, signals: Signals, state: State, accel: Accel |
                               params, shared, a)
 
 
+SMOOTH_ORDER = 2
+"""Order of the Butterworth low-pass of ``smooth_hz`` (applied forward and backward)."""
+
+
+def zero_phase_lowpass(t: FloatArray, values: FloatArray, cutoff_hz: float) -> FloatArray:
+    """``values (N, k)`` low-passed at ``cutoff_hz`` [Hz] without delay (Butterworth of
+    ``SMOOTH_ORDER``, ``sosfiltfilt``) at the sampling period of ``t (N,)`` [s]; unchanged
+    when the cutoff is at or above Nyquist or the log too short to pad."""
+    from scipy.signal import butter, sosfiltfilt
+
+    if len(t) < 2:
+        return values
+    nyquist = 0.5 / dyn.sample_period(t)
+    if cutoff_hz >= nyquist:
+        return values
+    sos = butter(SMOOTH_ORDER, cutoff_hz / nyquist, output="sos")
+    if len(t) <= 3 * (2 * len(sos) + 1):
+        return values
+    return np.asarray(sosfiltfilt(sos, values, axis=0))
+
+
 def corrected_residual(robot: RobotModel, t: FloatArray, state: State, delta: FloatArray,
                        params: WrenchParams, shared: dyn.StateTerms, a: FloatArray | None
                        ) -> tuple[FloatArray, FloatArray]:
@@ -274,6 +302,8 @@ def wrench_of_residual(robot: RobotModel, signals: Signals, state: State, delta:
     if feet_model.unsensed_contacts(robot):
         return unsensed_wrench(robot, signals, state, delta, params, shared)
     delta, offset = corrected_residual(robot, signals.t, state, delta, params, shared, a)
+    if params.smooth_hz is not None:
+        delta = zero_phase_lowpass(signals.t, delta, params.smooth_hz)
     force_world, moment_world = wrench_from_residual(state, delta)
     std_white, white, correlation, covariance, tau = _sensed_force_noise(signals.t, delta,
                                                                          force_world, params)
