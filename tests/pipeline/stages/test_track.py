@@ -16,6 +16,7 @@ from virtualskin.pipeline.stages.track import (
     contact_hysteresis,
     effective_evidence,
     event_posterior,
+    evidence_parts,
     link_evidence,
     link_posterior,
     run_track,
@@ -220,9 +221,9 @@ def test_posterior_is_the_gaussian_likelihood_ratio_for_independent_samples() ->
     params = TrackParams(bias_ratio=0.0, max_evidence=1e9)
     for truth in (a, b):
         y = truth + rng.normal(scale=sigma, size=(n, 4))
-        evidence = link_evidence(_two_links(y, a, b), np.zeros((n, 2)), np.full(2, 0.01), 4,
-                                 params, variance=sigma**2)
-        posterior = link_posterior(evidence, effective_evidence(float(n), 0.0))
+        torque, geometry = evidence_parts(_two_links(y, a, b), np.zeros((n, 2)),
+                                          np.full(2, 0.01), 4, params, variance=sigma**2)
+        posterior = link_posterior(torque, geometry, effective_evidence(float(n), 0.0))
         log_a = multivariate_normal(a, sigma**2 * np.eye(4)).logpdf(y).sum()
         log_b = multivariate_normal(b, sigma**2 * np.eye(4)).logpdf(y).sum()
         exact = 1.0 / (1.0 + np.exp(log_b - log_a))
@@ -267,8 +268,8 @@ def test_effective_samples_calibrate_the_posterior_of_correlated_noise() -> None
     for i in range(trials):
         a, b = np.zeros(3), np.array([distance[i], 0.0, 0.0])
         y = (a if truth[i] == 0 else b) + noise[i]
-        evidence = link_evidence(_two_links(y, a, b), np.zeros((n, 2)), np.full(2, 0.01), 3,
-                                 params, variance=1.0)
+        evidence = evidence_parts(_two_links(y, a, b), np.zeros((n, 2)), np.full(2, 0.01), 3,
+                                  params, variance=1.0)
         for correlation in stated:
             noise_model = EventNoise(np.ones((n, 1), bool), ("foot",), np.ones(n),
                                      np.zeros(n), correlation)
@@ -379,3 +380,23 @@ def test_estimate_warns_of_an_ambiguous_event() -> None:
     (warning,) = fit_warnings(table, events)
     assert "ambiguous" in warning and "0.55" in warning and "'a' or 'b'" in warning
     assert fit_warnings(table, events.assign(ambiguous=False, link_set="a")) == []
+
+
+def test_the_geometric_misfit_counts_once() -> None:
+    """The surface model's misfit is the same over an event (a bias): it enters the
+    posterior once, however many samples, while the torque evidence grows with them up to
+    the bias cap; ``link_evidence`` is the parts' sum, relative to the sample's best."""
+    rng = np.random.default_rng(8)
+    n = 2000
+    e1 = np.abs(rng.normal(0.3, 0.02, size=(n, 2)))
+    gap = np.stack([np.full(n, 0.004), np.zeros(n)], axis=1)  # [m] link 0 misses by 4 mm
+    sigma_g = np.full(2, 0.004)
+    params = TrackParams(bias_ratio=0.0, max_evidence=1e9)
+    torque, geometry = evidence_parts(e1, gap, sigma_g, 30, params)
+    assert geometry[:, 0] == pytest.approx(0.5) and np.all(geometry[:, 1] == 0.0)
+    for weight in (1.0, 10.0, 1000.0):  # the torque evidence tied on average
+        posterior = link_posterior(np.zeros_like(torque), geometry, weight)
+        assert posterior[1] == pytest.approx(1.0 / (1.0 + np.exp(-0.5)))
+    total = torque + geometry
+    assert np.allclose(link_evidence(e1, gap, sigma_g, 30, params),
+                       total - total.min(axis=1, keepdims=True))

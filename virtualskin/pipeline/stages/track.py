@@ -58,7 +58,7 @@ if TYPE_CHECKING:
 OBSERVABILITY_POSES = 3
 """Samples of an event at which ``flag_observability`` tests what can explain its link."""
 
-BIAS_RATIO = 0.25
+BIAS_RATIO = 0.055
 """Default ``TrackParams.bias_ratio`` (fitted: docs/estimator-locate.md, "Link posterior")."""
 
 
@@ -216,8 +216,7 @@ def link_evidence(e1: FloatArray, gap: FloatArray, geometry_sigma: FloatArray, d
     if not np.any(located):
         return np.zeros(e1.shape)
     if variance is None:
-        variance = max(float(np.median(best_torque[located])) / max(dof, 1),
-                       params.noise_floor_nm**2)
+        variance = _torque_variance(best_torque[located], dof, params)
     sigma_g = np.broadcast_to(np.asarray(geometry_sigma, dtype=float), e1.shape[1:])
     line = 0.0 if spread is None else variance * np.nan_to_num(spread, nan=0.0) ** 2
     with np.errstate(invalid="ignore"):
@@ -230,6 +229,41 @@ def link_evidence(e1: FloatArray, gap: FloatArray, geometry_sigma: FloatArray, d
     return np.asarray(evidence)
 
 
+def _torque_variance(best_torque: FloatArray, dof: int, params: TrackParams) -> float:
+    """σ² [N²·m²] of one torque row: ``median(best e1²) / dof``, floored."""
+    return max(float(np.median(best_torque)) / max(dof, 1), params.noise_floor_nm**2)
+
+
+def evidence_parts(e1: FloatArray, gap: FloatArray, geometry_sigma: FloatArray, dof: int,
+                   params: TrackParams, spread: FloatArray | None = None,
+                   variance: float | None = None) -> tuple[FloatArray, FloatArray]:
+    """The two parts of ``link_evidence`` apart, ``(n, L)`` each [nats], for the posterior:
+    the torque part ``e1²/2σ²`` less the sample's smallest, capped at ``max_evidence``, and
+    the geometric part ``gap²/2(σ_g² + σ² spread²)`` (``max_evidence`` for a link without a
+    location). Rows without any location are NaN (same arguments and σ² as
+    ``link_evidence``)."""
+    squared = np.where(np.isfinite(e1), e1**2, np.inf)
+    best_torque = squared.min(axis=1)
+    located = np.isfinite(best_torque)
+    torque = np.full(e1.shape, np.nan)
+    geometry = np.full(e1.shape, np.nan)
+    if not np.any(located):
+        return torque, geometry
+    if variance is None:
+        variance = _torque_variance(best_torque[located], dof, params)
+    sigma_g = np.broadcast_to(np.asarray(geometry_sigma, dtype=float), e1.shape[1:])
+    line = 0.0 if spread is None else variance * np.nan_to_num(spread, nan=0.0) ** 2
+    with np.errstate(invalid="ignore"):
+        excess = (squared - best_torque[:, None]) / (2.0 * variance)
+        misfit = np.nan_to_num(gap, nan=0.0) ** 2 / (2.0 * (sigma_g**2 + line))
+    torque = np.minimum(np.where(np.isfinite(excess), excess, params.max_evidence),
+                        params.max_evidence)
+    geometry = np.where(np.isfinite(e1), misfit, params.max_evidence)
+    torque[~located] = np.nan
+    geometry[~located] = np.nan
+    return np.asarray(torque), np.asarray(geometry)
+
+
 def effective_evidence(effective: float, bias: float) -> float:
     """How many samples' worth [count] an event's mean evidence counts: ``n_eff / (1 + n_eff ·
     bias)``, from ``effective`` independent samples ``n_eff`` and the ``bias`` share of the
@@ -240,15 +274,16 @@ def effective_evidence(effective: float, bias: float) -> float:
     return float(effective / (1.0 + effective * max(bias, 0.0)))
 
 
-def link_posterior(evidence: FloatArray, weight: float) -> FloatArray:
-    """The posterior ``(L,)`` over links of an event from the per-sample evidence ``(n, L)``
-    [nats] of its located samples (``link_evidence``): uniform prior, log-likelihood of link l
-    ``−weight · mean_t evidence[t, l]`` (``weight``: ``effective_evidence``). NaN without a
-    sample."""
-    evidence = np.asarray(evidence, dtype=float)
-    if evidence.shape[0] == 0:
-        return np.full(evidence.shape[1], np.nan)
-    log_likelihood = -weight * evidence.mean(axis=0)
+def link_posterior(torque: FloatArray, geometry: FloatArray, weight: float) -> FloatArray:
+    """The posterior ``(L,)`` over links of an event from the per-sample evidence parts
+    ``(n, L)`` [nats] of its located samples (``evidence_parts``): uniform prior,
+    log-likelihood of link l ``−weight · mean_t torque[t, l] − mean_t geometry[t, l]``
+    (``weight``: ``effective_evidence``; the geometric misfit is a bias of the surface model,
+    the same over the event, so it counts once). NaN without a sample."""
+    torque = np.asarray(torque, dtype=float)
+    if torque.shape[0] == 0:
+        return np.full(torque.shape[1], np.nan)
+    log_likelihood = -weight * torque.mean(axis=0) - np.asarray(geometry).mean(axis=0)
     log_likelihood -= log_likelihood.max()
     likelihood = np.exp(log_likelihood)
     return np.asarray(likelihood / likelihood.sum())
@@ -304,18 +339,21 @@ def viterbi_links(evidence: FloatArray, switch_penalty: float) -> IntArray:
     return path
 
 
-def _most_probable(path: IntArray, evidence: FloatArray) -> IntArray:
-    """``path (n,)`` with each run of one link relabelled to the most probable link of its
-    located samples (least summed ``evidence (n, L)``, NaN rows left out): the posterior's
-    argmax, which is the Viterbi link except, rarely, on a run that a switch delimits."""
+def _most_probable(path: IntArray, evidence: tuple[FloatArray, FloatArray],
+                   noise: EventNoise | None, params: TrackParams, offset: int) -> IntArray:
+    """``path (n,)`` (samples ``offset`` … of the log) with each run of one link relabelled
+    to its posterior's argmax (``event_posterior`` of the run) where it has one.
+    ``run_track`` applies it to contacts that Viterbi did not split: in a split contact the
+    runs' boundaries come from Viterbi's own evidence, and relabelling a run to its
+    neighbour's link would undo the switch without moving it."""
     out = path.copy()
     boundaries = np.flatnonzero(np.diff(path)) + 1
     for start, stop in zip([0, *boundaries.tolist()], [*boundaries.tolist(), len(path)],
                            strict=True):
-        rows = evidence[start:stop]
-        rows = rows[np.isfinite(rows).all(axis=1)]
-        if rows.shape[0]:
-            out[start:stop] = int(np.argmin(rows.sum(axis=0)))
+        probability = event_posterior(evidence, noise, slice(offset + start, offset + stop),
+                                      params)
+        if np.isfinite(probability).all():
+            out[start:stop] = int(np.argmax(probability))
     return out
 
 
@@ -343,19 +381,23 @@ def run_track(t: FloatArray, force_world: FloatArray, located: LocateResult,
     sigma_g = (located.geometry_sigma if len(located.geometry_sigma) == len(located.links)
                else np.full(len(located.links), 0.01))
     link = np.full(len(t), -1, dtype=np.int64)
-    evidence = np.full(located.e1.shape, np.nan)  # NaN: not in a contact or not located
+    # the posterior's evidence parts; NaN: not in a contact or not located
+    torque, geometry = np.full(located.e1.shape, np.nan), np.full(located.e1.shape, np.nan)
     for start, stop in _segments(contact):
         part = located.e1[start:stop]
         if np.isfinite(part).any():  # no location at all: no link ("")
             spread = (located.spread[start:stop] if located.spread.shape == located.e1.shape
                       else None)
-            values = link_evidence(part, located.gap[start:stop], sigma_g, located.dof,
-                                   params, spread)
-            path = viterbi_links(values, params.switch_penalty)
-            values[~np.isfinite(part).any(axis=1)] = np.nan
-            evidence[start:stop] = values
-            link[start:stop] = _most_probable(path, values)
-    events = events_table(t, force_world, located, contact, link, noise, evidence, params)
+            gap = located.gap[start:stop]
+            path = viterbi_links(link_evidence(part, gap, sigma_g, located.dof, params, spread),
+                                 params.switch_penalty)
+            torque[start:stop], geometry[start:stop] = evidence_parts(
+                part, gap, sigma_g, located.dof, params, spread)
+            # an unsplit contact takes its posterior's argmax; a switch Viterbi found stands
+            link[start:stop] = (_most_probable(path, (torque, geometry), noise, params, start)
+                                if np.all(path == path[0]) else path)
+    events = events_table(t, force_world, located, contact, link, noise, (torque, geometry),
+                          params)
     if robot is not None and q is not None:
         events = flag_observability(events, robot, t, q)
     return Track(contact, link, events)
@@ -402,25 +444,26 @@ def flag_observability(events: pd.DataFrame, robot: RobotModel, t: FloatArray, q
     return out
 
 
-def event_posterior(evidence: FloatArray, noise: EventNoise | None, part: slice,
-                    params: TrackParams) -> FloatArray:
+def event_posterior(evidence: tuple[FloatArray, FloatArray], noise: EventNoise | None,
+                    part: slice, params: TrackParams) -> FloatArray:
     """The posterior ``(L,)`` over links of the event ``part`` from the per-sample evidence
-    ``(N, L)`` (NaN rows: not located): its located samples' mean evidence, counted with
-    ``effective_evidence`` of their effective number (``noise``; None: independent samples)
-    and the bias share ``params.bias_ratio`` + the friction band's (``EventNoise.bias_share``).
-    """
-    rows = evidence[part]
-    rows = rows[np.isfinite(rows).all(axis=1)]
-    n = rows.shape[0]
+    parts ``(torque, geometry)``, ``(N, L)`` each (``evidence_parts``; NaN rows: not
+    located): its located samples' mean torque evidence counted with ``effective_evidence``
+    of their effective number (``noise``; None: independent samples) and the bias share
+    ``params.bias_ratio`` + the friction band's (``EventNoise.bias_share``), its mean
+    geometric evidence once (``link_posterior``)."""
+    torque, geometry = evidence[0][part], evidence[1][part]
+    rows = np.isfinite(torque).all(axis=1) & np.isfinite(geometry).all(axis=1)
+    n = int(rows.sum())
     effective = noise.effective_samples(n) if noise is not None else float(n)
     bias = params.bias_ratio + (noise.bias_share(part) if noise is not None else 0.0)
-    return link_posterior(rows, effective_evidence(effective, bias))
+    return link_posterior(torque[rows], geometry[rows], effective_evidence(effective, bias))
 
 
 def events_table(t: FloatArray, force_world: FloatArray, located: LocateResult,
                  contact: BoolArray, link: IntArray, noise: EventNoise | None = None,
-                 evidence: FloatArray | None = None, params: TrackParams | None = None
-                 ) -> pd.DataFrame:
+                 evidence: tuple[FloatArray, FloatArray] | None = None,
+                 params: TrackParams | None = None) -> pd.DataFrame:
     """One row per contact event (a maximal run of samples in contact on one tracked link).
 
     ``start``, ``end`` [s]: first and last sample times; ``duration`` [s]; ``link``;
@@ -428,10 +471,11 @@ def events_table(t: FloatArray, force_world: FloatArray, located: LocateResult,
     mean point in the world; ``lx ly lz`` [m]: mean point in the link frame;
     ``cost_mean`` [m]: mean cost of that link; ``samples``; ``stance``, ``force_std_n``
     (``EventNoise``), ``unobservable`` (False) and ``candidates`` (``""``): the observability
-    of the link is decided elsewhere. With the per-sample ``evidence (N, L)`` [nats] (NaN: not
-    located) and ``params``: ``link_probability``, ``runner_up``, ``runner_up_probability``,
-    ``ambiguous`` and ``link_set`` from ``event_posterior`` (without: NaN, ``""``, NaN,
-    False, ``""``; and so for an event without a link or a located sample).
+    of the link is decided elsewhere. With the per-sample ``evidence`` parts (``torque,
+    geometry``, ``(N, L)`` [nats] each, ``evidence_parts``; NaN: not located) and
+    ``params``: ``link_probability``, ``runner_up``, ``runner_up_probability``, ``ambiguous``
+    and ``link_set`` from ``event_posterior`` (without: NaN, ``""``, NaN, False, ``""``; and
+    so for an event without a link or a located sample).
     """
     keyed = np.where(contact, link, -2)
     boundaries = np.flatnonzero(np.diff(keyed)) + 1
