@@ -42,6 +42,17 @@ def test_motion_kind_pulls_15_n_during_the_squat_and_yaw(g1):
     assert scenario.motion == builtin_scenario("dynamic").motion
 
 
+
+def test_motion_logs_hold_four_links_each_and_cover_every_link_once(g1):
+    config = hard.HardCampaignConfig(kind="motion")
+    groups = hard.link_groups(config, g1)
+    assert [len(g) for g in groups[:-1]] == [4] * (len(groups) - 1)
+    assert [link for g in groups for link in g] == list(g1.search_links)
+    scenario = hard.hard_scenario(config, groups[1]).expand(g1)
+    assert [e.link for e in scenario.episodes] == list(groups[1])
+    assert hard.link_groups(hard.HardCampaignConfig(kind="stand"), g1) == [
+        tuple(g1.search_links)]
+
 def test_config_options_reach_the_scenario_and_the_simulation():
     config = hard.HardCampaignConfig(links=("torso_link", "pelvis"), hold=0.5, ramp=0.2,
                                      gap=0.3, ideal_sensors=("gyro", "ft", "gyro"), rate=500.0)

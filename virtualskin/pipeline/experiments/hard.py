@@ -3,7 +3,8 @@
 ``run_hard_campaign(config, workdir)`` simulates, for each seed of ``config.seeds``, one
 sweep log of the campaign's kind (``KINDS``): ``stand``, a 10 N push on every searched link
 in turn while standing; ``motion``, a 15 N pull on every searched link in turn during the
-``dynamic`` scenario's squats and yaw. Each log goes through the one chain
+``dynamic`` scenario's squats and yaw, in logs of four links (``HardKind.group``: the whole
+sweep in one moving log falls). Each log goes through the one chain
 (``experiments.chain.run_chain``) for every variant of ``config.variants``; the sensors are
 ``config.noise`` with ``config.ideal_sensors`` exact (``vskin simulate --ideal-sensor``), the
 simulated robot's masses off by ``config.mismatch`` with the seed as its mismatch seed.
@@ -19,9 +20,10 @@ plateau samples right (``link_accuracy`` weighted by ``plateau_samples``), the p
 force medians as the median of the per-log medians (one log per seed: its own), and the
 reliability table with each bin's events and right ones summed. ``check_hard``
 lists the issue's bars (``HardBars``) a result misses; ``format_hard`` renders markdown
-tables. Everything lives in ``workdir/<name>/`` (one folder per seed, ``seed-<seed>/``);
-``campaign.json`` records the result (written atomically). A log whose ``stamp.json``
-matches what would be simulated is reused (``reuse``): the estimator runs again on it.
+tables. Everything lives in ``workdir/<name>/`` (one folder per log, ``seed-<seed>/`` or
+``seed-<seed>-part<k>/``); ``campaign.json`` records the result (written atomically). A log
+whose ``stamp.json`` matches what would be simulated is reused (``reuse``): the estimator
+runs again on it.
 """
 
 from __future__ import annotations
@@ -62,6 +64,10 @@ class HardKind:
     hold: float
     moving: bool
     description: str
+    group: int = 0
+    """Links per log (0: every link in one log). The ``motion`` sweep in one log falls (the
+    robot went down at 54.7 s and 55.8 s on seeds 301 and 302, in the 12th pull), while each
+    link alone and every group of four stands, so a moving seed is several logs."""
 
 
 KINDS: dict[str, HardKind] = {
@@ -69,7 +75,7 @@ KINDS: dict[str, HardKind] = {
                       "10 N push on every searched link in turn, standing"),
     "motion": HardKind(15.0, "pull", 2.0, True,
                        "15 N pull on every searched link in turn during the squat-and-yaw "
-                       "motion"),
+                       "motion", group=4),
 }
 """The campaigns of issue 16, "Deliver" 5."""
 
@@ -144,11 +150,21 @@ class HardBars:
     force_rel_err_median_max: float | None = 0.10
 
 
-def hard_scenario(config: HardCampaignConfig) -> Scenario:
-    """The sweep ``Scenario`` of ``config``: the kind's force on every link in turn, with the
-    ``dynamic`` scenario's motion for a moving kind."""
+def link_groups(config: HardCampaignConfig, robot: RobotModel) -> list[tuple[str, ...]]:
+    """The links of each log of one seed: ``config.links`` (empty: the robot's searched
+    links) in groups of the kind's ``group`` (one group when it is 0)."""
+    links = tuple(config.links) or tuple(robot.search_links)
+    size = KINDS[config.kind].group or len(links)
+    return [links[k: k + size] for k in range(0, len(links), size)]
+
+
+def hard_scenario(config: HardCampaignConfig, links: Sequence[str] | None = None) -> Scenario:
+    """The sweep ``Scenario`` of ``config``: the kind's force on every link of ``links``
+    (None: ``config.links``) in turn, with the ``dynamic`` scenario's motion for a moving
+    kind."""
     kind = KINDS[config.kind]
-    sweep = Sweep(links=tuple(config.links), magnitude=kind.magnitude,
+    sweep = Sweep(links=tuple(config.links if links is None else links),
+                  magnitude=kind.magnitude,
                   direction=kind.direction, hold=kind.hold if config.hold is None else config.hold)
     if config.ramp is not None:
         sweep = replace(sweep, ramp=config.ramp)
@@ -179,6 +195,8 @@ class HardRun:
     fell: bool
     seconds: float
     metrics: dict[str, dict[str, Any]] = field(default_factory=dict)
+    part: int = 0
+    """Which log of the seed (``HardKind.group``): 0 when the seed is one log."""
 
 
 @dataclass
@@ -243,7 +261,7 @@ def pool_reliability(tables: Sequence[Sequence[Mapping[str, Any]]]) -> list[dict
     return pooled
 
 
-def pool_variant(metrics: Mapping[int, Mapping[str, Any]]) -> HardVariant:
+def pool_variant(metrics: Mapping[int | str, Mapping[str, Any]]) -> HardVariant:
     """Pool one variant's ``vskin evaluate`` metrics by seed (``metrics[seed]``, each with
     ``episodes`` and ``reliability``) into a ``HardVariant``."""
     missing = [seed for seed, m in metrics.items()
@@ -295,29 +313,32 @@ def run_hard_campaign(config: HardCampaignConfig, workdir: str | Path,
     root = Path(workdir) / config.folder
     root.mkdir(parents=True, exist_ok=True)
     begin = time.perf_counter()
-    scenario = hard_scenario(config)
+    groups = link_groups(config, robot)
     contact = KINDS[config.kind].direction
     estimation = Estimation(tuple(config.variants), None,
                             (("geometry", config.geometry), ("contact", contact)))
     runs: list[HardRun] = []
-    by_variant: dict[str, dict[int, dict[str, Any]]] = {v: {} for v in config.variants}
+    by_variant: dict[str, dict[int | str, dict[str, Any]]] = {v: {} for v in config.variants}
     for seed in config.seeds:
-        start = time.perf_counter()
-        chain = run_chain(robot, scenario, root / f"seed-{seed}", simulation_options(config, seed),
-                          [estimation], reuse=reuse)
-        run = HardRun(seed=seed, dataset=str(chain.dataset), reused=chain.reused,
-                      fell=chain.fell, seconds=time.perf_counter() - start)
-        for variant in config.variants:
-            metrics = chain.metrics[variant]
-            by_variant[variant][seed] = metrics
-            run.metrics[variant] = scalar_metrics(metrics)
-        runs.append(run)
-        first = by_variant[config.variants[0]][seed]
-        say(f"  seed {seed}: {config.variants[0]} episodes "
-            f"{_count(first['episodes'])}, point {_fmt(first['point_err_median_m'], 100)} cm, "
-            f"force {_fmt(first['force_rel_err_median'], 100)} %"
-            + (" (log reused)" if chain.reused else "") + (" FELL" if chain.fell else "")
-            + f"  [{run.seconds:.0f} s]")
+        for part, links in enumerate(groups):
+            start = time.perf_counter()
+            folder = f"seed-{seed}" if len(groups) == 1 else f"seed-{seed}-part{part}"
+            key: int | str = seed if len(groups) == 1 else f"{seed}.{part}"
+            chain = run_chain(robot, hard_scenario(config, links), root / folder,
+                              simulation_options(config, seed), [estimation], reuse=reuse)
+            run = HardRun(seed=seed, dataset=str(chain.dataset), reused=chain.reused,
+                          fell=chain.fell, seconds=time.perf_counter() - start, part=part)
+            for variant in config.variants:
+                metrics = chain.metrics[variant]
+                by_variant[variant][key] = metrics
+                run.metrics[variant] = scalar_metrics(metrics)
+            runs.append(run)
+            first = by_variant[config.variants[0]][key]
+            say(f"  seed {key}: {config.variants[0]} episodes "
+                f"{_count(first['episodes'])}, point {_fmt(first['point_err_median_m'], 100)} "
+                f"cm, force {_fmt(first['force_rel_err_median'], 100)} %"
+                + (" (log reused)" if chain.reused else "") + (" FELL" if chain.fell else "")
+                + f"  [{run.seconds:.0f} s]")
     variants = {v: pool_variant(by_variant[v]) for v in config.variants}
     campaign = HardCampaign(config, runs, variants, time.perf_counter() - begin)
     atomic_write_text(root / CAMPAIGN_FILE, json.dumps(campaign.to_dict(), indent=1,
