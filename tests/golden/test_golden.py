@@ -3,7 +3,9 @@
 ``push.mcap`` is ``vskin simulate push --link left_elbow_link --magnitude 20 --start 0.8
 --hold 1.0 --duration 3 --mismatch 0.05 --seed 3`` (realistic sensors). ``expected/`` holds
 the estimates and events tables that commit 6bf0903 produced from it, before the
-architecture step: a refactor must reproduce every column to 1e-9.
+architecture step: a refactor must reproduce every column to 1e-9. The run pins locate's
+row weights of that time (``weights="noise"``; the default became the full covariance in
+issue 16), so that it keeps guarding the same computation.
 """
 
 from __future__ import annotations
@@ -21,11 +23,13 @@ VARIANTS = ("dynamic", "static", "momentum")
 @pytest.fixture(scope="module")
 def estimated(tmp_path_factory, g1):
     from virtualskin.data import convert_log
-    from virtualskin.pipeline.estimate import estimate
+    from virtualskin.pipeline.estimate import EstimateParams, estimate
+    from virtualskin.pipeline.stages.locate import LocateParams
 
     dataset = tmp_path_factory.mktemp("golden") / "push"
     convert_log(GOLDEN / "push.mcap", g1, dataset)
-    estimate(dataset, VARIANTS, robot=g1, log=None)
+    estimate(dataset, VARIANTS, robot=g1, log=None,
+             params=EstimateParams(locate=LocateParams(weights="noise")))
     return dataset
 
 

@@ -70,12 +70,19 @@ MAX_LAG = 300
 """[samples] Longest lag of ``square_correlation``."""
 
 
+FUSED_SMOOTH_HZ = 5.0
+"""[Hz] The fused variant's zero-phase low-pass of δE (``WrenchParams.smooth_hz``): on the
+hard campaigns of issue 16 (docs/hard-contacts.md) it cut the force error from 9 % to 2 %
+standing and from 9 % to 5 % in motion, and raised the episodes whose link is right."""
+
+
 @dataclass(frozen=True)
 class FusedParams:
     """Parameters of the ``wrench-fused`` stage (module docstring).
 
     ``wrench``: the parameters of the part after the residual (tare, noise model,
-    ``quiet_force_n`` [N], which is also the force-free threshold here). ``rule``: how the
+    ``quiet_force_n`` [N], which is also the force-free threshold here; by default the
+    ``FUSED_SMOOTH_HZ`` low-pass). ``rule``: how the
     weights' moments are estimated (``RULES``). ``window_s`` [s]: the window of the local
     moments. ``smooth_s`` [s]: the force is averaged over this before the force-free
     threshold (0: not averaged). ``min_quiet_share``: ``quiet-windows`` interpolates
@@ -84,7 +91,8 @@ class FusedParams:
     many of its standard errors.
     """
 
-    wrench: wrench_stage.WrenchParams = field(default_factory=wrench_stage.WrenchParams)
+    wrench: wrench_stage.WrenchParams = field(
+        default_factory=lambda: wrench_stage.WrenchParams(smooth_hz=FUSED_SMOOTH_HZ))
     rule: str = "motion"
     window_s: float = 1.0
     smooth_s: float = 0.1

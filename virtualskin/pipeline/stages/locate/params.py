@@ -26,10 +26,11 @@ class LocateParams:
     ``geometry``: ``"ellipsoid"`` (Eq. (10), closed form) or ``"mesh"`` (exact visual mesh).
     ``links``: links to search (names); empty: the robot's ``search_links``.
     ``min_force``: [N] below this |F| no location is attempted (NaN outputs, no link).
-    ``weights``: ``"noise"`` (rows of the residual weighted by the inverse of their noise,
-    estimated from the quiet samples, see ``row_scales``), ``"uniform"`` (the paper) or
-    ``"covariance"`` (``line="wrench"`` with every foot sensed: generalized least squares
-    with the rows' full covariance, ``covariance_weights``; elsewhere as ``"noise"``).
+    ``weights``: ``"covariance"`` (default; ``line="wrench"`` with every foot sensed:
+    generalized least squares with the rows' full covariance, ``covariance_weights``;
+    elsewhere as ``"noise"``), ``"noise"`` (rows of the residual weighted by the inverse of
+    their noise, estimated from the quiet samples, see ``row_scales``) or ``"uniform"``
+    (the paper).
     ``quiet_force_n``: [N] samples with |F| below this are the quiet ones.
     ``weight_floor``: a row's noise is taken as at least this share of the median row's.
     ``line``: ``"wrench"`` (default: each link's 6-D wrench fitted to all nv rows, the line
@@ -43,7 +44,7 @@ class LocateParams:
     geometry: str = "ellipsoid"
     links: tuple[str, ...] = ()
     min_force: float = 1.0
-    weights: str = "noise"
+    weights: str = "covariance"
     quiet_force_n: float = 3.0
     weight_floor: float = 0.1
     chunk: int = 512
