@@ -18,13 +18,15 @@ def demo_cmd(output: Path, robot: str, seed: int) -> None:
     from virtualskin.data.sim import SimulationOptions, load_scenario
     from virtualskin.models.robot import RobotModel
     from virtualskin.pipeline.experiments.chain import Estimation, run_chain
+    from virtualskin.pipeline.stages.feet import unsensed_contacts
     from virtualskin.reports.report import write_report
 
     output.mkdir(parents=True, exist_ok=True)
     model = RobotModel.load(robot)
     log = output / "push.mcap"
     dataset = output / "push"
-    variants = ("dynamic", "static")
+    # fused (issue 16) needs every foot's F/T sensor
+    variants = ("dynamic", "static") + (() if unsensed_contacts(model) else ("fused",))
     start = time.perf_counter()
     steps = {
         "simulate": f"[1/5] simulate: a push on {model.name}, realistic sensors -> {log}",
