@@ -106,8 +106,6 @@ def test_contact_segments_use_track_hysteresis_and_widen():
     (start, stop), = posture.contact_segments(t, magnitude, params)
     assert t[start] == pytest.approx(1.5, abs=0.005)
     assert t[stop - 1] == pytest.approx(3.5, abs=0.005)
-    free = posture.force_free_mask(t, magnitude, params)
-    assert free.sum() == len(t) - (stop - start)
 
 
 def test_baseline_params_reject_bad_values():

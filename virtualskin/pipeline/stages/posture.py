@@ -158,14 +158,6 @@ def contact_segments(t: FloatArray, magnitude: FloatArray, params: BaselineParam
     return widened
 
 
-def force_free_mask(t: FloatArray, magnitude: FloatArray, params: BaselineParams) -> BoolArray:
-    """Samples ``(N,)`` outside every widened first-pass contact (``contact_segments``)."""
-    free = np.ones(len(t), dtype=bool)
-    for start, stop in contact_segments(t, magnitude, params):
-        free[start:stop] = False
-    return free
-
-
 def local_baseline(t: FloatArray, residual: FloatArray, segments: list[tuple[int, int]],
                    params: BaselineParams) -> tuple[FloatArray, BoolArray]:
     """The local baseline ``(N, nv)`` of ``residual (N, nv)`` on the samples of ``segments``
