@@ -236,3 +236,9 @@ def test_episodes_of_an_estimated_push(g1, tmp_path):
     strict = next(line for line in printed.output.splitlines() if "(strict)" in line)
     assert strict.split()[3] == "0"  # "A or B" counts wrong strictly
     assert "1 event(s) with a link probability, 0 false, 0 without one" in printed.output
+    # a damaged events table is one clear error, and it is left as it is
+    damaged = dataset / "events-dynamic.parquet"
+    damaged.write_bytes(b"PAR1 not a table")
+    broken = run_cli("evaluate", dataset)
+    assert broken.exit_code == 1 and "is unreadable" in broken.stderr
+    assert "Traceback" not in broken.stderr and damaged.read_bytes() == b"PAR1 not a table"

@@ -318,8 +318,13 @@ def evaluate_dataset(dataset_path: str | Path, label: str = "dynamic") -> dict[s
         except (ValueError, KeyError, TypeError, PipelineError) as err:
             raise PipelineError(f"{record_path.name} is unreadable: {err}") from err
     events_path = schema.events_path(directory, label)
-    events = pd.read_parquet(events_path) if events_path.exists() else None
-    metrics = evaluate_frames(pd.read_parquet(estimates_path), dataset.signals, params, events)
+    try:
+        events = pd.read_parquet(events_path) if events_path.exists() else None
+        estimates = pd.read_parquet(estimates_path)
+    except (OSError, ValueError) as err:  # pyarrow's errors are both
+        raise PipelineError(f"{estimates_path.name} or {events_path.name} in {directory} is "
+                            f"unreadable ({err}); estimate again with --force") from err
+    metrics = evaluate_frames(estimates, dataset.signals, params, events)
     metrics["label"] = label
     out = schema.metrics_path(directory, label)
     atomic_write_text(out, json.dumps(metrics, indent=1))

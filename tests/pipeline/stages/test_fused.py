@@ -267,6 +267,14 @@ def test_bad_parameters_are_one_clear_error(field, value, message):
         fu.FusedParams(**{field: value})
 
 
+def test_the_posture_model_is_refused():
+    from virtualskin.pipeline.stages.posture import BaselineParams
+
+    wrench = replace(fu.FusedParams().wrench, baseline=BaselineParams(posture="base-parameters"))
+    with pytest.raises(PipelineError, match="does not take the posture model"):
+        fu.FusedParams(wrench=wrench)
+
+
 def test_no_force_free_sample_and_no_tare_is_an_error():
     t = np.arange(0.0, 2.0, 1e-3)
     loud = np.zeros((len(t), 8))

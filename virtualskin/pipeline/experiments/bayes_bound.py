@@ -36,6 +36,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
+import sys
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -45,7 +46,7 @@ import numpy as np
 import pandas as pd
 
 from virtualskin.data import schema
-from virtualskin.errors import PipelineError
+from virtualskin.errors import PipelineError, VirtualSkinError
 from virtualskin.files import atomic_write_text
 from virtualskin.models.conventions import FloatArray
 from virtualskin.models.kinematics import link_poses
@@ -57,6 +58,7 @@ from virtualskin.pipeline.stages import bayes
 from virtualskin.pipeline.stages.feet import unsensed_contacts
 from virtualskin.pipeline.stages.locate import unknown_feet
 from virtualskin.pipeline.stages.observability import pose_columns
+from virtualskin.pipeline.stages.registry import Stage, provider
 from virtualskin.pipeline.stages.state import State
 from virtualskin.pipeline.stages.wrench import Wrench
 
@@ -138,18 +140,29 @@ def stage_output(directory: Path, label: str, stage: str, cls: type[Any]) -> Any
                             ) from err
 
 
+def _wrench_stage(directory: Path, label: str) -> Stage:
+    """The stage that filled the ``wrench`` slot of the estimate ``label`` (``wrench``,
+    ``wrench-fused`` or ``momentum``), from its variant in ``estimates-<label>.json``."""
+    path = schema.params_path(directory, label)
+    try:
+        variant = json.loads(path.read_text(encoding="utf-8")).get("variant", label)
+        return provider(variant, "wrench")
+    except (OSError, ValueError, AttributeError, PipelineError):
+        return provider(label if label in VARIANTS else "dynamic", "wrench")
+
+
 def _outputs(directory: Path, label: str) -> tuple[State, Wrench]:
     """State and wrench of the estimate ``label``; estimated first (default parameters)
     when the label is a variant and its artifacts are missing."""
     try:
         return (stage_output(directory, label, "state", State),
-                stage_output(directory, label, "wrench", Wrench))
+                stage_output(directory, label, _wrench_stage(directory, label).name, Wrench))
     except PipelineError:
         if label not in VARIANTS:
             raise
     estimate(directory, (label,), log=None)
     return (stage_output(directory, label, "state", State),
-            stage_output(directory, label, "wrench", Wrench))
+            stage_output(directory, label, _wrench_stage(directory, label).name, Wrench))
 
 
 def episodes(truth_link: np.ndarray) -> list[tuple[str, int, int]]:
@@ -302,7 +315,8 @@ def _tare(directory: Path, label: str, t: FloatArray) -> tuple[int, str]:
     """Samples of the tare window and its statistic, from the estimate's parameters (the
     wrench stage's; 0 samples without a tare)."""
     record = json.loads(schema.params_path(directory, label).read_text(encoding="utf-8"))
-    wrench = record.get("params", {}).get("wrench", {})
+    chosen = record.get("params", {}).get(_wrench_stage(directory, label).params, {})
+    wrench = chosen.get("wrench", chosen)  # the fused stage nests its wrench parameters
     tare_s = wrench.get("tare_s")
     if tare_s is None:
         return 0, "median"
@@ -509,13 +523,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--noise", choices=NOISE_SOURCES, default="model")
     parser.add_argument("--json", default=None)
     args = parser.parse_args(argv)
-    robot = robot_of(load(args.dataset).meta)
-    bounds = episode_bounds(args.dataset, args.label, robot, geometry=args.geometry,
-                            max_points=args.max_points, draws=args.draws, seed=args.seed,
-                            noise=args.noise)
-    print(format_bounds(bounds))
-    if args.json:
-        atomic_write_text(Path(args.json), json.dumps([asdict(b) for b in bounds], indent=1))
+    try:
+        robot = robot_of(load(args.dataset).meta)
+        bounds = episode_bounds(args.dataset, args.label, robot, geometry=args.geometry,
+                                max_points=args.max_points, draws=args.draws, seed=args.seed,
+                                noise=args.noise)
+        print(format_bounds(bounds))
+        if args.json:
+            atomic_write_text(Path(args.json), json.dumps([asdict(b) for b in bounds],
+                                                          indent=1))
+    except VirtualSkinError as err:  # one clear line, as the CLI's handler prints
+        print(f"error: {err}", file=sys.stderr)
+        return 1
     return 0
 
 

@@ -109,6 +109,10 @@ class FusedParams:
             raise PipelineError(f"fused smooth_s must be a number >= 0 s, got {self.smooth_s}")
         if not (np.isfinite(self.margin) and self.margin >= 0):
             raise PipelineError(f"fused margin must be a number >= 0, got {self.margin}")
+        if self.wrench.baseline.posture != "off":
+            raise PipelineError("the fused variant does not take the posture model (its "
+                                "residual mixes the inertial term row by row); use posture "
+                                "'off' or the dynamic variant")
         if not 0.0 < self.min_quiet_share <= 1.0:
             raise PipelineError("fused min_quiet_share must be in (0, 1], got "
                                 f"{self.min_quiet_share}")

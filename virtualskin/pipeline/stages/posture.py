@@ -230,6 +230,7 @@ class BaseParameters:
         lower = np.where(np.isfinite(model.lowerPositionLimit), model.lowerPositionLimit, -1.0)
         upper = np.where(np.isfinite(model.upperPositionLimit), model.upperPositionLimit, 1.0)
         blocks = []
+        pin.seed(seed)  # randomConfiguration draws from pinocchio's own generator
         for _ in range(BASE_SAMPLES):
             q = pin.randomConfiguration(model, np.maximum(lower, -1.0), np.minimum(upper, 1.0))
             v, a = rng.standard_normal(model.nv), rng.standard_normal(model.nv)

@@ -278,7 +278,7 @@ def corrected_residual(robot: RobotModel, t: FloatArray, state: State, delta: Fl
     if choice.posture == "base-parameters":
         acc = np.zeros_like(state.v) if a is None else a
         free = noise_model.force_free(t, np.linalg.norm(delta[:, 0:3] - offset[0:3], axis=1),
-                                      params.quiet_force_n, choice.guard_s)
+                                      params.quiet_force_n, params.noise.guard_s)
         bias = posture.fit_posture_bias(robot, state.q, state.v, acc, delta, free, choice.ridge,
                                         prior_fraction=choice.prior_fraction,
                                         fit_samples=choice.fit_samples, est=shared.est)
