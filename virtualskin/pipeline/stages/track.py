@@ -502,7 +502,9 @@ def events_table(t: FloatArray, force_world: FloatArray, located: LocateResult,
                 costs = located.cost[part, k]
                 if np.isfinite(costs).any():
                     cost_mean = float(np.nanmean(costs))
-        posterior: tuple[Any, ...] = (float("nan"), "", float("nan"), False, "")
+        # no posterior: the link alone is its set (``data.schema``)
+        posterior: tuple[Any, ...] = (float("nan"), "", float("nan"), False,
+                                      located.links[k] if k >= 0 else "")
         if k >= 0 and evidence is not None and params is not None:
             probability = event_posterior(evidence, noise, part, params)
             if np.isfinite(probability[k]):
