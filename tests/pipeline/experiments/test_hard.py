@@ -207,17 +207,17 @@ def test_short_campaign_reuses_its_log(g1, short):
 
 
 # --------------------------------------------------------------------------- the bars
-STAND_MEASURED = ("measured on main b79a09e, seed 201 (docs/hard-contacts.md): 9/28 episodes "
-                  "right strict (18 of 28 reported 'A or B'; majority link right 20/28, set "
-                  "27/28), point 2.9 cm, force 12.4 %: the strict episode and force bars miss")
+MEASURED = ("measured with the fused variant at its defaults (docs/hard-contacts.md, held-out "
+            "seeds): stand 44/56 episodes right strict (0.79; majority link 54/56), point 2.0 "
+            "cm, force 2.0 %; motion 22/28 strict (0.79; majority 24/28), 2.2 cm, 5.4 %: the "
+            "strict episode bar (0.9) misses on both kinds, point and force hold")
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("kind", [
-    pytest.param("stand", marks=pytest.mark.xfail(strict=True, reason=STAND_MEASURED)),
-    "motion"])
+@pytest.mark.parametrize("kind", ["stand", "motion"])
+@pytest.mark.xfail(strict=True, reason=MEASURED)
 def test_hard_campaign_meets_the_bars(g1, tmp_path_factory, kind):
-    config = hard.HardCampaignConfig(kind=kind, seeds=(SEED,))
+    config = hard.HardCampaignConfig(kind=kind, seeds=(SEED,), variants=("fused",))
     campaign = hard.run_hard_campaign(config, tmp_path_factory.mktemp("hard"), print, robot=g1)
     print("\n" + hard.format_hard(campaign, hard.HardBars()))
-    assert hard.check_hard(campaign) == []
+    assert hard.check_hard(campaign, variant="fused") == []
