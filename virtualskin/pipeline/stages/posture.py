@@ -47,7 +47,7 @@ import pinocchio as pin
 from virtualskin.errors import PipelineError
 from virtualskin.models.conventions import BoolArray, FloatArray, IntArray
 from virtualskin.pipeline import dynamics as dyn
-from virtualskin.pipeline.stages.track import TrackParams, contact_hysteresis
+from virtualskin.pipeline.stages.track import TrackParams, contact_hysteresis, true_runs
 
 if TYPE_CHECKING:
     from virtualskin.models.robot import RobotModel
@@ -134,13 +134,6 @@ class BaselineParams:
 
 
 # --------------------------------------------------------------------------- local baseline
-def runs(flags: BoolArray) -> list[tuple[int, int]]:
-    """Runs of True as ``(start, stop)`` index pairs (stop exclusive)."""
-    padded = np.concatenate([[False], np.asarray(flags, dtype=bool), [False]]).astype(np.int8)
-    change = np.flatnonzero(np.diff(padded))
-    return list(zip(change[0::2].tolist(), change[1::2].tolist(), strict=True))
-
-
 def contact_segments(t: FloatArray, magnitude: FloatArray, params: BaselineParams
                      ) -> list[tuple[int, int]]:
     """The first pass's contacts ``(start, stop)`` (stop exclusive) from |F| ``(N,)`` [N] at
@@ -148,7 +141,7 @@ def contact_segments(t: FloatArray, magnitude: FloatArray, params: BaselineParam
     t = np.asarray(t, dtype=float)
     contact = contact_hysteresis(t, magnitude, params.hysteresis())
     widened: list[tuple[int, int]] = []
-    for start, stop in runs(contact):
+    for start, stop in true_runs(contact):
         lo = int(np.searchsorted(t, t[start] - params.guard_s, side="left"))
         hi = int(np.searchsorted(t, t[stop - 1] + params.guard_s, side="right"))
         if widened and lo <= widened[-1][1]:  # overlapping after widening: one contact

@@ -357,9 +357,9 @@ def _most_probable(path: IntArray, evidence: tuple[FloatArray, FloatArray],
     return out
 
 
-def _segments(flags: BoolArray) -> list[tuple[int, int]]:
+def true_runs(flags: BoolArray) -> list[tuple[int, int]]:
     """Runs of True as ``(start, stop)`` index pairs (stop exclusive)."""
-    padded = np.concatenate([[False], flags, [False]]).astype(np.int8)
+    padded = np.concatenate([[False], np.asarray(flags, dtype=bool), [False]]).astype(np.int8)
     change = np.flatnonzero(np.diff(padded))
     return list(zip(change[0::2].tolist(), change[1::2].tolist(), strict=True))
 
@@ -383,7 +383,7 @@ def run_track(t: FloatArray, force_world: FloatArray, located: LocateResult,
     link = np.full(len(t), -1, dtype=np.int64)
     # the posterior's evidence parts; NaN: not in a contact or not located
     torque, geometry = np.full(located.e1.shape, np.nan), np.full(located.e1.shape, np.nan)
-    for start, stop in _segments(contact):
+    for start, stop in true_runs(contact):
         part = located.e1[start:stop]
         if np.isfinite(part).any():  # no location at all: no link ("")
             spread = (located.spread[start:stop] if located.spread.shape == located.e1.shape
