@@ -141,6 +141,27 @@ TRUTH_LINK = "truth.link"
 """The link the true force acts on; ``""`` without a force (string column)."""
 TRUTH_PREFIX = "truth."
 
+MAX_CONTACTS = 3
+"""The most simultaneous contacts the estimator separates (``ContactsParams.max_contacts``)."""
+
+TRUTH_CONTACT_AXES: tuple[str, ...] = ("fx", "fy", "fz", "px", "py", "pz", "link")
+"""Axes of one true contact: force [N] and point [m], world frame, and its link."""
+
+
+def truth_contact_columns(slot: int) -> tuple[str, ...]:
+    """``truth.<slot>.fx fy fz px py pz link``: the true contact in ``slot`` (from
+    ``/truth/contacts``; force 0, point NaN and link ``""`` while the slot is empty)."""
+    return tuple(f"truth.{slot}.{a}" for a in TRUTH_CONTACT_AXES)
+
+
+def truth_contact_slots(columns: Sequence[str]) -> int:
+    """How many ``truth.<k>.*`` contact slots a table's ``columns`` hold (0: none)."""
+    names = set(columns)
+    slots = 0
+    while all(c in names for c in truth_contact_columns(slots)):
+        slots += 1
+    return slots
+
 
 def joint_columns(kind: str, joints: Sequence[str]) -> tuple[str, ...]:
     """``kind.<joint>`` for each of ``joints`` in their order (kind: ``q``, ``dq``, ``tau``)."""
@@ -180,6 +201,36 @@ best; ``contact`` (bool); ``mx my mz`` [N·m] the residual moment about the poin
 frame; ``cost_link`` [m] the tracked link's cost. Point, moment and ``cost_link`` are NaN
 outside contacts.
 """
+
+CONTACT_COUNT = "contacts"
+"""Estimates column (int64): the tracked number of contacts at each sample (0 outside
+contacts)."""
+
+CONTACT_AXES: tuple[str, ...] = ("link", "fx", "fy", "fz", "px", "py", "pz")
+"""Axes of one estimated contact: its link, force [N] and point [m], world frame."""
+
+
+def contact_columns(slot: int) -> tuple[str, ...]:
+    """``c<slot>.link fx fy fz px py pz``: the estimated contact in ``slot`` (link ``""``,
+    force and point NaN while the slot is empty)."""
+    return tuple(f"c{slot}.{a}" for a in CONTACT_AXES)
+
+
+def contact_slots(columns: Sequence[str]) -> int:
+    """How many ``c<k>.*`` contact slots an estimates table's ``columns`` hold (0: none)."""
+    names = set(columns)
+    slots = 0
+    while all(c in names for c in contact_columns(slots)):
+        slots += 1
+    return slots
+
+
+def estimates_columns(slots: int) -> tuple[str, ...]:
+    """Columns of an estimates table with ``slots`` contact slots: ``ESTIMATES_COLUMNS``,
+    then ``contacts``, then ``c0.*``, ``c1.*``, ... (``contact_columns``)."""
+    return (*ESTIMATES_COLUMNS, CONTACT_COUNT,
+            *(c for k in range(slots) for c in contact_columns(k)))
+
 
 ESTIMATE_FORCE_COLUMNS: tuple[str, ...] = ("fx", "fy", "fz")
 ESTIMATE_POINT_COLUMNS: tuple[str, ...] = ("px", "py", "pz")
