@@ -54,6 +54,7 @@ from virtualskin.pipeline.stages.locate import LocateResult
 
 if TYPE_CHECKING:
     from virtualskin.models.robot import RobotModel
+    from virtualskin.pipeline.stages.contacts import Contacts
 
 OBSERVABILITY_POSES = 3
 """Samples of an event at which ``flag_observability`` tests what can explain its link."""
@@ -366,11 +367,14 @@ def true_runs(flags: BoolArray) -> list[tuple[int, int]]:
 
 def run_track(t: FloatArray, force_world: FloatArray, located: LocateResult,
               params: TrackParams, noise: EventNoise | None = None,
-              robot: RobotModel | None = None, q: FloatArray | None = None) -> Track:
+              robot: RobotModel | None = None, q: FloatArray | None = None,
+              contacts: Contacts | None = None) -> Track:
     """``track`` on N samples: ``t (N,)`` [s], ``force_world (N, 3)`` [N] (ungated, world),
     ``located`` the ``locate`` result of the same samples; ``noise``: the events' stance and
     force uncertainty (None: empty stance, NaN ``force_std_n``); ``robot`` and the state's
-    ``q (N, nq)``: the events' observability (``flag_observability``; None: not flagged)."""
+    ``q (N, nq)``: the events' observability (``flag_observability``; None: not flagged);
+    ``contacts``: the ``contacts`` stage's model selection and multi-contact hypotheses of the
+    same samples (None: one contact at most)."""
     t = np.asarray(t, dtype=float)
     force_world = np.asarray(force_world, dtype=float)
     if force_world.shape != (len(t), 3) or len(located) != len(t):
