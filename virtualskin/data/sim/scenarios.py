@@ -427,6 +427,17 @@ def _builtin(name: str) -> Scenario:
         return Scenario("backpack", motion=_backpack_motion(), payload=BACKPACK_DEFAULT,
                         duration=40.0,
                         description="3 kg payload on the torso during an exciting motion")
+    if name == "two-hands":
+        hands = (
+            Episode("left_elbow_link", magnitude=20.0, direction="push", start=1.0, hold=3.0),
+            Episode("right_elbow_link", magnitude=20.0, direction="push", start=1.8, hold=3.0),
+            Episode("torso_link", magnitude=25.0, direction="push", start=7.5, hold=3.0),
+            Episode("right_elbow_link", magnitude=15.0, direction="pull", start=8.3, hold=2.0),
+        )
+        return Scenario("two-hands", episodes=hands, duration=14.0,
+                        description="two forces at once: both forearms pushed (20 N, "
+                                    "overlapping), then the torso pushed (25 N) while the "
+                                    "right forearm is pulled (15 N)")
     if name == "calibrate":
         return Scenario("calibrate", calibration="standing", duration=CALIBRATION_DURATION,
                         description="standing, no force: every arm and waist joint through "
@@ -441,7 +452,8 @@ def _builtin(name: str) -> Scenario:
 
 
 BUILTINS: tuple[str, ...] = ("stand", "push", "sweep-links", "thigh-directions", "dynamic",
-                             "backpack", "calibrate", "calibrate-hanging")
+                             "backpack", "two-hands", "calibrate",
+                             "calibrate-hanging")
 
 
 def builtin_scenario(name: str) -> Scenario:
