@@ -42,12 +42,14 @@ from __future__ import annotations
 
 import itertools
 import json
+import re
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pandas as pd
+from scipy.optimize import linear_sum_assignment
 
 from virtualskin.data import schema
 from virtualskin.data.dataset import load_dataset
@@ -220,6 +222,208 @@ def reliability_table(t: np.ndarray, truth_link: np.ndarray,
     return bins, false_events, unrated
 
 
+# ----------------------------------------------------------------------- several contacts
+LINK_MISMATCH_COST_M = 1000.0
+"""[m] cost of matching an estimated contact to a true one on another link: larger than
+any point distance on a robot, so the matching pairs links first."""
+UNKNOWN_POINT_COST_M = 10.0
+"""[m] the point-distance part of a match cost where a point is NaN (larger than any
+distance on a robot, smaller than a link mismatch)."""
+_TRUTH_SLOT_COLUMN = re.compile(r"truth\.(\d+)\.")
+_ESTIMATE_SLOT_COLUMN = re.compile(r"c(\d+)\.")
+
+
+@dataclass(frozen=True)
+class ContactSlots:
+    """Contacts of a table, N samples by K slots; a slot is empty where its link is ""."""
+
+    link: np.ndarray
+    """(N, K) str: each slot's link ("" when empty)."""
+    force: np.ndarray
+    """(N, K, 3) [N] world: each slot's force."""
+    point: np.ndarray
+    """(N, K, 3) [m] world: each slot's point (NaN when unknown)."""
+
+
+def _incomplete_slots(columns: Any, pattern: re.Pattern[str], complete: int,
+                      slot_columns: Any) -> list[str]:
+    """The columns missing from slots that a table has some, not all, columns of."""
+    partial = sorted({int(m.group(1)) for c in map(str, columns)
+                      if (m := pattern.match(c)) and int(m.group(1)) >= complete})
+    present = set(map(str, columns))
+    return [c for k in partial for c in slot_columns(k) if c not in present]
+
+
+def _slot_arrays(table: pd.DataFrame, names: list[tuple[str, tuple[str, ...], tuple[str, ...]]],
+                 what: str) -> ContactSlots:
+    """``ContactSlots`` from ``names``: per slot, its link column, force and point columns."""
+    try:
+        link = np.stack([table[k].fillna("").astype(str).to_numpy() for k, _, _ in names],
+                        axis=1)
+        force = np.stack([table[list(f)].to_numpy(dtype=float) for _, f, _ in names], axis=1)
+        point = np.stack([table[list(p)].to_numpy(dtype=float) for _, _, p in names], axis=1)
+    except (ValueError, TypeError) as err:
+        raise PipelineError(f"the {what}'s contact columns are not numbers: {err}") from err
+    return ContactSlots(link=link, force=force, point=point)
+
+
+def truth_contacts(signals: pd.DataFrame) -> ContactSlots:
+    """The true contacts of a dataset: its ``truth.<k>.*`` slots (``data.schema``), or,
+    without them, the single truth columns as one slot."""
+    slots = schema.truth_contact_slots(signals.columns)
+    missing = _incomplete_slots(signals.columns, _TRUTH_SLOT_COLUMN, slots,
+                                schema.truth_contact_columns)
+    if missing:
+        raise PipelineError("the dataset's truth contact columns are incomplete (missing "
+                            + ", ".join(missing) + "); convert the log again")
+    if not slots:
+        return _slot_arrays(signals, [(schema.TRUTH_LINK, schema.TRUTH_FORCE_COLUMNS,
+                                       schema.TRUTH_POINT_COLUMNS)], "dataset")
+    names = []
+    for k in range(slots):
+        columns = dict(zip(schema.TRUTH_CONTACT_AXES, schema.truth_contact_columns(k),
+                           strict=True))
+        names.append((columns["link"], tuple(columns[a] for a in ("fx", "fy", "fz")),
+                      tuple(columns[a] for a in ("px", "py", "pz"))))
+    return _slot_arrays(signals, names, "dataset")
+
+
+def estimated_contacts(estimates: pd.DataFrame) -> tuple[ContactSlots, np.ndarray]:
+    """The estimated contacts of an estimates table and its ``(N,)`` int number of contacts:
+    its ``c<k>.*`` slots and ``contacts`` column (``data.schema``), or, without them, the
+    tracked ``link``, ``px py pz`` and the total ``fx fy fz`` as one slot and the ``contact``
+    flag as the number."""
+    slots = schema.contact_slots(estimates.columns)
+    missing = _incomplete_slots(estimates.columns, _ESTIMATE_SLOT_COLUMN, slots,
+                                schema.contact_columns)
+    if slots and schema.CONTACT_COUNT not in estimates.columns:
+        missing.append(schema.CONTACT_COUNT)
+    if missing:
+        raise PipelineError("the estimates table's contact columns are incomplete (missing "
+                            + ", ".join(missing) + "); estimate again with --force")
+    if not slots:
+        contacts = _slot_arrays(estimates, [("link", schema.ESTIMATE_FORCE_COLUMNS,
+                                             schema.ESTIMATE_POINT_COLUMNS)], "estimates table")
+        count = estimates["contact"].fillna(False).astype(bool).to_numpy().astype(np.int64)
+        return contacts, count
+    names = []
+    for k in range(slots):
+        columns = dict(zip(schema.CONTACT_AXES, schema.contact_columns(k), strict=True))
+        names.append((columns["link"], tuple(columns[a] for a in ("fx", "fy", "fz")),
+                      tuple(columns[a] for a in ("px", "py", "pz"))))
+    contacts = _slot_arrays(estimates, names, "estimates table")
+    try:
+        count = pd.to_numeric(estimates[schema.CONTACT_COUNT]).fillna(0).to_numpy(
+            dtype=np.int64)
+    except (ValueError, TypeError) as err:
+        raise PipelineError(f"the estimates table's {schema.CONTACT_COUNT} column is not "
+                            f"a count: {err}") from err
+    return contacts, count
+
+
+def match_contacts(truth_link: np.ndarray, truth_point: np.ndarray, link: np.ndarray,
+                   point: np.ndarray) -> list[tuple[int, int]]:
+    """``(true, estimated)`` index pairs of one sample's Hungarian matching of its M true
+    contacts (``truth_link`` (M,), ``truth_point`` (M, 3) [m] world) to its L estimated ones
+    (``link`` (L,), ``point`` (L, 3) [m] world): min(M, L) pairs of the least total cost,
+    cost ``LINK_MISMATCH_COST_M`` when the links differ plus the point distance [m]
+    (``UNKNOWN_POINT_COST_M`` where a point is NaN); sorted by true index."""
+    if not len(truth_link) or not len(link):
+        return []
+    distance = np.linalg.norm(truth_point[:, None, :] - point[None, :, :], axis=2)
+    cost = (np.where(truth_link[:, None] != link[None, :], LINK_MISMATCH_COST_M, 0.0)
+            + np.where(np.isfinite(distance), distance, UNKNOWN_POINT_COST_M))
+    rows, cols = linear_sum_assignment(cost)
+    return sorted(zip(rows.tolist(), cols.tolist(), strict=True))
+
+
+def contact_plateau(truth: ContactSlots, fraction: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(active, on)``, both ``(N, K)`` bool: a true slot is active where it has a link and
+    |F| > 0, and on its plateau where |F| ≥ ``fraction`` of the peak of its own episode (a
+    maximal run of the slot on one link)."""
+    magnitude = np.linalg.norm(truth.force, axis=2)
+    active = (truth.link != "") & (magnitude > 0)
+    on = np.zeros_like(active)
+    for k in range(active.shape[1]):
+        for a, b in _runs(np.where(active[:, k], truth.link[:, k], "")):
+            peak = magnitude[a:b, k].max()
+            on[a:b, k] = magnitude[a:b, k] >= fraction * peak
+    return active, on
+
+
+def _link_sets(link: np.ndarray, present: np.ndarray) -> np.ndarray:
+    """``(N,)`` str: each sample's links where ``present`` ((N, K) bool), sorted, ``;``-joined."""
+    names = np.sort(np.where(present, link, ""), axis=1)
+    return np.array([";".join(n for n in row if n) for row in names.tolist()], dtype=object)
+
+
+def contact_metrics(t: np.ndarray, truth: ContactSlots, estimate: ContactSlots,
+                    count: np.ndarray, fraction: float) -> dict[str, Any]:
+    """The ``contacts`` metrics (module docstring) of the estimated contacts ``estimate``
+    and their number ``count`` (N,) against the true ``truth``, ``t`` [s] (N,)."""
+    active, on = contact_plateau(truth, fraction)
+    true_count = active.sum(axis=1)
+    plateau = (true_count >= 1) & np.all(on | ~active, axis=1)
+    single = plateau & (true_count == 1)
+    multi = plateau & (true_count >= 2)
+    present = estimate.link != ""
+    truth_sets = _link_sets(truth.link, active)
+    estimate_sets = _link_sets(estimate.link, present)
+
+    relative: list[float] = []
+    distance: list[float] = []
+    link_right: list[bool] = []
+    for i in np.flatnonzero(multi):
+        true_slots = np.flatnonzero(active[i])
+        slots = np.flatnonzero(present[i])
+        pairs = match_contacts(truth.link[i, true_slots], truth.point[i, true_slots],
+                               estimate.link[i, slots], estimate.point[i, slots])
+        matched = dict(pairs)
+        link_right.extend(j in matched and truth.link[i, true_slots[j]]
+                          == estimate.link[i, slots[matched[j]]] for j in range(len(true_slots)))
+        for j, m in pairs:
+            f_true, f_est = truth.force[i, true_slots[j]], estimate.force[i, slots[m]]
+            if np.all(np.isfinite(f_est)):
+                relative.append(float(np.linalg.norm(f_est - f_true) / np.linalg.norm(f_true)))
+            p_true, p_est = truth.point[i, true_slots[j]], estimate.point[i, slots[m]]
+            if np.all(np.isfinite(p_true)) and np.all(np.isfinite(p_est)):
+                distance.append(float(np.linalg.norm(p_est - p_true)))
+
+    episodes = []
+    for a, b in _runs(np.where(true_count >= 2, truth_sets, "")):
+        on_plateau = np.flatnonzero(multi[a:b]) + a
+        if not len(on_plateau):
+            continue
+        same = estimate_sets[on_plateau] == truth_sets[a]
+        episodes.append({"truth_links": str(truth_sets[a]).split(";"), "start": float(t[a]),
+                         "end": float(t[b - 1]),
+                         "links": [n for n in _first_majority(
+                             estimate_sets[on_plateau].astype(str)).split(";") if n],
+                         "right": bool(same.mean() > 0.5),
+                         "plateau_samples": len(on_plateau)})
+
+    def share(values: np.ndarray) -> float | None:
+        return float(np.mean(values)) if len(values) else None
+
+    return {
+        "truth_slots": int(truth.link.shape[1]),
+        "slots": int(estimate.link.shape[1]),
+        "plateau_samples": int(plateau.sum()),
+        "count_right": share(count[plateau] == true_count[plateau]),
+        "single_samples": int(single.sum()),
+        "phantom": share(count[single] >= 2),
+        "multi_samples": int(multi.sum()),
+        "multi_episodes": {"count": len(episodes),
+                           "both_right": share(np.array([e["right"] for e in episodes])),
+                           "per_episode": episodes},
+        "links_right": share(np.array(link_right)),
+        "matched_contacts": len(relative),
+        "force_rel_err_median": _median(np.array(relative)),
+        "point_matches": len(distance),
+        "point_err_median_m": _median(np.array(distance)),
+    }
+
+
 def evaluate_frames(estimates: pd.DataFrame, signals: pd.DataFrame,
                     params: EvaluateParams | None = None,
                     events: pd.DataFrame | None = None) -> dict[str, Any]:
@@ -288,6 +492,8 @@ def evaluate_frames(estimates: pd.DataFrame, signals: pd.DataFrame,
         "reliability": reliability,
         "false_events": false_events,
         "unrated_events": unrated,
+        "contacts": contact_metrics(t, truth_contacts(signals), *estimated_contacts(estimates),
+                                    params.plateau_fraction),
         "params": params.to_dict(),
     }
 
