@@ -38,6 +38,7 @@ from virtualskin.models.joints import PARAMETERS
 from virtualskin.pipeline import dynamics as dyn
 from virtualskin.pipeline.cache import StageCache, StageRun, code_version, file_sha256, stage_key
 from virtualskin.pipeline.stages.accel import AccelParams
+from virtualskin.pipeline.stages.contacts import ContactsParams
 from virtualskin.pipeline.stages.fused import FusedParams
 from virtualskin.pipeline.stages.locate import LocateParams, LocateResult
 from virtualskin.pipeline.stages.momentum import MomentumParams
@@ -91,12 +92,13 @@ class EstimateParams:
     momentum: MomentumParams = field(default_factory=MomentumParams)
     fused: FusedParams = field(default_factory=FusedParams)
     locate: LocateParams = field(default_factory=LocateParams)
+    contacts: ContactsParams = field(default_factory=ContactsParams)
     track: TrackParams = field(default_factory=TrackParams)
 
     def to_dict(self) -> dict[str, Any]:
         return {name: getattr(self, name).to_dict()
                 for name in ("state", "accel", "wrench", "momentum", "fused", "locate",
-                             "track")}
+                             "contacts", "track")}
 
 
 def make_params(*, solver: str = "numpy", weights: str | None = None,
@@ -377,7 +379,8 @@ class _Run:
         if (stage.name, key) in self.done:
             value, record = self.done[(stage.name, key)]
         else:
-            context = StageContext(self.robot, self.signals, outputs, self.state_terms, self.say)
+            context = StageContext(self.robot, self.signals, outputs, self.state_terms, self.say,
+                                   self.params)
             value, key = self.cache.run(stage.name, key_params, version, inputs,
                                         lambda: stage.run(context, stage_params), stage.output,
                                         tag=tag)

@@ -7,6 +7,9 @@ names; each stage's inputs are the slots filled by the stages before it in that 
 ``momentum`` (which provides ``wrench``) replaces ``accel`` + ``wrench``,
 ``accel-static`` (zero accelerations) replaces ``accel``, and ``wrench-fused`` (which
 provides ``wrench`` from the dynamic and static residuals combined) replaces ``wrench``.
+Every graph ends ``locate ► contacts ► track``: ``contacts`` selects the number of contacts
+per sample (0..K) and searches the multi-contact hypotheses where one contact does not
+explain the residual; ``track`` reads both.
 
 ``estimate`` iterates ``VARIANTS[variant]``; the CLI's choices are the keys of
 ``VARIANTS`` and of the parameter registries below, the same names as the library's.
@@ -19,7 +22,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 from virtualskin.errors import PipelineError
-from virtualskin.pipeline.stages import accel, fused, momentum, state, track, wrench
+from virtualskin.pipeline.stages import accel, contacts, fused, momentum, state, track, wrench
 from virtualskin.pipeline.stages import locate as locate_stage
 
 if TYPE_CHECKING:
@@ -44,6 +47,9 @@ class StageContext:
     outputs: Mapping[str, Any]
     state_terms: StateTerms | None
     progress: Callable[[str], None]
+    params: Any = None
+    """The run's ``EstimateParams`` (a stage that reads another stage's parameters:
+    ``contacts`` crosses its lines with the surfaces as ``locate``'s parameters say)."""
 
 
 def _as_dict(params: Any) -> dict[str, Any]:
@@ -122,20 +128,26 @@ STAGES: dict[str, Stage] = {stage.name: stage for stage in (
               state_terms=c.state_terms, stance=c.outputs["wrench"].stance,
               noise=c.outputs["wrench"].noise()),
           locate_stage.__name__, tag="label", key_extra=_locate_geometry_key),
-    Stage("track", "track", (SIGNALS, "state", "wrench", "locate"), "track", track.Track,
+    Stage("contacts", "contacts", ("state", "wrench", "locate"), "contacts",
+          contacts.Contacts,
+          lambda c, p: contacts.run_contacts(c.outputs["locate"], p),
+          contacts.__name__, tag="label"),
+    Stage("track", "track", (SIGNALS, "state", "wrench", "locate", "contacts"), "track",
+          track.Track,
           lambda c, p: track.run_track(c.signals.t, c.outputs["wrench"].force_world,
                                        c.outputs["locate"], p,
                                        _event_noise(c.robot, c.outputs["wrench"]),
-                                       c.robot, c.outputs["state"].q),
+                                       c.robot, c.outputs["state"].q,
+                                       contacts=c.outputs["contacts"]),
           track.__name__, tag="label"),
 )}
 """Every stage by name."""
 
 VARIANTS: dict[str, tuple[str, ...]] = {
-    "dynamic": ("state", "accel", "wrench", "locate", "track"),
-    "static": ("state", "accel-static", "wrench", "locate", "track"),
-    "momentum": ("state", "momentum", "locate", "track"),
-    "fused": ("state", "accel", "wrench-fused", "locate", "track"),
+    "dynamic": ("state", "accel", "wrench", "locate", "contacts", "track"),
+    "static": ("state", "accel-static", "wrench", "locate", "contacts", "track"),
+    "momentum": ("state", "momentum", "locate", "contacts", "track"),
+    "fused": ("state", "accel", "wrench-fused", "locate", "contacts", "track"),
 }
 """The estimator variants as graphs of stages: ``dynamic`` (the paper: accelerations from
 ``accel``), ``static`` (accelerations zero, the paper's comparison), ``momentum`` (the
