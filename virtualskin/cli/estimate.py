@@ -166,6 +166,7 @@ def evaluate_cmd(dataset: str, labels: tuple[str, ...]) -> None:
     for key, title in EPISODE_ROWS:
         values = "  ".join(f"{_format(m['episodes'][key]):>12s}" for m in metrics)
         click.echo(f"{title:{width}s}  {values}  {metrics[0]['episodes']['count']}")
+    _echo_contacts(metrics)
     for m in metrics:
         _echo_reliability(m)
     for m in metrics:
@@ -177,6 +178,39 @@ EPISODE_ROWS = (
     ("set", "episodes right (set)"),
     ("ambiguous_share", "episodes \"A or B\""),
 )
+
+
+CONTACT_ROWS = (
+    (("count_right",), "number of contacts right", ("plateau_samples",)),
+    (("phantom",), "phantom second contact", ("single_samples",)),
+    (("multi_episodes", "both_right"), "episodes of ≥ 2 contacts right",
+     ("multi_episodes", "count")),
+    (("links_right",), "links right (per contact, ≥ 2)", ("multi_contacts",)),
+    (("force_rel_err_median",), "median relative force error (per contact)",
+     ("matched_contacts",)),
+    (("point_err_median_m",), "median point error [m] (per contact)", ("point_matches",)),
+)
+"""Rows of the ``contacts:`` block: the metric's keys in ``contacts``, its title, the keys
+of its sample count."""
+
+
+def _echo_contacts(metrics: list[dict[str, Any]]) -> None:
+    """The ``contacts`` metrics (``pipeline.evaluate``) of every label, when the truth or an
+    estimate has two slots or more."""
+    blocks = [m.get("contacts") or {} for m in metrics]
+    if not any(b.get("truth_slots", 0) >= 2 or b.get("slots", 0) >= 2 for b in blocks):
+        return
+
+    def read(block: Any, keys: tuple[str, ...]) -> Any:
+        for key in keys:
+            block = block.get(key) if isinstance(block, dict) else None
+        return block
+
+    width = max(len(row[1]) for row in CONTACT_ROWS)
+    click.echo("\ncontacts:")
+    for keys, title, count in CONTACT_ROWS:
+        values = "  ".join(f"{_format(read(b, keys)):>12s}" for b in blocks)
+        click.echo(f"{title:{width}s}  {values}  {_format(read(blocks[0], count))}")
 
 
 def _echo_reliability(metrics: dict[str, Any]) -> None:
