@@ -25,7 +25,8 @@ from virtualskin.errors import SimulationError
 from virtualskin.models.robot import RobotModel
 
 TOPICS = {"/joint_states", "/ft/left_foot", "/ft/right_foot", "/imu", "/odom", "/truth/odom",
-          "/truth/external_wrench", "/truth/contact_point", "/truth/contact_link"}
+          "/truth/external_wrench", "/truth/contact_point", "/truth/contact_link",
+          "/truth/contacts"}
 
 
 @pytest.fixture(scope="module")
@@ -76,7 +77,7 @@ def test_log_opens_with_crc_validation_and_has_topics_at_rate(push_log: tuple) -
     assert "/truth/payload" not in log
     n = len(log["/joint_states"])
     assert n == result.samples == round(7.0 * 500)
-    for topic in TOPICS - {"/truth/contact_link"}:
+    for topic in TOPICS - {"/truth/contact_link", "/truth/contacts"}:
         stamps = np.array([stamp_ns(m) for _, m in log[topic]])
         assert len(stamps) == n
         assert np.all(np.diff(stamps) == 2_000_000), topic  # 500 Hz exactly

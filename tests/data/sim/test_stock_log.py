@@ -48,7 +48,8 @@ def _model_order(stock: RobotModel, logged: np.ndarray) -> np.ndarray:
 def test_stock_log_has_lowstate_and_truth_only(
         ideal_push: tuple[Path, dict[str, np.ndarray], LowStates]) -> None:
     _, probe, log = ideal_push
-    expected = {"/lowstate", *(TRUTH_TOPICS[k] for k in ("odom", "wrench", "point", "link"))}
+    expected = {"/lowstate", *(TRUTH_TOPICS[k] for k in ("odom", "wrench", "point", "link",
+                                                           "contacts"))}
     # no /joint_states, /imu, /odom, /ft/*; /truth/joints once
     assert set(log.topics) == expected | {TRUTH_TOPICS["joints"]}
     n = len(probe["samples"])

@@ -92,7 +92,77 @@ STRING = "std_msgs/msg/String"
 
 TRUTH_TOPICS = {"odom": "/truth/odom", "wrench": "/truth/external_wrench",
                 "point": "/truth/contact_point", "link": "/truth/contact_link",
-                "payload": "/truth/payload", "joints": "/truth/joints"}
+                "contacts": "/truth/contacts", "payload": "/truth/payload",
+                "joints": "/truth/joints"}
+
+
+@dataclass(frozen=True)
+class TruthContact:
+    """One true contact at one instant: the force ``force`` ``(3,)`` [N] world frame that
+    the simulator applies at ``point`` ``(3,)`` [m] world frame on ``link`` (MuJoCo body
+    ``body``), in truth slot ``slot``. Episodes active on one link at once are one contact."""
+
+    slot: int
+    link: str
+    body: int
+    force: FloatArray
+    point: FloatArray
+
+    def as_json_dict(self) -> dict[str, Any]:
+        """The contact's entry of ``/truth/contacts``."""
+        return {"slot": self.slot, "link": self.link, "force": list(_vec(self.force)),
+                "point": list(_vec(self.point))}
+
+
+def merged_contacts(episodes: tuple[ResolvedEpisode, ...], bodies: list[int], t: float,
+                    xpos: FloatArray, xmat: FloatArray
+                    ) -> dict[str, tuple[int, FloatArray, FloatArray]]:
+    """The contacts active at time ``t`` [s], one per link, in the order their links first
+    appear among ``episodes``: link -> (body, force ``(3,)`` [N] world, point ``(3,)`` [m]
+    world). The episodes active on one link are merged: their forces summed, the point the
+    mean of their points (``xpos``, ``xmat`` of the bodies place the link-frame points)
+    weighted by their forces' magnitudes."""
+    parts: dict[str, tuple[int, list[FloatArray], list[FloatArray]]] = {}
+    for episode, body in zip(episodes, bodies, strict=True):
+        scale = episode.scale(t)
+        if scale == 0.0:
+            continue
+        point = xpos[body] + xmat[body].reshape(3, 3) @ episode.point_link
+        entry = parts.setdefault(episode.link, (body, [], []))
+        entry[1].append(scale * episode.force_world)
+        entry[2].append(point)
+    out: dict[str, tuple[int, FloatArray, FloatArray]] = {}
+    for link, (body, forces, points) in parts.items():
+        if len(forces) == 1:
+            out[link] = (body, forces[0], points[0])
+            continue
+        weights = np.array([np.linalg.norm(f) for f in forces])
+        point = (np.average(np.stack(points), axis=0, weights=weights) if weights.sum() > 0
+                 else np.mean(np.stack(points), axis=0))
+        out[link] = (body, np.sum(np.stack(forces), axis=0), point)
+    return out
+
+
+class TruthSlots:
+    """Slots of the true contacts over a run: a contact takes the lowest free slot when it
+    starts (contacts starting at once in the order given) and keeps it while it lasts."""
+
+    def __init__(self) -> None:
+        self._slot: dict[str, int] = {}
+
+    def contacts(self, active: dict[str, tuple[int, FloatArray, FloatArray]]
+                 ) -> list[TruthContact]:
+        """The contacts ``active`` now (``merged_contacts``) with their slots, by slot."""
+        self._slot = {link: slot for link, slot in self._slot.items() if link in active}
+        used = set(self._slot.values())
+        for link in active:
+            if link not in self._slot:
+                slot = next(k for k in range(len(used) + 1) if k not in used)
+                self._slot[link] = slot
+                used.add(slot)
+        return sorted((TruthContact(self._slot[link], link, body, force, point)
+                       for link, (body, force, point) in active.items()),
+                      key=lambda c: c.slot)
 
 
 @dataclass(frozen=True)
@@ -315,6 +385,7 @@ def simulate(robot: RobotModel, scenario: Scenario, output: str | Path,
     rng = np.random.default_rng(options.seed)
     episodes = tuple(resolve_episode(robot, e, q0, rng) for e in scenario.episodes)
     bodies = [world.link_body[e.link] for e in episodes]
+    slots = TruthSlots()
     controller.reset(q0)
     sensors = SensorModel(spec, len(robot.joint_names), len(robot.config.ft_sensors),
                           rate, int(rng.integers(2**31)))
@@ -389,21 +460,13 @@ def simulate(robot: RobotModel, scenario: Scenario, output: str | Path,
                 tau, _ = controller.torques(q, v, targets, vdot=vdot, foot_wrenches=ft_true,
                                             dt=dt * options.control_decimation)
                 data.ctrl[actuator] = tau
-            # External force (at most one episode active at a time is typical; sum them).
-            force_world = np.zeros(3)
-            point_world = np.zeros(3)
-            link_name = ""
+            # External forces: one contact per link (its episodes merged), each applied
+            # where the truth says it acts.
+            contacts = slots.contacts(merged_contacts(episodes, bodies, t, data.xpos,
+                                                      data.xmat))
             data.xfrc_applied[:] = 0.0
-            for episode, body in zip(episodes, bodies, strict=True):
-                scale = episode.scale(t)
-                if scale == 0.0:
-                    continue
-                p_world = data.xpos[body] + data.xmat[body].reshape(3, 3) @ episode.point_link
-                f = scale * episode.force_world
-                apply_point_force(model, data, body, p_world, f)
-                force_world = force_world + f
-                point_world = p_world
-                link_name = episode.link
+            for contact in contacts:
+                apply_point_force(model, data, contact.body, contact.point, contact.force)
             mujoco.mj_step2(model, data)
             vdot = states.vdot(qpos, qvel, data.qacc)
             sd = data.sensordata
@@ -438,14 +501,14 @@ def simulate(robot: RobotModel, scenario: Scenario, output: str | Path,
                                  sd[acc_adr: acc_adr + 3].copy(),
                                  sd[gyro_adr: gyro_adr + 3].copy(),
                                  states.rotation(sd[quat_adr: quat_adr + 4]), states.quat_wxyz)
-                _emit_truth(writer, stamp_ns, q, v, force_world, point_world, link_name,
-                            base_frame, payload_json if sample == 0 else None,
+                _emit_truth(writer, stamp_ns, q, v, contacts, base_frame,
+                            payload_json if sample == 0 else None,
                             joints_json if sample == 0 else None)
             elif step % steps_per_sample == 0:
                 _emit(writer, stamp_ns, sensors, names, q, v, effort, ft_true * ft_sign[:, None],
                       sd[acc_adr: acc_adr + 3].copy(), sd[gyro_adr: gyro_adr + 3].copy(),
                       states.rotation(sd[quat_adr: quat_adr + 4]),
-                      force_world, point_world, link_name, ft_cfg, topics, base_frame,
+                      contacts, ft_cfg, topics, base_frame,
                       imu_frame, payload_json if sample == 0 else None, states,
                       joints_json if sample == 0 else None)
             pending += 1
@@ -469,8 +532,8 @@ def simulate(robot: RobotModel, scenario: Scenario, output: str | Path,
 
 def _emit(writer: Any, stamp_ns: int, sensors: SensorModel, names: list[str], q: FloatArray,
           v: FloatArray, tau: FloatArray, ft: FloatArray, accel: FloatArray, gyro: FloatArray,
-          R_world_imu: FloatArray, force_world: FloatArray, point_world: FloatArray,
-          link_name: str, ft_cfg: Any, topics: Any, base_frame: str, imu_frame: str,
+          R_world_imu: FloatArray, contacts: list[TruthContact], ft_cfg: Any, topics: Any,
+          base_frame: str, imu_frame: str,
           payload_json: str | None, states: FastStates, joints_json: str | None) -> None:
     """Write one log sample: the robot's sensors and the truth topics."""
     stamp = _stamp(stamp_ns)
@@ -493,28 +556,37 @@ def _emit(writer: Any, stamp_ns: int, sensors: SensorModel, names: list[str], q:
     writer.write(topics.odom, ODOMETRY, stamp_ns, _odometry(
         {"stamp": stamp, "frame_id": "odom"}, p_o, _xyzw(R_o, states), lin_o, ang_o,
         base_frame))
-    _emit_truth(writer, stamp_ns, q, v, force_world, point_world, link_name, base_frame,
-                payload_json, joints_json)
+    _emit_truth(writer, stamp_ns, q, v, contacts, base_frame, payload_json, joints_json)
 
 
 def _emit_truth(writer: Any, stamp_ns: int, q: FloatArray, v: FloatArray,
-                force_world: FloatArray, point_world: FloatArray, link_name: str,
-                base_frame: str, payload_json: str | None, joints_json: str | None = None
-                ) -> None:
-    """Write the truth topics of one sample (``TRUTH_TOPICS``)."""
+                contacts: list[TruthContact], base_frame: str, payload_json: str | None,
+                joints_json: str | None = None) -> None:
+    """Write the truth topics of one sample (``TRUTH_TOPICS``; docs/simulate.md).
+
+    ``contacts`` (by slot) go to ``/truth/contacts``. The single-contact topics: the total
+    force, the strongest contact's point and link (largest |F|, the lowest slot on a tie;
+    point 0 and link "" without a contact), and the torque about the world origin
+    Σ p_k × F_k."""
     stamp = _stamp(stamp_ns)
     writer.write(TRUTH_TOPICS["odom"], ODOMETRY, stamp_ns, _odometry(
         {"stamp": stamp, "frame_id": "world"}, q[0:3], (q[3], q[4], q[5], q[6]), v[0:3],
         v[3:6], base_frame))
-    p, f = point_world, force_world
-    torque_origin = (p[1] * f[2] - p[2] * f[1], p[2] * f[0] - p[0] * f[2],
-                     p[0] * f[1] - p[1] * f[0])
+    force_world, torque_origin, point_world, link_name = (
+        np.zeros(3), np.zeros(3), np.zeros(3), "")
+    if contacts:
+        force_world = np.sum([c.force for c in contacts], axis=0)
+        torque_origin = np.sum([np.cross(c.point, c.force) for c in contacts], axis=0)
+        strongest = max(contacts, key=lambda c: (float(np.linalg.norm(c.force)), -c.slot))
+        point_world, link_name = strongest.point, strongest.link
     writer.write(TRUTH_TOPICS["wrench"], WRENCH, stamp_ns, {
         "header": {"stamp": stamp, "frame_id": "world"},
-        "wrench": {"force": _vec(force_world), "torque": torque_origin}})
+        "wrench": {"force": _vec(force_world), "torque": _vec(torque_origin)}})
     writer.write(TRUTH_TOPICS["point"], POINT, stamp_ns, {
         "header": {"stamp": stamp, "frame_id": "world"}, "point": _vec(point_world)})
     writer.write(TRUTH_TOPICS["link"], STRING, stamp_ns, {"data": link_name})
+    writer.write(TRUTH_TOPICS["contacts"], STRING, stamp_ns, {"data": json.dumps(
+        {"contacts": [c.as_json_dict() for c in contacts]})})
     if payload_json is not None:
         writer.write(TRUTH_TOPICS["payload"], STRING, stamp_ns, {"data": payload_json})
     if joints_json is not None:
