@@ -36,6 +36,36 @@ Episodes and events (``evaluate_frames(..., events=)``, the events table of the 
 - Events tables written before the confidence columns (no ``link_probability``) evaluate as
   probability NaN, not ambiguous, set = {``link``}; events with a NaN probability stay out
   of the bins (``unrated_events`` counts them).
+
+Several contacts (``contacts``), from the true slots ``truth.<k>.*`` (without them, the
+single truth columns as one slot) and the estimated slots ``c<k>.*`` with their number
+``contacts`` (without them, ``link``, ``px py pz`` and the total ``fx fy fz`` as one slot,
+the ``contact`` flag as the number); ``truth_slots`` and ``slots`` say how many were read:
+
+- A true contact is *active* where its slot has a link and |F| > 0; its *episode* is a
+  maximal run of its slot on one link, and it is on its plateau at ≥ ``plateau_fraction``
+  of its episode's peak |F|. A *plateau sample* has ≥ 1 active contact, every one on its
+  plateau; it is *single* with one, *multi* with two or more (``plateau_samples``,
+  ``single_samples``, ``multi_samples``).
+- ``count_right``: share of plateau samples whose estimated ``contacts`` equals the number
+  of active true contacts. ``phantom``: share of single plateau samples with ≥ 2 estimated.
+- Matching, per sample: the estimated contacts (slots with a link) to the active true ones
+  by a Hungarian assignment (``match_contacts``) of cost ``LINK_MISMATCH_COST_M`` when the
+  links differ plus the point distance [m], so links pair first and the point distance
+  decides among wrong links; min(true, estimated) pairs.
+- Over multi plateau samples: ``links_right``, the share of the true contacts
+  (``multi_contacts`` of them) matched to an estimate on their link;
+  ``force_rel_err_median``, the median of |F̂_k − F_k| / |F_k| over the matched pairs
+  (``matched_contacts``); ``point_err_median_m`` [m], the median point distance over the
+  pairs with both points (``point_matches``). A missed contact has no pair: it shows in
+  ``count_right`` and ``links_right``, not in the errors.
+- ``multi_episodes``: an episode of several contacts is a maximal run of samples with the
+  same set of ≥ 2 active true links (those without a multi plateau sample are left out).
+  It is ``right`` when more than half of its multi plateau samples have exactly the true
+  set as their estimated links; ``links`` is the estimated set seen most often there (a tie:
+  the first seen). ``count``, ``both_right`` (the share right, None without episodes) and
+  ``per_episode`` (``truth_links``, ``start``, ``end`` [s], ``links``, ``right``,
+  ``plateau_samples``).
 """
 
 from __future__ import annotations
