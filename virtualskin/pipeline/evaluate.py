@@ -400,24 +400,24 @@ def contact_metrics(t: np.ndarray, truth: ContactSlots, estimate: ContactSlots,
     truth_sets = _link_sets(truth.link, active)
     estimate_sets = _link_sets(estimate.link, present)
 
-    relative: list[float] = []
-    distance: list[float] = []
-    link_right: list[bool] = []
+    matched = np.full(active.shape, -1)  # (N, K_true) the estimated slot paired, −1: none
     for i in np.flatnonzero(multi):
-        true_slots = np.flatnonzero(active[i])
-        slots = np.flatnonzero(present[i])
-        pairs = match_contacts(truth.link[i, true_slots], truth.point[i, true_slots],
-                               estimate.link[i, slots], estimate.point[i, slots])
-        matched = dict(pairs)
-        link_right.extend(j in matched and truth.link[i, true_slots[j]]
-                          == estimate.link[i, slots[matched[j]]] for j in range(len(true_slots)))
-        for j, m in pairs:
-            f_true, f_est = truth.force[i, true_slots[j]], estimate.force[i, slots[m]]
-            if np.all(np.isfinite(f_est)):
-                relative.append(float(np.linalg.norm(f_est - f_true) / np.linalg.norm(f_true)))
-            p_true, p_est = truth.point[i, true_slots[j]], estimate.point[i, slots[m]]
-            if np.all(np.isfinite(p_true)) and np.all(np.isfinite(p_est)):
-                distance.append(float(np.linalg.norm(p_est - p_true)))
+        true_slots, slots = np.flatnonzero(active[i]), np.flatnonzero(present[i])
+        for j, m in match_contacts(truth.link[i, true_slots], truth.point[i, true_slots],
+                                   estimate.link[i, slots], estimate.point[i, slots]):
+            matched[i, true_slots[j]] = slots[m]
+    rows, true_slot = np.nonzero(multi[:, None] & active)
+    slot = matched[rows, true_slot]
+    paired = slot >= 0
+    link_right = paired & (estimate.link[rows, np.maximum(slot, 0)] == truth.link[rows, true_slot])
+    rows, true_slot, slot = rows[paired], true_slot[paired], slot[paired]
+    force_true, force = truth.force[rows, true_slot], estimate.force[rows, slot]
+    with_force = np.all(np.isfinite(force), axis=1)
+    relative = (np.linalg.norm(force - force_true, axis=1)[with_force]
+                / np.linalg.norm(force_true[with_force], axis=1))
+    point_true, point = truth.point[rows, true_slot], estimate.point[rows, slot]
+    with_point = np.all(np.isfinite(point), axis=1) & np.all(np.isfinite(point_true), axis=1)
+    distance = np.linalg.norm(point[with_point] - point_true[with_point], axis=1)
 
     episodes = []
     for a, b in _runs(np.where(true_count >= 2, truth_sets, "")):
@@ -446,12 +446,12 @@ def contact_metrics(t: np.ndarray, truth: ContactSlots, estimate: ContactSlots,
         "multi_episodes": {"count": len(episodes),
                            "both_right": share(np.array([e["right"] for e in episodes])),
                            "per_episode": episodes},
-        "links_right": share(np.array(link_right)),
+        "links_right": share(link_right),
         "multi_contacts": len(link_right),
         "matched_contacts": len(relative),
-        "force_rel_err_median": _median(np.array(relative)),
+        "force_rel_err_median": _median(relative),
         "point_matches": len(distance),
-        "point_err_median_m": _median(np.array(distance)),
+        "point_err_median_m": _median(distance),
     }
 
 
