@@ -11,15 +11,31 @@ Times are µs per sample, wall-clock (``time.perf_counter``) and CPU
 (``time.process_time``, all threads: the RNEA of ``wrench`` runs on the estimator model's
 threads), after one warm-up run of everything on a few samples, best of ``repeats``
 interleaved runs.
+
+The ``contacts`` stage runs in the pipeline at its default (``max_contacts`` 2), as in
+``estimate``; the same samples are also run through ``contacts`` and ``track`` with
+``max_contacts = 1`` forced (the stages before ``contacts`` do not depend on it), so
+``pipeline_k2_over_k1`` tells whether the default path pays for the multi-contact search
+on a single push (it should not: the search runs only on samples whose single fit fails
+its residual test, ``contacts_tested_share``). The multi-contact search itself is timed on
+a second synthetic log, two overlapping pushes (both forearms, superposed: a still robot's
+torques and foot wrenches are linear in the external forces), with K = 2 and K = 3, per
+tested sample, against ``locate``'s single-contact time per sample on the same log (its
+kinematics and closed form).
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from typing import Any
+from dataclasses import replace
+from functools import partial
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from virtualskin.models.robot import RobotModel
 
 
 def _timed(function: Callable[[], Any]) -> tuple[Any, tuple[float, float]]:
@@ -29,29 +45,50 @@ def _timed(function: Callable[[], Any]) -> tuple[Any, tuple[float, float]]:
     return value, (time.perf_counter() - start, time.process_time() - start_cpu)
 
 
+MULTI_KS = (2, 3)
+"""The numbers of contacts K whose search is timed on the two-push log."""
+
+
 def run_bench(robot_name: str = "g1", samples: int = 2000, cvxpy_samples: int = 200,
-              repeats: int = 10, log: Callable[[str], None] | None = None) -> dict[str, Any]:
+              repeats: int = 10, log: Callable[[str], None] | None = None,
+              multi_samples: int = 500) -> dict[str, Any]:
     """Measure the pipeline (µs/sample per stage and in total), the floor and the solvers.
 
     Each of the pipeline, the floor and the numpy solve is run ``repeats`` times,
     interleaved, and the best run is kept (the usual defence against a loaded machine);
     ``pipeline_us_per_sample`` is the best total run, not the sum of per-stage bests. The
     ``*_cpu_*`` entries are the same in CPU time (robust to other processes' load).
+    ``multi_samples``: the samples of the two-push log (``multi``: the search's time per
+    tested sample for each K of ``MULTI_KS``, and its ratio to ``locate``'s per sample).
     """
     from virtualskin.pipeline import dynamics
 
     with dynamics.blas_threads():  # as ``estimate`` runs
-        return _run_bench(robot_name, samples, cvxpy_samples, repeats, log)
+        return _run_bench(robot_name, samples, cvxpy_samples, repeats, log, multi_samples)
+
+
+def _superposed(frames: list[Any], base: Any) -> Any:
+    """The signals of every push of ``frames`` at once on a still robot: each frame's
+    joint torques and foot wrenches less ``base``'s (no push), summed, plus ``base``'s;
+    the truth force summed (the truth point and link stay the first frame's)."""
+    out = frames[0].copy()
+    columns = [c for c in out.columns
+               if c.startswith(("tau.", "ft.")) or c in ("truth.fx", "truth.fy", "truth.fz")]
+    out[columns] = base[columns].to_numpy() + sum(f[columns].to_numpy() - base[columns].to_numpy()
+                                                  for f in frames)
+    return out
 
 
 def _run_bench(robot_name: str, samples: int, cvxpy_samples: int, repeats: int,
-               log: Callable[[str], None] | None) -> dict[str, Any]:
+               log: Callable[[str], None] | None, multi_samples: int) -> dict[str, Any]:
     from virtualskin.models.robot import RobotModel
     from virtualskin.pipeline import dynamics
+    from virtualskin.pipeline.estimate import EstimateParams
     from virtualskin.pipeline.experiments import bench_dynamics
     from virtualskin.pipeline.experiments import synthetic_dataset as syn
     from virtualskin.pipeline.stages import accel, state, track, wrench
     from virtualskin.pipeline.stages import locate as loc
+    from virtualskin.pipeline.stages.registry import STAGES, StageContext
 
     say = log or (lambda line: None)
     robot = RobotModel.load(robot_name)
@@ -69,6 +106,13 @@ def _run_bench(robot_name: str, samples: int, cvxpy_samples: int, repeats: int,
     tare = 0.04 * duration
 
     est = dynamics.estimator_model(robot)  # once per estimator run, as in ``estimate``
+    estimate_params = EstimateParams()  # the defaults: what ``contacts`` reads of locate's
+    default_k = estimate_params.contacts.max_contacts
+
+    def contacts_stage(context: Any, k: int) -> Any:
+        """The registry's ``contacts`` run function, as ``estimate`` calls it."""
+        params = replace(estimate_params.contacts, max_contacts=k)
+        return STAGES["contacts"].run(context, params)
 
     def pipeline(df: Any) -> dict[str, tuple[float, float]]:
         out: dict[str, tuple[float, float]] = {}
@@ -85,12 +129,53 @@ def _run_bench(robot_name: str, samples: int, cvxpy_samples: int, repeats: int,
         geometries = [robot.geometry[name] for name in links]
         located, out["locate_closed_form"] = _timed(lambda: loc.locate_samples(
             kin, wr.delta_E, wr.force_world, geometries, loc.LocateParams(), links))
+        context = StageContext(robot, signals, {"state": st, "wrench": wr, "locate": located},
+                               terms, lambda line: None, estimate_params)
+        found, out["contacts"] = _timed(lambda: contacts_stage(context, default_k))
+        tested.append(float(np.mean(found.tested)))
         _, out["track"] = _timed(lambda: track.run_track(signals.t, wr.force_world, located,
-                                                         track.TrackParams()))
+                                                         track.TrackParams(), contacts=found))
+        single, out["contacts_k1"] = _timed(lambda: contacts_stage(context, 1))
+        _, out["track_k1"] = _timed(lambda: track.run_track(signals.t, wr.force_world, located,
+                                                            track.TrackParams(),
+                                                            contacts=single))
         return out
+
+    def upstream(df: Any) -> tuple[StageContext, float]:
+        """The stages before ``contacts`` on ``df`` (untimed) and locate's time [s]."""
+        signals = dynamics.signals_from_frame(robot, df)
+        st = state.run_state(robot, signals, state.StateParams())
+        terms = dynamics.StateTerms(est, st.q, st.v)
+        ac = accel.run_accel(robot, signals, st, accel.AccelParams(), terms)
+        wr = wrench.run_wrench(robot, signals, st, ac, wrench.WrenchParams(tare_s=tare), terms)
+        links = loc.searched_links(robot, loc.LocateParams())
+        geometries = [robot.geometry[name] for name in links]
+        start = time.perf_counter()
+        kin = loc.kinematics(robot, st.q, links, terms)
+        located = loc.locate_samples(kin, wr.delta_E, wr.force_world, geometries,
+                                     loc.LocateParams(), links)
+        seconds = time.perf_counter() - start
+        return StageContext(robot, signals, {"state": st, "wrench": wr, "locate": located},
+                            terms, lambda line: None, estimate_params), seconds
+
+    # the multi-contact log: both forearms pushed at once over most of it
+    multi_duration = multi_samples / rate
+    pushes = [syn.inward_push(robot, name, q0, 20.0, start=0.05 * multi_duration,
+                              end=0.95 * multi_duration, seed=3 + j, ramp=0.05)
+              for j, name in enumerate(_two_links(robot))]
+    say(f"bench: {multi_samples} synthetic samples of two pushes at once "
+        f"({' + '.join(p.link for p in pushes)})")
+    two = _superposed([syn.static_push_dataset(robot, [p], q0, duration=multi_duration,
+                                               rate_hz=rate) for p in pushes],
+                      syn.static_push_dataset(robot, [], q0, duration=multi_duration,
+                                              rate_hz=rate))
+    tested: list[float] = []
 
     say("bench: warm-up")
     pipeline(frame.iloc[:400].reset_index(drop=True))
+    multi_context, _ = upstream(two)
+    multi_found = {k: contacts_stage(multi_context, k) for k in MULTI_KS}  # also a warm-up
+    multi_tested = {k: int(np.sum(found.tested)) for k, found in multi_found.items()}
     q = np.tile(q0, (samples, 1))  # the configuration of every pipeline sample
     v = np.zeros((samples, robot.nv))
     bench_dynamics.floor_times(robot, q, v, 100)
@@ -98,16 +183,42 @@ def _run_bench(robot_name: str, samples: int, cvxpy_samples: int, repeats: int,
     runs: list[dict[str, tuple[float, float]]] = []
     floors: list[tuple[float, float]] = []
     numpy_solves: list[float] = []
+    locate_runs: list[float] = []
+    search_runs: dict[int, list[float]] = {k: [] for k in MULTI_KS}
+    tested.clear()
     for k in range(repeats):  # interleaved, so that load changes hit every measurement alike
-        say(f"bench: run {k + 1}/{repeats}: pipeline stages, floor, numpy solve")
+        say(f"bench: run {k + 1}/{repeats}: pipeline stages, floor, numpy solve, "
+            "multi-contact search")
         runs.append(pipeline(frame))
         floors.append(bench_dynamics.floor_times(robot, q, v, samples))
         numpy_solves.append(bench_dynamics.accel_numpy_us_per_sample(robot, q, v, samples))
+        multi_context, locate_s = upstream(two)
+        locate_runs.append(locate_s)
+        for contacts_k in MULTI_KS:
+            _, (wall, _) = _timed(partial(contacts_stage, multi_context, contacts_k))
+            search_runs[contacts_k].append(wall)
     per_sample = 1e6 / samples
+    single_path = ("contacts_k1", "track_k1")
+    default_path = ("contacts", "track")
     stages = {name: min(run[name][0] for run in runs) * per_sample for name in runs[0]}
     stages_cpu = {name: min(run[name][1] for run in runs) * per_sample for name in runs[0]}
-    total = min(sum(wall for wall, _ in run.values()) for run in runs) * per_sample
-    total_cpu = min(sum(cpu for _, cpu in run.values()) for run in runs) * per_sample
+
+    def best_total(skip: tuple[str, ...], index: int) -> float:
+        return min(sum(value[index] for name, value in run.items() if name not in skip)
+                   for run in runs) * per_sample
+
+    total, total_cpu = best_total(single_path, 0), best_total(single_path, 1)
+    total_k1, total_k1_cpu = best_total(default_path, 0), best_total(default_path, 1)
+    locate_us = min(locate_runs) * 1e6 / multi_samples
+    multi: dict[str, Any] = {"samples": multi_samples, "links": [p.link for p in pushes],
+                             "locate_us_per_sample": locate_us}
+    for contacts_k in MULTI_KS:
+        n_tested = multi_tested[contacts_k]
+        search = (min(search_runs[contacts_k]) * 1e6 / n_tested) if n_tested else None
+        multi[f"k{contacts_k}"] = {
+            "tested": n_tested, "tested_share": n_tested / multi_samples,
+            "us_per_tested_sample": search,
+            "over_locate": search / locate_us if search is not None else None}
     floor = min(wall for wall, _ in floors)
     floor_cpu = min(cpu for _, cpu in floors)
     numpy_solve = min(numpy_solves)
@@ -123,6 +234,13 @@ def _run_bench(robot_name: str, samples: int, cvxpy_samples: int, repeats: int,
         "stages_us_per_sample": stages,
         "stages_cpu_us_per_sample": stages_cpu,
         "pipeline_us_per_sample": total,
+        "pipeline_k1_us_per_sample": total_k1,
+        "pipeline_k1_cpu_us_per_sample": total_k1_cpu,
+        "pipeline_k2_over_k1": total / total_k1,
+        "pipeline_k2_over_k1_cpu": total_cpu / total_k1_cpu,
+        "contacts_default_k": default_k,
+        "contacts_tested_share": max(tested) if tested else 0.0,
+        "multi": multi,
         "floor_us_per_sample": floor,
         "pipeline_over_floor": total / floor,
         "pipeline_cpu_us_per_sample": total_cpu,
@@ -132,3 +250,12 @@ def _run_bench(robot_name: str, samples: int, cvxpy_samples: int, repeats: int,
         "accel_cvxpy_us_per_sample": cvxpy_solve,
         "cvxpy_over_numpy": cvxpy_solve / numpy_solve,
     }
+
+
+def _two_links(robot: RobotModel) -> tuple[str, str]:
+    """The two links pushed at once: both forearms where the robot has them, else the last
+    two searched links."""
+    wanted = ("left_elbow_link", "right_elbow_link")
+    if all(name in robot.search_links for name in wanted):
+        return wanted
+    return robot.search_links[-2], robot.search_links[-1]
