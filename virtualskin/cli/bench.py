@@ -15,6 +15,9 @@ import click
               help="Samples re-solved by cvxpy + Clarabel (it is slow).")
 @click.option("--repeats", type=click.IntRange(min=1), default=10, show_default=True,
               help="Runs of each measurement; the best is kept.")
+@click.option("--multi-samples", type=click.IntRange(min=100), default=500, show_default=True,
+              help="Synthetic samples of two pushes at once, on which the multi-contact "
+                   "search is timed per tested sample (K = 2 and 3).")
 @click.option("--simulate", "simulate_s", type=click.FloatRange(min=0), default=0.0,
               help="Also time simulating this many seconds of a push at 1 kHz (real-time ratio).")
 @click.option("--convert", "convert_s", type=click.FloatRange(min=0), default=0.0,
@@ -22,13 +25,13 @@ import click
                    "plain rosbags AnyReader loop (messages/s, peak memory), and a 3 s log "
                    "onto --rate 1 kHz and 10 kHz clocks (peak memory of the resampling).")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
-def bench_cmd(robot: str, samples: int, cvxpy_samples: int, repeats: int, simulate_s: float,
-              convert_s: float, as_json: bool) -> None:
+def bench_cmd(robot: str, samples: int, cvxpy_samples: int, repeats: int, multi_samples: int,
+              simulate_s: float, convert_s: float, as_json: bool) -> None:
     """Time the default pipeline per sample against the floor and the cvxpy baseline."""
-    from virtualskin.pipeline.experiments.bench_pipeline import run_bench
+    from virtualskin.pipeline.experiments.bench_pipeline import MULTI_KS, run_bench
 
     result = run_bench(robot, samples, cvxpy_samples, repeats,
-                       log=lambda line: click.echo(line, err=True))
+                       log=lambda line: click.echo(line, err=True), multi_samples=multi_samples)
     extra: list[str] = []
     if simulate_s > 0:
         result["simulate"] = _simulate_bench(robot, simulate_s)
@@ -57,6 +60,21 @@ def bench_cmd(robot: str, samples: int, cvxpy_samples: int, repeats: int, simula
                f"{result['floor_cpu_us_per_sample']:9.1f}   "
                f"pipeline / floor = {result['pipeline_over_floor']:.2f} "
                f"(CPU {result['pipeline_over_floor_cpu']:.2f})")
+    click.echo(f"  {'pipeline, K = 1':20s} {result['pipeline_k1_us_per_sample']:9.1f} "
+               f"{result['pipeline_k1_cpu_us_per_sample']:9.1f}   "
+               f"default (K = {result['contacts_default_k']}) / K = 1 = "
+               f"{result['pipeline_k2_over_k1']:.3f} (CPU {result['pipeline_k2_over_k1_cpu']:.3f}); "
+               f"search ran on {100 * result['contacts_tested_share']:.1f} % of the samples")
+    multi = result["multi"]
+    click.echo(f"  multi-contact search on {multi['samples']} samples of two pushes at once "
+               f"({' + '.join(multi['links'])}); locate {multi['locate_us_per_sample']:.1f} "
+               "µs/sample:")
+    for k in MULTI_KS:
+        entry = multi[f"k{k}"]
+        cost = entry["us_per_tested_sample"]
+        click.echo(f"    K = {k}: " + ("no sample tested" if cost is None else
+                   f"{cost:9.1f} µs per tested sample ({entry['tested']} tested), "
+                   f"{entry['over_locate']:.1f}× locate's per sample"))
     click.echo(f"  {'accel numpy solve':20s} {result['accel_numpy_us_per_sample']:9.1f}")
     click.echo(f"  {'accel cvxpy solve':20s} {result['accel_cvxpy_us_per_sample']:9.1f}   "
                f"cvxpy / numpy = {result['cvxpy_over_numpy']:.0f}×")
