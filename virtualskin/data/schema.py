@@ -242,9 +242,11 @@ EVENTS_COLUMNS: tuple[str, ...] = (
     "start", "end", "duration", "link", "fx", "fy", "fz", "force_mean_n",
     "px", "py", "pz", "lx", "ly", "lz", "cost_mean", "samples",
     "stance", "force_std_n", "unobservable", "candidates",
-    "link_probability", "runner_up", "runner_up_probability", "ambiguous", "link_set")
+    "link_probability", "runner_up", "runner_up_probability", "ambiguous", "link_set",
+    "slot", "partners")
 """Columns of ``events-<label>.parquet``, in order, one row per contact event (a maximal
-run of samples in contact on one tracked link):
+run of samples in which one link is among the tracked contacts; events overlap in time when
+several contacts do, and are ordered by ``start``, then ``slot``):
 
 ``start``, ``end`` [s] first and last sample times; ``duration`` [s]; ``link`` (string);
 ``fx fy fz`` [N] mean force, world frame; ``force_mean_n`` [N] mean |F|; ``px py pz`` [m]
@@ -265,29 +267,48 @@ probable link (``""`` if none); ``runner_up_probability`` its posterior (NaN if 
 "A or B" rather than one link; ``link_set`` (string) the smallest set of links, most
 probable first and ``;``-joined, whose posteriors sum to at least ``confidence`` (just
 ``link`` when not ambiguous, ``""`` when no link). ``link`` stays the most probable link.
-Tables written before these five columns existed lack them; readers take them as NaN,
-``""``, NaN, False and the link (``with_event_defaults``).
+``slot`` (int64) the contact slot ``k`` of the estimates table's ``c<k>.*`` columns that the
+event holds for its whole life; ``partners`` (string) the links of the other events
+overlapping it in time, ``;``-joined in order of their start (``""`` if none). For an event
+with partners, ``fx fy fz``, ``force_mean_n`` and the points are that contact's own, and
+the posterior columns also weigh the multi-contact hypotheses (docs/several-contacts.md,
+"Tracking"): a pair the Jacobians cannot separate, or a near-tied rival set, makes its
+events ``ambiguous`` with ``link_set`` naming the alternatives.
+Tables written before the posterior columns existed lack them; readers take them as NaN,
+``""``, NaN, False and the link; tables written before ``slot`` and ``partners`` take 0 and
+``""`` (``with_event_defaults``).
 """
 
 EVENTS_POSTERIOR_COLUMNS: tuple[str, ...] = (
     "link_probability", "runner_up", "runner_up_probability", "ambiguous", "link_set")
 """The events' posterior columns (the last five of ``EVENTS_COLUMNS``)."""
 
+EVENTS_CONTACT_COLUMNS: tuple[str, ...] = ("slot", "partners")
+"""The events' columns of several contacts (the last two of ``EVENTS_COLUMNS``)."""
+
 EVENTS_DEFAULTS: dict[str, Any] = {
     "link_probability": float("nan"), "runner_up": "", "runner_up_probability": float("nan"),
-    "ambiguous": False}
-"""The value a reader takes for a posterior column that an older events table lacks
-(``link_set``: the event's link)."""
+    "ambiguous": False, "slot": 0, "partners": ""}
+"""The value a reader takes for a posterior or contact column that an older events table
+lacks (``link_set``: the event's link)."""
 
 
 def with_event_defaults(events: pd.DataFrame) -> pd.DataFrame:
-    """``events`` with each posterior column that an older table lacks added at its default
-    (``EVENTS_DEFAULTS``, ``link_set`` the link); a table that has them is returned as is."""
-    missing = [c for c in EVENTS_POSTERIOR_COLUMNS if c not in events.columns]
+    """``events`` with each posterior or contact column that an older table lacks added at
+    its default (``EVENTS_DEFAULTS``, ``link_set`` the link; ``slot`` int64, ``partners`` a
+    string), the columns in ``EVENTS_COLUMNS`` order (others after them); a table that has
+    them all is returned as is."""
+    missing = [c for c in (*EVENTS_POSTERIOR_COLUMNS, *EVENTS_CONTACT_COLUMNS)
+               if c not in events.columns]
     if not missing:
         return events
     out = events.copy()
     for name in missing:
         out[name] = (out["link"].fillna("").astype(str) if name == "link_set"
                      else EVENTS_DEFAULTS[name])
-    return out
+    if "slot" in missing:
+        out["slot"] = out["slot"].astype("int64")
+    if "partners" in missing:
+        out["partners"] = out["partners"].astype(str)
+    known = [c for c in EVENTS_COLUMNS if c in out.columns]
+    return out[known + [c for c in out.columns if c not in set(known)]]

@@ -40,7 +40,7 @@ per-sample winners. Instead:
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field, replace
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -78,6 +78,11 @@ class TrackParams:
     (biases: posture, F/T, model), relative to its per-sample variance, beyond the friction
     band the noise model carries; it caps the effective samples of an event's evidence
     (``effective_evidence``). Fitted on simulated g1 campaigns (docs/estimator-locate.md).
+    ``count_switch_penalty``: [nats] log-likelihood a change of the number of contacts must
+    earn (``tracked_count``). ``min_count_s``: [s] a run of one number of contacts shorter
+    than this joins a neighbour. ``separable_share``: an event of several contacts whose
+    chosen hypothesis the Jacobians separate on less than this share of its samples is
+    ``ambiguous`` (docs/several-contacts.md, "Tracking").
     """
 
     on_threshold_n: float = 8.0
@@ -89,12 +94,16 @@ class TrackParams:
     noise_floor_nm: float = 0.01
     confidence: float = 0.8
     bias_ratio: float = BIAS_RATIO
+    count_switch_penalty: float = 60.0
+    min_count_s: float = 0.15
+    separable_share: float = 0.5
 
     def __post_init__(self) -> None:
         if not self.on_threshold_n >= self.off_threshold_n >= 0.0:
             raise PipelineError("track needs on_threshold_n ≥ off_threshold_n ≥ 0, got "
                                 f"{self.on_threshold_n} and {self.off_threshold_n}")
-        for name in ("min_on_s", "min_off_s", "switch_penalty"):
+        for name in ("min_on_s", "min_off_s", "switch_penalty", "count_switch_penalty",
+                     "min_count_s"):
             if not getattr(self, name) >= 0.0:
                 raise PipelineError(f"track {name} must be ≥ 0, got {getattr(self, name)}")
         for name in ("max_evidence", "noise_floor_nm"):
@@ -104,6 +113,9 @@ class TrackParams:
             raise PipelineError(f"track confidence must be in (0, 1], got {self.confidence}")
         if not (np.isfinite(self.bias_ratio) and self.bias_ratio >= 0.0):
             raise PipelineError(f"track bias_ratio must be ≥ 0, got {self.bias_ratio}")
+        if not 0.0 <= self.separable_share <= 1.0:
+            raise PipelineError("track separable_share must be in [0, 1], got "
+                                f"{self.separable_share}")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -158,18 +170,54 @@ class EventNoise:
         return float(np.sqrt(variance))
 
 
+def _no_slots_int() -> IntArray:
+    return np.zeros(0, dtype=np.int64)
+
+
+def _no_slots_float() -> FloatArray:
+    return np.zeros(0)
+
+
 @dataclass(frozen=True)
 class Track:
-    """Output of ``track`` for N samples.
+    """Output of ``track`` for N samples, S contact slots.
 
-    ``contact (N,)`` bool; ``link (N,)`` int64 index into the locate result's ``links``
-    (−1 outside contacts, and in a contact none of whose samples could be located);
-    ``events``: one row per event (``data.schema.EVENTS_COLUMNS``).
+    ``contact (N,)`` bool; ``link (N,)`` int64 index into the locate result's ``links`` of
+    the lowest occupied slot's contact (−1 outside contacts, and in a contact none of whose
+    samples could be located); ``events``: one row per event (``data.schema.EVENTS_COLUMNS``).
+    ``count (N,)`` int64: the tracked contacts (occupied slots) at each sample;
+    ``slot_link (N, S)`` int64: the link index of each slot's contact (−1: empty), S the
+    slots the events use (≥ 1); ``slot_force (N, S, 3)`` [N] world: its force (at a
+    single-contact sample the total force; NaN where empty, or where the chosen hypothesis
+    was not among the sample's kept ones); ``slot_point_world``, ``slot_point_link
+    (N, S, 3)`` [m]: its point, world and link frames. Built without the slot arrays, they
+    are the single-contact ones (``link`` in slot 0, force and points NaN).
     """
 
     contact: BoolArray
     link: IntArray
     events: pd.DataFrame
+    count: IntArray = field(default_factory=_no_slots_int)
+    slot_link: IntArray = field(default_factory=_no_slots_int)
+    slot_force: FloatArray = field(default_factory=_no_slots_float)
+    slot_point_world: FloatArray = field(default_factory=_no_slots_float)
+    slot_point_link: FloatArray = field(default_factory=_no_slots_float)
+
+    def __post_init__(self) -> None:
+        if self.slot_link.ndim == 2:
+            return
+        n = len(self.contact)
+        on = np.asarray(self.contact, dtype=bool) & (np.asarray(self.link) >= 0)
+        object.__setattr__(self, "count", on.astype(np.int64))
+        object.__setattr__(self, "slot_link",
+                           np.where(on, self.link, -1).astype(np.int64)[:, None])
+        for name in ("slot_force", "slot_point_world", "slot_point_link"):
+            object.__setattr__(self, name, np.full((n, 1, 3), np.nan))
+
+    @property
+    def slots(self) -> int:
+        """S, the contact slots (the estimates table's ``c<k>.*`` columns)."""
+        return int(self.slot_link.shape[1])
 
 
 def contact_hysteresis(t: FloatArray, magnitude: FloatArray, params: TrackParams) -> BoolArray:
@@ -365,6 +413,164 @@ def true_runs(flags: BoolArray) -> list[tuple[int, int]]:
     return list(zip(change[0::2].tolist(), change[1::2].tolist(), strict=True))
 
 
+def count_evidence(contacts: Contacts, part: slice, params: TrackParams) -> FloatArray:
+    """Per-sample negative log-likelihoods ``(n, K)`` [nats] of 1, …, K contacts at the
+    samples ``part`` of ``contacts``, relative to the sample's best.
+
+    A tested sample (the single fit failed its residual test): ``(χ²_k + (k − 1)·penalty)/2``
+    less its smallest, capped at ``max_evidence`` (a count without a χ²: the cap). An
+    untested sample passed the test, so k contacts can fit it by at most ``(k − 1)·penalty``
+    better in penalized χ²: ``(k − 1)·penalty/2``, capped. A sample without a location
+    (``count`` 0) carries no evidence (0)."""
+    chi2 = np.asarray(contacts.chi2[part, 1:], dtype=float)
+    k = chi2.shape[1]
+    added = contacts.penalty * np.arange(k)
+    total = np.where(np.isfinite(chi2), chi2 + added, np.inf)
+    best = total.min(axis=1, initial=np.inf)
+    with np.errstate(invalid="ignore"):
+        excess = (total - best[:, None]) / 2.0
+    evidence = np.minimum(np.where(np.isfinite(excess), excess, params.max_evidence),
+                          params.max_evidence)
+    untested = ~np.asarray(contacts.tested[part], dtype=bool) | ~np.isfinite(best)
+    evidence[untested] = np.minimum(added / 2.0, params.max_evidence)
+    evidence[np.asarray(contacts.count[part]) <= 0] = 0.0
+    return np.asarray(evidence)
+
+
+def hold_minimum(path: IntArray, t: FloatArray, evidence: FloatArray, min_s: float) -> IntArray:
+    """``path (n,)`` of states with each run shorter than ``min_s`` [s] (``t (n,)``, first to
+    last sample) joined to a neighbouring run, the one whose state costs the run less
+    ``evidence (n, S)`` [nats]; the shortest run first, until none is shorter (or one is
+    left)."""
+    out = np.asarray(path, dtype=np.int64).copy()
+    while True:
+        boundaries = np.flatnonzero(np.diff(out)) + 1
+        starts = np.concatenate([[0], boundaries]).astype(np.int64)
+        stops = np.concatenate([boundaries, [len(out)]]).astype(np.int64)
+        if len(starts) <= 1:
+            return out
+        durations = t[stops - 1] - t[starts]
+        i = int(np.argmin(durations))
+        if durations[i] >= min_s:
+            return out
+        start, stop = int(starts[i]), int(stops[i])
+        neighbours = [int(out[j]) for j in (start - 1, stop) if 0 <= j < len(out)]
+        costs = [float(evidence[start:stop, state].sum()) for state in neighbours]
+        out[start:stop] = neighbours[int(np.argmin(costs))]
+
+
+def tracked_count(t: FloatArray, contacts: Contacts, part: slice, params: TrackParams
+                  ) -> IntArray:
+    """The tracked number of contacts ``(n,)``, 1..K, over the samples ``part`` of one
+    contact: the Viterbi path of ``count_evidence`` with ``count_switch_penalty`` per change,
+    runs shorter than ``min_count_s`` joined to a neighbour (``hold_minimum``)."""
+    evidence = count_evidence(contacts, part, params)
+    if evidence.shape[1] <= 1:
+        return np.ones(evidence.shape[0], dtype=np.int64)
+    path = viterbi_links(evidence, params.count_switch_penalty)
+    return hold_minimum(path, t[part], evidence, params.min_count_s) + 1
+
+
+@dataclass(frozen=True)
+class Hypotheses:
+    """The multi-contact hypotheses of one run of ``size`` tracked contacts, samples
+    ``start:stop`` (n of them), H distinct link sets.
+
+    ``keys (H, size)``: each set's link indices, ascending; ``evidence (n, H)`` [nats]: per
+    sample ``(χ²_h − χ²_best)/2`` capped at ``max_evidence`` (the cap where h was not kept; 0
+    at a sample that kept none); ``row (n, H)``: the row p of ``Contacts.hyp_*`` holding h at
+    each sample (−1: not kept); ``path (n,)``: the chosen set at each sample (Viterbi,
+    ``switch_penalty`` per change); ``separable (n,)``: the Jacobians separate the chosen set
+    at the sample (NaN: not kept there)."""
+
+    start: int
+    stop: int
+    size: int
+    keys: IntArray
+    evidence: FloatArray
+    row: IntArray
+    path: IntArray
+    separable: FloatArray
+
+    def chosen(self, i: int) -> IntArray:
+        """The link indices of the chosen set at sample ``start + i``."""
+        return self.keys[self.path[i]]
+
+
+def stretch_hypotheses(contacts: Contacts, start: int, stop: int, size: int,
+                       params: TrackParams) -> Hypotheses | None:
+    """``Hypotheses`` of the samples ``start:stop`` of ``contacts`` with ``size`` contacts
+    (None: no kept hypothesis of that size)."""
+    links = np.asarray(contacts.hyp_links[start:stop])  # (n, P, K)
+    chi2 = np.asarray(contacts.hyp_chi2[start:stop], dtype=float)  # (n, P)
+    n = stop - start
+    kept = ((links >= 0).sum(axis=2) == size) & np.isfinite(chi2)
+    if not kept.any():
+        return None
+    ordered = np.sort(np.where(links >= 0, links, np.iinfo(np.int64).max), axis=2)[..., :size]
+    samples, rows = np.nonzero(kept)
+    keys, inverse = np.unique(ordered[samples, rows], axis=0, return_inverse=True)
+    inverse = np.asarray(inverse).reshape(-1)
+    value = np.full((n, len(keys)), np.inf)
+    row = np.full((n, len(keys)), -1, dtype=np.int64)
+    # the lowest χ² of a set at a sample wins (written last)
+    for j in np.argsort(-chi2[samples, rows], kind="stable").tolist():
+        value[samples[j], inverse[j]] = chi2[samples[j], rows[j]]
+        row[samples[j], inverse[j]] = rows[j]
+    best = value.min(axis=1)
+    with np.errstate(invalid="ignore"):
+        excess = (value - best[:, None]) / 2.0
+    evidence = np.minimum(np.where(np.isfinite(excess), excess, params.max_evidence),
+                          params.max_evidence)
+    evidence[~np.isfinite(best)] = 0.0
+    path = viterbi_links(evidence, params.switch_penalty)
+    chosen_row = row[np.arange(n), path]
+    separable_rows = np.asarray(contacts.hyp_separable[start:stop], dtype=float)
+    separable = np.where(chosen_row >= 0,
+                         separable_rows[np.arange(n), np.maximum(chosen_row, 0)]
+                         if separable_rows.shape[1] else np.nan, np.nan)
+    return Hypotheses(start, stop, size, keys.astype(np.int64), np.asarray(evidence), row,
+                      path, np.asarray(separable, dtype=float))
+
+
+def _single_links(located: LocateResult, start: int, stop: int, params: TrackParams,
+                  noise: EventNoise | None, sigma_g: FloatArray, link: IntArray,
+                  evidence: tuple[FloatArray, FloatArray]) -> None:
+    """The link of one single-contact stretch ``start:stop`` into ``link`` (N,), its
+    posterior's evidence parts into ``evidence`` ((N, L) each): the Viterbi path of
+    ``link_evidence``; a path without a switch takes its posterior's argmax. A stretch with
+    no location keeps −1."""
+    part = located.e1[start:stop]
+    if not np.isfinite(part).any():  # no location at all: no link ("")
+        return
+    spread = (located.spread[start:stop] if located.spread.shape == located.e1.shape
+              else None)
+    gap = located.gap[start:stop]
+    path = viterbi_links(link_evidence(part, gap, sigma_g, located.dof, params, spread),
+                         params.switch_penalty)
+    evidence[0][start:stop], evidence[1][start:stop] = evidence_parts(
+        part, gap, sigma_g, located.dof, params, spread)
+    # an unsplit contact takes its posterior's argmax; a switch Viterbi found stands
+    link[start:stop] = (_most_probable(path, evidence, noise, params, start)
+                        if np.all(path == path[0]) else path)
+
+
+@dataclass(frozen=True)
+class TrackedContacts:
+    """The tracked contacts of N samples before slots, C = max(K, 1) columns: ``links (N, C)``
+    link indices (−1: none; a single-contact sample holds its one link, or −1 unlocated, in
+    column 0); ``force (N, C, 3)`` [N], ``point_world``, ``point_link (N, C, 3)`` [m];
+    ``multi (N,)`` the sample is in a run of ≥ 2 tracked contacts; ``runs`` those runs'
+    ``Hypotheses``."""
+
+    links: IntArray
+    force: FloatArray
+    point_world: FloatArray
+    point_link: FloatArray
+    multi: BoolArray
+    runs: tuple[Hypotheses, ...]
+
+
 def run_track(t: FloatArray, force_world: FloatArray, located: LocateResult,
               params: TrackParams, noise: EventNoise | None = None,
               robot: RobotModel | None = None, q: FloatArray | None = None,
@@ -374,37 +580,110 @@ def run_track(t: FloatArray, force_world: FloatArray, located: LocateResult,
     force uncertainty (None: empty stance, NaN ``force_std_n``); ``robot`` and the state's
     ``q (N, nq)``: the events' observability (``flag_observability``; None: not flagged);
     ``contacts``: the ``contacts`` stage's model selection and multi-contact hypotheses of the
-    same samples (None: one contact at most)."""
+    same samples (None, or K = 1: one contact at most)."""
     t = np.asarray(t, dtype=float)
     force_world = np.asarray(force_world, dtype=float)
     if force_world.shape != (len(t), 3) or len(located) != len(t):
         raise PipelineError(f"track: t {t.shape}, force_world {force_world.shape} and locate "
                             f"({len(located)} samples) disagree")
+    if contacts is not None and (len(contacts) != len(t) or contacts.links != located.links):
+        raise PipelineError(f"track: contacts ({len(contacts)} samples, "
+                            f"{len(contacts.links)} links) and locate ({len(located)} "
+                            f"samples, {len(located.links)} links) disagree")
     magnitude = np.linalg.norm(force_world, axis=1)
     contact = contact_hysteresis(t, magnitude, params)
     sigma_g = (located.geometry_sigma if len(located.geometry_sigma) == len(located.links)
                else np.full(len(located.links), 0.01))
     link = np.full(len(t), -1, dtype=np.int64)
-    # the posterior's evidence parts; NaN: not in a contact or not located
-    torque, geometry = np.full(located.e1.shape, np.nan), np.full(located.e1.shape, np.nan)
+    # the posterior's evidence parts; NaN: not in a single-contact stretch or not located
+    evidence = (np.full(located.e1.shape, np.nan), np.full(located.e1.shape, np.nan))
+    count = np.zeros(len(t), dtype=np.int64)  # tracked number of contacts, before slots
+    runs: list[Hypotheses] = []
+    several = contacts is not None and contacts.max_contacts >= 2
     for start, stop in true_runs(contact):
-        part = located.e1[start:stop]
-        if np.isfinite(part).any():  # no location at all: no link ("")
-            spread = (located.spread[start:stop] if located.spread.shape == located.e1.shape
-                      else None)
-            gap = located.gap[start:stop]
-            path = viterbi_links(link_evidence(part, gap, sigma_g, located.dof, params, spread),
-                                 params.switch_penalty)
-            torque[start:stop], geometry[start:stop] = evidence_parts(
-                part, gap, sigma_g, located.dof, params, spread)
-            # an unsplit contact takes its posterior's argmax; a switch Viterbi found stands
-            link[start:stop] = (_most_probable(path, (torque, geometry), noise, params, start)
-                                if np.all(path == path[0]) else path)
-    events = events_table(t, force_world, located, contact, link, noise, (torque, geometry),
-                          params)
+        count[start:stop] = 1
+        if contacts is None or not several:
+            continue
+        count[start:stop] = tracked_count(t, contacts, slice(start, stop), params)
+        for size in range(2, contacts.max_contacts + 1):
+            for first, last in true_runs(count[start:stop] == size):
+                found = stretch_hypotheses(contacts, start + first, start + last, size,
+                                           params)
+                if found is None:  # nothing kept to name the contacts: single
+                    count[start + first:start + last] = 1
+                else:
+                    runs.append(found)
+    for start, stop in true_runs(count == 1):
+        _single_links(located, start, stop, params, noise, sigma_g, link, evidence)
+    tracked = _tracked_contacts(force_world, located, contacts, link, count, runs)
+    events, slot_of_event, spans = contact_events(t, force_world, located, contact, tracked,
+                                                  noise, evidence, params)
+    track = _with_slots(contact, tracked, events, slot_of_event, spans)
     if robot is not None and q is not None:
-        events = flag_observability(events, robot, t, q)
-    return Track(contact, link, events)
+        track = replace(track, events=flag_observability(track.events, robot, t, q))
+    return track
+
+
+def _tracked_contacts(force_world: FloatArray, located: LocateResult,
+                      contacts: Contacts | None, link: IntArray, count: IntArray,
+                      runs: list[Hypotheses]) -> TrackedContacts:
+    """``TrackedContacts`` from the single stretches' ``link (N,)`` and the multi runs."""
+    n = len(link)
+    width = max(contacts.max_contacts if contacts is not None else 1, 1)
+    links = np.full((n, width), -1, dtype=np.int64)
+    force = np.full((n, width, 3), np.nan)
+    point_world, point_link = force.copy(), force.copy()
+    single = (count == 1) & (link >= 0)
+    rows = np.flatnonzero(single)
+    links[rows, 0] = link[rows]
+    force[rows, 0] = force_world[rows]
+    point_world[rows, 0] = located.point_world[rows, link[rows]]
+    point_link[rows, 0] = located.point_link[rows, link[rows]]
+    multi = np.zeros(n, dtype=bool)
+    for run in runs:
+        if contacts is None:
+            break
+        multi[run.start:run.stop] = True
+        for i in range(run.stop - run.start):
+            sample = run.start + i
+            members = run.chosen(i)
+            links[sample, :run.size] = members
+            p = int(run.row[i, run.path[i]])
+            if p < 0:
+                continue
+            held = contacts.hyp_links[sample, p]
+            for j, member in enumerate(members.tolist()):
+                where = np.flatnonzero(held == member)
+                if where.size:
+                    force[sample, j] = contacts.hyp_force[sample, p, where[0]]
+                    point_world[sample, j] = contacts.hyp_point_world[sample, p, where[0]]
+                    point_link[sample, j] = contacts.hyp_point_link[sample, p, where[0]]
+    return TrackedContacts(links, force, point_world, point_link, multi, tuple(runs))
+
+
+def _with_slots(contact: BoolArray, tracked: TrackedContacts, events: pd.DataFrame,
+                slot_of_event: list[int], spans: list[tuple[int, int, int, IntArray]]
+                ) -> Track:
+    """The ``Track``: each event's contact written into its slot over its samples."""
+    n = len(contact)
+    slots = max([*slot_of_event, 0]) + 1
+    slot_link = np.full((n, slots), -1, dtype=np.int64)
+    slot_force = np.full((n, slots, 3), np.nan)
+    slot_point_world, slot_point_link = slot_force.copy(), slot_force.copy()
+    for slot, (k, start, stop, column) in zip(slot_of_event, spans, strict=True):
+        if k < 0:
+            continue
+        rows = np.arange(start, stop)
+        slot_link[rows, slot] = k
+        slot_force[rows, slot] = tracked.force[rows, column]
+        slot_point_world[rows, slot] = tracked.point_world[rows, column]
+        slot_point_link[rows, slot] = tracked.point_link[rows, column]
+    occupied = slot_link >= 0
+    count = occupied.sum(axis=1).astype(np.int64)
+    lowest = np.argmax(occupied, axis=1)
+    link = np.where(count > 0, slot_link[np.arange(n), lowest], -1).astype(np.int64)
+    return Track(contact, link, events, count, slot_link, slot_force, slot_point_world,
+                 slot_point_link)
 
 
 def flag_observability(events: pd.DataFrame, robot: RobotModel, t: FloatArray, q: FloatArray,
@@ -464,76 +743,275 @@ def event_posterior(evidence: tuple[FloatArray, FloatArray], noise: EventNoise |
     return link_posterior(torque[rows], geometry[rows], effective_evidence(effective, bias))
 
 
-def events_table(t: FloatArray, force_world: FloatArray, located: LocateResult,
-                 contact: BoolArray, link: IntArray, noise: EventNoise | None = None,
-                 evidence: tuple[FloatArray, FloatArray] | None = None,
-                 params: TrackParams | None = None) -> pd.DataFrame:
-    """One row per contact event (a maximal run of samples in contact on one tracked link).
+def contact_events(t: FloatArray, force_world: FloatArray, located: LocateResult,
+                   contact: BoolArray, tracked: TrackedContacts,
+                   noise: EventNoise | None = None,
+                   evidence: tuple[FloatArray, FloatArray] | None = None,
+                   params: TrackParams | None = None
+                   ) -> tuple[pd.DataFrame, list[int], list[tuple[int, int, int, IntArray]]]:
+    """One row per contact event: a maximal run of samples in contact in which one link is
+    among the tracked contacts (a contact without any location: a run without a link).
 
-    ``start``, ``end`` [s]: first and last sample times; ``duration`` [s]; ``link``;
-    ``fx fy fz`` [N]: mean world force; ``force_mean_n`` [N]: mean |F|; ``px py pz`` [m]:
-    mean point in the world; ``lx ly lz`` [m]: mean point in the link frame;
-    ``cost_mean`` [m]: mean cost of that link; ``samples``; ``stance``, ``force_std_n``
-    (``EventNoise``), ``unobservable`` (False) and ``candidates`` (``""``): the observability
-    of the link is decided elsewhere. With the per-sample ``evidence`` parts (``torque,
-    geometry``, ``(N, L)`` [nats] each, ``evidence_parts``; NaN: not located) and
-    ``params``: ``link_probability``, ``runner_up``, ``runner_up_probability``, ``ambiguous``
-    and ``link_set`` from ``event_posterior`` (without: NaN, ``""``, NaN, False, ``""``; and
-    so for an event without a link or a located sample).
+    Events overlap in time when contacts do. Each takes a slot for its whole life, in
+    decreasing order of its mean |F|, the lowest slot free over all its samples; the rows
+    are ordered by ``start``, then ``slot``. Returns the table (``data.schema.
+    EVENTS_COLUMNS``), each row's slot and its span ``(link index, start, stop, column
+    (stop − start,))``, ``column`` the contact's column of ``tracked`` at each sample.
+
+    Columns (``data.schema``): ``start``, ``end`` [s]; ``duration`` [s]; ``link``; ``fx fy
+    fz`` [N]: the contact's mean world force; ``force_mean_n`` [N]: its mean |F|; ``px py pz``
+    [m]: its mean point in the world; ``lx ly lz`` [m]: in the link frame; ``cost_mean``
+    [m]: mean locate cost of that link over the event's single-contact samples; ``samples``;
+    ``stance``, ``force_std_n`` (``EventNoise``), ``unobservable`` (False) and
+    ``candidates`` (``""``): decided elsewhere. With the single stretches' ``evidence``
+    parts (``torque, geometry``, ``(N, L)`` [nats] each, ``evidence_parts``; NaN elsewhere)
+    and ``params``: ``link_probability``, ``runner_up``, ``runner_up_probability``,
+    ``ambiguous`` and ``link_set`` (``event_posterior`` over its single-contact samples,
+    ``_hypothesis_posterior`` over each run of several contacts it crosses; without: NaN,
+    ``""``, NaN, False, the link); ``slot``; ``partners``: the links of the events
+    overlapping it, ``;``-joined in order of their start. An event without a sample of
+    several contacts has exactly the values of a single-contact track.
     """
-    keyed = np.where(contact, link, -2)
-    boundaries = np.flatnonzero(np.diff(keyed)) + 1
-    starts = np.concatenate([[0], boundaries]).astype(np.int64)
-    stops = np.concatenate([boundaries, [len(t)]]).astype(np.int64)
-    chosen = (stops > starts) & contact[np.minimum(starts, len(t) - 1)] if len(t) else \
-        np.zeros(0, dtype=bool)
-    starts, stops = starts[chosen], stops[chosen]
-    columns: dict[str, list[Any]] = {name: [] for name in EVENTS_COLUMNS}
+    spans: list[tuple[int, int, int, IntArray]] = []
+    unlocated = contact & ~tracked.multi & (tracked.links[:, 0] < 0)
+    for start, stop in true_runs(unlocated):
+        spans.append((-1, start, stop, np.zeros(stop - start, dtype=np.int64)))
+    for k in np.unique(tracked.links[tracked.links >= 0]).tolist():
+        present = tracked.links == k
+        for start, stop in true_runs(present.any(axis=1)):
+            spans.append((int(k), start, stop,
+                           np.argmax(present[start:stop], axis=1).astype(np.int64)))
     magnitude = np.linalg.norm(force_world, axis=1)
-    for start, stop in zip(starts.tolist(), stops.tolist(), strict=True):
-        k = int(link[start])
-        part = slice(start, stop)
-        mean_world = mean_link = np.full(3, np.nan)
-        cost_mean = np.nan
-        if k >= 0:
-            with np.errstate(all="ignore"):
-                point_world = located.point_world[part, k]
-                point_link = located.point_link[part, k]
-                if np.isfinite(point_world).any():
-                    mean_world = np.nanmean(point_world, axis=0)
-                if np.isfinite(point_link).any():
-                    mean_link = np.nanmean(point_link, axis=0)
-                costs = located.cost[part, k]
-                if np.isfinite(costs).any():
-                    cost_mean = float(np.nanmean(costs))
-        # no posterior: the link alone is its set (``data.schema``)
-        posterior: tuple[Any, ...] = (float("nan"), "", float("nan"), False,
-                                      located.links[k] if k >= 0 else "")
-        if k >= 0 and evidence is not None and params is not None:
-            probability = event_posterior(evidence, noise, part, params)
-            if np.isfinite(probability[k]):
-                rivals = np.where(np.arange(len(probability)) == k, -np.inf, probability)
-                other = int(np.argmax(rivals)) if len(probability) > 1 else -1
-                ambiguous = bool(probability[k] < params.confidence)
-                members = link_set(probability, located.links, params.confidence)
-                posterior = (float(probability[k]), located.links[other] if other >= 0 else "",
-                             float(probability[other]) if other >= 0 else float("nan"),
-                             ambiguous,
-                             ";".join(members) if ambiguous else located.links[k])
-        force = force_world[part].mean(axis=0)
-        values = (float(t[start]), float(t[stop - 1]), float(t[stop - 1] - t[start]),
-                  located.links[k] if k >= 0 else "", *force.tolist(),
-                  float(magnitude[part].mean()), *mean_world.tolist(), *mean_link.tolist(),
-                  cost_mean, stop - start,
-                  noise.stance_name(part) if noise is not None else "",
-                  noise.force_std(part) if noise is not None else float("nan"), False, "",
-                  *posterior)
-        for name, value in zip(EVENTS_COLUMNS, values, strict=True):
+    strength = np.array([_mean_magnitude(tracked, magnitude, span) for span in spans])
+    slot_of_event = _assign_slots(spans, strength, len(t))
+    order = sorted(range(len(spans)), key=lambda i: (spans[i][1], slot_of_event[i]))
+    spans = [spans[i] for i in order]
+    slot_of_event = [slot_of_event[i] for i in order]
+    columns: dict[str, list[Any]] = {name: [] for name in EVENTS_COLUMNS}
+    for slot, span in zip(slot_of_event, spans, strict=True):
+        k, start, stop, _ = span
+        partners = [located.links[other[0]] for other in spans
+                    if other is not span and other[0] >= 0 and other[1] < stop
+                    and start < other[2]]
+        if tracked.multi[start:stop].any():
+            values = _several_event_row(t, located, tracked, span, noise, evidence, params,
+                                        partners)
+        else:
+            values = _single_event_row(t, force_world, located, magnitude, k,
+                                       slice(start, stop), noise, evidence, params)
+        for name, value in zip(EVENTS_COLUMNS, (*values, slot,
+                                                ";".join(dict.fromkeys(partners))),
+                               strict=True):
             columns[name].append(value)
     typed: dict[str, Any] = {"link": str, "samples": np.int64, "stance": str,
                              "unobservable": bool, "candidates": str, "runner_up": str,
-                             "ambiguous": bool, "link_set": str}
-    return pd.DataFrame({name: (pd.Series(columns[name], dtype=typed[name]) if name in typed
-                                and typed[name] is str else
-                                np.asarray(columns[name], dtype=typed.get(name, float)))
-                         for name in EVENTS_COLUMNS})
+                             "ambiguous": bool, "link_set": str, "slot": np.int64,
+                             "partners": str}
+    table = pd.DataFrame({name: (pd.Series(columns[name], dtype=typed[name]) if name in typed
+                                 and typed[name] is str else
+                                 np.asarray(columns[name], dtype=typed.get(name, float)))
+                          for name in EVENTS_COLUMNS})
+    return table, slot_of_event, spans
+
+
+def _mean_magnitude(tracked: TrackedContacts, magnitude: FloatArray,
+                    span: tuple[int, int, int, IntArray]) -> float:
+    """Mean |F| [N] of one event's contact (the total force's for an unlocated one)."""
+    k, start, stop, column = span
+    if k < 0:
+        return float(magnitude[start:stop].mean())
+    rows = np.arange(start, stop)
+    norms = np.linalg.norm(tracked.force[rows, column], axis=1)
+    return float(np.nanmean(norms)) if np.isfinite(norms).any() else 0.0
+
+
+def _assign_slots(spans: list[tuple[int, int, int, IntArray]], strength: FloatArray,
+                  n: int) -> list[int]:
+    """Each span's slot: in decreasing order of ``strength`` (ties: earlier first), the
+    lowest slot free over its whole life."""
+    busy: list[BoolArray] = []
+    slots = [0] * len(spans)
+    for i in sorted(range(len(spans)), key=lambda i: (-strength[i], spans[i][1])):
+        _, start, stop, _ = spans[i]
+        free = [s for s, taken in enumerate(busy) if not taken[start:stop].any()]
+        if not free:
+            busy.append(np.zeros(n, dtype=bool))
+            free = [len(busy) - 1]
+        slots[i] = free[0]
+        busy[free[0]][start:stop] = True
+    return slots
+
+
+def _single_event_row(t: FloatArray, force_world: FloatArray, located: LocateResult,
+                      magnitude: FloatArray, k: int, part: slice, noise: EventNoise | None,
+                      evidence: tuple[FloatArray, FloatArray] | None,
+                      params: TrackParams | None) -> tuple[Any, ...]:
+    """The values of an event of one contact alone, ``EVENTS_COLUMNS`` up to ``link_set``."""
+    start, stop = int(part.start), int(part.stop)
+    mean_world = mean_link = np.full(3, np.nan)
+    cost_mean = np.nan
+    if k >= 0:
+        with np.errstate(all="ignore"):
+            point_world = located.point_world[part, k]
+            point_link = located.point_link[part, k]
+            if np.isfinite(point_world).any():
+                mean_world = np.nanmean(point_world, axis=0)
+            if np.isfinite(point_link).any():
+                mean_link = np.nanmean(point_link, axis=0)
+            costs = located.cost[part, k]
+            if np.isfinite(costs).any():
+                cost_mean = float(np.nanmean(costs))
+    # no posterior: the link alone is its set (``data.schema``)
+    posterior: tuple[Any, ...] = (float("nan"), "", float("nan"), False,
+                                  located.links[k] if k >= 0 else "")
+    if k >= 0 and evidence is not None and params is not None:
+        single = _single_posterior(evidence, noise, part, params, k, located.links)
+        if single is not None:
+            probability, runner, runner_probability, members = single
+            ambiguous = bool(probability < params.confidence)
+            posterior = (probability, runner, runner_probability, ambiguous,
+                         ";".join(members) if ambiguous else located.links[k])
+    force = force_world[part].mean(axis=0)
+    return (float(t[start]), float(t[stop - 1]), float(t[stop - 1] - t[start]),
+            located.links[k] if k >= 0 else "", *force.tolist(),
+            float(magnitude[part].mean()), *mean_world.tolist(), *mean_link.tolist(),
+            cost_mean, stop - start,
+            noise.stance_name(part) if noise is not None else "",
+            noise.force_std(part) if noise is not None else float("nan"), False, "",
+            *posterior)
+
+
+def _single_posterior(evidence: tuple[FloatArray, FloatArray], noise: EventNoise | None,
+                      part: slice, params: TrackParams, k: int, links: tuple[str, ...]
+                      ) -> tuple[float, str, float, list[str]] | None:
+    """Link ``k``'s posterior over the single-contact samples of ``part``
+    (``event_posterior``), the runner-up and its posterior, and the smallest link set
+    reaching ``confidence`` (None: no such sample)."""
+    probability = event_posterior(evidence, noise, part, params)
+    if not np.isfinite(probability[k]):
+        return None
+    rivals = np.where(np.arange(len(probability)) == k, -np.inf, probability)
+    other = int(np.argmax(rivals)) if len(probability) > 1 else -1
+    return (float(probability[k]), links[other] if other >= 0 else "",
+            float(probability[other]) if other >= 0 else float("nan"),
+            link_set(probability, links, params.confidence))
+
+
+def _hypothesis_posterior(run: Hypotheses, lo: int, hi: int, k: int,
+                          noise: EventNoise | None, params: TrackParams,
+                          together: set[int]) -> tuple[float, int, dict[int, float]] | None:
+    """Link ``k``'s posterior over the samples ``lo:hi`` of a multi-contact ``run``: the
+    posterior of each of its link sets (``link_posterior`` of their mean evidence, counted
+    as ``effective_evidence`` samples like a single event's), summed over the sets holding
+    ``k``; the samples with a kept set; and, per link of a set without ``k`` that is not
+    among ``together`` (the links tracked with ``k``), the posterior of the sets it is in:
+    the links that would take ``k``'s place (None: no sample kept a set)."""
+    rows = slice(lo - run.start, hi - run.start)
+    kept = (run.row[rows] >= 0).any(axis=1)
+    m = int(kept.sum())
+    if m == 0:
+        return None
+    effective = noise.effective_samples(m) if noise is not None else float(m)
+    bias = params.bias_ratio + (noise.bias_share(slice(lo, hi)) if noise is not None else 0.0)
+    part = run.evidence[rows][kept]
+    probability = link_posterior(part, np.zeros_like(part), effective_evidence(effective, bias))
+    holds = (run.keys == k).any(axis=1)
+    rivals: dict[int, float] = {}
+    for h in np.flatnonzero(~holds).tolist():
+        for other in run.keys[h].tolist():
+            if other not in together:
+                rivals[other] = rivals.get(other, 0.0) + float(probability[h])
+    return float(probability[holds].sum()), m, rivals
+
+
+def _several_event_row(t: FloatArray, located: LocateResult, tracked: TrackedContacts,
+                       span: tuple[int, int, int, IntArray], noise: EventNoise | None,
+                       evidence: tuple[FloatArray, FloatArray] | None,
+                       params: TrackParams | None, partners: list[str]) -> tuple[Any, ...]:
+    """The values of an event that shares samples with other contacts, ``EVENTS_COLUMNS``
+    up to ``link_set``: the contact's own force and points (means over the samples where
+    they are known); its posterior pieces (its single-contact samples, each multi-contact
+    run it crosses) pooled by their samples, the most doubtful piece naming the runner-up;
+    ``ambiguous`` when that posterior is below ``confidence`` or the Jacobians separate its
+    chosen sets on less than ``separable_share`` of its samples (then ``link_set`` also
+    names the links tracked with it: the pair is not told apart)."""
+    k, start, stop, column = span
+    part = slice(start, stop)
+    rows = np.arange(start, stop)
+    force = tracked.force[rows, column]
+    with np.errstate(all="ignore"):
+        mean_force = (np.nanmean(force, axis=0) if np.isfinite(force).any()
+                      else np.full(3, np.nan))
+        norms = np.linalg.norm(force, axis=1)
+        force_mean = float(np.nanmean(norms)) if np.isfinite(norms).any() else float("nan")
+        means = [np.nanmean(points, axis=0) if np.isfinite(points).any() else np.full(3, np.nan)
+                 for points in (tracked.point_world[rows, column],
+                                tracked.point_link[rows, column])]
+        single = rows[~tracked.multi[part]]
+        costs = located.cost[single, k] if single.size else np.zeros(0)
+        cost_mean = float(np.nanmean(costs)) if np.isfinite(costs).any() else float("nan")
+    posterior: tuple[Any, ...] = (float("nan"), "", float("nan"), False, located.links[k])
+    if evidence is not None and params is not None:
+        posterior = _several_posterior(tracked, span, located.links, noise, evidence, params,
+                                       partners)
+    return (float(t[start]), float(t[stop - 1]), float(t[stop - 1] - t[start]),
+            located.links[k], *mean_force.tolist(), force_mean, *means[0].tolist(),
+            *means[1].tolist(), cost_mean, stop - start,
+            noise.stance_name(part) if noise is not None else "",
+            noise.force_std(part) if noise is not None else float("nan"), False, "",
+            *posterior)
+
+
+def _several_posterior(tracked: TrackedContacts, span: tuple[int, int, int, IntArray],
+                       links: tuple[str, ...], noise: EventNoise | None,
+                       evidence: tuple[FloatArray, FloatArray], params: TrackParams,
+                       partners: list[str]) -> tuple[Any, ...]:
+    """The posterior columns of an event with partners (``_several_event_row``)."""
+    k, start, stop, _ = span
+    pieces: list[tuple[float, int, str, float, list[str]]] = []
+    single = _single_posterior(evidence, noise, slice(start, stop), params, k, links)
+    if single is not None:
+        rows = (np.isfinite(evidence[0][start:stop]).all(axis=1)
+                & np.isfinite(evidence[1][start:stop]).all(axis=1))
+        pieces.append((single[0], int(rows.sum()), single[1], single[2], single[3]))
+    separable: list[FloatArray] = []
+    for run in tracked.runs:
+        lo, hi = max(start, run.start), min(stop, run.stop)
+        if lo >= hi:
+            continue
+        separable.append(run.separable[lo - run.start:hi - run.start])
+        together = set(tracked.links[lo:hi].ravel().tolist()) - {-1}
+        found = _hypothesis_posterior(run, lo, hi, k, noise, params, together)
+        if found is None:
+            continue
+        probability, m, rivals = found
+        ranked = sorted(rivals.items(), key=lambda item: -item[1])
+        members = [links[k]]
+        total = probability
+        for other, mass in ranked:
+            if total >= params.confidence - 1e-12:
+                break
+            members.append(links[other])
+            total += mass
+        runner = ranked[0] if ranked else (-1, float("nan"))
+        pieces.append((probability, m, links[runner[0]] if runner[0] >= 0 else "",
+                       float(runner[1]), members))
+    shares = np.concatenate(separable) if separable else np.zeros(0)
+    shares = shares[np.isfinite(shares)]
+    inseparable = bool(shares.size and float(shares.mean()) < params.separable_share)
+    members = [links[k]]
+    for piece in pieces:
+        members.extend(piece[4])
+    if inseparable:
+        members.extend(partners)
+    members = list(dict.fromkeys(members))
+    if not pieces:
+        return (float("nan"), "", float("nan"), inseparable,
+                ";".join(members) if inseparable else links[k])
+    weight = sum(piece[1] for piece in pieces)
+    probability = (pieces[0][0] if len(pieces) == 1 else
+                   float(sum(piece[0] * piece[1] for piece in pieces) / max(weight, 1)))
+    doubtful = min(pieces, key=lambda piece: piece[0])
+    ambiguous = bool(probability < params.confidence) or inseparable
+    return (probability, doubtful[2], doubtful[3], ambiguous,
+            ";".join(members) if ambiguous else links[k])
