@@ -38,12 +38,13 @@ def test_inspect_lists_topics_and_the_robot_s_expectations(logs: dict[str, Path]
     out = result.stdout
     assert "(bag," in out and "2.499 s, 22501 messages" in out
     assert "/joint_states" in out and "sensor_msgs/msg/JointState" in out and "1000.0" in out
-    assert "ft.left_foot   /ft/left_foot" in out
+    assert "ft.left_foot /ft/left_foot" in " ".join(out.split())  # columns padded
     assert "present (geometry_msgs/msg/WrenchStamped)" in out
     summary = json.loads(run("inspect", logs["mcap"], "--json", "--robot", "g1").stdout)
     assert summary["topics"]["/imu"]["count"] == 2500
     assert all(s["present"] for s in summary["robot"]["streams"]
-               if s["stream"] != "truth.joints")  # the synthetic log has no joint truth
+               if s["stream"] not in ("truth.joints", "truth.contacts"))  # not in the
+    # synthetic log: no joint truth, no per-contact truth
 
 
 def test_inspect_reports_damage(logs: dict[str, Path], tmp_path: Path) -> None:

@@ -20,7 +20,7 @@ import math
 import shutil
 import struct
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -54,6 +54,14 @@ if TYPE_CHECKING:
 
 ROW_GROUP_ROWS = 8192
 """Rows of signals.parquet per row group (at least; the resampled chunks are buffered)."""
+CONTACTS_KEY = "truth.contacts"
+"""The stream of ``/truth/contacts``: JSON per sample, turned into ``truth.<k>.*`` columns."""
+CONTACTS_FORMAT = ('{"contacts": [{"slot": k, "link": "...", "force": [fx, fy, fz], '
+                   '"point": [px, py, pz]}, ...]}')
+"""What every ``/truth/contacts`` message holds (docs/dataset.md, "Truth of several contacts")."""
+
+TruthContactEntry = tuple[int, str, tuple[float, float, float], tuple[float, float, float]]
+"""One parsed true contact: slot, link, force [N] and point [m], world frame."""
 
 
 @dataclass(frozen=True)
@@ -194,6 +202,18 @@ class _Conversion:
                                                   f"{reader.truncation.describe()}"
                                                   if reader.truncation is not None else ""))
         self.specs = [s for s in specs if s.topic in topics]
+        self.contact_slots = 0
+        contacts = next((s for s in self.specs if s.key == CONTACTS_KEY), None)
+        if contacts is not None:
+            self.contact_slots = self._count_contact_slots(contacts)
+            columns = tuple(c for k in range(self.contact_slots)
+                            for c in schema.truth_contact_columns(k))
+            self.specs = [replace(s, columns=columns) if s is contacts else s
+                          for s in self.specs]
+        self.contact_links = {column for k in range(self.contact_slots)
+                              for column, axis in zip(schema.truth_contact_columns(k),
+                                                      schema.TRUTH_CONTACT_AXES, strict=True)
+                              if axis == "link"}
         self.payload_spec = next((s for s in self.specs if s.key == "truth.payload"), None)
         self.payload_extractor = (
             build_extractor(self.payload_spec, topics[self.payload_spec.topic], reader)
@@ -219,6 +239,25 @@ class _Conversion:
             self.handlers.setdefault(s.topic, []).append(
                 (self.extractors[s.key], self.buffers[s.key]))
 
+    def _count_contact_slots(self, spec: StreamSpec) -> int:
+        """The contact slots ``/truth/contacts`` uses (the largest slot + 1, at least 1), from
+        a pass over its messages that checks each one (``parse_truth_contacts``)."""
+        extractor = build_extractor(spec, self.reader.topics[spec.topic], self.reader)
+        most_slots = len(self.model.links)  # one contact per link
+        slots, first_ns = 1, None
+        for raw in self.reader.messages([spec.topic]):
+            first_ns = raw.log_time_ns if first_ns is None else first_ns
+            try:
+                entries = parse_truth_contacts(str(extractor(raw)[1]), most_slots)
+            except (ValueError, struct.error, IndexError, UnicodeDecodeError) as err:
+                raise DataError(
+                    f"{spec.topic} at log time {raw.log_time_ns} ns (t = "
+                    f"{(raw.log_time_ns - first_ns) / 1e9:.3f} s after its first message) "
+                    f"is not the truth of the contacts: {err}; each message holds JSON "
+                    f"{CONTACTS_FORMAT}") from err
+            slots = max([slots, *(slot + 1 for slot, _, _, _ in entries)])
+        return slots
+
     def _reference_key(self, reference: str | None) -> str | None:
         if self.rate_hz is not None:
             return None
@@ -238,8 +277,7 @@ class _Conversion:
 
         fields = [pa.field(schema.TIME, pa.float64()), pa.field(schema.STAMP, pa.int64())]
         for spec in self.column_specs:
-            kind = pa.string() if spec.kind == "text" else pa.float64()
-            fields.extend(pa.field(c, kind) for c in spec.columns)
+            fields.extend(pa.field(c, self._column_type(spec, c)) for c in spec.columns)
         self.schema = pa.schema(fields)
         self.writer = pq.ParquetWriter(parquet_path, self.schema, compression="zstd")
         self._group: list[Any] = []  # tables of the row group being filled
@@ -250,6 +288,13 @@ class _Conversion:
             self.writer.close()
         self._check()
         return self._meta()
+
+    def _column_type(self, spec: StreamSpec, column: str) -> Any:
+        """The Arrow type of one column: strings for text streams and the contacts' links."""
+        import pyarrow as pa
+
+        text = spec.kind == "text" and (spec.key != CONTACTS_KEY or column in self.contact_links)
+        return pa.string() if text else pa.float64()
 
     def _read(self) -> None:
         handlers = self.handlers
@@ -321,6 +366,9 @@ class _Conversion:
         arrays: dict[str, Any] = {schema.TIME: (times - first) / 1e9, schema.STAMP: times}
         for spec in self.column_specs:
             block = blocks[spec.key]
+            if spec.key == CONTACTS_KEY:
+                arrays.update(contact_columns_of(block, self.contact_slots))
+                continue
             if spec.kind == "text":
                 arrays[spec.columns[0]] = block
                 continue
@@ -476,6 +524,68 @@ def per_topic_warnings(notes: Sequence[tuple[str, str, str, str]]) -> list[str]:
         else:
             out.append(f"{topic}: " + "; ".join(f"{text} ({', '.join(keys)})"
                                                 for text, keys in texts.items()))
+    return out
+
+
+def _triple(value: Any, what: str) -> tuple[float, float, float]:
+    if (not isinstance(value, list) or len(value) != 3
+            or not all(isinstance(x, int | float) and not isinstance(x, bool)
+                       and math.isfinite(x) for x in value)):
+        raise ValueError(f"{what} is {value!r}, not a list of 3 finite numbers")
+    return float(value[0]), float(value[1]), float(value[2])
+
+
+def parse_truth_contacts(text: str, most_slots: int) -> list[TruthContactEntry]:
+    """The contacts of one ``/truth/contacts`` message (``CONTACTS_FORMAT``): slots distinct
+    integers in ``0 … most_slots − 1``, links non-empty strings, forces and points 3 finite
+    numbers. Raises ``ValueError`` saying what is wrong."""
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise ValueError(f"not JSON ({err}): {text[:80]!r}") from err
+    if not isinstance(data, dict) or not isinstance(data.get("contacts"), list):
+        raise ValueError(f"not a table with a list 'contacts': {text[:80]!r}")
+    out: list[TruthContactEntry] = []
+    for i, entry in enumerate(data["contacts"]):
+        where = f"contacts[{i}]"
+        if not isinstance(entry, dict):
+            raise ValueError(f"{where} is {entry!r}, not a table")
+        slot = entry.get("slot")
+        if isinstance(slot, bool) or not isinstance(slot, int) or not 0 <= slot < most_slots:
+            raise ValueError(f"{where}.slot is {slot!r}, not an integer in 0..{most_slots - 1}")
+        if any(slot == other for other, _, _, _ in out):
+            raise ValueError(f"{where}.slot {slot} is used twice")
+        link = entry.get("link")
+        if not isinstance(link, str) or not link:
+            raise ValueError(f"{where}.link is {link!r}, not a link name")
+        out.append((slot, link, _triple(entry.get("force"), f"{where}.force"),
+                    _triple(entry.get("point"), f"{where}.point")))
+    return out
+
+
+def contact_columns_of(texts: Sequence[str], slots: int) -> dict[str, np.ndarray]:
+    """The ``truth.<k>.*`` columns (k < ``slots``) of ``/truth/contacts`` messages ``texts``
+    (one per row; ``""``: none yet): an empty slot has force 0, point NaN and link ``""``."""
+    n = len(texts)
+    force = np.zeros((n, slots, 3))
+    point = np.full((n, slots, 3), np.nan)
+    link = np.full((n, slots), "", dtype=object)
+    parsed: dict[str, list[TruthContactEntry]] = {}
+    for i, text in enumerate(texts):
+        if not text:
+            continue
+        entries = parsed.get(text)
+        if entries is None:
+            entries = parsed[text] = parse_truth_contacts(text, slots)
+        for slot, name, f, p in entries:
+            force[i, slot], point[i, slot], link[i, slot] = f, p, name
+    out: dict[str, np.ndarray] = {}
+    for k in range(slots):
+        values = {"fx": force[:, k, 0], "fy": force[:, k, 1], "fz": force[:, k, 2],
+                  "px": point[:, k, 0], "py": point[:, k, 1], "pz": point[:, k, 2],
+                  "link": link[:, k]}
+        out.update(zip(schema.truth_contact_columns(k),
+                       (values[axis] for axis in schema.TRUTH_CONTACT_AXES), strict=True))
     return out
 
 

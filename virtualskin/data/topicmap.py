@@ -68,6 +68,7 @@ TRUTH_TOPICS = {
     "truth.force": "/truth/external_wrench",
     "truth.point": "/truth/contact_point",
     "truth.link": "/truth/contact_link",
+    "truth.contacts": "/truth/contacts",
     "truth.payload": "/truth/payload",
     "truth.joints": "/truth/joints",
 }
@@ -133,10 +134,12 @@ class StreamSpec:
     """One stream of dataset columns.
 
     ``key``: stream name (``joints``, ``imu``, ``ft.left_foot``, ``base``, ``truth.base``,
-    ``truth.force``, ``truth.point``, ``truth.link``, ``truth.payload``, ``truth.joints``).
+    ``truth.force``, ``truth.point``, ``truth.link``, ``truth.contacts``, ``truth.payload``,
+    ``truth.joints``).
     ``kind``: one of ``ROLES`` (``text`` holds a string). ``columns``: dataset columns it
     fills, in row order (empty for ``truth.payload`` and ``truth.joints``, which go to
-    meta.json). ``fields``: role -> field
+    meta.json, and for ``truth.contacts`` until the conversion has counted the log's contact
+    slots: its JSON becomes the ``truth.<k>.*`` columns). ``fields``: role -> field
     paths from a topic map (empty: the type's defaults). ``quat_columns``: start indices of
     w x y z quaternion blocks in the row (interpolated by slerp). ``stamp_counter``: a
     field path of an integer counter whose fit against receive time stamps the messages
@@ -307,6 +310,7 @@ def stream_specs(config: RobotConfig, joint_names: Sequence[str],
                       schema.TRUTH_POINT_COLUMNS, False))
     specs.append(spec("truth.link", "text", TRUTH_TOPICS["truth.link"], (schema.TRUTH_LINK,),
                       False))
+    specs.append(spec("truth.contacts", "text", TRUTH_TOPICS["truth.contacts"], (), False))
     specs.append(spec("truth.payload", "text", TRUTH_TOPICS["truth.payload"], (), False))
     specs.append(spec("truth.joints", "text", TRUTH_TOPICS["truth.joints"], (), False))
     return specs
