@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 import numpy as np
 import pandas as pd
 
+from virtualskin.data import schema
 from virtualskin.errors import ReportError
 from virtualskin.models.conventions import FloatArray, quat_wxyz_to_matrix
 from virtualskin.reports.robot_plot import (
@@ -28,6 +29,7 @@ from virtualskin.reports.robot_plot import (
     configuration_from_row,
     draw_robot,
     link_poses,
+    points_in_link,
     robot_points,
 )
 
@@ -41,12 +43,22 @@ TRUE_LINK = "tab:red"
 TRUTH_LINE = "black"
 VARIANT_COLOURS = {"dynamic": "tab:blue", "static": "tab:orange", "momentum": "tab:purple"}
 _SPARE_COLOURS = ("tab:cyan", "tab:brown", "tab:olive", "tab:pink", "tab:gray")
+ESTIMATE_SLOT_ARROWS = (ESTIMATE_ARROW, "tab:cyan", "tab:olive")
+"""Colour of the estimated contact in slot k (``c<k>.*``); slot 0 is the single contact's."""
+TRUTH_SLOT_ARROWS = (TRUTH_ARROW, "tab:purple", "tab:brown")
+"""Colour of the true contact in slot k (``truth.<k>.*``); slot 0 is the single truth's."""
 NO_LINK = "(none)"
 """Row label of the link timeline for samples without a reported contact."""
 ROBUST_PERCENTILE = 99.5
 """Time-series y axes cover this percentile of the data (see ``robust_ylim``)."""
 MAX_LINE_POINTS = 6000
 """Time series longer than this are strided before plotting (keeps PDFs small)."""
+
+
+def slot_colour(palette: Sequence[str], slot: int) -> str:
+    """The colour of contact slot ``slot`` in ``palette`` (``ESTIMATE_SLOT_ARROWS``,
+    ``TRUTH_SLOT_ARROWS``), cycling past its end."""
+    return palette[slot % len(palette)]
 
 
 def variant_colour(variant: str, index: int = 0) -> str:
@@ -398,6 +410,18 @@ class ContactView(NamedTuple):
     force_world: FloatArray
     t0: float
     t1: float
+    slot: int = 0
+    """The estimate's contact slot (``c<slot>.*``; 0 for a single contact)."""
+
+
+class TrueContact(NamedTuple):
+    """One true contact over a time window: its ``slot`` (``truth.<slot>.*``; 0 for the single
+    truth columns), ``link``, mean ``point`` (3,) [m] and ``force`` (3,) [N], true world."""
+
+    slot: int
+    link: str
+    point: FloatArray
+    force: FloatArray
 
 
 class Snapshot(NamedTuple):
@@ -446,6 +470,82 @@ def truth_window(signals: pd.DataFrame, t0: float, t1: float
     link = str(names[int(np.argmax(counts))])
     sel = window[labels == link]
     return link, vectors(sel, "truth.p").mean(axis=0), vectors(sel, "truth.f").mean(axis=0)
+
+
+def _majority(labels: Any) -> str:
+    names, counts = np.unique(np.asarray(labels).astype(str), return_counts=True)
+    return str(names[int(np.argmax(counts))])
+
+
+def truth_contacts(signals: pd.DataFrame, t0: float, t1: float) -> list[TrueContact]:
+    """Every true contact over ``[t0, t1]`` [s], one per ``truth.<k>.*`` slot that acts in the
+    window (``schema.truth_contact_slots``): its majority link, the mean point and force over
+    the samples on that link; without slot columns, the single truth (``truth_window``) as
+    slot 0. Empty without truth or force."""
+    if not has_truth(signals):
+        return []
+    slots = schema.truth_contact_slots(signals.columns)
+    if slots == 0:
+        single = truth_window(signals, t0, t1)
+        return [] if single is None else [TrueContact(0, *single)]
+    t = signals["t"].to_numpy(dtype=float)
+    window = signals[(t >= t0) & (t <= t1)]
+    out = []
+    for k in range(slots):
+        columns = schema.truth_contact_columns(k)  # fx fy fz px py pz link
+        labels = link_labels(window[columns[6]])
+        if not (labels != NO_LINK).any():
+            continue
+        link = _majority(labels[labels != NO_LINK])
+        on = window[labels == link]
+        out.append(TrueContact(k, link, on[list(columns[3:6])].to_numpy(dtype=float).mean(axis=0),
+                               on[list(columns[0:3])].to_numpy(dtype=float).mean(axis=0)))
+    return out
+
+
+def estimated_contacts(variant: str, estimate: pd.DataFrame, t0: float, t1: float,
+                       robot: RobotModel | None = None,
+                       signals: pd.DataFrame | None = None) -> list[ContactView]:
+    """Every estimated contact over ``[t0, t1]`` [s], one ``ContactView`` per ``c<k>.*`` slot
+    that holds a contact in the window (``schema.contact_slots``), in slot order.
+
+    A window with at most one contact (or a table without slot columns) gives
+    ``summarize_window``'s one view, as for a single contact (its link ``""`` when none).
+    With several, each slot's view is its majority link, the mean of ``c<k>.fx fy fz`` over
+    its samples on that link, and the mean point in that link's frame: slot 0's from
+    ``lx ly lz`` where ``link`` is that link, the others' world points mapped through the
+    link's pose at each sample (``robot_plot.points_in_link``, the robot at ``q.*`` and
+    ``base.*`` of ``signals``; NaN without ``robot`` and ``signals``).
+    """
+    single = summarize_window(variant, estimate, t0, t1)
+    slots = schema.contact_slots(estimate.columns)
+    if slots == 0:
+        return [single]
+    t = estimate["t"].to_numpy(dtype=float)
+    window = estimate[(t >= t0) & (t <= t1)]
+    active = [(k, link_labels(window[schema.contact_columns(k)[0]])) for k in range(slots)]
+    active = [(k, labels) for k, labels in active if (labels != NO_LINK).any()]
+    if len(active) <= 1:
+        return [single._replace(slot=active[0][0]) if active else single]
+    views = []
+    for k, labels in active:
+        columns = schema.contact_columns(k)  # link fx fy fz px py pz
+        link = _majority(labels[labels != NO_LINK])
+        on = window[labels == link]
+        force = on[list(columns[1:4])].to_numpy(dtype=float).mean(axis=0)
+        if k == 0 and {"lx", "ly", "lz"} <= set(on.columns) and \
+                (link_labels(on["link"]) == link).any():
+            same = on[link_labels(on["link"]) == link]
+            point = np.nanmean(vectors(same, "l"), axis=0)
+        elif robot is not None and signals is not None and link in {n.name for n in robot.links}:
+            rows = signals_at(signals, on["t"].to_numpy(dtype=float), list(signals.columns))
+            point = np.nanmean(points_in_link(robot, rows, link,
+                                              on[list(columns[4:7])].to_numpy(dtype=float)),
+                               axis=0)
+        else:
+            point = np.full(3, np.nan)
+        views.append(ContactView(variant, link, point, force, t0, t1, k))
+    return views
 
 
 def true_to_drawn(row: Mapping[str, Any]) -> FloatArray:
@@ -535,30 +635,63 @@ def snapshot(ax: Any, robot: RobotModel, row: Mapping[str, Any], view: ContactVi
     point (the estimated one, else the true one) instead of the whole robot. ``azim``
     [deg]: camera azimuth (default: chosen to see the contact, ``view_azimuth``).
     Returns the azimuth used and the arrows drawn (world points of the drawing).
+    ``snapshot_contacts`` draws several contacts.
+    """
+    return snapshot_contacts(ax, robot, row, [view] if view is not None else [],
+                             [TrueContact(0, *truth)] if truth is not None else [], scale=scale,
+                             zoom=zoom, mesh_points=mesh_points, azim=azim, elev=elev,
+                             title=title)
+
+
+def snapshot_contacts(ax: Any, robot: RobotModel, row: Mapping[str, Any],
+                      views: Sequence[ContactView], truths: Sequence[TrueContact] = (), *,
+                      scale: float | None = None, zoom: float | None = None,
+                      mesh_points: int = 250, azim: float | None = None, elev: float = 12.0,
+                      title: str | None = None) -> Snapshot:
+    """``snapshot`` with every contact: one arrow per estimated contact of ``views`` and per
+    true contact of ``truths``, each in its slot's colour (``ESTIMATE_SLOT_ARROWS``,
+    ``TRUTH_SLOT_ARROWS``; slot 0 green and red as for a single contact). Every reported
+    link is orange, every true link that no view reports red. The close-up and the camera
+    follow the first view with a link (the contact the panel is about), else the first
+    true contact.
     """
     q = configuration_from_row(robot, row)
     poses = link_poses(robot, q)
     arrows: list[Arrow] = []
     highlight: dict[str, str] = {}
     centre: FloatArray | None = None
-    if truth is not None:
-        true_link, true_point, true_force = truth
-        T = true_to_drawn(row)
-        point = T[:3, :3] @ true_point + T[:3, 3]
-        arrows.append(Arrow(point, T[:3, :3] @ true_force, TRUTH_ARROW, f"true ({true_link})"))
-        if true_link in robot.geometry:
-            highlight[true_link] = TRUE_LINK
-        centre = point
-    if view is not None and view.link:
+    target: Arrow | None = None
+    T = true_to_drawn(row) if truths else np.eye(4)
+    for true in truths:
+        point = T[:3, :3] @ true.point + T[:3, 3]
+        label = f"true ({true.link})" if len(truths) == 1 else f"true {true.slot} ({true.link})"
+        arrows.append(Arrow(point, T[:3, :3] @ true.force,
+                            slot_colour(TRUTH_SLOT_ARROWS, true.slot), label))
+        if true.link in robot.geometry:
+            highlight[true.link] = TRUE_LINK
+        if centre is None:
+            centre, target = point, arrows[-1]
+    estimated_centre: FloatArray | None = None
+    first_view = True
+    for view in views:
+        if not view.link:
+            continue
         if view.link not in poses:
             raise ReportError(f"estimate reports link '{view.link}', which {robot.name} lacks")
         T_world_link = poses[view.link]
         point = T_world_link.rotation @ view.point_link + T_world_link.translation
-        arrows.append(Arrow(point, view.force_world, ESTIMATE_ARROW, f"estimate ({view.link})"))
+        label = (f"estimate ({view.link})" if len(views) == 1
+                 else f"estimate c{view.slot} ({view.link})")
+        arrows.append(Arrow(point, view.force_world,
+                            slot_colour(ESTIMATE_SLOT_ARROWS, view.slot), label))
         if view.link in robot.geometry:
             highlight[view.link] = REPORTED_LINK
-        if np.all(np.isfinite(point)):
-            centre = point
+        if first_view:
+            target, first_view = arrows[-1], False
+            if np.all(np.isfinite(point)):
+                estimated_centre = point
+    if estimated_centre is not None:
+        centre = estimated_centre
     if scale is None:
         scale = arrow_scale([a.force_world for a in arrows],
                             0.35 if zoom is None else 0.6 * zoom)
@@ -581,7 +714,8 @@ def snapshot(ax: Any, robot: RobotModel, row: Mapping[str, Any], view: ContactVi
     if azim is None:
         R_world_base = poses[robot.links[0].name].rotation
         yaw = float(np.arctan2(R_world_base[1, 0], R_world_base[0, 0]))
-        target = arrows[-1] if arrows else None
+        if target is None and arrows:
+            target = arrows[-1]
         azim = view_azimuth(yaw, (target.point_world - q[:3]) if target else np.zeros(3),
                             target.force_world if target else np.zeros(3))
     ax.view_init(elev=elev, azim=azim)

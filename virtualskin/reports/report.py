@@ -43,6 +43,7 @@ import numpy as np
 import pandas as pd
 
 from virtualskin import __version__
+from virtualskin.data import schema
 from virtualskin.data.dataset import robot_entry
 from virtualskin.errors import ReportError
 from virtualskin.files import Marker, atomic_write, check_output
@@ -125,11 +126,16 @@ CONFIDENCE_COLUMNS = ("link_probability", "ambiguous", "link_set")
 fills them for tables written before they existed)."""
 
 
+CONTACT_EVENT_DEFAULTS: dict[str, Any] = {"slot": 0, "partners": ""}
+"""The events' several-contacts columns the report shows, and what a table written before
+them holds (one contact at a time: slot 0, no partners), as ``schema.with_event_defaults``."""
+
+
 def normalize_events(events: pd.DataFrame, source: str) -> pd.DataFrame:
     """An events table with the columns ``start end link fx fy fz px py pz lx ly lz``
-    (and ``force_mean_n``, the mean |F| [N], when the source has it), and
-    ``link_probability``, ``ambiguous`` and ``link_set`` (NaN, False and the link when the
-    source predates them)."""
+    (and ``force_mean_n``, the mean |F| [N], when the source has it), ``slot`` and
+    ``partners`` (0 and ``""`` when the source predates them), and ``link_probability``,
+    ``ambiguous`` and ``link_set`` (NaN, False and the link when the source predates them)."""
     out = {}
     for name, aliases in EVENT_ALIASES.items():
         found = next((a for a in aliases if a in events.columns), None)
@@ -145,6 +151,12 @@ def normalize_events(events: pd.DataFrame, source: str) -> pd.DataFrame:
         out["force_mean_n"] = events["force_mean_n"].to_numpy()
     frame = pd.DataFrame(out)
     frame["link"] = frame["link"].fillna("").astype(str)
+    contacts = schema.with_event_defaults(events.reset_index(drop=True).assign(
+        link=frame["link"].to_numpy()))
+    for name, default in CONTACT_EVENT_DEFAULTS.items():
+        column = contacts[name] if name in contacts.columns else pd.Series([default] * len(frame))
+        frame[name] = (column.fillna(0).astype(np.int64) if name == "slot"
+                       else column.fillna("").astype(str)).to_numpy()
     confidence = events[[c for c in CONFIDENCE_COLUMNS if c in events.columns]]
     return event_confidence(pd.concat([frame, confidence.reset_index(drop=True)], axis=1))
 
@@ -370,22 +382,69 @@ def event_link_text(event: Any) -> str:
     return str(event.link) or "-"
 
 
+def several_contacts(events: pd.DataFrame) -> bool:
+    """Whether an events table holds several contacts at once: some event in a slot above 0
+    or with partners (then the event table shows its ``slot`` and ``with`` columns)."""
+    return bool(len(events)) and (bool((events["slot"] > 0).any())
+                                  or bool((events["partners"] != "").any()))
+
+
+PARTNERS_CELL = 26
+"""Characters of an event's partners (the links overlapping it) in the event tables."""
+MULTI_LINK_CELL = 34
+"""Characters of an event's link in an event table with the ``slot`` and ``with`` columns."""
+
+
+def event_true_link(signals: pd.DataFrame, event: Any) -> str:
+    """The true link of an event: the event's own link when a true contact acts on it during
+    the event (``figures.truth_contacts``: every true contact), else the link the single
+    truth names most over the event (its strongest contact), ``"(none)"`` without force."""
+    t0, t1 = float(event.start), float(event.end)
+    if str(event.link) in {c.link for c in F.truth_contacts(signals, t0, t1)}:
+        return str(event.link)
+    truth = F.truth_window(signals, t0, t1)
+    return truth[0] if truth else "(none)"
+
+
 def event_rows(inputs: ReportInputs, variant: VariantResult) -> list[list[str]]:
-    """The event table of one variant as text rows (with the true link when truth exists)."""
+    """The event table of one variant as text rows (with the true link when truth exists;
+    with the event's slot and partners when the table holds several contacts at once)."""
     rows = []
+    multi = several_contacts(variant.events)
     for k, event in enumerate(variant.events.itertuples(index=False)):
         force = np.array([event.fx, event.fy, event.fz], dtype=float)
         point = np.array([event.lx, event.ly, event.lz], dtype=float)
         magnitude = float(getattr(event, "force_mean_n", np.linalg.norm(force)))
         row = [str(k + 1), f"{event.start:.2f}", f"{event.end:.2f}",
-               _shorten(event_link_text(event), LINK_CELL), probability_text(
-                   event.link_probability), f"{magnitude:.1f}",
+               _shorten(event_link_text(event), MULTI_LINK_CELL if multi else LINK_CELL),
+               probability_text(event.link_probability), f"{magnitude:.1f}",
                "(" + ", ".join(f"{v:+.3f}" for v in point) + ")"]
+        if multi:
+            row.insert(3, f"c{int(event.slot)}")
+            row.append(_shorten(", ".join(p for p in str(event.partners).split(";") if p)
+                                or "-", PARTNERS_CELL))
         if inputs.truth:
-            truth = F.truth_window(inputs.signals, float(event.start), float(event.end))
-            row.append(truth[0] if truth else "(none)")
+            row.append(event_true_link(inputs.signals, event))
         rows.append(row)
     return rows
+
+
+def event_table_layout(truth: bool, multi: bool) -> tuple[list[str], list[float]]:
+    """Header and column widths (shares of the text width) of an event table, with the true
+    link when ``truth``, with the slot and partners (``with``) when ``multi``."""
+    header = ["#", "start [s]", "end [s]", "link", "p(link)", "mean |F| [N]",
+              "mean point (link) [m]"]
+    if multi:
+        header.insert(3, "slot")
+        header.append("with")
+        widths = ([0.03, 0.06, 0.06, 0.04, 0.24, 0.055, 0.085, 0.18, 0.13, 0.12] if truth
+                  else [0.03, 0.06, 0.06, 0.04, 0.3, 0.06, 0.09, 0.2, 0.16])
+    else:
+        widths = ([0.03, 0.065, 0.065, 0.3, 0.06, 0.1, 0.2, 0.18] if truth
+                  else [0.03, 0.065, 0.065, 0.43, 0.06, 0.1, 0.25])
+    if truth:
+        header.append("true link")
+    return header, widths
 
 
 def dataset_title(dataset: Path) -> str:
@@ -460,12 +519,12 @@ def summary_pages(inputs: ReportInputs, robot: RobotModel) -> list[Figure]:
         return flow.pages
     for variant in inputs.variants:
         flow.heading(f"Contact events: {variant.name} ({len(variant.events)})")
-        header = ["#", "start [s]", "end [s]", "link", "p(link)", "mean |F| [N]",
-                  "mean point (link) [m]"]
-        widths = [0.03, 0.065, 0.065, 0.43, 0.06, 0.1, 0.25]
-        if inputs.truth:
-            header.append("true link")
-            widths = [0.03, 0.065, 0.065, 0.3, 0.06, 0.1, 0.2, 0.18]
+        multi = several_contacts(variant.events)
+        if multi:
+            flow.lines(["several contacts at once: slot c<k> keeps its contact while it "
+                        "lasts (c0 the strongest); with: the links of the events overlapping "
+                        "it"])
+        header, widths = event_table_layout(inputs.truth, multi)
         flow.table(header, event_rows(inputs, variant), widths)
     with_metrics = [v for v in inputs.variants if v.metrics]
     if with_metrics:
@@ -474,6 +533,7 @@ def summary_pages(inputs: ReportInputs, robot: RobotModel) -> list[Figure]:
                                                 if k not in EPISODE_KEYS})
                                       for v in with_metrics], "metric"))
         episode_tables(flow, with_metrics)
+        contacts_tables(flow, with_metrics)
     keys = stage_key_rows(inputs)
     if keys:
         flow.heading("Stage cache keys")
@@ -485,7 +545,7 @@ def summary_pages(inputs: ReportInputs, robot: RobotModel) -> list[Figure]:
     return flow.pages
 
 
-EPISODE_KEYS = ("episodes", "reliability")
+EPISODE_KEYS = ("episodes", "reliability", "contacts")
 """Keys of ``metrics-<label>.json`` shown as their own tables, not in the metrics table."""
 
 
@@ -533,6 +593,55 @@ def episode_tables(flow: PageFlow, variants: Sequence[VariantResult]) -> None:
                          fmt(b["events"]), fmt(b["right"]), fmt(b["fraction"], 3),
                          fmt(b["mean_probability"], 3)] for b in bins],
                        [0.24, 0.19, 0.19, 0.19, 0.19])
+
+
+def contacts_block(metrics: Mapping[str, Any] | None) -> Mapping[str, Any] | None:
+    """The ``contacts`` block of a variant's metrics when its truth or its estimate has
+    several contact slots (None otherwise: a single-contact log shows no such table)."""
+    block = (metrics or {}).get("contacts")
+    if not isinstance(block, Mapping):
+        return None
+    slots = max(int(block.get("truth_slots") or 0), int(block.get("slots") or 0))
+    return block if slots >= 2 else None
+
+
+def _median_text(value: Any, unit: str, scale: float = 1.0) -> str:
+    return "-" if value is None else f"{scale * float(value):.1f} {unit}"
+
+
+def contacts_tables(flow: PageFlow, variants: Sequence[VariantResult]) -> None:
+    """Several contacts per variant (``vskin evaluate``'s ``contacts`` block): the share of
+    plateau samples with the right number of contacts, phantom second contacts, the
+    episodes of several contacts with both links right, the errors per matched contact;
+    then one row per episode of several contacts."""
+    scored = [(v, block) for v in variants if (block := contacts_block(v.metrics)) is not None]
+    if not scored:
+        return
+    flow.heading("Several contacts (matched to the truth by link, then point distance)")
+    flow.lines(["count right: plateau samples with the true number of contacts; phantom: "
+                "single-contact plateau samples with two or more; errors per matched contact "
+                "over samples of several contacts"])
+    rows = []
+    for v, block in scored:
+        episodes = block.get("multi_episodes") or {}
+        rows.append([v.name, f"{fmt(block.get('truth_slots'))} / {fmt(block.get('slots'))}",
+                     _share(block.get("count_right")), _share(block.get("phantom")),
+                     fmt(episodes.get("count")), _share(episodes.get("both_right")),
+                     _median_text(block.get("force_rel_err_median"), "%", 100.0),
+                     _median_text(block.get("point_err_median_m"), "cm", 100.0)])
+    flow.table(["variant", "slots (true / est.)", "count right", "phantom", "episodes",
+                "both right", "force error", "point error"], rows,
+               [0.16, 0.14, 0.11, 0.1, 0.1, 0.11, 0.14, 0.14])
+    for v, block in scored:
+        per_episode = (block.get("multi_episodes") or {}).get("per_episode") or []
+        if per_episode:
+            flow.heading(f"Episodes of several contacts: {v.name}")
+            flow.table(["true links", "start [s]", "end [s]", "estimated links", "right"],
+                       [[_shorten(" + ".join(map(str, e.get("truth_links") or [])), 50),
+                         f"{float(e['start']):.2f}", f"{float(e['end']):.2f}",
+                         _shorten(" + ".join(map(str, e.get("links") or [])) or "-", 50),
+                         fmt(bool(e.get("right")))] for e in per_episode],
+                       [0.34, 0.08, 0.08, 0.38, 0.12])
 
 
 def reliability_tables(inputs: ReportInputs) -> dict[str, list[Mapping[str, Any]]]:
@@ -761,25 +870,48 @@ def event_views(inputs: ReportInputs, event: Any) -> list[F.ContactView]:
     views = [F.ContactView(first.name, str(event.link),
                            np.array([event.lx, event.ly, event.lz], dtype=float),
                            np.array([event.fx, event.fy, event.fz], dtype=float),
-                           float(event.start), float(event.end))]
+                           float(event.start), float(event.end), int(event.slot))]
     for variant in inputs.variants[1:]:
         views.append(F.summarize_window(variant.name, variant.estimates, float(event.start),
                                         float(event.end)))
     return views
 
 
+def event_contacts(inputs: ReportInputs, event: Any, robot: RobotModel | None = None
+                   ) -> list[list[F.ContactView]]:
+    """Per variant, every estimated contact during an event of the first variant: the
+    first variant's event itself (``event_views``) and, when other contacts overlap it, each
+    other slot's contact over the event (``figures.estimated_contacts``); every other
+    variant's contacts over the event. A single contact gives ``event_views``' one view."""
+    t0, t1 = float(event.start), float(event.end)
+    own = event_views(inputs, event)
+    out = []
+    for k, variant in enumerate(inputs.variants):
+        found = F.estimated_contacts(variant.name, variant.estimates, t0, t1, robot,
+                                     inputs.signals)
+        if k == 0:
+            others = [v for v in found if v.link and v.slot != own[0].slot] if len(found) > 1 \
+                else []
+            out.append([own[0], *others])
+        else:
+            out.append(found if len(found) > 1 else [own[k]])
+    return out
+
+
 def event_page(inputs: ReportInputs, robot: RobotModel, index: int, event: Any) -> Figure:
     """One contact event: the robot at the event's mid-time, whole and close-up, per variant.
 
     One variant: A4 portrait, the whole robot on top, close-up and numbers below. Several:
-    A4 landscape, one column per variant (whole, close-up, numbers).
+    A4 landscape, one column per variant (whole, close-up, numbers). Every estimated
+    contact during the event (``event_contacts``) and every true one
+    (``figures.truth_contacts``) is drawn, each slot in its colour, with a legend per slot.
     """
-    views = event_views(inputs, event)
-    n = len(views)
+    columns = event_contacts(inputs, event, robot)
+    n = len(columns)
     t0, t1 = float(event.start), float(event.end)
     row = F.row_at(inputs.signals, 0.5 * (t0 + t1))
-    truth = F.truth_window(inputs.signals, t0, t1) if inputs.truth else None
-    forces = [v.force_world for v in views] + ([truth[2]] if truth else [])
+    truths = F.truth_contacts(inputs.signals, t0, t1) if inputs.truth else []
+    forces = [v.force_world for views in columns for v in views] + [c.force for c in truths]
     scale, close_scale = F.arrow_scale(forces), F.arrow_scale(forces, 0.6 * CLOSE_UP_M)
     fig = _new_figure(A4_PORTRAIT if n == 1 else A4_LANDSCAPE)
     if n == 1:
@@ -792,29 +924,31 @@ def event_page(inputs: ReportInputs, robot: RobotModel, index: int, event: Any) 
                                 left=0.0, right=1.0, top=0.86, bottom=0.01)
         cells = [(grid[0, k], grid[1, k], grid[2, k]) for k in range(n)]
     azim: float | None = None  # chosen by the first column, shared by all for comparison
-    for view, (whole_cell, close_cell, text_cell) in zip(views, cells, strict=True):
+    for views, (whole_cell, close_cell, text_cell) in zip(columns, cells, strict=True):
+        named = " + ".join(v.link for v in views if v.link) or "no contact reported"
         whole = fig.add_subplot(whole_cell, projection="3d")
-        azim = F.snapshot(whole, robot, row, view, truth, scale=scale, azim=azim,
-                          title=f"{view.variant}: {view.link or 'no contact reported'}").azim
+        azim = F.snapshot_contacts(whole, robot, row, views, truths, scale=scale, azim=azim,
+                                   title=f"{views[0].variant}: {named}").azim
         close = fig.add_subplot(close_cell, projection="3d")
-        F.snapshot(close, robot, row, view, truth, scale=close_scale, zoom=CLOSE_UP_M,
-                   mesh_points=700, azim=azim)
+        F.snapshot_contacts(close, robot, row, views, truths, scale=close_scale,
+                            zoom=CLOSE_UP_M, mesh_points=700, azim=azim)
         close.text2D(0.03, 0.97, "close-up", transform=close.transAxes, fontsize=8, va="top")
         text = fig.add_subplot(text_cell)
         text.axis("off")
-        text.text(0.04 if n == 1 else 0.08, 0.5 if n == 1 else 0.95, _view_text(view, truth),
-                  fontsize=8 if n == 1 else 7.5, va="center" if n == 1 else "top",
-                  family="monospace", transform=text.transAxes)
-    handles = [_legend_patch(F.ESTIMATE_ARROW, "estimated force"),
-               _legend_patch(F.REPORTED_LINK, "reported link")]
-    if truth:
-        handles.append(_legend_patch(F.TRUTH_ARROW, "true force (true link, if other)"))
-    fig.legend(handles=handles, loc="upper right", fontsize=7.5, frameon=False,
-               bbox_to_anchor=(0.99, 0.99 if n > 1 else 0.885))
+        text.text(0.04 if n == 1 else 0.08, 0.5 if n == 1 else 0.95,
+                  _contacts_text(views, truths), fontsize=8 if n == 1 else 7.5,
+                  va="center" if n == 1 else "top", family="monospace",
+                  transform=text.transAxes)
+    fig.legend(handles=_legend_handles(columns, truths), loc="upper right", fontsize=7.5,
+               frameon=False, bbox_to_anchor=(0.99, 0.99 if n > 1 else 0.885))
     named = event_link_text(event) if event.link else "(no link)"
     probability = (f" (p = {float(event.link_probability):.2f})"
                    if np.isfinite(float(event.link_probability)) else "")
-    _page_title(fig, f"Contact event {index + 1}: {named}{probability}, {t0:.2f}-{t1:.2f} s",
+    partners = ", ".join(p for p in str(event.partners).split(";") if p)
+    slot = (f", slot c{int(event.slot)}" + (f" with {partners}" if partners else "")
+            if int(event.slot) > 0 or partners else "")
+    _page_title(fig, f"Contact event {index + 1}: {named}{probability}{slot}, "
+                f"{t0:.2f}-{t1:.2f} s",
                 f"Robot at t = {0.5 * (t0 + t1):.2f} s (joints q.* and base pose base.* of the "
                 f"dataset). Arrows start at the contact point (tail on the surface) and point "
                 f"along the force on the robot: a pull points out of the link, a push into it. "
@@ -828,6 +962,29 @@ def _legend_patch(colour: str, label: str) -> Any:
     return Line2D([0], [0], color=colour, linewidth=3, label=label)
 
 
+def _legend_handles(columns: Sequence[Sequence[F.ContactView]],
+                    truths: Sequence[F.TrueContact]) -> list[Any]:
+    """The event page's legend: the estimated and the true force (one entry per slot when
+    several contacts are drawn) and the reported link."""
+    slots = sorted({v.slot for views in columns for v in views if v.link})
+    several = (len(slots) > 1 or len(truths) > 1 or any(k > 0 for k in slots)
+               or any(c.slot > 0 for c in truths))
+    if not several:
+        handles = [_legend_patch(F.ESTIMATE_ARROW, "estimated force"),
+                   _legend_patch(F.REPORTED_LINK, "reported link")]
+        if truths:
+            handles.append(_legend_patch(F.TRUTH_ARROW, "true force (true link, if other)"))
+        return handles
+    handles = [_legend_patch(F.slot_colour(F.ESTIMATE_SLOT_ARROWS, k), f"estimated force c{k}")
+               for k in slots]
+    handles.append(_legend_patch(F.REPORTED_LINK, "reported links"))
+    handles += [_legend_patch(F.slot_colour(F.TRUTH_SLOT_ARROWS, c.slot),
+                              f"true force {c.slot} ({c.link})") for c in truths]
+    if truths:
+        handles.append(_legend_patch(F.TRUE_LINK, "true link, if not reported"))
+    return handles
+
+
 def _view_text(view: F.ContactView, truth: tuple[str, Any, Any] | None) -> str:
     force = view.force_world
     point = ", ".join(f"{v:+.3f}" if np.isfinite(v) else "-" for v in view.point_link)
@@ -839,6 +996,31 @@ def _view_text(view: F.ContactView, truth: tuple[str, Any, Any] | None) -> str:
         lines += [f"truth: {link} ({'correct' if link == view.link else 'WRONG link'}),",
                   f"  |F| {np.linalg.norm(true_force):.1f} N, "
                   f"|F est - F true| {np.linalg.norm(force - true_force):.1f} N"]
+    return "\n".join(lines)
+
+
+def _contacts_text(views: Sequence[F.ContactView], truths: Sequence[F.TrueContact]) -> str:
+    """The numbers under an event's drawing: as ``_view_text`` for one contact; with
+    several, per estimated contact its slot, link, force and point, per true contact its
+    link, |F| and the error of the estimate on that link."""
+    reported = [v for v in views if v.link]
+    if len(reported) <= 1 and len(truths) <= 1:
+        view = reported[0] if reported else views[0]
+        truth = truths[0] if truths else None
+        return _view_text(view, None if truth is None else (truth.link, truth.point,
+                                                             truth.force))
+    lines = []
+    for view in reported:
+        point = ", ".join(f"{v:+.3f}" if np.isfinite(v) else "-" for v in view.point_link)
+        lines += [f"c{view.slot} {view.link}: |F| {np.linalg.norm(view.force_world):.1f} N",
+                  f"  point ({point}) m, link frame"]
+    by_link = {v.link: v for v in reported}
+    for true in truths:
+        match = by_link.get(true.link)
+        error = (f", |F est - F true| {np.linalg.norm(match.force_world - true.force):.1f} N"
+                 if match is not None else ", NOT reported")
+        lines.append(f"truth {true.slot} {true.link}: |F| {np.linalg.norm(true.force):.1f} N"
+                     + error)
     return "\n".join(lines)
 
 

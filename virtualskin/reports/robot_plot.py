@@ -139,6 +139,32 @@ def configuration_from_row(robot: RobotModel, row: Mapping[str, Any], base: str 
     return q
 
 
+def configurations(robot: RobotModel, rows: Any, base: str = "base") -> FloatArray:
+    """Pinocchio ``q`` ``(N, nq)`` of every row of a signals frame ``rows``, as
+    ``configuration_from_row`` makes it for one row (same columns, same fallbacks)."""
+    n = len(rows)
+    q = np.repeat(standing_configuration(robot)[None], n, axis=0)
+    columns = [f"q.{joint}" for joint in robot.joint_names]
+    missing = [c for c in columns if c not in rows.columns]
+    if missing:
+        raise ReportError(f"dataset has no column '{missing[0]}' (robot {robot.name}); "
+                          "a dataset's joint columns must follow the robot's joints")
+    q[:, 7:7 + len(columns)] = rows[columns].to_numpy(dtype=float)
+    if f"{base}.px" in rows.columns:
+        q[:, 0:3] = rows[[f"{base}.{c}" for c in ("px", "py", "pz")]].to_numpy(dtype=float)
+        quat_wxyz = rows[[f"{base}.{c}" for c in ("qw", "qx", "qy", "qz")]].to_numpy(dtype=float)
+        q[:, 3:7] = quat_normalize(quat_wxyz_to_xyzw(quat_wxyz))
+    return q
+
+
+def points_in_link(robot: RobotModel, rows: Any, link: str, point_world: FloatArray,
+                   base: str = "base") -> FloatArray:
+    """``(N, 3)`` world points [m] ``point_world`` of the rows of a signals frame ``rows``
+    expressed in ``link``'s frame at each row's configuration (``configurations``)."""
+    R, p = kinematics.link_poses(robot, configurations(robot, rows, base), (link,))
+    return np.asarray(np.einsum("nji,nj->ni", R[:, 0], np.asarray(point_world) - p[:, 0]))
+
+
 def base_pose_from_row(row: Mapping[str, Any], base: str = "base") -> FloatArray | None:
     """``T_world_base`` ``(4, 4)`` from a row's ``<base>.px py pz qw qx qy qz``; None if absent."""
     if f"{base}.px" not in row:
