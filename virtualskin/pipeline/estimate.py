@@ -2,8 +2,9 @@
 
 ``estimate(dataset, variants)`` is what ``vskin estimate`` does. Per variant it writes
 ``DATASET/estimates-<label>.parquet`` (one row per sample, the columns of DESIGN.md plus
-``runner_up`` and ``cost_link``), ``DATASET/events-<label>.parquet`` (one row per contact
-event) and ``DATASET/estimates-<label>.json`` (every stage's parameters and cache key, the
+``runner_up`` and ``cost_link``, then the tracked number of ``contacts`` and each contact
+slot's ``c<k>.*``), ``DATASET/events-<label>.parquet`` (one row per contact event; events
+overlap when contacts do) and ``DATASET/estimates-<label>.json`` (every stage's parameters and cache key, the
 warnings). ``label`` is the variant, or ``--name`` (``<name>-<variant>`` with several
 variants).
 
@@ -169,7 +170,14 @@ class VariantResult:
 
 def estimates_table(t: np.ndarray, force_world: np.ndarray, located: LocateResult,
                     tracked: Track) -> pd.DataFrame:
-    """The per-sample estimates table (columns: ``data.schema.ESTIMATES_COLUMNS``)."""
+    """The per-sample estimates table, columns ``data.schema.estimates_columns(S)`` for the
+    track's S slots.
+
+    ``link``, ``px py pz`` and ``lx ly lz`` are the lowest occupied slot's contact, ``fx fy
+    fz`` the total force; ``contacts`` the tracked count; ``c<k>.*`` each slot's contact.
+    At a sample of several contacts ``mx my mz`` and ``cost_link`` are NaN: a single force's
+    residual moment and cost do not apply. A sample of one contact has exactly the values of
+    a single-contact estimate."""
     n = len(t)
     links = np.array([*located.links, ""], dtype=object)  # index −1 → ""
     rows = np.arange(n)
@@ -181,9 +189,17 @@ def estimates_table(t: np.ndarray, force_world: np.ndarray, located: LocateResul
     point_link = np.where(on[:, None], located.point_link[rows, safe], nan3)
     moment = np.where(on[:, None], located.moment_world[rows, safe], nan3)
     cost_link = np.where(on, located.cost[rows, safe], np.nan)
+    several = tracked.count >= 2
+    if several.any():  # the lowest occupied slot's own point; no single-force residual
+        occupied = tracked.slot_link >= 0
+        lowest = np.argmax(occupied, axis=1)
+        point_world[several] = tracked.slot_point_world[rows, lowest][several]
+        point_link[several] = tracked.slot_point_link[rows, lowest][several]
+        moment[several] = np.nan
+        cost_link[several] = np.nan
     best_cost = np.where(located.best >= 0, located.cost[rows, np.maximum(located.best, 0)],
                          np.nan)
-    columns = {
+    columns: dict[str, Any] = {
         "t": t,
         "fx": force_world[:, 0], "fy": force_world[:, 1], "fz": force_world[:, 2],
         "link": links[np.where(on, k, -1)].astype(str),
@@ -194,18 +210,29 @@ def estimates_table(t: np.ndarray, force_world: np.ndarray, located: LocateResul
         "contact": tracked.contact.astype(bool),
         "mx": moment[:, 0], "my": moment[:, 1], "mz": moment[:, 2],
         "runner_up": links[located.runner_up].astype(str), "cost_link": cost_link,
+        schema.CONTACT_COUNT: tracked.count.astype(np.int64),
     }
-    if columns.keys() != set(schema.ESTIMATES_COLUMNS):
-        raise PipelineError("internal: the estimates table and data.schema.ESTIMATES_COLUMNS "
+    for slot in range(tracked.slots):
+        names = schema.contact_columns(slot)
+        values = (links[tracked.slot_link[:, slot]].astype(str),
+                  *tracked.slot_force[:, slot].T, *tracked.slot_point_world[:, slot].T)
+        columns.update(zip(names, values, strict=True))
+    names = schema.estimates_columns(tracked.slots)
+    if columns.keys() != set(names):
+        raise PipelineError("internal: the estimates table and data.schema.estimates_columns "
                             "disagree")
-    return pd.DataFrame({name: columns[name] for name in schema.ESTIMATES_COLUMNS})
+    return pd.DataFrame({name: columns[name] for name in names})
 
 
 def fit_warnings(table: pd.DataFrame, events: pd.DataFrame) -> list[str]:
-    """Warnings about the fit: a large residual moment, ambiguous events (the posterior's
-    "A or B", else a small median margin to the runner-up)."""
+    """Warnings about the fit: a large residual moment over the samples of one contact,
+    ambiguous events (the posterior's "A or B", a pair of contacts not told apart, else a
+    small median margin to the runner-up of an event of one contact)."""
     out: list[str] = []
-    on = table["contact"].to_numpy() & (table["link"].to_numpy() != "")
+    count = (table[schema.CONTACT_COUNT].to_numpy() if schema.CONTACT_COUNT in table.columns
+             else np.ones(len(table), dtype=np.int64))
+    one = count <= 1
+    on = table["contact"].to_numpy() & (table["link"].to_numpy() != "") & one
     if np.any(on):
         moment = np.linalg.norm(table.loc[on, ["mx", "my", "mz"]].to_numpy(), axis=1)
         force = np.linalg.norm(table.loc[on, ["fx", "fy", "fz"]].to_numpy(), axis=1)
@@ -217,12 +244,23 @@ def fit_warnings(table: pd.DataFrame, events: pd.DataFrame) -> list[str]:
                        "applied moment, or a link that is not searched?)")
     t = table["t"].to_numpy()
     for event in events.itertuples(index=False):
+        partners = str(getattr(event, "partners", "") or "")
         if bool(getattr(event, "ambiguous", False)):  # the posterior says "A or B"
-            out.append(f"event {event.start:.2f}–{event.end:.2f} s is ambiguous: "
-                       f"'{event.link}' has probability {event.link_probability:.2f}, "
-                       f"the data say {' or '.join(repr(k) for k in event.link_set.split(';'))}")
+            alternatives = " or ".join(repr(k) for k in event.link_set.split(";"))
+            if partners:
+                out.append(f"event {event.start:.2f}–{event.end:.2f} s on '{event.link}', "
+                           f"with {' and '.join(repr(p) for p in partners.split(';'))}, is "
+                           f"ambiguous: '{event.link}' has probability "
+                           f"{event.link_probability:.2f}, the data say {alternatives} (a "
+                           "pair the Jacobians do not separate, or a rival pair as likely)")
+            else:
+                out.append(f"event {event.start:.2f}–{event.end:.2f} s is ambiguous: "
+                           f"'{event.link}' has probability {event.link_probability:.2f}, "
+                           f"the data say {alternatives}")
             continue
-        inside = (t >= event.start) & (t <= event.end)
+        if partners:  # a single fit's margin says nothing about a contact among several
+            continue
+        inside = (t >= event.start) & (t <= event.end) & one
         margin = table["margin"].to_numpy()[inside]
         if np.isfinite(margin).any() and float(np.nanmedian(margin)) < AMBIGUOUS_MARGIN_M:
             # the rival of the event's link: the raw winner where it is another link, else
@@ -424,7 +462,8 @@ def _run_variant(run: _Run, variant: str, label: str, stages: tuple[Any, ...],
               "stages": {stage_run.stage: stage_run.key for stage_run in runs},
               "warnings": warnings,
               "samples": len(table), "contact_samples": int(table["contact"].sum()),
-              "events": len(tracked.events)}
+              "several_contacts_samples": int((table[schema.CONTACT_COUNT] >= 2).sum()),
+              "slots": tracked.slots, "events": len(tracked.events)}
     events = tracked.events
     atomic_write(paths[0], lambda p: table.to_parquet(p, index=False))
     atomic_write(paths[1], lambda p: events.to_parquet(p, index=False))
