@@ -123,3 +123,50 @@ def test_bad_contacts_message_is_one_error_naming_topic_and_time(
     assert result.exit_code == 1
     lines = [line for line in result.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and lines[0].startswith("error: ") and "/truth/contacts" in lines[0]
+
+
+def test_dataset_truth_contacts_by_slot_and_from_the_single_truth(g1: RobotModel,
+                                                                   tmp_path: Path) -> None:
+    """``Dataset.truth_contacts``: the slots as converted; an old log's single truth (the
+    synthetic push) as one slot."""
+    from virtualskin.pipeline.experiments.synthetic_log import (
+        PUSH_FORCE,
+        PUSH_LINK,
+        PUSH_POINT,
+        write_synthetic_log,
+    )
+
+    log = write_log(tmp_path / "c.mcap", g1.joint_names, CONTACTS)
+    truth = load_dataset(convert_log(log, g1, tmp_path / "ds").path, log=None).truth_contacts()
+    assert truth.slots == 3 and truth.force.shape == (len(CONTACTS), 3, 3)
+    assert list(truth.link[4]) == ["", "right_elbow_link", "left_elbow_link"]
+    np.testing.assert_array_equal(truth.force[4, 2], _contact(2, "", 4.0)["force"])
+    assert np.isnan(truth.point[4, 0]).all() and not truth.force[4, 0].any()
+    old = write_synthetic_log(tmp_path / "old.mcap", g1.joint_names, seconds=2.5)
+    single = load_dataset(convert_log(old, g1, tmp_path / "old").path, log=None).truth_contacts()
+    assert single.slots == 1
+    pushing = single.link[:, 0] == PUSH_LINK
+    assert 0 < pushing.sum() < len(pushing) and set(single.link[~pushing, 0]) == {""}
+    np.testing.assert_array_equal(single.force[pushing, 0], np.tile(PUSH_FORCE, (pushing.sum(), 1)))
+    np.testing.assert_array_equal(single.point[pushing, 0], np.tile(PUSH_POINT, (pushing.sum(), 1)))
+
+
+def test_a_truth_link_column_of_numbers_is_refused(g1: RobotModel, tmp_path: Path) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from virtualskin.data.dataset import CHECKSUMS, table_checksums
+
+    ds = convert_log(write_log(tmp_path / "c.mcap", g1.joint_names, CONTACTS), g1,
+                     tmp_path / "ds").path
+    signals = ds / schema.SIGNALS_FILE
+    table = pq.read_table(signals)
+    column = schema.truth_contact_columns(1)[-1]
+    table = table.set_column(table.schema.get_field_index(column), column,
+                             pa.array(np.zeros(table.num_rows)))
+    pq.write_table(table, signals)
+    meta = json.loads((ds / schema.META_FILE).read_text())
+    meta[CHECKSUMS] = table_checksums(ds)
+    (ds / schema.META_FILE).write_text(json.dumps(meta))
+    with pytest.raises(DataError, match=f"column {column} is float64, not strings"):
+        load_dataset(ds, log=None)

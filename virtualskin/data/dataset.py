@@ -2,8 +2,9 @@
 
 ``load_dataset(path)`` reads ``DATASET/signals.parquet`` and ``DATASET/meta.json`` (schema:
 docs/dataset.md) into a frozen ``Dataset``; its helpers hand the estimator arrays in model
-order (``joint_array("q")``), per sensor (``ft_array("left_foot")``) and per group
-(``imu_array()``, ``base_array()``).
+order (``joint_array("q")``), per sensor (``ft_array("left_foot")``), per group
+(``imu_array()``, ``base_array()``) and the simulation truth by contact slot
+(``truth_contacts()``).
 """
 
 from __future__ import annotations
@@ -31,6 +32,22 @@ if TYPE_CHECKING:
 CHECKSUMS = "checksums"
 """``meta.json`` key: ``{file name: sha256 hex}`` of each table the dataset's writer wrote
 (``signals.parquet``), checked on load."""
+
+
+@dataclass(frozen=True)
+class TruthContacts:
+    """The simulation truth by contact slot, N samples and K slots: ``force`` ``(N, K, 3)``
+    [N] and ``point`` ``(N, K, 3)`` [m], world frame, ``link`` ``(N, K)`` (str); an empty
+    slot has force 0, point NaN and link ``""``."""
+
+    force: FloatArray
+    point: FloatArray
+    link: np.ndarray
+
+    @property
+    def slots(self) -> int:
+        """K."""
+        return int(self.link.shape[1])
 
 
 def _stderr(line: str) -> None:
@@ -118,6 +135,27 @@ class Dataset:
         ``truth=True`` for the simulator's truth."""
         return self._array(list(schema.TRUTH_BASE_COLUMNS if truth else schema.BASE_COLUMNS))
 
+    def truth_contacts(self) -> TruthContacts:
+        """The true contacts by slot (``truth.<k>.*`` columns); a dataset without them (a
+        log without ``/truth/contacts``) gives its single truth (``truth.fx`` …,
+        ``truth.link``) as one slot. Raises ``DataError`` when it has no truth of contacts."""
+        slots = schema.truth_contact_slots(self.signals.columns)
+        groups = ([schema.truth_contact_columns(k) for k in range(slots)] if slots else
+                  [(*schema.TRUTH_FORCE_COLUMNS, *schema.TRUTH_POINT_COLUMNS, schema.TRUTH_LINK)])
+        missing = [c for c in groups[0] if c not in self.signals.columns]
+        if missing:
+            raise DataError(f"dataset {self.path} has no truth of contacts (no column "
+                            + ", ".join(missing[:3]) + "): it is not from a simulated log")
+        n = len(self.signals)
+        force, point = np.zeros((n, len(groups), 3)), np.zeros((n, len(groups), 3))
+        link = np.empty((n, len(groups)), dtype=object)
+        for k, columns in enumerate(groups):
+            axes = dict(zip(schema.TRUTH_CONTACT_AXES, columns, strict=True))
+            force[:, k] = self._array([axes["fx"], axes["fy"], axes["fz"]])
+            point[:, k] = self._array([axes["px"], axes["py"], axes["pz"]])
+            link[:, k] = self.signals[axes["link"]].fillna("").astype(str).to_numpy()
+        return TruthContacts(force, point, link)
+
     def columns(self, prefix: str) -> list[str]:
         """Column names starting with ``prefix`` (``"ft.left_foot."``, ``"truth."``)."""
         return [c for c in self.signals.columns if c.startswith(prefix)]
@@ -169,7 +207,24 @@ def load_dataset(path: str | Path, *, log: Callable[[str], None] | None = _stder
     if missing:
         raise DataError(f"{signals_path} lacks required column(s) " + ", ".join(missing[:6])
                         + (" ..." if len(missing) > 6 else ""))
+    _check_truth_contacts(signals, signals_path)
     return Dataset(path=path, signals=signals, meta=meta, signals_sha256=digest)
+
+
+def _check_truth_contacts(signals: pd.DataFrame, signals_path: Path) -> None:
+    """The ``truth.<k>.*`` columns hold numbers, and strings for their links."""
+    import pandas as pd
+
+    for k in range(schema.truth_contact_slots(signals.columns)):
+        for column, axis in zip(schema.truth_contact_columns(k), schema.TRUTH_CONTACT_AXES,
+                                strict=True):
+            values = signals[column]
+            text = axis == "link"
+            ok = (pd.api.types.is_string_dtype(values) if text
+                  else pd.api.types.is_float_dtype(values))
+            if not ok:
+                raise DataError(f"{signals_path}: column {column} is {values.dtype}, not "
+                                + ("strings (link names)" if text else "float64"))
 
 
 # =========================================================================== meta.json
