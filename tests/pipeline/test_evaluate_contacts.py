@@ -224,6 +224,15 @@ def test_evaluate_prints_and_writes_the_contacts_block(g1, tmp_path):
                     "links right (per contact, ≥ 2)": ["0.7893", "242"],
                     "median relative force error (per contact)": ["0.1", "212"],
                     "median point error [m] (per contact)": ["0.04", "212"]}
+    # a damaged slot: one error line, the metrics written before left as they were
+    before = schema.metrics_path(dataset, "dynamic").read_bytes()
+    _estimates().drop(columns=["c1.fz"]).to_parquet(schema.estimates_path(dataset, "dynamic"),
+                                                     index=False)
+    broken = run_cli("evaluate", dataset)
+    assert broken.exit_code == 1 and "Traceback" not in broken.stderr
+    errors = [line for line in broken.stderr.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1 and "missing c1.fz" in errors[0]
+    assert schema.metrics_path(dataset, "dynamic").read_bytes() == before
     # one slot on both sides: no block
     single = frame.drop(columns=[c for k in range(2) for c in schema.truth_contact_columns(k)])
     plain = syn.write_dataset(tmp_path / "single", single, g1)
