@@ -116,7 +116,8 @@ def test_truth_contacts_are_the_forces_mujoco_applied(run: dict[str, Any]) -> No
         np.testing.assert_allclose(truth["force"][i], total_force, rtol=0, atol=1e-9)
         np.testing.assert_allclose(truth["torque"][i], total_torque, rtol=0, atol=1e-9)
         if contacts:
-            strongest = max(contacts, key=lambda c: np.linalg.norm(c["force"]))
+            norms = [np.linalg.norm(c["force"]) for c in contacts]  # by slot
+            strongest = contacts[int(np.argmax(np.array(norms) >= (1 - 1e-9) * max(norms)))]
             assert truth["link"][i] == strongest["link"]
             np.testing.assert_allclose(truth["point"][i], strongest["point"], atol=1e-12)
         else:

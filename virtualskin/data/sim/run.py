@@ -83,6 +83,10 @@ HANG_HEIGHT = 0.5
 """[m] A hanging scenario's pelvis is welded this far above its standing height: the feet
 cannot reach the floor in any leg pose."""
 
+STRONGEST_TIE = 1e-9
+"""Relative |F| difference within which two true contacts tie for the strongest (the lower
+slot wins): equal scripted magnitudes stay equal whatever the rounding of their directions."""
+
 JOINT_STATE = "sensor_msgs/msg/JointState"
 WRENCH = "geometry_msgs/msg/WrenchStamped"
 IMU = "sensor_msgs/msg/Imu"
@@ -565,8 +569,8 @@ def _emit_truth(writer: Any, stamp_ns: int, q: FloatArray, v: FloatArray,
     """Write the truth topics of one sample (``TRUTH_TOPICS``; docs/simulate.md).
 
     ``contacts`` (by slot) go to ``/truth/contacts``. The single-contact topics: the total
-    force, the strongest contact's point and link (largest |F|, the lowest slot on a tie;
-    point 0 and link "" without a contact), and the torque about the world origin
+    force, the strongest contact's point and link (largest |F|, the lowest slot on a tie
+    within ``STRONGEST_TIE``; point 0 and link "" without a contact), and the torque about the world origin
     Σ p_k × F_k."""
     stamp = _stamp(stamp_ns)
     writer.write(TRUTH_TOPICS["odom"], ODOMETRY, stamp_ns, _odometry(
@@ -577,7 +581,9 @@ def _emit_truth(writer: Any, stamp_ns: int, q: FloatArray, v: FloatArray,
     if contacts:
         force_world = np.sum([c.force for c in contacts], axis=0)
         torque_origin = np.sum([np.cross(c.point, c.force) for c in contacts], axis=0)
-        strongest = max(contacts, key=lambda c: (float(np.linalg.norm(c.force)), -c.slot))
+        magnitudes = [float(np.linalg.norm(c.force)) for c in contacts]
+        strongest = next(c for c, m in zip(contacts, magnitudes, strict=True)
+                         if m >= (1.0 - STRONGEST_TIE) * max(magnitudes))
         point_world, link_name = strongest.point, strongest.link
     writer.write(TRUTH_TOPICS["wrench"], WRENCH, stamp_ns, {
         "header": {"stamp": stamp, "frame_id": "world"},
