@@ -21,14 +21,30 @@ link, else 0, and there are no multi-contact hypotheses (P = 0).
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
 from virtualskin.data.schema import MAX_CONTACTS
 from virtualskin.errors import PipelineError
 from virtualskin.models.conventions import BoolArray, FloatArray, IntArray
-from virtualskin.pipeline.stages.locate import LocateResult
+from virtualskin.pipeline.stages.feet import unsensed_contacts
+from virtualskin.pipeline.stages.locate import (
+    Kinematics,
+    LocateParams,
+    LocateResult,
+    covariance_weights,
+    kinematics,
+    multi,
+    row_scales_all,
+)
+from virtualskin.pipeline.stages.locate.lines import row_unit
+from virtualskin.pipeline.stages.locate.surface import vertex_tree
+
+if TYPE_CHECKING:
+    from virtualskin.models.geometry import LinkGeometry
+    from virtualskin.models.robot import RobotModel
+    from virtualskin.pipeline.stages.noise import NoiseModel
 
 
 @dataclass(frozen=True)
@@ -38,8 +54,10 @@ class ContactsParams:
     ``max_contacts``: K, the most contacts per sample (1..``schema.MAX_CONTACTS``); 1: no
     search. ``test_chi2``: [χ²] the single fit fails its residual test above this.
     ``penalty``: [χ²] what each added contact must lower χ² by to be selected.
-    ``candidates``: M, the links by single-link χ² whose pairs (triples) are searched,
-    besides the best link paired with every other (the greedy second).
+    ``candidates``: M, the links of lowest single-link χ² whose pairs are searched, besides
+    the best link paired with every other (the greedy second); ≥ L: every pair.
+    ``triple_candidates``: the same for triples (K = 3), besides the two best links with
+    every other.
     ``hypotheses``: P, the multi-contact hypotheses kept per sample.
     ``condition``: the whitened combined design of a hypothesis is separable when its
     condition number (largest over smallest singular value) is below this.
@@ -48,7 +66,8 @@ class ContactsParams:
     max_contacts: int = 2
     test_chi2: float = 60.0
     penalty: float = 60.0
-    candidates: int = 6
+    candidates: int = 32
+    triple_candidates: int = 6
     hypotheses: int = 4
     condition: float = 1e4
 
@@ -60,8 +79,9 @@ class ContactsParams:
             raise PipelineError(f"contacts test_chi2 must be ≥ 0, got {self.test_chi2}")
         if not self.penalty >= 0.0:
             raise PipelineError(f"contacts penalty must be ≥ 0, got {self.penalty}")
-        if self.candidates < 2:
-            raise PipelineError(f"contacts candidates must be ≥ 2, got {self.candidates}")
+        if self.candidates < 2 or self.triple_candidates < 3:
+            raise PipelineError(f"contacts candidates must be ≥ 2 and triple_candidates ≥ 3, "
+                                f"got {self.candidates} and {self.triple_candidates}")
         if self.hypotheses < 1:
             raise PipelineError(f"contacts hypotheses must be ≥ 1, got {self.hypotheses}")
         if not self.condition > 1.0:
@@ -126,6 +146,154 @@ def single_contacts(located: LocateResult, max_contacts: int = 1,
                     float(penalty))
 
 
-def run_contacts(located: LocateResult, params: ContactsParams) -> Contacts:
-    """``contacts`` on N samples (see the module docstring)."""
-    return single_contacts(located, params.max_contacts, penalty=params.penalty)
+CHUNK = 128
+"""Tested samples searched at once (memory ∝ chunk · (6L)² for the Gram matrices)."""
+
+
+class Weights(NamedTuple):
+    """The rows' whitener ``W (nv, nv)`` (``WᵀW`` the relative precision ``locate`` fits
+    with) and the noise unit [N·m] a weighted square is divided by to be a χ²."""
+
+    whitener: FloatArray
+    unit: float
+
+
+def row_weights(delta_E: FloatArray, force_world: FloatArray, locate: LocateParams,
+                noise: NoiseModel | None) -> Weights:
+    """``locate``'s own weights (``weights="covariance"``: ``covariance_weights``; else the
+    diagonal ``row_scales_all``). The unit is 1 N·m where ``locate``'s is unknown (uniform
+    weights, an exact residual)."""
+    weights = (covariance_weights(delta_E, force_world, locate, noise)
+               if locate.weights == "covariance" else None)
+    if weights is not None:
+        factor = np.linalg.cholesky(weights.precision)  # P = C Cᵀ, W = Cᵀ
+        return Weights(np.ascontiguousarray(factor.T), weights.unit)
+    scale = row_scales_all(delta_E, force_world, locate)
+    unit = row_unit(delta_E, force_world, locate) if locate.weights != "uniform" else np.nan
+    return Weights(np.diag(1.0 / scale), float(unit) if np.isfinite(unit) else 1.0)
+
+
+def single_chi2(located: LocateResult, unit: float) -> FloatArray:
+    """``(N, L)`` χ² of each link's single point force: ``(e1/u)² + (gap/σ_g)²`` (NaN where
+    not located)."""
+    return np.asarray((located.e1 / unit) ** 2 + (located.gap / located.geometry_sigma) ** 2)
+
+
+def run_contacts(robot: RobotModel, q: FloatArray, delta_E: FloatArray, force_world: FloatArray,
+                 located: LocateResult, params: ContactsParams, locate: LocateParams,
+                 noise: NoiseModel | None = None) -> Contacts:
+    """``contacts`` on N samples (see the module docstring): ``q (N, nq)``, ``delta_E (N, nv)``
+    [N, N·m], ``force_world (N, 3)`` [N] world, ``located`` the ``locate`` result of the same
+    samples with ``locate`` its parameters, ``noise`` the wrench stage's noise model.
+
+    No search (the single selection, P = 0) with ``max_contacts = 1``, with ``locate``'s
+    ``line="paper"`` or a foot without an F/T sensor (one contact only there)."""
+    k_max = params.max_contacts
+    if k_max == 1 or locate.line != "wrench" or unsensed_contacts(robot):
+        return single_contacts(located, k_max, penalty=params.penalty)
+    delta_E = np.asarray(delta_E, dtype=float)
+    force_world = np.asarray(force_world, dtype=float)
+    n = len(delta_E)
+    if len(located) != n or force_world.shape != (n, 3) or len(q) != n:
+        raise PipelineError(f"contacts: delta_E {delta_E.shape}, force_world "
+                            f"{force_world.shape}, q {np.shape(q)} and locate ({len(located)} "
+                            "samples) disagree on samples")
+    weights = row_weights(delta_E, force_world, locate, noise)
+    W, unit = weights
+    chi2 = np.full((n, k_max + 1), np.nan)
+    finite = np.all(np.isfinite(delta_E), axis=1)
+    white = np.where(finite[:, None], delta_E, 0.0) @ W.T
+    chi2[:, 0] = np.where(finite, np.sum(white * white, axis=1) / unit**2, np.nan)
+    per_link = single_chi2(located, unit)
+    located_mask = np.asarray(located.best) >= 0
+    chi2[located_mask, 1] = np.nanmin(per_link[located_mask], axis=1)
+    tested = located_mask & (chi2[:, 1] > params.test_chi2)
+    p_keep = params.hypotheses
+    hyp_links = np.full((n, p_keep, k_max), -1, dtype=np.int64)
+    hyp_chi2 = np.full((n, p_keep), np.nan)
+    hyp_force = np.full((n, p_keep, k_max, 3), np.nan)
+    hyp_world = np.full((n, p_keep, k_max, 3), np.nan)
+    hyp_link_points = np.full((n, p_keep, k_max, 3), np.nan)
+    hyp_separable = np.zeros((n, p_keep), dtype=bool)
+    links = tuple(located.links)
+    geometries = [robot.geometry[name] for name in links]
+    trees = [vertex_tree(g) for g in geometries] if locate.geometry == "mesh" else None
+    chosen = np.flatnonzero(tested)
+    for start in range(0, len(chosen), CHUNK):
+        idx = chosen[start: start + CHUNK]
+        kin = kinematics(robot, np.asarray(q)[idx], links)
+        system = multi.design(kin.J_world, kin.support, delta_E[idx], kin.p_world_link, W)
+        found = [_search(system, per_link[idx], size, params, unit, kin, geometries, locate,
+                         trees, located.geometry_sigma, k_max)
+                 for size in range(2, k_max + 1)]
+        for size, result in zip(range(2, k_max + 1), found, strict=True):
+            chi2[idx, size] = np.min(result.chi2, axis=1)
+        merged = _Found(*(np.concatenate([getattr(r, f) for r in found], axis=1)
+                          for f in _Found._fields))
+        score = merged.chi2 + params.penalty * np.sum(merged.links >= 0, axis=2)
+        order = np.argsort(score, axis=1, kind="stable")[:, :p_keep]
+        take = min(p_keep, order.shape[1])
+        rows = np.arange(len(idx))[:, None]
+        hyp_links[idx, :take] = merged.links[rows, order]
+        hyp_chi2[idx, :take] = merged.chi2[rows, order]
+        hyp_force[idx, :take] = merged.force[rows, order]
+        hyp_world[idx, :take] = merged.point_world[rows, order]
+        hyp_link_points[idx, :take] = merged.point_link[rows, order]
+        kept = merged.links[rows, order]
+        for size in range(2, k_max + 1):  # the conditioning of the kept hypotheses only
+            of_size = np.sum(kept >= 0, axis=2) == size
+            if np.any(of_size):
+                safe = np.where(of_size[..., None], kept[..., :size], np.arange(size))
+                condition = multi.conditions(system, np.sort(safe, axis=2))
+                hyp_separable[idx, :take] |= of_size & (condition < params.condition)
+    hyp_chi2 = np.where(np.isfinite(hyp_chi2), hyp_chi2, np.nan)
+    scores = chi2[:, 1:] + params.penalty * np.arange(1, k_max + 1)
+    scores = np.where(np.isfinite(scores), scores, np.inf)
+    count = np.where(located_mask, 1 + np.argmin(scores, axis=1), 0).astype(np.int64)
+    return Contacts(links, count, tested, chi2, hyp_links, hyp_chi2, hyp_force, hyp_world,
+                    hyp_link_points, hyp_separable, float(params.penalty))
+
+
+class _Found(NamedTuple):
+    """Every searched hypothesis of one size for a chunk of samples, padded to ``k_max``
+    contacts, strongest first: ``links (n, H, K)``, ``chi2 (n, H)`` (inf: dropped),
+    ``force``, ``point_world``, ``point_link (n, H, K, 3)``."""
+
+    links: IntArray
+    chi2: FloatArray
+    force: FloatArray
+    point_world: FloatArray
+    point_link: FloatArray
+
+
+def _search(system: multi.Design, per_link: FloatArray, size: int, params: ContactsParams,
+            unit: float, kin: Kinematics, geometries: list[LinkGeometry],
+            locate: LocateParams, trees: list[Any] | None, sigma: FloatArray,
+            k_max: int) -> _Found:
+    """The hypotheses of ``size`` contacts of a chunk: candidates, joint fits, points, χ²."""
+    hyp = multi.candidate_hypotheses(
+        per_link, size, params.candidates if size == 2 else params.triple_candidates)
+    dropped = hyp[..., 0] < 0
+    safe = np.where(dropped[..., None], np.arange(size), hyp)
+    fits = multi.fit_hypotheses(system, safe)
+    points = multi.contact_points(fits.force, fits.moment, safe, kin.R_world_link,
+                                  kin.p_world_link, geometries, locate.geometry, locate.contact,
+                                  trees)
+    gap_chi2 = np.sum((points.gap / sigma[safe]) ** 2, axis=2)
+    chi2 = (fits.chi2_wrench + fits.couple) / unit**2 + gap_chi2
+    chi2 = np.where(dropped | ~np.isfinite(chi2), np.inf, chi2)
+    # contacts strongest first
+    strength = np.linalg.norm(fits.force, axis=-1)
+    order = np.argsort(-strength, axis=2, kind="stable")
+    n, n_hyp = chi2.shape
+    pad = k_max - size
+    links = np.take_along_axis(safe, order, axis=2)
+    links = np.where(dropped[..., None], -1, links)
+
+    def arrange(values: FloatArray) -> FloatArray:
+        ordered = np.take_along_axis(values, order[..., None], axis=2)
+        return np.concatenate([ordered, np.full((n, n_hyp, pad, 3), np.nan)], axis=2)
+
+    return _Found(np.concatenate([links, np.full((n, n_hyp, pad), -1)], axis=2).astype(np.int64),
+                  chi2, arrange(fits.force), arrange(points.point_world),
+                  arrange(points.point_link))

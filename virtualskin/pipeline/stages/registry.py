@@ -130,7 +130,10 @@ STAGES: dict[str, Stage] = {stage.name: stage for stage in (
           locate_stage.__name__, tag="label", key_extra=_locate_geometry_key),
     Stage("contacts", "contacts", ("state", "wrench", "locate"), "contacts",
           contacts.Contacts,
-          lambda c, p: contacts.run_contacts(c.outputs["locate"], p),
+          lambda c, p: contacts.run_contacts(
+              c.robot, c.outputs["state"].q, c.outputs["wrench"].delta_E,
+              c.outputs["wrench"].force_world, c.outputs["locate"], p, c.params.locate,
+              c.outputs["wrench"].noise()),
           contacts.__name__, tag="label"),
     Stage("track", "track", (SIGNALS, "state", "wrench", "locate", "contacts"), "track",
           track.Track,
