@@ -16,6 +16,7 @@ from virtualskin.pipeline.evaluate import (
     evaluate_dataset,
     evaluate_frames,
     match_contacts,
+    match_cost,
 )
 from virtualskin.pipeline.experiments import synthetic_dataset as syn
 
@@ -111,18 +112,23 @@ def _estimates() -> pd.DataFrame:
 def test_matching_pairs_links_first_then_points():
     truth_link = np.array(["x", "y"])
     truth_point = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+
+    def match(link: list[str], point: np.ndarray) -> list[tuple[int, int]]:
+        return match_contacts(match_cost(truth_link, truth_point, np.array(link, dtype=str),
+                                         point))
+
     # the links name the pairs even against the points
-    assert match_contacts(truth_link, truth_point, np.array(["y", "x"]),
-                          truth_point.copy()) == [(0, 1), (1, 0)]
-    # no link in common: the nearer points pair
+    assert match(["y", "x"], truth_point.copy()) == [(0, 1), (1, 0)]
+    # no link in common: the nearer points pair; a NaN point costs 10 m
     near = truth_point[::-1] + 0.01
-    assert match_contacts(truth_link, truth_point, np.array(["u", "v"]), near) == [(0, 1),
-                                                                                   (1, 0)]
+    assert match(["u", "v"], near) == [(0, 1), (1, 0)]
+    assert match(["u", "v"], np.array([[np.nan] * 3, [0.9, 0.0, 0.0]])) == [(0, 0), (1, 1)]
+    cost = match_cost(truth_link, truth_point, np.array(["x", "v"]), near)
+    assert cost == pytest.approx(np.array([[0.0, 1000.0], [1000.0, 1000.0]])
+                                 + np.linalg.norm(truth_point[:, None] - near[None], axis=2))
     # one link right: it pairs, the other true contact stays unmatched
-    assert match_contacts(truth_link, truth_point, np.array(["y"]),
-                          np.array([[0.0, 0.0, 0.0]])) == [(1, 0)]
-    assert match_contacts(truth_link, truth_point, np.array([], dtype=str),
-                          np.zeros((0, 3))) == []
+    assert match(["y"], np.array([[0.0, 0.0, 0.0]])) == [(1, 0)]
+    assert match([], np.zeros((0, 3))) == []
 
 
 def test_two_contacts_scored_with_known_answers():

@@ -50,9 +50,9 @@ the ``contact`` flag as the number); ``truth_slots`` and ``slots`` say how many 
 - ``count_right``: share of plateau samples whose estimated ``contacts`` equals the number
   of active true contacts. ``phantom``: share of single plateau samples with ≥ 2 estimated.
 - Matching, per sample: the estimated contacts (slots with a link) to the active true ones
-  by a Hungarian assignment (``match_contacts``) of cost ``LINK_MISMATCH_COST_M`` when the
-  links differ plus the point distance [m], so links pair first and the point distance
-  decides among wrong links; min(true, estimated) pairs.
+  by a Hungarian assignment (``match_contacts``) of cost (``match_cost``)
+  ``LINK_MISMATCH_COST_M`` when the links differ plus the point distance [m], so links
+  pair first and the point distance decides among wrong links; min(true, estimated) pairs.
 - Over multi plateau samples: ``links_right``, the share of the true contacts
   (``multi_contacts`` of them) matched to an estimate on their link;
   ``force_rel_err_median``, the median of |F̂_k − F_k| / |F_k| over the matched pairs
@@ -351,18 +351,22 @@ def estimated_contacts(estimates: pd.DataFrame) -> tuple[ContactSlots, np.ndarra
     return contacts, count
 
 
-def match_contacts(truth_link: np.ndarray, truth_point: np.ndarray, link: np.ndarray,
-                   point: np.ndarray) -> list[tuple[int, int]]:
-    """``(true, estimated)`` index pairs of one sample's Hungarian matching of its M true
-    contacts (``truth_link`` (M,), ``truth_point`` (M, 3) [m] world) to its L estimated ones
-    (``link`` (L,), ``point`` (L, 3) [m] world): min(M, L) pairs of the least total cost,
-    cost ``LINK_MISMATCH_COST_M`` when the links differ plus the point distance [m]
-    (``UNKNOWN_POINT_COST_M`` where a point is NaN); sorted by true index."""
-    if not len(truth_link) or not len(link):
-        return []
-    distance = np.linalg.norm(truth_point[:, None, :] - point[None, :, :], axis=2)
-    cost = (np.where(truth_link[:, None] != link[None, :], LINK_MISMATCH_COST_M, 0.0)
+def match_cost(truth_link: np.ndarray, truth_point: np.ndarray, link: np.ndarray,
+               point: np.ndarray) -> np.ndarray:
+    """``(..., M, L)`` [m] the cost of pairing each of M true contacts (``truth_link``
+    (..., M), ``truth_point`` (..., M, 3) [m] world) with each of L estimated ones (``link``
+    (..., L), ``point`` (..., L, 3) [m] world): ``LINK_MISMATCH_COST_M`` when the links
+    differ, plus the point distance (``UNKNOWN_POINT_COST_M`` where a point is NaN)."""
+    distance = np.linalg.norm(truth_point[..., :, None, :] - point[..., None, :, :], axis=-1)
+    return (np.where(truth_link[..., :, None] != link[..., None, :], LINK_MISMATCH_COST_M, 0.0)
             + np.where(np.isfinite(distance), distance, UNKNOWN_POINT_COST_M))
+
+
+def match_contacts(cost: np.ndarray) -> list[tuple[int, int]]:
+    """``(true, estimated)`` index pairs of one sample's Hungarian matching under ``cost``
+    (M, L) (``match_cost``): min(M, L) pairs of the least total cost, sorted by true index."""
+    if not cost.size:
+        return []
     rows, cols = linear_sum_assignment(cost)
     return sorted(zip(rows.tolist(), cols.tolist(), strict=True))
 
@@ -401,10 +405,12 @@ def contact_metrics(t: np.ndarray, truth: ContactSlots, estimate: ContactSlots,
     estimate_sets = _link_sets(estimate.link, present)
 
     matched = np.full(active.shape, -1)  # (N, K_true) the estimated slot paired, −1: none
-    for i in np.flatnonzero(multi):
+    samples = np.flatnonzero(multi)
+    cost = match_cost(truth.link[samples], truth.point[samples], estimate.link[samples],
+                      estimate.point[samples])
+    for i, sample_cost in zip(samples, cost, strict=True):
         true_slots, slots = np.flatnonzero(active[i]), np.flatnonzero(present[i])
-        for j, m in match_contacts(truth.link[i, true_slots], truth.point[i, true_slots],
-                                   estimate.link[i, slots], estimate.point[i, slots]):
+        for j, m in match_contacts(sample_cost[np.ix_(true_slots, slots)]):
             matched[i, true_slots[j]] = slots[m]
     rows, true_slot = np.nonzero(multi[:, None] & active)
     slot = matched[rows, true_slot]
