@@ -140,3 +140,48 @@ def test_every_separable_pair_is_recovered_and_the_rest_are_listed(g1, stance, p
         print(f"  {key} -> {answer}")
     assert all(rank < 6 for _, rank in inseparable)
     assert len(inseparable) < len(rows) // 2
+
+
+def test_batched_pair_chi2_is_the_direct_least_squares(g1, stance, pairs):
+    """The block solve's χ² and wrenches against a direct lstsq of the stacked design."""
+    q, _ = stance
+    links, rows, _ = pairs
+    kin = loc.kinematics(g1, q[None], links)
+    rng = np.random.default_rng(3)
+    W = np.diag(rng.uniform(0.5, 2.0, g1.nv))
+    delta_E = rows[5][0][None] + rng.normal(scale=0.3, size=(1, g1.nv))
+    system = multi.design(kin.J_world, kin.support, delta_E, kin.p_world_link, W)
+    chosen = np.array([[[0, 9], [3, 20], [14, 27], [15, 22]]])
+    fits = multi.fit_hypotheses(system, chosen)
+    for h, (i, j) in enumerate(chosen[0]):
+        columns = []
+        for link in (i, j):
+            J = kin.J_world[0] * kin.support[link]
+            p = kin.p_world_link[0, link]
+            lin = J[0:3] - pin.skew(p) @ J[3:6]  # force rows at the link's origin
+            columns.append(np.vstack([lin, J[3:6]]).T)
+        A = W @ np.hstack(columns)
+        x, *_ = np.linalg.lstsq(A, W @ delta_E[0], rcond=None)
+        chi2 = np.sum((W @ delta_E[0] - A @ x) ** 2)
+        assert fits.chi2_wrench[0, h] == pytest.approx(chi2, rel=1e-6, abs=1e-9)
+        assert np.allclose(fits.force[0, h].ravel(), np.r_[x[0:3], x[6:9]], atol=1e-6)
+
+
+def test_a_single_force_stays_single_and_k1_does_no_search(g1, stance):
+    q, data = stance
+    rng = np.random.default_rng(5)
+    rows = []
+    for link in g1.search_links:
+        point, direction = _surface_push(g1, rng, link)
+        rows.append(_point_force(g1, data, link, point, direction, 15.0))
+    delta_E = np.array([r[0] for r in rows])
+    force = np.array([r[1] for r in rows])
+    qs = np.repeat(q[None], len(rows), axis=0)
+    located = loc.run_locate(g1, qs, delta_E, force, loc.LocateParams())
+    found = run_contacts(g1, qs, delta_E, force, located, ContactsParams(), loc.LocateParams())
+    assert np.all(found.count == 1) and not found.tested.any()
+    assert np.isnan(found.hyp_chi2).all()
+    one = run_contacts(g1, qs, delta_E * 50.0, force, located, ContactsParams(max_contacts=1),
+                       loc.LocateParams())
+    assert one.hyp_links.shape == (len(rows), 0, 1) and not one.tested.any()
+    assert np.array_equal(one.count, (located.best >= 0).astype(np.int64))
