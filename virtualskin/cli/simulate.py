@@ -118,7 +118,7 @@ def simulate_cmd(scenario: str, scenario_toml: str | None, output: str,
                  payload_link: str | None, storage: str, friction_scale: float,
                  leg_friction_scale: float, overwrite: bool) -> None:
     """Simulate SCENARIO (stand, push, sweep-links, thigh-directions, dynamic, backpack,
-    calibrate, calibrate-hanging, or a scenario .toml; a TOML may also follow the name) and
+    two-hands, calibrate, calibrate-hanging, or a scenario .toml; a TOML may also follow the name) and
     write a log with /truth/* topics."""
     from virtualskin.data.convert import robot_files
     from virtualskin.data.logs.writer import LOG_MARKER
