@@ -126,7 +126,7 @@ def test_every_separable_pair_is_recovered_and_the_rest_are_listed(g1, stance, p
             continue
         for slot in range(2):
             name = links[hyp[0, slot]]
-            link, force, world = truth[names.index(name)]
+            _, force, world = truth[names.index(name)]
             estimate = found.hyp_force[s, 0, slot]
             assert np.linalg.norm(estimate - force) <= 0.01 * np.linalg.norm(force), key
             assert np.linalg.norm(found.hyp_point_world[s, 0, slot] - world) <= 0.01, key
