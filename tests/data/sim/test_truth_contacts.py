@@ -186,3 +186,23 @@ def test_converted_truth_contact_columns_round_trip(run: dict[str, Any],
         total += force
     np.testing.assert_allclose(s[list(schema.TRUTH_FORCE_COLUMNS)].to_numpy(float), total,
                                atol=1e-9)
+
+
+def test_two_hands_scripts_overlapping_pairs(g1: RobotModel) -> None:
+    """``two-hands``: both forearms, then the torso and a forearm pulled, overlapping but not
+    at the same times (docs/simulate.md)."""
+    from virtualskin.data.sim.scenarios import RAMP, load_scenario, validate
+
+    scenario = load_scenario("two-hands")
+    validate(scenario, g1)
+    got = [(e.link, e.direction, e.magnitude, e.start, e.hold, e.ramp)
+           for e in scenario.episodes]
+    assert got == [("left_elbow_link", "push", 20.0, 1.0, 3.0, RAMP),
+                   ("right_elbow_link", "push", 20.0, 1.8, 3.0, RAMP),
+                   ("torso_link", "push", 25.0, 7.5, 3.0, RAMP),
+                   ("right_elbow_link", "pull", 15.0, 8.3, 2.0, RAMP)]
+    assert scenario.end_time() == 14.0
+    a, b, c, d = scenario.episodes
+    for first, second in ((a, b), (c, d)):
+        assert first.start < second.start < first.end != second.end  # overlapping, shifted
+    assert b.end < c.start  # the two pairs apart
