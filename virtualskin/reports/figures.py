@@ -345,6 +345,122 @@ def _plot_truth_error(ax: Any, estimates: Mapping[str, pd.DataFrame],
     ax.legend(loc="upper right", fontsize="small", ncol=len(estimates))
 
 
+SLOT_LINESTYLES = ("-", "--", ":")
+"""Line style of the estimated contact in slot k on the several-contacts plots."""
+SLOT_MARKERS = ("o", "s", "^")
+"""Marker of the estimated contact in slot k on the several-contacts link timelines."""
+
+
+class SlotSeries(NamedTuple):
+    """One contact slot over time: its ``slot``, ``link`` per sample ``(N,)`` (``NO_LINK``
+    while empty) and ``force`` ``(N, 3)`` [N], world frame."""
+
+    slot: int
+    link: Any
+    force: FloatArray
+
+
+def estimated_slots(estimate: pd.DataFrame) -> list[SlotSeries]:
+    """The estimated contacts of an estimates table, one series per ``c<k>.*`` slot
+    (``schema.contact_slots``); without slot columns, ``link`` and the total force as slot 0."""
+    slots = schema.contact_slots(estimate.columns)
+    if slots == 0:
+        return [SlotSeries(0, link_labels(estimate["link"]), vectors(estimate, "f"))]
+    out = []
+    for k in range(slots):
+        columns = schema.contact_columns(k)  # link fx fy fz px py pz
+        out.append(SlotSeries(k, link_labels(estimate[columns[0]]),
+                              estimate[list(columns[1:4])].to_numpy(dtype=float)))
+    return out
+
+
+def true_slots(signals: pd.DataFrame) -> list[SlotSeries]:
+    """The true contacts of a signals table, one series per ``truth.<k>.*`` slot
+    (``schema.truth_contact_slots``); without slot columns, the single truth as slot 0;
+    none without truth (or without ``truth.link``)."""
+    if not has_truth(signals):
+        return []
+    slots = schema.truth_contact_slots(signals.columns)
+    if slots == 0:
+        if "truth.link" not in signals.columns:
+            return []
+        return [SlotSeries(0, link_labels(signals["truth.link"]), vectors(signals, "truth.f"))]
+    out = []
+    for k in range(slots):
+        columns = schema.truth_contact_columns(k)  # fx fy fz px py pz link
+        out.append(SlotSeries(k, link_labels(signals[columns[6]]),
+                              signals[list(columns[0:3])].to_numpy(dtype=float)))
+    return out
+
+
+def link_colours(links: Sequence[str]) -> dict[str, Any]:
+    """A colour per link name (tab10, then tab20), in the order given."""
+    return dict(zip(links, _line_colours(len(links)), strict=True))
+
+
+def plot_contact_forces(ax: Any, estimate: pd.DataFrame, signals: pd.DataFrame | None,
+                        colours: Mapping[str, Any]) -> None:
+    """|F| [N] of every contact over time: each true contact (``true_slots``) a thick pale
+    line, each estimated one (``estimated_slots``) a thin line in its slot's style
+    (``SLOT_LINESTYLES``), both coloured by the link the contact is on (``colours``). The
+    lines of slot k have the gid ``truth k`` and ``estimate ck``."""
+    t = estimate["t"].to_numpy(dtype=float)
+    plotted = []
+    if signals is not None:
+        ts = signals["t"].to_numpy(dtype=float)
+        step = _stride(len(ts))
+        for series in true_slots(signals):
+            magnitude = np.linalg.norm(series.force, axis=1)
+            for link in sorted(set(series.link[series.link != NO_LINK])):
+                y = np.where(series.link == link, magnitude, np.nan)[::step]
+                ax.plot(ts[::step], y, color=colours.get(link, "0.5"), linewidth=5, alpha=0.3,
+                        solid_capstyle="butt", gid=f"truth {series.slot}")
+                plotted.append(y)
+    step = _stride(len(t))
+    for series in estimated_slots(estimate):
+        magnitude = np.linalg.norm(series.force, axis=1)
+        style = SLOT_LINESTYLES[series.slot % len(SLOT_LINESTYLES)]
+        for link in sorted(set(series.link[series.link != NO_LINK])):
+            y = np.where(series.link == link, magnitude, np.nan)[::step]
+            ax.plot(t[::step], y, color=colours.get(link, "0.5"), linewidth=1.1,
+                    linestyle=style, gid=f"estimate c{series.slot}", zorder=3)
+            plotted.append(y)
+    robust_ylim(ax, plotted, floor=0.0)
+    ax.set_ylabel("|F| per contact [N]")
+    ax.grid(True, linewidth=0.3)
+
+
+def plot_contact_links(ax: Any, estimate: pd.DataFrame, signals: pd.DataFrame | None,
+                       order: Sequence[str]) -> None:
+    """The link of every contact over time on a categorical axis (``order``, bottom to top,
+    ``NO_LINK`` below): each true contact a thick grey band at its link's row (gid ``truth
+    k``), each estimated one dots in its slot's colour and marker (gid ``estimate ck``)."""
+    rows = [NO_LINK, *order]
+    index = {name: i for i, name in enumerate(rows)}
+    if signals is not None:
+        ts = signals["t"].to_numpy(dtype=float)
+        step = _stride(len(ts))
+        for series in true_slots(signals):
+            y = np.array([index.get(str(n), np.nan) for n in series.link[::step]], dtype=float)
+            y[y == 0] = np.nan
+            ax.plot(ts[::step], y, color="0.35", linewidth=6, alpha=0.3, solid_capstyle="butt",
+                    gid=f"truth {series.slot}")
+    t = estimate["t"].to_numpy(dtype=float)
+    step = _stride(len(t))
+    for series in estimated_slots(estimate):
+        labels = series.link[::step]
+        on = labels != NO_LINK
+        y = np.array([index.get(str(n), 0) for n in labels[on]], dtype=float)
+        ax.scatter(t[::step][on], y, s=4, linewidths=0, zorder=3,
+                   color=slot_colour(ESTIMATE_SLOT_ARROWS, series.slot),
+                   marker=SLOT_MARKERS[series.slot % len(SLOT_MARKERS)],
+                   gid=f"estimate c{series.slot}", label=f"c{series.slot}")
+    ax.set_yticks(range(len(rows)), rows)
+    ax.set_ylim(-0.6, len(rows) - 0.4)
+    ax.grid(True, axis="y", linewidth=0.3)
+    ax.tick_params(axis="y", labelsize="small")
+
+
 def rated_bins(reliability: Sequence[Mapping[str, Any]]) -> list[Mapping[str, Any]]:
     """The bins of a ``reliability`` table (``metrics-<label>.json``) that hold events."""
     return [b for b in reliability if int(b.get("events") or 0) > 0]

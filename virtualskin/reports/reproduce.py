@@ -46,7 +46,6 @@ if TYPE_CHECKING:
     from virtualskin.data.sim import Scenario
     from virtualskin.models.robot import RobotModel
 
-FIGURES = ("fig4", "fig5", "fig7")
 ROBOT = "g1"
 THIGH = "left_hip_yaw_link"
 """The G1's left thigh: the body after the hip yaw joint (paper Fig. 5)."""
@@ -77,14 +76,20 @@ SETTLE_RAMP_S = 0.3
 class Experiment:
     """One simulated run and the estimator runs on it.
 
-    ``runs``: ``(label, variant, weights)`` per estimator run; ``rate``: log rate [Hz].
+    ``runs``: ``(label, variant, weights)`` per estimator run (weights None: the
+    estimator's default); ``rate``: log rate [Hz]; ``mismatch``, ``mismatch_seed``: the
+    simulated robot's mass mismatch (``SimulationOptions``); ``contact``: the estimator's
+    ``--contact`` (None: its default).
     """
 
     figure: str
     scenario: Scenario
     rate: float
-    runs: tuple[tuple[str, str, str], ...]
+    runs: tuple[tuple[str, str, str | None], ...]
     seed: int = 0
+    mismatch: float = 0.0
+    mismatch_seed: int = 0
+    contact: str | None = "pull"
 
 
 def _pulls(episodes: Sequence[Any], hold: float | None = None, gap: float | None = None,
@@ -100,31 +105,86 @@ def _pulls(episodes: Sequence[Any], hold: float | None = None, gap: float | None
     return tuple(out)
 
 
-def experiment(figure: str, robot: RobotModel, *, quick: bool = False, seed: int = 0) -> Experiment:
-    """The experiment behind ``figure`` (``FIGURES``), full or ``quick``."""
+def _fig4_experiment(robot: RobotModel, quick: bool, seed: int) -> Experiment:
     from virtualskin.data.sim import load_scenario
     from virtualskin.data.sim.scenarios import Sweep
 
-    rate = 200.0 if quick else 500.0
-    if figure == "fig4":
-        base = load_scenario("sweep-links")
-        links = tuple(n for n in QUICK_LINKS if n in robot.search_links) if quick else ()
-        sweep = replace(base.sweep or Sweep(), links=links, direction="pull",
-                        **({"hold": 1.5, "gap": 0.8} if quick else {}))
-        scenario = replace(base, sweep=sweep).expand(robot)
-        return Experiment(figure, scenario, rate, (("dynamic", "dynamic", "noise"),), seed)
-    if figure == "fig5":
-        base = load_scenario("thigh-directions")
-        episodes = _pulls(base.episodes, *((1.5, 0.8) if quick else (None, None)))
-        scenario = replace(base, episodes=episodes, duration=None)
-        return Experiment(figure, scenario, rate, (("dynamic", "dynamic", "noise"),), seed)
-    if figure == "fig7":
-        base = load_scenario("dynamic")
-        scenario = replace(base, episodes=_pulls(base.episodes))
-        return Experiment(figure, scenario, rate, (
-            ("dynamic", "dynamic", "noise"), ("static", "static", "noise"),
-            ("momentum", "momentum", "noise"), ("paper-weights", "dynamic", "paper")), seed)
-    raise ReportError(f"figure '{figure}' does not exist; figures: " + ", ".join(FIGURES))
+    base = load_scenario("sweep-links")
+    links = tuple(n for n in QUICK_LINKS if n in robot.search_links) if quick else ()
+    sweep = replace(base.sweep or Sweep(), links=links, direction="pull",
+                    **({"hold": 1.5, "gap": 0.8} if quick else {}))
+    scenario = replace(base, sweep=sweep).expand(robot)
+    return Experiment("fig4", scenario, _rate(quick), (("dynamic", "dynamic", "noise"),), seed)
+
+
+def _fig5_experiment(robot: RobotModel, quick: bool, seed: int) -> Experiment:
+    from virtualskin.data.sim import load_scenario
+
+    base = load_scenario("thigh-directions")
+    episodes = _pulls(base.episodes, *((1.5, 0.8) if quick else (None, None)))
+    scenario = replace(base, episodes=episodes, duration=None)
+    return Experiment("fig5", scenario, _rate(quick), (("dynamic", "dynamic", "noise"),), seed)
+
+
+def _fig7_experiment(robot: RobotModel, quick: bool, seed: int) -> Experiment:
+    from virtualskin.data.sim import load_scenario
+
+    base = load_scenario("dynamic")
+    scenario = replace(base, episodes=_pulls(base.episodes))
+    return Experiment("fig7", scenario, _rate(quick), (
+        ("dynamic", "dynamic", "noise"), ("static", "static", "noise"),
+        ("momentum", "momentum", "noise"), ("paper-weights", "dynamic", "paper")), seed)
+
+
+TWO_HANDS_MISMATCH = 0.05
+"""Relative std of the simulated bodies' masses in ``two-hands`` (``--mismatch 0.05``)."""
+TWO_HANDS_QUICK_HOLD = 0.5
+"""``two-hands --quick``: each episode's hold is this share of the built-in one
+(``quick_two_hands``)."""
+
+
+def quick_two_hands(scenario: Scenario, share: float = TWO_HANDS_QUICK_HOLD) -> Scenario:
+    """A scenario shortened: every hold scaled by ``share``; an episode starts earlier by
+    as much as the latest end of the episodes that ended before it moved, so overlapping
+    episodes still overlap and the gaps between the phases keep their length; the duration
+    is the default one (the last end plus the tail)."""
+    episodes: list[Any] = []
+    moved: list[tuple[float, float]] = []  # (end in the full scenario, how much earlier)
+    for episode in scenario.episodes:
+        shift = max((d for end, d in moved if end <= episode.start), default=0.0)
+        episodes.append(replace(episode, start=round(episode.start - shift, 6),
+                                hold=share * episode.hold))
+        moved.append((episode.end, shift + (1.0 - share) * episode.hold))
+    return replace(scenario, episodes=tuple(episodes), duration=None)
+
+
+def _two_hands_experiment(robot: RobotModel, quick: bool, seed: int) -> Experiment:
+    from virtualskin.data.sim import load_scenario
+
+    base = load_scenario("two-hands")
+    scenario = quick_two_hands(base) if quick else base
+    return Experiment("two-hands", scenario, _rate(quick), (
+        ("fused", "fused", None), ("dynamic", "dynamic", None)), seed,
+        mismatch=TWO_HANDS_MISMATCH, mismatch_seed=seed, contact=None)
+
+
+def _rate(quick: bool) -> float:
+    return 200.0 if quick else 500.0
+
+
+EXPERIMENTS: dict[str, Callable[[RobotModel, bool, int], Experiment]] = {
+    "fig4": _fig4_experiment, "fig5": _fig5_experiment, "fig7": _fig7_experiment,
+    "two-hands": _two_hands_experiment}
+"""The experiment behind each figure, ``(robot, quick, seed) -> Experiment``."""
+
+FIGURES = tuple(EXPERIMENTS)
+
+
+def experiment(figure: str, robot: RobotModel, *, quick: bool = False, seed: int = 0) -> Experiment:
+    """The experiment behind ``figure`` (``FIGURES``), full or ``quick``."""
+    if figure not in EXPERIMENTS:
+        raise ReportError(f"figure '{figure}' does not exist; figures: " + ", ".join(FIGURES))
+    return EXPERIMENTS[figure](robot, quick, seed)
 
 
 @dataclass(frozen=True)
@@ -149,9 +209,12 @@ def run_experiment(exp: Experiment, workdir: Path, robot: RobotModel, *, force: 
     from virtualskin.pipeline.experiments.chain import Estimation, run_chain
     from virtualskin.reports.report import read_signals
 
-    options = SimulationOptions(rate=exp.rate, seed=exp.seed, overwrite=True)
-    estimations = [Estimation((variant,), label, (("contact", "pull"), ("weights", weights)))
-                   for label, variant, weights in exp.runs]
+    options = SimulationOptions(rate=exp.rate, seed=exp.seed, overwrite=True,
+                                mismatch=exp.mismatch, mismatch_seed=exp.mismatch_seed)
+    estimations = [Estimation((variant,), label, (
+        *((("contact", exp.contact),) if exp.contact is not None else ()),
+        *((("weights", weights),) if weights is not None else ())))
+        for label, variant, weights in exp.runs]
     chain = run_chain(robot, exp.scenario, workdir, options, estimations, reuse=True,
                       force=force)
     if chain.simulation is None:
@@ -168,7 +231,8 @@ def run_experiment(exp: Experiment, workdir: Path, robot: RobotModel, *, force: 
         if result.estimates is None:
             raise ReportError(f"estimate wrote no table for {label}")
         estimates[label] = result.estimates
-        log(f"{exp.figure}: estimate {label} ({variant}, weights {weights}): {seconds:.1f} s")
+        log(f"{exp.figure}: estimate {label} ({variant}, weights {weights or 'default'}): "
+            f"{seconds:.1f} s")
     log(f"evaluated {', '.join(label for label, _, _ in exp.runs)}")
     signals, _ = read_signals(chain.dataset)
     return RunData(exp.figure, chain.dataset, signals, estimates, tuple(notes), chain.metrics)
@@ -414,6 +478,60 @@ def episode_lines(metrics: Mapping[str, Mapping[str, Any]]) -> tuple[str, ...]:
     return tuple(lines)
 
 
+TWO_HANDS_BARS = {"both_right": 0.8, "force_rel_err_median": 0.2, "count_right": 0.9}
+"""The issue's bars on ``two-hands`` (realistic sensors, 5 % mismatch): both links right in
+at least 80 % of the episodes of several contacts, each force within 20 % (median), the
+number of contacts right on at least 90 % of the plateau samples."""
+
+
+def contacts_values(metrics: Mapping[str, Any] | None) -> dict[str, float]:
+    """The numbers of ``vskin evaluate``'s ``contacts`` block (``metrics-<label>.json``) that
+    ``two-hands`` shows, NaN where absent: ``count_right``, ``phantom``, ``episodes``,
+    ``both_right``, ``links_right``, ``force_rel_err_median``, ``point_err_median_m``."""
+    block = (metrics or {}).get("contacts")
+    block = block if isinstance(block, Mapping) else {}
+    episodes = block.get("multi_episodes")
+    episodes = episodes if isinstance(episodes, Mapping) else {}
+
+    def number(value: Any) -> float:
+        return float(value) if isinstance(value, int | float) and not isinstance(value, bool) \
+            else float("nan")
+
+    return {"count_right": number(block.get("count_right")),
+            "phantom": number(block.get("phantom")),
+            "episodes": number(episodes.get("count")),
+            "both_right": number(episodes.get("both_right")),
+            "links_right": number(block.get("links_right")),
+            "force_rel_err_median": number(block.get("force_rel_err_median")),
+            "point_err_median_m": number(block.get("point_err_median_m"))}
+
+
+def two_hands_results(labels: Sequence[str], metrics: Mapping[str, Mapping[str, Any]]
+                      ) -> pd.DataFrame:
+    """One row per estimator label: ``label`` and ``contacts_values`` of its metrics."""
+    return pd.DataFrame([{"label": label, **contacts_values(metrics.get(label))}
+                         for label in labels])
+
+
+def contacts_line(label: str, values: Mapping[str, float]) -> str:
+    """One label's several-contacts numbers as text ("n/a" where absent): count right,
+    both links right (episodes), force error (median), point error (median), phantom."""
+    def pct(value: float) -> str:
+        return f"{100 * value:.0f} %" if np.isfinite(value) else "n/a"
+
+    episodes = values.get("episodes", float("nan"))
+    both = values.get("both_right", float("nan"))
+    both_text = (f"{round(both * episodes)}/{int(episodes)} ({pct(both)})"
+                 if np.isfinite(both) and np.isfinite(episodes) else "n/a")
+    force = values.get("force_rel_err_median", float("nan"))
+    point = values.get("point_err_median_m", float("nan"))
+    return (f"{label}: count right {pct(values.get('count_right', float('nan')))}, both links "
+            f"right {both_text} of the episodes of several contacts, force error "
+            + (f"{100 * force:.1f} %" if np.isfinite(force) else "n/a") + " (median), point "
+            "error " + (f"{100 * point:.1f} cm" if np.isfinite(point) else "n/a")
+            + f" (median), phantom {pct(values.get('phantom', float('nan')))}")
+
+
 # =========================================================================== claims
 @dataclass(frozen=True)
 class Claim:
@@ -538,6 +656,34 @@ def fig7_claims(results: pd.DataFrame) -> list[Claim]:
     if others:
         evidence += ". Also " + "; ".join(others)
     return [Claim("fig7", statement, bool(better_force and better_link), evidence)]
+
+
+def two_hands_claims(results: pd.DataFrame, label: str = "fused") -> list[Claim]:
+    """The issue's three bars on ``two-hands`` (``TWO_HANDS_BARS``), for ``label`` (the
+    first row's label when it is absent); undecided where the metrics lack the number."""
+    if not len(results):
+        return []
+    by = {str(r["label"]): r for _, r in results.iterrows()}
+    row = by.get(label, results.iloc[0])
+    name = str(row["label"])
+    others = "; ".join(contacts_line(str(r["label"]), r.to_dict()) for _, r in results.iterrows())
+    claims = []
+    for key, statement, higher in (
+            ("both_right", f"both links right in >= {100 * TWO_HANDS_BARS['both_right']:.0f} % "
+             f"of the two-contact episodes ({name})", True),
+            ("force_rel_err_median", f"each force within "
+             f"{100 * TWO_HANDS_BARS['force_rel_err_median']:.0f} % (median, {name})", False),
+            ("count_right", f"the number of contacts right in >= "
+             f"{100 * TWO_HANDS_BARS['count_right']:.0f} % of the plateau samples ({name})",
+             True)):
+        value = float(row[key])
+        bar = TWO_HANDS_BARS[key]
+        held = None if not np.isfinite(value) else bool(value >= bar if higher else value <= bar)
+        claims.append(Claim("two-hands", statement, held,
+                            (f"{key} {value:.3f} against {bar:g}" if np.isfinite(value)
+                             else f"{key}: n/a (no contacts block in the metrics)")
+                            + f". {others}"))
+    return claims
 
 
 # =========================================================================== figures
@@ -694,6 +840,54 @@ def fig7_figure(run: RunData, results: pd.DataFrame, robot: RobotModel | None = 
     return fig
 
 
+def two_hands_figure(run: RunData, results: pd.DataFrame, robot: RobotModel | None = None
+                     ) -> Figure:
+    """``two-hands``: per estimator label, |F| of every contact over time (one line style
+    per slot, coloured by link) against the true contacts (thick pale lines), and the link
+    of every contact over time (dots per slot) against the true links (grey bands); on top,
+    each label's several-contacts numbers (``contacts_line``)."""
+    from matplotlib.lines import Line2D
+
+    labels = list(run.estimates)
+    true = F.true_slots(run.signals)
+    link_columns = [s.link for s in true] + [s.link for frame in run.estimates.values()
+                                             for s in F.estimated_slots(frame)]
+    order = F.used_links(robot, link_columns)
+    colours = F.link_colours(order)
+    heights = [2.2, max(1.4, 0.22 * (len(order) + 1))] * len(labels)
+    fig = _new_figure((11.0, 3.0 + 0.95 * sum(heights)))
+    axes = fig.subplots(len(heights), 1, sharex=True, gridspec_kw={"height_ratios": heights},
+                        squeeze=False)[:, 0]
+    by = {str(r["label"]): r.to_dict() for _, r in results.iterrows()}
+    for k, label in enumerate(labels):
+        frame = run.estimates[label]
+        force_ax, link_ax = axes[2 * k], axes[2 * k + 1]
+        F.plot_contact_forces(force_ax, frame, run.signals, colours)
+        force_ax.set_title(f"{label}: |F| of each contact (c0 solid, c1 dashed, c2 dotted; "
+                           "thick pale: truth)", fontsize=8.5, loc="left")
+        F.plot_contact_links(link_ax, frame, run.signals, order)
+        link_ax.tick_params(axis="y", labelsize=6.5)
+        link_ax.set_title(f"{label}: link of each contact (dots per slot; grey: true links)",
+                          fontsize=8.5, loc="left")
+    axes[-1].set_xlabel("time [s]")
+    handles = [Line2D([0], [0], color=colours[n], linewidth=3, label=n) for n in order]
+    handles += [Line2D([0], [0], color="0.2", linewidth=1.1, linestyle=style,  # type: ignore[arg-type]
+                       label=f"c{k}")
+                for k, style in enumerate(F.SLOT_LINESTYLES[:max(
+                    (len(F.estimated_slots(f)) for f in run.estimates.values()), default=1)])]
+    fig.legend(handles=handles, loc="lower left", ncol=5, fontsize=7, frameon=False,
+               bbox_to_anchor=(0.2, 0.9))
+    fig.text(0.02, 0.995, "two-hands: several contacts at once", fontsize=12, weight="bold",
+             va="top")
+    lines = [contacts_line(label, by.get(label, contacts_values(None))) for label in labels]
+    fig.text(0.02, 0.975, "\n".join(["both forearms pushed (20 N, overlapping), then the "
+                                     "torso pushed (25 N) while the right forearm is pulled "
+                                     "(15 N); realistic sensors, 5 % mass mismatch", *lines]),
+             fontsize=7.5, va="top", color="0.25")
+    fig.subplots_adjust(left=0.2, right=0.98, top=0.87, bottom=0.04, hspace=0.35)
+    return fig
+
+
 # =========================================================================== summary
 def _markdown_table(frame: pd.DataFrame, columns: Sequence[tuple[str, str, str]]) -> str:
     """``columns``: (column, header, format) with format like ``.1f``, ``pct`` or ``s``."""
@@ -731,6 +925,13 @@ FIG5_COLUMNS: Columns = (
     ("axis_angle_deg", "angle to thigh axis [deg]", ".0f"),
     ("margin_mm", "margin [mm]", ".1f"), ("lever_mm", "lever of a miss [mm]", ".0f"),
     ("degenerate", "near-degenerate", "s"))
+TWO_HANDS_COLUMNS: Columns = (
+    ("label", "estimator", "s"), ("count_right", "count right (plateau)", "pct"),
+    ("phantom", "phantom (single plateau)", "pct"),
+    ("episodes", "episodes of several contacts", ".0f"),
+    ("both_right", "both links right", "pct"), ("links_right", "contacts on their link", "pct"),
+    ("force_rel_err_median", "force error (median)", "pct"),
+    ("point_err_median_m", "point error [m] (median)", ".3f"))
 FIG7_COLUMNS: Columns = (
     ("label", "estimator", "s"), ("rms_all_n", "RMS force error [N]", ".2f"),
     ("rms_free_n", "... without force [N]", ".2f"),
@@ -758,6 +959,10 @@ class FigureSection:
     """``episode_lines`` of the figure's run (empty for canned data without metrics)."""
 
 
+PULL_FIGURES = ("fig4", "fig5", "fig7")
+"""The figures whose forces are all pulls, estimated with ``--contact pull`` (the paper's
+simulations pull)."""
+
 EPISODES_CLAIM = ("episode accuracy, majority link on the plateau (`vskin evaluate`; strict: "
                   "an \"A or B\" event counts wrong; set: right when the truth is A or B)")
 """How summary.md introduces each figure's episode lines."""
@@ -765,10 +970,15 @@ EPISODES_CLAIM = ("episode accuracy, majority link on the plateau (`vskin evalua
 
 def summary_markdown(sections: Sequence[FigureSection], *, quick: bool, seconds: float) -> str:
     """The text of summary.md: per figure, its setup, the claims with verdicts, the table."""
+    pulls = [s.figure for s in sections if s.figure in PULL_FIGURES]
+    forces = ("every force is a pull and the estimator runs with `--contact pull`"
+              if len(pulls) == len(sections) else
+              f"in {', '.join(pulls)} every force is a pull and the estimator runs with "
+              "`--contact pull` (the others: their setup below)" if pulls else "")
     lines = ["# virtualskin: the paper's figures, remade", "",
-             f"Robot: G1 (29 DoF), simulated in MuJoCo; every force is a pull and the estimator "
-             f"runs with `--contact pull`. Mode: {'quick' if quick else 'full'}; "
-             f"{seconds:.0f} s in all.", "", "## Claims", ""]
+             "Robot: G1 (29 DoF), simulated in MuJoCo" + (f"; {forces}" if forces else "")
+             + f". Mode: {'quick' if quick else 'full'}; {seconds:.0f} s in all.", "",
+             "## Claims", ""]
     for section in sections:
         for claim in section.claims:
             lines.append(f"- **{section.figure}: {claim.statement}: {claim.verdict.upper()}.** "
@@ -822,25 +1032,55 @@ SETUPS = {
             "four forces turned into pulls; errors over the whole run after 1 s. "
             "`paper-weights` is the dynamic estimator with the paper's literal slack weights "
             "(`--weights paper`).",
+    "two-hands": "The built-in `two-hands` scenario: both forearms pushed (20 N, overlapping "
+                 "from 1.8 s), then the torso pushed (25 N) while the right forearm is pulled "
+                 "(15 N, from 8.3 s); realistic sensors, 5 % mass mismatch (`--mismatch 0.05`"
+                 ", mismatch seed = seed), the estimator's defaults (`--contact push`, up to "
+                 "two contacts), variants fused and dynamic; `--quick` halves the holds. "
+                 "Numbers: `vskin evaluate`'s `contacts` block (estimated contacts matched "
+                 "to the true ones by link, then point distance).",
 }
 TITLES = {"fig4": "exploring the body links (paper Fig. 4)",
           "fig5": "exploring force directions on the left thigh (paper Fig. 5)",
-          "fig7": "dynamic motion: dynamic vs static estimator (paper Fig. 7)"}
+          "fig7": "dynamic motion: dynamic vs static estimator (paper Fig. 7)",
+          "two-hands": "several contacts at once (issue 17)"}
+
+Section = tuple[pd.DataFrame, list[Claim], "Figure", Columns]
+"""What a figure's analysis gives: its results table, claims, figure and table columns."""
+
+
+def _fig4_section(robot: RobotModel, run: RunData) -> Section:
+    results = fig4_results(robot, run.signals, run.estimates["dynamic"])
+    return results, fig4_claims(results), fig4_figure(robot, run, results), FIG4_COLUMNS
+
+
+def _fig5_section(robot: RobotModel, run: RunData) -> Section:
+    results = fig5_results(robot, run.signals, run.estimates["dynamic"])
+    return results, fig5_claims(results), fig5_figure(robot, run, results), FIG5_COLUMNS
+
+
+def _fig7_section(robot: RobotModel, run: RunData) -> Section:
+    results = with_evaluation(fig7_results(run.signals, run.estimates), run.metrics)
+    return results, fig7_claims(results), fig7_figure(run, results, robot), FIG7_COLUMNS
+
+
+def _two_hands_section(robot: RobotModel, run: RunData) -> Section:
+    results = two_hands_results(list(run.estimates), run.metrics)
+    return (results, two_hands_claims(results), two_hands_figure(run, results, robot),
+            TWO_HANDS_COLUMNS)
+
+
+SECTIONS: dict[str, Callable[[RobotModel, RunData], Section]] = {
+    "fig4": _fig4_section, "fig5": _fig5_section, "fig7": _fig7_section,
+    "two-hands": _two_hands_section}
+"""The analysis of each figure's run: results, claims, figure, table columns."""
 
 
 def figure_section(figure: str, robot: RobotModel, run: RunData) -> tuple[FigureSection, Figure]:
     """Results, claims and the figure of one experiment's data (no simulation here)."""
-    if figure == "fig4":
-        results = fig4_results(robot, run.signals, run.estimates["dynamic"])
-        claims, fig, columns = fig4_claims(results), fig4_figure(robot, run, results), FIG4_COLUMNS
-    elif figure == "fig5":
-        results = fig5_results(robot, run.signals, run.estimates["dynamic"])
-        claims, fig, columns = fig5_claims(results), fig5_figure(robot, run, results), FIG5_COLUMNS
-    elif figure == "fig7":
-        results = with_evaluation(fig7_results(run.signals, run.estimates), run.metrics)
-        claims, fig, columns = fig7_claims(results), fig7_figure(run, results, robot), FIG7_COLUMNS
-    else:
+    if figure not in SECTIONS:
         raise ReportError(f"figure '{figure}' does not exist; figures: " + ", ".join(FIGURES))
+    results, claims, fig, columns = SECTIONS[figure](robot, run)
     return FigureSection(figure, TITLES[figure], results, tuple(claims), columns, run.notes,
                          SETUPS[figure], episode_lines(run.metrics)), fig
 
