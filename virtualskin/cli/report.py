@@ -43,16 +43,20 @@ def report_cmd(dataset: Path, output: Path | None, png_dir: Path | None,
 @click.option("-o", "--output", type=click.Path(file_okay=False, path_type=Path), required=True,
               help="Folder for figN.png, figN.pdf, summary.md and the cached runs (DIR/runs).")
 @click.option("--quick", is_flag=True,
-              help="Shorter runs (ten links in fig4, 1.5 s holds, 200 Hz logs): < 5 min.")
+              help="Shorter runs (ten links in fig4, 1.5 s holds, half holds in two-hands, "
+                   "200 Hz logs).")
 @click.option("--seed", default=0, show_default=True, type=int,
               help="Seed of the simulations (noise and drawn contact points).")
 @click.option("--force", is_flag=True, help="Recompute every stage instead of reusing the cache.")
 def reproduce_cmd(figure: str, output: Path, quick: bool, seed: int, force: bool) -> None:
-    """Remake the paper's FIGURE (fig4, fig5, fig7 or all) on the G1, with pulls.
+    """Remake the paper's FIGURE (fig4, fig5, fig7), two-hands, or all of them on the G1.
 
-    Runs simulate → convert → estimate (--contact pull) → evaluate → figures, and writes
-    DIR/figN.png, DIR/figN.pdf and DIR/summary.md (the numbers behind each claim). fig7
-    also runs the dynamic estimator with the paper's literal weights (--weights paper).
+    Runs simulate → convert → estimate → evaluate → figures, and writes DIR/<figure>.png,
+    DIR/<figure>.pdf and DIR/summary.md (the numbers behind each claim). fig4, fig5 and fig7
+    pull and estimate with --contact pull; fig7 also runs the dynamic estimator with the
+    paper's literal weights (--weights paper). two-hands pushes both forearms at once, then
+    the torso while pulling a forearm (realistic sensors, 5 % mass mismatch), estimated by
+    the fused and dynamic variants with several contacts.
     """
     from virtualskin.reports.reproduce import FIGURES, reproduce
 
