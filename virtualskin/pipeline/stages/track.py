@@ -513,10 +513,12 @@ def stretch_hypotheses(contacts: Contacts, start: int, stop: int, size: int,
     inverse = np.asarray(inverse).reshape(-1)
     value = np.full((n, len(keys)), np.inf)
     row = np.full((n, len(keys)), -1, dtype=np.int64)
-    # the lowest χ² of a set at a sample wins (written last)
-    for j in np.argsort(-chi2[samples, rows], kind="stable").tolist():
-        value[samples[j], inverse[j]] = chi2[samples[j], rows[j]]
-        row[samples[j], inverse[j]] = rows[j]
+    # a set kept twice at a sample: its lowest χ² (first of its sorted group)
+    order = np.lexsort((chi2[samples, rows], inverse, samples))
+    cell = samples[order] * len(keys) + inverse[order]
+    first = order[np.concatenate([[True], cell[1:] != cell[:-1]])]
+    value[samples[first], inverse[first]] = chi2[samples[first], rows[first]]
+    row[samples[first], inverse[first]] = rows[first]
     best = value.min(axis=1)
     with np.errstate(invalid="ignore"):
         excess = (value - best[:, None]) / 2.0
@@ -644,20 +646,20 @@ def _tracked_contacts(force_world: FloatArray, located: LocateResult,
         if contacts is None:
             break
         multi[run.start:run.stop] = True
-        for i in range(run.stop - run.start):
-            sample = run.start + i
-            members = run.chosen(i)
-            links[sample, :run.size] = members
-            p = int(run.row[i, run.path[i]])
-            if p < 0:
-                continue
-            held = contacts.hyp_links[sample, p]
-            for j, member in enumerate(members.tolist()):
-                where = np.flatnonzero(held == member)
-                if where.size:
-                    force[sample, j] = contacts.hyp_force[sample, p, where[0]]
-                    point_world[sample, j] = contacts.hyp_point_world[sample, p, where[0]]
-                    point_link[sample, j] = contacts.hyp_point_link[sample, p, where[0]]
+        index = np.arange(run.stop - run.start)
+        members = run.keys[run.path]  # (n, size)
+        links[run.start + index, :run.size] = members
+        p = run.row[index, run.path]
+        kept = p >= 0
+        samples, p, members = run.start + index[kept], p[kept], members[kept]
+        match = contacts.hyp_links[samples, p][:, None, :] == members[:, :, None]
+        column = np.argmax(match, axis=2)  # (m, size): each member's column in its row
+        known = match.any(axis=2)[..., None]
+        for out, source in ((force, contacts.hyp_force),
+                            (point_world, contacts.hyp_point_world),
+                            (point_link, contacts.hyp_point_link)):
+            values = source[samples[:, None], p[:, None], column]  # (m, size, 3)
+            out[samples, :run.size] = np.where(known, values, np.nan)
     return TrackedContacts(links, force, point_world, point_link, multi, tuple(runs))
 
 
