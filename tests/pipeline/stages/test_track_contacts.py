@@ -309,3 +309,21 @@ def test_bad_contact_tracking_parameters() -> None:
         TrackParams(separable_share=1.5)
     with pytest.raises(PipelineError, match="min_count_s"):
         TrackParams(min_count_s=-1.0)
+
+
+def test_a_track_of_several_contacts_round_trips_through_the_cache_codec() -> None:
+    """The slot arrays are cached and read back bit for bit."""
+    import json
+
+    from virtualskin.pipeline.cache import decode, encode
+    from virtualskin.pipeline.stages.track import Track
+
+    t, force, located, contacts = two_contacts(noisy=False)
+    tracked = run_track(t, force, located, TrackParams(), contacts=contacts)
+    frame, description = encode(tracked)
+    back = decode(Track, frame, json.loads(json.dumps(description)))
+    for name in ("count", "slot_link", "slot_force", "slot_point_world", "slot_point_link"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(tracked, name))
+        assert getattr(back, name).dtype == getattr(tracked, name).dtype
+    assert back.slots == 2
+    assert back.events["partners"].tolist() == ["b", "a"]

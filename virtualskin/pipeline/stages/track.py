@@ -36,6 +36,14 @@ per-sample winners. Instead:
    event (``bias_ratio`` + the friction band's share); ``p(l) ∝ exp(−w·ē_l)`` (uniform
    prior). The event's ``link`` is its argmax, ``ambiguous`` when its probability is below
    ``confidence``, with the smallest ``link_set`` reaching ``confidence``.
+5. **Several contacts** (``contacts``, the stage of that name; docs/several-contacts.md,
+   "Tracking"): within a contact, the number of contacts by Viterbi over 1…K on the
+   penalized χ² (``tracked_count``, with a minimum duration); in a run of several, the link
+   set by Viterbi over the kept hypotheses (``stretch_hypotheses``), each contact's force
+   and point from the chosen set; runs of one contact are tracked by 1–4 alone. An event is
+   then a maximal run in which one link is tracked (events overlap), each keeps one slot for
+   its life (``contact_events``: by decreasing mean |F|, the lowest slot free), and a pair
+   not separable or a rival set near-tied makes its events ``ambiguous``.
 """
 
 from __future__ import annotations
