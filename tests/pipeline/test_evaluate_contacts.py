@@ -226,10 +226,10 @@ def test_evaluate_prints_and_writes_the_contacts_block(g1, tmp_path):
     rows = {line.split("  ")[0]: line.split()[-2:] for line in block[:6]}
     assert rows == {"number of contacts right": ["0.8827", "341"],
                     "phantom second contact": ["0.04545", "220"],
-                    "episodes of ≥ 2 contacts right": ["0.5", "2"],
-                    "links right (per contact, ≥ 2)": ["0.7893", "242"],
-                    "median relative force error (per contact)": ["0.1", "212"],
-                    "median point error [m] (per contact)": ["0.04", "212"]}
+                    "multi-contact episodes right": ["0.5", "2"],
+                    "links right (per contact)": ["0.7893", "242"],
+                    "median relative force error": ["0.1", "212"],
+                    "median point error [m]": ["0.04", "212"]}
     # a damaged slot: one error line, the metrics written before left as they were
     before = schema.metrics_path(dataset, "dynamic").read_bytes()
     _estimates().drop(columns=["c1.fz"]).to_parquet(schema.estimates_path(dataset, "dynamic"),

@@ -166,7 +166,7 @@ def evaluate_cmd(dataset: str, labels: tuple[str, ...]) -> None:
     for key, title in EPISODE_ROWS:
         values = "  ".join(f"{_format(m['episodes'][key]):>12s}" for m in metrics)
         click.echo(f"{title:{width}s}  {values}  {metrics[0]['episodes']['count']}")
-    _echo_contacts(metrics)
+    _echo_contacts(metrics, width)
     for m in metrics:
         _echo_reliability(m)
     for m in metrics:
@@ -183,20 +183,19 @@ EPISODE_ROWS = (
 CONTACT_ROWS = (
     (("count_right",), "number of contacts right", ("plateau_samples",)),
     (("phantom",), "phantom second contact", ("single_samples",)),
-    (("multi_episodes", "both_right"), "episodes of ≥ 2 contacts right",
+    (("multi_episodes", "both_right"), "multi-contact episodes right",
      ("multi_episodes", "count")),
-    (("links_right",), "links right (per contact, ≥ 2)", ("multi_contacts",)),
-    (("force_rel_err_median",), "median relative force error (per contact)",
-     ("matched_contacts",)),
-    (("point_err_median_m",), "median point error [m] (per contact)", ("point_matches",)),
+    (("links_right",), "links right (per contact)", ("multi_contacts",)),
+    (("force_rel_err_median",), "median relative force error", ("matched_contacts",)),
+    (("point_err_median_m",), "median point error [m]", ("point_matches",)),
 )
 """Rows of the ``contacts:`` block: the metric's keys in ``contacts``, its title, the keys
-of its sample count."""
+of its sample count (the errors are per matched contact)."""
 
 
-def _echo_contacts(metrics: list[dict[str, Any]]) -> None:
-    """The ``contacts`` metrics (``pipeline.evaluate``) of every label, when the truth or an
-    estimate has two slots or more."""
+def _echo_contacts(metrics: list[dict[str, Any]], width: int) -> None:
+    """The ``contacts`` metrics (``pipeline.evaluate``) of every label, titles ``width``
+    wide at least, when the truth or an estimate has two slots or more."""
     blocks = [m.get("contacts") or {} for m in metrics]
     if not any(b.get("truth_slots", 0) >= 2 or b.get("slots", 0) >= 2 for b in blocks):
         return
@@ -206,7 +205,7 @@ def _echo_contacts(metrics: list[dict[str, Any]]) -> None:
             block = block.get(key) if isinstance(block, dict) else None
         return block
 
-    width = max(len(row[1]) for row in CONTACT_ROWS)
+    width = max(width, *(len(row[1]) for row in CONTACT_ROWS))
     click.echo("\ncontacts:")
     for keys, title, count in CONTACT_ROWS:
         values = "  ".join(f"{_format(read(b, keys)):>12s}" for b in blocks)
