@@ -3,8 +3,8 @@
 Default tier: pooling of hand-built ``metrics-<label>.json`` dicts (evaluate's ``contacts``
 block) against the numbers worked out by hand, the bars at and past their bounds, the
 tables, the campaign folder's marker, the copy of a given dataset (its source untouched),
-the entry's one error line, and a short ``vskin bench`` (the search does not run on a
-single push; it does on two pushes at once). ``-m slow``: the bars of issue 17 on the
+the entry's one error line, and a short ``vskin bench`` (the search runs on two pushes at
+once; on a single push it should not). ``-m slow``: the bars of issue 17 on the
 simulated ``two-hands`` scenario (realistic sensors, 5 % mismatch, seeds
 ``VSKIN_CONTACTS_SEEDS``, default 401), about 4 minutes per seed on one core.
 """
@@ -223,18 +223,29 @@ def test_the_entry_prints_one_error_line_for_bad_input(tmp_path, capsys):
 
 
 # --------------------------------------------------------------------------- bench
-def test_bench_search_runs_on_two_pushes_not_on_one():
-    from virtualskin.pipeline.experiments.bench_pipeline import MULTI_KS, run_bench
+@pytest.fixture(scope="module")
+def bench():
+    from virtualskin.pipeline.experiments.bench_pipeline import run_bench
 
-    result = run_bench("g1", samples=300, cvxpy_samples=10, repeats=1, multi_samples=200)
-    assert result["contacts_default_k"] == 2
-    assert result["contacts_tested_share"] <= 0.02  # single push: no search
-    assert "contacts" in result["stages_us_per_sample"]
-    assert result["pipeline_k2_over_k1"] > 0
+    return run_bench("g1", samples=200, cvxpy_samples=10, repeats=1, multi_samples=150)
+
+
+def test_bench_times_the_search_on_two_pushes_at_once(bench):
+    from virtualskin.pipeline.experiments.bench_pipeline import MULTI_KS
+
+    assert bench["contacts_default_k"] == 2
+    assert {"contacts", "contacts_k1", "track_k1"} <= set(bench["stages_us_per_sample"])
+    assert bench["pipeline_k1_us_per_sample"] > 0 and bench["pipeline_k2_over_k1"] > 0
     for k in MULTI_KS:
-        multi = result["multi"][f"k{k}"]
+        multi = bench["multi"][f"k{k}"]
         assert multi["tested_share"] >= 0.5  # two pushes at once: the single fit fails
         assert multi["us_per_tested_sample"] > 0 and multi["over_locate"] > 0
+
+
+def test_bench_search_runs_on_few_samples_of_a_single_push(bench):
+    stages = bench["stages_us_per_sample"]
+    assert stages["contacts_k1"] < 0.05 * stages["locate_closed_form"]  # K = 1: no search
+    assert bench["contacts_tested_share"] < 0.05 < bench["multi"]["k2"]["tested_share"]
 
 
 # --------------------------------------------------------------------------- the bars

@@ -1,16 +1,18 @@
 """``vskin bench``'s measurements: per-sample time of each stage of the default pipeline on a robot.
 
-All numbers come from the same process, on the same synthetic samples (an exact static
-push, ``synthetic_dataset.static_push_dataset``, 500 Hz): each stage function is timed as
-the pipeline calls it (no cache, no file I/O), in pipeline order, with the run's frame
+All numbers come from the same process, on the same synthetic samples (a static push,
+``synthetic_dataset.static_push_dataset``, 500 Hz, with the datasheet white noise of the
+joint torque and foot F/T sensors, so that the noise model, the residual test of
+``contacts`` and ``locate``'s weights see what they see on a log): each stage function is
+timed as the pipeline calls it (no cache, no file I/O), in pipeline order, with the run's frame
 terms (``dynamics.StateTerms``) handed to ``accel``, ``wrench`` and ``locate``, so the
 kinematics they share count once, as in ``estimate`` when the stages run in one process
 (when ``accel`` comes from the disk cache, ``locate`` pays its own Jacobian loop). The
 floor and the cvxpy baseline come from ``bench_dynamics`` on the same configurations.
 Times are µs per sample, wall-clock (``time.perf_counter``) and CPU
 (``time.process_time``, all threads: the RNEA of ``wrench`` runs on the estimator model's
-threads), after one warm-up run of everything on a few samples, best of ``repeats``
-interleaved runs.
+threads), after one warm-up run of everything on a few samples (the multi-contact search: none, its
+first run counts), best of ``repeats`` interleaved runs.
 
 The ``contacts`` stage runs in the pipeline at its default (``max_contacts`` 2), as in
 ``estimate``; the same samples are also run through ``contacts`` and ``track`` with
@@ -18,10 +20,9 @@ The ``contacts`` stage runs in the pipeline at its default (``max_contacts`` 2),
 ``pipeline_k2_over_k1`` tells whether the default path pays for the multi-contact search
 on a single push (it should not: the search runs only on samples whose single fit fails
 its residual test, ``contacts_tested_share``). The multi-contact search itself is timed on
-a second synthetic log, two overlapping pushes (both forearms, superposed: a still robot's
-torques and foot wrenches are linear in the external forces), with K = 2 and K = 3, per
-tested sample, against ``locate``'s single-contact time per sample on the same log (its
-kinematics and closed form).
+a second synthetic log, two overlapping pushes (both forearms: ``_noisy_pushes``), with
+K = 2 and K = 3, per tested sample, against ``locate``'s single-contact time per sample on
+the same log (its kinematics and closed form).
 """
 
 from __future__ import annotations
@@ -67,15 +68,30 @@ def run_bench(robot_name: str = "g1", samples: int = 2000, cvxpy_samples: int = 
         return _run_bench(robot_name, samples, cvxpy_samples, repeats, log, multi_samples)
 
 
-def _superposed(frames: list[Any], base: Any) -> Any:
-    """The signals of every push of ``frames`` at once on a still robot: each frame's
-    joint torques and foot wrenches less ``base``'s (no push), summed, plus ``base``'s;
-    the truth force summed (the truth point and link stay the first frame's)."""
+def _noisy_pushes(robot: RobotModel, pushes: list[Any], q0: Any, duration: float,
+                  rate: float) -> Any:
+    """The signals of every push of ``pushes`` at once on a still robot, with the datasheet
+    white noise of the joint torque and foot F/T sensors (``data.sim.sensors.REALISTIC``):
+    a still robot's torques and foot wrenches are linear in the external forces, so each
+    push's exact frame less the exact frame without a push is added to a noisy frame
+    without a push (the truth force summed; the truth point and link the first push's)."""
+    from virtualskin.data.sim.sensors import REALISTIC
+    from virtualskin.pipeline.experiments import synthetic_dataset as syn
+
+    def of(chosen: list[Any], **noise: Any) -> Any:
+        return syn.static_push_dataset(robot, chosen, q0, duration=duration, rate_hz=rate,
+                                       **noise)
+
+    base = of([])
+    noisy = of([], noise_tau_nm=REALISTIC.joint_torque,
+               noise_ft=(REALISTIC.ft_force[0], REALISTIC.ft_torque[0]), seed=7)
+    frames = [of([push]) for push in pushes]
     out = frames[0].copy()
     columns = [c for c in out.columns
                if c.startswith(("tau.", "ft.")) or c in ("truth.fx", "truth.fy", "truth.fz")]
-    out[columns] = base[columns].to_numpy() + sum(f[columns].to_numpy() - base[columns].to_numpy()
-                                                  for f in frames)
+    exact = base[columns].to_numpy()
+    out[columns] = noisy[columns].to_numpy() + sum(f[columns].to_numpy() - exact
+                                                   for f in frames)
     return out
 
 
@@ -102,7 +118,7 @@ def _run_bench(robot_name: str, samples: int, cvxpy_samples: int, repeats: int,
     push = syn.inward_push(robot, link, q0, 30.0, start=0.05 * duration,
                            end=0.95 * duration, seed=2, ramp=0.05)
     say(f"bench: {samples} synthetic samples on {robot.name}")
-    frame = syn.static_push_dataset(robot, [push], q0, duration=duration, rate_hz=rate)
+    frame = _noisy_pushes(robot, [push], q0, duration, rate)
     tare = 0.04 * duration
 
     est = dynamics.estimator_model(robot)  # once per estimator run, as in ``estimate``
@@ -128,7 +144,8 @@ def _run_bench(robot_name: str, samples: int, cvxpy_samples: int, repeats: int,
                                                                       terms))
         geometries = [robot.geometry[name] for name in links]
         located, out["locate_closed_form"] = _timed(lambda: loc.locate_samples(
-            kin, wr.delta_E, wr.force_world, geometries, loc.LocateParams(), links))
+            kin, wr.delta_E, wr.force_world, geometries, loc.LocateParams(), links,
+            noise=wr.noise()))
         context = StageContext(robot, signals, {"state": st, "wrench": wr, "locate": located},
                                terms, lambda line: None, estimate_params)
         found, out["contacts"] = _timed(lambda: contacts_stage(context, default_k))
@@ -141,19 +158,21 @@ def _run_bench(robot_name: str, samples: int, cvxpy_samples: int, repeats: int,
                                                             contacts=single))
         return out
 
-    def upstream(df: Any) -> tuple[StageContext, float]:
-        """The stages before ``contacts`` on ``df`` (untimed) and locate's time [s]."""
+    def upstream(df: Any, tare_s: float) -> tuple[StageContext, float]:
+        """The stages before ``contacts`` on ``df`` (untimed; the wrench tared over its first
+        ``tare_s`` [s]) and locate's time [s]."""
         signals = dynamics.signals_from_frame(robot, df)
         st = state.run_state(robot, signals, state.StateParams())
         terms = dynamics.StateTerms(est, st.q, st.v)
         ac = accel.run_accel(robot, signals, st, accel.AccelParams(), terms)
-        wr = wrench.run_wrench(robot, signals, st, ac, wrench.WrenchParams(tare_s=tare), terms)
+        wr = wrench.run_wrench(robot, signals, st, ac, wrench.WrenchParams(tare_s=tare_s),
+                               terms)
         links = loc.searched_links(robot, loc.LocateParams())
         geometries = [robot.geometry[name] for name in links]
         start = time.perf_counter()
         kin = loc.kinematics(robot, st.q, links, terms)
         located = loc.locate_samples(kin, wr.delta_E, wr.force_world, geometries,
-                                     loc.LocateParams(), links)
+                                     loc.LocateParams(), links, noise=wr.noise())
         seconds = time.perf_counter() - start
         return StageContext(robot, signals, {"state": st, "wrench": wr, "locate": located},
                             terms, lambda line: None, estimate_params), seconds
@@ -165,17 +184,13 @@ def _run_bench(robot_name: str, samples: int, cvxpy_samples: int, repeats: int,
               for j, name in enumerate(_two_links(robot))]
     say(f"bench: {multi_samples} synthetic samples of two pushes at once "
         f"({' + '.join(p.link for p in pushes)})")
-    two = _superposed([syn.static_push_dataset(robot, [p], q0, duration=multi_duration,
-                                               rate_hz=rate) for p in pushes],
-                      syn.static_push_dataset(robot, [], q0, duration=multi_duration,
-                                              rate_hz=rate))
+    two = _noisy_pushes(robot, pushes, q0, multi_duration, rate)
+    multi_tare = 0.04 * multi_duration  # before the pushes start
     tested: list[float] = []
 
     say("bench: warm-up")
     pipeline(frame.iloc[:400].reset_index(drop=True))
-    multi_context, _ = upstream(two)
-    multi_found = {k: contacts_stage(multi_context, k) for k in MULTI_KS}  # also a warm-up
-    multi_tested = {k: int(np.sum(found.tested)) for k, found in multi_found.items()}
+    multi_tested: dict[int, int] = {}  # the search's own warm-up is its first timed run
     q = np.tile(q0, (samples, 1))  # the configuration of every pipeline sample
     v = np.zeros((samples, robot.nv))
     bench_dynamics.floor_times(robot, q, v, 100)
@@ -192,11 +207,12 @@ def _run_bench(robot_name: str, samples: int, cvxpy_samples: int, repeats: int,
         runs.append(pipeline(frame))
         floors.append(bench_dynamics.floor_times(robot, q, v, samples))
         numpy_solves.append(bench_dynamics.accel_numpy_us_per_sample(robot, q, v, samples))
-        multi_context, locate_s = upstream(two)
+        multi_context, locate_s = upstream(two, multi_tare)
         locate_runs.append(locate_s)
         for contacts_k in MULTI_KS:
-            _, (wall, _) = _timed(partial(contacts_stage, multi_context, contacts_k))
+            found, (wall, _) = _timed(partial(contacts_stage, multi_context, contacts_k))
             search_runs[contacts_k].append(wall)
+            multi_tested[contacts_k] = int(np.sum(found.tested))
     per_sample = 1e6 / samples
     single_path = ("contacts_k1", "track_k1")
     default_path = ("contacts", "track")
