@@ -150,10 +150,11 @@ def test_formats_give_the_same_dataset(stock: RobotModel, tmp_path: Path, fmt: s
         datasets[name] = pd.read_parquet(tmp_path / f"ds-{name}" / "signals.parquet")
     a, b = datasets["mcap"], datasets[fmt]
     assert list(a.columns) == list(b.columns) and len(a) == len(b) > 250
-    numeric = [c for c in a.columns if c != "truth.link"]
+    numeric = [c for c in a.columns if pd.api.types.is_numeric_dtype(a[c])]  # not the links
     np.testing.assert_allclose(a[numeric].to_numpy(float), b[numeric].to_numpy(float),
                                rtol=1e-6, atol=1e-6)
-    assert list(a["truth.link"]) == list(b["truth.link"])
+    for column in set(a.columns) - set(numeric):
+        assert list(a[column]) == list(b[column]), column
 
 
 def test_converted_push_holds_joints_torques_imu_and_truth(
