@@ -588,6 +588,13 @@ def truth_window(signals: pd.DataFrame, t0: float, t1: float
     return link, vectors(sel, "truth.p").mean(axis=0), vectors(sel, "truth.f").mean(axis=0)
 
 
+def _nanmean(values: FloatArray) -> FloatArray:
+    """The mean ``(3,)`` of the rows of ``values`` ``(N, 3)`` with every entry finite (NaN
+    when none is)."""
+    finite = np.all(np.isfinite(values), axis=1)
+    return values[finite].mean(axis=0) if finite.any() else np.full(values.shape[1], np.nan)
+
+
 def _majority(labels: Any) -> str:
     names, counts = np.unique(np.asarray(labels).astype(str), return_counts=True)
     return str(names[int(np.argmax(counts))])
@@ -648,16 +655,15 @@ def estimated_contacts(variant: str, estimate: pd.DataFrame, t0: float, t1: floa
         columns = schema.contact_columns(k)  # link fx fy fz px py pz
         link = _majority(labels[labels != NO_LINK])
         on = window[labels == link]
-        force = on[list(columns[1:4])].to_numpy(dtype=float).mean(axis=0)
+        force = _nanmean(on[list(columns[1:4])].to_numpy(dtype=float))
         if k == 0 and {"lx", "ly", "lz"} <= set(on.columns) and \
                 (link_labels(on["link"]) == link).any():
             same = on[link_labels(on["link"]) == link]
-            point = np.nanmean(vectors(same, "l"), axis=0)
+            point = _nanmean(vectors(same, "l"))
         elif robot is not None and signals is not None and link in {n.name for n in robot.links}:
             rows = signals_at(signals, on["t"].to_numpy(dtype=float), list(signals.columns))
-            point = np.nanmean(points_in_link(robot, rows, link,
-                                              on[list(columns[4:7])].to_numpy(dtype=float)),
-                               axis=0)
+            point = _nanmean(points_in_link(robot, rows, link,
+                                            on[list(columns[4:7])].to_numpy(dtype=float)))
         else:
             point = np.full(3, np.nan)
         views.append(ContactView(variant, link, point, force, t0, t1, k))

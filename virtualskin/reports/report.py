@@ -389,6 +389,8 @@ def several_contacts(events: pd.DataFrame) -> bool:
                                   or bool((events["partners"] != "").any()))
 
 
+PARTNERS_TITLE = 48
+"""Characters of an event's partners in its page's title (longer ones end in "…")."""
 PARTNERS_CELL = 26
 """Characters of an event's partners (the links overlapping it) in the event tables."""
 MULTI_LINK_CELL = 34
@@ -939,12 +941,18 @@ def event_page(inputs: ReportInputs, robot: RobotModel, index: int, event: Any) 
                   _contacts_text(views, truths), fontsize=8 if n == 1 else 7.5,
                   va="center" if n == 1 else "top", family="monospace",
                   transform=text.transAxes)
-    fig.legend(handles=_legend_handles(columns, truths), loc="upper right", fontsize=7.5,
-               frameon=False, bbox_to_anchor=(0.99, 0.99 if n > 1 else 0.885))
+    handles = _legend_handles(columns, truths)
+    if len(handles) <= 3:  # one contact: beside the title, as ever
+        fig.legend(handles=handles, loc="upper right", fontsize=7.5, frameon=False,
+                   bbox_to_anchor=(0.99, 0.99 if n > 1 else 0.885))
+    else:  # one entry per slot: in the free corner below the drawings
+        fig.legend(handles=handles, loc="lower right", fontsize=7.5, frameon=False,
+                   bbox_to_anchor=(0.99, 0.01))
     named = event_link_text(event) if event.link else "(no link)"
     probability = (f" (p = {float(event.link_probability):.2f})"
                    if np.isfinite(float(event.link_probability)) else "")
-    partners = ", ".join(p for p in str(event.partners).split(";") if p)
+    partners = _shorten(", ".join(p for p in str(event.partners).split(";") if p),
+                        PARTNERS_TITLE)
     slot = (f", slot c{int(event.slot)}" + (f" with {partners}" if partners else "")
             if int(event.slot) > 0 or partners else "")
     _page_title(fig, f"Contact event {index + 1}: {named}{probability}{slot}, "
@@ -1009,15 +1017,19 @@ def _contacts_text(views: Sequence[F.ContactView], truths: Sequence[F.TrueContac
         truth = truths[0] if truths else None
         return _view_text(view, None if truth is None else (truth.link, truth.point,
                                                              truth.force))
+    def newton(value: float) -> str:
+        return f"{value:.1f} N" if np.isfinite(value) else "- N"
+
     lines = []
     for view in reported:
         point = ", ".join(f"{v:+.3f}" if np.isfinite(v) else "-" for v in view.point_link)
-        lines += [f"c{view.slot} {view.link}: |F| {np.linalg.norm(view.force_world):.1f} N",
+        lines += [f"c{view.slot} {view.link}: |F| {newton(float(np.linalg.norm(view.force_world)))}",
                   f"  point ({point}) m, link frame"]
     by_link = {v.link: v for v in reported}
     for true in truths:
         match = by_link.get(true.link)
-        error = (f", |F est - F true| {np.linalg.norm(match.force_world - true.force):.1f} N"
+        error = (", |F est - F true| "
+                 + newton(float(np.linalg.norm(match.force_world - true.force)))
                  if match is not None else ", NOT reported")
         lines.append(f"truth {true.slot} {true.link}: |F| {np.linalg.norm(true.force):.1f} N"
                      + error)
