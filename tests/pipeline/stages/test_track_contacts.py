@@ -327,3 +327,23 @@ def test_a_track_of_several_contacts_round_trips_through_the_cache_codec() -> No
         assert getattr(back, name).dtype == getattr(tracked, name).dtype
     assert back.slots == 2
     assert back.events["partners"].tolist() == ["b", "a"]
+
+
+def test_a_set_not_kept_at_a_sample_counts_as_the_worst_kept_there() -> None:
+    """The evidence of the link sets of a run: χ² over the sample's best in nats; a set the
+    stage did not keep at a sample fits it no better than the worst kept one."""
+    from virtualskin.pipeline.stages.track import stretch_hypotheses
+
+    n, p, k = 2, 2, 2
+    links = np.array([[[0, 1], [2, 0]], [[1, 0], [0, 3]]])  # unordered sets, strongest first
+    chi2 = np.array([[10.0, 30.0], [10.0, 16.0]])
+    contacts = Contacts(LINKS, np.full(n, 2), np.ones(n, bool), np.full((n, k + 1), np.nan),
+                        links, chi2, np.zeros((n, p, k, 3)), np.zeros((n, p, k, 3)),
+                        np.zeros((n, p, k, 3)), np.array([[True, False], [True, True]]), 60.0)
+    found = stretch_hypotheses(contacts, 0, n, 2, TrackParams())
+    assert found is not None
+    assert found.keys.tolist() == [[0, 1], [0, 2], [0, 3]]
+    np.testing.assert_allclose(found.evidence, [[0.0, 10.0, 10.0], [0.0, 3.0, 3.0]])
+    assert found.row.tolist() == [[0, 1, -1], [0, -1, 1]]
+    assert found.path.tolist() == [0, 0]
+    assert found.separable.tolist() == [1.0, 1.0]

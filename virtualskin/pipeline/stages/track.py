@@ -485,11 +485,11 @@ class Hypotheses:
     ``start:stop`` (n of them), H distinct link sets.
 
     ``keys (H, size)``: each set's link indices, ascending; ``evidence (n, H)`` [nats]: per
-    sample ``(χ²_h − χ²_best)/2`` capped at ``max_evidence`` (the cap where h was not kept; 0
-    at a sample that kept none); ``row (n, H)``: the row p of ``Contacts.hyp_*`` holding h at
-    each sample (−1: not kept); ``path (n,)``: the chosen set at each sample (Viterbi,
-    ``switch_penalty`` per change); ``separable (n,)``: the Jacobians separate the chosen set
-    at the sample (NaN: not kept there)."""
+    sample ``(χ²_h − χ²_best)/2`` capped at ``max_evidence`` (where h was not kept, the worst
+    kept set's χ²: it fits no better; 0 at a sample that kept none); ``row (n, H)``: the row
+    p of ``Contacts.hyp_*`` holding h at each sample (−1: not kept); ``path (n,)``: the
+    chosen set at each sample (Viterbi, ``switch_penalty`` per change); ``separable (n,)``:
+    the Jacobians separate the chosen set at the sample (NaN: not kept there)."""
 
     start: int
     stop: int
@@ -528,8 +528,10 @@ def stretch_hypotheses(contacts: Contacts, start: int, stop: int, size: int,
     value[samples[first], inverse[first]] = chi2[samples[first], rows[first]]
     row[samples[first], inverse[first]] = rows[first]
     best = value.min(axis=1)
+    # a set not kept at a sample fits it no better than the worst set kept there
+    worst = np.where(np.isfinite(value), value, -np.inf).max(axis=1)
     with np.errstate(invalid="ignore"):
-        excess = (value - best[:, None]) / 2.0
+        excess = (np.where(np.isfinite(value), value, worst[:, None]) - best[:, None]) / 2.0
     evidence = np.minimum(np.where(np.isfinite(excess), excess, params.max_evidence),
                           params.max_evidence)
     evidence[~np.isfinite(best)] = 0.0
