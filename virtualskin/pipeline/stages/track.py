@@ -923,10 +923,10 @@ def _hypothesis_posterior(run: Hypotheses, lo: int, hi: int, k: int,
     m = int(kept.sum())
     if m == 0:
         return None
-    effective = noise.effective_samples(m) if noise is not None else float(m)
-    bias = params.bias_ratio + (noise.bias_share(slice(lo, hi)) if noise is not None else 0.0)
     part = run.evidence[rows][kept]
-    probability = link_posterior(part, np.zeros_like(part), effective_evidence(effective, bias))
+    # the sets' χ² mixes the torque residual and the surface misfit, a bias of the surface
+    # model that a single event counts once: not told apart, the whole evidence counts once
+    probability = link_posterior(np.zeros_like(part), part, 0.0)
     holds = (run.keys == k).any(axis=1)
     rivals: dict[int, float] = {}
     for h in np.flatnonzero(~holds).tolist():
@@ -978,14 +978,18 @@ def _several_posterior(tracked: TrackedContacts, span: tuple[int, int, int, IntA
                        links: tuple[str, ...], noise: EventNoise | None,
                        evidence: tuple[FloatArray, FloatArray], params: TrackParams,
                        partners: list[str]) -> tuple[Any, ...]:
-    """The posterior columns of an event with partners (``_several_event_row``)."""
+    """The posterior columns of an event with partners (``_several_event_row``): each piece
+    gives its link's probability, its samples and the probability of each rival link; the
+    ``link_set`` is the links of every piece's smallest set reaching ``confidence``, most
+    probable first, and the event's own link."""
     k, start, stop, _ = span
-    pieces: list[tuple[float, int, str, float, list[str]]] = []
-    single = _single_posterior(evidence, noise, slice(start, stop), params, k, links)
-    if single is not None:
+    pieces: list[tuple[float, int, dict[str, float]]] = []
+    single = event_posterior(evidence, noise, slice(start, stop), params)
+    if np.isfinite(single[k]):
         rows = (np.isfinite(evidence[0][start:stop]).all(axis=1)
                 & np.isfinite(evidence[1][start:stop]).all(axis=1))
-        pieces.append((single[0], int(rows.sum()), single[1], single[2], single[3]))
+        pieces.append((float(single[k]), int(rows.sum()),
+                       {links[j]: float(single[j]) for j in range(len(links)) if j != k}))
     separable: list[FloatArray] = []
     for run in tracked.runs:
         lo, hi = max(start, run.start), min(stop, run.stop)
@@ -993,30 +997,30 @@ def _several_posterior(tracked: TrackedContacts, span: tuple[int, int, int, IntA
             continue
         separable.append(run.separable[lo - run.start:hi - run.start])
         together = set(tracked.links[lo:hi].ravel().tolist()) - {-1}
-        found = _hypothesis_posterior(run, lo, hi, k, noise, params, together)
-        if found is None:
-            continue
-        probability, m, rivals = found
-        ranked = sorted(rivals.items(), key=lambda item: -item[1])
-        members = [links[k]]
-        total = probability
-        for other, mass in ranked:
-            if total >= params.confidence - 1e-12:
-                break
-            members.append(links[other])
-            total += mass
-        runner = ranked[0] if ranked else (-1, float("nan"))
-        pieces.append((probability, m, links[runner[0]] if runner[0] >= 0 else "",
-                       float(runner[1]), members))
+        # over the event's samples, and over the whole run: a rival set that the Viterbi
+        # path kept for the neighbouring samples is a rival of this contact too
+        found = [f for f in (_hypothesis_posterior(run, lo, hi, k, noise, params, together),
+                             _hypothesis_posterior(run, run.start, run.stop, k, noise,
+                                                   params, together)) if f is not None]
+        if found:
+            probability, _, rivals = min(found, key=lambda f: f[0])
+            pieces.append((probability, found[0][1],
+                           {links[j]: mass for j, mass in rivals.items()}))
     shares = np.concatenate(separable) if separable else np.zeros(0)
     shares = shares[np.isfinite(shares)]
     inseparable = bool(shares.size and float(shares.mean()) < params.separable_share)
-    members = [links[k]]
-    for piece in pieces:
-        members.extend(piece[4])
-    if inseparable:
-        members.extend(partners)
-    members = list(dict.fromkeys(members))
+    mass: dict[str, float] = {}
+    for probability, _, others in pieces:
+        ranked: list[tuple[str, float]] = sorted([(links[k], probability), *others.items()],
+                                                 key=lambda item: -item[1])
+        total = 0.0
+        for name, value in ranked:
+            mass[name] = max(mass.get(name, 0.0), value)
+            total += value
+            if total >= params.confidence - 1e-12:
+                break
+    members = [name for name, _ in sorted(mass.items(), key=lambda item: -item[1])]
+    members = list(dict.fromkeys([*members, links[k], *(partners if inseparable else [])]))
     if not pieces:
         return (float("nan"), "", float("nan"), inseparable,
                 ";".join(members) if inseparable else links[k])
@@ -1024,6 +1028,7 @@ def _several_posterior(tracked: TrackedContacts, span: tuple[int, int, int, IntA
     probability = (pieces[0][0] if len(pieces) == 1 else
                    float(sum(piece[0] * piece[1] for piece in pieces) / max(weight, 1)))
     doubtful = min(pieces, key=lambda piece: piece[0])
+    runner = max(doubtful[2].items(), key=lambda item: item[1], default=("", float("nan")))
     ambiguous = bool(probability < params.confidence) or inseparable
-    return (probability, doubtful[2], doubtful[3], ambiguous,
+    return (probability, runner[0], float(runner[1]), ambiguous,
             ";".join(members) if ambiguous else links[k])
