@@ -909,15 +909,14 @@ def _single_posterior(evidence: tuple[FloatArray, FloatArray], noise: EventNoise
             link_set(probability, links, params.confidence))
 
 
-def _hypothesis_posterior(run: Hypotheses, lo: int, hi: int, k: int,
-                          noise: EventNoise | None, params: TrackParams,
-                          together: set[int]) -> tuple[float, int, dict[int, float]] | None:
+def _hypothesis_posterior(run: Hypotheses, lo: int, hi: int, k: int, together: set[int]
+                          ) -> tuple[float, int, dict[int, float]] | None:
     """Link ``k``'s posterior over the samples ``lo:hi`` of a multi-contact ``run``: the
     posterior of each of its link sets (``link_posterior`` of their mean evidence, counted
-    as ``effective_evidence`` samples like a single event's), summed over the sets holding
-    ``k``; the samples with a kept set; and, per link of a set without ``k`` that is not
-    among ``together`` (the links tracked with ``k``), the posterior of the sets it is in:
-    the links that would take ``k``'s place (None: no sample kept a set)."""
+    once), summed over the sets holding ``k``; the samples with a kept set; and, per link of
+    a set without ``k`` that is not among ``together`` (the links tracked with ``k``), the
+    posterior of the sets it is in: the links that would take ``k``'s place (None: no sample
+    kept a set)."""
     rows = slice(lo - run.start, hi - run.start)
     kept = (run.row[rows] >= 0).any(axis=1)
     m = int(kept.sum())
@@ -943,7 +942,8 @@ def _several_event_row(t: FloatArray, located: LocateResult, tracked: TrackedCon
     """The values of an event that shares samples with other contacts, ``EVENTS_COLUMNS``
     up to ``link_set``: the contact's own force and points (means over the samples where
     they are known); its posterior pieces (its single-contact samples, each multi-contact
-    run it crosses) pooled by their samples, the most doubtful piece naming the runner-up;
+    run it crosses: the lower of the posteriors over the event's samples and over the whole
+    run) pooled by their samples, the most doubtful piece naming the runner-up;
     ``ambiguous`` when that posterior is below ``confidence`` or the Jacobians separate its
     chosen sets on less than ``separable_share`` of its samples (then ``link_set`` also
     names the links tracked with it: the pair is not told apart)."""
@@ -999,9 +999,9 @@ def _several_posterior(tracked: TrackedContacts, span: tuple[int, int, int, IntA
         together = set(tracked.links[lo:hi].ravel().tolist()) - {-1}
         # over the event's samples, and over the whole run: a rival set that the Viterbi
         # path kept for the neighbouring samples is a rival of this contact too
-        found = [f for f in (_hypothesis_posterior(run, lo, hi, k, noise, params, together),
-                             _hypothesis_posterior(run, run.start, run.stop, k, noise,
-                                                   params, together)) if f is not None]
+        found = [f for f in (_hypothesis_posterior(run, lo, hi, k, together),
+                             _hypothesis_posterior(run, run.start, run.stop, k, together))
+                 if f is not None]
         if found:
             probability, _, rivals = min(found, key=lambda f: f[0])
             pieces.append((probability, found[0][1],
