@@ -347,3 +347,30 @@ def test_a_set_not_kept_at_a_sample_counts_as_the_worst_kept_there() -> None:
     assert found.row.tolist() == [[0, 1, -1], [0, -1, 1]]
     assert found.path.tolist() == [0, 0]
     assert found.separable.tolist() == [1.0, 1.0]
+
+
+def test_a_contact_alternating_between_two_near_equal_sets_is_ambiguous_throughout() -> None:
+    """Over the overlap, (a, b) and (a, c) take turns fitting better by a χ² of 4 in blocks
+    of 0.4 s: the path alternates, and every b or c event says "b or c" (none is a
+    confident wrong link), while a stays confident."""
+    rng = np.random.default_rng(23)
+    n = int(6 * RATE)
+    t = np.arange(n) / RATE
+    force = np.zeros((n, 3))
+    force[500:2000] += STRONG
+    force[1000:2500] += WEAK
+    single = np.full(n, -1, dtype=np.int64)
+    single[500:1000], single[2000:2500] = 0, 1
+    located = located_for(force, single, rng)
+    blocks = [(slice(start, start + 200),
+               [((0, 1), 10.0), ((0, 2), 14.0)] if (start // 200) % 2 else
+               [((0, 2), 10.0), ((0, 1), 14.0)]) for start in range(1000, 2000, 200)]
+    contacts = contacts_for(force, blocks, located)
+    events = run_track(t, force, located, TrackParams(), contacts=contacts).events
+    assert events["link"].iloc[0] == "a" and not events["ambiguous"].iloc[0]
+    rest = events.iloc[1:]
+    assert len(rest) >= 3 and set(rest["link"]) == {"b", "c"}  # the path alternates
+    overlap = rest[rest["end"] < 3.9]  # the last one goes on alone, as b: confident
+    assert len(overlap) >= 3
+    assert overlap["ambiguous"].all()
+    assert all({"b", "c"} <= set(s.split(";")) for s in overlap["link_set"])
