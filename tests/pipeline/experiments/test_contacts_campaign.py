@@ -254,7 +254,7 @@ TWO_HANDS_MEASURED = (
     "Measured): count right on 100 % of the plateau samples, force 11.6 % (median per matched "
     "contact), point 3.0 cm, but both links right in 0 of 2 two-contact episodes: the right "
     "forearm (right_elbow_link) is answered as its child right_wrist_roll_link in both; the "
-    "episode bar (0.8) misses, force and count hold")
+    "episode bar (0.8) misses, force and count hold (seed 402: 2 of 2 right, force 19.3 %)")
 
 
 @pytest.mark.slow
