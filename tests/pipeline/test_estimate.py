@@ -49,7 +49,8 @@ def test_a_rerun_reuses_every_stage(dataset):
 
 def test_changing_the_fitted_geometry_invalidates_locate_and_track(dataset):
     """The locate key hashes the searched links' fitted ellipsoids: a refit (here one link's
-    semi-axes 1 % longer) recomputes locate and track, and only them."""
+    semi-axes 1 % longer) recomputes locate and what follows it (contacts, track), and only
+    them."""
     from virtualskin.models.geometry import Ellipsoid
     from virtualskin.models.robot import RobotModel
 
@@ -62,7 +63,7 @@ def test_changing_the_fitted_geometry_invalidates_locate_and_track(dataset):
     statuses = _statuses(estimate(dataset, ("dynamic",), robot=robot, dry_run=True, log=None))
     assert statuses == {"state": "would reuse", "accel": "would reuse",
                         "wrench": "would reuse", "locate": "would compute",
-                        "track": "would compute"}
+                        "contacts": "would compute", "track": "would compute"}
     unchanged = RobotModel.load("g1")
     assert set(_statuses(estimate(dataset, ("dynamic",), robot=unchanged, dry_run=True,
                                   log=None)).values()) == {"would reuse"}
@@ -83,7 +84,7 @@ def test_the_code_of_a_stage_versions_its_artifacts(dataset, monkeypatch):
     statuses = _statuses(estimate(dataset, ("dynamic",), dry_run=True, log=None))
     assert statuses == {"state": "would reuse", "accel": "would reuse",
                         "wrench": "would compute", "locate": "would compute",
-                        "track": "would compute"}
+                        "contacts": "would compute", "track": "would compute"}
 
 
 def test_threads_do_not_change_the_estimates(dataset, tmp_path):
