@@ -191,3 +191,17 @@ def test_reproduce_two_hands_quick(g1, tmp_path):
     summary = (tmp_path / "out" / "summary.md").read_text()
     assert "## two-hands: several contacts at once" in summary
     assert "both links right in >= 80 %" in summary
+
+
+def test_single_contact_event_page_is_drawn_as_before(dataset, g1):
+    single = load_report_inputs(dataset)
+    event = next(single.variants[0].events.itertuples(index=False))
+    assert (event.slot, event.partners) == (0, "")
+    assert [len(v) for v in event_contacts(single, event, g1)] == [1]
+    fig = event_page(single, g1, 0, event)
+    for ax in (ax for ax in fig.axes if ax.name == "3d"):
+        arrows = _arrows(ax)
+        assert set(arrows) == {"estimate (torso_link)", "true (torso_link)"}
+    legend = [t.get_text() for t in fig.legends[0].get_texts()]
+    assert legend == ["estimated force", "reported link", "true force (true link, if other)"]
+    assert "slot" not in fig.texts[0].get_text()

@@ -49,7 +49,7 @@ def report_cmd(dataset: Path, output: Path | None, png_dir: Path | None,
               help="Seed of the simulations (noise and drawn contact points).")
 @click.option("--force", is_flag=True, help="Recompute every stage instead of reusing the cache.")
 def reproduce_cmd(figure: str, output: Path, quick: bool, seed: int, force: bool) -> None:
-    """Remake the paper's FIGURE (fig4, fig5, fig7), two-hands, or all of them on the G1.
+    """Remake the paper's FIGURE (fig4, fig5, fig7 or all three) or two-hands on the G1.
 
     Runs simulate → convert → estimate → evaluate → figures, and writes DIR/<figure>.png,
     DIR/<figure>.pdf and DIR/summary.md (the numbers behind each claim). fig4, fig5 and fig7
@@ -58,9 +58,9 @@ def reproduce_cmd(figure: str, output: Path, quick: bool, seed: int, force: bool
     the torso while pulling a forearm (realistic sensors, 5 % mass mismatch), estimated by
     the fused and dynamic variants with several contacts.
     """
-    from virtualskin.reports.reproduce import FIGURES, reproduce
+    from virtualskin.reports.reproduce import PAPER_FIGURES, reproduce
 
-    figures = FIGURES if figure == "all" else (figure,)
+    figures = PAPER_FIGURES if figure == "all" else (figure,)
     result = reproduce(figures, output, quick=quick, seed=seed, force=force, log=click.echo)
     for path in result.files:
         click.echo(f"wrote {path}")

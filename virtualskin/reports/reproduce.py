@@ -178,6 +178,10 @@ EXPERIMENTS: dict[str, Callable[[RobotModel, bool, int], Experiment]] = {
 """The experiment behind each figure, ``(robot, quick, seed) -> Experiment``."""
 
 FIGURES = tuple(EXPERIMENTS)
+PAPER_FIGURES = ("fig4", "fig5", "fig7")
+"""The paper's figures: what ``vskin reproduce all`` remakes (``two-hands`` is run by its
+name). Their forces are all pulls, estimated with ``--contact pull`` (the paper's
+simulations pull)."""
 
 
 def experiment(figure: str, robot: RobotModel, *, quick: bool = False, seed: int = 0) -> Experiment:
@@ -959,9 +963,6 @@ class FigureSection:
     """``episode_lines`` of the figure's run (empty for canned data without metrics)."""
 
 
-PULL_FIGURES = ("fig4", "fig5", "fig7")
-"""The figures whose forces are all pulls, estimated with ``--contact pull`` (the paper's
-simulations pull)."""
 
 EPISODES_CLAIM = ("episode accuracy, majority link on the plateau (`vskin evaluate`; strict: "
                   "an \"A or B\" event counts wrong; set: right when the truth is A or B)")
@@ -970,7 +971,7 @@ EPISODES_CLAIM = ("episode accuracy, majority link on the plateau (`vskin evalua
 
 def summary_markdown(sections: Sequence[FigureSection], *, quick: bool, seconds: float) -> str:
     """The text of summary.md: per figure, its setup, the claims with verdicts, the table."""
-    pulls = [s.figure for s in sections if s.figure in PULL_FIGURES]
+    pulls = [s.figure for s in sections if s.figure in PAPER_FIGURES]
     forces = ("every force is a pull and the estimator runs with `--contact pull`"
               if len(pulls) == len(sections) else
               f"in {', '.join(pulls)} every force is a pull and the estimator runs with "
