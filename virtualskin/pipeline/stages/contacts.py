@@ -28,6 +28,7 @@ import numpy as np
 from virtualskin.data.schema import MAX_CONTACTS
 from virtualskin.errors import PipelineError
 from virtualskin.models.conventions import BoolArray, FloatArray, IntArray
+from virtualskin.models.geometry.ellipsoid import EllipsoidStack
 from virtualskin.pipeline.stages.feet import unsensed_contacts
 from virtualskin.pipeline.stages.locate import (
     Kinematics,
@@ -69,6 +70,8 @@ class ContactsParams:
     candidates: int = 32
     triple_candidates: int = 6
     hypotheses: int = 4
+    refine: int = 16
+    occlusion: bool = True
     condition: float = 1e4
 
     def __post_init__(self) -> None:
@@ -82,6 +85,8 @@ class ContactsParams:
         if self.candidates < 2 or self.triple_candidates < 3:
             raise PipelineError(f"contacts candidates must be ≥ 2 and triple_candidates ≥ 3, "
                                 f"got {self.candidates} and {self.triple_candidates}")
+        if self.refine < 1:
+            raise PipelineError(f"contacts refine must be ≥ 1, got {self.refine}")
         if self.hypotheses < 1:
             raise PipelineError(f"contacts hypotheses must be ≥ 1, got {self.hypotheses}")
         if not self.condition > 1.0:
@@ -218,13 +223,14 @@ def run_contacts(robot: RobotModel, q: FloatArray, delta_E: FloatArray, force_wo
     links = tuple(located.links)
     geometries = [robot.geometry[name] for name in links]
     trees = [vertex_tree(g) for g in geometries] if locate.geometry == "mesh" else None
+    ellipsoids = EllipsoidStack.of([g.ellipsoid for g in geometries])
     chosen = np.flatnonzero(tested)
     for start in range(0, len(chosen), CHUNK):
         idx = chosen[start: start + CHUNK]
         kin = kinematics(robot, np.asarray(q)[idx], links)
         system = multi.design(kin.J_world, kin.support, delta_E[idx], kin.p_world_link, W)
         found = [_search(system, per_link[idx], size, params, unit, kin, geometries, locate,
-                         trees, located.geometry_sigma, k_max)
+                         trees, located.geometry_sigma, k_max, ellipsoids)
                  for size in range(2, k_max + 1)]
         for size, result in zip(range(2, k_max + 1), found, strict=True):
             chi2[idx, size] = np.min(result.chi2, axis=1)
@@ -239,13 +245,7 @@ def run_contacts(robot: RobotModel, q: FloatArray, delta_E: FloatArray, force_wo
         hyp_force[idx, :take] = merged.force[rows, order]
         hyp_world[idx, :take] = merged.point_world[rows, order]
         hyp_link_points[idx, :take] = merged.point_link[rows, order]
-        kept = merged.links[rows, order]
-        for size in range(2, k_max + 1):  # the conditioning of the kept hypotheses only
-            of_size = np.sum(kept >= 0, axis=2) == size
-            if np.any(of_size):
-                safe = np.where(of_size[..., None], kept[..., :size], np.arange(size))
-                condition = multi.conditions(system, np.sort(safe, axis=2))
-                hyp_separable[idx, :take] |= of_size & (condition < params.condition)
+        hyp_separable[idx, :take] = merged.condition[rows, order] < params.condition
     hyp_chi2 = np.where(np.isfinite(hyp_chi2), hyp_chi2, np.nan)
     scores = chi2[:, 1:] + params.penalty * np.arange(1, k_max + 1)
     scores = np.where(np.isfinite(scores), scores, np.inf)
@@ -264,23 +264,38 @@ class _Found(NamedTuple):
     force: FloatArray
     point_world: FloatArray
     point_link: FloatArray
+    condition: FloatArray
 
 
 def _search(system: multi.Design, per_link: FloatArray, size: int, params: ContactsParams,
             unit: float, kin: Kinematics, geometries: list[LinkGeometry],
             locate: LocateParams, trees: list[Any] | None, sigma: FloatArray,
-            k_max: int) -> _Found:
+            k_max: int, ellipsoids: EllipsoidStack) -> _Found:
     """The hypotheses of ``size`` contacts of a chunk: candidates, joint fits, points, χ²."""
     hyp = multi.candidate_hypotheses(
         per_link, size, params.candidates if size == 2 else params.triple_candidates)
     dropped = hyp[..., 0] < 0
     safe = np.where(dropped[..., None], np.arange(size), hyp)
-    fits = multi.fit_hypotheses(system, safe)
+    # the screen: the linear wrench fit (a relaxation of the point forces) of every hypothesis,
+    # the ``refine`` best of it fitted as point forces
+    linear = multi.fit_hypotheses(system, safe)
+    screen = np.where(dropped, np.inf, linear.chi2_wrench + linear.couple)
+    keep = np.argsort(screen, axis=1, kind="stable")[:, :params.refine]
+    dropped = np.take_along_axis(dropped, keep, axis=1)
+    safe = np.take_along_axis(safe, keep[..., None], axis=1)
+    chosen = multi.Fits(*(np.take_along_axis(v, keep.reshape(keep.shape + (1,) * (v.ndim - 2)),
+                                             axis=1) for v in linear))
+    fits = multi.fit_point_forces(system, safe, kin.R_world_link, ellipsoids, sigma, unit,
+                                  chosen)
     points = multi.contact_points(fits.force, fits.moment, safe, kin.R_world_link,
                                   kin.p_world_link, geometries, locate.geometry, locate.contact,
                                   trees)
     gap_chi2 = np.sum((points.gap / sigma[safe]) ** 2, axis=2)
-    chi2 = (fits.chi2_wrench + fits.couple) / unit**2 + gap_chi2
+    line_point = kin.p_world_link[np.arange(len(safe))[:, None, None], safe] + fits.offset
+    occlusion_chi2 = np.sum(np.nan_to_num(multi.occlusion_chi2(
+        line_point, fits.force, safe, kin.R_world_link, kin.p_world_link, ellipsoids, sigma)),
+        axis=2)
+    chi2 = fits.chi2_wrench / unit**2 + gap_chi2 + (occlusion_chi2 if params.occlusion else 0.0)
     chi2 = np.where(dropped | ~np.isfinite(chi2), np.inf, chi2)
     # contacts strongest first
     strength = np.linalg.norm(fits.force, axis=-1)
@@ -296,4 +311,4 @@ def _search(system: multi.Design, per_link: FloatArray, size: int, params: Conta
 
     return _Found(np.concatenate([links, np.full((n, n_hyp, pad), -1)], axis=2).astype(np.int64),
                   chi2, arrange(fits.force), arrange(points.point_world),
-                  arrange(points.point_link))
+                  arrange(points.point_link), fits.condition)

@@ -26,7 +26,7 @@ on every row but a few (a parent and its child with one joint between them) are 
 from __future__ import annotations
 
 from itertools import combinations
-from typing import TYPE_CHECKING, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
@@ -228,3 +228,234 @@ def contact_points(force: FloatArray, moment: FloatArray, hypotheses: IntArray,
                                                     contact, tree)
     on_link = q_link.reshape(n, n_hyp, k, 3)
     return Points(on_link, p + matvec3(R, on_link), gap.reshape(n, n_hyp, k))
+
+
+LM_ITERATIONS = 25
+"""Levenberg–Marquardt iterations of ``fit_point_forces``."""
+
+
+class PointFits(NamedTuple):
+    """The point-force fits of H hypotheses of K links for n samples (``fit_point_forces``).
+
+    ``force (n, H, K, 3)`` [N] world; ``moment (n, H, K, 3)`` [N·m] about each link's origin
+    (``offset × force``, a pure force: no couple along it); ``offset (n, H, K, 3)`` [m]
+    world-frame point of each force's line relative to its link's origin;
+    ``chi2_wrench (n, H)``: the whitened residual ``|WδE − Σ A_k w_k|²`` (weighted units²);
+    ``condition (n, H)``: the condition number of the point-force model's column-scaled
+    data Jacobian (5 parameters per contact: the force and the line's two offsets across
+    it), inf where rank-deficient.
+    """
+
+    force: FloatArray
+    moment: FloatArray
+    offset: FloatArray
+    chi2_wrench: FloatArray
+    condition: FloatArray
+
+
+def _skew(v: FloatArray) -> FloatArray:
+    """``S(v)`` with ``S(v) x = v × x``: ``(..., 3)`` → ``(..., 3, 3)``."""
+    z = np.zeros(v.shape[:-1])
+    return np.stack([np.stack([z, -v[..., 2], v[..., 1]], -1),
+                     np.stack([v[..., 2], z, -v[..., 0]], -1),
+                     np.stack([-v[..., 1], v[..., 0], z], -1)], -2)
+
+
+def _radial_distance(offset: FloatArray, center: FloatArray, metric: FloatArray
+                     ) -> tuple[FloatArray, FloatArray]:
+    """Signed distance [m] of points to ellipsoids along the ray from each centre
+    (``|v|(1 − 1/|Mv|)``, ``v`` = point − centre, ``M`` = diag(1/semi-axes)·Rᵀ), and its
+    gradient ``(..., 3)``; all ``(..., 3)`` world-frame offsets from the link's origin."""
+    v = offset - center
+    rho = np.maximum(np.linalg.norm(v, axis=-1), 1e-9)
+    y = matvec3(metric, v)
+    eta = np.maximum(np.linalg.norm(y, axis=-1), 1e-9)
+    d = rho * (1.0 - 1.0 / eta)
+    grad = (v / rho[..., None]) * (1.0 - 1.0 / eta)[..., None] + (
+        rho / eta**3)[..., None] * matvec3_t(metric, y)
+    return d, grad
+
+
+def fit_point_forces(system: Design, hypotheses: IntArray, R_world_link: FloatArray,
+                     ellipsoids: EllipsoidStack, sigma: FloatArray, unit: float,
+                     linear: Fits | None = None,
+                     iterations: int = LM_ITERATIONS) -> PointFits:
+    """Every hypothesis ``hypotheses (n, H, K)`` fitted as K point forces (the couple along
+    each force exactly zero), jointly with a geometric prior on each line: minimizes
+    ``|WδE − Σ_k A_k (F_k, o_k × F_k)|²/u² + Σ_k (d_k/σ_k)²`` over the forces ``F_k`` and
+    points ``o_k`` (offsets from the link's origin, world frame) by batched
+    Levenberg–Marquardt on the Gram blocks of ``system``; ``d_k`` is the radial distance of
+    ``o_k`` to its link's ellipsoid, ``σ_k = sigma[link]`` [m]. Where the wrenches are not
+    identifiable (a parent and its descendant share rows), the data fix what they can and
+    the prior places each line on its own link's surface, instead of a minimum-norm
+    wrench. ``R_world_link (n, L, 3, 3)``, ``ellipsoids`` the L links' (link frames).
+
+    Started from each line through its ellipsoid's centre and, with ``linear`` (the
+    hypotheses' ``fit_hypotheses``), also from the linear wrenches' lines (exact where the
+    wrenches are identifiable); the lower objective is kept."""
+    n, n_hyp, k = hypotheses.shape
+    G, b = _blocks(system, hypotheses)
+    s = np.arange(n)[:, None, None]
+    R = R_world_link[s, hypotheses]  # (n, H, K, 3, 3)
+    center = matvec3(R, ellipsoids.center[hypotheses])
+    axes = R @ ellipsoids.rotation[hypotheses]  # world axes of each ellipsoid
+    metric = np.swapaxes(axes, -1, -2) / ellipsoids.semi_axes[hypotheses][..., None]
+    weight = 1.0 / sigma[hypotheses] ** 2  # (n, H, K)
+    base = system.base[:, None]
+    eye3 = np.broadcast_to(np.eye(3), (n, n_hyp, k, 3, 3))
+
+    def wrench(force: FloatArray, offset: FloatArray) -> FloatArray:
+        return np.concatenate([force, np.cross(offset, force)], axis=-1).reshape(n, n_hyp, 6 * k)
+
+    def objective(force: FloatArray, offset: FloatArray) -> tuple[FloatArray, FloatArray]:
+        w = wrench(force, offset)
+        Gw = np.einsum("nhij,nhj->nhi", G, w)
+        data = base - 2.0 * np.sum(b * w, axis=-1) + np.sum(w * Gw, axis=-1)
+        d, _ = _radial_distance(offset, center, metric)
+        return data / unit**2 + np.sum(weight * d * d, axis=-1), data
+
+    # start: each line through its ellipsoid's centre, the forces by linear least squares,
+    # then each point moved to where its line enters the ellipsoid
+    B = np.zeros((n, n_hyp, 6 * k, 3 * k))
+    for j in range(k):
+        B[:, :, 6 * j: 6 * j + 3, 3 * j: 3 * j + 3] = np.eye(3)
+        B[:, :, 6 * j + 3: 6 * j + 6, 3 * j: 3 * j + 3] = _skew(center[:, :, j])
+    BtG = np.swapaxes(B, -1, -2) @ G
+    N3 = BtG @ B
+    N3 = N3 + (1e-10 * np.mean(np.diagonal(N3, axis1=-2, axis2=-1), axis=-1))[..., None, None] * np.eye(3 * k)
+    force = np.linalg.solve(N3, np.einsum("nhji,nhj->nhi", B, b)[..., None])[..., 0]
+    force = force.reshape(n, n_hyp, k, 3)
+    direction = force / np.maximum(np.linalg.norm(force, axis=-1, keepdims=True), 1e-12)
+    reach = 1.0 / np.maximum(np.linalg.norm(matvec3(metric, direction), axis=-1), 1e-9)
+    offset = center - reach[..., None] * direction
+    starts = [(force, offset)]
+    if linear is not None:
+        lin_force = linear.force
+        with np.errstate(divide="ignore", invalid="ignore"):
+            unit_f = lin_force / np.linalg.norm(lin_force, axis=-1, keepdims=True)
+            x0 = np.cross(lin_force, linear.moment) / np.sum(lin_force**2, axis=-1, keepdims=True)
+        x0 = x0 + np.sum((center - x0) * unit_f, axis=-1, keepdims=True) * unit_f
+        usable = np.all(np.isfinite(x0), axis=-1, keepdims=True)
+        starts.append((np.where(usable, lin_force, force), np.where(usable, x0, offset)))
+    fitted = [_levenberg_marquardt(f0, o0, objective, G, b, center, metric, weight, unit,
+                                   iterations) for f0, o0 in starts]
+    force, offset, f, data = fitted[0]
+    for other in fitted[1:]:
+        better = other[2] < f
+        force = np.where(better[..., None, None], other[0], force)
+        offset = np.where(better[..., None, None], other[1], offset)
+        data = np.where(better, other[3], data)
+        f = np.where(better, other[2], f)
+    # the data Jacobian's conditioning on 5 parameters per contact (no slide along F)
+    direction = force / np.maximum(np.linalg.norm(force, axis=-1, keepdims=True), 1e-12)
+    helper = np.where(np.abs(direction[..., 0:1]) < 0.9, np.array([1.0, 0.0, 0.0]),
+                      np.array([0.0, 1.0, 0.0]))
+    e1 = np.cross(direction, helper)
+    e1 /= np.linalg.norm(e1, axis=-1, keepdims=True)
+    e2 = np.cross(direction, e1)
+    Z = np.zeros((n, n_hyp, 6 * k, 5 * k))
+    for j in range(k):
+        Z[:, :, 6 * j: 6 * j + 3, 5 * j: 5 * j + 3] = np.eye(3)
+        Z[:, :, 6 * j + 3: 6 * j + 6, 5 * j + 3] = e1[:, :, j]
+        Z[:, :, 6 * j + 3: 6 * j + 6, 5 * j + 4] = e2[:, :, j]
+    T = np.zeros((n, n_hyp, 6 * k, 6 * k))
+    for j in range(k):
+        T[:, :, 6 * j: 6 * j + 3, 6 * j: 6 * j + 3] = eye3[:, :, j]
+        T[:, :, 6 * j + 3: 6 * j + 6, 6 * j: 6 * j + 3] = _skew(offset[:, :, j])
+        T[:, :, 6 * j + 3: 6 * j + 6, 6 * j + 3: 6 * j + 6] = -_skew(force[:, :, j])
+    TZ = T @ Z
+    N5 = np.swapaxes(TZ, -1, -2) @ G @ TZ
+    scale = 1.0 / np.sqrt(np.maximum(np.diagonal(N5, axis1=-2, axis2=-1), 1e-300))
+    eig = np.linalg.eigvalsh(N5 * scale[..., :, None] * scale[..., None, :])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        condition = np.sqrt(eig[..., -1] / np.maximum(eig[..., 0], 0.0))
+    moment = np.cross(offset, force)
+    return PointFits(force, moment, offset, np.maximum(data, 0.0), np.asarray(condition))
+
+
+
+def occlusion_chi2(line_point: FloatArray, force: FloatArray, hypotheses: IntArray,
+                   R_world_link: FloatArray, p_world_link: FloatArray,
+                   ellipsoids: EllipsoidStack, sigma: FloatArray) -> FloatArray:
+    """``(n, H, K)`` [χ²] how far each contact's line runs through OTHER links' ellipsoids on
+    the side the agent applying the force must come from: ``Σ_l (chord_l/σ_l)²`` over the
+    other links, ``chord_l`` [m] the length of the half-line inside link l's ellipsoid, the
+    smaller of the two sides (a push comes along the line to where it enters its link, a
+    pull leaves where it exits; which one acts is not known). Each line is
+    ``line_point + s F̂`` (world, ``(n, H, K, 3)`` [m]); a line that misses its own
+    ellipsoid is split at its closest approach. ``sigma (L,)`` [m] the links' geometric
+    tolerances; ``R_world_link (n, L, 3, 3)``, ``p_world_link (n, L, 3)``."""
+    _n, _n_hyp, _k = hypotheses.shape
+    n_links = R_world_link.shape[1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        d = force / np.linalg.norm(force, axis=-1, keepdims=True)
+    center = p_world_link + matvec3(R_world_link, ellipsoids.center[None])  # (n, L, 3)
+    axes = R_world_link @ ellipsoids.rotation[None]  # (n, L, 3, 3)
+    metric = np.swapaxes(axes, -1, -2) / ellipsoids.semi_axes[None, :, :, None]
+    rel = line_point[:, :, :, None, :] - center[:, None, None]  # (n, H, K, L, 3)
+    M = metric[:, None, None]
+    x0 = matvec3(M, rel)
+    dv = matvec3(M, np.broadcast_to(d[:, :, :, None, :], rel.shape))
+    qa = np.sum(dv * dv, axis=-1)
+    qb = np.sum(x0 * dv, axis=-1)
+    disc = qb * qb - qa * (np.sum(x0 * x0, axis=-1) - 1.0)
+    root = np.sqrt(np.maximum(disc, 0.0))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1, t2 = (-qb - root) / qa, (-qb + root) / qa
+    hit = disc > 0.0
+    own = hypotheses[..., None] == np.arange(n_links)  # (n, H, K, L)
+    # the own link's entry and exit along F̂ (closest approach on a miss)
+    closest = -qb / qa
+    s_in = np.sum(np.where(own, np.where(hit, t1, closest), 0.0), axis=-1)
+    s_out = np.sum(np.where(own, np.where(hit, t2, closest), 0.0), axis=-1)
+    before = np.maximum(np.minimum(t2, s_in[..., None]) - t1, 0.0)  # on (−∞, s_in]
+    after = np.maximum(t2 - np.maximum(t1, s_out[..., None]), 0.0)  # on [s_out, ∞)
+    weight = np.where(own | ~hit, 0.0, 1.0 / sigma**2)
+    push = np.sum(weight * before**2, axis=-1)
+    pull = np.sum(weight * after**2, axis=-1)
+    return np.where(np.all(np.isfinite(line_point), axis=-1), np.minimum(push, pull), np.nan)
+
+
+def _levenberg_marquardt(force: FloatArray, offset: FloatArray, objective: Any, G: FloatArray,
+                         b: FloatArray, center: FloatArray, metric: FloatArray,
+                         weight: FloatArray, unit: float, iterations: int
+                         ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """``fit_point_forces``' iterations from one start: the forces, offsets, objective and
+    data term."""
+    n, n_hyp, k, _ = force.shape
+    eye3 = np.broadcast_to(np.eye(3), (n, n_hyp, k, 3, 3))
+
+    def wrench(force: FloatArray, offset: FloatArray) -> FloatArray:
+        return np.concatenate([force, np.cross(offset, force)], axis=-1).reshape(n, n_hyp, 6 * k)
+
+    f, data = objective(force, offset)
+    lam = np.full((n, n_hyp), 1e-3)
+    for _ in range(iterations):
+        # J_w: ∂w_k/∂(F_k, o_k) = [[I, 0], [S(o_k), −S(F_k)]]
+        T = np.zeros((n, n_hyp, 6 * k, 6 * k))
+        for j in range(k):
+            T[:, :, 6 * j: 6 * j + 3, 6 * j: 6 * j + 3] = eye3[:, :, j]
+            T[:, :, 6 * j + 3: 6 * j + 6, 6 * j: 6 * j + 3] = _skew(offset[:, :, j])
+            T[:, :, 6 * j + 3: 6 * j + 6, 6 * j + 3: 6 * j + 6] = -_skew(force[:, :, j])
+        w = wrench(force, offset)
+        Tt = np.swapaxes(T, -1, -2)
+        H = Tt @ G @ T / unit**2
+        grad = np.einsum("nhji,nhj->nhi", T, np.einsum("nhij,nhj->nhi", G, w) - b) / unit**2
+        d, g = _radial_distance(offset, center, metric)
+        for j in range(k):
+            sl = slice(6 * j + 3, 6 * j + 6)
+            H[:, :, sl, sl] += weight[:, :, j, None, None] * g[:, :, j, :, None] * g[:, :, j, None, :]
+            grad[:, :, sl] += (weight[:, :, j] * d[:, :, j])[..., None] * g[:, :, j]
+        diag = np.diagonal(H, axis1=-2, axis2=-1)
+        damped = H + (lam[..., None] * (diag + 1e-12 * np.max(diag, axis=-1, keepdims=True))
+                      )[..., None] * np.eye(6 * k)
+        step = -np.linalg.solve(damped, grad[..., None])[..., 0].reshape(n, n_hyp, k, 6)
+        new_force, new_offset = force + step[..., 0:3], offset + step[..., 3:6]
+        new_f, new_data = objective(new_force, new_offset)
+        better = new_f < f
+        force = np.where(better[..., None, None], new_force, force)
+        offset = np.where(better[..., None, None], new_offset, offset)
+        f = np.where(better, new_f, f)
+        data = np.where(better, new_data, data)
+        lam = np.where(better, lam / 3.0, lam * 4.0)
+    return force, offset, f, data
