@@ -55,6 +55,11 @@ class ContactsParams:
     ``max_contacts``: K, the most contacts per sample (1..``schema.MAX_CONTACTS``); 1: no
     search. ``test_chi2``: [χ²] the single fit fails its residual test above this.
     ``penalty``: [χ²] what each added contact must lower χ² by to be selected.
+    ``ratio``: and by at least this multiple of the χ² left with it (the likelihood-ratio test
+    with the noise level re-estimated from the sample itself, an F-test): a residual that
+    stays large whatever the contacts — a model error during motion, the static variant's
+    missing accelerations — is one contact with a poor fit, not two. The cheap linear
+    relaxation of every pair is screened by the same rule before the point-force fit.
     ``candidates``: M, the links of lowest single-link χ² whose pairs are searched, besides
     the best link paired with every other (the greedy second); ≥ L: every pair.
     ``triple_candidates``: the same for triples (K = 3), besides the two best links with
@@ -67,6 +72,7 @@ class ContactsParams:
     max_contacts: int = 2
     test_chi2: float = 60.0
     penalty: float = 60.0
+    ratio: float = 4.0
     candidates: int = 32
     triple_candidates: int = 6
     hypotheses: int = 4
@@ -82,6 +88,8 @@ class ContactsParams:
             raise PipelineError(f"contacts test_chi2 must be ≥ 0, got {self.test_chi2}")
         if not self.penalty >= 0.0:
             raise PipelineError(f"contacts penalty must be ≥ 0, got {self.penalty}")
+        if not self.ratio >= 0.0:
+            raise PipelineError(f"contacts ratio must be ≥ 0, got {self.ratio}")
         if self.candidates < 2 or self.triple_candidates < 3:
             raise PipelineError(f"contacts candidates must be ≥ 2 and triple_candidates ≥ 3, "
                                 f"got {self.candidates} and {self.triple_candidates}")
@@ -230,7 +238,7 @@ def run_contacts(robot: RobotModel, q: FloatArray, delta_E: FloatArray, force_wo
         kin = kinematics(robot, np.asarray(q)[idx], links)
         system = multi.design(kin.J_world, kin.support, delta_E[idx], kin.p_world_link, W)
         found = [_search(system, per_link[idx], size, params, unit, kin, geometries, locate,
-                         trees, located.geometry_sigma, k_max, ellipsoids)
+                         trees, located.geometry_sigma, k_max, ellipsoids, chi2[idx, 1])
                  for size in range(2, k_max + 1)]
         for size, result in zip(range(2, k_max + 1), found, strict=True):
             chi2[idx, size] = np.min(result.chi2, axis=1)
@@ -247,11 +255,33 @@ def run_contacts(robot: RobotModel, q: FloatArray, delta_E: FloatArray, force_wo
         hyp_link_points[idx, :take] = merged.point_link[rows, order]
         hyp_separable[idx, :take] = merged.condition[rows, order] < params.condition
     hyp_chi2 = np.where(np.isfinite(hyp_chi2), hyp_chi2, np.nan)
+    chi2 = np.where(np.isfinite(chi2), chi2, np.nan)
+    # the ratio test: a count k needs its χ² lowered, from k − 1, by ratio × what is left;
+    # hypotheses of a count that fails it are dropped, so track sees that sample unsearched
+    for size in range(2, k_max + 1):
+        failed = ~(chi2[:, size - 1] - chi2[:, size] >= params.ratio * chi2[:, size])
+        chi2[failed, size:] = np.nan
+        wide = np.sum(hyp_links >= 0, axis=2) >= size
+        drop = failed[:, None] & wide
+        hyp_links[drop] = -1
+        hyp_chi2[drop] = np.nan
+        hyp_separable[drop] = False
+        for values in (hyp_force, hyp_world, hyp_link_points):
+            values[drop] = np.nan
+    hyp_links, hyp_chi2, hyp_force, hyp_world, hyp_link_points, hyp_separable = _kept_first(
+        hyp_links, hyp_chi2, hyp_force, hyp_world, hyp_link_points, hyp_separable)
     scores = chi2[:, 1:] + params.penalty * np.arange(1, k_max + 1)
     scores = np.where(np.isfinite(scores), scores, np.inf)
     count = np.where(located_mask, 1 + np.argmin(scores, axis=1), 0).astype(np.int64)
     return Contacts(links, count, tested, chi2, hyp_links, hyp_chi2, hyp_force, hyp_world,
                     hyp_link_points, hyp_separable, float(params.penalty))
+
+
+def _kept_first(links: IntArray, chi2: FloatArray, *values: Any) -> tuple[Any, ...]:
+    """The hypothesis arrays with each sample's kept rows (finite χ²) first, best first."""
+    order = np.argsort(np.where(np.isfinite(chi2), chi2, np.inf), axis=1, kind="stable")
+    rows = np.arange(len(chi2))[:, None]
+    return (links[rows, order], chi2[rows, order], *(v[rows, order] for v in values))
 
 
 class _Found(NamedTuple):
@@ -270,8 +300,13 @@ class _Found(NamedTuple):
 def _search(system: multi.Design, per_link: FloatArray, size: int, params: ContactsParams,
             unit: float, kin: Kinematics, geometries: list[LinkGeometry],
             locate: LocateParams, trees: list[Any] | None, sigma: FloatArray,
-            k_max: int, ellipsoids: EllipsoidStack) -> _Found:
-    """The hypotheses of ``size`` contacts of a chunk: candidates, joint fits, points, χ²."""
+            k_max: int, ellipsoids: EllipsoidStack, single: FloatArray) -> _Found:
+    """The hypotheses of ``size`` contacts of a chunk: candidates, joint fits, points, χ².
+
+    ``single (n,)``: each sample's single-contact χ². The linear relaxation screens the
+    samples: one whose best relaxed hypothesis does not pass the penalty and ratio tests
+    against ``single`` (a lower bound of what the point forces reach) is not fitted further
+    (every hypothesis dropped)."""
     hyp = multi.candidate_hypotheses(
         per_link, size, params.candidates if size == 2 else params.triple_candidates)
     dropped = hyp[..., 0] < 0
@@ -280,6 +315,22 @@ def _search(system: multi.Design, per_link: FloatArray, size: int, params: Conta
     # the ``refine`` best of it fitted as point forces
     linear = multi.fit_hypotheses(system, safe)
     screen = np.where(dropped, np.inf, linear.chi2_wrench + linear.couple)
+    best = np.min(screen, axis=1) / unit**2
+    gain = single - best
+    hopeful = (gain >= params.penalty) & (gain >= params.ratio * best)
+    n_all, n_keep = len(screen), min(params.refine, screen.shape[1])
+    found = _Found(np.full((n_all, n_keep, k_max), -1, dtype=np.int64),
+                   np.full((n_all, n_keep), np.inf), np.full((n_all, n_keep, k_max, 3), np.nan),
+                   np.full((n_all, n_keep, k_max, 3), np.nan),
+                   np.full((n_all, n_keep, k_max, 3), np.nan), np.full((n_all, n_keep), np.inf))
+    go = np.flatnonzero(hopeful)
+    if go.size == 0:
+        return found
+    # only the hopeful samples are fitted as point forces
+    system = multi.Design(system.gram[go], system.b[go], system.base[go])
+    kin = Kinematics(kin.J_world[go], kin.support, kin.R_world_link[go], kin.p_world_link[go])
+    linear = multi.Fits(*(v[go] for v in linear))
+    screen, dropped, safe = screen[go], dropped[go], safe[go]
     keep = np.argsort(screen, axis=1, kind="stable")[:, :params.refine]
     dropped = np.take_along_axis(dropped, keep, axis=1)
     safe = np.take_along_axis(safe, keep[..., None], axis=1)
@@ -309,6 +360,9 @@ def _search(system: multi.Design, per_link: FloatArray, size: int, params: Conta
         ordered = np.take_along_axis(values, order[..., None], axis=2)
         return np.concatenate([ordered, np.full((n, n_hyp, pad, 3), np.nan)], axis=2)
 
-    return _Found(np.concatenate([links, np.full((n, n_hyp, pad), -1)], axis=2).astype(np.int64),
+    part = _Found(np.concatenate([links, np.full((n, n_hyp, pad), -1)], axis=2).astype(np.int64),
                   chi2, arrange(fits.force), arrange(points.point_world),
                   arrange(points.point_link), fits.condition)
+    for whole, values in zip(found, part, strict=True):
+        whole[go] = values
+    return found
