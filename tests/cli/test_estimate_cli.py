@@ -111,6 +111,15 @@ def test_variants_and_no_tare(dataset):
     table = pd.read_parquet(dataset / "estimates-mesh.parquet")
     on = table["contact"].to_numpy()
     assert (table.loc[on, "link"] == PUSH_LINK).mean() > 0.95
+    # --max-contacts 1: one contact slot, no search; its parameter recorded
+    single = run_cli("estimate", dataset, "--max-contacts", "1", "--name", "k1")
+    assert single.exit_code == 0, single.stderr
+    record = json.loads((dataset / "estimates-k1.json").read_text())
+    assert record["params"]["contacts"]["max_contacts"] == 1
+    k1 = pd.read_parquet(dataset / "estimates-k1.parquet")
+    assert "c1.link" not in k1.columns and (k1.loc[on, "c0.link"] == PUSH_LINK).mean() > 0.95
+    too_many = run_cli("estimate", dataset, "--max-contacts", "4")
+    assert too_many.exit_code == 1 and "error:" in too_many.stderr and "1<=x<=3" in too_many.stderr
 
 
 def test_bad_input(dataset, synthetic, g1, tmp_path):

@@ -77,6 +77,9 @@ def _stderr(line: str) -> None:
               help="Link surfaces: fitted ellipsoids or exact meshes.")
 @click.option("--link", "links", multiple=True,
               help="Search only these links (repeat); default: the robot's search links.")
+@click.option("--max-contacts", "max_contacts", type=click.IntRange(1, 3),
+              default=_default("contacts", "max_contacts"), show_default=True,
+              help="Most simultaneous contacts per sample (1: one contact, no pair search).")
 @click.option("--name", default=None, help="Label of the outputs instead of the variant.")
 @click.option("--joints", "joints_file", type=click.Path(dir_okay=False), default=None, metavar="FILE",
               help="A joint calibration (vskin identify --joints) to correct the measured joint "
@@ -86,8 +89,8 @@ def _stderr(line: str) -> None:
 @click.pass_context
 def estimate_cmd(ctx: click.Context, dataset: str, variants: tuple[str, ...], solver: str,
                  weights: str, tare_s: float, no_tare: bool, contact: str, geometry: str,
-                 links: tuple[str, ...], name: str | None, joints_file: str | None, force: bool,
-                 dry_run: bool) -> None:
+                 links: tuple[str, ...], max_contacts: int, name: str | None,
+                 joints_file: str | None, force: bool, dry_run: bool) -> None:
     """Estimate the external force, its link and point, on every sample of DATASET.
 
     Writes DATASET/estimates-<variant>.parquet, events-<variant>.parquet and the parameters
@@ -102,7 +105,8 @@ def estimate_cmd(ctx: click.Context, dataset: str, variants: tuple[str, ...], so
         chosen["joints"] = _joint_calibration(dataset, joints_file)
     results = estimate(dataset, **chosen, solver=solver, weights=weights,
                        tare_s=None if no_tare else tare_s, contact=contact, geometry=geometry,
-                       links=links, name=name, force=force, dry_run=dry_run, log=_stderr)
+                       links=links, max_contacts=max_contacts, name=name, force=force,
+                       dry_run=dry_run, log=_stderr)
     for result in results:
         if result.estimates is None:
             click.echo(f"{result.label}: dry run, nothing written")

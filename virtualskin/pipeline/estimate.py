@@ -74,7 +74,7 @@ MOMENT_WARN_M = 0.03
 """[m] ``estimate`` warns when, over the samples in contact, the median residual moment
 divided by |F| exceeds this: a single force at the point does not explain the data."""
 
-CHOICES = ("solver", "weights", "tare_s", "contact", "geometry", "links")
+CHOICES = ("solver", "weights", "tare_s", "contact", "geometry", "links", "max_contacts")
 """The command line's choices ``estimate`` accepts as keywords (see ``make_params``)."""
 
 AMBIGUOUS_MARGIN_M = 0.003
@@ -104,9 +104,11 @@ class EstimateParams:
 
 def make_params(*, solver: str = "numpy", weights: str | None = None,
                 tare_s: float | None = TARE_S, contact: str = "push",
-                geometry: str = "ellipsoid", links: Sequence[str] = ()) -> EstimateParams:
+                geometry: str = "ellipsoid", links: Sequence[str] = (),
+                max_contacts: int | None = None) -> EstimateParams:
     """``EstimateParams`` from the command line's choices (``weights`` None: the accel
-    stage's own default; ``tare_s`` None: no tare)."""
+    stage's own default; ``tare_s`` None: no tare; ``max_contacts`` None: the contacts
+    stage's default K)."""
     base = EstimateParams()
     accel = replace(base.accel, solver=solver) if weights is None else replace(
         base.accel, solver=solver, weights=weights)
@@ -116,6 +118,8 @@ def make_params(*, solver: str = "numpy", weights: str | None = None,
         momentum=replace(base.momentum, tare_s=tare_s),
         fused=replace(base.fused, wrench=replace(base.fused.wrench, tare_s=tare_s)),
         locate=LocateParams(contact=contact, geometry=geometry, links=tuple(links)),
+        contacts=(base.contacts if max_contacts is None
+                  else replace(base.contacts, max_contacts=max_contacts)),
         track=base.track)
 
 

@@ -79,7 +79,8 @@ class Experiment:
     ``runs``: ``(label, variant, weights)`` per estimator run (weights None: the
     estimator's default); ``rate``: log rate [Hz]; ``mismatch``, ``mismatch_seed``: the
     simulated robot's mass mismatch (``SimulationOptions``); ``contact``: the estimator's
-    ``--contact`` (None: its default).
+    ``--contact`` (None: its default); ``max_contacts``: the estimator's ``--max-contacts``
+    (None: its default; the paper's figures: 1, the paper's single-contact method).
     """
 
     figure: str
@@ -90,6 +91,7 @@ class Experiment:
     mismatch: float = 0.0
     mismatch_seed: int = 0
     contact: str | None = "pull"
+    max_contacts: int | None = 1
 
 
 def _pulls(episodes: Sequence[Any], hold: float | None = None, gap: float | None = None,
@@ -165,7 +167,7 @@ def _two_hands_experiment(robot: RobotModel, quick: bool, seed: int) -> Experime
     scenario = quick_two_hands(base) if quick else base
     return Experiment("two-hands", scenario, _rate(quick), (
         ("fused", "fused", None), ("dynamic", "dynamic", None)), seed,
-        mismatch=TWO_HANDS_MISMATCH, mismatch_seed=seed, contact=None)
+        mismatch=TWO_HANDS_MISMATCH, mismatch_seed=seed, contact=None, max_contacts=None)
 
 
 def _rate(quick: bool) -> float:
@@ -217,6 +219,7 @@ def run_experiment(exp: Experiment, workdir: Path, robot: RobotModel, *, force: 
                                 mismatch=exp.mismatch, mismatch_seed=exp.mismatch_seed)
     estimations = [Estimation((variant,), label, (
         *((("contact", exp.contact),) if exp.contact is not None else ()),
+        *((("max_contacts", exp.max_contacts),) if exp.max_contacts is not None else ()),
         *((("weights", weights),) if weights is not None else ())))
         for label, variant, weights in exp.runs]
     chain = run_chain(robot, exp.scenario, workdir, options, estimations, reuse=True,
