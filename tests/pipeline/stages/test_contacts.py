@@ -193,7 +193,9 @@ def test_every_separable_pair_is_recovered_and_the_rest_are_listed(g1, stance, p
     # of the 217 wrench-separable pairs at most 3 are missed (numerical ties of exact fits at
     # χ² < 1e-3, reported in docs/several-contacts.md "Separability")
     print("wrench-separable pairs missed:", [item[:2] for item in wrong])
-    assert len(wrong) <= 3 and all(np.min(item[-1]) < 1e-3 for item in wrong), wrong
+    # a swapped answer in ``wrong`` names links (a tuple): a wrong pair that is not a tie
+    assert len(wrong) <= 3 and all(not isinstance(item[-1], tuple) and np.min(item[-1]) < 1e-3
+                                   for item in wrong), wrong
     # where only the point-force constraints separate the pair, the geometric prior of the
     # search decides within the data's tolerance: most, not all, are recovered to 1 % / 1 cm
     assert len(point_only_missed) <= 0.25 * point_only, point_only_missed
@@ -243,3 +245,39 @@ def test_a_single_force_stays_single_and_k1_does_no_search(g1, stance):
                        loc.LocateParams())
     assert one.hyp_links.shape == (len(rows), 0, 1) and not one.tested.any()
     assert np.array_equal(one.count, (located.best >= 0).astype(np.int64))
+
+
+def test_k3_keeps_a_pair_a_pair_and_the_ratio_test_rejects_a_uniform_misfit(g1, stance, pairs):
+    """K = 3 on exact two-force data: the count is 2 and the kept rows hold the true pair (a
+    third contact fits nothing more). And a residual that no contact explains (noise ∝ |δE|
+    on every row) is one contact: the ratio test rejects a second that lowers χ² by far more
+    than the penalty while leaving most of it."""
+    q, _ = stance
+    links, rows, _ = pairs
+    chosen = [k for k, (_, truth) in enumerate(rows)
+              if {t[0] for t in truth} == {"left_elbow_link", "right_elbow_link"}
+              or {t[0] for t in truth} == {"torso_link", "left_knee_link"}]
+    delta_E = np.array([rows[k][0] for k in chosen])
+    total = np.array([sum(t[1] for t in rows[k][1]) for k in chosen])
+    qs = np.repeat(q[None], len(chosen), axis=0)
+    located = loc.run_locate(g1, qs, delta_E, total, loc.LocateParams())
+    params = ContactsParams(max_contacts=3, test_chi2=1e-6, penalty=1e-6, occlusion=False)
+    found = run_contacts(g1, qs, delta_E, total, located, params, loc.LocateParams())
+    assert found.hyp_links.shape[2] == 3
+    for s, k in enumerate(chosen):
+        truth = {t[0] for t in rows[k][1]}
+        assert found.count[s] == 2, (truth, found.chi2[s])
+        assert {links[i] for i in found.hyp_links[s, 0] if i >= 0} == truth
+        kept = np.isfinite(found.hyp_chi2[s])
+        assert np.all(found.hyp_links[s, ~kept] == -1)
+    rng = np.random.default_rng(11)
+    noisy = delta_E[:1] + rng.normal(size=(1, g1.nv)) * np.abs(delta_E[:1]).max()
+    located = loc.run_locate(g1, qs[:1], noisy, total[:1], loc.LocateParams(weights="uniform"))
+    strict = run_contacts(g1, qs[:1], noisy, total[:1], located,
+                          ContactsParams(test_chi2=0.0, penalty=0.0, ratio=4.0),
+                          loc.LocateParams(weights="uniform"))
+    loose = run_contacts(g1, qs[:1], noisy, total[:1], located,
+                         ContactsParams(test_chi2=0.0, penalty=0.0, ratio=0.0),
+                         loc.LocateParams(weights="uniform"))
+    assert loose.count[0] == 2 and strict.count[0] == 1
+    assert np.isnan(strict.chi2[0, 2]) and np.all(strict.hyp_links[0] == -1)

@@ -242,6 +242,15 @@ def run_contacts(robot: RobotModel, q: FloatArray, delta_E: FloatArray, force_wo
                  for size in range(2, k_max + 1)]
         for size, result in zip(range(2, k_max + 1), found, strict=True):
             chi2[idx, size] = np.min(result.chi2, axis=1)
+        # the ratio test: a count k needs its χ² lowered, from k − 1, by ratio × what is
+        # left; the hypotheses of a count that fails it are dropped before the P best are
+        # kept (a sample whose every count ≥ 2 fails looks unsearched to track)
+        for size in range(2, k_max + 1):
+            failed = ~(chi2[idx, size - 1] - chi2[idx, size]
+                       >= params.ratio * chi2[idx, size])
+            chi2[idx[failed], size:] = np.inf
+            for later in found[size - 2:]:
+                later.chi2[failed] = np.inf
         merged = _Found(*(np.concatenate([getattr(r, f) for r in found], axis=1)
                           for f in _Found._fields))
         score = merged.chi2 + params.penalty * np.sum(merged.links >= 0, axis=2)
@@ -254,34 +263,19 @@ def run_contacts(robot: RobotModel, q: FloatArray, delta_E: FloatArray, force_wo
         hyp_world[idx, :take] = merged.point_world[rows, order]
         hyp_link_points[idx, :take] = merged.point_link[rows, order]
         hyp_separable[idx, :take] = merged.condition[rows, order] < params.condition
-    hyp_chi2 = np.where(np.isfinite(hyp_chi2), hyp_chi2, np.nan)
+    # rows left unused (fewer hypotheses than P, or dropped): −1 links, NaN values
+    unused = ~np.isfinite(hyp_chi2)
+    hyp_links[unused] = -1
+    hyp_separable[unused] = False
+    hyp_chi2[unused] = np.nan
+    for values in (hyp_force, hyp_world, hyp_link_points):
+        values[unused] = np.nan
     chi2 = np.where(np.isfinite(chi2), chi2, np.nan)
-    # the ratio test: a count k needs its χ² lowered, from k − 1, by ratio × what is left;
-    # hypotheses of a count that fails it are dropped, so track sees that sample unsearched
-    for size in range(2, k_max + 1):
-        failed = ~(chi2[:, size - 1] - chi2[:, size] >= params.ratio * chi2[:, size])
-        chi2[failed, size:] = np.nan
-        wide = np.sum(hyp_links >= 0, axis=2) >= size
-        drop = failed[:, None] & wide
-        hyp_links[drop] = -1
-        hyp_chi2[drop] = np.nan
-        hyp_separable[drop] = False
-        for values in (hyp_force, hyp_world, hyp_link_points):
-            values[drop] = np.nan
-    hyp_links, hyp_chi2, hyp_force, hyp_world, hyp_link_points, hyp_separable = _kept_first(
-        hyp_links, hyp_chi2, hyp_force, hyp_world, hyp_link_points, hyp_separable)
     scores = chi2[:, 1:] + params.penalty * np.arange(1, k_max + 1)
     scores = np.where(np.isfinite(scores), scores, np.inf)
     count = np.where(located_mask, 1 + np.argmin(scores, axis=1), 0).astype(np.int64)
     return Contacts(links, count, tested, chi2, hyp_links, hyp_chi2, hyp_force, hyp_world,
                     hyp_link_points, hyp_separable, float(params.penalty))
-
-
-def _kept_first(links: IntArray, chi2: FloatArray, *values: Any) -> tuple[Any, ...]:
-    """The hypothesis arrays with each sample's kept rows (finite χ²) first, best first."""
-    order = np.argsort(np.where(np.isfinite(chi2), chi2, np.inf), axis=1, kind="stable")
-    rows = np.arange(len(chi2))[:, None]
-    return (links[rows, order], chi2[rows, order], *(v[rows, order] for v in values))
 
 
 class _Found(NamedTuple):
