@@ -9,10 +9,14 @@ Between ``locate`` (the best single point force per link) and ``track``. Per sam
    the single-contact cost.
 2. **The search** (``locate.multi``): for each tested sample, every candidate pair (and,
    with K = 3, triple) of distinct searched links is fitted jointly, one 6-D wrench per
-   link, from blocks of one Gram matrix of all links' whitened designs; each contact's point
-   is its wrench's line crossed with its link's surface.
-3. **Model selection**: the count is the K' ∈ 0..K minimizing ``χ²_K' + K' · penalty``
-   (``χ²_0`` the residual with no force at all), see docs/several-contacts.md.
+   link, from blocks of one Gram matrix of all links' whitened designs (the screen); the
+   best are fitted as point forces on their links' surfaces (``multi.fit_point_forces``),
+   with an occlusion term for a line that runs through other links (a term the single fit's
+   χ²₁ does not have).
+3. **Model selection**: the count is the K' ∈ 1..K minimizing ``χ²_K' + K' · penalty``
+   whose every step up passes the ratio test (0 where ``locate`` located nothing; ``χ²_0``,
+   the residual with no force at all, is reported, not selected), see
+   docs/several-contacts.md.
 
 With ``max_contacts = 1`` nothing is searched: ``count`` is 1 where ``locate`` has a best
 link, else 0, and there are no multi-contact hypotheses (P = 0).
@@ -65,8 +69,10 @@ class ContactsParams:
     ``triple_candidates``: the same for triples (K = 3), besides the two best links with
     every other.
     ``hypotheses``: P, the multi-contact hypotheses kept per sample.
-    ``condition``: the whitened combined design of a hypothesis is separable when its
-    condition number (largest over smallest singular value) is below this.
+    ``condition``: a hypothesis is separable when the condition number of its point forces'
+    data Jacobian (5 parameters per contact, columns scaled) is below this.
+    ``refine``: the hypotheses of best screen (the linear relaxation) fitted as point forces.
+    ``occlusion``: charge a contact's line for its length inside other links' ellipsoids.
     """
 
     max_contacts: int = 2
@@ -299,7 +305,8 @@ def _search(system: multi.Design, per_link: FloatArray, size: int, params: Conta
 
     ``single (n,)``: each sample's single-contact χ². The linear relaxation screens the
     samples: one whose best relaxed hypothesis does not pass the penalty and ratio tests
-    against ``single`` (a lower bound of what the point forces reach) is not fitted further
+    against ``single`` (to first order a lower bound of what the point forces reach) is not
+    fitted further
     (every hypothesis dropped)."""
     hyp = multi.candidate_hypotheses(
         per_link, size, params.candidates if size == 2 else params.triple_candidates)

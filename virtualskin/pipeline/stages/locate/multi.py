@@ -10,17 +10,23 @@ equations are blocks of them (``G[c, c]``, ``b[c]`` for its 6K columns ``c``), s
 hypothesis of every sample is one batched ``np.linalg.solve``, no loop over pairs.
 ``χ²_w = |WδE|² − bᵀx``.
 
-A contact is a point force, not a wrench: each hypothesis adds the first-order cost of
-removing the couples along the forces (``c_k = F_k·m_k/|F_k|`` jointly, ``cᵀ (C G⁻¹ Cᵀ)⁻¹ c``
-with ``C`` their gradients; the single fit's ``e1`` does the same for one link), and each
-contact's point is its wrench's line (``x0 = F × m / |F|²`` from the link's origin) crossed
+A contact is a point force, not a wrench. The linear fit above is the cheap relaxation
+(``fit_hypotheses``): it adds the first-order cost of removing the couples along the forces
+(``c_k = F_k·m_k/|F_k|`` jointly, ``cᵀ (C G⁻¹ Cᵀ)⁻¹ c`` with ``C`` their gradients; the single
+fit's ``e1`` does the same for one link), an approximate lower bound of the point forces'
+χ² that screens the hypotheses. The best of them are then fitted as point forces
+(``fit_point_forces``: each contact's force and point, the point's distance to its own
+link's ellipsoid weighed by the link's geometric tolerance σ_g, batched Levenberg–Marquardt
+on the same Gram blocks, from two starts); each contact's point is its fitted line crossed
 with its link's surface (``cross_ellipsoids`` or the mesh), whose gap enters as
-``(gap/σ_g)²`` (``σ_g`` the link's geometric tolerance, as ``track`` weighs the single gap).
+``(gap/σ_g)²``, and a line that runs through other links' ellipsoids is charged for it
+(``occlusion_chi2``).
 
-**Separability.** A hypothesis is separable when its whitened combined design has full
-rank 6K with a condition number (after scaling each column to unit norm, so the units of
-force and moment columns do not matter) below a bound: two wrenches whose columns coincide
-on every row but a few (a parent and its child with one joint between them) are not.
+**Separability.** A hypothesis is separable when the data Jacobian of its point forces (5
+parameters per contact: the force and the point moved across it) has full rank with a
+condition number (columns scaled to unit norm) below a bound: two contacts on a parent and
+its child with one joint between them, whose torques coincide on every row but that joint's,
+are not.
 """
 
 from __future__ import annotations
@@ -104,18 +110,6 @@ def _blocks(system: Design, hypotheses: IntArray) -> tuple[FloatArray, FloatArra
     G = system.gram[s, cols[..., :, None], cols[..., None, :]]
     b = np.take_along_axis(system.b[:, None, :], cols, axis=2)
     return G, b
-
-
-def conditions(system: Design, hypotheses: IntArray) -> FloatArray:
-    """``(n, H)`` the condition number of each hypothesis' whitened combined design, its
-    columns scaled to unit norm first (so the units of force and moment columns do not
-    matter): ``√(λ_max/λ_min)`` of the scaled normal matrix; inf when singular."""
-    G, _ = _blocks(system, hypotheses)
-    diag = np.diagonal(G, axis1=-2, axis2=-1)
-    scale = 1.0 / np.sqrt(np.maximum(diag, 1e-300))
-    eig = np.linalg.eigvalsh(G * scale[..., :, None] * scale[..., None, :])
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return np.asarray(np.sqrt(eig[..., -1] / np.maximum(eig[..., 0], 0.0)))
 
 
 def fit_hypotheses(system: Design, hypotheses: IntArray) -> Fits:
