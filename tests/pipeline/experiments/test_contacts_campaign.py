@@ -220,6 +220,13 @@ def test_the_entry_prints_one_error_line_for_bad_input(tmp_path, capsys):
                       "--variants", "fast"])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 1 and len(err) == 1 and err[0].startswith("error: unknown variant 'fast'")
+    # a name that would leave the workdir: one error, nothing written outside it
+    work = tmp_path / "work"
+    code = camp.main(["two-hands", "--workdir", str(work), "--name", "../escaped",
+                      "--seeds", "1"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 1 and len(err) == 1 and "check name" in err[0]
+    assert not (tmp_path / "escaped").exists()
 
 
 # --------------------------------------------------------------------------- bench

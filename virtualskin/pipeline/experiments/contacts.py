@@ -52,6 +52,7 @@ from typing import Any
 
 import numpy as np
 
+from virtualskin.data.schema import check_label
 from virtualskin.data.sim import SimulationOptions
 from virtualskin.data.sim.scenarios import builtin_scenario
 from virtualskin.errors import PipelineError, VirtualSkinError
@@ -412,7 +413,12 @@ def check_no_phantoms(campaign: ContactsCampaign, bars: ContactsBars | None = No
 def _open_root(workdir: str | Path, kind: str, config: TwoHandsConfig | PhantomConfig,
                inputs: Sequence[str | Path] = ()) -> Path:
     """``workdir/<config.name>`` after the marker check, with an unfinished ``campaign.json``
-    (so that a check interrupted before its end can run again in the same folder)."""
+    (so that a check interrupted before its end can run again in the same folder). The name
+    is one folder inside ``workdir`` (``schema.LABEL_RULE``), never a path out of it."""
+    try:
+        check_label(config.name)
+    except VirtualSkinError as err:
+        raise PipelineError(f"check name: {err}") from err
     root = check_output(Path(workdir) / config.name, CAMPAIGN_MARKER, overwrite=True,
                         inputs=list(inputs))
     try:
@@ -528,7 +534,10 @@ def run_no_phantoms(config: PhantomConfig, workdir: str | Path, progress: Progre
     for source, key in zip(config.datasets, keys, strict=True):
         start = time.perf_counter()
         copy = root / key / "dataset"
-        copy.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            copy.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise filesystem_error(err, f"create {copy.parent}") from err
         reused = copy_dataset(source, copy)
         params = make_params(contact=contact_of(source, config.contact),
                              geometry=config.geometry)
