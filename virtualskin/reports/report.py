@@ -126,11 +126,6 @@ CONFIDENCE_COLUMNS = ("link_probability", "ambiguous", "link_set")
 fills them for tables written before they existed)."""
 
 
-CONTACT_EVENT_DEFAULTS: dict[str, Any] = {"slot": 0, "partners": ""}
-"""The events' several-contacts columns the report shows, and what a table written before
-them holds (one contact at a time: slot 0, no partners), as ``schema.with_event_defaults``."""
-
-
 def normalize_events(events: pd.DataFrame, source: str) -> pd.DataFrame:
     """An events table with the columns ``start end link fx fy fz px py pz lx ly lz``
     (and ``force_mean_n``, the mean |F| [N], when the source has it), ``slot`` and
@@ -153,8 +148,9 @@ def normalize_events(events: pd.DataFrame, source: str) -> pd.DataFrame:
     frame["link"] = frame["link"].fillna("").astype(str)
     contacts = schema.with_event_defaults(events.reset_index(drop=True).assign(
         link=frame["link"].to_numpy()))
-    for name, default in CONTACT_EVENT_DEFAULTS.items():
-        column = contacts[name] if name in contacts.columns else pd.Series([default] * len(frame))
+    # the several-contacts columns, at their defaults for a table written before them
+    for name in schema.EVENTS_CONTACT_COLUMNS:
+        column = contacts[name]
         frame[name] = (column.fillna(0).astype(np.int64) if name == "slot"
                        else column.fillna("").astype(str)).to_numpy()
     confidence = events[[c for c in CONFIDENCE_COLUMNS if c in events.columns]]

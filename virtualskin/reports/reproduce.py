@@ -485,10 +485,18 @@ def episode_lines(metrics: Mapping[str, Mapping[str, Any]]) -> tuple[str, ...]:
     return tuple(lines)
 
 
-TWO_HANDS_BARS = {"both_right": 0.8, "force_rel_err_median": 0.2, "count_right": 0.9}
-"""The issue's bars on ``two-hands`` (realistic sensors, 5 % mismatch): both links right in
-at least 80 % of the episodes of several contacts, each force within 20 % (median), the
-number of contacts right on at least 90 % of the plateau samples."""
+def two_hands_bars() -> dict[str, float]:
+    """The issue's bars on ``two-hands`` (realistic sensors, 5 % mismatch), the campaign's
+    (``experiments.contacts.ContactsBars``): both links right in at least 80 % of the
+    episodes of several contacts, each force within 20 % (median), the number of contacts
+    right on at least 90 % of the plateau samples."""
+    from virtualskin.pipeline.experiments.contacts import ContactsBars
+
+    bars = ContactsBars()
+    values = {"both_right": bars.both_right_min,
+              "force_rel_err_median": bars.force_rel_err_median_max,
+              "count_right": bars.count_right_min}
+    return {key: float(value) for key, value in values.items() if value is not None}
 
 
 def contacts_values(metrics: Mapping[str, Any] | None) -> dict[str, float]:
@@ -666,7 +674,7 @@ def fig7_claims(results: pd.DataFrame) -> list[Claim]:
 
 
 def two_hands_claims(results: pd.DataFrame, label: str = "fused") -> list[Claim]:
-    """The issue's three bars on ``two-hands`` (``TWO_HANDS_BARS``), for ``label`` (the
+    """The issue's three bars on ``two-hands`` (``two_hands_bars``), for ``label`` (the
     first row's label when it is absent); undecided where the metrics lack the number."""
     if not len(results):
         return []
@@ -675,16 +683,17 @@ def two_hands_claims(results: pd.DataFrame, label: str = "fused") -> list[Claim]
     name = str(row["label"])
     others = "; ".join(contacts_line(str(r["label"]), r.to_dict()) for _, r in results.iterrows())
     claims = []
+    bars = two_hands_bars()
     for key, statement, higher in (
-            ("both_right", f"both links right in >= {100 * TWO_HANDS_BARS['both_right']:.0f} % "
+            ("both_right", f"both links right in >= {100 * bars['both_right']:.0f} % "
              f"of the two-contact episodes ({name})", True),
             ("force_rel_err_median", f"each force within "
-             f"{100 * TWO_HANDS_BARS['force_rel_err_median']:.0f} % (median, {name})", False),
+             f"{100 * bars['force_rel_err_median']:.0f} % (median, {name})", False),
             ("count_right", f"the number of contacts right in >= "
-             f"{100 * TWO_HANDS_BARS['count_right']:.0f} % of the plateau samples ({name})",
+             f"{100 * bars['count_right']:.0f} % of the plateau samples ({name})",
              True)):
         value = float(row[key])
-        bar = TWO_HANDS_BARS[key]
+        bar = bars[key]
         held = None if not np.isfinite(value) else bool(value >= bar if higher else value <= bar)
         claims.append(Claim("two-hands", statement, held,
                             (f"{key} {value:.3f} against {bar:g}" if np.isfinite(value)
