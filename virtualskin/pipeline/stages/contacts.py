@@ -252,8 +252,9 @@ def run_contacts(robot: RobotModel, q: FloatArray, delta_E: FloatArray, force_wo
         # left; the hypotheses of a count that fails it are dropped before the P best are
         # kept (a sample whose every count ≥ 2 fails looks unsearched to track)
         for size in range(2, k_max + 1):
-            failed = ~(chi2[idx, size - 1] - chi2[idx, size]
-                       >= params.ratio * chi2[idx, size])
+            with np.errstate(invalid="ignore"):  # inf − inf: a count already dropped
+                failed = ~(chi2[idx, size - 1] - chi2[idx, size]
+                           >= params.ratio * chi2[idx, size])
             chi2[idx[failed], size:] = np.inf
             for later in found[size - 2:]:
                 later.chi2[failed] = np.inf
