@@ -6,7 +6,7 @@ tables, the campaign folder's marker, the copy of a given dataset (its source un
 the entry's one error line, and a short ``vskin bench`` (the search runs on two pushes at
 once; on a single push it should not). ``-m slow``: the bars of issue 17 on the
 simulated ``two-hands`` scenario (realistic sensors, 5 % mismatch, seeds
-``VSKIN_CONTACTS_SEEDS``, default 401), about 4 minutes per seed on one core.
+``VSKIN_CONTACTS_SEEDS``, default 401-406), about 4 minutes per seed on one core.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ from virtualskin.errors import PipelineError
 from virtualskin.files import OutputError
 from virtualskin.pipeline.experiments import contacts as camp
 
-SEEDS = tuple(int(s) for s in os.environ.get("VSKIN_CONTACTS_SEEDS", "401").split(","))
+SEEDS = tuple(int(s) for s in os.environ.get("VSKIN_CONTACTS_SEEDS", "401,402,403,404,405,406").split(","))
 
 
 # --------------------------------------------------------------------------- synthetic metrics
@@ -257,11 +257,13 @@ def test_bench_search_runs_on_few_samples_of_a_single_push(bench):
 
 # --------------------------------------------------------------------------- the bars
 TWO_HANDS_MEASURED = (
-    "measured on seed 401 with the fused variant at its defaults (docs/several-contacts.md, "
-    "Measured): count right on 100 % of the plateau samples, force 11.6 % (median per matched "
-    "contact), point 3.0 cm, but both links right in 0 of 2 two-contact episodes: the right "
-    "forearm (right_elbow_link) is answered as its child right_wrist_roll_link in both; the "
-    "episode bar (0.8) misses, force and count hold (seed 402: 2 of 2 right, force 19.3 %)")
+    "measured on seeds 401-406 with the fused variant at its defaults (docs/several-contacts.md, "
+    "Measured): count right on 100 % of the plateau samples of every seed, force 1.5-3.7 % "
+    "(median per matched contact), point 0.7-2.8 cm, but both links right in 9 of 12 "
+    "two-contact episodes (0.75 < 0.8): seed 404 names right_shoulder_yaw_link for the right "
+    "forearm in both of its episodes (ambiguous, with the forearm in its link set), seed 406 "
+    "left_shoulder_yaw_link for the left forearm (confident): the forearm's parent link, as "
+    "the single-contact episodes of the same seeds do")
 
 
 @pytest.mark.slow
