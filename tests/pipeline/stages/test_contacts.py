@@ -281,3 +281,32 @@ def test_k3_keeps_a_pair_a_pair_and_the_ratio_test_rejects_a_uniform_misfit(g1, 
                          loc.LocateParams(weights="uniform"))
     assert loose.count[0] == 2 and strict.count[0] == 1
     assert np.isnan(strict.chi2[0, 2]) and np.all(strict.hyp_links[0] == -1)
+
+
+def test_only_lasting_failures_are_searched(g1, stance, pairs):
+    """With sample times, a failing run shorter than ``min_tested_s`` is not searched: exact
+    two-force samples, each between force-free ones (not located, so not failing), are
+    runs of one sample; close together in time with no gap they are one lasting run."""
+    q, _ = stance
+    _, rows, _ = pairs
+    pushes = np.array([r[0] for r in rows[:6]])
+    forces = np.array([sum(t[1] for t in r[1]) for r in rows[:6]])
+    delta_E = np.zeros((12, g1.nv))
+    total = np.zeros((12, 3))
+    delta_E[0::2], total[0::2] = pushes, forces  # a push, then a force-free sample
+    qs = np.repeat(q[None], len(delta_E), axis=0)
+    located = loc.run_locate(g1, qs, delta_E, total, loc.LocateParams())
+    t = np.arange(len(delta_E)) * 1e-3
+    lone = run_contacts(g1, qs, delta_E, total, located, EXACT, loc.LocateParams(), t=t)
+    assert not lone.tested.any() and np.all(lone.count[0::2] == 1)
+    every = run_contacts(g1, qs, delta_E, total, located,
+                         ContactsParams(test_chi2=1e-6, penalty=1e-6, occlusion=False,
+                                        min_tested_s=0.0), loc.LocateParams(), t=t)
+    assert every.tested[0::2].all() and np.any(every.count == 2)
+    joined = pushes[np.repeat(np.arange(6), 20)]  # each push held 20 samples, no gap
+    kept = np.repeat(forces, 20, axis=0)
+    qs = np.repeat(q[None], len(joined), axis=0)
+    located = loc.run_locate(g1, qs, joined, kept, loc.LocateParams())
+    run = run_contacts(g1, qs, joined, kept, located, EXACT, loc.LocateParams(),
+                       t=np.arange(len(joined)) * 1e-3)  # one failing run of 0.12 s
+    assert run.tested.all()

@@ -5,8 +5,8 @@ Between ``locate`` (the best single point force per link) and ``track``. Per sam
 1. **The single fit's test.** A sample is *tested* when ``locate`` located it (|F| ≥ its
    ``min_force``) and the best single link's noise-weighted χ² (``single_chi2``: the pure
    force's residual ``(e1/u)²`` plus its surface gap ``(gap/σ_g)²``) exceeds
-   ``test_chi2``. Only tested samples enter the multi-contact search, so single pushes keep
-   the single-contact cost.
+   ``test_chi2``, in a run of such samples lasting at least ``min_tested_s``. Only tested
+   samples enter the multi-contact search, so single pushes keep the single-contact cost.
 2. **The search** (``locate.multi``): for each tested sample, every candidate pair (and,
    with K = 3, triple) of distinct searched links is fitted jointly, one 6-D wrench per
    link, from blocks of one Gram matrix of all links' whitened designs (the screen); the
@@ -71,6 +71,9 @@ class ContactsParams:
     ``hypotheses``: P, the multi-contact hypotheses kept per sample.
     ``condition``: a hypothesis is separable when the condition number of its point forces'
     data Jacobian (5 parameters per contact, columns scaled) is below this.
+    ``min_tested_s``: [s] a run of samples failing the test is searched only when it lasts
+    this long (``track`` reports no count shorter than its ``min_count_s``, 0.15 s, and a
+    second contact fails the test on every sample it acts); 0: every failing sample.
     ``refine``: the hypotheses of best screen (the linear relaxation) fitted as point forces.
     ``occlusion``: charge a contact's line for its length inside other links' ellipsoids.
     """
@@ -82,6 +85,7 @@ class ContactsParams:
     candidates: int = 32
     triple_candidates: int = 6
     hypotheses: int = 4
+    min_tested_s: float = 0.05
     refine: int = 16
     occlusion: bool = True
     condition: float = 1e4
@@ -99,6 +103,8 @@ class ContactsParams:
         if self.candidates < 2 or self.triple_candidates < 3:
             raise PipelineError(f"contacts candidates must be ≥ 2 and triple_candidates ≥ 3, "
                                 f"got {self.candidates} and {self.triple_candidates}")
+        if not self.min_tested_s >= 0.0:
+            raise PipelineError(f"contacts min_tested_s must be ≥ 0 s, got {self.min_tested_s}")
         if self.refine < 1:
             raise PipelineError(f"contacts refine must be ≥ 1, got {self.refine}")
         if self.hypotheses < 1:
@@ -200,7 +206,7 @@ def single_chi2(located: LocateResult, unit: float) -> FloatArray:
 
 def run_contacts(robot: RobotModel, q: FloatArray, delta_E: FloatArray, force_world: FloatArray,
                  located: LocateResult, params: ContactsParams, locate: LocateParams,
-                 noise: NoiseModel | None = None) -> Contacts:
+                 noise: NoiseModel | None = None, t: FloatArray | None = None) -> Contacts:
     """``contacts`` on N samples (see the module docstring): ``q (N, nq)``, ``delta_E (N, nv)``
     [N, N·m], ``force_world (N, 3)`` [N] world, ``located`` the ``locate`` result of the same
     samples with ``locate`` its parameters, ``noise`` the wrench stage's noise model.
@@ -226,7 +232,7 @@ def run_contacts(robot: RobotModel, q: FloatArray, delta_E: FloatArray, force_wo
     per_link = single_chi2(located, unit)
     located_mask = np.asarray(located.best) >= 0
     chi2[located_mask, 1] = np.nanmin(per_link[located_mask], axis=1)
-    tested = located_mask & (chi2[:, 1] > params.test_chi2)
+    tested = _lasting(located_mask & (chi2[:, 1] > params.test_chi2), t, params.min_tested_s)
     p_keep = params.hypotheses
     hyp_links = np.full((n, p_keep, k_max), -1, dtype=np.int64)
     hyp_chi2 = np.full((n, p_keep), np.nan)
@@ -283,6 +289,20 @@ def run_contacts(robot: RobotModel, q: FloatArray, delta_E: FloatArray, force_wo
     count = np.where(located_mask, 1 + np.argmin(scores, axis=1), 0).astype(np.int64)
     return Contacts(links, count, tested, chi2, hyp_links, hyp_chi2, hyp_force, hyp_world,
                     hyp_link_points, hyp_separable, float(params.penalty))
+
+
+def _lasting(flags: BoolArray, t: FloatArray | None, duration: float) -> BoolArray:
+    """``flags (N,)`` without the runs of True that last less than ``duration`` [s] at the
+    sample times ``t (N,)`` [s] (first to last sample; ``t`` None: all kept)."""
+    if t is None or duration <= 0.0 or not flags.any():
+        return flags
+    t = np.asarray(t, dtype=float)
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], flags.astype(np.int8), [0]])))
+    out = flags.copy()
+    for start, stop in zip(edges[0::2], edges[1::2], strict=True):
+        if t[stop - 1] - t[start] < duration:
+            out[start:stop] = False
+    return out
 
 
 class _Found(NamedTuple):
