@@ -139,10 +139,9 @@ class Dataset:
         """The true contacts by slot (``truth.<k>.*`` columns); a dataset without them (a
         log without ``/truth/contacts``) gives its single truth (``truth.fx`` …,
         ``truth.link``) as one slot. Raises ``DataError`` when it has no truth of contacts."""
-        slots = schema.truth_contact_slots(self.signals.columns)
-        groups = ([schema.truth_contact_columns(k) for k in range(slots)] if slots else
-                  [(*schema.TRUTH_FORCE_COLUMNS, *schema.TRUTH_POINT_COLUMNS, schema.TRUTH_LINK)])
-        missing = [c for c in groups[0] if c not in self.signals.columns]
+        groups = schema.truth_slot_columns(self.signals.columns)
+        missing = [c for c in (groups[0].link, *groups[0].force, *groups[0].point)
+                   if c not in self.signals.columns]
         if missing:
             raise DataError(f"dataset {self.path} has no truth of contacts (no column "
                             + ", ".join(missing[:3]) + "): it is not from a simulated log")
@@ -150,10 +149,9 @@ class Dataset:
         force, point = np.zeros((n, len(groups), 3)), np.zeros((n, len(groups), 3))
         link = np.empty((n, len(groups)), dtype=object)
         for k, columns in enumerate(groups):
-            axes = dict(zip(schema.TRUTH_CONTACT_AXES, columns, strict=True))
-            force[:, k] = self._array([axes["fx"], axes["fy"], axes["fz"]])
-            point[:, k] = self._array([axes["px"], axes["py"], axes["pz"]])
-            link[:, k] = self.signals[axes["link"]].fillna("").astype(str).to_numpy()
+            force[:, k] = self._array(list(columns.force))
+            point[:, k] = self._array(list(columns.point))
+            link[:, k] = self.signals[columns.link].fillna("").astype(str).to_numpy()
         return TruthContacts(force, point, link)
 
     def columns(self, prefix: str) -> list[str]:

@@ -35,9 +35,9 @@ Signals columns, all float64 except ``stamp_ns`` (int64) and ``truth.link`` (str
 from __future__ import annotations
 
 import re
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 from virtualskin.errors import DataError
 
@@ -156,9 +156,32 @@ def truth_contact_columns(slot: int) -> tuple[str, ...]:
 
 def truth_contact_slots(columns: Sequence[str]) -> int:
     """How many ``truth.<k>.*`` contact slots a table's ``columns`` hold (0: none)."""
+    return _slot_count(columns, truth_contact_columns)
+
+
+class SlotColumns(NamedTuple):
+    """The columns of one contact slot of a table: its link, force [N] and point [m]."""
+
+    link: str
+    force: tuple[str, ...]
+    point: tuple[str, ...]
+
+
+def truth_slot_columns(columns: Sequence[str]) -> list[SlotColumns]:
+    """The columns of each true contact slot of a signals table (``truth.<k>.*``); a table
+    without them (a log without ``/truth/contacts``) has its single truth as one slot."""
+    slots = truth_contact_slots(columns)
+    if not slots:
+        return [SlotColumns(TRUTH_LINK, TRUTH_FORCE_COLUMNS, TRUTH_POINT_COLUMNS)]
+    return [SlotColumns(c[6], c[0:3], c[3:6])  # fx fy fz px py pz link
+            for c in map(truth_contact_columns, range(slots))]
+
+
+def _slot_count(columns: Sequence[str], columns_of: Callable[[int], tuple[str, ...]]) -> int:
+    """How many consecutive slots 0, 1, ... have every column ``columns_of(k)`` in ``columns``."""
     names = set(columns)
     slots = 0
-    while all(c in names for c in truth_contact_columns(slots)):
+    while all(c in names for c in columns_of(slots)):
         slots += 1
     return slots
 
@@ -218,11 +241,18 @@ def contact_columns(slot: int) -> tuple[str, ...]:
 
 def contact_slots(columns: Sequence[str]) -> int:
     """How many ``c<k>.*`` contact slots an estimates table's ``columns`` hold (0: none)."""
-    names = set(columns)
-    slots = 0
-    while all(c in names for c in contact_columns(slots)):
-        slots += 1
-    return slots
+    return _slot_count(columns, contact_columns)
+
+
+def estimate_slot_columns(columns: Sequence[str]) -> list[SlotColumns]:
+    """The columns of each estimated contact slot of an estimates table (``c<k>.*``); a
+    table without them has its tracked ``link``, total ``fx fy fz`` and ``px py pz`` as one
+    slot."""
+    slots = contact_slots(columns)
+    if not slots:
+        return [SlotColumns("link", ESTIMATE_FORCE_COLUMNS, ESTIMATE_POINT_COLUMNS)]
+    return [SlotColumns(c[0], c[1:4], c[4:7])  # link fx fy fz px py pz
+            for c in map(contact_columns, range(slots))]
 
 
 def estimates_columns(slots: int) -> tuple[str, ...]:

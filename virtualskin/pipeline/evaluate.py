@@ -284,7 +284,7 @@ def _incomplete_slots(columns: Any, pattern: re.Pattern[str], complete: int,
     return [c for k in partial for c in slot_columns(k) if c not in present]
 
 
-def _slot_arrays(table: pd.DataFrame, names: list[tuple[str, tuple[str, ...], tuple[str, ...]]],
+def _slot_arrays(table: pd.DataFrame, names: list[schema.SlotColumns],
                  what: str) -> ContactSlots:
     """``ContactSlots`` from ``names``: per slot, its link column, force and point columns."""
     try:
@@ -306,16 +306,7 @@ def truth_contacts(signals: pd.DataFrame) -> ContactSlots:
     if missing:
         raise PipelineError("the dataset's truth contact columns are incomplete (missing "
                             + ", ".join(missing) + "); convert the log again")
-    if not slots:
-        return _slot_arrays(signals, [(schema.TRUTH_LINK, schema.TRUTH_FORCE_COLUMNS,
-                                       schema.TRUTH_POINT_COLUMNS)], "dataset")
-    names = []
-    for k in range(slots):
-        columns = dict(zip(schema.TRUTH_CONTACT_AXES, schema.truth_contact_columns(k),
-                           strict=True))
-        names.append((columns["link"], tuple(columns[a] for a in ("fx", "fy", "fz")),
-                      tuple(columns[a] for a in ("px", "py", "pz"))))
-    return _slot_arrays(signals, names, "dataset")
+    return _slot_arrays(signals, schema.truth_slot_columns(signals.columns), "dataset")
 
 
 def estimated_contacts(estimates: pd.DataFrame) -> tuple[ContactSlots, np.ndarray]:
@@ -331,17 +322,11 @@ def estimated_contacts(estimates: pd.DataFrame) -> tuple[ContactSlots, np.ndarra
     if missing:
         raise PipelineError("the estimates table's contact columns are incomplete (missing "
                             + ", ".join(missing) + "); estimate again with --force")
+    contacts = _slot_arrays(estimates, schema.estimate_slot_columns(estimates.columns),
+                            "estimates table")
     if not slots:
-        contacts = _slot_arrays(estimates, [("link", schema.ESTIMATE_FORCE_COLUMNS,
-                                             schema.ESTIMATE_POINT_COLUMNS)], "estimates table")
         count = estimates["contact"].fillna(False).astype(bool).to_numpy().astype(np.int64)
         return contacts, count
-    names = []
-    for k in range(slots):
-        columns = dict(zip(schema.CONTACT_AXES, schema.contact_columns(k), strict=True))
-        names.append((columns["link"], tuple(columns[a] for a in ("fx", "fy", "fz")),
-                      tuple(columns[a] for a in ("px", "py", "pz"))))
-    contacts = _slot_arrays(estimates, names, "estimates table")
     try:
         count = pd.to_numeric(estimates[schema.CONTACT_COUNT]).fillna(0).to_numpy(
             dtype=np.int64)

@@ -363,15 +363,9 @@ class SlotSeries(NamedTuple):
 def estimated_slots(estimate: pd.DataFrame) -> list[SlotSeries]:
     """The estimated contacts of an estimates table, one series per ``c<k>.*`` slot
     (``schema.contact_slots``); without slot columns, ``link`` and the total force as slot 0."""
-    slots = schema.contact_slots(estimate.columns)
-    if slots == 0:
-        return [SlotSeries(0, link_labels(estimate["link"]), vectors(estimate, "f"))]
-    out = []
-    for k in range(slots):
-        columns = schema.contact_columns(k)  # link fx fy fz px py pz
-        out.append(SlotSeries(k, link_labels(estimate[columns[0]]),
-                              estimate[list(columns[1:4])].to_numpy(dtype=float)))
-    return out
+    return [SlotSeries(k, link_labels(estimate[columns.link]),
+                       estimate[list(columns.force)].to_numpy(dtype=float))
+            for k, columns in enumerate(schema.estimate_slot_columns(estimate.columns))]
 
 
 def true_slots(signals: pd.DataFrame) -> list[SlotSeries]:
@@ -380,17 +374,12 @@ def true_slots(signals: pd.DataFrame) -> list[SlotSeries]:
     none without truth (or without ``truth.link``)."""
     if not has_truth(signals):
         return []
-    slots = schema.truth_contact_slots(signals.columns)
-    if slots == 0:
-        if "truth.link" not in signals.columns:
-            return []
-        return [SlotSeries(0, link_labels(signals["truth.link"]), vectors(signals, "truth.f"))]
-    out = []
-    for k in range(slots):
-        columns = schema.truth_contact_columns(k)  # fx fy fz px py pz link
-        out.append(SlotSeries(k, link_labels(signals[columns[6]]),
-                              signals[list(columns[0:3])].to_numpy(dtype=float)))
-    return out
+    groups = schema.truth_slot_columns(signals.columns)
+    if groups[0].link not in signals.columns:
+        return []
+    return [SlotSeries(k, link_labels(signals[columns.link]),
+                       signals[list(columns.force)].to_numpy(dtype=float))
+            for k, columns in enumerate(groups)]
 
 
 def link_colours(links: Sequence[str]) -> dict[str, Any]:
