@@ -603,15 +603,14 @@ def truth_contacts(signals: pd.DataFrame, t0: float, t1: float) -> list[TrueCont
     t = signals["t"].to_numpy(dtype=float)
     window = signals[(t >= t0) & (t <= t1)]
     out = []
-    for k in range(slots):
-        columns = schema.truth_contact_columns(k)  # fx fy fz px py pz link
-        labels = link_labels(window[columns[6]])
+    for k, columns in enumerate(schema.truth_slot_columns(signals.columns)):
+        labels = link_labels(window[columns.link])
         if not (labels != NO_LINK).any():
             continue
         link = _majority(labels[labels != NO_LINK])
         on = window[labels == link]
-        out.append(TrueContact(k, link, on[list(columns[3:6])].to_numpy(dtype=float).mean(axis=0),
-                               on[list(columns[0:3])].to_numpy(dtype=float).mean(axis=0)))
+        out.append(TrueContact(k, link, on[list(columns.point)].to_numpy(dtype=float).mean(axis=0),
+                               on[list(columns.force)].to_numpy(dtype=float).mean(axis=0)))
     return out
 
 
