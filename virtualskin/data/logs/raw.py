@@ -1,0 +1,237 @@
+"""A log's every message as it is stored: bytes, channel, schema and times, for a copy into MCAP.
+
+``iter_raw_messages(path)`` streams every message of every topic of a log of any format of
+``BACKENDS`` in log-time order, byte for byte as the log holds it, each with its channel
+(topic, message encoding) and schema (name, encoding, definition text). The MCAP export
+(``vskin export --with-log``) writes them into its file unchanged, so that the original
+topics open beside the estimates.
+
+One reader per format (``RAW_READERS``), each over its format library: MCAP through the
+``mcap`` reader (schema and channel as stored; publish times kept), ROS 1 bags through
+rosbags' rosbag1 reader (``ros1msg`` / ``ros1``, the connection's definition text), ROS 2
+bags through rosbags' rosbag2 reader (``ros2msg`` or ``ros2idl`` / ``cdr``, the definition
+text the bag stores). Bags record no publish time: it is the log time.
+"""
+
+from __future__ import annotations
+
+import heapq
+import sqlite3
+from collections.abc import Callable, Iterator
+from contextlib import closing
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from virtualskin.data.logs.base import ros1_name
+from virtualskin.data.logs.reader import detect_format
+from virtualskin.data.logs.rosbag2 import METADATA
+from virtualskin.errors import DataError
+
+
+@dataclass(frozen=True)
+class RawChannel:
+    """One channel of a log as a copy into MCAP needs it.
+
+    ``message_encoding``: ``"cdr"`` (ROS 2), ``"ros1"``, or an MCAP channel's own.
+    ``schema_name``: the type as the log names it (``sensor_msgs/msg/JointState`` in ROS 2
+    logs, ``sensor_msgs/JointState`` in ROS 1 ones). ``schema_encoding``: ``"ros2msg"``,
+    ``"ros2idl"``, ``"ros1msg"``, or an MCAP schema's own (empty: the channel has no
+    schema). ``schema_data``: the message definition as the log holds it (empty when it
+    holds none).
+    """
+
+    topic: str
+    message_encoding: str
+    schema_name: str
+    schema_encoding: str
+    schema_data: bytes
+
+
+@dataclass(frozen=True)
+class RawMessage:
+    """One message of a log: its channel, log (receive) and publish times [ns], and its
+    serialized bytes exactly as in the log."""
+
+    channel: RawChannel
+    log_time_ns: int
+    publish_time_ns: int
+    data: bytes
+
+
+# --------------------------------------------------------------------------- MCAP
+def _mcap_messages(path: Path) -> Iterator[RawMessage]:
+    """Every message of an MCAP file in log-time order, through the ``mcap`` reader."""
+    from mcap.exceptions import McapError
+    from mcap.reader import make_reader
+
+    channels: dict[int, RawChannel] = {}
+    with path.open("rb") as stream:
+        try:
+            reader = make_reader(stream, validate_crcs=True)
+            for schema, channel, message in reader.iter_messages(log_time_order=True):
+                raw = channels.get(channel.id)
+                if raw is None:
+                    raw = RawChannel(
+                        channel.topic, channel.message_encoding,
+                        schema.name if schema is not None else "",
+                        schema.encoding if schema is not None else "",
+                        bytes(schema.data) if schema is not None else b"")
+                    channels[channel.id] = raw
+                yield RawMessage(raw, message.log_time, message.publish_time,
+                                 bytes(message.data))
+        except (McapError, ValueError, EOFError, KeyError) as err:
+            raise DataError(f"cannot copy the messages of {path}: the mcap reader "
+                            f"failed: {type(err).__name__}: {err}") from err
+
+
+# --------------------------------------------------------------------------- rosbags
+def _rosbags_messages(reader: Any, path: Path, channel_of: Callable[[Any], RawChannel],
+                      errors: tuple[type[BaseException], ...]) -> Iterator[RawMessage]:
+    """Every message of an opened rosbags reader in log-time order (rosbags' order)."""
+    channels: dict[int, RawChannel] = {}
+    try:
+        for connection, timestamp, data in reader.messages():
+            raw = channels.get(connection.id)
+            if raw is None:
+                raw = channels[connection.id] = channel_of(connection)
+            yield RawMessage(raw, int(timestamp), int(timestamp), bytes(data))
+    except errors as err:
+        raise DataError(f"cannot copy the messages of {path}: rosbags failed: "
+                        f"{type(err).__name__}: {err}") from err
+    finally:
+        reader.close()
+
+
+def _bag_messages(path: Path) -> Iterator[RawMessage]:
+    """Every message of a ROS 1 bag in log-time order, through rosbags' rosbag1 reader."""
+    from rosbags.rosbag1 import Reader, ReaderError
+
+    def channel_of(connection: Any) -> RawChannel:
+        return RawChannel(connection.topic, "ros1", ros1_name(connection.msgtype), "ros1msg",
+                          connection.msgdef.data.encode())
+
+    reader = Reader(path)
+    try:
+        reader.open()
+    except ReaderError as err:
+        raise DataError(f"cannot copy the messages of {path}: rosbags cannot open it "
+                        f"({err}); a bag without a usable index cannot be copied") from err
+    yield from _rosbags_messages(reader, path, channel_of, (ReaderError,))
+
+
+_ROS2_SCHEMA_ENCODINGS = {"MSG": "ros2msg", "IDL": "ros2idl", "NONE": "ros2msg"}
+"""rosbags' definition format -> MCAP schema encoding (a bag holding no definition: an
+empty ``ros2msg`` schema, as the ROS 2 MCAP storage writes one)."""
+
+
+def _rosbag2_messages(path: Path) -> Iterator[RawMessage]:
+    """Every message of a ROS 2 bag (its folder, its metadata.yaml or a bare ``.db3``) in
+    log-time order.
+
+    Uncompressed sqlite3 storage is read with Python's sqlite3 (``_db3_messages``), each
+    file's topics by its own ids: rosbags matches them by metadata.yaml's order and reads
+    nothing of a bag whose ids differ. Any other storage, and compressed bags, through
+    rosbags' rosbag2 reader.
+    """
+    folder = path.parent if path.name == METADATA else path
+    if folder.is_file():
+        yield from _db3_messages(folder)
+        return
+    files = _sqlite3_files(folder)
+    if files is not None:
+        yield from heapq.merge(*(_db3_messages(f) for f in files),
+                               key=lambda m: m.log_time_ns)
+        return
+    from rosbags.rosbag2 import Reader, ReaderError
+
+    def channel_of(connection: Any) -> RawChannel:
+        encoding = getattr(connection.ext, "serialization_format", "cdr")
+        return RawChannel(connection.topic, encoding, connection.msgtype,
+                          _ROS2_SCHEMA_ENCODINGS[connection.msgdef.format.name],
+                          connection.msgdef.data.encode())
+
+    reader = Reader(folder)
+    try:
+        reader.open()
+    except ReaderError as err:
+        raise DataError(f"cannot copy the messages of {path}: rosbags cannot open it "
+                        f"({err})") from err
+    yield from _rosbags_messages(reader, path, channel_of, (ReaderError, sqlite3.Error))
+
+
+def _sqlite3_files(folder: Path) -> list[Path] | None:
+    """The storage files of an uncompressed sqlite3 bag folder; None for any other bag."""
+    from ruamel.yaml import YAML
+    from ruamel.yaml.error import YAMLError
+
+    try:
+        info = YAML(typ="safe").load((folder / METADATA).read_text())[
+            "rosbag2_bagfile_information"]
+        storage = str(info.get("storage_identifier", ""))
+        compression = str(info.get("compression_mode") or "").lower()
+        names = [str(name) for name in info.get("relative_file_paths", [])]
+    except (YAMLError, KeyError, TypeError, AttributeError, OSError) as err:
+        raise DataError(f"{folder / METADATA} cannot be read: {err}") from err
+    if storage != "sqlite3" or compression not in ("", "none") or not names:
+        return None
+    # relative to the folder, or (bags before version 4) under the bag's own folder name
+    files = [folder / name if (folder / name).is_file() else folder / Path(name).name
+             for name in names]
+    missing = [f.name for f in files if not f.is_file()]
+    if missing:
+        raise DataError(f"ROS 2 bag {folder} lacks its storage files: {', '.join(missing)} "
+                        f"(listed in {METADATA})")
+    return files
+
+
+def _db3_messages(path: Path) -> Iterator[RawMessage]:
+    """Every message of a bare sqlite3 storage file (no metadata.yaml for rosbags to open)
+    in log-time order: its ``topics`` and, where present, ``message_definitions`` tables."""
+    uri = f"file:{path}?immutable=1"
+    try:
+        with closing(sqlite3.connect(uri, uri=True)) as db:
+            tables = {name for (name,) in db.execute(
+                "SELECT name FROM sqlite_master WHERE type = 'table'")}
+            definitions: dict[str, tuple[str, str]] = {}
+            if "message_definitions" in tables:
+                for name, encoding, text in db.execute(
+                        "SELECT topic_type, encoding, encoded_message_definition "
+                        "FROM message_definitions"):
+                    definitions[name] = (encoding or "ros2msg", text or "")
+            channels = {}
+            for tid, topic, msgtype, encoding in db.execute(
+                    "SELECT id, name, type, serialization_format FROM topics"):
+                schema_encoding, text = definitions.get(msgtype, ("ros2msg", ""))
+                channels[tid] = RawChannel(topic, encoding, msgtype, schema_encoding,
+                                           text.encode())
+            for tid, stamp, data in db.execute(
+                    "SELECT topic_id, timestamp, data FROM messages ORDER BY timestamp, id"):
+                channel = channels.get(tid)
+                if channel is None:
+                    raise DataError(f"cannot copy the messages of {path}: a message names "
+                                    f"topic id {tid}, which its topics table lacks")
+                yield RawMessage(channel, int(stamp), int(stamp), bytes(data))
+    except sqlite3.Error as err:
+        raise DataError(f"cannot copy the messages of {path}: sqlite3 failed: {err}") from err
+
+
+# --------------------------------------------------------------------------- registry
+RAW_READERS: dict[str, Callable[[Path], Iterator[RawMessage]]] = {
+    "mcap": _mcap_messages, "bag": _bag_messages, "rosbag2": _rosbag2_messages}
+"""How to read a log's stored messages, by the ``BACKENDS`` key of its format."""
+
+
+def iter_raw_messages(path: str | Path) -> Iterator[RawMessage]:
+    """Every message of every topic of the log at ``path``, in log-time order, streamed.
+
+    The format is told from the content (``detect_format``). Raises ``DataError`` naming
+    the log when it does not exist, is of no known format, or cannot be read.
+    """
+    path = Path(path)
+    fmt = detect_format(path)
+    read = RAW_READERS.get(fmt)
+    if read is None:
+        raise DataError(f"log {path} is '{fmt}', whose messages cannot be copied; formats: "
+                        + ", ".join(RAW_READERS))
+    return read(path)
