@@ -23,6 +23,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from virtualskin.data.convert import sha256_of
+from virtualskin.data.dataset import read_meta
 from virtualskin.data.logs.base import ros1_name
 from virtualskin.data.logs.reader import detect_format
 from virtualskin.data.logs.rosbag2 import METADATA
@@ -235,3 +237,37 @@ def iter_raw_messages(path: str | Path) -> Iterator[RawMessage]:
         raise DataError(f"log {path} is '{fmt}', whose messages cannot be copied; formats: "
                         + ", ".join(RAW_READERS))
     return read(path)
+
+
+# --------------------------------------------------------------------------- the source
+def source_log(dataset: str | Path) -> Path:
+    """The log dataset folder ``dataset`` was converted from, checked to be unchanged.
+
+    The path and sha256 are those ``meta.json``'s ``source`` recorded at conversion
+    (``convert.sha256_of``: a bag folder's files, names and contents). Raises ``DataError``
+    naming the log when the dataset records none, when it no longer exists there (moved:
+    convert it again from where it is now), or when its bytes changed since.
+    """
+    dataset = Path(dataset)
+    meta = read_meta(dataset)
+    source = meta.get("source")
+    if isinstance(source, str):
+        source = {"path": source}
+    path, recorded = (source or {}).get("path"), (source or {}).get("sha256")
+    if not isinstance(path, str) or not path:
+        raise DataError(f"dataset {dataset} records no source log in its meta.json; "
+                        "--with-log needs the log it was converted from")
+    log = Path(path)
+    if not isinstance(recorded, str) or not recorded:
+        raise DataError(f"dataset {dataset} records no sha256 of its source log {log}, so "
+                        "the log cannot be checked to be the one converted; convert it again")
+    if not log.exists():
+        raise DataError(f"the source log of dataset {dataset}, {log}, does not exist any "
+                        "more (moved or removed?); convert the log again from where it is "
+                        "now, or export without --with-log")
+    actual = sha256_of(log)
+    if actual != recorded:
+        raise DataError(f"the source log of dataset {dataset}, {log}, has changed since it "
+                        f"was converted (sha256 {actual}, recorded {recorded}); convert it "
+                        "again, or export without --with-log")
+    return log
