@@ -151,7 +151,9 @@ def _totals(outcome: BatchResult) -> str:
 def batch_report_cmd(outdir: Path, output: Path | None) -> None:
     """Write the campaign report of a batch OUTDIR: events per link, force distributions,
     metrics per log."""
-    from virtualskin.reports.campaign import write_campaign_report
+    from virtualskin.reports.campaign import export_lines, load_campaign, write_campaign_report
 
     result = write_campaign_report(outdir, output or outdir / "campaign.pdf")
     click.echo(f"{result.pdf} ({len(result.pages)} pages: {', '.join(result.pages)})")
+    for line in export_lines(load_campaign(outdir)):
+        click.echo(f"view in Foxglove: {line}")

@@ -28,12 +28,14 @@ def _figures() -> tuple[str, ...]:
 def report_cmd(dataset: Path, output: Path | None, png_dir: Path | None,
                variants: tuple[str, ...], robot: str | None) -> None:
     """Write the PDF report of DATASET's estimation runs (tables, plots, one page per event)."""
-    from virtualskin.reports.report import write_report
+    from virtualskin.reports.report import available_variants, export_command, write_report
 
     target = output if output is not None else dataset / "report.pdf"
     result = write_report(dataset, target, variants=variants, png_dir=png_dir, robot=robot)
     click.echo(f"wrote {result.pdf} ({len(result.pages)} pages: {', '.join(result.pages)}) "
                f"in {result.seconds:.1f} s")
+    if available_variants(dataset):
+        click.echo(f"view in Foxglove: {export_command(dataset)}")
     if result.pngs:
         click.echo(f"wrote {len(result.pngs)} PNGs into {png_dir}")
 

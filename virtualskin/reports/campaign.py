@@ -153,6 +153,10 @@ def summary_pages(campaign: Campaign) -> list[Figure]:
     if not n_var:
         widths[1] += 0.2
     flow.table(header, rows, widths)
+    exports = export_lines(campaign)
+    if exports:
+        flow.heading("View in Foxglove (vskin export)")
+        flow.lines([_shorten(line, 118) for line in exports])
     failed = summary[status == "failed"]
     if len(failed):
         import textwrap
@@ -163,6 +167,18 @@ def summary_pages(campaign: Campaign) -> list[Figure]:
             flow.lines([f"#{numbers[str(r.dataset)]}  {_shorten(str(r.path), 120)}",
                         *("      " + line for line in textwrap.wrap(str(r.error), 112))])
     return flow.pages
+
+
+def export_lines(campaign: Campaign) -> list[str]:
+    """``#k  vskin export ...``: the export command of each log whose dataset has estimates
+    (status ok), numbered as in the summary."""
+    from virtualskin.reports.report import export_command
+
+    if not campaign.variants:
+        return []
+    summary = campaign.summary
+    return [f"#{k + 1}  {export_command(campaign.outdir / str(summary.at[k, 'dataset']))}"
+            for k in range(len(summary)) if str(summary.at[k, "status"]) == "ok"]
 
 
 def _no_data(ax: Any, text: str) -> None:

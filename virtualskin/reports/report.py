@@ -33,6 +33,7 @@ F/T sensors and the odometry when the dataset has them.
 from __future__ import annotations
 
 import json
+import shlex
 import tomllib
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -451,6 +452,17 @@ def dataset_title(dataset: Path) -> str:
     return f"{dataset.resolve().parent.name}/{name}" if name in ("dataset", "data", "ds") else name
 
 
+EXPORT_NAME = "view.mcap"
+"""The export the reports suggest writing into a dataset folder (``vskin export``)."""
+
+
+def export_command(dataset: str | Path) -> str:
+    """The command line that writes ``dataset``'s MCAP for Foxglove into its folder
+    (``vskin export DATASET -o DATASET/view.mcap``), as the reports print it."""
+    folder = Path(dataset)
+    return f"vskin export {shlex.quote(str(folder))} -o {shlex.quote(str(folder / EXPORT_NAME))}"
+
+
 def _meta_source(meta: Mapping[str, Any]) -> tuple[str, str]:
     source = meta.get("source")
     if isinstance(source, Mapping):
@@ -495,6 +507,8 @@ def summary_pages(inputs: ReportInputs, robot: RobotModel) -> list[Figure]:
         f"{len(gaps or [])} gap(s) in the streams",
         "truth: " + ("yes (simulated log)" if inputs.truth else "no"),
         "variants: " + (", ".join(v.name for v in inputs.variants) or "none"),
+        *([_shorten(f"view in Foxglove: {export_command(inputs.dataset.resolve())}", 118)]
+          if inputs.variants else []),
     ]
     if "virtualskin_version" in meta:
         lines.append(f"converted by virtualskin {meta['virtualskin_version']}")
