@@ -29,6 +29,7 @@ COMMANDS: dict[str, str] = {
     "cache": "virtualskin.cli.estimate:cache_group",
     "bench": "virtualskin.cli.bench:bench_cmd",
     "report": "virtualskin.cli.report:report_cmd",
+    "export": "virtualskin.cli.export:export_cmd",
     "reproduce": "virtualskin.cli.report:reproduce_cmd",
     "identify": "virtualskin.cli.identify:identify_cmd",
     "batch": "virtualskin.cli.batch:batch_group",

@@ -1,4 +1,4 @@
-"""``vskin demo``: the main job end to end on the built-in G1 — simulate, convert, estimate, report."""
+"""``vskin demo``: the main job end to end on the G1 — simulate, convert, estimate, report, export."""
 
 from __future__ import annotations
 
@@ -14,11 +14,13 @@ import click
 @click.option("--robot", default="g1", show_default=True, help="Built-in robot name or config path.")
 @click.option("--seed", default=0, show_default=True, help="Noise and draws of the simulation.")
 def demo_cmd(output: Path, robot: str, seed: int) -> None:
-    """Simulate a push on the robot, convert the log, estimate, evaluate and write a PDF report."""
+    """Simulate a push on the robot, convert the log, estimate, evaluate, write a PDF report and
+    an MCAP for Foxglove (view.mcap and its layout, on the log's clock: open it beside push.mcap)."""
     from virtualskin.data.sim import SimulationOptions, load_scenario
     from virtualskin.models.robot import RobotModel
     from virtualskin.pipeline.experiments.chain import Estimation, run_chain
     from virtualskin.pipeline.stages.feet import unsensed_contacts
+    from virtualskin.reports.export import export_dataset
     from virtualskin.reports.report import write_report
 
     output.mkdir(parents=True, exist_ok=True)
@@ -29,10 +31,10 @@ def demo_cmd(output: Path, robot: str, seed: int) -> None:
     variants = ("dynamic", "static") + (() if unsensed_contacts(model) else ("fused",))
     start = time.perf_counter()
     steps = {
-        "simulate": f"[1/5] simulate: a push on {model.name}, realistic sensors -> {log}",
-        "convert": f"[2/5] convert -> {dataset}",
-        "estimate": f"[3/5] estimate (variants {', '.join(variants)})",
-        "evaluate": "[4/5] evaluate against the simulation's truth",
+        "simulate": f"[1/6] simulate: a push on {model.name}, realistic sensors -> {log}",
+        "convert": f"[2/6] convert -> {dataset}",
+        "estimate": f"[3/6] estimate (variants {', '.join(variants)})",
+        "evaluate": "[4/6] evaluate against the simulation's truth",
     }
 
     def err(line: str) -> None:
@@ -44,8 +46,11 @@ def demo_cmd(output: Path, robot: str, seed: int) -> None:
                       on_step=lambda step: err(steps[step]))
     metrics = chain.metrics
     report = output / "report.pdf"
-    click.echo(f"[5/5] report -> {report}", err=True)
+    click.echo(f"[5/6] report -> {report}", err=True)
     write_report(dataset, report, robot=model)
+    view = output / "view.mcap"
+    click.echo(f"[6/6] export for Foxglove -> {view}", err=True)
+    exported = export_dataset(dataset, view, overwrite=True)  # replaces only its own export
 
     click.echo(f"demo done in {time.perf_counter() - start:.0f} s")
     for variant, values in metrics.items():
@@ -54,3 +59,5 @@ def demo_cmd(output: Path, robot: str, seed: int) -> None:
         click.echo(f"  {variant:8s} " + "  ".join(
             f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in shown.items()))
     click.echo(f"report: {report.resolve()}")
+    click.echo(f"Foxglove: {exported.output.resolve()} (layout {exported.layout.name}; open "
+               f"it with {log.name} beside it)")

@@ -452,15 +452,17 @@ def dataset_title(dataset: Path) -> str:
     return f"{dataset.resolve().parent.name}/{name}" if name in ("dataset", "data", "ds") else name
 
 
-EXPORT_NAME = "view.mcap"
-"""The export the reports suggest writing into a dataset folder (``vskin export``)."""
+EXPORT_SUFFIX = "-view.mcap"
+"""The end of the name of the export the reports suggest beside a dataset folder."""
 
 
 def export_command(dataset: str | Path) -> str:
-    """The command line that writes ``dataset``'s MCAP for Foxglove into its folder
-    (``vskin export DATASET -o DATASET/view.mcap``), as the reports print it."""
+    """The command line that writes ``dataset``'s MCAP for Foxglove beside its folder
+    (``vskin export DIR/NAME -o DIR/NAME-view.mcap``; an output inside the dataset is
+    refused), as the reports print it."""
     folder = Path(dataset)
-    return f"vskin export {shlex.quote(str(folder))} -o {shlex.quote(str(folder / EXPORT_NAME))}"
+    view = folder.with_name(folder.name + EXPORT_SUFFIX)
+    return f"vskin export {shlex.quote(str(folder))} -o {shlex.quote(str(view))}"
 
 
 def _meta_source(meta: Mapping[str, Any]) -> tuple[str, str]:
