@@ -205,6 +205,52 @@ class StreamBuffer:
         self._pending_t: list[int] = []
         self._pending_v: list[object] = []
         self._pending_behind: list[bool] = []
+        self._blocks: list[tuple[IntArray, NDArray, NDArray[np.bool_]]] = []
+        """Samples taken before the ones pending in the lists, in arrival order: (stamps
+        [ns], rows, behind)."""
+
+    def add_many(self, stamps_ns: IntArray, rows: FloatArray) -> None:
+        """Take ``len(stamps_ns)`` samples in arrival order at once, as that many ``add``
+        calls would: ``rows`` (n, width) of a numeric stream."""
+        n = len(stamps_ns)
+        if not n:
+            return
+        self._seal()
+        self.stats.received += n
+        stamps = np.asarray(stamps_ns, dtype=np.int64)
+        running = np.maximum.accumulate(stamps)
+        before = np.empty(n, np.int64)  # the newest stamp seen before each sample
+        before[1:] = running[:-1]
+        seen = np.ones(n, bool)
+        if self.max_seen is None:
+            seen[0] = False
+            before[0] = stamps[0]
+        else:
+            before[0] = self.max_seen
+            np.maximum(before, self.max_seen, out=before)
+        late = seen & (stamps < before - self.window_ns)
+        behind = seen & (stamps < before)
+        self.stats.late += int(late.sum())
+        keep = ~late
+        self._blocks.append((stamps[keep], np.asarray(rows, np.float64)[keep], behind[keep]))
+        newest = int(running[-1])
+        if self.max_seen is None or newest > self.max_seen:
+            self.max_seen = newest
+
+    def _seal(self) -> None:
+        """Move the samples pending in the lists into a block (arrival order kept)."""
+        if not self._pending_t:
+            return
+        rows: NDArray
+        if self.text:
+            rows = np.empty(len(self._pending_v), dtype=object)
+            rows[:] = self._pending_v
+        else:
+            rows = np.asarray(self._pending_v, dtype=np.float64).reshape(
+                len(self._pending_v), self.width)
+        self._blocks.append((np.asarray(self._pending_t, dtype=np.int64), rows,
+                             np.asarray(self._pending_behind, dtype=bool)))
+        self._pending_t, self._pending_v, self._pending_behind = [], [], []
 
     def add(self, stamp_ns: int, row: object) -> None:
         """Take one sample in arrival order: dropped as late when stamped more than the
@@ -221,31 +267,29 @@ class StreamBuffer:
 
     def finalize(self, final: bool) -> None:
         """Move pending samples older than the window (all when ``final``) into order."""
-        if not self._pending_t:
+        self._seal()
+        if not self._blocks:
             return
-        stamps = np.asarray(self._pending_t, dtype=np.int64)
+        if len(self._blocks) == 1:
+            stamps, rows, behind_all = self._blocks[0]
+        else:
+            stamps = np.concatenate([b[0] for b in self._blocks])
+            rows = np.concatenate([b[1] for b in self._blocks])
+            behind_all = np.concatenate([b[2] for b in self._blocks])
         if final:
             ready = np.ones(len(stamps), bool)
         else:
             assert self.max_seen is not None
             ready = stamps <= self.max_seen - self.window_ns
         if not ready.any():
+            self._blocks = [(stamps, rows, behind_all)]
             return
-        picked = np.flatnonzero(ready)
-        t_new = stamps[picked]
-        rows = [self._pending_v[i] for i in picked]
-        behind = np.asarray(self._pending_behind, dtype=bool)[picked]
-        keep = np.flatnonzero(~ready)
-        self._pending_t = [self._pending_t[i] for i in keep]
-        self._pending_v = [self._pending_v[i] for i in keep]
-        self._pending_behind = [self._pending_behind[i] for i in keep]
+        waiting = ~ready
+        self._blocks = ([(stamps[waiting], rows[waiting], behind_all[waiting])]
+                        if waiting.any() else [])
+        t_new, v_new, behind = stamps[ready], rows[ready], behind_all[ready]
         order = np.argsort(t_new, kind="stable")
-        t_new, behind = t_new[order], behind[order]
-        if self.text:
-            v_new = np.empty(len(rows), dtype=object)
-            v_new[:] = [rows[i] for i in order]
-        else:
-            v_new = np.asarray(rows, dtype=np.float64).reshape(len(rows), self.width)[order]
+        t_new, behind, v_new = t_new[order], behind[order], v_new[order]
         stats = self.stats
         fresh = np.ones(len(t_new), bool)
         fresh[1:] = t_new[1:] != t_new[:-1]

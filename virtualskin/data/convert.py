@@ -29,12 +29,16 @@ import numpy as np
 from virtualskin.data import schema
 from virtualskin.data.align import Aligner, StreamBuffer, stamp_notes
 from virtualskin.data.dataset import CHECKSUMS, table_checksums
-from virtualskin.data.logs import LogReader, open_log
+from virtualskin.data.logs import LogReader, RawMessage, open_log
+from virtualskin.data.logs.fastdecode import BatchDecoder, JointBatch, VectorBatch, batch_decoder
+from virtualskin.data.messages import FAST_FIELDS
 from virtualskin.data.topicmap import (
+    ROLES,
     Extractor,
     StreamSpec,
     TopicMap,
     build_extractor,
+    canonical_path,
     load_topic_map,
     stream_specs,
 )
@@ -52,6 +56,13 @@ if TYPE_CHECKING:
     from virtualskin.models.robot import RobotModel
 
 
+DECODE_MODES: tuple[str, ...] = ("batch", "message")
+"""How ``convert_log`` decodes the standard types: ``batch`` (a topic's messages in batches
+of ``BATCH_MESSAGES``, vectorized over their bytes when their layout is constant,
+``data.logs.fastdecode``) or ``message`` (one message at a time); both give the same
+dataset."""
+BATCH_MESSAGES = 4096
+"""Messages of one topic decoded together (memory: a few MB whatever the log's length)."""
 ROW_GROUP_ROWS = 8192
 """Rows of signals.parquet per row group (at least; the resampled chunks are buffered)."""
 CONTACTS_KEY = "truth.contacts"
@@ -75,6 +86,8 @@ class ConvertResult:
     messages: int
     warnings: tuple[str, ...]
     meta: dict[str, Any]
+    batched: int = 0
+    """Messages decoded in vectorized batches (the rest: one at a time)."""
 
 
 def convert_log(
@@ -91,6 +104,7 @@ def convert_log(
     sort_window_s: float = 0.5,
     chunk_messages: int = 20_000,
     progress: Callable[[float], None] | None = None,
+    decode: str = "batch",
 ) -> ConvertResult:
     """Convert ``log`` (MCAP, ROS 1 bag, ROS 2 bag) for ``robot`` into dataset ``output``.
 
@@ -100,6 +114,7 @@ def convert_log(
     NaN (and non-finite) values as NaN instead of failing. ``overwrite``: replace an
     existing dataset. ``sort_window_s``: how far out of order (by stamp) messages may
     arrive and still be sorted in [s]. ``progress``: called with the fraction read.
+    ``decode``: one of ``DECODE_MODES``.
     """
     from virtualskin.models.robot import RobotModel
 
@@ -110,13 +125,16 @@ def convert_log(
         raise DataError(f"rate must be a positive number of Hz, got {rate_hz}")
     if not log.exists():
         raise DataError(f"log {log} does not exist")
+    if decode not in DECODE_MODES:
+        raise DataError(f"decode mode '{decode}' is not one of " + ", ".join(DECODE_MODES))
     model = robot if isinstance(robot, RobotModel) else RobotModel.load(robot)
     tmap = (load_topic_map(topic_map) if isinstance(topic_map, (str, Path)) else topic_map)
     read = [log, *robot_files(model), *([tmap.source] if tmap and tmap.source else [])]
     target = check_output(output, DATASET_MARKER, overwrite=overwrite, inputs=read)
     with open_log(log, salvage=salvage) as reader:
         job = _Conversion(reader, model, tmap, reference, rate_hz, allow_nan,
-                          int(sort_window_s * 1e9), chunk_messages, progress)
+                          int(sort_window_s * 1e9), chunk_messages, progress,
+                          batched=decode == "batch")
         try:
             tmpdir = temp_dir(target)
         except OSError as err:
@@ -134,7 +152,7 @@ def convert_log(
             shutil.rmtree(tmpdir, ignore_errors=True)
             raise
     return ConvertResult(output, meta["clock"]["rows"], meta["clock"]["duration_s"],
-                         job.messages, tuple(job.warnings), meta)
+                         job.messages, tuple(job.warnings), meta, job.batched)
 
 
 def robot_files(model: RobotModel) -> list[Path]:
@@ -176,7 +194,7 @@ class _Conversion:
     def __init__(self, reader: LogReader, model: RobotModel, tmap: TopicMap | None,
                  reference: str | None, rate_hz: float | None, allow_nan: bool,
                  window_ns: int, chunk_messages: int,
-                 progress: Callable[[float], None] | None) -> None:
+                 progress: Callable[[float], None] | None, batched: bool = True) -> None:
         self.reader = reader
         self.model = model
         self.config = model.config
@@ -238,6 +256,47 @@ class _Conversion:
         for s in self.column_specs:
             self.handlers.setdefault(s.topic, []).append(
                 (self.extractors[s.key], self.buffers[s.key]))
+        self.batched = 0
+        self.batch_plans: dict[str, tuple[BatchDecoder, list[_RowPlan]]] = {}
+        if batched:
+            for topic in self.handlers:
+                plan = self._batch_plan(topic, [s for s in self.column_specs
+                                                if s.topic == topic])
+                if plan is not None:
+                    self.batch_plans[topic] = plan
+        self.pending: dict[str, list[RawMessage]] = {t: [] for t in self.batch_plans}
+
+    def _batch_plan(self, topic: str, specs: list[StreamSpec]
+                    ) -> tuple[BatchDecoder, list[_RowPlan]] | None:
+        """How a topic's messages are decoded in batches, or None (one at a time): every
+        stream of the topic takes the fast path of a standard type, with no field check or
+        counter clock."""
+        info = self.reader.topics[topic]
+        decoder = batch_decoder(info.msgtype, "cdr" if info.encoding == "cdr" else "ros1")
+        if decoder is None:
+            return None
+        plans: list[_RowPlan] = []
+        for spec in specs:
+            extractor = self.extractors[spec.key]
+            if (extractor.decoder != "fast" or spec.kind == "text"
+                    or spec.stamp_counter is not None
+                    or any(msgtype == info.msgtype for msgtype, _, _ in spec.expect)):
+                return None
+            if spec.kind == "joints":
+                plans.append(_JointRows(self.model.joint_names))
+                continue
+            index: list[int] = []
+            for role, size in ROLES[spec.kind]:
+                prefix = canonical_path(extractor.fields[role][0]) + "."
+                picks = [i for i, name in enumerate(FAST_FIELDS[info.msgtype])
+                         if name.startswith(prefix)]
+                if len(picks) != size:
+                    return None
+                if role == "quaternion":
+                    picks = picks[3:4] + picks[0:3]  # x y z w -> w x y z
+                index.extend(picks)
+            plans.append(_VectorRows(np.array(index, dtype=np.intp)))
+        return decoder, plans
 
     def _count_contact_slots(self, spec: StreamSpec) -> int:
         """The contact slots ``/truth/contacts`` uses (the largest slot + 1, at least 1), from
@@ -306,24 +365,24 @@ class _Conversion:
         if joints_topic is not None:
             topics.add(joints_topic)
         chunk = self.chunk_messages
+        pending = self.pending
         count = 0
         for raw in self.reader.messages(topics):
             count += 1
+            batch = pending.get(raw.topic)
+            if batch is not None:
+                batch.append(raw)
+                if len(batch) >= BATCH_MESSAGES:
+                    self._flush_topic(raw.topic)
+                if count % chunk == 0:
+                    self._emit(final=False)
+                    if self.progress is not None:
+                        self.progress(self.reader.progress)
+                continue
             entries = handlers.get(raw.topic)
             if entries is not None:
                 for extractor, buffer in entries:
-                    try:
-                        stamp, row = extractor(raw)
-                    except (ValueError, struct.error, IndexError, UnicodeDecodeError) as err:
-                        raise DataError(f"a {raw.msgtype} message on {raw.topic} at log time "
-                                        f"{raw.log_time_ns} ns cannot be decoded: {err}"
-                                        ) from err
-                    if stamp is None:
-                        stamp = raw.log_time_ns
-                    elif stamp == 0:
-                        stamp = raw.log_time_ns
-                        buffer.stats.zero_stamps += 1
-                    buffer.add(stamp, row)
+                    _add_one(extractor, buffer, raw)
             if raw.topic == payload_topic and self.payload_extractor is not None:
                 self.payload = (raw.log_time_ns, str(self.payload_extractor(raw)[1]))
             if raw.topic == joints_topic and self.joints_extractor is not None:
@@ -333,8 +392,46 @@ class _Conversion:
                 if self.progress is not None:
                     self.progress(self.reader.progress)
         self.messages = count
+        self._flush_batches()
         if self.progress is not None:
             self.progress(1.0)
+
+    def _flush_batches(self) -> None:
+        for topic in self.pending:
+            self._flush_topic(topic)
+
+    def _flush_topic(self, topic: str) -> None:
+        """Decode the pending messages of one topic into its streams' buffers: vectorized
+        when the batch's layout is constant and its first row equals the per-message
+        decoder's, else message by message."""
+        raws = self.pending[topic]
+        if not raws:
+            return
+        self.pending[topic] = []
+        decoder, plans = self.batch_plans[topic]
+        decoded = decoder([raw.data for raw in raws])
+        log_times: np.ndarray | None = None
+        for (extractor, buffer), plan in zip(self.handlers[topic], plans, strict=True):
+            rows = None if decoded is None else plan.rows(decoded)
+            if rows is not None:
+                assert decoded is not None
+                stamp, first = _decode_one(extractor, raws[0])
+                if stamp != decoded.stamps_ns[0] or not np.array_equal(
+                        np.asarray(first, np.float64), rows[0], equal_nan=True):
+                    rows = None  # cannot happen for a constant layout; stay exact regardless
+            if rows is None or decoded is None:
+                for raw in raws:
+                    _add_one(extractor, buffer, raw)
+                continue
+            if log_times is None:
+                log_times = np.fromiter((raw.log_time_ns for raw in raws), np.int64, len(raws))
+            stamps = decoded.stamps_ns
+            zero = stamps == 0
+            if zero.any():
+                stamps = np.where(zero, log_times, stamps)
+                buffer.stats.zero_stamps += int(zero.sum())
+            buffer.add_many(stamps, rows)
+            self.batched += len(raws) if plan is plans[0] else 0
 
     def _nan_pending(self) -> bool:
         return not self.allow_nan and any(b.stats.nan_count for b in self.buffers.values())
@@ -342,6 +439,7 @@ class _Conversion:
     def _emit(self, final: bool) -> None:
         """Resample and write the rows now computable, one bounded chunk at a time (a
         pending NaN error still consumes them, so that the buffers stay trimmed)."""
+        self._flush_batches()
         for times, blocks in self.aligner.step(final):
             if not self._nan_pending():
                 self._write_rows(times, blocks)
@@ -508,6 +606,70 @@ class _Conversion:
         if self.joints_truth is not None:
             meta["truth_joints"] = _parse_payload(self.joints_truth, "/truth/joints")
         return _json_safe(meta)
+
+
+def _decode_one(extractor: Extractor, raw: RawMessage) -> tuple[int | None, Any]:
+    """One message through its stream's extractor; its decoding errors as DataError."""
+    try:
+        return extractor(raw)
+    except (ValueError, struct.error, IndexError, UnicodeDecodeError) as err:
+        raise DataError(f"a {raw.msgtype} message on {raw.topic} at log time "
+                        f"{raw.log_time_ns} ns cannot be decoded: {err}") from err
+
+
+def _add_one(extractor: Extractor, buffer: StreamBuffer, raw: RawMessage) -> None:
+    """Decode one message into its stream's buffer (log time when it has no stamp)."""
+    stamp, row = _decode_one(extractor, raw)
+    if stamp is None:
+        stamp = raw.log_time_ns
+    elif stamp == 0:
+        stamp = raw.log_time_ns
+        buffer.stats.zero_stamps += 1
+    buffer.add(stamp, row)
+
+
+class _RowPlan:
+    """A decoded batch -> the (n, width) rows of one stream, or None (decode one at a time)."""
+
+    def rows(self, batch: VectorBatch | JointBatch) -> np.ndarray | None:
+        raise NotImplementedError
+
+
+class _VectorRows(_RowPlan):
+    """Rows picked from a fixed-size type's numbers (``index`` into ``FAST_FIELDS``)."""
+
+    def __init__(self, index: np.ndarray) -> None:
+        self.index = index
+
+    def rows(self, batch: VectorBatch | JointBatch) -> np.ndarray | None:
+        if not isinstance(batch, VectorBatch):
+            return None
+        return batch.values[:, self.index]
+
+
+class _JointRows(_RowPlan):
+    """Joint states reordered by name into model order: q, dq, tau."""
+
+    def __init__(self, joint_names: Sequence[str]) -> None:
+        self.joint_names = tuple(joint_names)
+        self._index: dict[tuple[str, ...], np.ndarray | None] = {}
+
+    def rows(self, batch: VectorBatch | JointBatch) -> np.ndarray | None:
+        if not isinstance(batch, JointBatch):
+            return None
+        names = batch.names
+        if batch.position.shape[1] != len(names) or batch.velocity.shape[1] != len(
+                names) or batch.effort.shape[1] != len(names):
+            return None  # the per-message path says what is missing
+        if names not in self._index:
+            where = {name: i for i, name in enumerate(names)}
+            self._index[names] = (np.array([where[j] for j in self.joint_names], np.intp)
+                                  if all(j in where for j in self.joint_names) else None)
+        index = self._index[names]
+        if index is None:
+            return None
+        return np.concatenate((batch.position[:, index], batch.velocity[:, index],
+                               batch.effort[:, index]), axis=1)
 
 
 def per_topic_warnings(notes: Sequence[tuple[str, str, str, str]]) -> list[str]:
