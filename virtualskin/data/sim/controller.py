@@ -36,6 +36,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 import pinocchio as pin
+from scipy.linalg import lapack
 
 from virtualskin.models.conventions import FloatArray, symmetrized_from_upper
 
@@ -192,8 +193,11 @@ def _joint_group(name: str) -> str:
     return "leg"
 
 
-class BalanceController:
+class ReferenceBalanceController:
     """Weighted whole-body inverse dynamics for a floating-base robot standing on two feet.
+
+    The plain numpy implementation, kept as the reference that ``BalanceController`` (the
+    one the simulator runs) is tested against: torques agree to 1e-12 N·m.
 
     ``robot``: the nominal model (the URDF); ``gains``: see ``ControllerGains``;
     ``torso_link``: link whose orientation is a task (G1: ``torso_link``).
@@ -239,6 +243,8 @@ class BalanceController:
             inertia = robot.model.inertias[frame.parentJoint]
             self.foot_mass.append(float(inertia.mass))
             self.foot_com.append(np.asarray(frame.placement.actInv(inertia.lever), dtype=float))
+        self._foot_com_xyz = [tuple(c.tolist()) for c in self.foot_com]
+        self._f_ground = np.empty(self.nf)
         self.q_ref = robot.neutral_q()
         self.reference_set = False
 
@@ -324,7 +330,7 @@ class BalanceController:
         period [s] (the observer's filter).
         """
         if not self.reference_set:
-            raise RuntimeError("BalanceController.reset must be called before torques")
+            raise RuntimeError(f"{type(self).__name__}.reset must be called before torques")
         model, data, g = self.model, self.data, self.gains
         nv, nx = self.nv, self.nx
         pin.computeAllTerms(model, data, q, v)
@@ -496,6 +502,206 @@ class BalanceController:
                 x = np.linalg.solve(Ka, ra)[:nx]
             except np.linalg.LinAlgError:
                 x = np.asarray(np.linalg.lstsq(Ka, ra, rcond=None)[0][:nx], dtype=float)
+        return np.asarray(x, dtype=float)
+
+
+class BalanceController(ReferenceBalanceController):
+    """The balancing controller the simulator runs: ``ReferenceBalanceController``'s control
+    law and arithmetic with less Python and numpy overhead per step.
+
+    The KKT systems go to LAPACK's ``dgesv`` directly (the routine ``np.linalg.solve``
+    calls, without its argument handling), the grown systems of the active set are
+    assembled in place, and the observer's small vectors are computed with fewer array
+    operations. The torques equal the reference's to 1e-12 N·m
+    (tests/data/sim/test_sim_speed.py); the same LU of the same matrices is factorized,
+    so they agree bit for bit unless BLAS reorders a sum.
+    """
+
+    def torques(self, q: FloatArray, v: FloatArray, targets: Targets | None = None,
+                vdot: FloatArray | None = None, foot_wrenches: FloatArray | None = None,
+                dt: float = 0.001) -> tuple[FloatArray, FloatArray]:
+        """Joint torques ``(n_joints,)`` [N·m] and planned foot wrenches ``(2, 6)`` (foot
+        frames): ``ReferenceBalanceController.torques``, the same arguments and law."""
+        if not self.reference_set:
+            raise RuntimeError(f"{type(self).__name__}.reset must be called before torques")
+        model, data, g = self.model, self.data, self.gains
+        nv, nx = self.nv, self.nx
+        pin.computeAllTerms(model, data, q, v)
+        M = symmetrized_from_upper(data.M)
+        h = data.nle.copy()
+        com = data.com[0].copy()
+        J_com = data.Jcom.copy()
+        zero = self._zero_v
+        pin.forwardKinematics(model, data, q, v, zero)
+        pin.updateFramePlacements(model, data)
+        pin.centerOfMass(model, data, q, v, zero, False)
+        com_acc_drift = data.acom[0]
+        LOCAL = pin.ReferenceFrame.LOCAL
+        LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+        J_c = self._J_c
+        drift_c = self._drift_c
+        for k, fid in enumerate(self.foot_frames):
+            J_c[6 * k: 6 * k + 6] = pin.getFrameJacobian(model, data, fid, LOCAL)
+            drift_c[6 * k: 6 * k + 6] = pin.getFrameAcceleration(model, data, fid, LOCAL).vector
+        if vdot is not None and foot_wrenches is not None:
+            self._observe(q, M, h, J_c, vdot, foot_wrenches, dt)
+        J_torso = pin.getFrameJacobian(model, data, self.torso_frame, LWA)[3:6]
+        torso_acc_drift = pin.getFrameAcceleration(model, data, self.torso_frame, LWA).angular
+        R_world_torso = data.oMf[self.torso_frame].rotation
+        R_world_pelvis = data.oMi[1].rotation
+        w_base = v[3:6]
+
+        A, b = self._A_var, self._b_var
+        A[0:2, :nv] = J_com[0:2]
+        com_vel = J_com[0:2] @ v
+        b[0:2] = ((g.com_stiffness * (self.com_ref[0:2] + self.lean - com[0:2])
+                   - self._d_com * com_vel) / self.mass - com_acc_drift[0:2])
+        z_axis = R_world_pelvis[2]
+        vel_world_z = z_axis @ v[0:3]
+        A[2, 0:3] = z_axis
+        drift_z = z_axis @ _cross(w_base, v[0:3])
+        if targets is None:
+            z_t = dz_t = ddz_t = 0.0
+            R_pelvis_des = self.R_world_pelvis_ref
+            R_torso_des = self.R_world_torso_ref
+            w_p_t = a_p_t = w_t_t = a_t_t = self._zero3
+        else:
+            z_t, dz_t, ddz_t = targets.pelvis_z, targets.d_pelvis_z, targets.dd_pelvis_z
+            R_pelvis_des = _rpy_to_matrix(targets.pelvis_rpy) @ self.R_world_pelvis_ref
+            R_torso_des = _rpy_to_matrix(targets.torso_rpy) @ self.R_world_torso_ref
+            w_p_t, a_p_t = targets.d_pelvis_rpy, targets.dd_pelvis_rpy
+            w_t_t, a_t_t = targets.d_torso_rpy, targets.dd_torso_rpy
+        kd = self._kd
+        b[2] = (ddz_t + g.pelvis_height_kp * (self.pelvis_z_ref + z_t - q[2])
+                + kd["height"] * (dz_t - vel_world_z) - drift_z)
+        A[3:6, :nv] = J_torso
+        err = pin.log3(R_torso_des @ R_world_torso.T)
+        b[3:6] = (a_t_t + g.torso_orientation_kp * err
+                  + kd["torso"] * (w_t_t - J_torso @ v) - torso_acc_drift)
+        err = pin.log3(R_pelvis_des @ R_world_pelvis.T)
+        a_pelvis = R_world_pelvis.T @ (a_p_t + g.pelvis_orientation_kp * err
+                                       + kd["pelvis"] * (w_p_t - R_world_pelvis @ w_base))
+        diagM = M.diagonal()[6:]
+        kj = self.joint_stiffness
+        dj = self._two_zeta * np.sqrt(kj * diagM)
+        if targets is None or targets.posture is None:
+            a_post = (kj * (self.q_ref[7:] - q[7:]) - dj * v[6:]) / diagM
+        else:
+            d_post = self._zero_j if targets.d_posture is None else targets.d_posture
+            dd_post = self._zero_j if targets.dd_posture is None else targets.dd_posture
+            e_post = self.q_ref[7:] + targets.posture - q[7:]
+            a_post = dd_post + (kj * e_post + dj * (d_post - v[6:])) / diagM
+
+        # The KKT system assembled in place: H = H_const + Aᵀ W A in its top-left block.
+        w = self._w_var
+        K, rhs = self._K, self._rhs
+        H = K[:nx, :nx]
+        np.matmul(A.T * w, A, out=self._AtWA)
+        np.add(self._H_const, self._AtWA, out=H)
+        c = rhs[:nx]
+        np.matmul(A.T, w * b, out=c)
+        c += self._c_const
+        c[3:6] += g.pelvis_orientation_weight * a_pelvis
+        c[6:nv] += self.posture_weight * a_post
+        K[nx: nx + 6, :nv] = M[0:6]
+        K[:nv, nx: nx + 6] = M[0:6].T
+        K[nx: nx + 6, nv:nx] = -J_c[:, 0:6].T
+        K[nv:nx, nx: nx + 6] = -J_c[:, 0:6]
+        K[nx + 6:, :nv] = J_c
+        K[:nv, nx + 6:] = J_c.T
+        rhs[nx: nx + 6] = -h[0:6] + self.wrench_ext_base
+        rhs[nx + 6:] = -drift_c - g.foot_damping * (J_c @ v)
+        x = self._solve(K, rhs)
+        vdot_plan = x[:nv]
+        f = x[nv:]
+        tau = (M[6:] @ vdot_plan + h[6:] - J_c[:, 6:].T @ f
+               - g.joint_disturbance_compensation * self.tau_ext_joint)
+        tau = np.minimum(np.maximum(tau, -self.effort_limit), self.effort_limit)
+        self._tau_last = tau
+        return tau, f.reshape(-1, 6)
+
+    def _constant_terms(self) -> None:
+        """The reference's constant terms, and the buffers of ``torques``."""
+        super()._constant_terms()
+        self._AtWA = np.empty((self.nx, self.nx))
+        self._two_zeta = 2.0 * self.gains.damping_ratio
+
+    def _observe(self, q: FloatArray, M: FloatArray, h: FloatArray, J_c: FloatArray,
+                 vdot: FloatArray, foot_wrenches: FloatArray, dt: float) -> None:
+        """``ReferenceBalanceController._observe`` (the same observer and lean), with the
+        feet's weights and the 3-vectors in scalar arithmetic."""
+        g = self.gains
+        data = self.data
+        f_ground = self._f_ground
+        fw = foot_wrenches.tolist()
+        for k, fid in enumerate(self.foot_frames):
+            wk = 9.81 * self.foot_mass[k]
+            r2 = data.oMf[fid].rotation[2].tolist()  # weight in the foot frame: Rᵀ [0, 0, w]
+            wx, wy, wz = r2[0] * wk, r2[1] * wk, r2[2] * wk
+            cx, cy, cz = self._foot_com_xyz[k]
+            fk = fw[k]
+            f_ground[6 * k: 6 * k + 6] = (
+                fk[0] + wx, fk[1] + wy, fk[2] + wz,
+                fk[3] + (cy * wz - cz * wy), fk[4] + (cz * wx - cx * wz),
+                fk[5] + (cx * wy - cy * wx))
+        residual = M @ vdot + h - J_c.T @ f_ground
+        residual[6:] -= self._tau_last
+        alpha = min(1.0, 2.0 * np.pi * g.observer_hz * dt)
+        self.wrench_ext_base += alpha * (residual[0:6] - self.wrench_ext_base)
+        self.tau_ext_joint += alpha * (residual[6:] - self.tau_ext_joint)
+        R_world_base = data.oMi[1].rotation
+        force = R_world_base @ self.wrench_ext_base[0:3]
+        com = data.com[0]
+        moment_com = (R_world_base @ self.wrench_ext_base[3:6]
+                      + _cross(q[0:3] - com, force))
+        self.wrench_ext_world = np.concatenate([force, moment_com])
+        floor_z = 0.5 * (data.oMf[self.foot_frames[0]].translation[2]
+                         + data.oMf[self.foot_frames[1]].translation[2])
+        fx, fy, fz = force.tolist()
+        mx, my, _ = moment_com.tolist()
+        height = float(com[2]) - floor_z - g.sole_box[4]
+        support = self.mass * 9.81 - fz
+        if support < 0.3 * self.mass * 9.81:
+            return
+        lean_x = -(my + height * fx) / support
+        lean_y = -(-mx + height * fy) / support
+        self.lean = np.minimum(np.maximum(np.array([lean_x, lean_y]), -g.max_lean), g.max_lean)
+
+    def _solve(self, K: FloatArray, rhs: FloatArray) -> FloatArray:
+        """The reference's ``_solve``: the same systems, the same active set."""
+        nv, nx = self.nv, self.nx
+        G1 = self._constraint_rows
+        offset = self._limit_offset
+        _, _, solution, info = lapack.dgesv(K, rhs)
+        if info != 0:
+            raise np.linalg.LinAlgError("Singular matrix")  # as np.linalg.solve
+        x = solution[:nx]
+        n = K.shape[0]
+        active: list[tuple[int, int]] = []
+        for _ in range(ACTIVE_SET_ITERATIONS):
+            violation = x[nv:].reshape(-1, 6) @ G1.T + offset  # (feet, rows)
+            rows = violation.argmax(axis=1)
+            added = False
+            for foot, row in enumerate(rows.tolist()):
+                if violation[foot, row] > 1e-6 and (foot, row) not in active:
+                    active.append((foot, row))
+                    added = True
+            if not added:
+                break
+            m = n + len(active)
+            Ka = np.zeros((m, m))
+            Ka[:n, :n] = K
+            ra = np.zeros(m)
+            ra[:n] = rhs
+            for i, (foot, row) in enumerate(active):
+                Ka[n + i, nv + 6 * foot: nv + 6 * foot + 6] = G1[row]
+                Ka[nv + 6 * foot: nv + 6 * foot + 6, n + i] = G1[row]
+                ra[n + i] = -offset[row]
+            _, _, solution, info = lapack.dgesv(Ka, ra)
+            if info != 0:
+                x = np.asarray(np.linalg.lstsq(Ka, ra, rcond=None)[0][:nx], dtype=float)
+            else:
+                x = solution[:nx]
         return np.asarray(x, dtype=float)
 
 

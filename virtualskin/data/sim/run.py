@@ -28,6 +28,7 @@ from virtualskin.data.sim.controller import (
     BalanceController,
     ControllerGains,
     JointTracker,
+    ReferenceBalanceController,
     stance_configuration,
 )
 from virtualskin.data.sim.lowstate import (
@@ -201,6 +202,9 @@ class SimulationOptions:
     """Factor on every joint's Coulomb and viscous friction prior (world and truth)."""
     leg_friction_scale: float = 1.0
     """Further factor on the leg joints' (``world.leg_joints``) friction priors."""
+    implementation: str = "fast"
+    """A key of ``IMPLEMENTATIONS``: ``fast`` (default) or ``reference``, the plain code the
+    fast one is tested against; both write the same log."""
 
 
 @dataclass(frozen=True)
@@ -324,6 +328,9 @@ def plan_run(robot: RobotModel, scenario: Scenario,
     if options.mismatch < 0 or not math.isfinite(options.mismatch):
         raise SimulationError(f"--mismatch must be ≥ 0, got {options.mismatch}")
     friction_scales(robot, options.friction_scale, options.leg_friction_scale)
+    if options.implementation not in IMPLEMENTATIONS:
+        raise SimulationError(f"unknown simulator implementation '{options.implementation}'; "
+                              "implementations: " + ", ".join(IMPLEMENTATIONS))
     if options.format not in ("mcap", "rosbag2", "bag"):
         raise SimulationError(f"unknown log format '{options.format}'; formats: mcap, "
                               "rosbag2, bag")
@@ -359,6 +366,7 @@ def simulate(robot: RobotModel, scenario: Scenario, output: str | Path,
     n_samples = plan.samples
     n_steps = n_samples * steps_per_sample
     output = Path(output)
+    impl = IMPLEMENTATIONS[options.implementation]
 
     friction = options.friction and has_friction(robot)
     scales = friction_scales(robot, options.friction_scale, options.leg_friction_scale)
@@ -384,7 +392,7 @@ def simulate(robot: RobotModel, scenario: Scenario, output: str | Path,
         data = mujoco.MjData(model)
         data.qpos[:] = pin_to_mujoco_q(q0, world.index, model.nq)
         states = FastStates(world.index)
-        controller = BalanceController(robot, ControllerGains(sole_box=sole))
+        controller = impl.controller(robot, ControllerGains(sole_box=sole))
     mujoco.mj_forward(model, data)
     rng = np.random.default_rng(options.seed)
     episodes = tuple(resolve_episode(robot, e, q0, rng) for e in scenario.episodes)
@@ -458,7 +466,7 @@ def simulate(robot: RobotModel, scenario: Scenario, output: str | Path,
             mujoco.mj_step1(model, data)
             qpos = data.qpos.copy()
             qvel = data.qvel.copy()
-            q, v = states.q_v(qpos, qvel)
+            q, v, R_world_base = impl.state(states, qpos, qvel)
             targets = scenario.motion.targets(t, joint_index)
             if (step + warmup) % options.control_decimation == 0:
                 tau, _ = controller.torques(q, v, targets, vdot=vdot, foot_wrenches=ft_true,
@@ -472,7 +480,7 @@ def simulate(robot: RobotModel, scenario: Scenario, output: str | Path,
             for contact in contacts:
                 apply_point_force(model, data, contact.body, contact.point, contact.force)
             mujoco.mj_step2(model, data)
-            vdot = states.vdot(qpos, qvel, data.qacc)
+            vdot = impl.vdot(states, R_world_base, qpos, qvel, data.qacc)
             sd = data.sensordata
             for k, (fa, ta) in enumerate(ft_adr):
                 # MuJoCo reports the parent's (leg's) wrench on the child (foot): negate to
@@ -507,14 +515,15 @@ def simulate(robot: RobotModel, scenario: Scenario, output: str | Path,
                                  states.rotation(sd[quat_adr: quat_adr + 4]), states.quat_wxyz)
                 _emit_truth(writer, stamp_ns, q, v, contacts, base_frame,
                             payload_json if sample == 0 else None,
-                            joints_json if sample == 0 else None)
+                            joints_json if sample == 0 else None, impl.totals)
             elif step % steps_per_sample == 0:
-                _emit(writer, stamp_ns, sensors, names, q, v, effort, ft_true * ft_sign[:, None],
-                      sd[acc_adr: acc_adr + 3].copy(), sd[gyro_adr: gyro_adr + 3].copy(),
-                      states.rotation(sd[quat_adr: quat_adr + 4]),
-                      contacts, ft_cfg, topics, base_frame,
-                      imu_frame, payload_json if sample == 0 else None, states,
-                      joints_json if sample == 0 else None)
+                impl.emit(writer, stamp_ns, sensors, names, q, v, effort,
+                          ft_true * ft_sign[:, None],
+                          sd[acc_adr: acc_adr + 3].copy(), sd[gyro_adr: gyro_adr + 3].copy(),
+                          states.rotation(sd[quat_adr: quat_adr + 4]),
+                          contacts, ft_cfg, topics, base_frame,
+                          imu_frame, payload_json if sample == 0 else None, states,
+                          joints_json if sample == 0 else None, R_world_base)
             pending += 1
             if progress is not None and pending >= report_every:
                 progress(pending)
@@ -538,8 +547,10 @@ def _emit(writer: Any, stamp_ns: int, sensors: SensorModel, names: list[str], q:
           v: FloatArray, tau: FloatArray, ft: FloatArray, accel: FloatArray, gyro: FloatArray,
           R_world_imu: FloatArray, contacts: list[TruthContact], ft_cfg: Any, topics: Any,
           base_frame: str, imu_frame: str,
-          payload_json: str | None, states: FastStates, joints_json: str | None) -> None:
-    """Write one log sample: the robot's sensors and the truth topics."""
+          payload_json: str | None, states: FastStates, joints_json: str | None,
+          R_world_base: FloatArray | None = None) -> None:
+    """Write one log sample: the robot's sensors and the truth topics (the reference of
+    ``_emit_fast``; ``R_world_base`` is unused, recomputed from ``q``)."""
     stamp = _stamp(stamp_ns)
     pos, vel, eff = sensors.joints(q[7:], v[6:], tau)
     writer.write(topics.joint_states, JOINT_STATE, stamp_ns, {
@@ -563,9 +574,75 @@ def _emit(writer: Any, stamp_ns: int, sensors: SensorModel, names: list[str], q:
     _emit_truth(writer, stamp_ns, q, v, contacts, base_frame, payload_json, joints_json)
 
 
+def _emit_fast(writer: Any, stamp_ns: int, sensors: SensorModel, names: list[str],
+               q: FloatArray, v: FloatArray, tau: FloatArray, ft: FloatArray,
+               accel: FloatArray, gyro: FloatArray, R_world_imu: FloatArray,
+               contacts: list[TruthContact], ft_cfg: Any, topics: Any, base_frame: str,
+               imu_frame: str, payload_json: str | None, states: FastStates,
+               joints_json: str | None, R_world_base: FloatArray | None = None) -> None:
+    """``_emit``'s messages, the sensors drawn in one call (``SensorModel.sample``) and the
+    base rotation of this step (``FastStates.q_v_rotation``) reused."""
+    stamp = _stamp(stamp_ns)
+    if R_world_base is None:
+        R_world_base = states.rotation(np.array([q[6], q[3], q[4], q[5]]))
+    r = sensors.sample(q[7:], v[6:], tau, ft, accel, gyro, R_world_imu, q[0:3], R_world_base,
+                       v[0:3], v[3:6])
+    writer.write(topics.joint_states, JOINT_STATE, stamp_ns, {
+        "header": {"stamp": stamp, "frame_id": ""}, "name": names,
+        "position": r.position, "velocity": r.velocity, "effort": r.effort})
+    readings = r.ft.tolist()
+    for k, cfg in enumerate(ft_cfg):
+        w = readings[k]
+        writer.write(cfg.topic, WRENCH, stamp_ns, {
+            "header": {"stamp": stamp, "frame_id": cfg.frame},
+            "wrench": {"force": (w[0], w[1], w[2]), "torque": (w[3], w[4], w[5])}})
+    writer.write(topics.imu, IMU, stamp_ns, {
+        "header": {"stamp": stamp, "frame_id": imu_frame},
+        "orientation": _xyzw(r.R_imu, states), "angular_velocity": tuple(r.gyro.tolist()),
+        "linear_acceleration": tuple(r.accel.tolist())})
+    writer.write(topics.odom, ODOMETRY, stamp_ns, _odometry(
+        {"stamp": stamp, "frame_id": "odom"}, r.odom_position, _xyzw(r.odom_R, states),
+        r.odom_linear, r.odom_angular, base_frame))
+    _emit_truth(writer, stamp_ns, q, v, contacts, base_frame, payload_json, joints_json,
+                _truth_totals_fast)
+
+
+def _truth_totals(contacts: list[TruthContact]
+                  ) -> tuple[FloatArray, FloatArray, FloatArray, str]:
+    """Total force ``(3,)`` [N] world, torque about the world origin ``(3,)`` [N·m], the
+    strongest contact's point ``(3,)`` [m] and link (``_emit_truth``)."""
+    force_world, torque_origin, point_world, link_name = (
+        np.zeros(3), np.zeros(3), np.zeros(3), "")
+    if contacts:
+        force_world = np.sum([c.force for c in contacts], axis=0)
+        torque_origin = np.sum([np.cross(c.point, c.force) for c in contacts], axis=0)
+        magnitudes = [float(np.linalg.norm(c.force)) for c in contacts]
+        strongest = next(c for c, m in zip(contacts, magnitudes, strict=True)
+                         if m >= (1.0 - STRONGEST_TIE) * max(magnitudes))
+        point_world, link_name = strongest.point, strongest.link
+    return force_world, torque_origin, point_world, link_name
+
+
+def _truth_totals_fast(contacts: list[TruthContact]
+                       ) -> tuple[FloatArray, FloatArray, FloatArray, str]:
+    """``_truth_totals`` with the cases of no and of one contact (nearly every sample) in
+    scalar arithmetic: the sum of one term is that term, and it is the strongest."""
+    if len(contacts) > 1:
+        return _truth_totals(contacts)
+    if not contacts:
+        return np.zeros(3), np.zeros(3), np.zeros(3), ""
+    c = contacts[0]
+    px, py, pz = c.point.tolist()
+    fx, fy, fz = c.force.tolist()
+    torque = np.array([py * fz - pz * fy, pz * fx - px * fz, px * fy - py * fx])
+    return c.force, torque, c.point, c.link
+
+
 def _emit_truth(writer: Any, stamp_ns: int, q: FloatArray, v: FloatArray,
                 contacts: list[TruthContact], base_frame: str, payload_json: str | None,
-                joints_json: str | None = None) -> None:
+                joints_json: str | None = None,
+                totals: Callable[[list[TruthContact]], tuple[
+                    FloatArray, FloatArray, FloatArray, str]] | None = None) -> None:
     """Write the truth topics of one sample (``TRUTH_TOPICS``; docs/simulate.md).
 
     ``contacts`` (by slot) go to ``/truth/contacts``. The single-contact topics: the total
@@ -576,15 +653,7 @@ def _emit_truth(writer: Any, stamp_ns: int, q: FloatArray, v: FloatArray,
     writer.write(TRUTH_TOPICS["odom"], ODOMETRY, stamp_ns, _odometry(
         {"stamp": stamp, "frame_id": "world"}, q[0:3], (q[3], q[4], q[5], q[6]), v[0:3],
         v[3:6], base_frame))
-    force_world, torque_origin, point_world, link_name = (
-        np.zeros(3), np.zeros(3), np.zeros(3), "")
-    if contacts:
-        force_world = np.sum([c.force for c in contacts], axis=0)
-        torque_origin = np.sum([np.cross(c.point, c.force) for c in contacts], axis=0)
-        magnitudes = [float(np.linalg.norm(c.force)) for c in contacts]
-        strongest = next(c for c, m in zip(contacts, magnitudes, strict=True)
-                         if m >= (1.0 - STRONGEST_TIE) * max(magnitudes))
-        point_world, link_name = strongest.point, strongest.link
+    force_world, torque_origin, point_world, link_name = (totals or _truth_totals)(contacts)
     writer.write(TRUTH_TOPICS["wrench"], WRENCH, stamp_ns, {
         "header": {"stamp": stamp, "frame_id": "world"},
         "wrench": {"force": _vec(force_world), "torque": _vec(torque_origin)}})
@@ -597,6 +666,36 @@ def _emit_truth(writer: Any, stamp_ns: int, q: FloatArray, v: FloatArray,
         writer.write(TRUTH_TOPICS["payload"], STRING, stamp_ns, {"data": payload_json})
     if joints_json is not None:
         writer.write(TRUTH_TOPICS["joints"], STRING, stamp_ns, {"data": joints_json})
+
+
+@dataclass(frozen=True)
+class Implementation:
+    """One implementation of the per-step work of ``simulate``: the balancing controller
+    class, the state conversion ``state(states, qpos, qvel) -> (q, v, R_world_base or
+    None)``, the measured acceleration ``vdot(states, R_world_base, qpos, qvel, qacc)``,
+    the sample emission (``_emit``'s signature) and the truth totals (``_truth_totals``)."""
+
+    controller: type[ReferenceBalanceController]
+    state: Callable[[FastStates, FloatArray, FloatArray],
+                    tuple[FloatArray, FloatArray, FloatArray | None]]
+    vdot: Callable[[FastStates, Any, FloatArray, FloatArray, FloatArray], FloatArray]
+    emit: Callable[..., None]
+    totals: Callable[[list[TruthContact]], tuple[FloatArray, FloatArray, FloatArray, str]]
+
+
+IMPLEMENTATIONS: dict[str, Implementation] = {
+    "fast": Implementation(
+        BalanceController,
+        lambda states, qpos, qvel: states.q_v_rotation(qpos, qvel),
+        lambda states, R, qpos, qvel, qacc: states.vdot_from(R, qvel, qacc),
+        _emit_fast, _truth_totals_fast),
+    "reference": Implementation(
+        ReferenceBalanceController,
+        lambda states, qpos, qvel: (*states.q_v(qpos, qvel), None),
+        lambda states, R, qpos, qvel, qacc: states.vdot(qpos, qvel, qacc),
+        _emit, _truth_totals),
+}
+"""``SimulationOptions.implementation`` → the per-step code; docs/performance.md, "simulate"."""
 
 
 def joints_truth(robot: RobotModel, world: Any, lowstate: LowStatePublisher | None,

@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable
 from dataclasses import dataclass, fields, replace
+from typing import NamedTuple
 
 import numpy as np
 
@@ -190,6 +191,26 @@ def _yaw(angle: float) -> FloatArray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
+class Readings(NamedTuple):
+    """One sample of every sensor of a robot without a ``[lowstate]`` drive
+    (``SensorModel.sample``): joint ``position`` [rad], ``velocity`` [rad/s], ``effort``
+    [N·m] ``(n_joints,)``; F/T ``ft`` ``(n_ft, 6)`` [N, N·m]; IMU ``accel`` [m/s²], ``gyro``
+    [rad/s] ``(3,)``, ``R_imu`` (3, 3); odometry ``odom_position`` [m], ``odom_R`` (3, 3),
+    ``odom_linear`` [m/s], ``odom_angular`` [rad/s]."""
+
+    position: FloatArray
+    velocity: FloatArray
+    effort: FloatArray
+    ft: FloatArray
+    accel: FloatArray
+    gyro: FloatArray
+    R_imu: FloatArray
+    odom_position: FloatArray
+    odom_R: FloatArray
+    odom_linear: FloatArray
+    odom_angular: FloatArray
+
+
 class SensorModel:
     """Noisy readings of one run: biases drawn at construction, drifts integrated per sample.
 
@@ -288,3 +309,45 @@ class SensorModel:
         lin = linear + s.odom_linear * rng.standard_normal(3)
         ang = angular + s.odom_angular * rng.standard_normal(3)
         return pos, R, lin, ang
+
+    # ------------------------------------------------------------------ all at once
+    def sample(self, position: FloatArray, velocity: FloatArray, effort: FloatArray,
+               wrenches: FloatArray, accel: FloatArray, gyro: FloatArray,
+               R_world_imu: FloatArray, base_position: FloatArray, R_world_base: FloatArray,
+               linear: FloatArray, angular: FloatArray) -> Readings:
+        """``joints``, ``ft``, ``imu`` and ``odometry`` of one sample, in that order, from
+        one draw of the generator: the same numbers as the four calls (a block of standard
+        normals is the sequence of the draws it replaces), with a quarter of the calls."""
+        if self.ideal:
+            return Readings(position, velocity, effort, wrenches, accel, gyro, R_world_imu,
+                            base_position, R_world_base, linear, angular)
+        s, n = self.spec, self.n_joints
+        n_ft = wrenches.size
+        z = self.rng.standard_normal(3 * n + n_ft + 25)
+        pos = position + s.joint_position * z[0:n]
+        step = s.encoder_step
+        if step:
+            pos = np.round(pos / step) * step
+        vel = velocity + s.joint_velocity * z[n: 2 * n]
+        eff = effort + self.torque_offset + s.joint_torque * z[2 * n: 3 * n]
+        k = 3 * n
+        ft = wrenches + self.ft_bias + z[k: k + n_ft].reshape(wrenches.shape) * self.ft_sigma
+        k += n_ft
+        u = z[k:].tolist()
+        acc = accel + self.accel_bias + self.accel_sigma * z[k: k + 3]
+        gyr = gyro + self.gyro_bias + self.gyro_sigma * z[k + 3: k + 6]
+        self.imu_yaw_drift += s.orientation_yaw_walk * np.sqrt(self.dt) * z[k + 6]
+        yaw = self.imu_yaw_drift + s.orientation_yaw * z[k + 9]
+        R_imu = _small_rotation(float(s.orientation_tilt * u[7]),
+                                float(s.orientation_tilt * u[8]), float(yaw)) @ R_world_imu
+        root_dt = np.sqrt(self.dt)
+        self.odom_position_drift += s.odom_position_walk * root_dt * z[k + 10: k + 13]
+        self.odom_yaw_drift += s.odom_yaw_walk * root_dt * z[k + 13]
+        R_drift = _yaw(self.odom_yaw_drift)
+        odom_pos = (R_drift @ base_position + self.odom_position_drift
+                    + s.odom_position * z[k + 14: k + 17])
+        R = (_small_rotation(float(s.odom_tilt * u[17]), float(s.odom_tilt * u[18]), 0.0)
+             @ R_drift @ R_world_base)
+        lin = linear + s.odom_linear * z[k + 19: k + 22]
+        ang = angular + s.odom_angular * z[k + 22: k + 25]
+        return Readings(pos, vel, eff, ft, acc, gyr, R_imu, odom_pos, R, lin, ang)

@@ -297,6 +297,25 @@ class FastStates:
         v = np.concatenate([R_world_base.T @ qvel[0:3], qvel[3:6], qvel[self.dof_idx]])
         return q, v
 
+    def q_v_rotation(self, qpos: FloatArray, qvel: FloatArray
+                     ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """``q_v`` and the base's ``R_world_base`` (3, 3) it computes, which ``vdot_from``
+        and the odometry reuse (one quaternion conversion per step instead of three)."""
+        q = np.concatenate([qpos[0:3], qpos[4:7], qpos[3:4], qpos[self.qpos_idx]])
+        R_world_base = self.rotation(qpos[3:7])
+        v = np.concatenate([R_world_base.T @ qvel[0:3], qvel[3:6], qvel[self.dof_idx]])
+        return q, v, R_world_base
+
+    def vdot_from(self, R_world_base: FloatArray, qvel: FloatArray, qacc: FloatArray
+                  ) -> FloatArray:
+        """``vdot`` with the base rotation of this step (``q_v_rotation``) given."""
+        v_base = R_world_base.T @ qvel[0:3]
+        w = qvel[3:6]
+        lin = R_world_base.T @ qacc[0:3] - np.array([
+            w[1] * v_base[2] - w[2] * v_base[1], w[2] * v_base[0] - w[0] * v_base[2],
+            w[0] * v_base[1] - w[1] * v_base[0]])
+        return np.concatenate([lin, qacc[3:6], qacc[self.dof_idx]])
+
 
 def sole_box(world: MujocoWorld, robot: RobotModel) -> tuple[float, float, float, float, float]:
     """``(x_min, x_max, y_min, y_max, z)`` [m] of the first foot's collision geoms, foot frame.
@@ -348,3 +367,12 @@ class WeldedStates(FastStates):
     def q_v(self, qpos: FloatArray, qvel: FloatArray) -> tuple[FloatArray, FloatArray]:
         return (np.concatenate([self.base_q, qpos[self.qpos_idx]]),
                 np.concatenate([self._zero6, qvel[self.dof_idx]]))
+
+    def q_v_rotation(self, qpos: FloatArray, qvel: FloatArray
+                     ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        q, v = self.q_v(qpos, qvel)
+        return q, v, self.rotation(np.array([q[6], q[3], q[4], q[5]]))
+
+    def vdot_from(self, R_world_base: FloatArray, qvel: FloatArray, qacc: FloatArray
+                  ) -> FloatArray:
+        return np.concatenate([self._zero6, qacc[self.dof_idx]])
