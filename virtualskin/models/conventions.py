@@ -16,6 +16,7 @@ Every function here accepts a leading batch dimension where it says ``(..., k)``
 
 from __future__ import annotations
 
+from functools import lru_cache
 from typing import NamedTuple
 
 import numpy as np
@@ -163,9 +164,19 @@ def symmetrized_from_upper(M: FloatArray, out: FloatArray | None = None) -> Floa
         out = M.copy()
     elif out is not M:
         out[...] = M
-    lower = np.tril_indices(M.shape[-1], -1)
-    out[..., lower[0], lower[1]] = out[..., lower[1], lower[0]]
+    rows, cols = _strict_lower(M.shape[-1])
+    out[..., rows, cols] = out[..., cols, rows]
     return out
+
+
+@lru_cache(maxsize=8)
+def _strict_lower(n: int) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+    """Row and column indices of the strict lower triangle of an ``n × n`` matrix
+    (``np.tril_indices`` costs more than the mirroring it indexes)."""
+    rows, cols = np.tril_indices(n, -1)
+    rows.flags.writeable = False
+    cols.flags.writeable = False
+    return rows, cols
 
 
 # --------------------------------------------------------------------------- MuJoCo <-> Pinocchio
