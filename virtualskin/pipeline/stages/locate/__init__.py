@@ -85,6 +85,7 @@ from virtualskin.pipeline.stages.feet import (
     unsensed_contacts,
 )
 from virtualskin.pipeline.stages.locate.algebra import cross_force_link
+from virtualskin.pipeline.stages.locate.kernel import Tree, locate_wrench_ellipsoid, support_tree
 from virtualskin.pipeline.stages.locate.lines import (
     CovarianceWeights,
     Lines,
@@ -237,7 +238,7 @@ def locate_samples(kin: Kinematics, delta_E: FloatArray, force_world: FloatArray
                    geometries: list[LinkGeometry], params: LocateParams,
                    links: tuple[str, ...], progress: Callable[[str], None] | None = None,
                    feet: UnknownFeet | None = None,
-                   noise: NoiseModel | None = None) -> LocateResult:
+                   noise: NoiseModel | None = None, reference: bool = False) -> LocateResult:
     """The pure closed form over arrays (see the module docstring).
 
     ``kin``: ``Kinematics`` of N samples, L links; ``delta_E (N, nv)`` [N, N·m] generalized
@@ -257,6 +258,12 @@ def locate_samples(kin: Kinematics, delta_E: FloatArray, force_world: FloatArray
     model, else estimated from the quiet samples of ``delta_E``); ``e1`` is then
     ``u √(ρᵀ Σ⁻¹ ρ)`` [N·m], ``u`` the torque rows' RMS 1σ (``LocateResult.noise_unit``).
     The paper line and unknown feet keep their diagonal weights.
+
+    ``reference``: always the numpy path. Otherwise the wrench line on ellipsoids without
+    unknown feet (the default parameters) runs the compiled kernel (``kernel.
+    locate_wrench_ellipsoid``: the same maths per sample and link, the links' Gram matrices
+    built along the kinematic tree), which agrees with the numpy path to rounding
+    (docs/performance.md, "locate, contacts, track": where the two may choose differently).
     """
     delta_E = np.asarray(delta_E, dtype=float)
     force_world = np.asarray(force_world, dtype=float)
@@ -307,6 +314,9 @@ def locate_samples(kin: Kinematics, delta_E: FloatArray, force_world: FloatArray
     if not full:
         unit = _unit(delta_E, force_world, params, feet, noise)
     delta_w = delta_E if full else delta_E / divide
+    compiled = (not reference and wrench and feet is None and params.geometry == "ellipsoid")
+    tree = support_tree(kin.support) if compiled else None
+    identity = np.eye(nv)
     for count, start in enumerate(range(0, len(active), params.chunk)):
         chosen = active[start: start + params.chunk]
         # a contiguous run of samples (the usual case: a push) is a slice: views, no gathers
@@ -329,6 +339,11 @@ def locate_samples(kin: Kinematics, delta_E: FloatArray, force_world: FloatArray
             delta_idx = delta_w[idx]
         R = kin.R_world_link[idx]  # (m, L, 3, 3)
         p = kin.p_world_link[idx]
+        if tree is not None:
+            _compiled_chunk(idx, J, delta_idx, identity if precision is None else precision,
+                            magnitude[idx], R, p, tree, stack, params.contact == "push",
+                            (cost, e1, gap, hit, point_link, point_world, moment_world, spread))
+            continue
         if wrench:
             fit = solve_wrenches(J, kin.support, delta_idx, reference=p, nuisance=nuisance,
                                  precision=precision)
@@ -370,6 +385,24 @@ def locate_samples(kin: Kinematics, delta_E: FloatArray, force_world: FloatArray
     return LocateResult(tuple(links), cost, e1, gap, hit, point_link, point_world, moment_world,
                         best, runner, margin, dof=dof, row_scale=scale, spread=spread,
                         geometry_sigma=geometry_sigmas(geometries, params), noise_unit=unit)
+
+
+def _compiled_chunk(idx: slice | IntArray, J: FloatArray, delta: FloatArray,
+                    precision: FloatArray, magnitude: FloatArray, R: FloatArray,
+                    p: FloatArray, tree: Tree, stack: EllipsoidStack, push: bool,
+                    outputs: tuple[FloatArray, ...]) -> None:
+    """One chunk of samples through ``kernel.locate_wrench_ellipsoid``, its rows of the
+    outputs (cost, e1, gap, hit, point_link, point_world, moment_world, spread) filled."""
+    m, n_links = len(magnitude), len(tree.order)
+    parts = [np.empty((m, n_links)), np.empty((m, n_links)), np.empty((m, n_links)),
+             np.empty((m, n_links), dtype=bool), np.empty((m, n_links, 3)),
+             np.empty((m, n_links, 3)), np.empty((m, n_links, 3)), np.empty((m, n_links))]
+    c = np.ascontiguousarray
+    locate_wrench_ellipsoid(c(J), c(delta), c(precision), c(magnitude), c(R), c(p), *tree,
+                            c(stack.center), c(stack.rotation), c(stack.semi_axes), push,
+                            *parts)
+    for whole, part in zip(outputs, parts, strict=True):
+        whole[idx] = part
 
 
 def _unit(delta_E: FloatArray, force_world: FloatArray, params: LocateParams,

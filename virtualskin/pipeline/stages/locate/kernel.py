@@ -1,0 +1,380 @@
+"""Compiled closed form of locate (numba): each link's wrench fit, line and ellipsoid crossing, per sample.
+
+The same maths as the numpy reference (``lines.solve_wrenches`` with a precision,
+``lines._wrench_tail``, ``ellipsoid.cross_ellipsoids``, ``rank.link_cost``), one sample and
+one link at a time in scalar loops, with no (samples × links) temporaries. Two savings the
+reference cannot make in numpy:
+
+- the links' Gram matrices ``G_l = J_S P_SS J_Sᵀ`` are built along the kinematic tree:
+  a link's support is its parent link's plus a few joints (``Tree``), so ``G_l`` is the
+  parent's plus the terms of the new columns (``G_c = G_p + U_p + U_pᵀ + U_N``), and
+  ``b_l = J_S (P δE)_S`` the parent's plus the new columns' — exact algebra, only the order
+  of the sums differs (rounding, ~1e-15 relative);
+- the line, its crossing, the point, moment and cost follow in registers.
+
+The numpy path stays the reference (``locate_samples(..., reference=True)``); the tests check
+that the two agree to 1e-9 (tests/pipeline/stages/test_locate_fast.py).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numba
+import numpy as np
+
+from virtualskin.models.conventions import BoolArray, FloatArray, IntArray
+
+NEWTON_ITERATIONS = 30
+"""Newton iterations of the nearest surface point of a miss (``nearest_in_principal_axes``'s)."""
+
+
+class Tree(NamedTuple):
+    """The searched links' supports as a forest of nested sets (``support_tree``).
+
+    ``order (L,)``: link indices, every parent before its children. ``parent (L,)``: the
+    searched link whose support is the largest one inside this link's (−1: none, built from
+    nothing). ``support_ptr (L + 1,)``, ``support_cols``: each link's support columns (CSR);
+    ``new_ptr (L + 1,)``, ``new_cols``: the columns it adds to its parent's."""
+
+    order: IntArray
+    parent: IntArray
+    support_ptr: IntArray
+    support_cols: IntArray
+    new_ptr: IntArray
+    new_cols: IntArray
+
+
+def support_tree(support: BoolArray) -> Tree:
+    """``Tree`` of ``support (L, nv)``: each link's parent is the link processed before it
+    whose support is the largest subset of its own (links in order of support size, then
+    index; a link's own support is its parent's plus ``new`` columns)."""
+    support = np.asarray(support, dtype=bool)
+    n_links = support.shape[0]
+    sizes = support.sum(axis=1)
+    order = np.lexsort((np.arange(n_links), sizes)).astype(np.int64)
+    parent = np.full(n_links, -1, dtype=np.int64)
+    # inside[j, l]: support j ⊆ support l
+    inside = (support.astype(np.int64) @ (~support).T.astype(np.int64)) == 0
+    for position, link in enumerate(order):
+        earlier = order[:position][inside[order[:position], link]]
+        if len(earlier):  # the largest, then the first in index order
+            parent[link] = earlier[np.lexsort((earlier, -sizes[earlier]))[0]]
+    support_cols = [np.flatnonzero(row) for row in support]
+    new_cols = [np.flatnonzero(support[link] & ~(support[parent[link]] if parent[link] >= 0
+                                                 else np.zeros_like(support[link])))
+                for link in range(n_links)]
+
+    def csr(rows: list[IntArray]) -> tuple[IntArray, IntArray]:
+        ptr = np.zeros(len(rows) + 1, dtype=np.int64)
+        ptr[1:] = np.cumsum([len(r) for r in rows])
+        cols = np.concatenate(rows).astype(np.int64) if rows else np.zeros(0, dtype=np.int64)
+        return ptr, cols
+
+    support_ptr, support_flat = csr(support_cols)
+    new_ptr, new_flat = csr(new_cols)
+    return Tree(order, parent, support_ptr, support_flat, new_ptr, new_flat)
+
+
+_jit = numba.njit(cache=True, error_model="numpy", nogil=True)
+"""The kernels' compilation: cached on disk (compiled once per install), numpy's float
+semantics (a division by zero is inf or NaN, as in the reference)."""
+
+
+@_jit
+def _positive(x: float) -> float:
+    """``np.maximum(x, 0.0)``: NaN stays NaN."""
+    return x if (x > 0.0 or x != x) else 0.0
+
+
+@_jit
+def _nan_to_num(x: float) -> float:
+    """``np.nan_to_num(x, nan=0.0)``."""
+    if x != x:
+        return 0.0
+    if x == np.inf:
+        return 1.7976931348623157e308
+    if x == -np.inf:
+        return -1.7976931348623157e308
+    return x
+
+
+@_jit
+def _cholesky6(G: FloatArray, L: FloatArray, inv_diag: FloatArray) -> None:
+    """``lines._cholesky6`` on one 6×6 matrix (upper entries ``G[j, i]``, j ≤ i, read)."""
+    for j in range(6):
+        pivot = G[j, j]
+        for k in range(j):
+            pivot -= L[j, k] * L[j, k]
+        pivot = np.sqrt(pivot)
+        inv_diag[j] = 1.0 / pivot
+        for i in range(j + 1, 6):
+            entry = G[j, i]
+            for k in range(j):
+                entry -= L[i, k] * L[j, k]
+            entry *= inv_diag[j]
+            L[i, j] = entry
+        L[j, j] = pivot
+
+
+@_jit
+def _forward6(L: FloatArray, inv_diag: FloatArray, v: FloatArray, z: FloatArray) -> None:
+    """``L⁻¹ v`` into ``z`` (``lines._forward6``)."""
+    for i in range(6):
+        if i == 0:
+            value = v[0] * inv_diag[0]
+        else:
+            value = v[i] - L[i, 0] * z[0]
+            for k in range(1, i):
+                value -= L[i, k] * z[k]
+            value *= inv_diag[i]
+        z[i] = value
+
+
+@_jit
+def _backward6(L: FloatArray, inv_diag: FloatArray, z: FloatArray, x: FloatArray) -> None:
+    """``L⁻ᵀ z`` into ``x`` (``lines._backward6``)."""
+    for i in range(5, -1, -1):
+        value = z[i]
+        for k in range(i + 1, 6):
+            value -= L[k, i] * x[k]
+        value *= inv_diag[i]
+        x[i] = value
+
+
+@_jit
+def _nearest(e: FloatArray, y: FloatArray, out: FloatArray) -> None:
+    """``ellipsoid.nearest_in_principal_axes`` for one point ``y`` outside the ellipsoid of
+    semi-axes ``e`` (the same Newton iteration and stopping rule)."""
+    e2_0, e2_1, e2_2 = e[0] * e[0], e[1] * e[1], e[2] * e[2]
+    ey_0, ey_1, ey_2 = e[0] * y[0], e[1] * y[1], e[2] * y[2]
+    scale = max(max(e2_0, e2_1), e2_2)
+    t = _positive(np.sqrt(ey_0 * ey_0 + ey_1 * ey_1 + ey_2 * ey_2) - scale)
+    for _ in range(NEWTON_ITERATIONS):
+        d_0, d_1, d_2 = t + e2_0, t + e2_1, t + e2_2
+        r_0, r_1, r_2 = ey_0 / d_0, ey_1 / d_1, ey_2 / d_2
+        r_0 *= r_0
+        r_1 *= r_1
+        r_2 *= r_2
+        f = r_0 + r_1 + r_2 - 1.0
+        slope = -2.0 * (r_0 / d_0 + r_1 / d_1 + r_2 / d_2)
+        step = _positive(-f / slope)
+        moving = step > 1e-12 * (t + scale)
+        t += step
+        if not moving:
+            break
+    out[0] = e2_0 * y[0] / (t + e2_0)
+    out[1] = e2_1 * y[1] / (t + e2_1)
+    out[2] = e2_2 * y[2] / (t + e2_2)
+
+
+@_jit
+def locate_wrench_ellipsoid(J: FloatArray, delta: FloatArray, precision: FloatArray,
+                            magnitude: FloatArray, R: FloatArray, p: FloatArray,
+                            order: IntArray, parent: IntArray, support_ptr: IntArray,
+                            support_cols: IntArray, new_ptr: IntArray, new_cols: IntArray,
+                            center: FloatArray, rotation: FloatArray, semi_axes: FloatArray,
+                            push: bool, cost: FloatArray, e1: FloatArray, gap: FloatArray,
+                            hit: BoolArray, point_link: FloatArray, point_world: FloatArray,
+                            moment_world: FloatArray, spread: FloatArray) -> None:
+    """``locate_samples``' wrench line on ellipsoids for m samples and L links, into the
+    outputs (``cost, e1, gap, spread (m, L)``, ``hit (m, L)``, ``point_link, point_world,
+    moment_world (m, L, 3)``).
+
+    ``J (m, 6, nv)``, ``delta (m, nv)``: the Jacobians and residuals, weighted as the fit
+    takes them (``precision (nv, nv)``: the rows' relative precision, the identity for rows
+    already divided by their scales); ``magnitude (m,)`` [N] the wrench stage's |F|;
+    ``R (m, L, 3, 3)``, ``p (m, L, 3)`` the link frames; the tree of ``support_tree``; the
+    ellipsoid stack; ``push``: the entering crossing (else the leaving one).
+    """
+    m, _, nv = J.shape
+    n_links = len(order)
+    G_all = np.zeros((n_links, 6, 6))
+    b_all = np.zeros((n_links, 6))
+    weighted = np.empty(nv)
+    h = np.empty(6)
+    g = np.empty(6)
+    Lf = np.zeros((6, 6))
+    inv_diag = np.empty(6)
+    z_b = np.empty(6)
+    w = np.empty(6)
+    v = np.empty(6)
+    z = np.empty(6)
+    y = np.empty(3)
+    surface = np.empty(3)
+    P0 = np.empty(3)
+    d = np.empty(3)
+    uu = np.empty(3)
+    x0 = np.empty(3)
+    lever = np.empty(3)
+    Fv = np.empty(3)
+    mv = np.empty(3)
+    for n in range(m):
+        Jn = J[n]
+        base = 0.0
+        for k in range(nv):  # P δE (P symmetric) and δEᵀ P δE
+            acc = 0.0
+            for j in range(nv):
+                acc += precision[k, j] * delta[n, j]
+            weighted[k] = acc
+            base += delta[n, k] * acc
+        for position in range(n_links):
+            link = order[position]
+            parent_link = parent[link]
+            G = G_all[link]
+            b = b_all[link]
+            if parent_link >= 0:
+                G[:, :] = G_all[parent_link]
+                b[:] = b_all[parent_link]
+                parent_start, parent_stop = support_ptr[parent_link], support_ptr[parent_link + 1]
+            else:
+                G[:, :] = 0.0
+                b[:] = 0.0
+                parent_start, parent_stop = 0, 0
+            new_start, new_stop = new_ptr[link], new_ptr[link + 1]
+            # G_c = G_p + Σ_{k new} (J_k h_kᵀ + h_k J_kᵀ + J_k g_kᵀ), h_k = Σ_{j parent} P_kj J_j,
+            # g_k = Σ_{j new} P_kj J_j (the upper triangle; the sum is symmetric)
+            for t in range(new_start, new_stop):
+                k = new_cols[t]
+                for i in range(6):
+                    h[i] = 0.0
+                    g[i] = 0.0
+                for s in range(parent_start, parent_stop):
+                    j = support_cols[s]
+                    P_kj = precision[k, j]
+                    for i in range(6):
+                        h[i] += P_kj * Jn[i, j]
+                for s in range(new_start, new_stop):
+                    j = new_cols[s]
+                    P_kj = precision[k, j]
+                    for i in range(6):
+                        g[i] += P_kj * Jn[i, j]
+                for a in range(6):
+                    Ja, ha = Jn[a, k], h[a]
+                    for c in range(a, 6):
+                        G[a, c] += Ja * (h[c] + g[c]) + ha * Jn[c, k]
+                wk = weighted[k]
+                for a in range(6):
+                    b[a] += Jn[a, k] * wk
+            # ---- the wrench fit's tail (lines._wrench_tail)
+            _cholesky6(G, Lf, inv_diag)
+            _forward6(Lf, inv_diag, b, z_b)
+            _backward6(Lf, inv_diag, z_b, w)
+            rho_squared = base
+            for i in range(6):
+                rho_squared -= z_b[i] * z_b[i]
+            F0, F1, F2 = w[0], w[1], w[2]
+            m0, m1, m2 = w[3], w[4], w[5]
+            norm = np.sqrt(F0 * F0 + F1 * F1 + F2 * F2)
+            inv_norm = 1.0 / norm
+            f0, f1, f2 = F0 * inv_norm, F1 * inv_norm, F2 * inv_norm
+            couple = m0 * f0 + m1 * f1 + m2 * f2
+            v[0] = (m0 - couple * f0) * inv_norm
+            v[1] = (m1 - couple * f1) * inv_norm
+            v[2] = (m2 - couple * f2) * inv_norm
+            v[3], v[4], v[5] = f0, f1, f2
+            _forward6(Lf, inv_diag, v, z)
+            denominator = 0.0
+            for i in range(6):
+                denominator += z[i] * z[i]
+            extra = couple * couple / denominator
+            c0, c1, c2 = p[n, link, 0], p[n, link, 1], p[n, link, 2]
+            m0, m1, m2 = (m0 - (c1 * F2 - c2 * F1), m1 - (c2 * F0 - c0 * F2),
+                          m2 - (c0 * F1 - c1 * F0))
+            inv_f2 = inv_norm * inv_norm
+            x0[0] = (F1 * m2 - F2 * m1) * inv_f2
+            x0[1] = (F2 * m0 - F0 * m2) * inv_f2
+            x0[2] = (F0 * m1 - F1 * m0) * inv_f2
+            lever[0] = 2.0 * x0[0] + c0
+            lever[1] = 2.0 * x0[1] + c1
+            lever[2] = 2.0 * x0[2] + c2
+            along_c = F0 * c0 + F1 * c1 + F2 * c2
+            Fv[0], Fv[1], Fv[2] = F0, F1, F2
+            mv[0], mv[1], mv[2] = m0, m1, m2
+            trace = 0.0
+            for i in range(3):
+                for j in range(3):
+                    entry = Fv[i] * x0[j] - lever[i] * Fv[j]
+                    if i != j:  # − S(m)_ij, S(m)_ij = −ε_ijk m_k
+                        k = 3 - i - j
+                        sign = 1.0 if (j - i) % 3 == 1 else -1.0  # ε_ijk
+                        entry += sign * mv[k]
+                    else:
+                        entry += along_c
+                    v[j] = entry
+                for j in range(3):  # S(F)_ij
+                    if i == j:
+                        v[3 + j] = 0.0
+                    else:
+                        k = 3 - i - j
+                        sign = 1.0 if (j - i) % 3 == 1 else -1.0
+                        v[3 + j] = -sign * Fv[k]
+                _forward6(Lf, inv_diag, v, z)
+                for a in range(6):
+                    trace += z[a] * z[a]
+            trace *= inv_f2 * inv_f2
+            e1_line = np.sqrt(_positive(rho_squared + _nan_to_num(extra)))
+            spread[n, link] = np.sqrt(_positive(trace) / 2.0)
+            e1[n, link] = e1_line
+            # ---- the line in the link frame and its crossing (ellipsoid.cross_ellipsoids)
+            Rn = R[n, link]
+            norm_link = np.sqrt(F0 * F0 + F1 * F1 + F2 * F2)
+            d_world = (F0 / norm_link, F1 / norm_link, F2 / norm_link)
+            for i in range(3):  # Rᵀ x0, Rᵀ d
+                P0[i] = Rn[0, i] * x0[0] + Rn[1, i] * x0[1] + Rn[2, i] * x0[2]
+                d[i] = Rn[0, i] * d_world[0] + Rn[1, i] * d_world[1] + Rn[2, i] * d_world[2]
+            rot = rotation[link]
+            e = semi_axes[link]
+            rel0 = P0[0] - center[link, 0]
+            rel1 = P0[1] - center[link, 1]
+            rel2 = P0[2] - center[link, 2]
+            a_q = 0.0
+            half_b = 0.0
+            c_q = 0.0
+            for i in range(3):
+                y[i] = rot[0, i] * rel0 + rot[1, i] * rel1 + rot[2, i] * rel2
+                qi = y[i] / e[i]
+                ui = (rot[0, i] * d[0] + rot[1, i] * d[1] + rot[2, i] * d[2]) / e[i]
+                uu[i] = ui
+                a_q += ui * ui
+                half_b += qi * ui
+                c_q += qi * qi
+            c_q -= 1.0
+            disc = half_b * half_b - a_q * c_q
+            root = np.sqrt(_positive(disc))
+            t_root = -(half_b + math.copysign(root, half_b))
+            first = t_root / a_q
+            second = c_q / t_root if t_root != 0.0 else first
+            is_hit = disc >= 0.0
+            if is_hit:
+                if push:
+                    s_line = np.fmin(first, second)
+                else:
+                    s_line = np.fmax(first, second)
+            else:
+                s_line = -half_b / a_q
+            for i in range(3):
+                y[i] = y[i] + s_line * (uu[i] * e[i])
+            gap_line = 0.0
+            if not is_hit:
+                _nearest(e, y, surface)
+                o0, o1, o2 = y[0] - surface[0], y[1] - surface[1], y[2] - surface[2]
+                gap_line = np.sqrt(o0 * o0 + o1 * o1 + o2 * o2)
+                y[0], y[1], y[2] = surface[0], surface[1], surface[2]
+            hit[n, link] = is_hit
+            gap[n, link] = gap_line
+            for i in range(3):  # back to the link frame
+                point_link[n, link, i] = (rot[i, 0] * y[0] + rot[i, 1] * y[1] + rot[i, 2] * y[2]
+                                          + center[link, i])
+            q_l = point_link[n, link]
+            rel = (Rn[0, 0] * q_l[0] + Rn[0, 1] * q_l[1] + Rn[0, 2] * q_l[2],
+                   Rn[1, 0] * q_l[0] + Rn[1, 1] * q_l[1] + Rn[1, 2] * q_l[2],
+                   Rn[2, 0] * q_l[0] + Rn[2, 1] * q_l[1] + Rn[2, 2] * q_l[2])
+            for i in range(3):
+                point_world[n, link, i] = p[n, link, i] + rel[i]
+            moment_world[n, link, 0] = m0 + (F1 * rel[2] - F2 * rel[1])
+            moment_world[n, link, 1] = m1 + (F2 * rel[0] - F0 * rel[2])
+            moment_world[n, link, 2] = m2 + (F0 * rel[1] - F1 * rel[0])
+            lever_error = e1_line / magnitude[n]
+            cost[n, link] = np.sqrt(lever_error * lever_error + gap_line * gap_line)
