@@ -14,20 +14,23 @@ acceleration in B, then joints). Each row block ``k`` says ``A_k a ≈ b_k`` wit
   normal force above a threshold), weight 0 otherwise.
 
 ``build_problem`` builds the blocks (STYLE rule 4); ``solve_numpy`` solves the normal
-equations of all samples at once, ``solve_cvxpy`` states the same problem for cvxpy +
+equations of all samples at once (a Schur complement on the base, ``solve_schur``; the dense
+``solve_dense`` is its reference), ``solve_cvxpy`` states the same problem for cvxpy +
 Clarabel (the reference, and the one that takes inequality constraints). The weights and
 the derivative filter are discussed in docs/estimator.md.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 from typing import TYPE_CHECKING, Any
 
+import numba
 import numpy as np
 
 from virtualskin.errors import PipelineError
-from virtualskin.models.conventions import GRAVITY_WORLD, FloatArray, skew
+from virtualskin.models.conventions import GRAVITY_WORLD, FloatArray, IntArray, skew
 from virtualskin.pipeline import dynamics as dyn
 from virtualskin.pipeline.stages.stance import contact_mask, contact_rules
 
@@ -397,27 +400,42 @@ def _singular() -> PipelineError:
                          "measurements is missing or weighted zero)")
 
 
-def solve_numpy(problem: AccelProblem) -> FloatArray:
+def _identity_terms(problem: AccelProblem) -> tuple[FloatArray, FloatArray]:
+    """The identity blocks' share of ``H``'s diagonal (N, nv) and of ``g`` (N, nv)."""
+    n, nv = problem.n_samples, problem.nv
+    diagonal = np.zeros((n, nv))
+    g = np.zeros((n, nv))
+    for blk in problem.blocks:
+        if blk.identity:
+            diagonal[:, blk.cols] += blk.weight
+            g[:, blk.cols] += blk.weight * blk.b
+    return diagonal, g
+
+
+def _solve_free(problem: AccelProblem, coupled: NDArray[np.intp], diagonal: FloatArray,
+                g: FloatArray, out: FloatArray) -> None:
+    """``out[:, free] = g / h`` on the columns only identity blocks touch (H diagonal there)."""
+    free = np.setdiff1d(np.arange(problem.nv), coupled)
+    if len(free):
+        if not np.all(diagonal[:, free] > 0.0):
+            raise _singular()
+        out[:, free] = g[:, free] / diagonal[:, free]
+
+
+def solve_dense(problem: AccelProblem) -> FloatArray:
     """Solve every sample's problem by its normal equations, in cache-sized batches: (N, nv).
 
-    Columns that only identity blocks touch (``coupled_columns``' complement: for the G1,
-    every joint but the legs') have a diagonal ``H``: ``a = g / h`` there, and the dense
-    solve is over the coupled columns alone — the same equations, a smaller matrix.
+    The reference of ``solve_numpy``. Columns that only identity blocks touch
+    (``coupled_columns``' complement: for the G1, every joint but the legs') have a diagonal
+    ``H``: ``a = g / h`` there, and the dense solve is over the coupled columns alone — the
+    same equations, a smaller matrix.
     """
     n, nv = problem.n_samples, problem.nv
     out = np.empty((n, nv))
     coupled = coupled_columns(problem)
-    free = np.setdiff1d(np.arange(nv), coupled)
-    if len(free):  # only identity blocks there: H diagonal
-        diagonal = np.zeros((n, nv))
-        g = np.zeros((n, nv))
-        for blk in problem.blocks:
-            if blk.identity:
-                diagonal[:, blk.cols] += blk.weight
-                g[:, blk.cols] += blk.weight * blk.b
-        if not np.all(diagonal[:, free] > 0.0):
-            raise _singular()
-        out[:, free] = g[:, free] / diagonal[:, free]
+    if len(coupled) < nv:
+        diagonal, g_identity = _identity_terms(problem)
+        _solve_free(problem, coupled, diagonal, g_identity, out)
     if not len(coupled):
         return out
     for start in range(0, n, SOLVE_CHUNK):
@@ -428,6 +446,310 @@ def solve_numpy(problem: AccelProblem) -> FloatArray:
             out[start:stop, coupled] = np.linalg.solve(H, g[:, :, None])[:, :, 0]
         except np.linalg.LinAlgError as err:
             raise _singular() from err
+    return out
+
+
+SCHUR_CHUNK = 256
+"""Samples per batch of ``solve_schur`` (its stack of rows, (chunk, m, c), stays in cache)."""
+
+
+@dataclass(frozen=True)
+class SchurLayout:
+    """How ``solve_schur`` splits one problem (the same for every sample).
+
+    ``coupled`` (c,): the columns of ``a`` some non-identity block touches (as
+    ``coupled_columns``), ordered joints first: the ``n_joints`` columns where identity
+    blocks put a positive diagonal ``D`` in every sample, then the ``c − n_joints`` others
+    (the base). The non-identity rows are stacked (``m`` of them), those touching a joint
+    column first (``m_joint``). Those rows and the joint columns fall into independent groups
+    (for a legged robot: one per foot, its contact rows and its leg's joints): group ``q``
+    holds rows ``row_ptr[q]:row_ptr[q + 1]`` and joint columns ``col_ptr[q]:col_ptr[q + 1]``
+    and none of its rows touches another group's joint. ``rows`` gives, per non-identity
+    block, ``(block index, its kept columns (local), their places in coupled, its rows'
+    places in the stack)``.
+    """
+
+    coupled: NDArray[np.intp]
+    n_joints: int
+    m: int
+    m_joint: int
+    row_ptr: IntArray
+    col_ptr: IntArray
+    rows: tuple[tuple[int, IntArray, IntArray, IntArray], ...]
+
+    def cost(self) -> int:
+        """Cubic cost of its factorizations: ``Σ group rows³ + base³`` (the dense: ``c³``)."""
+        return int(np.sum(np.diff(self.row_ptr) ** 3) + (len(self.coupled) - self.n_joints) ** 3)
+
+
+def _groups(touch: NDArray[np.bool_]) -> NDArray[np.intp]:
+    """Connected components of the bipartite graph rows–columns of ``touch`` (r, j), every
+    column touched: the component of each column (j,), numbered in order of first column."""
+    n_cols = touch.shape[1]
+    label = np.arange(n_cols)
+    for row in touch:  # union the columns each row touches
+        cols = np.flatnonzero(row)
+        if len(cols) > 1:
+            merged = label[cols].min()
+            label[np.isin(label, label[cols])] = merged
+    _, group = np.unique(label, return_inverse=True)
+    return np.asarray(group, dtype=np.intp)
+
+
+def schur_layout(problem: AccelProblem, diagonal: FloatArray) -> SchurLayout | None:
+    """The split of ``solve_schur``, or None when it is not cheaper than the dense solve
+    (``SchurLayout.cost ≥ c³``, e.g. with the ``eom`` block, which touches every column),
+    no coupled column has a diagonal, or a weight is negative (``D`` from
+    ``_identity_terms``, (N, nv)). One pass over each block's coefficients."""
+    nv = problem.nv
+    patterns: list[tuple[int, NDArray[np.bool_]]] = []
+    used = np.zeros(nv, dtype=bool)
+    for k, blk in enumerate(problem.blocks):
+        if np.any(blk.weight < 0):
+            return None
+        if blk.identity:
+            continue
+        pattern = np.zeros((blk.A.shape[1], nv), dtype=bool)
+        pattern[:, blk.cols] = np.any(blk.A, axis=0)  # (r, nv); NaN counts as nonzero
+        patterns.append((k, pattern))
+        used |= pattern.any(axis=0)
+    coupled = np.flatnonzero(used)
+    if not len(coupled) or not patterns:
+        return None
+    joint = np.all(diagonal[:, coupled] > 0.0, axis=0)  # (c,)
+    joints = coupled[joint]
+    if not len(joints):
+        return None
+    stacked = np.concatenate([pattern for _, pattern in patterns])  # (m, nv)
+    touching = stacked[:, joints].any(axis=1)
+    group = _groups(stacked[touching][:, joints])  # of each joint column
+    joints = joints[np.argsort(group, kind="stable")]
+    group = np.sort(group)
+    order = np.concatenate([joints, coupled[~joint]])
+    position = np.full(nv, -1)
+    position[order] = np.arange(len(order))
+    first_joint = np.argmax(stacked[:, joints], axis=1)  # a touching row's group
+    row_group = np.where(touching, group[first_joint], -1)
+    m, m_joint = len(stacked), int(touching.sum())
+    place = np.empty(m, dtype=np.intp)
+    touching_rows = np.flatnonzero(touching)
+    place[touching_rows[np.argsort(row_group[touching_rows], kind="stable")]] = np.arange(m_joint)
+    place[~touching] = np.arange(m_joint, m)
+    n_groups = int(group.max()) + 1
+    col_ptr = np.searchsorted(group, np.arange(n_groups + 1)).astype(np.int64)
+    row_ptr = np.searchsorted(np.sort(row_group[touching_rows]),
+                              np.arange(n_groups + 1)).astype(np.int64)
+    rows, start = [], 0
+    for k, _ in patterns:
+        blk = problem.blocks[k]
+        r = blk.A.shape[1]
+        local = np.flatnonzero(position[blk.cols] >= 0).astype(np.int64)
+        at = position[blk.col_start + local].astype(np.int64)
+        rows.append((k, local, at, place[start:start + r].astype(np.int64)))
+        start += r
+    layout = SchurLayout(order, len(joints), m, m_joint, row_ptr, col_ptr, tuple(rows))
+    return layout if layout.cost() < len(coupled) ** 3 else None
+
+
+@numba.njit(cache=True, error_model="numpy", nogil=True)
+def _scatter_rows(U: FloatArray, beta: FloatArray, A: FloatArray, b: FloatArray,
+                  weight: FloatArray, local: IntArray, at: IntArray, place: IntArray,
+                  start: int) -> None:  # pragma: no cover (compiled)
+    """One block's rows into the stack: ``U[s, place[i], at[j]] = √w A[start + s, i, local[j]]``
+    and ``beta[s, place[i]] = √w b[start + s, i]``."""
+    for s in range(U.shape[0]):
+        for i in range(place.shape[0]):
+            root = math.sqrt(weight[start + s, i])
+            row = place[i]
+            beta[s, row] = b[start + s, i] * root
+            for j in range(local.shape[0]):
+                U[s, row, at[j]] = A[start + s, i, local[j]] * root
+
+
+@numba.njit(cache=True, error_model="numpy", nogil=True)
+def _cholesky(M: FloatArray) -> bool:  # pragma: no cover (compiled)
+    """``M``'s lower Cholesky factor in place (its upper triangle is not read); False when a
+    pivot is not positive (or NaN)."""
+    p = M.shape[0]
+    for j in range(p):
+        acc = M[j, j]
+        for k in range(j):
+            acc -= M[j, k] * M[j, k]
+        if not acc > 0.0:
+            return False
+        pivot = math.sqrt(acc)
+        M[j, j] = pivot
+        for i in range(j + 1, p):
+            acc = M[i, j]
+            for k in range(j):
+                acc -= M[i, k] * M[j, k]
+            M[i, j] = acc / pivot
+    return True
+
+
+@numba.njit(cache=True, error_model="numpy", nogil=True)
+def _forward(L: FloatArray, X: FloatArray) -> None:  # pragma: no cover (compiled)
+    """``X ← L⁻¹ X`` in place for a lower-triangular ``L`` (p, p), ``X`` (p, k)."""
+    p = L.shape[0]
+    for col in range(X.shape[1]):
+        for i in range(p):
+            acc = X[i, col]
+            for k in range(i):
+                acc -= L[i, k] * X[k, col]
+            X[i, col] = acc / L[i, i]
+
+
+@numba.njit(cache=True, error_model="numpy", nogil=True)
+def _cholesky_solve(L: FloatArray, X: FloatArray) -> None:  # pragma: no cover (compiled)
+    """``X ← (L Lᵀ)⁻¹ X`` in place for the lower factor ``L`` (p, p), ``X`` (p, k)."""
+    p = L.shape[0]
+    _forward(L, X)
+    for col in range(X.shape[1]):
+        for i in range(p - 1, -1, -1):
+            acc = X[i, col]
+            for k in range(i + 1, p):
+                acc -= L[k, i] * X[k, col]
+            X[i, col] = acc / L[i, i]
+
+
+@numba.njit(cache=True, error_model="numpy", nogil=True)
+def _schur_kernel(U: FloatArray, beta: FloatArray, d: FloatArray, gamma: FloatArray,
+                  n_joints: int, m_joint: int, row_ptr: IntArray, col_ptr: IntArray,
+                  out: FloatArray) -> int:  # pragma: no cover (compiled)
+    """``solve_schur``'s maths one sample at a time, ``C`` block-diagonal over the groups of
+    ``SchurLayout``; returns the first sample whose factorization fails, or −1."""
+    n, m, c = U.shape
+    nL, m1, nK = n_joints, m_joint, c - n_joints
+    n_groups = row_ptr.shape[0] - 1
+    g = np.empty(c)
+    E = np.zeros((m1, nL))
+    C = np.empty((m1, m1))
+    X = np.empty((m1, nK + 1))
+    S = np.empty((nK, nK))
+    aK = np.empty((nK, 1))
+    z = np.empty(nL)
+    w = np.empty((m1, 1))
+    for s in range(n):
+        for j in range(c):  # g = Uᵀ β + γ
+            acc = gamma[s, j]
+            for i in range(m):
+                acc += U[s, i, j] * beta[s, i]
+            g[j] = acc
+        for q in range(n_groups):
+            r0, r1, l0, l1 = row_ptr[q], row_ptr[q + 1], col_ptr[q], col_ptr[q + 1]
+            for i in range(r0, r1):  # E = U₁L D⁻¹; X = [U₁K, y] with y = E g_L
+                acc = 0.0
+                for j in range(l0, l1):
+                    E[i, j] = U[s, i, j] / d[s, j]
+                    acc += E[i, j] * g[j]
+                X[i, nK] = acc
+                for k in range(nK):
+                    X[i, k] = U[s, i, nL + k]
+            for i in range(r0, r1):  # C = I + E U₁Lᵀ (the group's block, lower triangle)
+                for k in range(r0, i + 1):
+                    acc = 1.0 if i == k else 0.0
+                    for j in range(l0, l1):
+                        acc += E[i, j] * U[s, k, j]
+                    C[i, k] = acc
+            block = C[r0:r1, r0:r1]
+            if not _cholesky(block):
+                return s
+            _forward(block, X[r0:r1])  # X = L_C⁻¹ [U₁K, y], C = L_C L_Cᵀ
+        for a in range(nK):  # S = D_K + U₀Kᵀ U₀K + U₁Kᵀ C⁻¹ U₁K; rhs = g_K − U₁Kᵀ C⁻¹ y
+            for b in range(a + 1):
+                acc = d[s, nL + a] if a == b else 0.0
+                for i in range(m1, m):
+                    acc += U[s, i, nL + a] * U[s, i, nL + b]
+                for i in range(m1):
+                    acc += X[i, a] * X[i, b]
+                S[a, b] = acc
+            acc = g[nL + a]
+            for i in range(m1):
+                acc -= X[i, a] * X[i, nK]
+            aK[a, 0] = acc
+        if not _cholesky(S):
+            return s
+        _cholesky_solve(S, aK)
+        for j in range(nL):
+            z[j] = g[j]
+        for q in range(n_groups):
+            r0, r1, l0, l1 = row_ptr[q], row_ptr[q + 1], col_ptr[q], col_ptr[q + 1]
+            for i in range(r0, r1):  # z = g_L − U₁Lᵀ U₁K a_K
+                acc = 0.0
+                for k in range(nK):
+                    acc += U[s, i, nL + k] * aK[k, 0]
+                for j in range(l0, l1):
+                    z[j] -= U[s, i, j] * acc
+            for i in range(r0, r1):  # a_L = D⁻¹ z − Eᵀ C⁻¹ E z
+                acc = 0.0
+                for j in range(l0, l1):
+                    acc += E[i, j] * z[j]
+                w[i, 0] = acc
+            _cholesky_solve(C[r0:r1, r0:r1], w[r0:r1])
+            for j in range(l0, l1):
+                acc = z[j] / d[s, j]
+                for i in range(r0, r1):
+                    acc -= E[i, j] * w[i, 0]
+                out[s, j] = acc
+        for k in range(nK):
+            out[s, nL + k] = aK[k, 0]
+    return -1
+
+
+def solve_schur(problem: AccelProblem, layout: SchurLayout, diagonal: FloatArray,
+                g_identity: FloatArray, out: FloatArray) -> bool:
+    """``out[:, layout.coupled]``: the coupled columns by a Schur complement on the base.
+
+    With ``U = √Q A`` the stacked non-identity rows (m, c) and ``D`` the identity blocks'
+    diagonal, ``H = D + Uᵀ U``. On the joint columns L, ``D_L > 0`` and only the ``m_joint``
+    rows ``U₁`` touch them, so ``H_LL⁻¹ = D⁻¹ − Eᵀ C⁻¹ E`` (Woodbury) with ``E = U₁L D_L⁻¹``
+    and ``C = I + E U₁Lᵀ`` (m_joint², symmetric, eigenvalues ≥ 1). The base columns K then
+    solve the Schur complement ``S = H_KK − H_KL H_LL⁻¹ H_LK = D_K + U₀Kᵀ U₀K + U₁Kᵀ C⁻¹ U₁K``
+    (``rhs = g_K − U₁Kᵀ C⁻¹ E g_L``), and ``a_L = D⁻¹ z − Eᵀ C⁻¹ E z`` with
+    ``z = g_L − U₁Lᵀ U₁K a_K``: the dense normal equations' solution, exactly in exact
+    arithmetic, with Cholesky factorizations of ``C`` and ``S`` instead of an LU of ``H``,
+    one sample at a time in compiled loops (numba). Returns False (``out`` partly written)
+    when a factorization fails — ``S`` not numerically positive definite (the base
+    unobservable in some sample) or NaN —, where ``solve_numpy`` falls back to
+    ``solve_dense`` (its result or its error).
+    """
+    n = problem.n_samples
+    order, m = layout.coupled, layout.m
+    c = len(order)
+    for start in range(0, n, SCHUR_CHUNK):
+        stop = min(start + SCHUR_CHUNK, n)
+        U = np.zeros((stop - start, m, c))
+        beta = np.empty((stop - start, m))
+        for k, local, at, place in layout.rows:
+            blk = problem.blocks[k]
+            _scatter_rows(U, beta, blk.A, blk.b, blk.weight, local, at, place, start)
+        solved = np.empty((stop - start, c))
+        failed = _schur_kernel(U, beta, np.ascontiguousarray(diagonal[start:stop, order]),
+                               np.ascontiguousarray(g_identity[start:stop, order]),
+                               layout.n_joints, layout.m_joint, layout.row_ptr,
+                               layout.col_ptr, solved)
+        if failed >= 0:
+            return False
+        out[start:stop, order] = solved
+    return True
+
+
+def solve_numpy(problem: AccelProblem) -> FloatArray:
+    """Solve every sample's problem: (N, nv), ``solve_dense``'s solution by a faster route.
+
+    Columns only identity blocks touch are a diagonal (as in ``solve_dense``); the coupled
+    ones go through ``solve_schur`` when its split is cheaper (``schur_layout``: the
+    default problem, without ``eom``), else through the dense normal equations.
+    """
+    n, nv = problem.n_samples, problem.nv
+    diagonal, g_identity = _identity_terms(problem)
+    layout = schur_layout(problem, diagonal)
+    if layout is None:
+        return solve_dense(problem)
+    out = np.empty((n, nv))
+    _solve_free(problem, np.sort(layout.coupled), diagonal, g_identity, out)
+    if not solve_schur(problem, layout, diagonal, g_identity, out):
+        return solve_dense(problem)
     return out
 
 

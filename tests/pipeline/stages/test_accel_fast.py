@@ -1,0 +1,133 @@
+"""Stage accel's fast solve (Schur complement on the base, compiled) against the dense normal equations."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from tests.pipeline import mujoco_truth as mt
+from virtualskin.errors import PipelineError
+from virtualskin.pipeline import dynamics as dyn
+from virtualskin.pipeline.experiments import bench_dynamics as bd
+from virtualskin.pipeline.experiments import synthetic_dataset as syn
+from virtualskin.pipeline.stages import accel as ac
+from virtualskin.pipeline.stages.state import StateParams, run_state
+
+TOLERANCE = 1e-9
+"""Relative agreement per sample, ``‖a_fast − a_dense‖ / ‖a_dense‖``."""
+
+
+def _relative(fast, dense):
+    return np.linalg.norm(fast - dense, axis=1) / np.linalg.norm(dense, axis=1)
+
+
+@pytest.fixture(scope="module")
+def bench(g1):
+    """The bench's problem on varied configurations and velocities (300 samples)."""
+    rng = np.random.default_rng(5)
+    q = np.tile(syn.standing_configuration(g1, seed=1), (30, 1))
+    q[:, 7:] += rng.normal(size=(30, g1.nv - 6)) * 0.2
+    v = rng.normal(size=(30, g1.nv)) * 0.5
+    return bd.bench_problem(g1, q, v, 300)
+
+
+def _layout(problem):
+    diagonal, _ = ac._identity_terms(problem)
+    return ac.schur_layout(problem, diagonal)
+
+
+def test_schur_splits_the_g1_problem_by_foot(bench):
+    layout = _layout(bench)
+    assert layout is not None  # the fast path runs: the test below is not dense vs dense
+    assert layout.n_joints == 12 and len(layout.coupled) == 18  # two legs, then the base
+    assert layout.row_ptr.tolist() == [0, 6, 12] and layout.col_ptr.tolist() == [0, 6, 12]
+    assert sorted(layout.coupled.tolist()) == ac.coupled_columns(bench).tolist()
+
+
+def test_fast_solve_equals_the_dense_normal_equations_on_the_bench_problem(bench):
+    fast, dense = ac.solve_numpy(bench), ac.solve_dense(bench)
+    assert _relative(fast, dense).max() < TOLERANCE
+
+
+def test_fast_solve_with_feet_lifted_and_chunks(g1, bench):
+    """Contact rows weighted zero on some samples (a lifted foot), over several chunks."""
+    n = bench.n_samples
+    blocks = []
+    for blk in bench.blocks:
+        if blk.name.startswith("contact_"):
+            weight = blk.weight.copy()
+            off = np.arange(n) % (3 if blk.name.endswith(g1.config.contacts[0].name) else 5) == 0
+            weight[off] = 0.0
+            blk = replace(blk, weight=weight)
+        blocks.append(blk)
+    problem = replace(bench, blocks=tuple(blocks))
+    chunk = ac.SCHUR_CHUNK
+    try:
+        ac.SCHUR_CHUNK = 64  # several chunks and a partial one
+        fast = ac.solve_numpy(problem)
+    finally:
+        ac.SCHUR_CHUNK = chunk
+    assert _relative(fast, ac.solve_dense(problem)).max() < TOLERANCE
+    assert _relative(fast, ac.solve_numpy(bench)).max() > 1e-6  # the weights mattered
+
+
+def test_with_the_eom_block_the_dense_solve_runs(g1):
+    """``eom`` touches every column: no cheaper split, the dense solve (same numbers)."""
+    rng = np.random.default_rng(6)
+    q = np.tile(syn.standing_configuration(g1, seed=1), (4, 1))
+    v = rng.normal(size=(4, g1.nv)) * 0.3
+    problem = bd.bench_problem(g1, q, v, 8, params=ac.AccelParams(sigma_eom=10.0))
+    assert _layout(problem) is None
+    np.testing.assert_array_equal(ac.solve_numpy(problem), ac.solve_dense(problem))
+
+
+def test_unobservable_base_is_the_same_error_and_nan_the_same_output(bench):
+    n = bench.n_samples
+    blind = []  # sample 7: no IMU, gyro or contact rows: the base is unobservable
+    for blk in bench.blocks:
+        if not blk.identity:
+            weight = blk.weight.copy()
+            weight[7] = 0.0
+            blk = replace(blk, weight=weight)
+        blind.append(blk)
+    problem = replace(bench, blocks=tuple(blind))
+    for solve in (ac.solve_dense, ac.solve_numpy):
+        with pytest.raises(PipelineError, match="singular"):
+            solve(problem)
+    imu = bench.block("imu")
+    b = imu.b.copy()
+    b[11, 0] = np.nan  # a NaN reading: NaN where the reference has NaN, the rest equal
+    problem = replace(bench, blocks=tuple(replace(blk, b=b) if blk is imu else blk
+                                          for blk in bench.blocks))
+    fast, dense = ac.solve_numpy(problem), ac.solve_dense(problem)
+    np.testing.assert_array_equal(np.isnan(fast), np.isnan(dense))
+    finite = np.isfinite(dense).all(axis=1)
+    assert finite.sum() == n - 1
+    assert _relative(fast[finite], dense[finite]).max() < TOLERANCE
+
+
+def test_run_accel_on_a_simulated_log_equals_the_dense_solve(g1):
+    """The stage's output on a MuJoCo log (a foot unloaded for 0.2 s) is the dense solution."""
+    trajectory = mt.cached_trajectory(g1)
+    signals = mt.signals_of(trajectory)
+    ft = signals.ft.copy()
+    ft[100:200, 0] = 0.0
+    signals = replace(signals, ft=ft)
+    state = run_state(g1, signals, StateParams())
+    params = ac.AccelParams()
+    terms = dyn.StateTerms(dyn.estimator_model(g1), state.q, state.v)
+    accel = ac.run_accel(g1, signals, state, params, terms)
+    assert not accel.contact[100:200, 0].any() and accel.contact[:100].all()
+    dt = dyn.sample_period(signals.t)
+    window = ac.derivative_window(dt, params.derivative_window_s, params.derivative_polyorder,
+                                  signals.n_samples)
+    measurements = ac.measurements_from_signals(signals, accel.contact, dt, window,
+                                                params.derivative_polyorder)
+    problem = ac.build_problem(g1, state.q, state.v, signals.tau_joints, signals.ft,
+                               measurements, ac.row_weights(params, dt, window),
+                               terms=terms.frames(), est=terms.est)
+    assert _layout(problem) is not None
+    dense = ac.solve_dense(problem)
+    assert _relative(accel.a, dense).max() < TOLERANCE
