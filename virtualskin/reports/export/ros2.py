@@ -9,6 +9,7 @@ reader decodes them without the type installed.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -61,15 +62,15 @@ class Ros2Types:
             stamp=types["builtin_interfaces/msg/Time"](sec=sec, nanosec=nanosec),
             frame_id=frame_id)
 
-    def wrench(self, stamp_ns: int, frame_id: str, force: tuple[float, float, float],
-               torque: tuple[float, float, float]) -> bytes:
+    def wrench(self, stamp_ns: int, frame_id: str, force: Sequence[float],
+               torque: Sequence[float]) -> bytes:
         """A WrenchStamped in CDR: ``force`` [N] and ``torque`` [N·m] in ``frame_id``."""
         types = self.store.types
         vector = types["geometry_msgs/msg/Vector3"]
         message = types[WRENCH_TYPE](
             header=self._header(stamp_ns, frame_id),
-            wrench=types["geometry_msgs/msg/Wrench"](force=vector(*map(float, force)),
-                                                     torque=vector(*map(float, torque))))
+            wrench=types["geometry_msgs/msg/Wrench"](force=vector(*force),
+                                                     torque=vector(*torque)))
         return bytes(self.store.serialize_cdr(message, WRENCH_TYPE))
 
     def contact(self, stamp_ns: int, frame_id: str, *, force_norm: float, link_index: int,

@@ -99,22 +99,28 @@ def _timestamp(message: Any, stamp_ns: int) -> None:
     message.FromNanoseconds(int(stamp_ns))
 
 
-def frame_transforms(stamp_ns: int, parents: Sequence[str], children: Sequence[str],
-                     p_parent_child: FloatArray, R_parent_child: FloatArray) -> bytes:
-    """A serialized ``foxglove.FrameTransforms`` of L transforms at one time:
-    ``p_parent_child (L, 3)`` [m], ``R_parent_child (L, 3, 3)``."""
-    from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
+class FrameTransformsBuilder:
+    """Serialized ``foxglove.FrameTransforms`` of a fixed list of L parent → child edges: one
+    message is built once and its poses and stamps overwritten for each time."""
 
-    quats = quat_xyzw(R_parent_child)
-    message = FrameTransforms()
-    for parent, child, p, quat in zip(parents, children, p_parent_child.tolist(),
-                                      quats.tolist(), strict=True):
-        transform = message.transforms.add(parent_frame_id=parent, child_frame_id=child)
-        _timestamp(transform.timestamp, stamp_ns)
-        transform.translation.x, transform.translation.y, transform.translation.z = p
-        (transform.rotation.x, transform.rotation.y, transform.rotation.z,
-         transform.rotation.w) = quat
-    return bytes(message.SerializeToString())
+    def __init__(self, parents: Sequence[str], children: Sequence[str]) -> None:
+        from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
+
+        self.message = FrameTransforms()
+        for parent, child in zip(parents, children, strict=True):
+            self.message.transforms.add(parent_frame_id=parent, child_frame_id=child)
+
+    def serialize(self, stamp_ns: int, p_parent_child: FloatArray, quat_xyzw: FloatArray) -> bytes:
+        """The message at ``stamp_ns`` [ns]: ``p_parent_child (L, 3)`` [m] and
+        ``quat_xyzw (L, 4)`` of each edge."""
+        seconds, nanos = divmod(int(stamp_ns), 1_000_000_000)
+        for transform, p, quat in zip(self.message.transforms, p_parent_child.tolist(),
+                                      quat_xyzw.tolist(), strict=True):
+            transform.timestamp.seconds, transform.timestamp.nanos = seconds, nanos
+            translation, rotation = transform.translation, transform.rotation
+            translation.x, translation.y, translation.z = p
+            rotation.x, rotation.y, rotation.z, rotation.w = quat
+        return bytes(self.message.SerializeToString())
 
 
 @dataclass(frozen=True)

@@ -166,8 +166,10 @@ def _truth(dataset: Dataset, q_joints: FloatArray) -> tuple[TruthContacts | None
     return truth, np.concatenate([base[:, 0:3], quat_xyzw, q_joints], axis=1)
 
 
-def read_inputs(dataset_path: str | Path, variant: str | None) -> ExportInputs:
-    """The ``ExportInputs`` of one estimate of a dataset (module docstring). Raises
+def read_inputs(dataset_path: str | Path, variant: str | None,
+                robot: RobotModel | None = None) -> ExportInputs:
+    """The ``ExportInputs`` of one estimate of a dataset (module docstring); ``robot``: a
+    loaded ``RobotModel`` to use instead of loading the one the dataset names. Raises
     ``ReportError`` or ``DataError`` naming what is missing or wrong."""
     directory = Path(dataset_path)
     dataset = load_dataset(directory, log=None)
@@ -183,7 +185,7 @@ def read_inputs(dataset_path: str | Path, variant: str | None) -> ExportInputs:
     if t_est is None or len(t_est) != n or not np.allclose(t_est, t, rtol=0.0, atol=1e-9):
         raise ReportError(f"the estimates '{label}' of {directory} do not match its signals "
                           f"({len(estimates)} rows for {n} samples): run `vskin estimate` again")
-    robot = RobotModel.load(robot_entry(dataset.meta))
+    robot = robot if robot is not None else RobotModel.load(robot_entry(dataset.meta))
     signals = dyn.signals_from_frame(robot, dataset.signals)
     state = cached_state(directory, record, n, robot.nq)
     source = STATE_FROM_CACHE

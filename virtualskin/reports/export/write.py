@@ -40,6 +40,7 @@ from virtualskin.reports.export.source import ExportInputs, read_inputs
 
 if TYPE_CHECKING:
     from virtualskin.data.logs.raw import RawChannel, RawMessage
+    from virtualskin.models.geometry import MeshCache
     from virtualskin.models.robot import RobotModel
 
 EXPORT_FORMAT = "virtualskin-export"
@@ -293,8 +294,9 @@ class _Plan:
 
 def _meshes(robot: RobotModel) -> list[scene.LinkMesh]:
     meshes = []
+    cache: MeshCache = {}
     for link in robot.links:
-        parts = robot.link_mesh(link.name)
+        parts = robot.link_mesh(link.name, cache)
         if not parts:
             continue
         vertices = np.concatenate([v for v, _ in parts])
@@ -327,6 +329,7 @@ def _own_messages(plan: _Plan, channels: Channels, ros2: Ros2Types,
                   for name, g in robot.geometry.items()}
 
     tf = channels.protobuf(TF_TOPIC, FrameTransforms)
+    transforms = scene.FrameTransformsBuilder(parent_frames, frames)
     robot_channel = channels.protobuf(ROBOT_TOPIC, SceneUpdate)
     contacts = channels.protobuf(CONTACTS_TOPIC, SceneUpdate)
     estimated = estimate_slots(t, estimates, inputs.events)
@@ -347,6 +350,8 @@ def _own_messages(plan: _Plan, channels: Channels, ros2: Ros2Types,
     probability = event_probability(t, main_link, inputs.events, None)
     margin = (estimates["margin"].to_numpy(dtype=np.float64) if "margin" in estimates
               else np.full(n, np.nan))
+    force_norm = np.linalg.norm(force, axis=1).tolist()
+    wrench_values = np.concatenate([force, moment], axis=1).tolist()
     count = (estimates[schema.CONTACT_COUNT].to_numpy(dtype=np.int64)
              if schema.CONTACT_COUNT in estimates else (main_link != "").astype(np.int64))
 
@@ -358,6 +363,7 @@ def _own_messages(plan: _Plan, channels: Channels, ros2: Ros2Types,
         kept = rows[keep[rows]]
         R_world, p_world = kinematics.link_poses(robot, inputs.q[kept], names)
         R_rel, p_rel = relative_poses(R_world, p_world, parents)
+        quat_rel = scene.quat_xyzw(R_rel)
         if truth is not None and inputs.q_truth is not None:
             R_truth, p_truth = kinematics.link_poses(robot, inputs.q_truth[kept], names)
         else:
@@ -367,8 +373,7 @@ def _own_messages(plan: _Plan, channels: Channels, ros2: Ros2Types,
             stamp = int(stamps[row])
             j = position.get(row)
             if j is not None:
-                yield (stamp, tf, stamp, scene.frame_transforms(stamp, parent_frames, frames,
-                                                                p_rel[j], R_rel[j]))
+                yield (stamp, tf, stamp, transforms.serialize(stamp, p_rel[j], quat_rel[j]))
                 yield (stamp, contacts, stamp, scene.contact_scene(
                     stamp, "contact", estimated.slots,
                     marks(estimated, row, active, link_index, R_world[j], p_world[j],
@@ -378,11 +383,12 @@ def _own_messages(plan: _Plan, channels: Channels, ros2: Ros2Types,
                         stamp, "truth", truth.slots,
                         marks(truth, row, truth_active, link_index, R_truth[j], p_truth[j],
                               ellipsoids, _truth_rgb), plan.scale_m_per_n))
-            yield (stamp, wrench, stamp, ros2.wrench(stamp, scene.WORLD_FRAME,
-                                                     tuple(force[row]), tuple(moment[row])))
+            values = wrench_values[row]
+            yield (stamp, wrench, stamp, ros2.wrench(stamp, scene.WORLD_FRAME, values[0:3],
+                                                     values[3:6]))
             name = str(main_link[row])
             yield (stamp, contact, stamp, ros2.contact(
-                stamp, scene.WORLD_FRAME, force_norm=float(np.linalg.norm(force[row])),
+                stamp, scene.WORLD_FRAME, force_norm=force_norm[row],
                 link_index=link_index.get(name, -1) if name else -1, link=name,
                 margin=float(margin[row]), link_probability=float(probability[row]),
                 contacts=int(count[row])))
@@ -421,7 +427,8 @@ def export_dataset(dataset: Path, output: Path, *, variant: str | None = None,
                    log_messages: Iterable[RawMessage] | None = None,
                    overwrite: bool = False, progress: Callable[[int, int], None] | None = None,
                    scale_m_per_n: float = DEFAULT_SCALE_M_PER_N,
-                   inputs: Sequence[str | Path] = ()) -> ExportSummary:
+                   inputs: Sequence[str | Path] = (), robot: RobotModel | None = None
+                   ) -> ExportSummary:
     """Write the estimate ``variant`` of ``dataset`` as the MCAP ``output`` and its Foxglove
     layout ``output.with_suffix(".layout.json")`` (module docstring; docs/export.md).
 
@@ -431,7 +438,8 @@ def export_dataset(dataset: Path, output: Path, *, variant: str | None = None,
     channel, bytes and times unchanged. ``overwrite``: replace an earlier export (never a
     file virtualskin did not write: ``files.check_output``). ``progress(done, total)``:
     samples generated. ``scale_m_per_n`` [m/N]: arrow length per newton. ``inputs``: further
-    paths the outputs must stay clear of (the log being copied). Raises ``ReportError``,
+    paths the outputs must stay clear of (the log being copied). ``robot``: the dataset's
+    robot already loaded (a batch loads it once), else loaded from its ``meta.json``. Raises ``ReportError``,
     ``DataError`` or ``OutputError`` naming what is wrong; on any failure (an interrupt too)
     the outputs are left as they were.
     """
@@ -442,7 +450,7 @@ def export_dataset(dataset: Path, output: Path, *, variant: str | None = None,
     scale_m_per_n = _positive(scale_m_per_n, "the arrow scale [m/N]")
     if output.suffix.lower() != ".mcap":
         raise ReportError(f"the export {output} is an MCAP file: give it a name ending in .mcap")
-    plan = _Plan(read_inputs(dataset, variant), rate_hz, scale_m_per_n)
+    plan = _Plan(read_inputs(dataset, variant, robot), rate_hz, scale_m_per_n)
     sources = [dataset, *inputs]
     target = check_output(output, EXPORT_MARKER, overwrite=overwrite, inputs=sources)
     layout_target = check_output(layouts.layout_suffix_path(output), layouts.LAYOUT_MARKER,
