@@ -11,14 +11,18 @@ Three things live here, shared by ``state``, ``accel``, ``wrench``, ``momentum``
   equivalent to adding the foot's inertial wrench to the reading to get the ground wrench
   (docs/estimator.md, "F/T sensors and the foot").
 - Batched kernels: RNEA over samples in C++ (``pin.ModelPool`` + ``pin.rneaInParallel``),
-  and one Python loop for what has no batched form (``crba``, frame Jacobians and their
-  drift). ``StateTerms`` holds that loop's result for one state: built once per estimator
-  run and handed to every stage that needs it, never persisted.
+  and the per-sample frame terms (``crba``, frame Jacobians and their drift, placements) in
+  the compiled kernels of ``kernels`` (C++ against Pinocchio's API, ``threads`` threads),
+  with the Python loop kept as the reference they are tested against
+  (``frame_terms_reference``, ``joint_jacobians_reference``). ``StateTerms`` holds the
+  result for one state: built once per estimator run and handed to every stage that needs
+  it, never persisted.
 """
 from __future__ import annotations
 
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, replace
+from functools import cached_property
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -33,6 +37,10 @@ from virtualskin.models.conventions import (
     quat_xyzw_to_wxyz,
     symmetrized_from_upper,
 )
+from virtualskin.pipeline import kernels
+from virtualskin.pipeline.kernels import FrameTerms
+
+__all__ = ["FrameTerms"]  # defined in kernels (which dynamics imports), part of this API
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -42,7 +50,8 @@ if TYPE_CHECKING:
 VERSION = "1"
 
 RNEA_THREADS = 2
-"""Default threads of Pinocchio's parallel RNEA (``estimator_model(threads=...)``)."""
+"""Default threads of Pinocchio's parallel RNEA and of the compiled frame-terms kernels
+(``estimator_model(threads=...)``)."""
 BLAS_THREADS = 1
 """Default BLAS threads while the estimator runs (``blas_threads``)."""
 
@@ -236,7 +245,9 @@ class EstimatorModel:
     module docstring); ``removed_mass``: (n_ft,) mass taken out below each sensor [kg].
     ``imu_on_base``: whether the IMU frame is rigidly fixed to the base body; then
     ``R_base_imu`` (3, 3) and ``p_base_imu`` (3,) [m] give its constant pose in B.
-    ``threads``: the threads of ``rnea`` (its ``pool`` holds one model data per thread).
+    ``threads``: the threads of ``rnea`` (its ``pool`` holds one model data per thread) and
+    of the compiled kernels (``frame_terms``); results do not depend on it.
+    ``kernel``: the C++ copy of ``model`` the compiled kernels run on, made on first use.
     """
 
     robot: RobotModel
@@ -251,6 +262,11 @@ class EstimatorModel:
     @property
     def nv(self) -> int:
         return int(self.model.nv)
+
+    @cached_property
+    def kernel(self) -> kernels.KernelModel:
+        """``model`` serialized once into the compiled kernels (``kernels.KernelModel``)."""
+        return kernels.KernelModel.of(self.model)
 
     @property
     def nq(self) -> int:
@@ -377,35 +393,6 @@ def jacobian_transpose_wrench(jacobian: FloatArray, wrench: FloatArray) -> Float
     return np.einsum("nfrv,nfr->nv", jacobian, wrench)
 
 
-@dataclass(frozen=True)
-class FrameTerms:
-    """Per-sample kinematics of a few frames, and optionally the mass matrix.
-
-    ``frame_ids``: the Pinocchio frames, in the order of axis 1.
-    ``jacobian``: (N, nf, 6, nv) frame Jacobians in the frame (pin.LOCAL): spatial velocity
-    ``[linear, angular]`` of the frame in its own coordinates = ``J v``.
-    ``drift``: (N, nf, 6) spatial acceleration of the frame at zero ``v̇`` (``J̇ v``, LOCAL).
-    ``R_world_frame``: (N, nf, 3, 3); ``p_world_frame``: (N, nf, 3) [m].
-    ``mass_matrix``: (N, nv, nv) symmetric, or None when not requested.
-    ``J_world``: (N, 6, nv) Pinocchio's spatial joint Jacobian ``data.J`` (rows: linear
-    velocity of the point at the world origin, then angular velocity, world frame; every
-    column filled), a by-product of the loop that ``locate`` reuses (``world_jacobian``);
-    None when not computed.
-    """
-
-    frame_ids: tuple[int, ...]
-    jacobian: FloatArray
-    drift: FloatArray
-    R_world_frame: FloatArray
-    p_world_frame: FloatArray
-    mass_matrix: FloatArray | None
-    J_world: FloatArray | None = None
-
-    def index(self, frame_ids: tuple[int, ...]) -> list[int]:
-        """Positions along axis 1 of the given frames."""
-        return [self.frame_ids.index(f) for f in frame_ids]
-
-
 def stage_frames(robot: RobotModel, est: EstimatorModel) -> tuple[int, ...]:
     """The frames every stage asks ``frame_terms`` for, each once: F/T sensors, contacts, and
     the IMU if it is not on the base (the same tuple everywhere, so the memo is shared)."""
@@ -416,8 +403,23 @@ def stage_frames(robot: RobotModel, est: EstimatorModel) -> tuple[int, ...]:
 
 
 def frame_terms(est: EstimatorModel, q: FloatArray, v: FloatArray, frame_ids: tuple[int, ...],
-                *, with_mass: bool = False) -> FrameTerms:
-    """Frame Jacobians, drifts and placements (and M) over samples: one Python loop.
+                *, with_mass: bool = False, threads: int | None = None) -> FrameTerms:
+    """Frame Jacobians, drifts and placements (and M) over samples (see ``FrameTerms``).
+
+    The compiled kernel (``kernels.frame_terms``, ``threads`` threads, default
+    ``est.threads``) when installed, else the Python loop ``frame_terms_reference``; the two
+    agree to rounding (tests/pipeline/test_kernels.py).
+    """
+    if kernels.AVAILABLE:
+        return kernels.frame_terms(est, q, v, frame_ids, with_mass=with_mass,
+                                   threads=est.threads if threads is None else threads)
+    return frame_terms_reference(est, q, v, frame_ids, with_mass=with_mass)
+
+
+def frame_terms_reference(est: EstimatorModel, q: FloatArray, v: FloatArray,
+                          frame_ids: tuple[int, ...], *, with_mass: bool = False) -> FrameTerms:
+    """Frame Jacobians, drifts and placements (and M) over samples: one Python loop, the
+    reference of the compiled ``kernels.frame_terms``.
 
     Per sample: ``forwardKinematics(q, v, 0)`` (placements and the drift),
     ``computeJointJacobians`` on those placements (all joint Jacobians at once, kept as
@@ -454,9 +456,19 @@ def frame_terms(est: EstimatorModel, q: FloatArray, v: FloatArray, frame_ids: tu
     return FrameTerms(frame_ids, jacobian, drift, R_world_frame, p_world_frame, mass, J_world)
 
 
-def joint_jacobians(model: pin.Model, q: FloatArray) -> FloatArray:
+def joint_jacobians(model: pin.Model | EstimatorModel, q: FloatArray, *,
+                    threads: int = 1) -> FloatArray:
     """Pinocchio's spatial joint Jacobian ``data.J`` (N, 6, nv) of configurations ``q``
-    (N, nq): one ``computeJointJacobians`` per sample (see ``FrameTerms.J_world``)."""
+    (N, nq): one ``computeJointJacobians`` per sample (see ``FrameTerms.J_world``), in the
+    compiled kernel when installed (an ``EstimatorModel`` reuses its ``kernel``; a
+    ``pin.Model`` is serialized for the call), else ``joint_jacobians_reference``."""
+    if kernels.AVAILABLE:
+        return kernels.joint_jacobians(model, q, threads=threads)
+    return joint_jacobians_reference(model if isinstance(model, pin.Model) else model.model, q)
+
+
+def joint_jacobians_reference(model: pin.Model, q: FloatArray) -> FloatArray:
+    """``joint_jacobians`` as one Python loop over samples (the compiled kernel's reference)."""
     data = model.createData()
     J_world = np.empty((len(q), 6, model.nv))
     for k in range(len(q)):
@@ -499,7 +511,7 @@ class StateTerms:
         return self
 
     def world_jacobian(self) -> FloatArray:
-        """``data.J`` (N, 6, nv): from ``frames`` when computed, else its own cheaper loop.
+        """``data.J`` (N, 6, nv): from ``frames`` when computed, else its own cheaper kernel.
 
         The estimator model differs from ``robot.model`` in inertias only, so both give the
         same joint Jacobians (the same operations on the same placements).
@@ -507,7 +519,7 @@ class StateTerms:
         if self._terms is not None and self._terms.J_world is not None:
             return self._terms.J_world
         if self._J_world is None:
-            self._J_world = joint_jacobians(self.est.robot.model, self.q)
+            self._J_world = joint_jacobians(self.est, self.q, threads=self.est.threads)
         return self._J_world
 
 

@@ -1,0 +1,235 @@
+// virtualskin._kernels: batched Pinocchio kernels over samples, split over std::threads.
+//
+// One translation unit on purpose (compile time adds to every install). Each kernel runs the
+// same Pinocchio C++ calls per sample as the Python reference loop of
+// virtualskin/pipeline/dynamics.py (the algorithms themselves come from libpinocchio's
+// explicit template instantiations), writes into arrays the caller allocated (C order), and
+// releases the GIL. A thread owns a contiguous block of samples and its own pinocchio::Data.
+#include <nanobind/nanobind.h>
+#include <nanobind/ndarray.h>
+
+#include <pinocchio/algorithm/crba.hpp>
+#include <pinocchio/algorithm/frames.hpp>
+#include <pinocchio/algorithm/jacobian.hpp>
+#include <pinocchio/algorithm/kinematics.hpp>
+#include <pinocchio/multibody/data.hpp>
+#include <pinocchio/multibody/model.hpp>
+#include <pinocchio/serialization/model.hpp>
+
+#include <boost/archive/binary_iarchive.hpp>
+
+#include <algorithm>
+#include <cstdint>
+#include <exception>
+#include <sstream>
+#include <stdexcept>
+#include <string>
+#include <thread>
+#include <vector>
+
+namespace nb = nanobind;
+
+namespace {
+
+using Model = pinocchio::Model;
+using Data = pinocchio::Data;
+using RowMajor6x = Eigen::Matrix<double, 6, Eigen::Dynamic, Eigen::RowMajor>;
+using RowMajorX = Eigen::Matrix<double, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>;
+using RowMajor4 = Eigen::Matrix<double, 4, 4, Eigen::RowMajor>;
+// the argument types of libpinocchio's explicit instantiations: calls with exactly these
+// types link to the library's compiled algorithms instead of instantiating them here
+using ConstVector = Eigen::Ref<const Eigen::VectorXd>;
+using Matrix6x = pinocchio::Data::Matrix6x;
+
+// C-ordered float64 arrays of any shape (shapes are checked by hand below).
+using Array = nb::ndarray<double, nb::c_contig, nb::device::cpu>;
+using ConstArray = nb::ndarray<const double, nb::c_contig, nb::device::cpu>;
+using Index = nb::ndarray<const std::int64_t, nb::ndim<1>, nb::c_contig, nb::device::cpu>;
+
+void expect_shape(const char* name, std::size_t ndim, const std::size_t* shape,
+                  std::initializer_list<std::size_t> want) {
+  bool ok = ndim == want.size();
+  std::size_t i = 0;
+  for (std::size_t w : want) {
+    ok = ok && shape[i] == w;
+    ++i;
+  }
+  if (!ok) {
+    std::ostringstream msg;
+    msg << name << ": shape (";
+    for (std::size_t k = 0; k < ndim; ++k) msg << (k ? ", " : "") << shape[k];
+    msg << "), expected (";
+    i = 0;
+    for (std::size_t w : want) msg << (i++ ? ", " : "") << w;
+    msg << ")";
+    throw std::invalid_argument(msg.str());
+  }
+}
+
+template <typename A>
+void expect(const char* name, const A& a, std::initializer_list<std::size_t> want) {
+  std::vector<std::size_t> shape(a.ndim());
+  for (std::size_t k = 0; k < a.ndim(); ++k) shape[k] = a.shape(k);
+  expect_shape(name, a.ndim(), shape.data(), want);
+}
+
+// Run body(data, begin, end) over [0, n) split into `threads` contiguous blocks, each block
+// with its own Data; the first exception of any thread is rethrown here.
+template <typename Body>
+void over_samples(const Model& model, std::size_t n, int threads, Body body) {
+  std::size_t workers = static_cast<std::size_t>(std::max(1, threads));
+  workers = std::max<std::size_t>(1, std::min(workers, n));
+  std::vector<std::exception_ptr> errors(workers);
+  auto run = [&](std::size_t w) {
+    try {
+      Data data(model);
+      std::size_t begin = n * w / workers, end = n * (w + 1) / workers;
+      body(data, begin, end);
+    } catch (...) {
+      errors[w] = std::current_exception();
+    }
+  };
+  {
+    nb::gil_scoped_release release;
+    std::vector<std::thread> pool;
+    for (std::size_t w = 1; w < workers; ++w) pool.emplace_back(run, w);
+    run(0);
+    for (auto& t : pool) t.join();
+  }
+  for (auto& e : errors)
+    if (e) std::rethrow_exception(e);
+}
+
+class KernelModel {
+ public:
+  explicit KernelModel(nb::bytes serialized) {
+    std::istringstream stream(std::string(serialized.c_str(), serialized.size()),
+                              std::ios::binary);
+    boost::archive::binary_iarchive archive(stream);
+    archive >> model_;
+  }
+
+  int nq() const { return model_.nq; }
+  int nv() const { return model_.nv; }
+  int njoints() const { return model_.njoints; }
+  int nframes() const { return model_.nframes; }
+
+  // Per sample: forwardKinematics(q, v, 0), computeJointJacobians, per frame
+  // getFrameJacobian / getFrameAcceleration / updateFramePlacement (LOCAL), optionally crba
+  // (upper triangle, as Pinocchio leaves it; the caller symmetrizes).
+  void frame_terms(ConstArray q, ConstArray v, Index frame_ids, Array jacobian, Array drift,
+                   Array T_world_frame, Array J_world, nb::object mass_obj, int threads) const {
+    const std::size_t n = q.shape(0), nf = frame_ids.shape(0);
+    const std::size_t nq = model_.nq, nv = model_.nv;
+    expect("q", q, {n, nq});
+    expect("v", v, {n, nv});
+    expect("jacobian", jacobian, {n, nf, 6, nv});
+    expect("drift", drift, {n, nf, 6});
+    expect("T_world_frame", T_world_frame, {n, nf, 4, 4});
+    expect("J_world", J_world, {n, 6, nv});
+    const bool with_mass = !mass_obj.is_none();
+    Array mass;
+    if (with_mass) {
+      mass = nb::cast<Array>(mass_obj);
+      expect("mass", mass, {n, nv, nv});
+    }
+    std::vector<pinocchio::FrameIndex> frames(nf);
+    for (std::size_t i = 0; i < nf; ++i) {
+      const std::int64_t f = frame_ids(i);
+      if (f < 0 || f >= model_.nframes)
+        throw std::invalid_argument("frame id " + std::to_string(f) + " is not in the model (" +
+                                    std::to_string(model_.nframes) + " frames)");
+      frames[i] = static_cast<pinocchio::FrameIndex>(f);
+    }
+    const double* qp = q.data();
+    const double* vp = v.data();
+    double* Jp = jacobian.data();
+    double* dp = drift.data();
+    double* Tp = T_world_frame.data();
+    double* Jwp = J_world.data();
+    double* Mp = with_mass ? mass.data() : nullptr;
+    over_samples(model_, n, threads, [&](Data& data, std::size_t begin, std::size_t end) {
+      const Eigen::VectorXd zero = Eigen::VectorXd::Zero(nv);
+      const ConstVector a(zero);
+      Matrix6x J(6, nv);
+      for (std::size_t k = begin; k < end; ++k) {
+        const ConstVector qk(Eigen::Map<const Eigen::VectorXd>(qp + k * nq, nq));
+        const ConstVector vk(Eigen::Map<const Eigen::VectorXd>(vp + k * nv, nv));
+        pinocchio::forwardKinematics(model_, data, qk, vk, a);
+        pinocchio::computeJointJacobians(model_, data);
+        Eigen::Map<RowMajor6x>(Jwp + k * 6 * nv, 6, nv) = data.J;
+        for (std::size_t i = 0; i < nf; ++i) {
+          const std::size_t ki = k * nf + i;
+          J.setZero();
+          pinocchio::getFrameJacobian(model_, data, frames[i], pinocchio::LOCAL, J);
+          Eigen::Map<RowMajor6x>(Jp + ki * 6 * nv, 6, nv) = J;
+          const pinocchio::Motion a =
+              pinocchio::getFrameAcceleration(model_, data, frames[i], pinocchio::LOCAL);
+          Eigen::Map<Eigen::Matrix<double, 6, 1>>(dp + ki * 6) = a.toVector();
+          const pinocchio::SE3& T = pinocchio::updateFramePlacement(model_, data, frames[i]);
+          Eigen::Map<RowMajor4>(Tp + ki * 16) = T.toHomogeneousMatrix();
+        }
+        if (Mp != nullptr) {
+          pinocchio::crba(model_, data, qk, pinocchio::Convention::LOCAL);
+          Eigen::Map<RowMajorX>(Mp + k * nv * nv, nv, nv) = data.M;
+        }
+      }
+    });
+  }
+
+  // Per sample: computeJointJacobians(q); data.J (6, nv).
+  void joint_jacobians(ConstArray q, Array J_world, int threads) const {
+    const std::size_t n = q.shape(0), nq = model_.nq, nv = model_.nv;
+    expect("q", q, {n, nq});
+    expect("J_world", J_world, {n, 6, nv});
+    const double* qp = q.data();
+    double* Jwp = J_world.data();
+    over_samples(model_, n, threads, [&](Data& data, std::size_t begin, std::size_t end) {
+      for (std::size_t k = begin; k < end; ++k) {
+        const ConstVector qk(Eigen::Map<const Eigen::VectorXd>(qp + k * nq, nq));
+        pinocchio::computeJointJacobians(model_, data, qk);
+        Eigen::Map<RowMajor6x>(Jwp + k * 6 * nv, 6, nv) = data.J;
+      }
+    });
+  }
+
+  // Per sample: forwardKinematics(q); every joint's world placement data.oMi (4, 4).
+  void placements(ConstArray q, Array T_world_joint, int threads) const {
+    const std::size_t n = q.shape(0), nq = model_.nq, nj = model_.njoints;
+    expect("q", q, {n, nq});
+    expect("T_world_joint", T_world_joint, {n, nj, 4, 4});
+    const double* qp = q.data();
+    double* Tp = T_world_joint.data();
+    over_samples(model_, n, threads, [&](Data& data, std::size_t begin, std::size_t end) {
+      for (std::size_t k = begin; k < end; ++k) {
+        const ConstVector qk(Eigen::Map<const Eigen::VectorXd>(qp + k * nq, nq));
+        pinocchio::forwardKinematics(model_, data, qk);
+        for (std::size_t j = 0; j < nj; ++j)
+          Eigen::Map<RowMajor4>(Tp + (k * nj + j) * 16) = data.oMi[j].toHomogeneousMatrix();
+      }
+    });
+  }
+
+ private:
+  Model model_;
+};
+
+}  // namespace
+
+NB_MODULE(_kernels, m) {
+  m.doc() = "Batched Pinocchio kernels over samples (virtualskin.pipeline.kernels is their face).";
+  nb::class_<KernelModel>(m, "KernelModel")
+      .def(nb::init<nb::bytes>(), nb::arg("serialized"),
+           "A C++ copy of a Pinocchio model from its binary serialization (saveToBinary).")
+      .def_prop_ro("nq", &KernelModel::nq)
+      .def_prop_ro("nv", &KernelModel::nv)
+      .def_prop_ro("njoints", &KernelModel::njoints)
+      .def_prop_ro("nframes", &KernelModel::nframes)
+      .def("frame_terms", &KernelModel::frame_terms, nb::arg("q"), nb::arg("v"),
+           nb::arg("frame_ids"), nb::arg("jacobian"), nb::arg("drift"), nb::arg("T_world_frame"),
+           nb::arg("J_world"), nb::arg("mass").none(), nb::arg("threads"))
+      .def("joint_jacobians", &KernelModel::joint_jacobians, nb::arg("q"), nb::arg("J_world"),
+           nb::arg("threads"))
+      .def("placements", &KernelModel::placements, nb::arg("q"), nb::arg("T_world_joint"),
+           nb::arg("threads"));
+}

@@ -1,0 +1,175 @@
+"""The Python face of the compiled dynamics kernels ``virtualskin._kernels`` (C++, Pinocchio's API).
+
+Public interface (issue 19; others code against it):
+
+- ``AVAILABLE``: True when the compiled extension imported. It is built at install
+  (scikit-build-core + nanobind, cpp/kernels.cpp), so False means a broken install;
+  ``dynamics`` then runs its Python reference loops and the test suite fails.
+- ``KernelModel.of(model)``: a C++ copy of a ``pin.Model`` (passed serialized); build it
+  once per model and keep it (``EstimatorModel.kernel`` does).
+- ``frame_terms(est, q, v, frame_ids, *, with_mass=False, threads=1) -> FrameTerms``: the
+  per-sample loop of ``dynamics.frame_terms_reference`` in C++ (same Pinocchio calls).
+- ``joint_jacobians(est_or_model, q, *, threads=1) -> (N, 6, nv)``: ``data.J`` per sample.
+- ``placements(est_or_model, q, *, threads=1) -> (N, njoints, 4, 4)``: every joint's world
+  placement ``data.oMi`` (forward kinematics of the configuration only).
+
+``est_or_model`` is an ``EstimatorModel`` (anything with a ``kernel``), a ``KernelModel`` or a
+``pin.Model`` (serialized for that one call). Samples are split over ``threads`` std::threads,
+each with its own ``pinocchio.Data``, with the GIL released; the result does not depend on
+``threads`` (every sample runs the same operations whatever thread runs it).
+``FrameTerms`` lives here so that ``dynamics`` (which re-exports it) can import this module.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+import pinocchio as pin  # first: loads libpinocchio and boost, which the extension links to
+
+from virtualskin.errors import PipelineError
+from virtualskin.models.conventions import FloatArray, symmetrized_from_upper
+
+try:
+    from virtualskin import _kernels  # type: ignore[attr-defined]
+except ImportError:  # a broken install; tests/pipeline/test_kernels.py fails on it
+    _kernels = None
+
+AVAILABLE: bool = _kernels is not None
+
+
+@dataclass(frozen=True)
+class FrameTerms:
+    """Per-sample kinematics of a few frames, and optionally the mass matrix.
+
+    ``frame_ids``: the Pinocchio frames, in the order of axis 1.
+    ``jacobian``: (N, nf, 6, nv) frame Jacobians in the frame (pin.LOCAL): spatial velocity
+    ``[linear, angular]`` of the frame in its own coordinates = ``J v``.
+    ``drift``: (N, nf, 6) spatial acceleration of the frame at zero ``v̇`` (``J̇ v``, LOCAL).
+    ``R_world_frame``: (N, nf, 3, 3); ``p_world_frame``: (N, nf, 3) [m].
+    ``mass_matrix``: (N, nv, nv) symmetric, or None when not requested.
+    ``J_world``: (N, 6, nv) Pinocchio's spatial joint Jacobian ``data.J`` (rows: linear
+    velocity of the point at the world origin, then angular velocity, world frame; every
+    column filled), a by-product of the loop that ``locate`` reuses (``world_jacobian``);
+    None when not computed.
+    """
+
+    frame_ids: tuple[int, ...]
+    jacobian: FloatArray
+    drift: FloatArray
+    R_world_frame: FloatArray
+    p_world_frame: FloatArray
+    mass_matrix: FloatArray | None
+    J_world: FloatArray | None = None
+
+    def index(self, frame_ids: tuple[int, ...]) -> list[int]:
+        """Positions along axis 1 of the given frames."""
+        return [self.frame_ids.index(f) for f in frame_ids]
+
+
+class KernelModel:
+    """A C++ copy of one Pinocchio model, the handle every kernel runs on.
+
+    nanobind cannot take boost.python's ``pin.Model``: the model crosses as its binary
+    serialization (``saveToBinary`` into a ``StreamBuffer``), once. Its inertias, joints and
+    frames are those of ``model`` at that moment: build a new one after editing the model.
+    """
+
+    def __init__(self, model: pin.Model) -> None:
+        if _kernels is None:
+            raise PipelineError("the compiled kernels (virtualskin._kernels) are not installed: "
+                                "reinstall virtualskin (pip install -e .)")
+        buffer = pin.serialization.StreamBuffer()
+        model.saveToBinary(buffer)
+        self.compiled = _kernels.KernelModel(buffer.tobytes())
+        self.nq = int(self.compiled.nq)
+        self.nv = int(self.compiled.nv)
+        self.njoints = int(self.compiled.njoints)
+        if (self.nq, self.nv, self.njoints) != (model.nq, model.nv, model.njoints):
+            raise PipelineError("internal: the compiled copy of the model differs from it")
+
+    @classmethod
+    def of(cls, model: pin.Model) -> KernelModel:
+        """The C++ copy of ``model``."""
+        return cls(model)
+
+
+class _HasKernel(Protocol):
+    @property
+    def kernel(self) -> KernelModel: ...
+
+
+def _kernel_of(est_or_model: Any) -> KernelModel:
+    if isinstance(est_or_model, KernelModel):
+        return est_or_model
+    if isinstance(est_or_model, pin.Model):
+        return KernelModel(est_or_model)
+    kernel = getattr(est_or_model, "kernel", None)
+    if not isinstance(kernel, KernelModel):
+        raise PipelineError(f"internal: no compiled model in {type(est_or_model).__name__}")
+    return kernel
+
+
+def _threads(threads: int) -> int:
+    if int(threads) < 1:
+        raise PipelineError(f"threads must be ≥ 1, got {threads}")
+    return int(threads)
+
+
+def _configurations(kernel: KernelModel, q: FloatArray, width: int, what: str) -> FloatArray:
+    values = np.ascontiguousarray(q, dtype=float)
+    if values.ndim != 2 or values.shape[1] != width:
+        raise PipelineError(f"{what} has shape {values.shape}, expected (N, {width})")
+    return values
+
+
+def frame_terms(est: _HasKernel, q: FloatArray, v: FloatArray, frame_ids: tuple[int, ...], *,
+                with_mass: bool = False, threads: int = 1) -> FrameTerms:
+    """``dynamics.frame_terms_reference`` in C++: per sample ``forwardKinematics(q, v, 0)``,
+    ``computeJointJacobians``, per frame ``getFrameJacobian``, ``getFrameAcceleration`` and
+    ``updateFramePlacement`` (LOCAL) and, with ``with_mass``, ``crba`` symmetrized from its
+    upper triangle by the same ``symmetrized_from_upper``; ``threads`` std::threads."""
+    kernel = _kernel_of(est)
+    q = _configurations(kernel, q, kernel.nq, "q")
+    v = _configurations(kernel, v, kernel.nv, "v")
+    if v.shape[0] != q.shape[0]:
+        raise PipelineError(f"q has {q.shape[0]} samples, v {v.shape[0]}")
+    n, nf, nv = q.shape[0], len(frame_ids), kernel.nv
+    jacobian = np.empty((n, nf, 6, nv))
+    drift = np.empty((n, nf, 6))
+    T_world_frame = np.empty((n, nf, 4, 4))
+    J_world = np.empty((n, 6, nv))
+    mass = np.empty((n, nv, nv)) if with_mass else None
+    ids = np.asarray(frame_ids, dtype=np.int64).reshape(-1)
+    try:
+        kernel.compiled.frame_terms(q, v, ids, jacobian, drift, T_world_frame, J_world, mass,
+                                    _threads(threads))
+    except ValueError as err:  # nanobind's std::invalid_argument: a frame or shape
+        raise PipelineError(f"frame_terms: {err}") from err
+    R_world_frame = np.ascontiguousarray(T_world_frame[:, :, 0:3, 0:3])
+    p_world_frame = np.ascontiguousarray(T_world_frame[:, :, 0:3, 3])
+    if mass is not None:  # DESIGN: every mass matrix through the one symmetrization
+        symmetrized_from_upper(mass, out=mass)
+    return FrameTerms(tuple(frame_ids), jacobian, drift, R_world_frame, p_world_frame, mass,
+                      J_world)
+
+
+def joint_jacobians(est_or_model: Any, q: FloatArray, *, threads: int = 1) -> FloatArray:
+    """Pinocchio's spatial joint Jacobian ``data.J`` (N, 6, nv) of configurations ``q``
+    (N, nq): ``computeJointJacobians(q)`` per sample, in C++."""
+    kernel = _kernel_of(est_or_model)
+    q = _configurations(kernel, q, kernel.nq, "q")
+    J_world = np.empty((q.shape[0], 6, kernel.nv))
+    kernel.compiled.joint_jacobians(q, J_world, _threads(threads))
+    return J_world
+
+
+def placements(est_or_model: Any, q: FloatArray, *, threads: int = 1) -> FloatArray:
+    """World placements ``T_world_joint`` (N, njoints, 4, 4) of every joint (``data.oMi``;
+    joint 0 is the universe) at configurations ``q`` (N, nq): ``forwardKinematics(q)`` per
+    sample, in C++."""
+    kernel = _kernel_of(est_or_model)
+    q = _configurations(kernel, q, kernel.nq, "q")
+    T_world_joint = np.empty((q.shape[0], kernel.njoints, 4, 4))
+    kernel.compiled.placements(q, T_world_joint, _threads(threads))
+    return T_world_joint
