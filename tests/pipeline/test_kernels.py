@@ -1,0 +1,108 @@
+"""The compiled dynamics kernels (virtualskin._kernels) against Pinocchio's own Python loop."""
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from virtualskin.errors import PipelineError
+from virtualskin.pipeline import dynamics as dyn
+from virtualskin.pipeline import kernels
+
+FIELDS = ("jacobian", "drift", "R_world_frame", "p_world_frame", "mass_matrix", "J_world")
+
+
+def _states(model: pin.Model, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Random configurations (joints within their limits, base within 2 m) and velocities."""
+    rng = np.random.default_rng(seed)
+    np.random.seed(seed)  # pin.randomConfiguration draws from numpy's global generator  # noqa: NPY002
+    lower = np.maximum(model.lowerPositionLimit, -2.0)
+    upper = np.minimum(model.upperPositionLimit, 2.0)
+    q = np.stack([pin.randomConfiguration(model, lower, upper) for _ in range(n)])
+    return q, rng.normal(scale=2.0, size=(n, model.nv))
+
+
+def test_the_compiled_kernels_are_installed():
+    # the extension is built at install (scikit-build-core): a missing one is a broken install,
+    # not a slower fallback
+    assert kernels.AVAILABLE
+
+
+@pytest.mark.parametrize("name", ["g1", "talos"])
+def test_frame_terms_match_pinocchios_python_loop(robots, name):
+    robot = robots[name]
+    est = dyn.estimator_model(robot)
+    q, v = _states(est.model, 40, seed=7)
+    frames = (*dyn.stage_frames(robot, est), robot.imu_frame_id, est.model.nframes - 1)
+    reference = dyn.frame_terms_reference(est, q, v, frames, with_mass=True)
+    compiled = kernels.frame_terms(est, q, v, frames, with_mass=True, threads=1)
+    assert compiled.frame_ids == reference.frame_ids
+    for field in FIELDS:
+        want, got = getattr(reference, field), getattr(compiled, field)
+        assert got.shape == want.shape, field
+        scale = max(1.0, float(np.max(np.abs(want))))
+        assert np.max(np.abs(got - want)) <= 1e-9 * scale, field
+    assert np.array_equal(compiled.mass_matrix, np.swapaxes(compiled.mass_matrix, 1, 2))
+    # and the dispatch of dynamics.frame_terms takes the compiled path
+    dispatched = dyn.frame_terms(est, q, v, frames)
+    assert dispatched.mass_matrix is None
+    assert np.array_equal(dispatched.jacobian, compiled.jacobian)
+
+
+def test_threads_give_the_same_bits(robots):
+    robot = robots["g1"]
+    est = dyn.estimator_model(robot)
+    q, v = _states(est.model, 33, seed=3)  # not a multiple of the threads
+    frames = dyn.stage_frames(robot, est)
+    one = kernels.frame_terms(est, q, v, frames, with_mass=True, threads=1)
+    for threads in (2, 5, 64):  # more threads than samples too
+        many = kernels.frame_terms(est, q, v, frames, with_mass=True, threads=threads)
+        for field in FIELDS:
+            assert np.array_equal(getattr(one, field), getattr(many, field)), (threads, field)
+    assert np.array_equal(kernels.joint_jacobians(est, q, threads=1),
+                          kernels.joint_jacobians(est, q, threads=2))
+
+
+@pytest.mark.parametrize("name", ["g1", "icub"])
+def test_joint_jacobians_and_placements_match_pinocchio(robots, name):
+    robot = robots[name]
+    q, _ = _states(robot.model, 25, seed=11)
+    want = dyn.joint_jacobians_reference(robot.model, q)
+    assert np.max(np.abs(kernels.joint_jacobians(robot.model, q, threads=2) - want)) <= 1e-9
+    assert np.array_equal(dyn.joint_jacobians(robot.model, q), kernels.joint_jacobians(robot.model, q))
+    T = kernels.placements(robot.model, q, threads=2)
+    assert T.shape == (len(q), robot.model.njoints, 4, 4)
+    data = robot.model.createData()
+    for k in (0, 12, 24):
+        pin.forwardKinematics(robot.model, data, q[k])
+        for j in range(robot.model.njoints):
+            assert np.max(np.abs(T[k, j] - data.oMi[j].homogeneous)) <= 1e-12
+
+
+def test_the_kernel_copies_the_estimator_models_inertias(robots):
+    # the estimator model removes the feet's inertia: the compiled copy must hold the edited
+    # model, not the robot's (crba sees the difference; the kinematics do not)
+    robot = robots["g1"]
+    est = dyn.estimator_model(robot)
+    q, v = _states(est.model, 3, seed=5)
+    frames = dyn.stage_frames(robot, est)
+    ours = kernels.frame_terms(est, q, v, frames, with_mass=True).mass_matrix
+    full = kernels.frame_terms(kernels.KernelModel.of(robot.model), q, v, frames,
+                               with_mass=True).mass_matrix
+    assert ours is not None and full is not None
+    assert np.max(np.abs(ours - full)) > 1e-3
+    assert est.kernel is est.kernel  # serialized once per estimator model
+
+
+def test_bad_arguments_are_pipeline_errors(robots):
+    robot = robots["g1"]
+    est = dyn.estimator_model(robot)
+    q, v = _states(est.model, 2, seed=1)
+    with pytest.raises(PipelineError, match="frame id 100000"):
+        kernels.frame_terms(est, q, v, (100000,))
+    with pytest.raises(PipelineError, match="threads must be ≥ 1"):
+        kernels.frame_terms(est, q, v, (1,), threads=0)
+    with pytest.raises(PipelineError, match=r"expected \(N, "):
+        kernels.joint_jacobians(est, q[:, :-1])
+    with pytest.raises(PipelineError, match="samples"):
+        kernels.frame_terms(est, q, v[:1], (1,))
