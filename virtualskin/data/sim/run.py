@@ -439,6 +439,8 @@ def simulate(robot: RobotModel, scenario: Scenario, output: str | Path,
     max_dev = 0.0
     vdot: FloatArray | None = None
     ft_true = np.zeros((len(ft_adr), 6))
+    ft_index = np.array([[fa, fa + 1, fa + 2, ta, ta + 1, ta + 2] for fa, ta in ft_adr],
+                        dtype=np.intp).reshape(-1, 6)
     report_every = max(1, n_steps // 200)
     pending = 0
     if progress_total is not None:
@@ -482,13 +484,11 @@ def simulate(robot: RobotModel, scenario: Scenario, output: str | Path,
             mujoco.mj_step2(model, data)
             vdot = impl.vdot(states, R_world_base, qpos, qvel, data.qacc)
             sd = data.sensordata
-            for k, (fa, ta) in enumerate(ft_adr):
-                # MuJoCo reports the parent's (leg's) wrench on the child (foot): negate to
-                # get the foot's wrench on the leg above, virtualskin's convention.
-                ft_true[k, 0:3] = -sd[fa: fa + 3]
-                ft_true[k, 3:6] = -sd[ta: ta + 3]
+            # MuJoCo reports the parent's (leg's) wrench on the child (foot): negate to get
+            # the foot's wrench on the leg above, virtualskin's convention.
+            np.negative(sd[ft_index], out=ft_true)
             targ_z = targets.pelvis_z if targets is not None else 0.0
-            max_dev = max(max_dev, abs(q[2] - nominal_height - targ_z))
+            max_dev = max(max_dev, abs(float(q[2]) - nominal_height - targ_z))
             if max_dev > 0.5:
                 when = f"t = {t:.2f} s" if t >= 0 else "the warm-up before the log"
                 raise SimulationError(f"the robot fell at {when} (pelvis "
