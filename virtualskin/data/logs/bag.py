@@ -9,7 +9,6 @@ reading goes on (chunks are independent). Bags are written through rosbags' writ
 
 from __future__ import annotations
 
-import heapq
 import io
 import struct
 from collections.abc import Callable, Iterator
@@ -151,15 +150,73 @@ class ChunkRecords(NamedTuple):
     damage: str | None
 
 
+_Template = tuple[int, int, int, bytes, int, int, bytes, int, int, bytes, int, int]
+"""A message record header's shape: its length; its three constant parts (start, end,
+bytes) around the two values; where its ``conn`` and ``time`` values lie (bytes from the
+header's start)."""
+
+
+def _template(header: bytes) -> _Template | None:
+    """The shape of a message record header of fields op (2), conn (4 bytes) and time (8
+    bytes) in any order, or None for any other header."""
+    values: dict[bytes, tuple[int, int]] = {}
+    pos, end = 0, len(header)
+    while pos + 4 <= end:
+        (n,) = _S_U32.unpack_from(header, pos)
+        name, sep, _ = header[pos + 4:pos + 4 + n].partition(b"=")
+        if not sep or pos + 4 + n > end or name in values:
+            return None
+        values[name] = (pos + 5 + len(name), pos + 4 + n)
+        pos += 4 + n
+    sizes = {b"op": 1, b"conn": 4, b"time": 8}
+    if pos != end or set(values) != set(sizes) or any(
+            b - a != sizes[k] for k, (a, b) in values.items()):
+        return None
+    if header[values[b"op"][0]:values[b"op"][1]] != bytes([_OP_MSGDATA]):
+        return None
+    cuts = sorted((values[b"conn"], values[b"time"]))
+    (a1, b1), (a2, b2) = cuts
+    return (end, 0, a1, header[:a1], b1, a2, header[b1:a2], b2, end, header[b2:],
+            values[b"conn"][0], values[b"time"][0])
+
+
 def _split_chunk(content: bytes, on_connection: Callable[[dict[str, bytes], bytes], None]
                  ) -> ChunkRecords:
-    """The message records of a chunk's ``content`` (connections registered on the way)."""
+    """The message records of a chunk's ``content`` (connections registered on the way).
+
+    Message records whose header has the shape of the chunk's first one (``_template``) are
+    read straight from the bytes; every other record, and any that does not fit whole, is
+    parsed field by field."""
     out: dict[int, ChunkRecord] = {}
     order: list[int] = []
     pending: list[int] = []
     inner = io.BytesIO(content)
+    template: _Template | None = None
+    end = len(content)
+    unpack_u32, unpack_time = _S_U32.unpack_from, _S_TIME.unpack_from
+    offset = 0
     while True:
-        offset = inner.tell()
+        if template is not None and offset + 4 <= end:
+            hlen, s0, e0, p0, s1, e1, p1, s2, e2, p2, conn_at, time_at = template
+            h = offset + 4
+            if (unpack_u32(content, offset)[0] == hlen and h + hlen + 4 <= end
+                    and content[h + s0:h + e0] == p0 and content[h + s1:h + e1] == p1
+                    and content[h + s2:h + e2] == p2):
+                (dlen,) = unpack_u32(content, h + hlen)
+                start = h + hlen + 4
+                if start + dlen <= end:
+                    (conn,) = unpack_u32(content, h + conn_at)
+                    sec, nsec = unpack_time(content, h + time_at)
+                    message = (conn, sec * 1_000_000_000 + nsec, content[start:start + dlen])
+                    if pending:
+                        for at in pending:
+                            out[at] = message
+                        pending.clear()
+                    out[offset] = message
+                    order.append(offset)
+                    offset = start + dlen
+                    continue
+        inner.seek(offset)
         try:
             record = _read_record(inner)
             if record is None:
@@ -177,6 +234,10 @@ def _split_chunk(content: bytes, on_connection: Callable[[dict[str, bytes], byte
                     out[at] = message
                 order.append(offset)
                 pending.clear()
+                if template is None:
+                    (hlen,) = _S_U32.unpack_from(content, offset)
+                    template = _template(content[offset + 4:offset + 4 + hlen])
+            offset = inner.tell()
         except (DataError, KeyError, struct.error, UnicodeDecodeError) as err:
             return ChunkRecords(out, order, f"its record at byte {offset} of {len(content)} "
                                             f"is damaged: {err}")
@@ -261,7 +322,7 @@ class BagIndexedSource:
         current = ChunkRecords({}, [], None)
         current_pos = -1
         with self.path.open("rb") as stream:
-            for entry in heapq.merge(*(self.reader.indexes[c.id] for c in connections)):
+            for entry in _time_order([self.reader.indexes[c.id] for c in connections]):
                 self._done += 1
                 if entry.chunk_pos != current_pos:
                     current_pos = entry.chunk_pos
@@ -294,6 +355,17 @@ class BagIndexedSource:
     def close(self) -> None:
         """Close the rosbags reader."""
         self.reader.close()
+
+
+def _time_order(indexes: list[list[Any]]) -> Iterator[Any]:
+    """The entries of per-connection indexes (each in time order) merged by time, ties in
+    the order of ``indexes``: what ``heapq.merge`` gives, by one stable numpy sort."""
+    import numpy as np
+
+    entries = [entry for index in indexes for entry in index]
+    times = np.fromiter((entry.time for entry in entries), np.int64, len(entries))
+    for k in np.argsort(times, kind="stable").tolist():
+        yield entries[k]
 
 
 _CHUNK_OP = b"\x04\x00\x00\x00op=\x05"
