@@ -1,4 +1,8 @@
-"""Stage accel's fast solve (Schur complement on the base, compiled) against the dense normal equations."""
+"""The fast paths of accel, state and wrench against their references (to 1e-9).
+
+accel: the Schur complement on the base (compiled) against the dense normal equations;
+state: the compiled base-relative kinematics against Pinocchio's loop.
+"""
 
 from __future__ import annotations
 
@@ -13,6 +17,8 @@ from virtualskin.pipeline import dynamics as dyn
 from virtualskin.pipeline.experiments import bench_dynamics as bd
 from virtualskin.pipeline.experiments import synthetic_dataset as syn
 from virtualskin.pipeline.stages import accel as ac
+from virtualskin.pipeline.stages import stance
+from virtualskin.pipeline.stages import state as st
 from virtualskin.pipeline.stages.state import StateParams, run_state
 
 TOLERANCE = 1e-9
@@ -131,3 +137,23 @@ def test_run_accel_on_a_simulated_log_equals_the_dense_solve(g1):
     assert _layout(problem) is not None
     dense = ac.solve_dense(problem)
     assert _relative(accel.a, dense).max() < TOLERANCE
+
+
+# --------------------------------------------------------------------------- state
+@pytest.mark.parametrize("name", ["g1", "icub"])  # icub: RevoluteUnaligned joints too
+def test_batched_relative_kinematics_equals_pinocchio(robots, name):
+    robot = robots[name]
+    rng = np.random.default_rng(8)
+    nj = robot.nv - 6
+    q_joints, dq_joints = rng.uniform(-1.5, 1.5, size=(40, nj)), rng.normal(size=(40, nj))
+    frames = (robot.imu_frame_id, *robot.ft_frame_ids, *robot.contact_frame_ids)
+    fast = st.batched_relative_kinematics(robot, q_joints, dq_joints, frames)
+    assert fast is not None
+    for got, want in zip(fast, st.relative_kinematics(robot, q_joints, dq_joints, frames),
+                         strict=True):
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+    rotations = st.batched_relative_kinematics(robot, q_joints, None, robot.ft_frame_ids)
+    assert rotations is not None
+    np.testing.assert_allclose(rotations[0], stance._relative_rotations(
+        robot, q_joints, robot.ft_frame_ids), rtol=0, atol=1e-12)
+    assert not rotations[2].any()

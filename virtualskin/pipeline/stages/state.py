@@ -20,9 +20,11 @@ Two sources (``StateParams.source``):
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field
 from typing import TYPE_CHECKING, Any
 
+import numba
 import numpy as np
 import pinocchio as pin
 
@@ -30,6 +32,7 @@ from virtualskin.errors import PipelineError
 from virtualskin.models.conventions import (
     BoolArray,
     FloatArray,
+    IntArray,
     matrix_to_quat_wxyz,
     quat_normalize,
     quat_wxyz_to_matrix,
@@ -106,8 +109,12 @@ def state_from_odometry(robot: RobotModel, signals: Signals, params: StateParams
     quat_xyzw = quat_wxyz_to_xyzw(quat_wxyz)
     q = np.concatenate([base["pos"], quat_xyzw, signals.q_joints], axis=1)
     v = np.concatenate([base["lin_vel_base"], base["ang_vel_base"], signals.dq_joints], axis=1)
-    stance = stance_mask(StanceInputs(robot, signals, quat_wxyz_to_matrix(quat_wxyz),
-                                      params.contact_force_threshold_n), params.stance)
+    R_world_base = quat_wxyz_to_matrix(quat_wxyz)
+    relative = batched_relative_kinematics(robot, signals.q_joints, None, robot.ft_frame_ids)
+    R_world_ft = None if relative is None else R_world_base[:, None] @ relative[0]
+    stance = stance_mask(StanceInputs(robot, signals, R_world_base,
+                                      params.contact_force_threshold_n, R_world_ft),
+                         params.stance)
     return State(q=q, v=v, source="odometry", stance=stance)
 
 
@@ -141,12 +148,146 @@ def relative_kinematics(robot: RobotModel, q_joints: FloatArray, dq_joints: Floa
     return R, p, twist
 
 
+REVOLUTE_AXES = {"JointModelRX": (1.0, 0.0, 0.0), "JointModelRY": (0.0, 1.0, 0.0),
+                 "JointModelRZ": (0.0, 0.0, 1.0)}
+"""Axes of Pinocchio's axis-aligned revolute joints (``RevoluteUnaligned`` carries its own)."""
+
+
+def _joint_axis(joint: Any) -> FloatArray | None:
+    """The unit axis (3,) of a one-coordinate revolute joint in its own frame, else None."""
+    name = joint.shortname()
+    if name in REVOLUTE_AXES:
+        return np.array(REVOLUTE_AXES[name])
+    if name == "JointModelRevoluteUnaligned":
+        return np.array(joint.extract().axis, dtype=float)
+    return None
+
+
+@numba.njit(cache=True, error_model="numpy", nogil=True)
+def _chain_kernel(q_joints: FloatArray, dq_joints: FloatArray, parent: IntArray,
+                  R_place: FloatArray, t_place: FloatArray, axis: FloatArray, q_index: IntArray,
+                  v_index: IntArray, frame_joint: IntArray, R_frame: FloatArray, t_frame: FloatArray,
+                  with_twist: bool, R_out: FloatArray, p_out: FloatArray,
+                  twist: FloatArray) -> None:  # pragma: no cover (compiled)
+    """Forward kinematics of the joints of ``batched_relative_kinematics`` per sample."""
+    n, n_joints, nf = q_joints.shape[0], parent.shape[0], frame_joint.shape[0]
+    R = np.empty((n_joints, 3, 3))
+    p = np.empty((n_joints, 3))
+    w = np.empty((n_joints, 3))  # R_parent · placement · axis: the joint's axis in the base
+    B = np.empty((3, 3))
+    for s in range(n):
+        for j in range(n_joints):
+            for r in range(3):  # B = R_parent R_place, p = p_parent + R_parent t_place
+                acc = 0.0 if parent[j] < 0 else p[parent[j], r]
+                for k in range(3):
+                    par = (1.0 if r == k else 0.0) if parent[j] < 0 else R[parent[j], r, k]
+                    acc += par * t_place[j, k]
+                p[j, r] = acc
+                for c in range(3):
+                    acc = 0.0
+                    for k in range(3):
+                        par = (1.0 if r == k else 0.0) if parent[j] < 0 else R[parent[j], r, k]
+                        acc += par * R_place[j, k, c]
+                    B[r, c] = acc
+            x, y, z = axis[j, 0], axis[j, 1], axis[j, 2]
+            angle = q_joints[s, q_index[j]]
+            sn, cs = math.sin(angle), math.cos(angle)
+            v = 1.0 - cs  # Rodrigues: I + sin K + (1 − cos) K²
+            rot = ((cs + v * x * x, v * x * y - sn * z, v * x * z + sn * y),
+                   (v * x * y + sn * z, cs + v * y * y, v * y * z - sn * x),
+                   (v * x * z - sn * y, v * y * z + sn * x, cs + v * z * z))
+            for r in range(3):
+                w[j, r] = B[r, 0] * x + B[r, 1] * y + B[r, 2] * z
+                for c in range(3):
+                    R[j, r, c] = B[r, 0] * rot[0][c] + B[r, 1] * rot[1][c] + B[r, 2] * rot[2][c]
+        for f in range(nf):
+            j = frame_joint[f]
+            for r in range(3):
+                acc = 0.0 if j < 0 else p[j, r]
+                for k in range(3):
+                    par = (1.0 if r == k else 0.0) if j < 0 else R[j, r, k]
+                    acc += par * t_frame[f, k]
+                p_out[s, f, r] = acc
+                for c in range(3):
+                    acc = 0.0
+                    for k in range(3):
+                        par = (1.0 if r == k else 0.0) if j < 0 else R[j, r, k]
+                        acc += par * R_frame[f, k, c]
+                    R_out[s, f, r, c] = acc
+            if not with_twist:
+                continue
+            for r in range(6):
+                twist[s, f, r] = 0.0
+            while j >= 0:
+                rate = dq_joints[s, v_index[j]]
+                ox, oy, oz = w[j, 0] * rate, w[j, 1] * rate, w[j, 2] * rate
+                dx = p_out[s, f, 0] - p[j, 0]
+                dy = p_out[s, f, 1] - p[j, 1]
+                dz = p_out[s, f, 2] - p[j, 2]
+                twist[s, f, 0] += oy * dz - oz * dy
+                twist[s, f, 1] += oz * dx - ox * dz
+                twist[s, f, 2] += ox * dy - oy * dx
+                twist[s, f, 3] += ox
+                twist[s, f, 4] += oy
+                twist[s, f, 5] += oz
+                j = parent[j]
+
+
+def batched_relative_kinematics(robot: RobotModel, q_joints: FloatArray,
+                                dq_joints: FloatArray | None, frame_ids: tuple[int, ...]
+                                ) -> tuple[FloatArray, FloatArray, FloatArray] | None:
+    """``relative_kinematics``, compiled (numba) over the joints between the base and the frames.
+
+    Each joint composes its placement and its rotation about its axis (Rodrigues); a
+    frame's velocity relative to the base is ``Σ_i (w_i q̇_i) × (p_f − p_i)`` (linear) and
+    ``Σ_i w_i q̇_i`` (angular) over the joints i above it, ``w_i`` the joint's axis in the
+    base. The same rotations, positions and twists as Pinocchio's loop (to rounding,
+    ~1e-15); None when a joint on the way is not a one-coordinate revolute joint
+    (``relative_kinematics`` then). ``dq_joints`` None: zero twists.
+    """
+    model = robot.model
+    needed: set[int] = set()
+    for fid in frame_ids:
+        joint = int(model.frames[fid].parentJoint)
+        while joint > 1:  # joint 1 is the floating base, fixed at the origin here
+            needed.add(joint)
+            joint = int(model.parents[joint])
+    joints = sorted(needed)  # parents before children (Pinocchio's order)
+    index = {joint: k for k, joint in enumerate(joints)}
+    axes = []
+    for joint in joints:
+        axis = _joint_axis(model.joints[joint])
+        if axis is None or model.joints[joint].nq != 1:
+            return None
+        axes.append(axis)
+    n, nf, n_joints = q_joints.shape[0], len(frame_ids), len(joints)
+    parent = np.array([index.get(int(model.parents[j]), -1) for j in joints], dtype=np.int64)
+    R_place = np.array([model.jointPlacements[j].rotation for j in joints]).reshape(n_joints, 3, 3)
+    t_place = np.array([model.jointPlacements[j].translation for j in joints]).reshape(n_joints, 3)
+    q_index = np.array([model.joints[j].idx_q - 7 for j in joints], dtype=np.int64)
+    v_index = np.array([model.joints[j].idx_v - 6 for j in joints], dtype=np.int64)
+    frames = [model.frames[fid] for fid in frame_ids]
+    frame_joint = np.array([index.get(int(f.parentJoint), -1) for f in frames], dtype=np.int64)
+    R_frame = np.array([f.placement.rotation for f in frames]).reshape(nf, 3, 3)
+    t_frame = np.array([f.placement.translation for f in frames]).reshape(nf, 3)
+    R_out = np.empty((n, nf, 3, 3))
+    p_out = np.empty((n, nf, 3))
+    twist = np.zeros((n, nf, 6))
+    q = np.ascontiguousarray(q_joints, dtype=float)
+    dq = q if dq_joints is None else np.ascontiguousarray(dq_joints, dtype=float)
+    _chain_kernel(q, dq, parent, R_place, t_place,
+                  np.array(axes).reshape(n_joints, 3), q_index, v_index, frame_joint, R_frame, t_frame,
+                  dq_joints is not None, R_out, p_out, twist)
+    return R_out, p_out, twist
+
+
 def state_from_kinematics(robot: RobotModel, signals: Signals, params: StateParams) -> State:
     """The state from IMU orientation, gyro and stance-leg kinematics (module docstring)."""
     n_ft = len(robot.ft_frame_ids)
     frames = (robot.imu_frame_id, *robot.ft_frame_ids, *robot.contact_frame_ids)
-    R_rel, p_rel, twist_rel = relative_kinematics(robot, signals.q_joints, signals.dq_joints,
-                                                  frames)
+    R_rel, p_rel, twist_rel = (
+        batched_relative_kinematics(robot, signals.q_joints, signals.dq_joints, frames)
+        or relative_kinematics(robot, signals.q_joints, signals.dq_joints, frames))
     R_base_imu = R_rel[:, 0]
     R_world_imu = quat_wxyz_to_matrix(signals.imu_quat_wxyz)
     R_world_base = R_world_imu @ np.swapaxes(R_base_imu, 1, 2)
