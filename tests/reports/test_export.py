@@ -387,3 +387,16 @@ def test_bad_inputs(exported, g1, tmp_path):
     with pytest.raises(OutputError, match="onto, inside or over the input"):
         export_dataset(data, data / "view.mcap")
     assert not list(tmp_path.glob("a*")) and not (data / "view.mcap").exists()
+
+
+def test_interrupted_export_leaves_nothing(exported, g1, tmp_path):
+    """An interrupt mid-export (here from the progress callback) leaves no output, no
+    layout and no temporary beside them."""
+
+    def interrupt(done: int, total: int) -> None:
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        export_dataset(exported["dataset"], tmp_path / "view.mcap", progress=interrupt,
+                       robot=g1)
+    assert list(tmp_path.iterdir()) == []

@@ -407,7 +407,7 @@ def _log_stream(messages: Iterable[RawMessage], channels: Channels, counter: lis
 def _metadata(plan: _Plan, dataset: Path, with_log: bool) -> dict[str, str]:
     inputs = plan.inputs
     return {"format": EXPORT_FORMAT, "format_version": "1", "virtualskin_version": __version__,
-            "dataset": str(dataset), "variant": inputs.label, "robot": inputs.robot.name,
+            "dataset": str(dataset.resolve()), "variant": inputs.label, "robot": inputs.robot.name,
             "scale_m_per_n": repr(plan.scale_m_per_n), "rate_hz": repr(plan.rate_hz),
             "t0_stamp_ns": str(int(inputs.stamps_ns[0]) if len(inputs.stamps_ns) else 0),
             "base_pose": f"state stage ({inputs.state_source})",
