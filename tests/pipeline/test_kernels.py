@@ -106,3 +106,35 @@ def test_bad_arguments_are_pipeline_errors(robots):
         kernels.joint_jacobians(est, q[:, :-1])
     with pytest.raises(PipelineError, match="samples"):
         kernels.frame_terms(est, q, v[:1], (1,))
+
+
+def test_batch_workers_divide_the_cpus_between_them():
+    from virtualskin.pipeline.batch import plan_threads
+
+    assert plan_threads(None, None, logs=10, cpus=8) == (8, 1)
+    assert plan_threads(None, None, logs=1, cpus=8) == (1, 8)  # one log: every CPU its own
+    assert plan_threads(None, None, logs=3, cpus=8) == (3, 2)
+    assert plan_threads(None, 2, logs=10, cpus=8) == (4, 2)
+    assert plan_threads(None, 16, logs=10, cpus=8) == (1, 16)  # one worker, threads as asked
+    assert plan_threads(2, None, logs=10, cpus=8) == (2, 4)
+    assert plan_threads(3, 2, logs=10, cpus=8) == (3, 2)
+    assert plan_threads(16, None, logs=10, cpus=8) == (10, 1)
+    with pytest.raises(PipelineError, match="3 workers × 3 threads exceed the 8 CPUs"):
+        plan_threads(3, 3, logs=10, cpus=8)
+    with pytest.raises(PipelineError, match="threads must be at least 1"):
+        plan_threads(None, 0, logs=10, cpus=8)
+
+
+def test_threads_on_the_command_line(tmp_path):
+    from tests.cli_helpers import one_error_line, run_cli
+    from virtualskin.pipeline.batch import default_jobs
+
+    log = tmp_path / "a.mcap"
+    log.write_bytes(b"not read: the threads fail first")
+    cpus = default_jobs()
+    line = one_error_line(run_cli("batch", "run", log, "--robot", "g1", "-o", tmp_path / "out",
+                                  "-j", cpus, "--threads", 2))
+    assert f"exceed the {cpus} CPUs" in line
+    assert not (tmp_path / "out").exists()
+    assert "--threads" in one_error_line(run_cli("estimate", tmp_path, "--threads", "0"))
+    assert "--threads N" in run_cli("estimate", "--help").output

@@ -38,7 +38,10 @@ def batch_group() -> None:
               type=click.Path(file_okay=False, path_type=Path),
               help="Folder of the datasets, records, summary and events.")
 @click.option("-j", "--jobs", type=click.IntRange(min=1), default=None,
-              help="Local worker processes [default: the CPUs available].")
+              help="Local worker processes [default: the CPUs available divided by --threads].")
+@click.option("--threads", type=click.IntRange(min=1), default=None, metavar="N",
+              help="Threads of each log's compiled dynamics kernels [default: the CPUs "
+                   "divided by the workers]. Workers × threads must not exceed the CPUs.")
 @click.option("--scheduler", metavar="ADDRESS", default=None,
               help="Run on this dask.distributed scheduler (e.g. tcp://host:8786) instead.")
 @click.option("--variant", "variants", multiple=True, type=LibraryChoice(_variants),
@@ -48,7 +51,8 @@ def batch_group() -> None:
 @click.option("--salvage", is_flag=True, help="Convert the readable part of truncated logs.")
 @click.option("--force", is_flag=True, help="Recompute everything; reuse nothing.")
 def batch_run_cmd(logs: tuple[Path, ...], log_list: Path | None, robot: str, outdir: Path,
-                  jobs: int | None, scheduler: str | None, variants: tuple[str, ...],
+                  jobs: int | None, threads: int | None, scheduler: str | None,
+                  variants: tuple[str, ...],
                   report: bool, salvage: bool, force: bool) -> None:
     """Convert, estimate and (with truth) evaluate every LOG into OUTDIR.
 
@@ -94,7 +98,8 @@ def batch_run_cmd(logs: tuple[Path, ...], log_list: Path | None, robot: str, out
 
         try:
             outcome = run_batch(paths, robot, outdir, options=options, jobs=jobs,
-                                scheduler=scheduler, force=force, reports=writers,
+                                threads=threads, scheduler=scheduler, force=force,
+                                reports=writers,
                                 on_result=on_result)
         except KeyboardInterrupt:
             click.echo("", err=True)

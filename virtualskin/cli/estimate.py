@@ -52,6 +52,12 @@ def _default(stage: str, name: str) -> LibraryDefault:
     return LibraryDefault(read)
 
 
+def _threads_default() -> int:
+    from virtualskin.pipeline.dynamics import RNEA_THREADS
+
+    return RNEA_THREADS
+
+
 def _stderr(line: str) -> None:
     click.echo(line, err=True)
 
@@ -84,13 +90,17 @@ def _stderr(line: str) -> None:
 @click.option("--joints", "joints_file", type=click.Path(dir_okay=False), default=None, metavar="FILE",
               help="A joint calibration (vskin identify --joints) to correct the measured joint "
                    "torques with: offset, friction and torque-constant scale per joint.")
+@click.option("--threads", type=click.IntRange(min=1), default=LibraryDefault(_threads_default),
+              show_default=True, metavar="N",
+              help="Threads of the compiled dynamics kernels and Pinocchio's parallel RNEA "
+                   "(the results do not depend on it; the cache is shared).")
 @click.option("--force", is_flag=True, help="Recompute every stage.")
 @click.option("--dry-run", is_flag=True, help="Say what would be reused or computed; do nothing.")
 @click.pass_context
 def estimate_cmd(ctx: click.Context, dataset: str, variants: tuple[str, ...], solver: str,
                  weights: str, tare_s: float, no_tare: bool, contact: str, geometry: str,
                  links: tuple[str, ...], max_contacts: int, name: str | None,
-                 joints_file: str | None, force: bool, dry_run: bool) -> None:
+                 joints_file: str | None, threads: int, force: bool, dry_run: bool) -> None:
     """Estimate the external force, its link and point, on every sample of DATASET.
 
     Writes DATASET/estimates-<variant>.parquet, events-<variant>.parquet and the parameters
@@ -106,7 +116,7 @@ def estimate_cmd(ctx: click.Context, dataset: str, variants: tuple[str, ...], so
     results = estimate(dataset, **chosen, solver=solver, weights=weights,
                        tare_s=None if no_tare else tare_s, contact=contact, geometry=geometry,
                        links=links, max_contacts=max_contacts, name=name, force=force,
-                       dry_run=dry_run, log=_stderr)
+                       dry_run=dry_run, threads=threads, log=_stderr)
     for result in results:
         if result.estimates is None:
             click.echo(f"{result.label}: dry run, nothing written")

@@ -300,7 +300,8 @@ def estimate(dataset_path: str | Path, variants: Sequence[str] = ("dynamic",), *
     the outputs instead of the variant. ``force``: recompute every stage. ``dry_run``: say
     what would be reused or computed, compute and write nothing. ``robot``: a
     ``RobotModel`` overriding the dataset's. ``threads``: threads of Pinocchio's parallel
-    RNEA (numpy's BLAS is held to one thread meanwhile: ``dynamics.blas_threads``).
+    RNEA and of the compiled kernels (``dynamics.frame_terms``); results and cache keys do
+    not depend on it (numpy's BLAS is held to one thread meanwhile: ``dynamics.blas_threads``).
     ``log``: receives progress lines (stage status, warnings); default stderr. ``joints``: a
     joint calibration (``vskin identify --joints``, ``JointCalibration.load``) for the
     dataset's robot: the measured torques are corrected by it (``JointCalibration.correct``)

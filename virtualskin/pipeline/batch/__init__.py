@@ -29,7 +29,9 @@ gets ``DATASET/report.pdf`` and the batch ``OUTDIR/campaign.pdf``.
 Where the work runs (``workers``): ``jobs == 1`` in this process; ``jobs > 1`` in a pool
 of that many spawned worker processes, each limited to one BLAS/OpenMP thread
 (``WORKER_ENV`` is set in the children's environment before numpy loads) and running
-Pinocchio's parallel RNEA on one thread, with at most ``jobs`` logs in flight; a worker
+Pinocchio's parallel RNEA and the compiled kernels on ``threads`` threads, with at most
+``jobs`` logs in flight (the workers divide the CPUs: ``jobs × threads ≤`` the CPUs,
+``plan_threads``); a worker
 that dies (segfault, out of memory) fails only the log it was running (suspects rerun one
 at a time, in a fresh pool). A script that calls ``run_batch`` with ``jobs > 1`` must do
 so under ``if __name__ == "__main__":`` (spawned workers re-import the main module).
@@ -64,7 +66,13 @@ from virtualskin.pipeline.batch.records import (
     record_path,
 )
 from virtualskin.pipeline.batch.reuse import CONVERT_MARKER, REPORT_FILE, code_versions
-from virtualskin.pipeline.batch.run import CAMPAIGN_PDF, BatchResult, default_jobs, run_batch
+from virtualskin.pipeline.batch.run import (
+    CAMPAIGN_PDF,
+    BatchResult,
+    default_jobs,
+    plan_threads,
+    run_batch,
+)
 from virtualskin.pipeline.batch.summary import (
     EVENTS_CSV,
     SUMMARY_COLUMNS,
@@ -80,6 +88,6 @@ __all__ = [
     "STATUS_FAILED", "STATUS_INTERRUPTED", "STATUS_OK", "SUMMARY_COLUMNS", "SUMMARY_CSV",
     "SUMMARY_PARQUET", "TIME_COLUMNS", "WORKER_ENV", "BatchOptions", "BatchResult", "LogJob",
     "LogResult", "LogTask", "ReportWriters", "RobotCache", "code_versions", "dataset_name",
-    "default_jobs", "outdir_lock", "plan_jobs", "read_log_list", "read_record", "record_path",
-    "run_batch", "run_log", "summary_table", "worker_environment",
+    "default_jobs", "outdir_lock", "plan_jobs", "plan_threads", "read_log_list", "read_record",
+    "record_path", "run_batch", "run_log", "summary_table", "worker_environment",
 ]

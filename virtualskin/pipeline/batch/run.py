@@ -78,16 +78,43 @@ def default_jobs() -> int:
         return max(1, os.cpu_count() or 1)
 
 
+def plan_threads(jobs: int | None, threads: int | None, logs: int,
+                 cpus: int | None = None) -> tuple[int, int]:
+    """``(workers, threads)`` for ``logs`` logs on ``cpus`` CPUs (default: ``default_jobs``):
+    the workers divide the CPUs between them, ``workers × threads ≤ cpus``.
+
+    ``jobs`` (workers) and ``threads`` (of each log's compiled kernels) default to what the
+    other leaves: no ``jobs``, ``cpus // threads`` workers; no ``threads``,
+    ``cpus // workers`` threads (at least 1 each). Never more workers than logs. Both given
+    and oversubscribing the CPUs: ``PipelineError``.
+    """
+    cpus = default_jobs() if cpus is None else cpus
+    if jobs is not None and jobs < 1:
+        raise PipelineError(f"jobs must be at least 1, got {jobs}")
+    if threads is not None and threads < 1:
+        raise PipelineError(f"threads must be at least 1, got {threads}")
+    if jobs is not None and threads is not None and jobs * threads > cpus:
+        raise PipelineError(f"{jobs} workers × {threads} threads exceed the {cpus} CPUs "
+                            f"available: give at most {max(1, cpus // threads)} jobs for "
+                            f"{threads} threads (or leave one of them to its default)")
+    workers = jobs if jobs is not None else max(1, cpus // (threads or 1))
+    workers = max(1, min(workers, logs))
+    return workers, threads if threads is not None else max(1, cpus // workers)
+
+
 def run_batch(logs: Sequence[str | Path], robot: str | Path, outdir: str | Path, *,
               options: BatchOptions | None = None, jobs: int | None = None,
-              scheduler: str | None = None, force: bool = False,
+              threads: int | None = None, scheduler: str | None = None, force: bool = False,
               reports: ReportWriters | None = None,
               on_result: Callable[[LogResult], None] | None = None) -> BatchResult:
     """Run every log of ``logs`` through the chain into ``outdir``; what ``vskin batch
     run`` does (package docstring).
 
     ``robot``: a built-in name or a config path. ``jobs``: local worker processes (default:
-    the CPUs available; 1 runs in this process). ``scheduler``: a dask.distributed
+    the CPUs available divided by ``threads``; 1 runs in this process). ``threads``: of each
+    log's compiled dynamics kernels (default: the CPUs divided by the workers; on dask
+    ``WORKER_THREADS``); ``jobs × threads`` must not exceed the CPUs (``plan_threads``);
+    results and records do not depend on it. ``scheduler``: a dask.distributed
     scheduler address instead. ``force``: recompute everything (no record, dataset or stage
     is reused). ``reports``: the report writers, needed with ``options.report``.
     ``on_result``: called in this process with each log's ``LogResult`` as it finishes
@@ -97,8 +124,10 @@ def run_batch(logs: Sequence[str | Path], robot: str | Path, outdir: str | Path,
     """
     wall0 = time.perf_counter()
     options = options or BatchOptions()
-    if jobs is not None and jobs < 1:
-        raise PipelineError(f"jobs must be at least 1, got {jobs}")
+    if scheduler is None:  # bad jobs or threads fail before any work
+        plan_threads(jobs, threads, 1)
+    elif threads is not None and threads < 1:
+        raise PipelineError(f"threads must be at least 1, got {threads}")
     if jobs is not None and scheduler is not None:
         raise PipelineError("give jobs (local processes) or a scheduler address, not both")
     if options.report and reports is None:
@@ -147,14 +176,17 @@ def run_batch(logs: Sequence[str | Path], robot: str | Path, outdir: str | Path,
             def done_rest(k: int, record: dict[str, Any]) -> None:
                 done(todo[k], record)
 
-            workers = min(jobs if jobs is not None else default_jobs(), len(rest))
-            in_workers = [replace(task, threads=WORKER_THREADS) for task in rest]
+            if scheduler is not None:
+                workers, per_log = 0, threads if threads is not None else WORKER_THREADS
+            else:
+                workers, per_log = plan_threads(jobs, threads, len(rest))
+            in_workers = [replace(task, threads=per_log) for task in rest]
             if not rest:
                 pass
             elif scheduler is not None:
                 run_dask(in_workers, scheduler, done_rest)
             elif workers <= 1:
-                run_here(rest, done_rest)
+                run_here(in_workers, done_rest)
             else:
                 run_pool(in_workers, workers, done_rest, on_workers=lock.add_workers)
         except KeyboardInterrupt:
