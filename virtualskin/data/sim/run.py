@@ -375,7 +375,7 @@ def simulate(robot: RobotModel, scenario: Scenario, output: str | Path,
                                joint_friction=friction, friction_scale=scales)
     sole = sole_box(world, robot)
     q0 = stance_configuration(robot, sole_box=sole)
-    controller: BalanceController | JointTracker
+    controller: ReferenceBalanceController | JointTracker
     if scenario.hanging:
         q0[2] += HANG_HEIGHT
         world, _ = build_sim_world(robot, timestep=dt, mismatch=options.mismatch,
