@@ -36,9 +36,11 @@ def bench_cmd(robot: str, samples: int, cvxpy_samples: int, repeats: int, multi_
     if simulate_s > 0:
         result["simulate"] = _simulate_bench(robot, simulate_s)
         sim = result["simulate"]
+        result["simulate_speed"] = sim["simulate_speed"]
         extra.append(f"  simulate {sim['duration_s']:.0f} s at 1 kHz: wall {sim['wall_s']:.2f} s "
                      f"(ratio {sim['wall_ratio']:.2f}), CPU {sim['cpu_s']:.2f} s "
-                     f"(ratio {sim['cpu_ratio']:.2f})")
+                     f"(ratio {sim['cpu_ratio']:.2f}); {sim['simulate_speed']:.2f} simulated s "
+                     "per wall s")
     if convert_s > 0:
         from virtualskin.pipeline.experiments.bench_convert import convert_bench
 
@@ -96,4 +98,6 @@ def _simulate_bench(robot: str, seconds: float) -> dict[str, float]:
                           SimulationOptions(duration=seconds, noise="realistic"))
     return {"duration_s": result.duration, "wall_s": result.wall_time,
             "cpu_s": result.cpu_time, "wall_ratio": result.wall_time / result.duration,
-            "cpu_ratio": result.cpu_time / result.duration}
+            "cpu_ratio": result.cpu_time / result.duration,
+            "simulate_speed": result.duration / result.wall_time,
+            "simulate_speed_cpu": result.duration / result.cpu_time}
