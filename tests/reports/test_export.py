@@ -400,3 +400,50 @@ def test_interrupted_export_leaves_nothing(exported, g1, tmp_path):
         export_dataset(exported["dataset"], tmp_path / "view.mcap", progress=interrupt,
                        robot=g1)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_several_contacts_by_slot_coloured_by_their_events():
+    """Two slots (``c0.*``, ``c1.*``): each slot's contacts are its own, coloured by the
+    probability of the event of that slot and link, else by the sample's margin; an empty
+    slot's entity is deleted while the other is drawn."""
+    from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+
+    from virtualskin.data import schema
+    from virtualskin.reports.export import scene
+    from virtualskin.reports.export.write import MARGIN_FULL_M, estimate_slots
+
+    t = np.arange(6) * 0.1
+    table = pd.DataFrame({c: np.zeros(6) for c in schema.ESTIMATES_COLUMNS if c not in
+                          ("link", "link_raw", "runner_up", "contact")})
+    table["t"] = t
+    table["contact"] = True
+    table["link"] = "torso_link"
+    table["margin"] = [0.01, 0.01, 0.01, 0.04, 0.01, np.nan]
+    table[schema.CONTACT_COUNT] = [1, 2, 2, 1, 0, 0]
+    for k, links in enumerate((["torso_link"] * 4 + ["", ""], ["", "left_knee_link",
+                                                                "left_knee_link", "", "", ""])):
+        names = schema.contact_columns(k)
+        table[names[0]] = links
+        for axis, column in enumerate(names[1:4]):
+            table[column] = np.where(np.array(links) != "", 10.0 * (axis + 1 + k), np.nan)
+        for axis, column in enumerate(names[4:7]):
+            table[column] = np.where(np.array(links) != "", 0.1 * axis, np.nan)
+    events = pd.DataFrame({"start": [0.0, 0.1], "end": [0.25, 0.2],
+                           "link": ["torso_link", "left_knee_link"], "slot": [0, 1],
+                           "link_probability": [0.9, 0.6]})
+    slots = estimate_slots(t, table, events)
+    active = slots.active()
+    assert active.tolist() == [[True, False], [True, True], [True, True], [True, False],
+                               [False, False], [False, False]]
+    assert slots.confidence[0:3, 0].tolist() == [0.9, 0.9, 0.9]  # the torso event, slot 0
+    assert slots.confidence[3, 0] == 1.0  # after its event: margin 0.04 m, clipped
+    assert slots.confidence[1:3, 1].tolist() == [0.6, 0.6]
+    assert slots.confidence[4, 0] == pytest.approx(0.01 / MARGIN_FULL_M)
+    mark = scene.ContactMark("left_knee_link", np.zeros(3), np.array([0.0, 0.0, 5.0]),
+                             scene.confidence_rgb(0.6), None)
+    update = SceneUpdate.FromString(scene.contact_scene(123, "contact", 2, {1: mark}, 0.01))
+    assert [e.id for e in update.entities] == ["contact/1"]
+    assert [d.id for d in update.deletions] == ["contact/0"]
+    arrow = update.entities[0].arrows[0]
+    assert arrow.shaft_length + arrow.head_length == pytest.approx(0.05)
+    assert _rotation(arrow.pose.orientation)[:, 0] == pytest.approx([0.0, 0.0, 1.0])
