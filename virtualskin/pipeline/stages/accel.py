@@ -486,13 +486,10 @@ def _groups(touch: NDArray[np.bool_]) -> NDArray[np.intp]:
     """Connected components of the bipartite graph rows–columns of ``touch`` (r, j), every
     column touched: the component of each column (j,), numbered in order of first column."""
     n_cols = touch.shape[1]
-    label = np.arange(n_cols)
-    for row in touch:  # union the columns each row touches
-        cols = np.flatnonzero(row)
-        if len(cols) > 1:
-            merged = label[cols].min()
-            label[np.isin(label, label[cols])] = merged
-    _, group = np.unique(label, return_inverse=True)
+    linked = (touch.T.astype(np.int64) @ touch.astype(np.int64) > 0) | np.eye(n_cols, dtype=bool)
+    for _ in range(max(int(n_cols - 1).bit_length(), 1)):  # transitive closure by squaring
+        linked = linked.astype(np.int64) @ linked.astype(np.int64) > 0
+    _, group = np.unique(np.argmax(linked, axis=1), return_inverse=True)  # first column
     return np.asarray(group, dtype=np.intp)
 
 
