@@ -1,0 +1,156 @@
+"""The simulator's fast per-step path against its reference: controller torques, sensor draws, log bytes."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import pytest
+
+from virtualskin.data.sim import SimulationOptions, simulate
+from virtualskin.data.sim.controller import (
+    BalanceController,
+    ControllerGains,
+    ReferenceBalanceController,
+    stance_configuration,
+)
+from virtualskin.data.sim.scenarios import Episode, Scenario, builtin_scenario
+from virtualskin.data.sim.sensors import IDEAL, REALISTIC, SensorModel
+from virtualskin.data.sim.world import (
+    FastStates,
+    apply_point_force,
+    build_sim_world,
+    foot_wrench_sensors,
+    sole_box,
+)
+from virtualskin.errors import SimulationError
+from virtualskin.models.conventions import pin_to_mujoco_q
+from virtualskin.models.robot import RobotModel
+
+STEPS = 400
+"""Physics steps (1 kHz) of the closed-loop controller comparison."""
+PUSH_N = 60.0
+"""[N] Horizontal push on the torso: strong enough that foot wrench limits become active."""
+
+
+def _closed_loop(robot: RobotModel, with_targets: bool
+                 ) -> tuple[np.ndarray, np.ndarray, int]:
+    """Drive MuJoCo with ``BalanceController`` while ``ReferenceBalanceController`` gets the
+    same inputs every step: both torque series ``(STEPS, n_joints)`` and the number of steps
+    whose planned foot wrenches sit on a limit (an active-set equality)."""
+    dt = 0.001
+    world, _ = build_sim_world(robot, timestep=dt)
+    sole = sole_box(world, robot)
+    q0 = stance_configuration(robot, sole_box=sole)
+    model, data = world.model, mujoco.MjData(world.model)
+    data.qpos[:] = pin_to_mujoco_q(q0, world.index, model.nq)
+    mujoco.mj_forward(model, data)
+    states = FastStates(world.index)
+    fast = BalanceController(robot, ControllerGains(sole_box=sole))
+    ref = ReferenceBalanceController(robot, ControllerGains(sole_box=sole))
+    fast.reset(q0)
+    ref.reset(q0)
+    ft_adr = [(world.sensor_adr[f"{s}_force"], world.sensor_adr[f"{s}_torque"])
+              for s in foot_wrench_sensors(robot)]
+    torso = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "torso_link")
+    motion = builtin_scenario("dynamic").motion
+    joint_index = {name: i for i, name in enumerate(robot.joint_names)}
+    t0 = motion.start + 0.5 * motion.ramp
+    vdot = None
+    ft = np.zeros((len(ft_adr), 6))
+    out_fast, out_ref = [], []
+    on_limit = 0
+    for step in range(STEPS):
+        mujoco.mj_step1(model, data)
+        qpos, qvel = data.qpos.copy(), data.qvel.copy()
+        q, v = states.q_v(qpos, qvel)
+        targets = motion.targets(t0 + step * dt, joint_index) if with_targets else None
+        tau, f = fast.torques(q, v, targets, vdot=vdot, foot_wrenches=ft.copy(), dt=dt)
+        tau_ref, _ = ref.torques(q, v, targets, vdot=vdot, foot_wrenches=ft.copy(), dt=dt)
+        out_fast.append(tau)
+        out_ref.append(tau_ref)
+        limits = f @ fast._constraint_rows.T + fast._limit_offset
+        on_limit += bool(np.any(np.abs(limits) < 1e-9))
+        data.ctrl[world.actuator] = tau
+        data.xfrc_applied[:] = 0.0
+        ramp = min(1.0, step / 100)
+        apply_point_force(model, data, torso, data.xpos[torso].copy(),
+                          np.array([ramp * PUSH_N, 0.3 * ramp * PUSH_N, 0.0]))
+        mujoco.mj_step2(model, data)
+        vdot = states.vdot(qpos, qvel, data.qacc)
+        sd = data.sensordata
+        for k, (fa, ta) in enumerate(ft_adr):
+            ft[k, 0:3] = -sd[fa: fa + 3]
+            ft[k, 3:6] = -sd[ta: ta + 3]
+    return np.array(out_fast), np.array(out_ref), on_limit
+
+
+@pytest.mark.parametrize("with_targets", [False, True], ids=["stance", "motion"])
+def test_controller_torques_match_reference(g1: RobotModel, with_targets: bool) -> None:
+    """400 closed-loop steps under a push (limits active) with and without a reference
+    motion: the fast controller's torques equal the reference's to 1e-12 N·m."""
+    fast, ref, on_limit = _closed_loop(g1, with_targets)
+    assert on_limit >= 20, "the push must drive foot wrenches onto their limits"
+    assert np.all(np.isfinite(ref))
+    np.testing.assert_allclose(fast, ref, rtol=0.0, atol=1e-12)
+
+
+def test_sensor_sample_equals_the_four_calls() -> None:
+    """``SensorModel.sample`` draws the same numbers as ``joints``, ``ft``, ``imu`` and
+    ``odometry`` called in turn on a twin model (same seed), bit for bit, over 50 samples."""
+    rng = np.random.default_rng(3)
+    for spec in (REALISTIC, IDEAL):
+        a = SensorModel(spec, 29, 2, 1000.0, 7)
+        b = SensorModel(spec, 29, 2, 1000.0, 7)
+        for _ in range(50):
+            R1 = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+            R2 = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+            args = (rng.normal(size=29), rng.normal(size=29), rng.normal(size=29),
+                    rng.normal(size=(2, 6)), rng.normal(size=3), rng.normal(size=3), R1,
+                    rng.normal(size=3), R2, rng.normal(size=3), rng.normal(size=3))
+            ref = (*a.joints(*args[0:3]), a.ft(args[3]), *a.imu(*args[4:7]),
+                   *a.odometry(*args[7:11]))
+            fast = b.sample(*args)
+            for x, y in zip(ref, fast, strict=True):
+                assert np.array_equal(x, y)
+        assert a.odom_yaw_drift == b.odom_yaw_drift
+        assert a.imu_yaw_drift == b.imu_yaw_drift
+        assert (a.odom_yaw_drift != 0.0) == (spec is REALISTIC)
+
+
+def _messages(path: Path) -> list[tuple[str, int, bytes]]:
+    from mcap.reader import make_reader
+
+    with path.open("rb") as stream:
+        return [(channel.topic, message.log_time, message.data)
+                for _, channel, message in make_reader(stream, validate_crcs=True)
+                .iter_messages()]
+
+
+@pytest.mark.parametrize("robot_name", ["g1", pytest.param("g1-stock", marks=pytest.mark.slow)])
+def test_fast_log_equals_reference_log(tmp_path: Path, g1: RobotModel,
+                                       robot_name: str) -> None:
+    """A short realistic-noise run with two contacts at once (merged truth), written by
+    both implementations: every message, topic and log time the same, byte for byte
+    (read back with the mcap reader). g1-stock (slow) covers the LowState path."""
+    robot = g1 if robot_name == "g1" else RobotModel.load(robot_name)
+    scenario = Scenario("speed", episodes=(
+        Episode("torso_link", magnitude=25.0, start=0.02, ramp=0.05, hold=0.1),
+        Episode("left_elbow_link", magnitude=15.0, start=0.08, ramp=0.05, hold=0.05)))
+    logs = {}
+    for implementation in ("reference", "fast"):
+        path = tmp_path / f"{implementation}.mcap"
+        simulate(robot, scenario, path, SimulationOptions(
+            duration=0.25, noise="realistic", implementation=implementation))
+        logs[implementation] = _messages(path)
+    assert len(logs["fast"]) > 500
+    assert {m[0] for m in logs["fast"]} >= {"/truth/contacts", "/truth/external_wrench"}
+    assert logs["fast"] == logs["reference"]
+
+
+def test_unknown_implementation_names_the_choices(g1: RobotModel, tmp_path: Path) -> None:
+    with pytest.raises(SimulationError, match="implementations: fast, reference"):
+        simulate(g1, builtin_scenario("stand"), tmp_path / "x.mcap",
+                 SimulationOptions(duration=0.1, implementation="turbo"))
+    assert not (tmp_path / "x.mcap").exists()
