@@ -33,6 +33,7 @@ from virtualskin.data.schema import MAX_CONTACTS
 from virtualskin.errors import PipelineError
 from virtualskin.models.conventions import BoolArray, FloatArray, IntArray
 from virtualskin.models.geometry.ellipsoid import EllipsoidStack
+from virtualskin.models.kinematics import link_poses, link_support
 from virtualskin.pipeline.stages.feet import unsensed_contacts
 from virtualskin.pipeline.stages.locate import (
     Kinematics,
@@ -49,6 +50,7 @@ from virtualskin.pipeline.stages.locate.surface import vertex_tree
 if TYPE_CHECKING:
     from virtualskin.models.geometry import LinkGeometry
     from virtualskin.models.robot import RobotModel
+    from virtualskin.pipeline.dynamics import StateTerms
     from virtualskin.pipeline.stages.noise import NoiseModel
 
 
@@ -206,10 +208,14 @@ def single_chi2(located: LocateResult, unit: float) -> FloatArray:
 
 def run_contacts(robot: RobotModel, q: FloatArray, delta_E: FloatArray, force_world: FloatArray,
                  located: LocateResult, params: ContactsParams, locate: LocateParams,
-                 noise: NoiseModel | None = None, t: FloatArray | None = None) -> Contacts:
+                 noise: NoiseModel | None = None, t: FloatArray | None = None,
+                 state_terms: StateTerms | None = None) -> Contacts:
     """``contacts`` on N samples (see the module docstring): ``q (N, nq)``, ``delta_E (N, nv)``
     [N, N·m], ``force_world (N, 3)`` [N] world, ``located`` the ``locate`` result of the same
     samples with ``locate`` its parameters, ``noise`` the wrench stage's noise model.
+
+    ``state_terms``: the run's frame terms of ``q`` (``dynamics.StateTerms``): the search
+    reads their Jacobians, the ones ``locate`` used, instead of computing its own.
 
     No search (the single selection, P = 0) with ``max_contacts = 1``, with ``locate``'s
     ``line="paper"`` or a foot without an F/T sensor (one contact only there)."""
@@ -241,13 +247,44 @@ def run_contacts(robot: RobotModel, q: FloatArray, delta_E: FloatArray, force_wo
     hyp_link_points = np.full((n, p_keep, k_max, 3), np.nan)
     hyp_separable = np.zeros((n, p_keep), dtype=bool)
     links = tuple(located.links)
+    chosen = np.flatnonzero(tested)
+    if len(chosen):  # no sample searched (a single push): every hypothesis row stays unused
+        _search_tested(robot, q, delta_E, located, params, locate, W, unit, per_link, chi2,
+                       chosen, (hyp_links, hyp_chi2, hyp_force, hyp_world, hyp_link_points,
+                                hyp_separable), state_terms)
+    chi2 = np.where(np.isfinite(chi2), chi2, np.nan)
+    scores = chi2[:, 1:] + params.penalty * np.arange(1, k_max + 1)
+    scores = np.where(np.isfinite(scores), scores, np.inf)
+    count = np.where(located_mask, 1 + np.argmin(scores, axis=1), 0).astype(np.int64)
+    return Contacts(links, count, tested, chi2, hyp_links, hyp_chi2, hyp_force, hyp_world,
+                    hyp_link_points, hyp_separable, float(params.penalty))
+
+
+def _search_tested(robot: RobotModel, q: FloatArray, delta_E: FloatArray,
+                   located: LocateResult, params: ContactsParams, locate: LocateParams,
+                   W: FloatArray, unit: float, per_link: FloatArray, chi2: FloatArray,
+                   chosen: IntArray, hypotheses: tuple[Any, ...],
+                   state_terms: StateTerms | None) -> None:
+    """The search of the tested samples ``chosen``, in chunks: their χ² columns 2..K of
+    ``chi2`` and their rows of the six ``hypotheses`` arrays (``run_contacts``' ``hyp_*``)
+    filled, unused rows −1 / NaN. ``state_terms``: the run's frame terms of ``q``, whose
+    Jacobians ``locate`` used (none: one Pinocchio loop per chunk here)."""
+    hyp_links, hyp_chi2, hyp_force, hyp_world, hyp_link_points, hyp_separable = hypotheses
+    k_max, p_keep = params.max_contacts, params.hypotheses
+    links = tuple(located.links)
     geometries = [robot.geometry[name] for name in links]
     trees = [vertex_tree(g) for g in geometries] if locate.geometry == "mesh" else None
     ellipsoids = EllipsoidStack.of([g.ellipsoid for g in geometries])
-    chosen = np.flatnonzero(tested)
+    q = np.asarray(q)
+    J_all = state_terms.check(robot, q).world_jacobian() if state_terms is not None else None
+    support = link_support(robot, links)
     for start in range(0, len(chosen), CHUNK):
         idx = chosen[start: start + CHUNK]
-        kin = kinematics(robot, np.asarray(q)[idx], links)
+        if J_all is None:
+            kin = kinematics(robot, q[idx], links)
+        else:
+            R, p = link_poses(robot, q[idx], links)
+            kin = Kinematics(J_all[idx], support, R, p)
         system = multi.design(kin.J_world, kin.support, delta_E[idx], kin.p_world_link, W)
         found = [_search(system, per_link[idx], size, params, unit, kin, geometries, locate,
                          trees, located.geometry_sigma, k_max, ellipsoids, chi2[idx, 1])
@@ -283,12 +320,6 @@ def run_contacts(robot: RobotModel, q: FloatArray, delta_E: FloatArray, force_wo
     hyp_chi2[unused] = np.nan
     for values in (hyp_force, hyp_world, hyp_link_points):
         values[unused] = np.nan
-    chi2 = np.where(np.isfinite(chi2), chi2, np.nan)
-    scores = chi2[:, 1:] + params.penalty * np.arange(1, k_max + 1)
-    scores = np.where(np.isfinite(scores), scores, np.inf)
-    count = np.where(located_mask, 1 + np.argmin(scores, axis=1), 0).astype(np.int64)
-    return Contacts(links, count, tested, chi2, hyp_links, hyp_chi2, hyp_force, hyp_world,
-                    hyp_link_points, hyp_separable, float(params.penalty))
 
 
 def _lasting(flags: BoolArray, t: FloatArray | None, duration: float) -> BoolArray:

@@ -133,7 +133,7 @@ STAGES: dict[str, Stage] = {stage.name: stage for stage in (
           lambda c, p: contacts.run_contacts(
               c.robot, c.outputs["state"].q, c.outputs["wrench"].delta_E,
               c.outputs["wrench"].force_world, c.outputs["locate"], p, c.params.locate,
-              c.outputs["wrench"].noise(), t=c.signals.t),
+              c.outputs["wrench"].noise(), t=c.signals.t, state_terms=c.state_terms),
           contacts.__name__, tag="label"),
     Stage("track", "track", (SIGNALS, "state", "wrench", "locate", "contacts"), "track",
           track.Track,

@@ -51,6 +51,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, replace
 from typing import TYPE_CHECKING, Any
 
+import numba
 import numpy as np
 import pandas as pd
 
@@ -66,6 +67,9 @@ if TYPE_CHECKING:
 
 OBSERVABILITY_POSES = 3
 """Samples of an event at which ``flag_observability`` tests what can explain its link."""
+
+_jit = numba.njit(cache=True, error_model="numpy", nogil=True)
+"""The sample loops' compilation (cached on disk; numpy's float semantics)."""
 
 BIAS_RATIO = 0.055
 """Default ``TrackParams.bias_ratio`` (fitted: docs/estimator-locate.md, "Link posterior")."""
@@ -230,26 +234,35 @@ class Track:
 
 def contact_hysteresis(t: FloatArray, magnitude: FloatArray, params: TrackParams) -> BoolArray:
     """Contact flags ``(N,)`` from |F| ``(N,)`` [N] at times ``t (N,)`` [s] (see module doc)."""
-    t = np.asarray(t, dtype=float)
+    t = np.ascontiguousarray(t, dtype=float)
     magnitude = np.nan_to_num(np.asarray(magnitude, dtype=float), nan=0.0)
     contact = np.zeros(len(t), dtype=bool)
+    _hysteresis(t, np.ascontiguousarray(magnitude), float(params.on_threshold_n),
+                float(params.off_threshold_n), float(params.min_on_s), float(params.min_off_s),
+                contact)
+    return contact
+
+
+@_jit
+def _hysteresis(t: FloatArray, magnitude: FloatArray, on_threshold: float,
+                off_threshold: float, min_on_s: float, min_off_s: float,
+                contact: BoolArray) -> None:
+    """``contact_hysteresis``' sample loop (compiled), into ``contact``."""
     on = False
     run_start = -1  # first sample of the current run beyond the switching threshold
     for i in range(len(t)):
-        beyond = magnitude[i] < params.off_threshold_n if on else (
-            magnitude[i] >= params.on_threshold_n)
+        beyond = magnitude[i] < off_threshold if on else magnitude[i] >= on_threshold
         if not beyond:
             run_start = -1
         else:
             if run_start < 0:
                 run_start = i
-            if t[i] - t[run_start] >= (params.min_off_s if on else params.min_on_s):
+            if t[i] - t[run_start] >= (min_off_s if on else min_on_s):
                 on = not on
                 contact[run_start: i + 1] = on
                 run_start = -1
                 continue
         contact[i] = on
-    return contact
 
 
 def link_evidence(e1: FloatArray, gap: FloatArray, geometry_sigma: FloatArray, dof: int,
@@ -367,33 +380,53 @@ def viterbi_links(evidence: FloatArray, switch_penalty: float) -> IntArray:
     of link costing ``switch_penalty`` [nats].
 
     With a uniform switch cost the best predecessor of a switching link is the previous
-    sample's best link, so the forward pass keeps, per sample, that link, its value plus the
-    penalty and the path values (three numpy calls per sample, vectorized over links); which
-    links switched is then one comparison over all samples.
+    sample's best link, so the forward pass keeps, per sample, that link (ties: the first,
+    as ``argmin``) and its value plus the penalty; a link at sample i came from that link
+    where its own path cost more. Compiled (``_viterbi``): the same operations in the same
+    order as the numpy form, so the same path.
     """
-    n, n_links = evidence.shape
+    n = evidence.shape[0]
+    path = np.zeros(n, dtype=np.int64)
     if n == 0:
-        return np.zeros(0, dtype=np.int64)
-    evidence = np.ascontiguousarray(evidence, dtype=float)
+        return path
+    _viterbi(np.ascontiguousarray(evidence, dtype=float), float(switch_penalty), path)
+    return path
+
+
+@_jit
+def _argmin(values: FloatArray) -> int:
+    """``np.argmin``: the first NaN, else the first smallest entry."""
+    k = 0
+    for j in range(len(values)):
+        if values[j] != values[j]:
+            return j
+        if values[j] < values[k]:
+            k = j
+    return k
+
+
+@_jit
+def _viterbi(evidence: FloatArray, switch_penalty: float, path: IntArray) -> None:
+    """``viterbi_links``' forward pass and backtrack (compiled), into ``path``."""
+    n, n_links = evidence.shape
     values = np.empty((n, n_links))  # values[i]: the path values after sample i
     values[0] = evidence[0]
-    value = values[0]
     best = np.zeros(n, dtype=np.int64)  # best[i]: the best link at sample i − 1
     threshold = np.empty(n)  # threshold[i]: that link's value + the switch penalty
     for i in range(1, n):
-        k = int(value.argmin())
+        k = _argmin(values[i - 1])
         best[i] = k
-        threshold[i] = limit = value[k] + switch_penalty
-        value = np.minimum(value, limit, out=values[i])
-        value += evidence[i]
-    # switched[i, l]: link l at sample i came from best[i] (its own path cost more)
-    switched = np.zeros((n, n_links), dtype=bool)
-    np.greater(values[:-1], threshold[1:, None], out=switched[1:])
-    path = np.empty(n, dtype=np.int64)
-    path[-1] = int(np.argmin(value))
+        limit = values[i - 1, k] + switch_penalty
+        threshold[i] = limit
+        for j in range(n_links):
+            previous = values[i - 1, j]
+            # np.minimum: NaN propagates
+            kept = previous if (previous <= limit or previous != previous) else limit
+            values[i, j] = kept + evidence[i, j]
+    path[n - 1] = _argmin(values[n - 1])
     for i in range(n - 1, 0, -1):
-        path[i - 1] = best[i] if switched[i, path[i]] else path[i]
-    return path
+        # link path[i] at sample i came from best[i] when its own path cost more
+        path[i - 1] = best[i] if values[i - 1, path[i]] > threshold[i] else path[i]
 
 
 def _most_probable(path: IntArray, evidence: tuple[FloatArray, FloatArray],
@@ -558,10 +591,13 @@ def _single_links(located: LocateResult, start: int, stop: int, params: TrackPar
     spread = (located.spread[start:stop] if located.spread.shape == located.e1.shape
               else None)
     gap = located.gap[start:stop]
-    path = viterbi_links(link_evidence(part, gap, sigma_g, located.dof, params, spread),
-                         params.switch_penalty)
+    # σ² once for both (each would take the same median)
+    squared = np.where(np.isfinite(part), part**2, np.inf).min(axis=1)
+    variance = _torque_variance(squared[np.isfinite(squared)], located.dof, params)
+    path = viterbi_links(link_evidence(part, gap, sigma_g, located.dof, params, spread,
+                                       variance), params.switch_penalty)
     evidence[0][start:stop], evidence[1][start:stop] = evidence_parts(
-        part, gap, sigma_g, located.dof, params, spread)
+        part, gap, sigma_g, located.dof, params, spread, variance)
     # an unsplit contact takes its posterior's argmax; a switch Viterbi found stands
     link[start:stop] = (_most_probable(path, evidence, noise, params, start)
                         if np.all(path == path[0]) else path)

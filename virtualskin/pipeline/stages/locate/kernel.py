@@ -170,6 +170,68 @@ def _nearest(e: FloatArray, y: FloatArray, out: FloatArray) -> None:
 
 
 @_jit
+def _cross(P0: FloatArray, d: FloatArray, center: FloatArray, rot: FloatArray,
+           e: FloatArray, push: bool, out: FloatArray, y: FloatArray, uu: FloatArray,
+           surface: FloatArray) -> tuple[float, bool]:
+    """``ellipsoid.cross_ellipsoids`` for one line ``P0 + s d`` (link frame, unit d) and one
+    ellipsoid (``center``, ``rot`` = R_link_ellipsoid, semi-axes ``e``): the surface point
+    into ``out`` (link frame), returns the gap [m] and the hit flag (``y``, ``uu``,
+    ``surface``: scratch 3-vectors)."""
+    rel0 = P0[0] - center[0]
+    rel1 = P0[1] - center[1]
+    rel2 = P0[2] - center[2]
+    a_q = 0.0
+    half_b = 0.0
+    c_q = 0.0
+    for i in range(3):
+        y[i] = rot[0, i] * rel0 + rot[1, i] * rel1 + rot[2, i] * rel2
+        qi = y[i] / e[i]
+        ui = (rot[0, i] * d[0] + rot[1, i] * d[1] + rot[2, i] * d[2]) / e[i]
+        uu[i] = ui
+        a_q += ui * ui
+        half_b += qi * ui
+        c_q += qi * qi
+    c_q -= 1.0
+    disc = half_b * half_b - a_q * c_q
+    root = np.sqrt(_positive(disc))
+    t_root = -(half_b + math.copysign(root, half_b))
+    first = t_root / a_q
+    second = c_q / t_root if t_root != 0.0 else first
+    is_hit = disc >= 0.0
+    if is_hit:
+        s_line = np.fmin(first, second) if push else np.fmax(first, second)
+    else:
+        s_line = -half_b / a_q  # a miss: the discriminant-zero point
+    for i in range(3):
+        y[i] = y[i] + s_line * (uu[i] * e[i])
+    gap_line = 0.0
+    if not is_hit:
+        _nearest(e, y, surface)
+        o0, o1, o2 = y[0] - surface[0], y[1] - surface[1], y[2] - surface[2]
+        gap_line = np.sqrt(o0 * o0 + o1 * o1 + o2 * o2)
+        y[0], y[1], y[2] = surface[0], surface[1], surface[2]
+    for i in range(3):  # back to the link frame
+        out[i] = rot[i, 0] * y[0] + rot[i, 1] * y[1] + rot[i, 2] * y[2] + center[i]
+    return gap_line, is_hit
+
+
+@_jit
+def cross_lines(P0: FloatArray, d: FloatArray, center: FloatArray, rotation: FloatArray,
+                semi_axes: FloatArray, push: bool, point: FloatArray, gap: FloatArray,
+                hit: BoolArray) -> None:
+    """``ellipsoid.cross_ellipsoids`` compiled: lines ``P0, d (m, L, 3)`` against the L
+    ellipsoids of a stack, into ``point (m, L, 3)``, ``gap (m, L)``, ``hit (m, L)``."""
+    y = np.empty(3)
+    uu = np.empty(3)
+    surface = np.empty(3)
+    for n in range(P0.shape[0]):
+        for link in range(P0.shape[1]):
+            gap[n, link], hit[n, link] = _cross(P0[n, link], d[n, link], center[link],
+                                                rotation[link], semi_axes[link], push,
+                                                point[n, link], y, uu, surface)
+
+
+@_jit
 def locate_wrench_ellipsoid(J: FloatArray, delta: FloatArray, precision: FloatArray,
                             magnitude: FloatArray, R: FloatArray, p: FloatArray,
                             order: IntArray, parent: IntArray, support_ptr: IntArray,
@@ -324,49 +386,10 @@ def locate_wrench_ellipsoid(J: FloatArray, delta: FloatArray, precision: FloatAr
             for i in range(3):  # Rᵀ x0, Rᵀ d
                 P0[i] = Rn[0, i] * x0[0] + Rn[1, i] * x0[1] + Rn[2, i] * x0[2]
                 d[i] = Rn[0, i] * d_world[0] + Rn[1, i] * d_world[1] + Rn[2, i] * d_world[2]
-            rot = rotation[link]
-            e = semi_axes[link]
-            rel0 = P0[0] - center[link, 0]
-            rel1 = P0[1] - center[link, 1]
-            rel2 = P0[2] - center[link, 2]
-            a_q = 0.0
-            half_b = 0.0
-            c_q = 0.0
-            for i in range(3):
-                y[i] = rot[0, i] * rel0 + rot[1, i] * rel1 + rot[2, i] * rel2
-                qi = y[i] / e[i]
-                ui = (rot[0, i] * d[0] + rot[1, i] * d[1] + rot[2, i] * d[2]) / e[i]
-                uu[i] = ui
-                a_q += ui * ui
-                half_b += qi * ui
-                c_q += qi * qi
-            c_q -= 1.0
-            disc = half_b * half_b - a_q * c_q
-            root = np.sqrt(_positive(disc))
-            t_root = -(half_b + math.copysign(root, half_b))
-            first = t_root / a_q
-            second = c_q / t_root if t_root != 0.0 else first
-            is_hit = disc >= 0.0
-            if is_hit:
-                if push:
-                    s_line = np.fmin(first, second)
-                else:
-                    s_line = np.fmax(first, second)
-            else:
-                s_line = -half_b / a_q
-            for i in range(3):
-                y[i] = y[i] + s_line * (uu[i] * e[i])
-            gap_line = 0.0
-            if not is_hit:
-                _nearest(e, y, surface)
-                o0, o1, o2 = y[0] - surface[0], y[1] - surface[1], y[2] - surface[2]
-                gap_line = np.sqrt(o0 * o0 + o1 * o1 + o2 * o2)
-                y[0], y[1], y[2] = surface[0], surface[1], surface[2]
+            gap_line, is_hit = _cross(P0, d, center[link], rotation[link], semi_axes[link],
+                                      push, point_link[n, link], y, uu, surface)
             hit[n, link] = is_hit
             gap[n, link] = gap_line
-            for i in range(3):  # back to the link frame
-                point_link[n, link, i] = (rot[i, 0] * y[0] + rot[i, 1] * y[1] + rot[i, 2] * y[2]
-                                          + center[link, i])
             q_l = point_link[n, link]
             rel = (Rn[0, 0] * q_l[0] + Rn[0, 1] * q_l[1] + Rn[0, 2] * q_l[2],
                    Rn[1, 0] * q_l[0] + Rn[1, 1] * q_l[1] + Rn[1, 2] * q_l[2],

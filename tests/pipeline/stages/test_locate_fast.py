@@ -1,0 +1,272 @@
+"""The compiled paths of locate and track against their numpy / plain-Python references."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from virtualskin.models.geometry.ellipsoid import EllipsoidStack, cross_ellipsoids
+from virtualskin.pipeline.stages import locate as loc
+from virtualskin.pipeline.stages import track
+from virtualskin.pipeline.stages.locate import kernel
+
+TOLERANCE = 1e-9
+"""Relative agreement of the fast and the reference path, ``|a − b| ≤ tol (1 + |b|)``."""
+
+FIELDS = ("cost", "e1", "gap", "point_link", "point_world", "moment_world", "spread")
+
+
+def _random_q(robot, rng):
+    q = robot.neutral_q()
+    q[0:3] = rng.normal(scale=0.3, size=3)
+    quat = rng.normal(size=4)
+    q[3:7] = quat / np.linalg.norm(quat)
+    lower, upper = robot.joint_limits()
+    q[7:] = rng.uniform(np.maximum(lower, -1.5), np.minimum(upper, 1.5))
+    return q
+
+
+@pytest.fixture(scope="module")
+def noisy(g1):
+    """60 quiet samples (correlated noise) and 2 pushes of 20 N on every searched link
+    through ``J_Pᵀ F`` at a random point near its ellipsoid, plus that noise."""
+    rng = np.random.default_rng(11)
+    links = tuple(g1.search_links)
+    quiet, per_link = 60, 2
+    qs = [_random_q(g1, rng) for _ in range(4)]
+    q = np.array([qs[0]] * quiet + [qs[k % 4] for k in range(per_link * len(links))])
+    kin = loc.kinematics(g1, q, links)
+    A = rng.normal(size=(g1.nv, g1.nv)) * 0.05 + np.eye(g1.nv) * 0.2
+    delta = rng.normal(size=(len(q), g1.nv)) @ A.T
+    force = np.zeros((len(q), 3))
+    force[:quiet] = rng.normal(scale=0.3, size=(quiet, 3))
+    for j, link in enumerate(links):
+        ellipsoid = g1.geometry[link].ellipsoid
+        for r in range(per_link):
+            i = quiet + per_link * j + r
+            unit = rng.normal(size=3)
+            unit /= np.linalg.norm(unit)
+            point_link = ellipsoid.to_link(unit * ellipsoid.semi_axes * rng.uniform(0.9, 1.1))
+            R, p = kin.R_world_link[i, j], kin.p_world_link[i, j]
+            lever = R @ point_link + p
+            J = kin.J_world[i]
+            J_point = J[0:3] - _skew(lever) @ J[3:6]  # the point's linear rows
+            J_point = J_point * kin.support[j]
+            F = 20.0 * rng.normal(size=3) / np.sqrt(3)
+            delta[i] += J_point.T @ F
+            force[i] = F + rng.normal(scale=0.3, size=3)
+    return g1, links, kin, delta, force
+
+
+def _skew(v):
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def _agree(fast, reference):
+    """The fast and the reference ``LocateResult`` agree (module tolerance), with the two
+    rules of docs/performance.md: a near-tangent line may be a hit in one and a miss in the
+    other (then its gap is ~0 in both), and near-tied costs may rank the other way round."""
+    for name in FIELDS:
+        a, b = getattr(fast, name), getattr(reference, name)
+        assert np.array_equal(np.isfinite(a), np.isfinite(b)), name
+        finite = np.isfinite(b)
+        np.testing.assert_array_less(np.abs(a[finite] - b[finite]),
+                                     TOLERANCE * (1.0 + np.abs(b[finite])), err_msg=name)
+    flipped = fast.hit != reference.hit
+    assert np.all(reference.gap[flipped] <= TOLERANCE), "a flipped hit that is not tangent"
+    swapped = fast.best != reference.best
+    rows = np.flatnonzero(swapped)
+    assert np.all(np.abs(reference.cost[rows, fast.best[rows]]
+                         - reference.cost[rows, reference.best[rows]])
+                  <= TOLERANCE * (1.0 + reference.cost[rows, reference.best[rows]]))
+    same = ~swapped
+    assert np.array_equal(fast.runner_up[same] >= 0, reference.runner_up[same] >= 0)
+    for name in ("row_scale", "geometry_sigma"):
+        np.testing.assert_array_equal(getattr(fast, name), getattr(reference, name))
+    assert fast.dof == reference.dof
+    assert fast.noise_unit == reference.noise_unit or (np.isnan(fast.noise_unit)
+                                                       and np.isnan(reference.noise_unit))
+    return int(flipped.sum()), int(swapped.sum())
+
+
+@pytest.mark.parametrize("params", [
+    loc.LocateParams(),  # the default: the full covariance
+    loc.LocateParams(weights="noise"),
+    loc.LocateParams(weights="uniform", contact="pull"),
+    loc.LocateParams(chunk=7),
+], ids=["covariance", "noise", "uniform-pull", "chunks"])
+def test_fast_locate_agrees_with_the_numpy_reference(noisy, params):
+    """Every output of the compiled kernel agrees with the numpy path to 1e-9, on noisy
+    pushes of every searched link (hits and misses both occur)."""
+    g1, links, kin, delta, force = noisy
+    geometries = [g1.geometry[name] for name in links]
+    fast = loc.locate_samples(kin, delta, force, geometries, params, links)
+    reference = loc.locate_samples(kin, delta, force, geometries, params, links,
+                                   reference=True)
+    located = np.isfinite(reference.cost).any(axis=1)
+    assert located.sum() >= 2 * len(links)  # the pushes, and some quiet samples ≥ 1 N
+    assert reference.hit[located].any() and (~reference.hit[located]).any()
+    flipped, swapped = _agree(fast, reference)
+    assert flipped == 0 and swapped == 0  # generic data: no tangent line, no tie
+
+
+def test_fast_locate_on_links_that_skip_their_parents(noisy):
+    """A search over links whose supports do not nest one joint at a time (a leg's foot and
+    an arm's hand, no link in between): the tree builds them from the nearest subset."""
+    g1, links, kin, delta, force = noisy
+    chosen = (links[-1], links[5], links[0], links[-8])
+    index = [links.index(name) for name in chosen]
+    sub = loc.Kinematics(kin.J_world, kin.support[index], kin.R_world_link[:, index],
+                         kin.p_world_link[:, index])
+    geometries = [g1.geometry[name] for name in chosen]
+    params = loc.LocateParams(links=chosen)
+    fast = loc.locate_samples(sub, delta, force, geometries, params, chosen)
+    reference = loc.locate_samples(sub, delta, force, geometries, params, chosen,
+                                   reference=True)
+    _agree(fast, reference)
+
+
+def test_support_tree_nests_the_supports(g1):
+    """Each link's support is its parent's plus its new columns, the parent comes first,
+    and on the G1 every searched link but the pelvis adds one to three joints."""
+    support = loc.kinematics(g1, g1.neutral_q()[None], tuple(g1.search_links)).support
+    tree = kernel.support_tree(support)
+    position = {int(link): k for k, link in enumerate(tree.order)}
+    roots = 0
+    for link in range(len(support)):
+        cols = set(tree.support_cols[tree.support_ptr[link]:tree.support_ptr[link + 1]])
+        new = set(tree.new_cols[tree.new_ptr[link]:tree.new_ptr[link + 1]])
+        assert cols == set(np.flatnonzero(support[link]))
+        parent = tree.parent[link]
+        if parent < 0:
+            roots += 1
+            assert new == cols
+            continue
+        assert position[int(parent)] < position[link]
+        assert cols == new | set(np.flatnonzero(support[parent])) and not new & set(
+            np.flatnonzero(support[parent]))
+        assert 1 <= len(new) <= 3
+    assert roots == 1
+
+
+def test_tied_costs_pick_the_first_link_in_both_paths(noisy):
+    """A link searched twice has bit-identical costs in both paths (the kernel copies the
+    parent's normal equations when a support adds nothing): the tie goes to the first."""
+    g1, links, kin, delta, force = noisy
+    chosen = (links[3], links[3], links[7])
+    index = [links.index(name) for name in chosen]
+    sub = loc.Kinematics(kin.J_world, kin.support[index], kin.R_world_link[:, index],
+                         kin.p_world_link[:, index])
+    geometries = [g1.geometry[name] for name in chosen]
+    params = loc.LocateParams(links=chosen)
+    fast = loc.locate_samples(sub, delta, force, geometries, params, chosen)
+    reference = loc.locate_samples(sub, delta, force, geometries, params, chosen,
+                                   reference=True)
+    finite = np.isfinite(fast.cost[:, 0])
+    assert finite.sum() > 10
+    np.testing.assert_array_equal(fast.cost[:, 0], fast.cost[:, 1])
+    for result in (fast, reference):
+        twins = finite & (result.best != 2)
+        assert np.all(result.best[twins] == 0) and np.all(result.runner_up[twins] == 1)
+        assert np.all(result.margin[twins] == 0.0)
+
+
+def test_near_tangent_crossings_differ_only_by_the_flag(g1):
+    """Lines tangent to each ellipsoid, moved across it by ±1e-13 m. On the same lines the
+    compiled crossing is the numpy one bit for bit; on lines one rounding apart (what the
+    two wrench fits' sums leave) the hit flag of a tangent line may flip, and then both
+    gaps are ≤ 1e-9 m and the points agree to √rounding (1e-6 m)."""
+    rng = np.random.default_rng(3)
+    names = tuple(g1.search_links)
+    stack = EllipsoidStack.of([g1.geometry[name].ellipsoid for name in names])
+    m, n_links = 400, len(names)
+    unit = rng.normal(size=(m, n_links, 3))
+    unit /= np.linalg.norm(unit, axis=-1, keepdims=True)
+    normal = unit / stack.semi_axes
+    normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
+    along = np.cross(normal, rng.normal(size=(m, n_links, 3)))
+    along /= np.linalg.norm(along, axis=-1, keepdims=True)
+    offset = rng.choice([-1e-13, 0.0, 1e-13], size=(m, n_links, 1)) * normal
+    on_surface = stack.to_link(unit * stack.semi_axes)
+    d = np.einsum("lij,nlj->nli", stack.rotation, along)
+    P0 = (on_surface + np.einsum("lij,nlj->nli", stack.rotation, offset)
+          - rng.uniform(-0.2, 0.2, size=(m, n_links, 1)) * d)
+    reference_point, reference_gap, reference_hit = cross_ellipsoids(stack, P0, d, "push")
+
+    def compiled(lines):
+        point = np.empty_like(lines)
+        gap = np.empty((m, n_links))
+        hit = np.empty((m, n_links), dtype=bool)
+        kernel.cross_lines(lines, d, stack.center, stack.rotation, stack.semi_axes, True,
+                           point, gap, hit)
+        return point, gap, hit
+
+    point, gap, hit = compiled(P0)
+    np.testing.assert_array_equal(point, reference_point)
+    np.testing.assert_array_equal(gap, reference_gap)
+    np.testing.assert_array_equal(hit, reference_hit)
+    point, gap, hit = compiled(np.nextafter(P0, rng.choice([-1.0, 1.0], size=P0.shape)))
+    flipped = hit != reference_hit
+    assert flipped.sum() > 10  # the rule is exercised
+    assert np.all(gap[flipped] <= 1e-9) and np.all(reference_gap[flipped] <= 1e-9)
+    assert np.abs(point - reference_point).max() <= 1e-6
+    assert np.abs(gap - reference_gap).max() <= 1e-9
+
+
+def _viterbi_brute(evidence, penalty):
+    """Min-sum Viterbi with the full L × L transition matrix (independent of the kernel)."""
+    n, n_links = evidence.shape
+    cost = evidence[0].copy()
+    back = np.zeros((n, n_links), dtype=int)
+    transition = penalty * (1.0 - np.eye(n_links))
+    for i in range(1, n):
+        total = cost[:, None] + transition  # from, to
+        back[i] = np.argmin(total, axis=0)
+        cost = total[back[i], np.arange(n_links)] + evidence[i]
+    path = np.empty(n, dtype=int)
+    path[-1] = int(np.argmin(cost))
+    for i in range(n - 1, 0, -1):
+        path[i - 1] = back[i, path[i]]
+    return path, cost.min()
+
+
+def test_viterbi_kernel_is_the_min_sum_path():
+    """The compiled Viterbi path has the brute-force optimum's cost (continuous evidence:
+    the same path), on random evidence with and without switches."""
+    rng = np.random.default_rng(5)
+    for penalty in (0.5, 3.0, 50.0):
+        evidence = rng.exponential(size=(300, 12))
+        evidence[100:200, 4] *= 0.05  # a stretch where link 4 wins
+        path = track.viterbi_links(evidence, penalty)
+        brute, best = _viterbi_brute(evidence, penalty)
+        cost = evidence[np.arange(300), path].sum() + penalty * np.count_nonzero(np.diff(path))
+        assert cost == pytest.approx(best, rel=1e-12)
+        assert np.array_equal(path, brute)
+    assert len(track.viterbi_links(np.zeros((0, 3)), 1.0)) == 0
+
+
+def test_hysteresis_kernel_matches_a_plain_loop():
+    """``contact_hysteresis`` (compiled) against the rule written out in Python."""
+    rng = np.random.default_rng(8)
+    params = track.TrackParams()
+    t = np.arange(3000) * 0.002
+    magnitude = np.abs(np.cumsum(rng.normal(scale=0.8, size=3000)))
+    magnitude[::97] = np.nan
+    want = np.zeros(len(t), dtype=bool)
+    on, run = False, -1
+    for i, value in enumerate(np.nan_to_num(magnitude)):
+        beyond = value < params.off_threshold_n if on else value >= params.on_threshold_n
+        if not beyond:
+            run = -1
+            want[i] = on
+            continue
+        run = i if run < 0 else run
+        if t[i] - t[run] >= (params.min_off_s if on else params.min_on_s):
+            on = not on
+            want[run:i + 1] = on
+            run = -1
+            continue
+        want[i] = on
+    got = track.contact_hysteresis(t, magnitude, params)
+    assert want.any() and not want.all()
+    np.testing.assert_array_equal(got, want)
