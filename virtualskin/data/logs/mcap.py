@@ -47,6 +47,8 @@ _OP_HEADER, _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL = 0x01, 0x02, 0x03, 0x04
 _OP_MESSAGE, _OP_CHUNK, _OP_DATA_END = 0x05, 0x06, 0x0F
 _S_BQ = struct.Struct("<BQ")
 _S_MESSAGE = struct.Struct("<HIQQ")
+_S_MESSAGE_HEAD = struct.Struct("<BQHIQ")
+"""A Message record's opcode, length, channel id, sequence and log time."""
 _SCHEMA_FORMATS = {"ros2msg": "msg", "ros2idl": "idl", "ros1msg": "msg"}
 _RECORD_NAMES = {0x01: "Header", 0x02: "Footer", 0x03: "Schema", 0x04: "Channel",
                  0x05: "Message", 0x06: "Chunk", 0x07: "MessageIndex", 0x08: "ChunkIndex",
@@ -306,14 +308,18 @@ def records(path: Path, channels: dict[int, McapChannel], state: ScanState,
                                     f"{sorted(unknown)}: they are skipped"))
                     batch = [m for m in batch if m[0] not in unknown]
                 state.offset += 9 + length
-                for channel_id, log_time, data in batch:
-                    if channel_id not in channels:
-                        raise damage(f"a message refers to unknown channel {channel_id}")
-                    state.messages += 1
+                bad = None
+                if unknown and skipped is None:  # the messages before the first unknown one
+                    good = next(i for i, m in enumerate(batch) if m[0] not in channels)
+                    batch, bad = batch[:good], batch[good][0]
+                if batch:
+                    state.messages += len(batch)
                     if state.first_ns is None:
-                        state.first_ns = log_time
-                    state.last_ns = log_time
-                    yield channel_id, log_time, data
+                        state.first_ns = batch[0][1]
+                    state.last_ns = batch[-1][1]
+                    yield from batch
+                if bad is not None:
+                    raise damage(f"a message refers to unknown channel {bad}")
                 continue
             reader = ReadDataStream(io.BytesIO(body))
             try:
@@ -361,17 +367,26 @@ def chunk_messages(content: memoryview, schemas: dict[int, Any],
     from mcap.data_stream import ReadDataStream
     from mcap.records import Channel, Schema
 
-    out = []
+    out: list[tuple[int, int, memoryview]] = []
     pos, end = 0, len(content)
-    unpack_head, unpack_message = _S_BQ.unpack_from, _S_MESSAGE.unpack_from
+    unpack_head, unpack_message = _S_BQ.unpack_from, _S_MESSAGE_HEAD.unpack_from
+    append = out.append
     while pos < end:
+        if content[pos] == _OP_MESSAGE and pos + 31 <= end:  # opcode, length, the fields
+            _, length, channel_id, _, log_time = unpack_message(content, pos)
+            body = pos + 9
+            pos = body + length
+            if pos > end:
+                raise DataError("a record runs past the end of its chunk")
+            append((channel_id, log_time, content[body + 22:pos]))
+            continue
         opcode, length = unpack_head(content, pos)
         body = pos + 9
         pos = body + length
         if pos > end:
             raise DataError("a record runs past the end of its chunk")
         if opcode == _OP_MESSAGE:
-            channel_id, _, log_time, _ = unpack_message(content, body)
+            channel_id, _, log_time, _ = _S_MESSAGE.unpack_from(content, body)
             out.append((channel_id, log_time, content[body + 22:pos]))
         elif opcode == _OP_SCHEMA:
             schema = Schema.read(ReadDataStream(io.BytesIO(content[body:pos])))

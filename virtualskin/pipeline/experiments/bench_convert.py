@@ -4,6 +4,11 @@ Convert is compared with a plain rosbags AnyReader + deserialize + DataFrame loo
 log lengths, and a short log is converted onto uniform clocks of rising rate (the
 resampling's memory, which must stay flat in the rate).
 
+``convert_over_naive`` is measured in one process: after one conversion that pays the
+imports, convert and the loop alternate ``SPEED_REPEATS`` times on the same log, and the
+best wall time of each is kept (a busy machine slows both alike). It is measured on the
+synthetic log of each format (``SPEED_FORMATS``); the MCAP one is the headline figure.
+
 Each conversion runs in a fresh subprocess so that its peak resident memory
 (``ru_maxrss``) is its own; the figure reported is the peak above the memory the process
 held once its imports were done (``rss_peak_mb``), over the whole conversion: reading,
@@ -13,6 +18,7 @@ sorting, resampling and writing.
 from __future__ import annotations
 
 import json
+import math
 import subprocess
 import sys
 import tempfile
@@ -61,12 +67,35 @@ class RateBench:
 
 
 @dataclass(frozen=True)
+class SpeedRatio:
+    """Convert against the AnyReader loop in one process, on one log of ``log_seconds``:
+    best wall times [s] of ``repeats`` interleaved runs, the first conversion's (imports
+    included), messages, and ``ratio`` = loop / convert."""
+
+    format: str
+    log_seconds: float
+    messages: int
+    repeats: int
+    convert_s: float
+    first_convert_s: float
+    anyreader_loop_s: float
+    ratio: float
+
+
+@dataclass(frozen=True)
 class BenchReport:
     """All figures of ``convert_bench``."""
 
     writer_us_per_message: dict[str, float]
     runs: tuple[ConvertBench, ...]
     rates: tuple[RateBench, ...] = ()
+    speed: tuple[SpeedRatio, ...] = ()
+
+    @property
+    def convert_over_naive(self) -> float | None:
+        """Convert's speed over the AnyReader loop's on the MCAP log (None: not measured)."""
+        mcap = [s.ratio for s in self.speed if s.format == "mcap"]
+        return mcap[0] if mcap else None
 
     def lines(self) -> list[str]:
         """Human-readable report."""
@@ -85,11 +114,16 @@ class BenchReport:
             c = rate.convert
             out.append(f"{rate.log_seconds:>4.0f} s log --rate {rate.rate_hz:>7.0f} Hz: "
                        f"{c.rows:>7d} rows in {c.seconds:5.2f} s, peak {c.rss_peak_mb:6.1f} MB")
+        for speed in self.speed:
+            out.append(f"{speed.format:>8} {speed.log_seconds:.0f} s, one process, best of "
+                       f"{speed.repeats}: convert {speed.convert_s:.3f} s (first "
+                       f"{speed.first_convert_s:.3f} s), AnyReader loop "
+                       f"{speed.anyreader_loop_s:.3f} s: convert / naive = {speed.ratio:.2f}")
         return out
 
     def as_dict(self) -> dict[str, Any]:
-        """JSON-ready form."""
-        return asdict(self)
+        """JSON-ready form (with ``convert_over_naive``)."""
+        return {**asdict(self), "convert_over_naive": self.convert_over_naive}
 
 
 def writer_bench(messages: int = 20_000, workdir: Path | None = None) -> dict[str, float]:
@@ -132,6 +166,12 @@ def writer_bench(messages: int = 20_000, workdir: Path | None = None) -> dict[st
     return out
 
 
+SPEED_FORMATS: tuple[str, ...] = ("mcap", "rosbag2", "bag")
+"""Formats whose synthetic log of S seconds the one-process ratio is measured on."""
+SPEED_REPEATS = 3
+"""Interleaved runs of convert and of the AnyReader loop in the one-process ratio."""
+SPEED_SUFFIXES = {"mcap": ".mcap", "bag": ".bag"}
+"""File suffix of each format's synthetic log (a ROS 2 bag is a folder)."""
 RATE_LOG_SECONDS = 3.0
 """Length of the log converted at rising ``--rate`` [s]."""
 RATES_HZ = (1000.0, 10_000.0)
@@ -140,10 +180,14 @@ RATES_HZ = (1000.0, 10_000.0)
 
 def convert_bench(seconds: float = 60.0, lengths: Sequence[float] | None = None,
                   workdir: Path | None = None, robot: str = "g1",
-                  rates_hz: Sequence[float] = RATES_HZ) -> BenchReport:
+                  rates_hz: Sequence[float] = RATES_HZ,
+                  speed_formats: Sequence[str] = SPEED_FORMATS,
+                  repeats: int = SPEED_REPEATS) -> BenchReport:
     """Convert synthetic MCAP logs of ``lengths`` seconds (default: seconds/2 and seconds)
-    at 1 kHz and time a plain AnyReader loop over the same files; then convert a
-    ``RATE_LOG_SECONDS`` log onto uniform clocks of ``rates_hz``."""
+    at 1 kHz and time a plain AnyReader loop over the same files, each in a fresh process
+    (peak memory); then convert a ``RATE_LOG_SECONDS`` log onto uniform clocks of
+    ``rates_hz``; then the one-process ratio (``speed_ratio``) on a log of ``seconds`` in
+    each of ``speed_formats``."""
     from virtualskin.models.robot import RobotModel
     from virtualskin.pipeline.experiments.synthetic_log import write_synthetic_log
 
@@ -166,7 +210,37 @@ def convert_bench(seconds: float = 60.0, lengths: Sequence[float] | None = None,
             for rate in rates_hz:
                 rates.append(RateBench(RATE_LOG_SECONDS, rate, measure_convert(
                     log, Path(tmp) / f"ds_rate_{rate:g}", robot, rate_hz=rate)))
-    return BenchReport(writer, tuple(runs), tuple(rates))
+        speed = []
+        for fmt in speed_formats:
+            log = write_synthetic_log(Path(tmp) / f"speed{SPEED_SUFFIXES.get(fmt, '')}", joints,
+                                      seconds=max(lengths), format=fmt)  # type: ignore[arg-type]
+            speed.append(speed_ratio(log, Path(tmp) / f"ds_speed_{fmt}", robot, fmt,
+                                     max(lengths), repeats))
+    return BenchReport(writer, tuple(runs), tuple(rates), tuple(speed))
+
+
+def speed_ratio(log: Path, output: Path, robot: str, fmt: str, log_seconds: float,
+                repeats: int = SPEED_REPEATS) -> SpeedRatio:
+    """Convert ``log`` into ``output`` and run the AnyReader loop over it in this process:
+    one conversion first (imports, caches), then ``repeats`` interleaved runs of each; the
+    best wall time of each [s]."""
+    from virtualskin.data.convert import convert_log
+    from virtualskin.models.robot import RobotModel
+
+    model = RobotModel.load(robot)
+    started = time.perf_counter()
+    result = convert_log(log, model, output, overwrite=True)
+    first = time.perf_counter() - started
+    best_convert = best_loop = math.inf
+    for _ in range(repeats):
+        started = time.perf_counter()
+        convert_log(log, model, output, overwrite=True)
+        best_convert = min(best_convert, time.perf_counter() - started)
+        started = time.perf_counter()
+        anyreader_loop(log)
+        best_loop = min(best_loop, time.perf_counter() - started)
+    return SpeedRatio(fmt, log_seconds, result.messages, repeats, best_convert, first, best_loop,
+                      best_loop / best_convert)
 
 
 def measure_convert(log: Path, output: Path, robot: str, rate_hz: float | None = None
