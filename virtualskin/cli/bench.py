@@ -46,6 +46,7 @@ def bench_cmd(robot: str, samples: int, cvxpy_samples: int, repeats: int, multi_
 
         report = convert_bench(convert_s, robot=robot)
         result["convert"] = report.as_dict()
+        result["convert_over_naive"] = report.convert_over_naive
         extra.extend(f"  {line}" for line in report.lines())
     if as_json:
         click.echo(json.dumps(result, indent=1))
