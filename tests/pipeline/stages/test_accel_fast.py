@@ -1,7 +1,8 @@
 """The fast paths of accel, state and wrench against their references (to 1e-9).
 
 accel: the Schur complement on the base (compiled) against the dense normal equations;
-state: the compiled base-relative kinematics against Pinocchio's loop.
+state: the compiled base-relative kinematics against Pinocchio's loop; wrench: the residual
+with the F/T Jacobians as a view against the copy it replaced.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from virtualskin.pipeline.experiments import synthetic_dataset as syn
 from virtualskin.pipeline.stages import accel as ac
 from virtualskin.pipeline.stages import stance
 from virtualskin.pipeline.stages import state as st
+from virtualskin.pipeline.stages import wrench as wr
 from virtualskin.pipeline.stages.state import StateParams, run_state
 
 TOLERANCE = 1e-9
@@ -157,3 +159,20 @@ def test_batched_relative_kinematics_equals_pinocchio(robots, name):
     np.testing.assert_allclose(rotations[0], stance._relative_rotations(
         robot, q_joints, robot.ft_frame_ids), rtol=0, atol=1e-12)
     assert not rotations[2].any()
+
+
+# --------------------------------------------------------------------------- wrench
+def test_residual_equals_the_copied_jacobians_form(g1):
+    trajectory = mt.cached_trajectory(g1)
+    signals = mt.signals_of(trajectory)
+    state = run_state(g1, signals, StateParams())
+    terms = dyn.StateTerms(dyn.estimator_model(g1), state.q, state.v)
+    a = np.random.default_rng(9).normal(size=state.v.shape)
+    frames = terms.frames()
+    copied = frames.jacobian[:, frames.index(g1.ft_frame_ids)]
+    reference = (dyn.rnea(terms.est, state.q, state.v, a)
+                 - dyn.joint_torques_full(signals.tau_joints)
+                 - dyn.jacobian_transpose_wrench(copied, signals.ft))
+    np.testing.assert_allclose(wr.residual(g1, signals, state, a, terms), reference,
+                               rtol=1e-12, atol=1e-9)
+    assert np.shares_memory(wr.frame_jacobians(frames, g1.ft_frame_ids), frames.jacobian)

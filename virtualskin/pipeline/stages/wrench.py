@@ -226,7 +226,17 @@ def residual(robot: RobotModel, signals: Signals, state: State, a: FloatArray,
     terms = shared.frames()
     inverse = dyn.rnea(shared.est, state.q, state.v, a)
     return (inverse - dyn.joint_torques_full(signals.tau_joints)
-            - dyn.jacobian_transpose_wrench(terms.jacobian[:, terms.index(robot.ft_frame_ids)], signals.ft))
+            - dyn.jacobian_transpose_wrench(frame_jacobians(terms, robot.ft_frame_ids),
+                                            signals.ft))
+
+
+def frame_jacobians(terms: dyn.FrameTerms, frame_ids: tuple[int, ...]) -> FloatArray:
+    """``terms.jacobian`` of ``frame_ids`` (N, nf, 6, nv): a view, not a copy, when they are
+    consecutive in ``terms`` (the F/T sensors come first in ``stage_frames``)."""
+    index = terms.index(frame_ids)
+    if index and index == list(range(index[0], index[0] + len(index))):
+        return terms.jacobian[:, index[0]:index[0] + len(index)]
+    return terms.jacobian[:, index]
 
 
 def run_wrench(robot: RobotModel, signals: Signals, state: State, accel: Accel | None,
