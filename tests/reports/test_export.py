@@ -366,6 +366,11 @@ def test_bad_inputs(exported, g1, tmp_path):
     bare = write_synthetic_dataset(tmp_path / "bare", g1, variants=())
     with pytest.raises(ReportError, match="run `vskin estimate"):
         export_dataset(bare, tmp_path / "a.mcap")
+    broken = _copy(exported["dataset"], tmp_path / "broken")
+    estimates = pd.read_parquet(broken / "estimates-dynamic.parquet").drop(columns=["px"])
+    estimates.to_parquet(broken / "estimates-dynamic.parquet")
+    with pytest.raises(ReportError, match=r"lack column\(s\) px: run `vskin estimate` again"):
+        export_dataset(broken, tmp_path / "a.mcap")
     data = exported["dataset"]
     with pytest.raises(ReportError, match="no estimate 'nope'; estimates: dynamic"):
         export_dataset(data, tmp_path / "a.mcap", variant="nope")

@@ -35,8 +35,9 @@ STATE_FROM_CACHE, STATE_RECOMPUTED = "cache", "recomputed"
 class ExportInputs:
     """Everything an export draws, N samples of the dataset's reference clock.
 
-    ``label``: the estimate's label (the variant, or ``<name>-<variant>``).
-    ``estimates``, ``events``: its tables (``data.schema``). ``q`` ``(N, nq)``: Pinocchio
+    ``label``: the estimate's label (the variant, or ``<name>-<variant>``); ``record``: its
+    ``estimates-<label>.json`` (``{}`` when absent). ``estimates``, ``events``: its tables
+    (``data.schema``). ``q`` ``(N, nq)``: Pinocchio
     configurations, base pose of the ``state`` stage and the dataset's joint angles;
     ``state_source``: ``cache`` or ``recomputed``. ``stamps_ns`` ``(N,)`` [ns]: each
     sample on the original log's clock (``t0_stamp_ns`` of ``meta.json["clock"]`` plus
@@ -179,10 +180,15 @@ def read_inputs(dataset_path: str | Path, variant: str | None,
     events_name = schema.events_path(directory, label).name
     events = (_read_table(directory, events_name, record) if (directory / events_name).is_file()
               else pd.DataFrame(columns=list(schema.EVENTS_COLUMNS)))
+    needed = (schema.TIME, "link", *schema.ESTIMATE_FORCE_COLUMNS, *schema.ESTIMATE_POINT_COLUMNS)
+    missing = [c for c in needed if c not in estimates.columns]
+    if missing:
+        raise ReportError(f"the estimates '{label}' of {directory} lack column(s) "
+                          f"{', '.join(missing)}: run `vskin estimate` again")
     n = len(dataset.signals)
     t = dataset.signals[schema.TIME].to_numpy(dtype=np.float64)
-    t_est = estimates[schema.TIME].to_numpy(dtype=np.float64) if schema.TIME in estimates else None
-    if t_est is None or len(t_est) != n or not np.allclose(t_est, t, rtol=0.0, atol=1e-9):
+    t_est = estimates[schema.TIME].to_numpy(dtype=np.float64)
+    if len(t_est) != n or not np.allclose(t_est, t, rtol=0.0, atol=1e-9):
         raise ReportError(f"the estimates '{label}' of {directory} do not match its signals "
                           f"({len(estimates)} rows for {n} samples): run `vskin estimate` again")
     robot = robot if robot is not None else RobotModel.load(robot_entry(dataset.meta))
