@@ -78,11 +78,25 @@ def bench_cmd(robot: str, samples: int, cvxpy_samples: int, repeats: int, multi_
         click.echo(f"    K = {k}: " + ("no sample tested" if cost is None else
                    f"{cost:9.1f} µs per tested sample ({entry['tested']} tested), "
                    f"{entry['over_locate']:.1f}× locate's per sample"))
+    click.echo(f"  {'frame terms':20s} {result['frame_terms_us_per_sample']:9.1f}   "
+               "(part of accel: the run's Pinocchio loop, mass matrix included)")
+    click.echo(f"  {'locate reference':20s} {result['locate_reference_us_per_sample']:9.1f}   "
+               f"closed form / numpy reference = {result['locate_fast_over_reference']:.2f}; "
+               f"warm-up {result['warm_up_s']:.1f} s (the compiled kernels' first calls)")
+    click.echo(f"  located: {100 * result['located_share_min_force']:.1f} % of the samples "
+               f"(|F| ≥ locate's min_force), {100 * result['located_share_track_off']:.1f} % "
+               f"≥ track's off threshold; of the quiet samples "
+               f"{100 * result['quiet_located_share_min_force']:.1f} % and "
+               f"{100 * result['quiet_located_share_track_off']:.1f} %")
     click.echo(f"  {'accel numpy solve':20s} {result['accel_numpy_us_per_sample']:9.1f}")
     click.echo(f"  {'accel cvxpy solve':20s} {result['accel_cvxpy_us_per_sample']:9.1f}   "
                f"cvxpy / numpy = {result['cvxpy_over_numpy']:.0f}×")
     for line in extra:
         click.echo(line)
+    for key in ("convert_over_naive", "simulate_speed"):  # --convert, --simulate
+        value = result.get(key, result.get("simulate", {}).get(key))
+        if value is not None:
+            click.echo(f"  {key} = {value:.2f}")
 
 
 def _simulate_bench(robot: str, seconds: float) -> dict[str, float]:

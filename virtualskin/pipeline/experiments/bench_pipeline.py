@@ -23,6 +23,14 @@ its residual test, ``contacts_tested_share``). The multi-contact search itself i
 a second synthetic log, two overlapping pushes (both forearms: ``_noisy_pushes``), with
 K = 2 and K = 3, per tested sample, against ``locate``'s single-contact time per sample on
 the same log (its kinematics and closed form).
+
+Besides the stages, and not in the total: the run's frame terms alone (the Pinocchio loop,
+with the mass matrix, that ``accel`` computes first: ``frame_terms_us_per_sample``),
+``locate``'s numpy reference path on the same inputs (``locate_fast_over_reference``), the
+warm-up's wall time (``warm_up_s``: the compiled kernels' first calls, a load from numba's
+disk cache or a compile), and the shares of samples ``locate`` locates (|F| ≥ its
+``min_force``) and that ``track`` can use (≥ its off threshold), over all samples and over
+the quiet ones (outside the push).
 """
 
 from __future__ import annotations
@@ -135,6 +143,10 @@ def _run_bench(robot_name: str, samples: int, cvxpy_samples: int, repeats: int,
         signals, out["signals"] = _timed(lambda: dynamics.signals_from_frame(robot, df))
         st, out["state"] = _timed(lambda: state.run_state(robot, signals, state.StateParams()))
         terms = dynamics.StateTerms(est, st.q, st.v)  # the run's frame terms, computed lazily
+        # their own time, part of accel's (with the mass matrix, as accel asks): apart, on
+        # terms the pipeline does not use, so not in the total
+        frame_runs.append(_timed(lambda: dynamics.StateTerms(est, st.q, st.v).frames(
+            with_mass=True))[1][0])
         ac, out["accel"] = _timed(lambda: accel.run_accel(robot, signals, st,
                                                           accel.AccelParams(), terms))
         wr, out["wrench"] = _timed(lambda: wrench.run_wrench(
@@ -146,6 +158,10 @@ def _run_bench(robot_name: str, samples: int, cvxpy_samples: int, repeats: int,
         located, out["locate_closed_form"] = _timed(lambda: loc.locate_samples(
             kin, wr.delta_E, wr.force_world, geometries, loc.LocateParams(), links,
             noise=wr.noise()))
+        reference_runs.append(_timed(lambda: loc.locate_samples(
+            kin, wr.delta_E, wr.force_world, geometries, loc.LocateParams(), links,
+            noise=wr.noise(), reference=True))[1][0])
+        magnitudes.append(np.linalg.norm(wr.force_world, axis=1))
         context = StageContext(robot, signals, {"state": st, "wrench": wr, "locate": located},
                                terms, lambda line: None, estimate_params)
         found, out["contacts"] = _timed(lambda: contacts_stage(context, default_k))
@@ -187,9 +203,13 @@ def _run_bench(robot_name: str, samples: int, cvxpy_samples: int, repeats: int,
     two = _noisy_pushes(robot, pushes, q0, multi_duration, rate)
     multi_tare = 0.04 * multi_duration  # before the pushes start
     tested: list[float] = []
+    reference_runs: list[float] = []  # locate's numpy reference path [s], not in the total
+    frame_runs: list[float] = []  # the frame terms with the mass matrix [s], not in the total
+    magnitudes: list[Any] = []  # the wrench stage's |F| [N] per run
 
     say("bench: warm-up")
-    pipeline(frame.iloc[:400].reset_index(drop=True))
+    # the first call of each compiled kernel loads it from numba's disk cache (or compiles it)
+    _, (first_call_s, _) = _timed(lambda: pipeline(frame.iloc[:400].reset_index(drop=True)))
     multi_tested: dict[int, int] = {}  # the search's own warm-up is its first timed run
     q = np.tile(q0, (samples, 1))  # the configuration of every pipeline sample
     v = np.zeros((samples, robot.nv))
@@ -201,6 +221,8 @@ def _run_bench(robot_name: str, samples: int, cvxpy_samples: int, repeats: int,
     locate_runs: list[float] = []
     search_runs: dict[int, list[float]] = {k: [] for k in MULTI_KS}
     tested.clear()
+    reference_runs.clear()
+    frame_runs.clear()
     for k in range(repeats):  # interleaved, so that load changes hit every measurement alike
         say(f"bench: run {k + 1}/{repeats}: pipeline stages, floor, numpy solve, "
             "multi-contact search")
@@ -214,6 +236,9 @@ def _run_bench(robot_name: str, samples: int, cvxpy_samples: int, repeats: int,
             search_runs[contacts_k].append(wall)
             multi_tested[contacts_k] = int(np.sum(found.tested))
     per_sample = 1e6 / samples
+    magnitude = magnitudes[-1]
+    pushed = push.profile(frame["t"].to_numpy()) > 0
+    locate_reference = min(reference_runs) * per_sample
     single_path = ("contacts_k1", "track_k1")
     default_path = ("contacts", "track")
     stages = {name: min(run[name][0] for run in runs) * per_sample for name in runs[0]}
@@ -246,7 +271,18 @@ def _run_bench(robot_name: str, samples: int, cvxpy_samples: int, repeats: int,
         "cvxpy_samples": cvxpy_samples,
         "repeats": repeats,
         "searched_links": len(robot.search_links),
-        "located_share": float(np.mean(push.profile(frame["t"].to_numpy()) > 0)),
+        "located_share": float(np.mean(pushed)),
+        "located_share_min_force": float(np.mean(magnitude >= loc.LocateParams().min_force)),
+        "located_share_track_off": float(np.mean(magnitude >= track.TrackParams()
+                                                 .off_threshold_n)),
+        "quiet_located_share_min_force": float(np.mean(
+            magnitude[~pushed] >= loc.LocateParams().min_force)),
+        "quiet_located_share_track_off": float(np.mean(
+            magnitude[~pushed] >= track.TrackParams().off_threshold_n)),
+        "locate_reference_us_per_sample": locate_reference,
+        "locate_fast_over_reference": stages["locate_closed_form"] / locate_reference,
+        "warm_up_s": first_call_s,
+        "frame_terms_us_per_sample": min(frame_runs) * per_sample,
         "stages_us_per_sample": stages,
         "stages_cpu_us_per_sample": stages_cpu,
         "pipeline_us_per_sample": total,
