@@ -452,3 +452,12 @@ def test_several_contacts_by_slot_coloured_by_their_events():
     arrow = update.entities[0].arrows[0]
     assert arrow.shaft_length + arrow.head_length == pytest.approx(0.05)
     assert _rotation(arrow.pose.orientation)[:, 0] == pytest.approx([0.0, 0.0, 1.0])
+
+
+def test_a_fused_link_is_drawn_on_its_body(g1):
+    from virtualskin.reports.export.write import LinkIndex
+
+    index = LinkIndex(g1)
+    body = next(link for link in g1.links if len(link.fused) > 1)
+    assert index(body.fused[1]) == index(body.name) == g1.links.index(body)
+    assert index("no_such_link") is None

@@ -29,7 +29,7 @@ import pandas as pd
 
 from virtualskin import __version__
 from virtualskin.data import schema
-from virtualskin.errors import ReportError
+from virtualskin.errors import ModelError, ReportError
 from virtualskin.files import Marker, atomic_write, atomic_write_text, check_output
 from virtualskin.models import kinematics
 from virtualskin.models.conventions import FloatArray
@@ -217,23 +217,43 @@ def truth_slots(inputs: ExportInputs) -> Slots | None:
                  np.ones(truth.link.shape))
 
 
-def marks(slots: Slots, row: int, active: np.ndarray, link_index: dict[str, int],
+class LinkIndex:
+    """Index in ``robot.links`` of a link name: a moving body's own name, or a URDF link
+    fused into one (a simulator's truth may name the fused link); None for a name the robot
+    does not have. Looked up once per name."""
+
+    def __init__(self, robot: RobotModel) -> None:
+        self.robot = robot
+        self.index: dict[str, int | None] = {link.name: k for k, link in enumerate(robot.links)}
+
+    def __call__(self, name: str) -> int | None:
+        if name not in self.index:
+            try:
+                body = self.robot.link_of_frame(name).name
+            except ModelError:
+                body = None
+            self.index[name] = self.index.get(body) if body is not None else None
+        return self.index[name]
+
+
+def marks(slots: Slots, row: int, active: np.ndarray, link_index: LinkIndex,
           R_world: FloatArray, p_world: FloatArray, ellipsoids: dict[str, Any],
           rgb: Callable[[float], tuple[float, float, float]]) -> dict[int, scene.ContactMark]:
     """The ``ContactMark`` of each occupied slot at ``row``: point and force carried into
-    the link's frame by that link's world pose ``R_world (L, 3, 3)``, ``p_world (L, 3)``."""
+    the frame of the slot's link (its moving body) by that body's world pose ``R_world (L,
+    3, 3)``, ``p_world (L, 3)``; a link the robot does not have is not drawn."""
     out: dict[int, scene.ContactMark] = {}
     for slot in np.flatnonzero(active[row]):
-        name = str(slots.link[row, slot])
-        k = link_index.get(name)
-        if k is None:  # a link the robot does not have (another robot's truth): not drawn
+        k = link_index(str(slots.link[row, slot]))
+        if k is None:
             continue
+        body = link_index.robot.links[k].name
         R = R_world[k]
         p_link = R.T @ (slots.point[row, slot] - p_world[k])
         f_link = R.T @ slots.force[row, slot]
-        out[int(slot)] = scene.ContactMark(name, p_link, f_link,
+        out[int(slot)] = scene.ContactMark(body, p_link, f_link,
                                            rgb(float(slots.confidence[row, slot])),
-                                           ellipsoids.get(name))
+                                           ellipsoids.get(body))
     return out
 
 
@@ -306,6 +326,10 @@ def _meshes(robot: RobotModel) -> list[scene.LinkMesh]:
     return meshes
 
 
+def _or_minus_one(index: int | None) -> int:
+    return -1 if index is None else index
+
+
 def _truth_rgb(_confidence: float) -> tuple[float, float, float]:
     return scene.TRUTH_RGB
 
@@ -324,7 +348,7 @@ def _own_messages(plan: _Plan, channels: Channels, ros2: Ros2Types,
     parents = link_parents(robot)
     frames = [scene.frame_of(name) for name in names]
     parent_frames = [scene.WORLD_FRAME if p < 0 else frames[p] for p in parents]
-    link_index = {name: k for k, name in enumerate(names)}
+    link_index = LinkIndex(robot)
     ellipsoids = {name: (g.ellipsoid.center, g.ellipsoid.rotation, g.ellipsoid.semi_axes)
                   for name, g in robot.geometry.items()}
 
@@ -389,7 +413,7 @@ def _own_messages(plan: _Plan, channels: Channels, ros2: Ros2Types,
             name = str(main_link[row])
             yield (stamp, contact, stamp, ros2.contact(
                 stamp, scene.WORLD_FRAME, force_norm=force_norm[row],
-                link_index=link_index.get(name, -1) if name else -1, link=name,
+                link_index=_or_minus_one(link_index(name)) if name else -1, link=name,
                 margin=float(margin[row]), link_probability=float(probability[row]),
                 contacts=int(count[row])))
         if progress is not None:
