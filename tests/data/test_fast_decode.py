@@ -170,8 +170,8 @@ def test_batches_of_real_logs_equal_rosbags(name: str, topic: str) -> None:
     assert decode is not None
     with AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE)) as any_reader:
         connections = [c for c in any_reader.connections if c.topic == topic]
-        msgs = [any_reader.deserialize(raw, c.msgtype)
-                for c, _, raw in any_reader.messages(connections=connections)]
+        msgs: list[Any] = [any_reader.deserialize(raw, c.msgtype)
+                           for c, _, raw in any_reader.messages(connections=connections)]
     assert len(msgs) == len(datas) > 1000
     batch = decode(datas)
     assert batch is not None  # these logs keep one layout per topic
