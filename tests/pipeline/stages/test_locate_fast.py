@@ -1,4 +1,4 @@
-"""The compiled paths of locate and track against their numpy / plain-Python references."""
+"""The compiled paths of locate and track against their numpy, plain-Python and brute-force references."""
 
 from __future__ import annotations
 
@@ -6,6 +6,8 @@ import numpy as np
 import pytest
 
 from virtualskin.models.geometry.ellipsoid import EllipsoidStack, cross_ellipsoids
+from virtualskin.models.kinematics import link_poses
+from virtualskin.pipeline import dynamics, kernels
 from virtualskin.pipeline.stages import locate as loc
 from virtualskin.pipeline.stages import track
 from virtualskin.pipeline.stages.locate import kernel
@@ -270,3 +272,17 @@ def test_hysteresis_kernel_matches_a_plain_loop():
     got = track.contact_hysteresis(t, magnitude, params)
     assert want.any() and not want.all()
     np.testing.assert_array_equal(got, want)
+
+
+@pytest.mark.skipif(not kernels.AVAILABLE, reason="the compiled dynamics extension is not built")
+def test_link_poses_from_the_compiled_placements(g1):
+    """With the run's frame terms, ``kinematics`` takes the link poses from the C++
+    forward kinematics: the numpy ``link_poses`` to rounding."""
+    rng = np.random.default_rng(2)
+    q = np.array([_random_q(g1, rng) for _ in range(20)])
+    links = tuple(g1.search_links)
+    terms = dynamics.StateTerms(dynamics.estimator_model(g1), q, np.zeros((len(q), g1.nv)))
+    kin = loc.kinematics(g1, q, links, terms)
+    R, p = link_poses(g1, q, links)
+    np.testing.assert_allclose(kin.R_world_link, R, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(kin.p_world_link, p, rtol=0, atol=1e-12)

@@ -78,6 +78,7 @@ from virtualskin.models.geometry.ellipsoid import (
     matvec3_t,
 )
 from virtualskin.models.kinematics import link_poses, link_support
+from virtualskin.pipeline import kernels
 from virtualskin.pipeline.stages.feet import (
     contact_jacobians,
     foot_basis,
@@ -220,8 +221,10 @@ def kinematics(robot: RobotModel, q: FloatArray, links: tuple[str, ...],
     """Spatial Jacobians and link poses for every sample (see ``Kinematics``).
 
     ``q``: ``(N, nq)`` Pinocchio configurations. ``state_terms``: the run's frame terms of
-    the same ``q``, whose joint Jacobians are reused (``StateTerms.world_jacobian``);
-    without them one ``computeJointJacobians`` per sample here.
+    the same ``q``, whose joint Jacobians are reused (``StateTerms.world_jacobian``), and
+    whose estimator model's compiled kernel gives the link poses (``kernels.placements``,
+    ``data.oMi``; ``models.kinematics.link_poses``, the same poses to rounding, without the
+    extension); without them one ``computeJointJacobians`` per sample here.
     """
     from virtualskin.pipeline import dynamics as dyn
 
@@ -230,7 +233,12 @@ def kinematics(robot: RobotModel, q: FloatArray, links: tuple[str, ...],
         raise PipelineError(f"q must have shape (N, {robot.nq}), got {q.shape}")
     J_world = (state_terms.check(robot, q).world_jacobian() if state_terms is not None
                else dyn.joint_jacobians(robot.model, q))
-    R, p = link_poses(robot, q, links)
+    if state_terms is not None and kernels.AVAILABLE:  # forward kinematics in C++
+        T = kernels.placements(state_terms.est, q, threads=state_terms.est.threads)
+        T = T[:, [robot.link(name).joint_id for name in links]]
+        R, p = np.ascontiguousarray(T[..., :3, :3]), np.ascontiguousarray(T[..., :3, 3])
+    else:
+        R, p = link_poses(robot, q, links)
     return Kinematics(J_world, link_support(robot, links), R, p)
 
 
