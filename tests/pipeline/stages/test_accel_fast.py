@@ -14,6 +14,7 @@ import pytest
 
 from tests.pipeline import mujoco_truth as mt
 from virtualskin.errors import PipelineError
+from virtualskin.models.conventions import quat_normalize, quat_wxyz_to_matrix
 from virtualskin.pipeline import dynamics as dyn
 from virtualskin.pipeline.experiments import bench_dynamics as bd
 from virtualskin.pipeline.experiments import synthetic_dataset as syn
@@ -159,6 +160,26 @@ def test_batched_relative_kinematics_equals_pinocchio(robots, name):
     np.testing.assert_allclose(rotations[0], stance._relative_rotations(
         robot, q_joints, robot.ft_frame_ids), rtol=0, atol=1e-12)
     assert not rotations[2].any()
+
+
+
+def test_compiled_stance_integration_equals_the_python_loop():
+    """Walking-like stance: both feet, one, flight, touch-downs on new anchors."""
+    rng = np.random.default_rng(10)
+    n = 400
+    angles = np.cumsum(rng.normal(size=(n, 3)) * 0.01, axis=0)
+    R = quat_wxyz_to_matrix(quat_normalize(np.concatenate([np.ones((n, 1)), 0.5 * angles],
+                                                          axis=1)))
+    t = np.arange(n) * 0.002
+    p_base_contact = rng.normal(size=(n, 2, 3)) * 0.1 + np.array([[0, 0.1, -0.7], [0, -0.1, -0.7]])
+    v_from_foot = rng.normal(size=(n, 2, 3)) * 0.2
+    phase = (np.arange(n) // 37) % 4
+    stance = np.stack([phase != 1, phase != 3], axis=1) & ~((np.arange(n) // 50) % 7 == 5)[:, None]
+    assert (~stance.any(axis=1)).any() and (stance.sum(axis=1) == 1).any()
+    fast = st._integrate_stance(t, R, p_base_contact, v_from_foot, stance, 0.02)
+    reference = st._integrate_stance_reference(t, R, p_base_contact, v_from_foot, stance, 0.02)
+    for got, want in zip(fast, reference, strict=True):
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
 
 
 # --------------------------------------------------------------------------- wrench

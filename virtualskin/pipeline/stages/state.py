@@ -318,7 +318,90 @@ def state_from_kinematics(robot: RobotModel, signals: Signals, params: StatePara
 def _integrate_stance(t: FloatArray, R_world_base: FloatArray, p_base_contact: FloatArray,
                       v_from_foot: FloatArray, stance: NDArray[np.bool_], height: float
                       ) -> tuple[FloatArray, FloatArray]:
-    """Base positions (N, 3) in W and linear velocities (N, 3) in B from anchored stance feet."""
+    """Base positions (N, 3) in W and linear velocities (N, 3) in B from anchored stance feet:
+    ``_integrate_stance_reference``'s recursion, compiled (``_anchor_kernel``)."""
+    p_world_base, v_base, anchors = _stance_start(R_world_base, p_base_contact, v_from_foot,
+                                                  stance, height)
+    _anchor_kernel(np.ascontiguousarray(t, dtype=float), np.ascontiguousarray(R_world_base),
+                   np.ascontiguousarray(p_base_contact), np.ascontiguousarray(stance),
+                   p_world_base, v_base, anchors)
+    return p_world_base, v_base
+
+
+def _stance_start(R_world_base: FloatArray, p_base_contact: FloatArray,
+                  v_from_foot: FloatArray, stance: NDArray[np.bool_], height: float
+                  ) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """The recursion's start: stance-averaged ``v_base`` (N, 3), the first base height, no
+    anchors (n_contacts, 3) of NaN."""
+    n, n_c = stance.shape
+    count = stance.sum(axis=1)
+    v_base = np.zeros((n, 3))
+    has = count > 0
+    v_base[has] = (np.einsum("nc,nci->ni", stance, v_from_foot)[has] / count[has, None])
+    p_world_base = np.zeros((n, 3))
+    p_foot_world0 = np.einsum("cij,cj->ci", np.broadcast_to(R_world_base[0], (n_c, 3, 3)),
+                              p_base_contact[0])
+    if stance[0].any():
+        p_world_base[0, 2] = height - float(np.min(p_foot_world0[stance[0], 2]))
+    else:
+        p_world_base[0, 2] = height - float(np.min(p_foot_world0[:, 2]))
+    return p_world_base, v_base, np.full((n_c, 3), np.nan)
+
+
+@numba.njit(cache=True, error_model="numpy", nogil=True)
+def _anchor_kernel(t: FloatArray, R_world_base: FloatArray, p_base_contact: FloatArray,
+                   stance: NDArray[np.bool_], p_world_base: FloatArray, v_base: FloatArray,
+                   anchors: FloatArray) -> None:  # pragma: no cover (compiled)
+    """``_integrate_stance_reference``'s loop over samples, the same operations in order."""
+    n, n_c = stance.shape
+    v_world_last = np.zeros(3)
+    foot_world = np.empty((n_c, 3))
+    for k in range(n):
+        if k > 0:
+            for i in range(3):
+                p_world_base[k, i] = p_world_base[k - 1, i] + v_world_last[i] * (t[k] - t[k - 1])
+        any_foot, n_old = False, 0
+        mean = np.zeros(3)
+        for c in range(n_c):
+            if not stance[k, c]:
+                continue
+            any_foot = True
+            for i in range(3):  # R p_Bf
+                foot_world[c, i] = (p_base_contact[k, c, 0] * R_world_base[k, i, 0]
+                                    + p_base_contact[k, c, 1] * R_world_base[k, i, 1]
+                                    + p_base_contact[k, c, 2] * R_world_base[k, i, 2])
+            if not np.isnan(anchors[c, 0]):
+                n_old += 1
+                for i in range(3):
+                    mean[i] += anchors[c, i] - foot_world[c, i]
+        if any_foot:
+            if k > 0 and n_old > 0:
+                for i in range(3):
+                    p_world_base[k, i] = mean[i] / n_old
+            for c in range(n_c):
+                if stance[k, c] and np.isnan(anchors[c, 0]):
+                    for i in range(3):
+                        anchors[c, i] = p_world_base[k, i] + foot_world[c, i]
+            for i in range(3):
+                v_world_last[i] = (R_world_base[k, i, 0] * v_base[k, 0]
+                                   + R_world_base[k, i, 1] * v_base[k, 1]
+                                   + R_world_base[k, i, 2] * v_base[k, 2])
+        else:
+            for i in range(3):
+                v_base[k, i] = (R_world_base[k, 0, i] * v_world_last[0]
+                                + R_world_base[k, 1, i] * v_world_last[1]
+                                + R_world_base[k, 2, i] * v_world_last[2])
+        for c in range(n_c):
+            if not stance[k, c]:
+                for i in range(3):
+                    anchors[c, i] = np.nan
+
+
+def _integrate_stance_reference(t: FloatArray, R_world_base: FloatArray,
+                                p_base_contact: FloatArray, v_from_foot: FloatArray,
+                                stance: NDArray[np.bool_], height: float
+                                ) -> tuple[FloatArray, FloatArray]:
+    """``_integrate_stance`` in Python, one sample at a time (the reference)."""
     n, n_c = stance.shape
     count = stance.sum(axis=1)
     v_base = np.zeros((n, 3))
