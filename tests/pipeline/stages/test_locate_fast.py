@@ -286,3 +286,15 @@ def test_link_poses_from_the_compiled_placements(g1):
     R, p = link_poses(g1, q, links)
     np.testing.assert_allclose(kin.R_world_link, R, rtol=0, atol=1e-12)
     np.testing.assert_allclose(kin.p_world_link, p, rtol=0, atol=1e-12)
+
+
+def test_threads_do_not_change_the_result(noisy):
+    """The compiled chunks on three threads (small chunks: many in flight) give the bits of
+    one thread."""
+    g1, links, kin, delta, force = noisy
+    geometries = [g1.geometry[name] for name in links]
+    params = loc.LocateParams(chunk=5)
+    one = loc.locate_samples(kin, delta, force, geometries, params, links)
+    three = loc.locate_samples(kin, delta, force, geometries, params, links, threads=3)
+    for name in (*FIELDS, "hit", "best", "runner_up", "margin"):
+        np.testing.assert_array_equal(getattr(three, name), getattr(one, name), err_msg=name)

@@ -157,7 +157,7 @@ def _run_bench(robot_name: str, samples: int, cvxpy_samples: int, repeats: int,
         geometries = [robot.geometry[name] for name in links]
         located, out["locate_closed_form"] = _timed(lambda: loc.locate_samples(
             kin, wr.delta_E, wr.force_world, geometries, loc.LocateParams(), links,
-            noise=wr.noise()))
+            noise=wr.noise(), threads=est.threads))  # as run_locate
         reference_runs.append(_timed(lambda: loc.locate_samples(
             kin, wr.delta_E, wr.force_world, geometries, loc.LocateParams(), links,
             noise=wr.noise(), reference=True))[1][0])
@@ -188,7 +188,8 @@ def _run_bench(robot_name: str, samples: int, cvxpy_samples: int, repeats: int,
         start = time.perf_counter()
         kin = loc.kinematics(robot, st.q, links, terms)
         located = loc.locate_samples(kin, wr.delta_E, wr.force_world, geometries,
-                                     loc.LocateParams(), links, noise=wr.noise())
+                                     loc.LocateParams(), links, noise=wr.noise(),
+                                     threads=est.threads)
         seconds = time.perf_counter() - start
         return StageContext(robot, signals, {"state": st, "wrench": wr, "locate": located},
                             terms, lambda line: None, estimate_params), seconds

@@ -62,7 +62,9 @@ per-link cost, point and moment, not Jacobians.
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
@@ -246,7 +248,8 @@ def locate_samples(kin: Kinematics, delta_E: FloatArray, force_world: FloatArray
                    geometries: list[LinkGeometry], params: LocateParams,
                    links: tuple[str, ...], progress: Callable[[str], None] | None = None,
                    feet: UnknownFeet | None = None,
-                   noise: NoiseModel | None = None, reference: bool = False) -> LocateResult:
+                   noise: NoiseModel | None = None, reference: bool = False,
+                   threads: int = 1) -> LocateResult:
     """The pure closed form over arrays (see the module docstring).
 
     ``kin``: ``Kinematics`` of N samples, L links; ``delta_E (N, nv)`` [N, N·m] generalized
@@ -271,7 +274,8 @@ def locate_samples(kin: Kinematics, delta_E: FloatArray, force_world: FloatArray
     unknown feet (the default parameters) runs the compiled kernel (``kernel.
     locate_wrench_ellipsoid``: the same maths per sample and link, the links' Gram matrices
     built along the kinematic tree), which agrees with the numpy path to rounding
-    (docs/performance.md, "locate, contacts, track": where the two may choose differently).
+    (docs/performance.md, "locate, contacts, track": where the two may choose differently),
+    its chunks on ``threads`` threads (the result does not depend on them).
     """
     delta_E = np.asarray(delta_E, dtype=float)
     force_world = np.asarray(force_world, dtype=float)
@@ -325,6 +329,9 @@ def locate_samples(kin: Kinematics, delta_E: FloatArray, force_world: FloatArray
     compiled = (not reference and wrench and feet is None and params.geometry == "ellipsoid")
     tree = support_tree(kin.support) if compiled else None
     identity = np.eye(nv)
+    # the kernel releases the GIL: chunks on ``threads`` threads, a few in flight at a time
+    pool = ThreadPoolExecutor(threads) if tree is not None and threads > 1 else None
+    pending: deque[Future[None]] = deque()
     for count, start in enumerate(range(0, len(active), params.chunk)):
         chosen = active[start: start + params.chunk]
         # a contiguous run of samples (the usual case: a push) is a slice: views, no gathers
@@ -348,9 +355,15 @@ def locate_samples(kin: Kinematics, delta_E: FloatArray, force_world: FloatArray
         R = kin.R_world_link[idx]  # (m, L, 3, 3)
         p = kin.p_world_link[idx]
         if tree is not None:
-            _compiled_chunk(idx, J, delta_idx, identity if precision is None else precision,
-                            magnitude[idx], R, p, tree, stack, params.contact == "push",
-                            (cost, e1, gap, hit, point_link, point_world, moment_world, spread))
+            job = (idx, J, delta_idx, identity if precision is None else precision,
+                   magnitude[idx], R, p, tree, stack, params.contact == "push",
+                   (cost, e1, gap, hit, point_link, point_world, moment_world, spread))
+            if pool is None:
+                _compiled_chunk(*job)
+                continue
+            pending.append(pool.submit(_compiled_chunk, *job))
+            while len(pending) > 2 * threads:
+                pending.popleft().result()
             continue
         if wrench:
             fit = solve_wrenches(J, kin.support, delta_idx, reference=p, nuisance=nuisance,
@@ -389,6 +402,12 @@ def locate_samples(kin: Kinematics, delta_E: FloatArray, force_world: FloatArray
         point_world[idx] = q_world
         moment_world[idx] = moment
         spread[idx] = line_spread
+    if pool is not None:
+        try:
+            for future in pending:
+                future.result()
+        finally:
+            pool.shutdown(cancel_futures=True)
     best, runner, margin = rank_links(cost)
     return LocateResult(tuple(links), cost, e1, gap, hit, point_link, point_world, moment_world,
                         best, runner, margin, dof=dof, row_scale=scale, spread=spread,
@@ -445,7 +464,8 @@ def run_locate(robot: RobotModel, q: FloatArray, delta_E: FloatArray, force_worl
 
     ``stance (N, n_contacts)`` and ``noise``: the wrench stage's stance mask and noise model;
     with a contact no F/T sensor carries, its stance-foot wrenches are fitted with each link's
-    (``unknown_feet``)."""
+    (``unknown_feet``). The compiled closed form runs on the estimator model's threads
+    (``state_terms.est.threads``; 1 without frame terms)."""
     links = searched_links(robot, params)
     geometry = robot.geometry
     geometries = [geometry[name] for name in links]
@@ -454,8 +474,9 @@ def run_locate(robot: RobotModel, q: FloatArray, delta_E: FloatArray, force_worl
     if (unsensed_contacts(robot) and stance is not None and noise is not None
             and stance.shape == (len(q), len(robot.config.contacts))):
         feet = unknown_feet(robot, q, stance, noise, state_terms)
+    threads = state_terms.est.threads if state_terms is not None else 1
     return locate_samples(kin, delta_E, force_world, geometries, params, links, progress,
-                          feet, noise)
+                          feet, noise, threads=threads)
 
 
 @dataclass(frozen=True)
