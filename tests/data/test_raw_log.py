@@ -92,6 +92,10 @@ def test_recorded_sqlite3_bag_whose_topic_ids_differ_from_metadata():
 
 
 def test_recorded_sqlite3_bag_without_definitions():
+    """The bag stores no definitions: its standard types get rosbags' ones, and a typestore
+    built from that text alone (nothing else registered) decodes every message."""
+    from virtualskin.data.messages import typestore_from_definitions
+
     folder = SHARED_LOGS / "rosbag2_sqlite3_imu_pose"
     messages = _raw(folder)
     assert Counter(m.channel.topic for m in messages) == {"/imu": 1565, "/pose": 1565,
@@ -100,6 +104,15 @@ def test_recorded_sqlite3_bag_without_definitions():
         _project_reader(folder)
     assert {m.channel.schema_name for m in messages} == {
         "sensor_msgs/msg/Imu", "geometry_msgs/msg/PoseStamped", "sensor_msgs/msg/BatteryState"}
+    stores = {}
+    for message in messages:
+        channel = message.channel
+        assert channel.schema_encoding == "ros2msg" and channel.schema_data
+        if channel not in stores:
+            stores[channel] = typestore_from_definitions(
+                {channel.schema_name: ("msg", channel.schema_data.decode())}, "cdr")
+        decoded = stores[channel].deserialize_cdr(message.data, channel.schema_name)
+        assert 1588512000 < decoded.header.stamp.sec < 1588513000  # May 2020, as recorded
 
 
 def test_mcap_keeps_publish_times_foreign_schemas_and_order(tmp_path):

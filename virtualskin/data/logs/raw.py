@@ -9,8 +9,9 @@ topics open beside the estimates.
 One reader per format (``RAW_READERS``), each over its format library: MCAP through the
 ``mcap`` reader (schema and channel as stored; publish times kept), ROS 1 bags through
 rosbags' rosbag1 reader (``ros1msg`` / ``ros1``, the connection's definition text), ROS 2
-bags through rosbags' rosbag2 reader (``ros2msg`` or ``ros2idl`` / ``cdr``, the definition
-text the bag stores). Bags record no publish time: it is the log time.
+bags through rosbags' rosbag2 reader or sqlite3 (``ros2msg`` or ``ros2idl`` / ``cdr``, the
+definition text the bag stores, or rosbags' one of a standard type where it stores none).
+Bags record no publish time: it is the log time.
 """
 
 from __future__ import annotations
@@ -123,8 +124,34 @@ def _bag_messages(path: Path) -> Iterator[RawMessage]:
 
 
 _ROS2_SCHEMA_ENCODINGS = {"MSG": "ros2msg", "IDL": "ros2idl", "NONE": "ros2msg"}
-"""rosbags' definition format -> MCAP schema encoding (a bag holding no definition: an
-empty ``ros2msg`` schema, as the ROS 2 MCAP storage writes one)."""
+"""rosbags' definition format -> MCAP schema encoding (a bag holding no definition: a
+``ros2msg`` schema, see ``_ros2_channel``)."""
+
+
+def _ros2_channel(topic: str, encoding: str, msgtype: str, schema_encoding: str,
+                  text: str, standard: Callable[[str], str]) -> RawChannel:
+    """The channel of a ROS 2 bag's topic. A bag that stores no definition (rosbag2 before
+    Iron) gets the one of its type in rosbags' ROS 2 Humble store (``standard``), so that
+    viewers can decode it; a type it does not know keeps an empty definition."""
+    if not text:
+        schema_encoding, text = "ros2msg", standard(msgtype)
+    return RawChannel(topic, encoding, msgtype, schema_encoding, text.encode())
+
+
+def _standard_definitions() -> Callable[[str], str]:
+    """``msgtype -> .msg text`` of rosbags' ROS 2 Humble types ("" for a type it lacks)."""
+    from rosbags.typesys import Stores, get_typestore
+
+    store = get_typestore(Stores.ROS2_HUMBLE)
+    known: dict[str, str] = {}
+
+    def definition(msgtype: str) -> str:
+        if msgtype not in known:
+            known[msgtype] = (store.generate_msgdef(msgtype, ros_version=2)[0]
+                              if msgtype in store.fielddefs else "")
+        return known[msgtype]
+
+    return definition
 
 
 def _rosbag2_messages(path: Path) -> Iterator[RawMessage]:
@@ -147,11 +174,13 @@ def _rosbag2_messages(path: Path) -> Iterator[RawMessage]:
         return
     from rosbags.rosbag2 import Reader, ReaderError
 
+    standard = _standard_definitions()
+
     def channel_of(connection: Any) -> RawChannel:
         encoding = getattr(connection.ext, "serialization_format", "cdr")
-        return RawChannel(connection.topic, encoding, connection.msgtype,
-                          _ROS2_SCHEMA_ENCODINGS[connection.msgdef.format.name],
-                          connection.msgdef.data.encode())
+        return _ros2_channel(connection.topic, encoding, connection.msgtype,
+                             _ROS2_SCHEMA_ENCODINGS[connection.msgdef.format.name],
+                             connection.msgdef.data, standard)
 
     reader = Reader(folder)
     try:
@@ -191,6 +220,7 @@ def _db3_messages(path: Path) -> Iterator[RawMessage]:
     """Every message of a bare sqlite3 storage file (no metadata.yaml for rosbags to open)
     in log-time order: its ``topics`` and, where present, ``message_definitions`` tables."""
     uri = f"file:{path}?immutable=1"
+    standard = _standard_definitions()
     try:
         with closing(sqlite3.connect(uri, uri=True)) as db:
             tables = {name for (name,) in db.execute(
@@ -205,8 +235,8 @@ def _db3_messages(path: Path) -> Iterator[RawMessage]:
             for tid, topic, msgtype, encoding in db.execute(
                     "SELECT id, name, type, serialization_format FROM topics"):
                 schema_encoding, text = definitions.get(msgtype, ("ros2msg", ""))
-                channels[tid] = RawChannel(topic, encoding, msgtype, schema_encoding,
-                                           text.encode())
+                channels[tid] = _ros2_channel(topic, encoding, msgtype, schema_encoding,
+                                              text, standard)
             for tid, stamp, data in db.execute(
                     "SELECT topic_id, timestamp, data FROM messages ORDER BY timestamp, id"):
                 channel = channels.get(tid)
