@@ -54,7 +54,8 @@ class AccelParams:
 
     ``weights``: ``noise`` (default: inverse noise variances below, δE nearly free) or
     ``paper`` (the paper's constants, see ``PAPER_WEIGHTS``).
-    ``solver``: ``numpy`` (batched normal equations) or ``cvxpy`` (Clarabel, per sample).
+    ``solver``: ``numpy`` (the normal equations of every sample: a Schur complement on the
+    base, compiled, ``solve_numpy``) or ``cvxpy`` (Clarabel, per sample).
     ``derivative_window_s``: length of the Savitzky–Golay differentiation window [s].
     ``derivative_polyorder``: degree of the local polynomial fit (2: exact on quadratics;
     3 is exact on cubics but passes about 2.5 times more noise).
@@ -664,9 +665,10 @@ def _schur_kernel(U: FloatArray, beta: FloatArray, d: FloatArray, gamma: FloatAr
             for i in range(m1):
                 acc -= X[i, a] * X[i, nK]
             aK[a, 0] = acc
-        if not _cholesky(S):
+        base = S[0:nK, 0:nK]  # a strided view, as C's blocks: one compiled form of each helper
+        if not _cholesky(base):
             return s
-        _cholesky_solve(S, aK)
+        _cholesky_solve(base, aK)
         for j in range(nL):
             z[j] = g[j]
         for q in range(n_groups):
