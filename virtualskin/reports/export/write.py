@@ -36,9 +36,10 @@ from virtualskin.models.conventions import FloatArray
 from virtualskin.reports.export import layout as layouts
 from virtualskin.reports.export import scene
 from virtualskin.reports.export.ros2 import CONTACT_TYPE, WRENCH_TYPE, Ros2Types
-from virtualskin.reports.export.source import ExportInputs, read_inputs
+from virtualskin.reports.export.source import Block, ExportInputs, open_inputs
 
 if TYPE_CHECKING:
+    from virtualskin.data.dataset import TruthContacts
     from virtualskin.data.logs.raw import RawChannel, RawMessage
     from virtualskin.models.geometry import MeshCache
     from virtualskin.models.robot import RobotModel
@@ -208,9 +209,8 @@ def estimate_slots(t: FloatArray, estimates: pd.DataFrame, events: pd.DataFrame)
     return Slots(link, force, point, confidence)
 
 
-def truth_slots(inputs: ExportInputs) -> Slots | None:
+def truth_slots(truth: TruthContacts | None) -> Slots | None:
     """The true contacts by slot, or None without truth."""
-    truth = inputs.truth
     if truth is None:
         return None
     return Slots(truth.link.astype(object), truth.force, truth.point,
@@ -341,9 +341,8 @@ def _own_messages(plan: _Plan, channels: Channels, ros2: Ros2Types,
     from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 
     inputs = plan.inputs
-    robot, stamps, t = inputs.robot, inputs.stamps_ns, inputs.t
-    estimates = inputs.estimates
-    n = len(stamps)
+    robot = inputs.robot
+    n = inputs.samples
     names = tuple(link.name for link in robot.links)
     parents = link_parents(robot)
     frames = [scene.frame_of(name) for name in names]
@@ -356,13 +355,50 @@ def _own_messages(plan: _Plan, channels: Channels, ros2: Ros2Types,
     transforms = scene.FrameTransformsBuilder(parent_frames, frames)
     robot_channel = channels.protobuf(ROBOT_TOPIC, SceneUpdate)
     contacts = channels.protobuf(CONTACTS_TOPIC, SceneUpdate)
-    estimated = estimate_slots(t, estimates, inputs.events)
-    truth = truth_slots(inputs)
-    truth_channel = channels.protobuf(TRUTH_TOPIC, SceneUpdate) if truth is not None else -1
+    truth_channel = channels.protobuf(TRUTH_TOPIC, SceneUpdate) if inputs.truth else -1
     wrench = channels.ros2(WRENCH_TOPIC, WRENCH_TYPE, ros2.wrench_definition)
     contact = channels.ros2(CONTACT_TOPIC, CONTACT_TYPE, ros2.contact_definition)
+    keep = kept_rows(inputs.t, plan.rate_hz)
 
-    keep = kept_rows(t, plan.rate_hz)
+    if n:
+        first = int(inputs.stamps_ns[0])
+        yield (first, robot_channel, first, scene.robot_scene(first, _meshes(robot)))
+    for block in inputs.blocks(BLOCK_ROWS):
+        yield from _block_messages(plan, block, keep[block.start:block.start + len(block.t)],
+                                   _BlockWriters(tf, contacts, truth_channel, wrench, contact,
+                                                 transforms, ros2),
+                                   _Links(names, parents, link_index, ellipsoids))
+        if progress is not None:
+            progress(block.start + len(block.t), n)
+
+
+@dataclass(frozen=True)
+class _BlockWriters:
+    tf: int
+    contacts: int
+    truth: int
+    wrench: int
+    contact: int
+    transforms: scene.FrameTransformsBuilder
+    ros2: Ros2Types
+
+
+@dataclass(frozen=True)
+class _Links:
+    names: tuple[str, ...]
+    parents: list[int]
+    index: LinkIndex
+    ellipsoids: dict[str, Any]
+
+
+def _block_messages(plan: _Plan, block: Block, keep: np.ndarray, out: _BlockWriters,
+                    links: _Links) -> Iterator[Message]:
+    """The export's own messages of one block of samples, in time order."""
+    robot, stamps, t = plan.inputs.robot, block.stamps_ns, block.t
+    estimates, events = block.estimates, plan.inputs.events
+    n = len(t)
+    estimated = estimate_slots(t, estimates, events)
+    truth = truth_slots(block.truth)
     active = estimated.active()
     truth_active = truth.active() if truth is not None else None
     force = estimates[list(schema.ESTIMATE_FORCE_COLUMNS)].to_numpy(dtype=np.float64)
@@ -371,7 +407,7 @@ def _own_messages(plan: _Plan, channels: Channels, ros2: Ros2Types,
               else np.full((n, 3), np.nan))
     main_link = np.where(estimates["contact"].to_numpy(dtype=bool) if "contact" in estimates
                          else True, estimates["link"].fillna("").astype(str).to_numpy(object), "")
-    probability = event_probability(t, main_link, inputs.events, None)
+    probability = event_probability(t, main_link, events, None)
     margin = (estimates["margin"].to_numpy(dtype=np.float64) if "margin" in estimates
               else np.full(n, np.nan))
     force_norm = np.linalg.norm(force, axis=1).tolist()
@@ -379,45 +415,38 @@ def _own_messages(plan: _Plan, channels: Channels, ros2: Ros2Types,
     count = (estimates[schema.CONTACT_COUNT].to_numpy(dtype=np.int64)
              if schema.CONTACT_COUNT in estimates else (main_link != "").astype(np.int64))
 
-    if n:
-        yield (int(stamps[0]), robot_channel, int(stamps[0]),
-               scene.robot_scene(int(stamps[0]), _meshes(robot)))
-    for start in range(0, n, BLOCK_ROWS):
-        rows = np.arange(start, min(start + BLOCK_ROWS, n))
-        kept = rows[keep[rows]]
-        R_world, p_world = kinematics.link_poses(robot, inputs.q[kept], names)
-        R_rel, p_rel = relative_poses(R_world, p_world, parents)
-        quat_rel = scene.quat_xyzw(R_rel)
-        if truth is not None and inputs.q_truth is not None:
-            R_truth, p_truth = kinematics.link_poses(robot, inputs.q_truth[kept], names)
-        else:
-            R_truth, p_truth = R_world, p_world
-        position = {int(row): j for j, row in enumerate(kept)}
-        for row in rows.tolist():
-            stamp = int(stamps[row])
-            j = position.get(row)
-            if j is not None:
-                yield (stamp, tf, stamp, transforms.serialize(stamp, p_rel[j], quat_rel[j]))
-                yield (stamp, contacts, stamp, scene.contact_scene(
-                    stamp, "contact", estimated.slots,
-                    marks(estimated, row, active, link_index, R_world[j], p_world[j],
-                          ellipsoids, scene.confidence_rgb), plan.scale_m_per_n))
-                if truth is not None and truth_active is not None:
-                    yield (stamp, truth_channel, stamp, scene.contact_scene(
-                        stamp, "truth", truth.slots,
-                        marks(truth, row, truth_active, link_index, R_truth[j], p_truth[j],
-                              ellipsoids, _truth_rgb), plan.scale_m_per_n))
-            values = wrench_values[row]
-            yield (stamp, wrench, stamp, ros2.wrench(stamp, scene.WORLD_FRAME, values[0:3],
-                                                     values[3:6]))
-            name = str(main_link[row])
-            yield (stamp, contact, stamp, ros2.contact(
-                stamp, scene.WORLD_FRAME, force_norm=force_norm[row],
-                link_index=_or_minus_one(link_index(name)) if name else -1, link=name,
-                margin=float(margin[row]), link_probability=float(probability[row]),
-                contacts=int(count[row])))
-        if progress is not None:
-            progress(int(rows[-1]) + 1, n)
+    kept = np.flatnonzero(keep)
+    R_world, p_world = kinematics.link_poses(robot, block.q[kept], links.names)
+    R_rel, p_rel = relative_poses(R_world, p_world, links.parents)
+    quat_rel = scene.quat_xyzw(R_rel)
+    if truth is not None and block.q_truth is not None:
+        R_truth, p_truth = kinematics.link_poses(robot, block.q_truth[kept], links.names)
+    else:
+        R_truth, p_truth = R_world, p_world
+    position = {int(row): j for j, row in enumerate(kept)}
+    for row in range(n):
+        stamp = int(stamps[row])
+        j = position.get(row)
+        if j is not None:
+            yield (stamp, out.tf, stamp, out.transforms.serialize(stamp, p_rel[j], quat_rel[j]))
+            yield (stamp, out.contacts, stamp, scene.contact_scene(
+                stamp, "contact", estimated.slots,
+                marks(estimated, row, active, links.index, R_world[j], p_world[j],
+                      links.ellipsoids, scene.confidence_rgb), plan.scale_m_per_n))
+            if truth is not None and truth_active is not None:
+                yield (stamp, out.truth, stamp, scene.contact_scene(
+                    stamp, "truth", truth.slots,
+                    marks(truth, row, truth_active, links.index, R_truth[j], p_truth[j],
+                          links.ellipsoids, _truth_rgb), plan.scale_m_per_n))
+        values = wrench_values[row]
+        yield (stamp, out.wrench, stamp, out.ros2.wrench(stamp, scene.WORLD_FRAME, values[0:3],
+                                                         values[3:6]))
+        name = str(main_link[row])
+        yield (stamp, out.contact, stamp, out.ros2.contact(
+            stamp, scene.WORLD_FRAME, force_norm=force_norm[row],
+            link_index=_or_minus_one(links.index(name)) if name else -1, link=name,
+            margin=float(margin[row]), link_probability=float(probability[row]),
+            contacts=int(count[row])))
 
 
 def _log_stream(messages: Iterable[RawMessage], channels: Channels, counter: list[int]
@@ -474,40 +503,41 @@ def export_dataset(dataset: Path, output: Path, *, variant: str | None = None,
     scale_m_per_n = _positive(scale_m_per_n, "the arrow scale [m/N]")
     if output.suffix.lower() != ".mcap":
         raise ReportError(f"the export {output} is an MCAP file: give it a name ending in .mcap")
-    plan = _Plan(read_inputs(dataset, variant, robot), rate_hz, scale_m_per_n)
-    sources = [dataset, *inputs]
-    target = check_output(output, EXPORT_MARKER, overwrite=overwrite, inputs=sources)
-    layout_target = check_output(layouts.layout_suffix_path(output), layouts.LAYOUT_MARKER,
-                                 overwrite=overwrite, inputs=sources)
-    counts: dict[int, int] = {}
-    copied = [0]
-    topics: dict[int, str] = {}
+    with open_inputs(dataset, variant, robot) as opened:
+        plan = _Plan(opened, rate_hz, scale_m_per_n)
+        sources = [dataset, *inputs]
+        target = check_output(output, EXPORT_MARKER, overwrite=overwrite, inputs=sources)
+        layout_target = check_output(layouts.layout_suffix_path(output), layouts.LAYOUT_MARKER,
+                                     overwrite=overwrite, inputs=sources)
+        counts: dict[int, int] = {}
+        copied = [0]
+        topics: dict[int, str] = {}
 
-    def write(path: Path) -> None:
-        with open(path, "wb") as stream:
-            writer = Writer(stream, compression=CompressionType.ZSTD)
-            writer.start(profile="", library=f"virtualskin {__version__} export")
-            writer.add_metadata(METADATA_NAME, _metadata(plan, dataset, log_messages is not None))
-            channels = Channels(writer)
-            streams = [_own_messages(plan, channels, Ros2Types.create(), progress)]
-            if log_messages is not None:
-                streams.append(_log_stream(log_messages, channels, copied))
-            for log_time, channel_id, publish_time, data in heapq.merge(
-                    *streams, key=lambda message: message[0]):
-                writer.add_message(channel_id=channel_id, log_time=log_time, data=data,
-                                   publish_time=publish_time)
-                counts[channel_id] = counts.get(channel_id, 0) + 1
-            writer.finish()
-            topics.update(channels.topics)
+        def write(path: Path) -> None:
+            with open(path, "wb") as stream:
+                writer = Writer(stream, compression=CompressionType.ZSTD)
+                writer.start(profile="", library=f"virtualskin {__version__} export")
+                writer.add_metadata(METADATA_NAME, _metadata(plan, dataset, log_messages is not None))
+                channels = Channels(writer)
+                streams = [_own_messages(plan, channels, Ros2Types.create(), progress)]
+                if log_messages is not None:
+                    streams.append(_log_stream(log_messages, channels, copied))
+                for log_time, channel_id, publish_time, data in heapq.merge(
+                        *streams, key=lambda message: message[0]):
+                    writer.add_message(channel_id=channel_id, log_time=log_time, data=data,
+                                       publish_time=publish_time)
+                    counts[channel_id] = counts.get(channel_id, 0) + 1
+                writer.finish()
+                topics.update(channels.topics)
 
-    atomic_write(target, write)
+        atomic_write(target, write)
     t = plan.inputs.t
     label = plan.inputs.label
     atomic_write_text(layout_target, layouts.layout_text(layouts.foxglove_layout(
         base_frame=scene.frame_of(plan.inputs.robot.links[0].name), wrench_topic=WRENCH_TOPIC,
         contact_topic=CONTACT_TOPIC,
         scene_topics=[ROBOT_TOPIC, CONTACTS_TOPIC, *([TRUTH_TOPIC] if plan.inputs.truth
-                                                     is not None else [])],
+                                                     else [])],
         dataset=str(dataset), label=label)))
     messages: dict[str, int] = {}
     for channel_id, number in counts.items():
