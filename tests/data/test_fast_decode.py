@@ -20,8 +20,8 @@ from virtualskin.data.messages import FAST_FIELDS
 from virtualskin.models.robot import RobotModel
 from virtualskin.pipeline.experiments.synthetic_log import write_synthetic_log
 
-BATCHED_TOPICS = 8
-"""Topics of a synthetic log decoded in batches (all but the String ones)."""
+BATCHED_TOPICS = 9
+"""Topics of a synthetic log decoded in batches (all but /truth/payload, read once)."""
 
 
 def _rosbags_path(monkeypatch: pytest.MonkeyPatch) -> None:

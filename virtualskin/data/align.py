@@ -211,7 +211,7 @@ class StreamBuffer:
 
     def add_many(self, stamps_ns: IntArray, rows: FloatArray) -> None:
         """Take ``len(stamps_ns)`` samples in arrival order at once, as that many ``add``
-        calls would: ``rows`` (n, width) of a numeric stream."""
+        calls would: ``rows`` (n, width) of a numeric stream, (n,) strings of a text one."""
         n = len(stamps_ns)
         if not n:
             return
@@ -232,7 +232,8 @@ class StreamBuffer:
         behind = seen & (stamps < before)
         self.stats.late += int(late.sum())
         keep = ~late
-        self._blocks.append((stamps[keep], np.asarray(rows, np.float64)[keep], behind[keep]))
+        values = np.asarray(rows, dtype=object if self.text else np.float64)
+        self._blocks.append((stamps[keep], values[keep], behind[keep]))
         newest = int(running[-1])
         if self.max_seen is None or newest > self.max_seen:
             self.max_seen = newest

@@ -30,8 +30,8 @@ from virtualskin.data import schema
 from virtualskin.data.align import Aligner, StreamBuffer, stamp_notes
 from virtualskin.data.dataset import CHECKSUMS, table_checksums
 from virtualskin.data.logs import LogReader, RawMessage, open_log
-from virtualskin.data.logs.fastdecode import BatchDecoder, JointBatch, VectorBatch, batch_decoder
-from virtualskin.data.messages import FAST_FIELDS
+from virtualskin.data.logs.fastdecode import JointBatch, VectorBatch, batch_decoder
+from virtualskin.data.messages import FAST_FIELDS, STRING, Encoding, fast_decoder
 from virtualskin.data.topicmap import (
     ROLES,
     Extractor,
@@ -257,7 +257,7 @@ class _Conversion:
             self.handlers.setdefault(s.topic, []).append(
                 (self.extractors[s.key], self.buffers[s.key]))
         self.batched = 0
-        self.batch_plans: dict[str, tuple[BatchDecoder, list[_RowPlan]]] = {}
+        self.batch_plans: dict[str, tuple[Callable[[Sequence[Any]], Any], list[_RowPlan]]] = {}
         if batched:
             for topic in self.handlers:
                 plan = self._batch_plan(topic, [s for s in self.column_specs
@@ -267,12 +267,16 @@ class _Conversion:
         self.pending: dict[str, list[RawMessage]] = {t: [] for t in self.batch_plans}
 
     def _batch_plan(self, topic: str, specs: list[StreamSpec]
-                    ) -> tuple[BatchDecoder, list[_RowPlan]] | None:
+                    ) -> tuple[Callable[[Sequence[Any]], Any], list[_RowPlan]] | None:
         """How a topic's messages are decoded in batches, or None (one at a time): every
         stream of the topic takes the fast path of a standard type, with no field check or
         counter clock."""
         info = self.reader.topics[topic]
-        decoder = batch_decoder(info.msgtype, "cdr" if info.encoding == "cdr" else "ros1")
+        encoding: Encoding = "cdr" if info.encoding == "cdr" else "ros1"
+        if info.msgtype == STRING and all(
+                s.kind == "text" and self.extractors[s.key].decoder == "fast" for s in specs):
+            return _text_decoder(encoding), [_TextRows() for _ in specs]
+        decoder = batch_decoder(info.msgtype, encoding)
         if decoder is None:
             return None
         plans: list[_RowPlan] = []
@@ -374,10 +378,11 @@ class _Conversion:
                 batch.append(raw)
                 if len(batch) >= BATCH_MESSAGES:
                     self._flush_topic(raw.topic)
-                if count % chunk == 0:
-                    self._emit(final=False)
-                    if self.progress is not None:
-                        self.progress(self.reader.progress)
+                if count % chunk:
+                    continue
+                self._emit(final=False)
+                if self.progress is not None:
+                    self.progress(self.reader.progress)
                 continue
             entries = handlers.get(raw.topic)
             if entries is not None:
@@ -410,21 +415,26 @@ class _Conversion:
         self.pending[topic] = []
         decoder, plans = self.batch_plans[topic]
         decoded = decoder([raw.data for raw in raws])
-        log_times: np.ndarray | None = None
+        log_times = np.fromiter((raw.log_time_ns for raw in raws), np.int64, len(raws))
         for (extractor, buffer), plan in zip(self.handlers[topic], plans, strict=True):
             rows = None if decoded is None else plan.rows(decoded)
             if rows is not None:
-                assert decoded is not None
                 stamp, first = _decode_one(extractor, raws[0])
-                if stamp != decoded.stamps_ns[0] or not np.array_equal(
-                        np.asarray(first, np.float64), rows[0], equal_nan=True):
+                if isinstance(decoded, _Texts):
+                    same = stamp is None and first == rows[0]
+                else:
+                    same = stamp == decoded.stamps_ns[0] and np.array_equal(
+                        np.asarray(first, np.float64), rows[0], equal_nan=True)
+                if not same:
                     rows = None  # cannot happen for a constant layout; stay exact regardless
             if rows is None or decoded is None:
                 for raw in raws:
                     _add_one(extractor, buffer, raw)
                 continue
-            if log_times is None:
-                log_times = np.fromiter((raw.log_time_ns for raw in raws), np.int64, len(raws))
+            if isinstance(decoded, _Texts):  # no header: log time
+                buffer.add_many(log_times, rows)
+                self.batched += len(raws) if plan is plans[0] else 0
+                continue
             stamps = decoded.stamps_ns
             zero = stamps == 0
             if zero.any():
@@ -628,11 +638,43 @@ def _add_one(extractor: Extractor, buffer: StreamBuffer, raw: RawMessage) -> Non
     buffer.add(stamp, row)
 
 
+@dataclass(frozen=True)
+class _Texts:
+    """The strings of a batch of String messages."""
+
+    texts: list[str]
+
+
+def _text_decoder(encoding: Encoding) -> Callable[[Sequence[Any]], _Texts | None]:
+    """Strings of a batch of String messages (their lengths vary: one at a time, but
+    without the per-message bookkeeping)."""
+    decode = fast_decoder(STRING, encoding)
+    assert decode is not None
+
+    def texts(datas: Sequence[Any]) -> _Texts | None:
+        try:
+            return _Texts([decode(data)[1] for data in datas])
+        except (ValueError, struct.error, IndexError, UnicodeDecodeError):
+            return None  # the per-message path names the message
+    return texts
+
+
 class _RowPlan:
     """A decoded batch -> the (n, width) rows of one stream, or None (decode one at a time)."""
 
-    def rows(self, batch: VectorBatch | JointBatch) -> np.ndarray | None:
+    def rows(self, batch: VectorBatch | JointBatch | _Texts) -> np.ndarray | None:
         raise NotImplementedError
+
+
+class _TextRows(_RowPlan):
+    """A text stream's rows: its strings, as an object array."""
+
+    def rows(self, batch: VectorBatch | JointBatch | _Texts) -> np.ndarray | None:
+        if not isinstance(batch, _Texts):
+            return None
+        out = np.empty(len(batch.texts), dtype=object)
+        out[:] = batch.texts
+        return out
 
 
 class _VectorRows(_RowPlan):
@@ -641,7 +683,7 @@ class _VectorRows(_RowPlan):
     def __init__(self, index: np.ndarray) -> None:
         self.index = index
 
-    def rows(self, batch: VectorBatch | JointBatch) -> np.ndarray | None:
+    def rows(self, batch: VectorBatch | JointBatch | _Texts) -> np.ndarray | None:
         if not isinstance(batch, VectorBatch):
             return None
         return batch.values[:, self.index]
@@ -654,7 +696,7 @@ class _JointRows(_RowPlan):
         self.joint_names = tuple(joint_names)
         self._index: dict[tuple[str, ...], np.ndarray | None] = {}
 
-    def rows(self, batch: VectorBatch | JointBatch) -> np.ndarray | None:
+    def rows(self, batch: VectorBatch | JointBatch | _Texts) -> np.ndarray | None:
         if not isinstance(batch, JointBatch):
             return None
         names = batch.names

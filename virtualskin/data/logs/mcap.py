@@ -143,12 +143,13 @@ class McapSource:
             skipped: list[tuple[int, str]] | None = [] if self.salvage else None
             self._position = lambda state=state: state.offset  # type: ignore[misc]
             final = None
+            make = tuple.__new__  # RawMessage(...) without its Python-level __new__
             try:
                 for channel_id, log_time, data in records(path, channels, state, skipped):
                     channel = channels[channel_id]
                     if wanted is None or channel.topic in wanted:
-                        yield RawMessage(channel.topic, channel.msgtype, log_time, data,
-                                         channel.encoding)
+                        yield make(RawMessage, (channel.topic, channel.msgtype, log_time, data,
+                                                channel.encoding))
             except Damage as damage:
                 if not self.salvage:
                     raise TruncatedLogError(damage.truncation) from damage
