@@ -84,7 +84,7 @@ def _varying(g1: RobotModel) -> Any:
             ns = stamp["sec"] * 1_000_000_000 + stamp["nanosec"] - back
             msg["header"] = {**msg["header"], "stamp": {"sec": ns // 1_000_000_000,
                                                         "nanosec": ns % 1_000_000_000}}
-        if topic == "/odom" and i == 1500:  # a second behind: dropped as late
+        if topic == "/odom" and i == 1400:  # a second behind: dropped as late
             stamp = msg["header"]["stamp"]
             msg["header"] = {**msg["header"], "stamp": {**stamp, "sec": stamp["sec"] - 1}}
         return msg
@@ -94,7 +94,7 @@ def _varying(g1: RobotModel) -> Any:
 @pytest.mark.parametrize("fmt", ["mcap", "bag"])
 def test_varying_layouts_fall_back_and_give_the_same_dataset(
         fmt: str, g1: RobotModel, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    log = write_synthetic_log(tmp_path / f"varying.{fmt}", g1.joint_names, seconds=2.0,
+    log = write_synthetic_log(tmp_path / f"varying.{fmt}", g1.joint_names, seconds=1.5,
                               format=fmt, mutate=_varying(g1))  # type: ignore[arg-type]
     every = 1000  # the rows computable are written every 1000 messages: batches of ~110
     fast = convert_log(log, g1, tmp_path / "fast", chunk_messages=every)

@@ -70,7 +70,8 @@ class RateBench:
 class SpeedRatio:
     """Convert against the AnyReader loop in one process, on one log of ``log_seconds``:
     best wall times [s] of ``repeats`` interleaved runs, the first conversion's (imports
-    included), messages, and ``ratio`` = loop / convert."""
+    included), messages, ``ratio`` = loop / convert; the same of CPU times [s]
+    (``ratio_cpu``: steadier when other work shares the machine)."""
 
     format: str
     log_seconds: float
@@ -80,6 +81,9 @@ class SpeedRatio:
     first_convert_s: float
     anyreader_loop_s: float
     ratio: float
+    convert_cpu_s: float
+    anyreader_loop_cpu_s: float
+    ratio_cpu: float
 
 
 @dataclass(frozen=True)
@@ -118,7 +122,8 @@ class BenchReport:
             out.append(f"{speed.format:>8} {speed.log_seconds:.0f} s, one process, best of "
                        f"{speed.repeats}: convert {speed.convert_s:.3f} s (first "
                        f"{speed.first_convert_s:.3f} s), AnyReader loop "
-                       f"{speed.anyreader_loop_s:.3f} s: convert / naive = {speed.ratio:.2f}")
+                       f"{speed.anyreader_loop_s:.3f} s: convert / naive = {speed.ratio:.2f} "
+                       f"(CPU {speed.ratio_cpu:.2f})")
         return out
 
     def as_dict(self) -> dict[str, Any]:
@@ -231,16 +236,18 @@ def speed_ratio(log: Path, output: Path, robot: str, fmt: str, log_seconds: floa
     started = time.perf_counter()
     result = convert_log(log, model, output, overwrite=True)
     first = time.perf_counter() - started
-    best_convert = best_loop = math.inf
+    best = {"convert": [math.inf, math.inf], "loop": [math.inf, math.inf]}  # wall, CPU [s]
+    runs = {"convert": lambda: convert_log(log, model, output, overwrite=True),
+            "loop": lambda: anyreader_loop(log)}
     for _ in range(repeats):
-        started = time.perf_counter()
-        convert_log(log, model, output, overwrite=True)
-        best_convert = min(best_convert, time.perf_counter() - started)
-        started = time.perf_counter()
-        anyreader_loop(log)
-        best_loop = min(best_loop, time.perf_counter() - started)
-    return SpeedRatio(fmt, log_seconds, result.messages, repeats, best_convert, first, best_loop,
-                      best_loop / best_convert)
+        for name, run in runs.items():
+            started, cpu_started = time.perf_counter(), time.process_time()
+            run()
+            wall, cpu = time.perf_counter() - started, time.process_time() - cpu_started
+            best[name] = [min(best[name][0], wall), min(best[name][1], cpu)]
+    (convert_s, convert_cpu), (loop_s, loop_cpu) = best["convert"], best["loop"]
+    return SpeedRatio(fmt, log_seconds, result.messages, repeats, convert_s, first, loop_s,
+                      loop_s / convert_s, convert_cpu, loop_cpu, loop_cpu / convert_cpu)
 
 
 def measure_convert(log: Path, output: Path, robot: str, rate_hz: float | None = None
