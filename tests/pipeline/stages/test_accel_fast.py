@@ -60,6 +60,18 @@ def test_fast_solve_equals_the_dense_normal_equations_on_the_bench_problem(bench
     assert _relative(fast, dense).max() < TOLERANCE
 
 
+@pytest.mark.parametrize("name", ["talos", "icub"])  # three groups: the IMU off the base
+def test_fast_solve_equals_the_dense_one_on_other_robots(robots, name):
+    robot = robots[name]
+    rng = np.random.default_rng(12)
+    q = np.tile(syn.standing_configuration(robot, seed=1), (10, 1))
+    q[:, 7:] += rng.normal(size=(10, robot.nv - 6)) * 0.2
+    problem = bd.bench_problem(robot, q, rng.normal(size=(10, robot.nv)) * 0.5, 40)
+    layout = _layout(problem)
+    assert layout is not None and len(layout.row_ptr) - 1 == 3
+    assert _relative(ac.solve_numpy(problem), ac.solve_dense(problem)).max() < TOLERANCE
+
+
 def test_fast_solve_with_feet_lifted_and_chunks(g1, bench):
     """Contact rows weighted zero on some samples (a lifted foot), over several chunks."""
     n = bench.n_samples
