@@ -1,6 +1,7 @@
 """The fast paths of accel, state and wrench against their references (to 1e-9).
 
-accel: the Schur complement on the base (compiled) against the dense normal equations;
+accel: the Schur complement on the base (compiled) against the dense normal equations, the
+Savitzky–Golay derivative against scipy's over the whole log;
 state: the compiled base-relative kinematics against Pinocchio's loop; wrench: the residual
 with the F/T Jacobians as a view against the copy it replaced.
 """
@@ -152,6 +153,17 @@ def test_run_accel_on_a_simulated_log_equals_the_dense_solve(g1):
     assert _layout(problem) is not None
     dense = ac.solve_dense(problem)
     assert _relative(accel.a, dense).max() < TOLERANCE
+
+
+
+@pytest.mark.parametrize(("n", "window", "polyorder"),
+                         [(2000, 51, 2), (400, 13, 3), (120, 51, 2), (101, 51, 2), (60, 7, 1)])
+def test_savgol_derivative_equals_scipy_over_the_whole_log(n, window, polyorder):
+    """The compiled centre and scipy's end fits against ``savgol_filter`` on the whole log."""
+    x = np.cumsum(np.random.default_rng(n).normal(size=(n, 5)), axis=0)
+    fast = ac.savgol_derivative(x, 0.002, window, polyorder)
+    reference = ac.savgol_derivative_reference(x, 0.002, window, polyorder)
+    np.testing.assert_allclose(fast, reference, rtol=0, atol=1e-12 * np.abs(reference).max())
 
 
 # --------------------------------------------------------------------------- state

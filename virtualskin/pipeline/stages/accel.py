@@ -214,10 +214,46 @@ def savgol_derivative(x: FloatArray, dt: float, window: int, polyorder: int) -> 
     low-passes the rest. On a symmetric window the slope of an even order equals that of
     the order below (order 2 = a centred local line): its bias is ``x⃛ Σk⁴/(6 Σk²) dt²``.
     """
+    from scipy.signal import savgol_coeffs, savgol_filter
+
+    x = np.asarray(x, dtype=float)
+    n, half = x.shape[0], window // 2
+    if n < 2 * window or x.ndim != 2:  # short: the edges' fits are most of it
+        return savgol_derivative_reference(x, dt, window, polyorder)
+    out = np.empty_like(x)
+    # the centre: Σ_k c_k (x[n+k] − x[n−k]), c odd in k (the derivative of a centred fit)
+    coeffs = np.asarray(savgol_coeffs(window, polyorder, deriv=1, delta=dt, use="dot"))
+    _odd_correlate(np.ascontiguousarray(x), coeffs[half + 1:], out)
+    # the ends: scipy's polynomial fits to the first and last windows, as on the whole log
+    out[:half] = savgol_filter(x[:window], window, polyorder, deriv=1, delta=dt, axis=0,
+                               mode="interp")[:half]
+    out[n - half:] = savgol_filter(x[n - window:], window, polyorder, deriv=1, delta=dt,
+                                   axis=0, mode="interp")[window - half:]
+    return out
+
+
+def savgol_derivative_reference(x: FloatArray, dt: float, window: int, polyorder: int
+                                ) -> FloatArray:
+    """``savgol_derivative`` by scipy's ``savgol_filter`` over the whole log (the reference)."""
     from scipy.signal import savgol_filter
 
     return np.asarray(savgol_filter(x, window, polyorder, deriv=1, delta=dt, axis=0,
                                     mode="interp"))
+
+
+@numba.njit(cache=True, error_model="numpy", nogil=True)
+def _odd_correlate(x: FloatArray, right: FloatArray, out: FloatArray
+                   ) -> None:  # pragma: no cover (compiled)
+    """``out[n] = Σ_{k=1..h} right[k−1] (x[n+k] − x[n−k])`` for the samples h ≤ n < N − h."""
+    n_samples, n_cols = x.shape
+    half = right.shape[0]
+    for n in range(half, n_samples - half):
+        for j in range(n_cols):
+            out[n, j] = 0.0
+        for k in range(half):
+            c = right[k]
+            for j in range(n_cols):
+                out[n, j] += c * (x[n + k + 1, j] - x[n - k - 1, j])
 
 
 def derivative_noise_gain(dt: float, window: int, polyorder: int) -> float:
