@@ -126,8 +126,10 @@ def fast_over_reference(robot: RobotModel, n: int = 2000, repeats: int = 7
     and CPU) and ``ratio`` (reference / fast, wall-clock).
 
     Pairs: ``accel_solve`` (``solve_dense`` / ``solve_numpy`` on the stage's own problem),
+    ``accel_derivative`` (``savgol_derivative_reference`` / ``savgol_derivative`` of the
+    gyro and joint velocities),
     ``accel_stage`` (``run_accel`` with the frame terms given, i.e. without the Pinocchio
-    loop P1's kernel replaces; its reference adds the two solves' difference),
+    loop P1's kernel replaces; its reference adds the solves' and derivatives' differences),
     ``state_odometry`` (the stance mask alone with the F/T rotations by Pinocchio's loop, as
     the stage ran before / the whole stage, its rotations by the compiled chain),
     ``state_kinematics`` (``relative_kinematics`` / ``batched_relative_kinematics`` of the
@@ -169,6 +171,7 @@ def fast_over_reference(robot: RobotModel, n: int = 2000, repeats: int = 7
     problem = ac.build_problem(robot, state.q, state.v, signals.tau_joints, signals.ft,
                                measurements, ac.row_weights(params, dt, window), terms=full,
                                est=est)
+    rates = np.concatenate([signals.imu_gyro, signals.dq_joints], axis=1)
     R_world_base = dyn.R_world_base_of(state.q)
     kinematic_frames = (robot.imu_frame_id, *robot.ft_frame_ids, *robot.contact_frame_ids)
     ft_index = full.index(robot.ft_frame_ids)
@@ -176,6 +179,10 @@ def fast_over_reference(robot: RobotModel, n: int = 2000, repeats: int = 7
         "accel_solve_reference": lambda: ac.solve_dense(problem),
         "accel_solve_fast": lambda: ac.solve_numpy(problem),
         "accel_stage_fast": lambda: ac.run_accel(robot, signals, state, params, given),
+        "accel_derivative_reference": lambda: ac.savgol_derivative_reference(
+            rates, dt, window, params.derivative_polyorder),
+        "accel_derivative_fast": lambda: ac.savgol_derivative(
+            rates, dt, window, params.derivative_polyorder),
         "state_odometry_reference": lambda: stance.stance_mask(stance.StanceInputs(
             robot, signals, R_world_base, 20.0), stance.StanceParams()),
         "state_odometry_fast": lambda: st.run_state(robot, signals, st.StateParams()),
@@ -189,17 +196,21 @@ def fast_over_reference(robot: RobotModel, n: int = 2000, repeats: int = 7
             wr.frame_jacobians(full, robot.ft_frame_ids), signals.ft),
     }, repeats, n)
     out: dict[str, dict[str, float]] = {}
-    for pair in ("accel_solve", "state_odometry", "state_kinematics", "wrench_jacobians"):
+    for pair in ("accel_solve", "accel_derivative", "state_odometry", "state_kinematics",
+                 "wrench_jacobians"):
         (ref, ref_cpu), (fast, fast_cpu) = times[f"{pair}_reference"], times[f"{pair}_fast"]
         out[pair] = {"reference_us": ref, "fast_us": fast, "reference_cpu_us": ref_cpu,
                      "fast_cpu_us": fast_cpu, "ratio": ref / fast}
     stage, stage_cpu = times["accel_stage_fast"]
     solve = out["accel_solve"]
-    reference = stage + solve["reference_us"] - solve["fast_us"]
-    out["accel_stage"] = {
-        "reference_us": reference, "fast_us": stage,
-        "reference_cpu_us": stage_cpu + solve["reference_cpu_us"] - solve["fast_cpu_us"],
-        "fast_cpu_us": stage_cpu, "ratio": reference / stage}
+    derivative = out["accel_derivative"]
+    reference = (stage + solve["reference_us"] - solve["fast_us"]
+                 + derivative["reference_us"] - derivative["fast_us"])
+    reference_cpu = (stage_cpu + solve["reference_cpu_us"] - solve["fast_cpu_us"]
+                     + derivative["reference_cpu_us"] - derivative["fast_cpu_us"])
+    out["accel_stage"] = {"reference_us": reference, "fast_us": stage,
+                          "reference_cpu_us": reference_cpu, "fast_cpu_us": stage_cpu,
+                          "ratio": reference / stage}
     return out
 
 
