@@ -298,3 +298,53 @@ def test_threads_do_not_change_the_result(noisy):
     three = loc.locate_samples(kin, delta, force, geometries, params, links, threads=3)
     for name in (*FIELDS, "hit", "best", "runner_up", "margin"):
         np.testing.assert_array_equal(getattr(three, name), getattr(one, name), err_msg=name)
+
+
+def test_estimates_agree_through_contacts_and_track(g1):
+    """The bench's noisy synthetic push (400 samples at 500 Hz, datasheet sensor noise)
+    through the real stages: ``contacts`` and ``track`` on the fast and on the reference
+    ``locate`` give the same counts, links and events (numbers to 1e-9)."""
+    from virtualskin.pipeline.estimate import EstimateParams
+    from virtualskin.pipeline.experiments import bench_pipeline
+    from virtualskin.pipeline.experiments import synthetic_dataset as syn
+    from virtualskin.pipeline.stages import accel, state, wrench
+    from virtualskin.pipeline.stages import contacts as ct
+
+    q0 = syn.standing_configuration(g1, seed=1)
+    rate, n = 500.0, 400
+    push = syn.inward_push(g1, "left_elbow_link", q0, 30.0, start=0.1, end=0.7, seed=2,
+                           ramp=0.05)
+    frame = bench_pipeline._noisy_pushes(g1, [push], q0, n / rate, rate)
+    est = dynamics.estimator_model(g1)
+    signals = dynamics.signals_from_frame(g1, frame)
+    st = state.run_state(g1, signals, state.StateParams())
+    terms = dynamics.StateTerms(est, st.q, st.v)
+    ac = accel.run_accel(g1, signals, st, accel.AccelParams(), terms)
+    wr = wrench.run_wrench(g1, signals, st, ac, wrench.WrenchParams(tare_s=0.05), terms)
+    params = EstimateParams()
+    links = loc.searched_links(g1, params.locate)
+    kin = loc.kinematics(g1, st.q, links, terms)
+    geometries = [g1.geometry[name] for name in links]
+    tracks = []
+    for reference in (False, True):
+        located = loc.locate_samples(kin, wr.delta_E, wr.force_world, geometries,
+                                     params.locate, links, noise=wr.noise(),
+                                     reference=reference)
+        found = ct.run_contacts(g1, st.q, wr.delta_E, wr.force_world, located,
+                                params.contacts, params.locate, wr.noise(), t=signals.t,
+                                state_terms=terms)
+        tracks.append((found, track.run_track(signals.t, wr.force_world, located,
+                                              track.TrackParams(), contacts=found)))
+    (found_fast, fast), (found_reference, reference) = tracks
+    np.testing.assert_array_equal(found_fast.count, found_reference.count)
+    np.testing.assert_array_equal(fast.link, reference.link)
+    np.testing.assert_array_equal(fast.contact, reference.contact)
+    assert list(fast.events["link"]) == ["left_elbow_link"]
+    for column in fast.events.columns:
+        a, b = fast.events[column].to_numpy(), reference.events[column].to_numpy()
+        if a.dtype.kind == "f":
+            np.testing.assert_allclose(a, b, rtol=TOLERANCE, atol=TOLERANCE, err_msg=column)
+        else:
+            assert list(a) == list(b), column
+    np.testing.assert_allclose(fast.slot_point_world, reference.slot_point_world,
+                               rtol=TOLERANCE, atol=TOLERANCE)
