@@ -10,7 +10,12 @@ import pytest
 
 from tests.shared_logs import SHARED_LOGS
 from virtualskin.data.logs import BACKENDS, open_log
-from virtualskin.data.logs.raw import RAW_READERS, RawMessage, iter_raw_messages
+from virtualskin.data.logs.raw import (
+    RAW_READERS,
+    RawMessage,
+    _mcap_library_messages,
+    iter_raw_messages,
+)
 from virtualskin.errors import DataError
 
 
@@ -26,6 +31,12 @@ def _project_reader(path: Path) -> Counter[tuple[str, int, bytes]]:
     (their own MCAP record walk, bag chunk reading, sqlite3 queries)."""
     with open_log(path) as log:
         return Counter((m.topic, m.log_time_ns, bytes(m.data)) for m in log.messages())
+
+
+def _mcap_library(path: Path) -> list[RawMessage]:
+    """The messages of an MCAP file through the ``mcap`` library's own ``iter_messages``."""
+    with path.open("rb") as stream:
+        return list(_mcap_library_messages(stream))
 
 
 def test_every_format_has_a_raw_reader():
@@ -47,6 +58,8 @@ def test_project_logs_copy_every_message(logs, key):
         assert message.channel.schema_encoding == ("ros1msg" if ros1 else "ros2msg")
         assert message.channel.schema_data.decode() == info.definition[1]
         assert message.publish_time_ns == message.log_time_ns  # the writers publish at log time
+    if key.startswith("mcap"):  # the chunk reader equals the library's, order included
+        assert messages == _mcap_library(path)
     names = {m.channel.topic: m.channel.schema_name for m in messages}
     assert names["/joint_states"] == ("sensor_msgs/JointState" if ros1
                                       else "sensor_msgs/msg/JointState")
@@ -136,6 +149,7 @@ def test_mcap_keeps_publish_times_foreign_schemas_and_order(tmp_path):
             written.append((log_time, data))
         writer.finish()
     messages = _raw(path)
+    assert messages == _mcap_library(path)
     assert [(m.log_time_ns, m.data) for m in messages] == sorted(written)
     assert all(m.publish_time_ns == m.log_time_ns - 7 for m in messages)
     thing = next(m.channel for m in messages if m.channel.topic == "/thing")

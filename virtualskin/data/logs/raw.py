@@ -7,7 +7,7 @@
 topics open beside the estimates.
 
 One reader per format (``RAW_READERS``), each over its format library: MCAP through the
-``mcap`` reader (schema and channel as stored; publish times kept), ROS 1 bags through
+``mcap`` library's summary and records (schema and channel as stored; publish times kept), ROS 1 bags through
 rosbags' rosbag1 reader (``ros1msg`` / ``ros1``, the connection's definition text), ROS 2
 bags through rosbags' rosbag2 reader or sqlite3 (``ros2msg`` or ``ros2idl`` / ``cdr``, the
 definition text the bag stores, or rosbags' one of a standard type where it stores none).
@@ -17,7 +17,10 @@ Bags record no publish time: it is the log time.
 from __future__ import annotations
 
 import heapq
+import io
 import sqlite3
+import struct
+import zlib
 from collections.abc import Callable, Iterator
 from contextlib import closing
 from dataclasses import dataclass
@@ -26,7 +29,7 @@ from typing import Any
 
 from virtualskin.data.convert import sha256_of
 from virtualskin.data.dataset import read_meta
-from virtualskin.data.logs.base import ros1_name
+from virtualskin.data.logs.base import check_chunk_size, decompress_chunk, ros1_name
 from virtualskin.data.logs.reader import detect_format
 from virtualskin.data.logs.rosbag2 import METADATA
 from virtualskin.errors import DataError
@@ -63,29 +66,115 @@ class RawMessage:
 
 
 # --------------------------------------------------------------------------- MCAP
+_MESSAGE_OPCODE = 0x05
+_RECORD_HEAD = struct.Struct("<BQ")
+_MESSAGE_HEAD = struct.Struct("<HIQQ")
+
+
+def _raw_channel(channel: Any, schema: Any) -> RawChannel:
+    """An MCAP channel and its schema (None: schemaless) as stored."""
+    if schema is None:
+        return RawChannel(channel.topic, channel.message_encoding, "", "", b"")
+    return RawChannel(channel.topic, channel.message_encoding, schema.name, schema.encoding,
+                      bytes(schema.data))
+
+
 def _mcap_messages(path: Path) -> Iterator[RawMessage]:
-    """Every message of an MCAP file in log-time order, through the ``mcap`` reader."""
+    """Every message of an MCAP file in log-time order.
+
+    An indexed file (the summary's schemas, channels and chunk indexes, read by the ``mcap``
+    library's ``SeekingReader``) is read chunk by chunk in the order of their first message,
+    each chunk's size checked before it is decompressed and its CRC after, its Message
+    records split here; chunks that overlap in time are merged. Any other file is read by
+    the library's ``iter_messages``.
+    """
     from mcap.exceptions import McapError
+    from mcap.reader import SeekingReader
+
+    with path.open("rb") as stream:
+        try:
+            summary = SeekingReader(stream).get_summary()
+        except (McapError, ValueError, EOFError, KeyError, struct.error):
+            summary = None
+        try:
+            if summary is None or not summary.chunk_indexes:
+                yield from _mcap_library_messages(stream)
+                return
+            channels = {cid: _raw_channel(channel, summary.schemas.get(channel.schema_id))
+                        for cid, channel in summary.channels.items()}
+            indexes = sorted(summary.chunk_indexes,
+                             key=lambda index: (index.message_start_time,
+                                                index.chunk_start_offset))
+            pending: list[tuple[int, int, int, int, bytes]] = []
+            order, loaded = 0, 0
+            while loaded < len(indexes) or pending:
+                while loaded < len(indexes) and (
+                        not pending or indexes[loaded].message_start_time <= pending[0][0]):
+                    for channel_id, log_time, publish_time, data in _chunk_messages(
+                            stream, indexes[loaded], path):
+                        heapq.heappush(pending, (log_time, order, channel_id, publish_time,
+                                                 data))
+                        order += 1
+                    loaded += 1
+                if not pending:
+                    continue
+                log_time, _, channel_id, publish_time, data = heapq.heappop(pending)
+                channel = channels.get(channel_id)
+                if channel is None:
+                    raise DataError(f"cannot copy the messages of {path}: a message names "
+                                    f"channel {channel_id}, which its summary lacks")
+                yield RawMessage(channel, log_time, publish_time, data)
+        except (McapError, ValueError, EOFError, KeyError, struct.error) as err:
+            raise DataError(f"cannot copy the messages of {path}: the mcap reader "
+                            f"failed: {type(err).__name__}: {err}") from err
+
+
+def _chunk_messages(stream: Any, index: Any, path: Path
+                    ) -> list[tuple[int, int, int, bytes]]:
+    """(channel id, log time, publish time [ns], data) of the Message records of the chunk
+    ``index`` points at."""
+    from mcap.data_stream import ReadDataStream
+    from mcap.records import Chunk
+
+    stream.seek(index.chunk_start_offset)
+    opcode, length = _RECORD_HEAD.unpack(stream.read(_RECORD_HEAD.size))
+    body = stream.read(length)
+    if len(body) < length:
+        raise DataError(f"cannot copy the messages of {path}: the chunk at byte "
+                        f"{index.chunk_start_offset} is cut short")
+    chunk = Chunk.read(ReadDataStream(io.BytesIO(body)))
+    compression = chunk.compression or "none"
+    where = f"{path}: the chunk at byte {index.chunk_start_offset}"
+    check_chunk_size(where, compression, len(chunk.data), chunk.uncompressed_size)
+    content = decompress_chunk(compression, chunk.data, chunk.uncompressed_size)
+    if chunk.uncompressed_crc and zlib.crc32(content) != chunk.uncompressed_crc:
+        raise DataError(f"{where} fails its CRC")
+    out = []
+    position, end = 0, len(content)
+    while position < end:
+        opcode, length = _RECORD_HEAD.unpack_from(content, position)
+        start, position = position + _RECORD_HEAD.size, position + _RECORD_HEAD.size + length
+        if position > end:
+            raise DataError(f"{where} has a record that runs past its end")
+        if opcode == _MESSAGE_OPCODE:
+            channel_id, _, log_time, publish_time = _MESSAGE_HEAD.unpack_from(content, start)
+            out.append((channel_id, log_time, publish_time,
+                        content[start + _MESSAGE_HEAD.size:position]))
+    return out
+
+
+def _mcap_library_messages(stream: Any) -> Iterator[RawMessage]:
+    """Every message of an MCAP stream through the library's ``iter_messages``."""
     from mcap.reader import make_reader
 
     channels: dict[int, RawChannel] = {}
-    with path.open("rb") as stream:
-        try:
-            reader = make_reader(stream, validate_crcs=True)
-            for schema, channel, message in reader.iter_messages(log_time_order=True):
-                raw = channels.get(channel.id)
-                if raw is None:
-                    raw = RawChannel(
-                        channel.topic, channel.message_encoding,
-                        schema.name if schema is not None else "",
-                        schema.encoding if schema is not None else "",
-                        bytes(schema.data) if schema is not None else b"")
-                    channels[channel.id] = raw
-                yield RawMessage(raw, message.log_time, message.publish_time,
-                                 bytes(message.data))
-        except (McapError, ValueError, EOFError, KeyError) as err:
-            raise DataError(f"cannot copy the messages of {path}: the mcap reader "
-                            f"failed: {type(err).__name__}: {err}") from err
+    stream.seek(0)
+    reader = make_reader(stream, validate_crcs=True)
+    for schema, channel, message in reader.iter_messages(log_time_order=True):
+        raw = channels.get(channel.id)
+        if raw is None:
+            raw = channels[channel.id] = _raw_channel(channel, schema)
+        yield RawMessage(raw, message.log_time, message.publish_time, bytes(message.data))
 
 
 # --------------------------------------------------------------------------- rosbags
