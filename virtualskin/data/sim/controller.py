@@ -38,6 +38,7 @@ import numpy as np
 import pinocchio as pin
 from scipy.linalg import lapack
 
+from virtualskin.data.sim.kernel import assemble_kkt
 from virtualskin.models.conventions import FloatArray, symmetrized_from_upper
 
 if TYPE_CHECKING:
@@ -525,7 +526,7 @@ class BalanceController(ReferenceBalanceController):
         if not self.reference_set:
             raise RuntimeError(f"{type(self).__name__}.reset must be called before torques")
         model, data, g = self.model, self.data, self.gains
-        nv, nx = self.nv, self.nx
+        nv = self.nv
         pin.computeAllTerms(model, data, q, v)
         M = symmetrized_from_upper(data.M)
         h = data.nle.copy()
@@ -549,68 +550,35 @@ class BalanceController(ReferenceBalanceController):
         torso_acc_drift = pin.getFrameAcceleration(model, data, self.torso_frame, LWA).angular
         R_world_torso = data.oMf[self.torso_frame].rotation
         R_world_pelvis = data.oMi[1].rotation
-        w_base = v[3:6]
 
-        A, b = self._A_var, self._b_var
-        A[0:2, :nv] = J_com[0:2]
-        com_vel = J_com[0:2] @ v
-        b[0:2] = ((g.com_stiffness * (self.com_ref[0:2] + self.lean - com[0:2])
-                   - self._d_com * com_vel) / self.mass - com_acc_drift[0:2])
-        z_axis = R_world_pelvis[2]
-        vel_world_z = z_axis @ v[0:3]
-        A[2, 0:3] = z_axis
-        drift_z = z_axis @ _cross(w_base, v[0:3])
         if targets is None:
             z_t = dz_t = ddz_t = 0.0
             R_pelvis_des = self.R_world_pelvis_ref
             R_torso_des = self.R_world_torso_ref
-            w_p_t = a_p_t = w_t_t = a_t_t = self._zero3
+            rates = self._zero_rates
+            posture, d_post, dd_post, has_posture = (self._zero_j, self._zero_j,
+                                                     self._zero_j, False)
         else:
             z_t, dz_t, ddz_t = targets.pelvis_z, targets.d_pelvis_z, targets.dd_pelvis_z
             R_pelvis_des = _rpy_to_matrix(targets.pelvis_rpy) @ self.R_world_pelvis_ref
             R_torso_des = _rpy_to_matrix(targets.torso_rpy) @ self.R_world_torso_ref
-            w_p_t, a_p_t = targets.d_pelvis_rpy, targets.dd_pelvis_rpy
-            w_t_t, a_t_t = targets.d_torso_rpy, targets.dd_torso_rpy
-        kd = self._kd
-        b[2] = (ddz_t + g.pelvis_height_kp * (self.pelvis_z_ref + z_t - q[2])
-                + kd["height"] * (dz_t - vel_world_z) - drift_z)
-        A[3:6, :nv] = J_torso
-        err = pin.log3(R_torso_des @ R_world_torso.T)
-        b[3:6] = (a_t_t + g.torso_orientation_kp * err
-                  + kd["torso"] * (w_t_t - J_torso @ v) - torso_acc_drift)
-        err = pin.log3(R_pelvis_des @ R_world_pelvis.T)
-        a_pelvis = R_world_pelvis.T @ (a_p_t + g.pelvis_orientation_kp * err
-                                       + kd["pelvis"] * (w_p_t - R_world_pelvis @ w_base))
-        diagM = M.diagonal()[6:]
-        kj = self.joint_stiffness
-        dj = self._two_zeta * np.sqrt(kj * diagM)
-        if targets is None or targets.posture is None:
-            a_post = (kj * (self.q_ref[7:] - q[7:]) - dj * v[6:]) / diagM
-        else:
+            rates = np.array([targets.d_pelvis_rpy, targets.dd_pelvis_rpy,
+                              targets.d_torso_rpy, targets.dd_torso_rpy], dtype=float)
+            has_posture = targets.posture is not None
+            posture = self._zero_j if targets.posture is None else targets.posture
             d_post = self._zero_j if targets.d_posture is None else targets.d_posture
             dd_post = self._zero_j if targets.dd_posture is None else targets.dd_posture
-            e_post = self.q_ref[7:] + targets.posture - q[7:]
-            a_post = dd_post + (kj * e_post + dj * (d_post - v[6:])) / diagM
-
-        # The KKT system assembled in place: H = H_const + Aᵀ W A in its top-left block.
-        w = self._w_var
+        err_torso = pin.log3(R_torso_des @ R_world_torso.T)
+        err_pelvis = pin.log3(R_pelvis_des @ R_world_pelvis.T)
         K, rhs = self._K, self._rhs
-        H = K[:nx, :nx]
-        np.matmul(A.T * w, A, out=self._AtWA)
-        np.add(self._H_const, self._AtWA, out=H)
-        c = rhs[:nx]
-        np.matmul(A.T, w * b, out=c)
-        c += self._c_const
-        c[3:6] += g.pelvis_orientation_weight * a_pelvis
-        c[6:nv] += self.posture_weight * a_post
-        K[nx: nx + 6, :nv] = M[0:6]
-        K[:nv, nx: nx + 6] = M[0:6].T
-        K[nx: nx + 6, nv:nx] = -J_c[:, 0:6].T
-        K[nv:nx, nx: nx + 6] = -J_c[:, 0:6]
-        K[nx + 6:, :nv] = J_c
-        K[:nv, nx + 6:] = J_c.T
-        rhs[nx: nx + 6] = -h[0:6] + self.wrench_ext_base
-        rhs[nx + 6:] = -drift_c - g.foot_damping * (J_c @ v)
+        assemble_kkt(K, rhs, self._A_var, self._b_var, M, h, com, J_com, com_acc_drift, J_c,
+                     drift_c, J_torso, torso_acc_drift, R_world_pelvis, q, v, err_torso,
+                     err_pelvis, float(z_t), float(dz_t), float(ddz_t), rates, has_posture,
+                     np.asarray(posture, dtype=float), np.asarray(d_post, dtype=float),
+                     np.asarray(dd_post, dtype=float), self._kernel_scalars,
+                     self._com_ref_xy, self.lean, self.joint_stiffness, self._q_ref_j,
+                     self.posture_weight, self._w_var, self._H_const, self._c_const,
+                     self.wrench_ext_base)
         x = self._solve(K, rhs)
         vdot_plan = x[:nv]
         f = x[nv:]
@@ -623,8 +591,20 @@ class BalanceController(ReferenceBalanceController):
     def _constant_terms(self) -> None:
         """The reference's constant terms, and the buffers of ``torques``."""
         super()._constant_terms()
-        self._AtWA = np.empty((self.nx, self.nx))
-        self._two_zeta = 2.0 * self.gains.damping_ratio
+        self._zero_rates = np.zeros((4, 3))
+
+    def reset(self, q: FloatArray, stance_q: FloatArray | None = None) -> None:
+        """``ReferenceBalanceController.reset``, and the references as ``assemble_kkt``
+        takes them."""
+        super().reset(q, stance_q)
+        g, kd = self.gains, self._kd
+        self._kernel_scalars = np.array([
+            g.com_stiffness, self._d_com, self.mass, g.pelvis_height_kp, kd["height"],
+            self.pelvis_z_ref, g.torso_orientation_kp, kd["torso"], g.pelvis_orientation_kp,
+            kd["pelvis"], 2.0 * g.damping_ratio, g.pelvis_orientation_weight,
+            g.foot_damping], dtype=float)
+        self._com_ref_xy = np.ascontiguousarray(self.com_ref[0:2])
+        self._q_ref_j = np.ascontiguousarray(self.q_ref[7:])
 
     def _observe(self, q: FloatArray, M: FloatArray, h: FloatArray, J_c: FloatArray,
                  vdot: FloatArray, foot_wrenches: FloatArray, dt: float) -> None:
