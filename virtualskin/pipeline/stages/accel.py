@@ -289,6 +289,14 @@ def row_weights(params: AccelParams, dt: float, window: int) -> dict[str, FloatA
 
 
 # --------------------------------------------------------------------------- the problem
+def frame_rows(values: FloatArray, index: list[int]) -> FloatArray:
+    """``values[:, index]`` of per-frame terms (N, nf, ...): a view, not a copy, when the
+    frames are consecutive (``stage_frames`` puts the F/T sensors, then the contacts)."""
+    if index and index == list(range(index[0], index[0] + len(index))):
+        return values[:, index[0]:index[0] + len(index)]
+    return values[:, index]
+
+
 def build_problem(robot: RobotModel, q: FloatArray, v: FloatArray, tau_joints: FloatArray,
                   ft: FloatArray, measurements: Measurements, weights: dict[str, FloatArray],
                   *, bias: FloatArray | None = None, terms: dyn.FrameTerms | None = None,
@@ -308,8 +316,8 @@ def build_problem(robot: RobotModel, q: FloatArray, v: FloatArray, tau_joints: F
     if terms is None or terms.frame_ids != frames or (with_eom and terms.mass_matrix is None):
         terms = dyn.frame_terms(est, q, v, frames, with_mass=with_eom)
     contacts = terms.index(robot.contact_frame_ids)
-    J_c = terms.jacobian[:, contacts]
-    drift_c = terms.drift[:, contacts]
+    J_c = frame_rows(terms.jacobian, contacts)
+    drift_c = frame_rows(terms.drift, contacts)
 
     def full(kind: str, rows: int) -> FloatArray:
         return np.broadcast_to(weights[kind], (n, rows)).astype(float)
