@@ -38,7 +38,7 @@ import numpy as np
 import pinocchio as pin
 from scipy.linalg import lapack
 
-from virtualskin.data.sim.kernel import assemble_kkt
+from virtualskin.data.sim.kernel import assemble_kkt, observe
 from virtualskin.models.conventions import FloatArray, symmetrized_from_upper
 
 if TYPE_CHECKING:
@@ -244,8 +244,6 @@ class ReferenceBalanceController:
             inertia = robot.model.inertias[frame.parentJoint]
             self.foot_mass.append(float(inertia.mass))
             self.foot_com.append(np.asarray(frame.placement.actInv(inertia.lever), dtype=float))
-        self._foot_com_xyz = [tuple(c.tolist()) for c in self.foot_com]
-        self._f_ground = np.empty(self.nf)
         self.q_ref = robot.neutral_q()
         self.reference_set = False
 
@@ -592,6 +590,7 @@ class BalanceController(ReferenceBalanceController):
         """The reference's constant terms, and the buffers of ``torques``."""
         super()._constant_terms()
         self._zero_rates = np.zeros((4, 3))
+        self._foot_z_rows = np.empty((len(self.foot_frames), 3))
 
     def reset(self, q: FloatArray, stance_q: FloatArray | None = None) -> None:
         """``ReferenceBalanceController.reset``, and the references as ``assemble_kkt``
@@ -604,48 +603,30 @@ class BalanceController(ReferenceBalanceController):
             kd["pelvis"], 2.0 * g.damping_ratio, g.pelvis_orientation_weight,
             g.foot_damping], dtype=float)
         self._com_ref_xy = np.ascontiguousarray(self.com_ref[0:2])
+        self._foot_weight = np.array([9.81 * m for m in self.foot_mass])
+        self._foot_com_array = np.array(self.foot_com, dtype=float).reshape(-1, 3)
         self._q_ref_j = np.ascontiguousarray(self.q_ref[7:])
 
     def _observe(self, q: FloatArray, M: FloatArray, h: FloatArray, J_c: FloatArray,
                  vdot: FloatArray, foot_wrenches: FloatArray, dt: float) -> None:
-        """``ReferenceBalanceController._observe`` (the same observer and lean), with the
-        feet's weights and the 3-vectors in scalar arithmetic."""
+        """``ReferenceBalanceController._observe`` (the same observer and lean): the
+        Pinocchio placements read here, the arithmetic compiled (``kernel.observe``)."""
         g = self.gains
         data = self.data
-        f_ground = self._f_ground
-        fw = foot_wrenches.tolist()
+        rows = self._foot_z_rows
         for k, fid in enumerate(self.foot_frames):
-            wk = 9.81 * self.foot_mass[k]
-            r2 = data.oMf[fid].rotation[2].tolist()  # weight in the foot frame: Rᵀ [0, 0, w]
-            wx, wy, wz = r2[0] * wk, r2[1] * wk, r2[2] * wk
-            cx, cy, cz = self._foot_com_xyz[k]
-            fk = fw[k]
-            f_ground[6 * k: 6 * k + 6] = (
-                fk[0] + wx, fk[1] + wy, fk[2] + wz,
-                fk[3] + (cy * wz - cz * wy), fk[4] + (cz * wx - cx * wz),
-                fk[5] + (cx * wy - cy * wx))
-        residual = M @ vdot + h - J_c.T @ f_ground
-        residual[6:] -= self._tau_last
-        alpha = min(1.0, 2.0 * np.pi * g.observer_hz * dt)
-        self.wrench_ext_base += alpha * (residual[0:6] - self.wrench_ext_base)
-        self.tau_ext_joint += alpha * (residual[6:] - self.tau_ext_joint)
-        R_world_base = data.oMi[1].rotation
-        force = R_world_base @ self.wrench_ext_base[0:3]
-        com = data.com[0]
-        moment_com = (R_world_base @ self.wrench_ext_base[3:6]
-                      + _cross(q[0:3] - com, force))
-        self.wrench_ext_world = np.concatenate([force, moment_com])
+            rows[k] = data.oMf[fid].rotation[2]
         floor_z = 0.5 * (data.oMf[self.foot_frames[0]].translation[2]
                          + data.oMf[self.foot_frames[1]].translation[2])
-        fx, fy, fz = force.tolist()
-        mx, my, _ = moment_com.tolist()
-        height = float(com[2]) - floor_z - g.sole_box[4]
-        support = self.mass * 9.81 - fz
-        if support < 0.3 * self.mass * 9.81:
-            return
-        lean_x = -(my + height * fx) / support
-        lean_y = -(-mx + height * fy) / support
-        self.lean = np.minimum(np.maximum(np.array([lean_x, lean_y]), -g.max_lean), g.max_lean)
+        alpha = min(1.0, 2.0 * np.pi * g.observer_hz * dt)
+        if self.wrench_ext_world.shape != (6,):
+            self.wrench_ext_world = np.zeros(6)
+        observe(M, h, J_c, vdot, np.ascontiguousarray(foot_wrenches, dtype=float), rows,
+                self._foot_weight, self._foot_com_array, self._tau_last, float(alpha),
+                self.wrench_ext_base, self.tau_ext_joint, data.oMi[1].rotation,
+                data.com[0], np.ascontiguousarray(q[0:3]), float(floor_z),
+                float(g.sole_box[4]), float(self.mass), float(g.max_lean), self.lean,
+                self.wrench_ext_world)
 
     def _solve(self, K: FloatArray, rhs: FloatArray) -> FloatArray:
         """The reference's ``_solve``: the same systems, the same active set."""

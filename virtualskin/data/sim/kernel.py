@@ -85,3 +85,52 @@ def assemble_kkt(K: FloatArray, rhs: FloatArray, A: FloatArray, b: FloatArray,
     K[:nv, nx + 6:] = J_c.T
     rhs[nx: nx + 6] = -h[0:6] + wrench_ext_base
     rhs[nx + 6:] = -drift_c - foot_damping * (J_c @ v)
+
+
+@numba.njit(cache=True, error_model="numpy")
+def observe(M: FloatArray, h: FloatArray, J_c: FloatArray, vdot: FloatArray,
+            foot_wrenches: FloatArray, foot_z_rows: FloatArray, foot_weight: FloatArray,
+            foot_com: FloatArray, tau_last: FloatArray, alpha: float,
+            wrench_ext_base: FloatArray, tau_ext_joint: FloatArray,
+            R_world_base: FloatArray, com: FloatArray, base_position: FloatArray,
+            floor_z: float, sole_z: float, mass: float, max_lean: float,
+            lean: FloatArray, wrench_ext_world: FloatArray) -> None:
+    """The arithmetic of ``ReferenceBalanceController._observe``: updates
+    ``wrench_ext_base`` (6,), ``tau_ext_joint``, ``wrench_ext_world`` (6,) and ``lean`` (2,)
+    in place (``lean`` unchanged when the feet carry less than 30 % of the weight).
+    ``foot_z_rows`` (feet, 3): the last row of each foot's rotation; ``foot_weight``
+    (feet,): 9.81 × each foot's mass [N]; ``foot_com`` (feet, 3) [m] foot frame."""
+    n_feet = foot_wrenches.shape[0]
+    f_ground = np.empty(6 * n_feet)
+    for k in range(n_feet):
+        wk = foot_weight[k]
+        wx = foot_z_rows[k, 0] * wk
+        wy = foot_z_rows[k, 1] * wk
+        wz = foot_z_rows[k, 2] * wk
+        cx, cy, cz = foot_com[k, 0], foot_com[k, 1], foot_com[k, 2]
+        f_ground[6 * k + 0] = foot_wrenches[k, 0] + wx
+        f_ground[6 * k + 1] = foot_wrenches[k, 1] + wy
+        f_ground[6 * k + 2] = foot_wrenches[k, 2] + wz
+        f_ground[6 * k + 3] = foot_wrenches[k, 3] + (cy * wz - cz * wy)
+        f_ground[6 * k + 4] = foot_wrenches[k, 4] + (cz * wx - cx * wz)
+        f_ground[6 * k + 5] = foot_wrenches[k, 5] + (cx * wy - cy * wx)
+    residual = M @ vdot + h - J_c.T @ f_ground
+    residual[6:] -= tau_last
+    wrench_ext_base += alpha * (residual[0:6] - wrench_ext_base)
+    tau_ext_joint += alpha * (residual[6:] - tau_ext_joint)
+    force = R_world_base @ np.ascontiguousarray(wrench_ext_base[0:3])
+    r = base_position - com
+    moment_com = R_world_base @ np.ascontiguousarray(wrench_ext_base[3:6])
+    moment_com[0] += r[1] * force[2] - r[2] * force[1]
+    moment_com[1] += r[2] * force[0] - r[0] * force[2]
+    moment_com[2] += r[0] * force[1] - r[1] * force[0]
+    wrench_ext_world[0:3] = force
+    wrench_ext_world[3:6] = moment_com
+    height = com[2] - floor_z - sole_z
+    support = mass * 9.81 - force[2]
+    if support < 0.3 * mass * 9.81:
+        return
+    lean_x = -(moment_com[1] + height * force[0]) / support
+    lean_y = -(-moment_com[0] + height * force[1]) / support
+    lean[0] = min(max(lean_x, -max_lean), max_lean)
+    lean[1] = min(max(lean_y, -max_lean), max_lean)
