@@ -264,7 +264,9 @@ class _Conversion:
                                                 if s.topic == topic])
                 if plan is not None:
                     self.batch_plans[topic] = plan
-        self.pending: dict[str, list[RawMessage]] = {t: [] for t in self.batch_plans}
+        self.pending: dict[str, tuple[list[int], list[Any]]] = {
+            t: ([], []) for t in self.batch_plans}
+        """Per batched topic, the log times [ns] and data of its messages not decoded yet."""
 
     def _batch_plan(self, topic: str, specs: list[StreamSpec]
                     ) -> tuple[Callable[[Sequence[Any]], Any], list[_RowPlan]] | None:
@@ -371,28 +373,30 @@ class _Conversion:
         chunk = self.chunk_messages
         pending = self.pending
         count = 0
-        for raw in self.reader.messages(topics):
-            count += 1
-            batch = pending.get(raw.topic)
-            if batch is not None:
-                batch.append(raw)
-                if len(batch) >= BATCH_MESSAGES:
-                    self._flush_topic(raw.topic)
-                if count % chunk:
+        make = tuple.__new__  # RawMessage(...) without its Python-level __new__
+        for _, groups in self.reader.message_groups(topics):
+            read = 0
+            for topic, (msgtype, encoding, times, datas) in groups.items():
+                read += len(times)
+                batch = pending.get(topic)
+                if batch is not None:
+                    batch[0].extend(times)
+                    batch[1].extend(datas)
+                    if len(batch[0]) >= BATCH_MESSAGES:
+                        self._flush_topic(topic)
                     continue
-                self._emit(final=False)
-                if self.progress is not None:
-                    self.progress(self.reader.progress)
-                continue
-            entries = handlers.get(raw.topic)
-            if entries is not None:
-                for extractor, buffer in entries:
-                    _add_one(extractor, buffer, raw)
-            if raw.topic == payload_topic and self.payload_extractor is not None:
-                self.payload = (raw.log_time_ns, str(self.payload_extractor(raw)[1]))
-            if raw.topic == joints_topic and self.joints_extractor is not None:
-                self.joints_truth = str(self.joints_extractor(raw)[1])
-            if count % chunk == 0:
+                entries = handlers.get(topic)
+                for log_time, data in zip(times, datas, strict=True):
+                    raw = make(RawMessage, (topic, msgtype, log_time, data, encoding))
+                    if entries is not None:
+                        for extractor, buffer in entries:
+                            _add_one(extractor, buffer, raw)
+                    if topic == payload_topic and self.payload_extractor is not None:
+                        self.payload = (raw.log_time_ns, str(self.payload_extractor(raw)[1]))
+                    if topic == joints_topic and self.joints_extractor is not None:
+                        self.joints_truth = str(self.joints_extractor(raw)[1])
+            count += read
+            if count // chunk > (count - read) // chunk:  # every chunk_messages messages
                 self._emit(final=False)
                 if self.progress is not None:
                     self.progress(self.reader.progress)
@@ -409,13 +413,16 @@ class _Conversion:
         """Decode the pending messages of one topic into its streams' buffers: vectorized
         when the batch's layout is constant and its first row equals the per-message
         decoder's, else message by message."""
-        raws = self.pending[topic]
-        if not raws:
+        times, datas = self.pending[topic]
+        if not times:
             return
-        self.pending[topic] = []
+        self.pending[topic] = ([], [])
+        info = self.reader.topics[topic]
+        raws = [RawMessage(topic, info.msgtype, t, d, info.encoding)
+                for t, d in zip(times[:1], datas[:1], strict=True)]  # the first, checked
         decoder, plans = self.batch_plans[topic]
-        decoded = decoder([raw.data for raw in raws])
-        log_times = np.fromiter((raw.log_time_ns for raw in raws), np.int64, len(raws))
+        decoded = decoder(datas)
+        log_times = np.array(times, dtype=np.int64)
         for (extractor, buffer), plan in zip(self.handlers[topic], plans, strict=True):
             rows = None if decoded is None else plan.rows(decoded)
             if rows is not None:
@@ -428,12 +435,13 @@ class _Conversion:
                 if not same:
                     rows = None  # cannot happen for a constant layout; stay exact regardless
             if rows is None or decoded is None:
-                for raw in raws:
-                    _add_one(extractor, buffer, raw)
+                for t, d in zip(times, datas, strict=True):
+                    _add_one(extractor, buffer, RawMessage(topic, info.msgtype, t, d,
+                                                           info.encoding))
                 continue
             if isinstance(decoded, _Texts):  # no header: log time
                 buffer.add_many(log_times, rows)
-                self.batched += len(raws) if plan is plans[0] else 0
+                self.batched += len(times) if plan is plans[0] else 0
                 continue
             stamps = decoded.stamps_ns
             zero = stamps == 0
@@ -441,7 +449,7 @@ class _Conversion:
                 stamps = np.where(zero, log_times, stamps)
                 buffer.stats.zero_stamps += int(zero.sum())
             buffer.add_many(stamps, rows)
-            self.batched += len(raws) if plan is plans[0] else 0
+            self.batched += len(times) if plan is plans[0] else 0
 
     def _nan_pending(self) -> bool:
         return not self.allow_nan and any(b.stats.nan_count for b in self.buffers.values())

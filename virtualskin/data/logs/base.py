@@ -295,6 +295,26 @@ def decompress_chunk(compression: str, data: bytes | memoryview, declared: int) 
 
 
 # --------------------------------------------------------------------------- helpers
+def group_messages(messages: Iterator[RawMessage], size: int = 2048
+                   ) -> Iterator[tuple[int, dict[str, Any]]]:
+    """Messages in groups of ``size``: (messages, topic -> [msgtype, encoding, log times
+    [ns], data]), each topic in the order of ``messages`` (``LogReader.message_groups``)."""
+    groups: dict[str, Any] = {}
+    count = 0
+    for raw in messages:
+        group = groups.get(raw.topic)
+        if group is None:
+            group = groups[raw.topic] = [raw.msgtype, raw.encoding, [], []]
+        group[2].append(raw.log_time_ns)
+        group[3].append(raw.data)
+        count += 1
+        if count == size:
+            yield count, groups
+            groups, count = {}, 0
+    if count:
+        yield count, groups
+
+
 def ros2_name(msgtype: str) -> str:
     """A type's ROS 2 name: ``pkg/Name`` -> ``pkg/msg/Name``; a name with an interface kind
     (``pkg/msg/Name``, ``pkg/srv/Name_Event``, ``pkg/action/Name_Goal``) stays as it is, and

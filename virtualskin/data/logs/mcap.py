@@ -136,6 +136,40 @@ class McapSource:
         With salvage a chunk that cannot be read is skipped (chunks are independent; the
         channels come from the summary or from the records before).
         """
+        make = tuple.__new__  # RawMessage(...) without its Python-level __new__
+        for batch, channels in self._batches():
+            for channel_id, log_time, data in batch:
+                channel = channels[channel_id]
+                if wanted is None or channel.topic in wanted:
+                    yield make(RawMessage, (channel.topic, channel.msgtype, log_time, data,
+                                            channel.encoding))
+
+    def message_groups(self, wanted: set[str] | None) -> Iterator[tuple[int, MessageGroups]]:
+        """The messages of the ``wanted`` topics (all when None), a chunk at a time: (the
+        chunk's messages read, per topic [type, encoding, log times [ns], data]). Each
+        topic's messages keep their file order; topics are not interleaved (``messages``
+        is). Salvage as in ``messages``."""
+        for batch, channels in self._batches():
+            groups: MessageGroups = {}
+            heads: dict[int, list[Any] | None] = {}  # channel id -> its group, None: unwanted
+            for channel_id, log_time, data in batch:
+                group = heads.get(channel_id, _UNSEEN)
+                if group is _UNSEEN:
+                    channel = channels[channel_id]
+                    group = None
+                    if wanted is None or channel.topic in wanted:
+                        group = groups.get(channel.topic)
+                        if group is None:
+                            group = groups[channel.topic] = [channel.msgtype,
+                                                             channel.encoding, [], []]
+                    heads[channel_id] = group
+                if group is not None:
+                    group[2].append(log_time)
+                    group[3].append(data)
+            yield len(batch), groups
+
+    def _batches(self) -> Iterator[tuple[list[tuple[int, int, Any]], dict[int, McapChannel]]]:
+        """Every file's record batches with the channels known so far (salvage reported)."""
         self._done_bytes = 0
         for path, size in zip(self._files_readable, self._sizes, strict=False):
             channels = dict(self._known.get(path, {}))
@@ -143,13 +177,9 @@ class McapSource:
             skipped: list[tuple[int, str]] | None = [] if self.salvage else None
             self._position = lambda state=state: state.offset  # type: ignore[misc]
             final = None
-            make = tuple.__new__  # RawMessage(...) without its Python-level __new__
             try:
-                for channel_id, log_time, data in records(path, channels, state, skipped):
-                    channel = channels[channel_id]
-                    if wanted is None or channel.topic in wanted:
-                        yield make(RawMessage, (channel.topic, channel.msgtype, log_time, data,
-                                                channel.encoding))
+                for batch in record_batches(path, channels, state, skipped):
+                    yield batch, channels
             except Damage as damage:
                 if not self.salvage:
                     raise TruncatedLogError(damage.truncation) from damage
@@ -164,6 +194,12 @@ class McapSource:
 
     def close(self) -> None:
         """Nothing stays open between reads."""
+
+
+MessageGroups = dict[str, list[Any]]
+"""Topic -> [msgtype, encoding, log times [ns], data] of one chunk's messages."""
+_UNSEEN: Any = object()
+"""A channel not met yet in the chunk being grouped."""
 
 
 def _salvage_report(path: Path, skipped: list[tuple[int, str]], final: Truncation | None,
@@ -239,7 +275,17 @@ def _channel(channel: Any, schema: Any) -> McapChannel:
 def records(path: Path, channels: dict[int, McapChannel], state: ScanState,
             skipped: list[tuple[int, str]] | None = None
             ) -> Iterator[tuple[int, int, bytes | memoryview]]:
-    """(channel id, log time [ns], data) of every message of an MCAP file, in file order.
+    """(channel id, log time [ns], data) of every message of an MCAP file, in file order
+    (``record_batches``, one at a time)."""
+    for batch in record_batches(path, channels, state, skipped):
+        yield from batch
+
+
+def record_batches(path: Path, channels: dict[int, McapChannel], state: ScanState,
+                   skipped: list[tuple[int, str]] | None = None
+                   ) -> Iterator[list[tuple[int, int, Any]]]:
+    """(channel id, log time [ns], data) of every message of an MCAP file, in file order, a
+    chunk's messages (or one lone Message record) at a time.
 
     Fills ``channels`` as Channel records appear and ``state`` as it reads; raises
     ``Damage`` at the first record that is cut short or fails its CRC. Stops at DataEnd /
@@ -318,7 +364,7 @@ def records(path: Path, channels: dict[int, McapChannel], state: ScanState,
                     if state.first_ns is None:
                         state.first_ns = batch[0][1]
                     state.last_ns = batch[-1][1]
-                    yield from batch
+                    yield batch
                 if bad is not None:
                     raise damage(f"a message refers to unknown channel {bad}")
                 continue
@@ -338,7 +384,7 @@ def records(path: Path, channels: dict[int, McapChannel], state: ScanState,
                     if state.first_ns is None:
                         state.first_ns = message.log_time
                     state.last_ns = message.log_time
-                    yield message.channel_id, message.log_time, message.data
+                    yield [(message.channel_id, message.log_time, message.data)]
                     continue
             except (struct.error, UnicodeDecodeError, ValueError) as err:
                 raise damage(f"a record cannot be parsed: {err}") from err

@@ -28,6 +28,7 @@ from virtualskin.data.logs.base import (
     RawMessage,
     TopicInfo,
     Truncation,
+    group_messages,
 )
 from virtualskin.data.messages import Encoding, typestore_from_definitions
 from virtualskin.errors import DataError
@@ -107,6 +108,10 @@ def open_log(path: str | Path, *, salvage: bool = False) -> LogReader:
 
 
 # --------------------------------------------------------------------------- the reader
+GROUP_MESSAGES = 2048
+"""Messages per group of ``LogReader.message_groups`` from a source without its own groups."""
+
+
 class LogReader:
     """A log opened for streaming; use as a context manager (``with open_log(p) as log``)."""
 
@@ -155,6 +160,19 @@ class LogReader:
         """
         wanted = None if topics is None else set(topics)
         return self._source.messages(wanted)
+
+    def message_groups(self, topics: Collection[str] | None = None
+                       ) -> Iterator[tuple[int, dict[str, list[Any]]]]:
+        """The messages of ``topics`` (all when None) in groups: (messages read, per topic
+        [msgtype, encoding, log times [ns], data]). Each topic's messages keep the order of
+        ``messages``; topics are not interleaved within a group. A source that reads in
+        chunks (MCAP) groups a chunk at a time; others every ``GROUP_MESSAGES``."""
+        wanted = None if topics is None else set(topics)
+        native = getattr(self._source, "message_groups", None)
+        if native is not None:
+            yield from native(wanted)
+            return
+        yield from group_messages(self._source.messages(wanted), GROUP_MESSAGES)
 
     def typestore(self, encoding: str) -> Any:
         """The rosbags typestore of this log's definitions for one wire encoding."""

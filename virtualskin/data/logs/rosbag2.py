@@ -33,6 +33,7 @@ from virtualskin.data.logs.base import (
     check_chunk_size,
     decompress_chunk,
     error_text,
+    group_messages,
 )
 from virtualskin.data.logs.mcap import McapSource
 from virtualskin.errors import DataError
@@ -248,6 +249,21 @@ class CountChecked:
         for raw in self.source.messages(wanted):
             read[raw.topic] = read.get(raw.topic, 0) + 1
             yield raw
+        expected = {t: c for t, c in self.expected.items() if wanted is None or t in wanted}
+        self._warn(count_mismatches(expected, read))
+
+    def message_groups(self, wanted: set[str] | None) -> Iterator[tuple[int, dict[str, Any]]]:
+        """The storage's messages in groups (``LogReader.message_groups``), counted alike."""
+        read: dict[str, int] = {}
+        inner = getattr(self.source, "message_groups", None)
+        if inner is None:
+            groups: Iterator[tuple[int, dict[str, Any]]] = group_messages(self.source.messages(wanted))
+        else:
+            groups = inner(wanted)
+        for count, group in groups:
+            for topic, (_, _, times, _) in group.items():
+                read[topic] = read.get(topic, 0) + len(times)
+            yield count, group
         expected = {t: c for t, c in self.expected.items() if wanted is None or t in wanted}
         self._warn(count_mismatches(expected, read))
 
