@@ -116,22 +116,23 @@ def _threads(threads: int) -> int:
     return int(threads)
 
 
-def _configurations(kernel: KernelModel, q: FloatArray, width: int, what: str) -> FloatArray:
+def _configurations(q: FloatArray, width: int, what: str) -> FloatArray:
     values = np.ascontiguousarray(q, dtype=float)
     if values.ndim != 2 or values.shape[1] != width:
         raise PipelineError(f"{what} has shape {values.shape}, expected (N, {width})")
     return values
 
 
-def frame_terms(est: _HasKernel, q: FloatArray, v: FloatArray, frame_ids: tuple[int, ...], *,
-                with_mass: bool = False, threads: int = 1) -> FrameTerms:
+def frame_terms(est: _HasKernel | KernelModel, q: FloatArray, v: FloatArray,
+                frame_ids: tuple[int, ...], *, with_mass: bool = False, threads: int = 1
+                ) -> FrameTerms:
     """``dynamics.frame_terms_reference`` in C++: per sample ``forwardKinematics(q, v, 0)``,
     ``computeJointJacobians``, per frame ``getFrameJacobian``, ``getFrameAcceleration`` and
     ``updateFramePlacement`` (LOCAL) and, with ``with_mass``, ``crba`` symmetrized from its
     upper triangle by the same ``symmetrized_from_upper``; ``threads`` std::threads."""
     kernel = _kernel_of(est)
-    q = _configurations(kernel, q, kernel.nq, "q")
-    v = _configurations(kernel, v, kernel.nv, "v")
+    q = _configurations(q, kernel.nq, "q")
+    v = _configurations(v, kernel.nv, "v")
     if v.shape[0] != q.shape[0]:
         raise PipelineError(f"q has {q.shape[0]} samples, v {v.shape[0]}")
     n, nf, nv = q.shape[0], len(frame_ids), kernel.nv
@@ -158,7 +159,7 @@ def joint_jacobians(est_or_model: Any, q: FloatArray, *, threads: int = 1) -> Fl
     """Pinocchio's spatial joint Jacobian ``data.J`` (N, 6, nv) of configurations ``q``
     (N, nq): ``computeJointJacobians(q)`` per sample, in C++."""
     kernel = _kernel_of(est_or_model)
-    q = _configurations(kernel, q, kernel.nq, "q")
+    q = _configurations(q, kernel.nq, "q")
     J_world = np.empty((q.shape[0], 6, kernel.nv))
     kernel.compiled.joint_jacobians(q, J_world, _threads(threads))
     return J_world
@@ -169,7 +170,7 @@ def placements(est_or_model: Any, q: FloatArray, *, threads: int = 1) -> FloatAr
     joint 0 is the universe) at configurations ``q`` (N, nq): ``forwardKinematics(q)`` per
     sample, in C++."""
     kernel = _kernel_of(est_or_model)
-    q = _configurations(kernel, q, kernel.nq, "q")
+    q = _configurations(q, kernel.nq, "q")
     T_world_joint = np.empty((q.shape[0], kernel.njoints, 4, 4))
     kernel.compiled.placements(q, T_world_joint, _threads(threads))
     return T_world_joint
