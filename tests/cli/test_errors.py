@@ -69,6 +69,10 @@ BAD_INPUT = [
     (["report", "ds", "--frob"], "'--frob'"),
     (["report"], "missing argument 'DATASET'"),
     (["report", NOPE], "does not exist"),
+    (["export", "ds", "-o", "v.mcap", "--frob"], "'--frob'"),
+    (["export", "ds"], "missing option '-o' / '--output'"),
+    (["export", "ds", "-o", "v.mcap", "--rate", "0"], "'--rate'"),
+    (["export", NOPE, "-o", "v.mcap"], "does not exist"),
     (["reproduce", "fig9", "-o", "out"], "'FIGURE'"),
     (["reproduce", "fig4"], "missing option '-o' / '--output'"),
     (["reproduce"], "missing argument 'FIGURE'"),
@@ -112,7 +116,7 @@ def test_a_usage_error_names_the_help_to_read() -> None:
 @pytest.mark.parametrize("command", [[]] + [name.split() for name in
                                             ("robots", "robot show", "simulate", "inspect",
                                              "convert", "estimate", "evaluate", "cache list",
-                                             "cache clear", "bench", "report", "reproduce",
+                                             "cache clear", "bench", "report", "export", "reproduce",
                                              "identify", "batch run", "batch report",
                                              "demo")])
 def test_help_exits_0(command: list[str]) -> None:
