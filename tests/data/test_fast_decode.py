@@ -52,7 +52,7 @@ def _assert_same_dataset(a: ConvertResult, b: ConvertResult) -> None:
     assert a.meta["clock"] == b.meta["clock"] and a.warnings == b.warnings
 
 
-@pytest.mark.parametrize("fmt", ["mcap", "mcap-ros1", "rosbag2-sqlite3", "bag"])  # rosbag2: MCAP
+@pytest.mark.parametrize("fmt", ["mcap", "mcap-ros1", "rosbag2", "rosbag2-sqlite3", "bag"])
 def test_batch_conversion_equals_the_rosbags_path(fmt: str, logs: dict[str, Path], g1: RobotModel,
                                                   tmp_path: Path,
                                                   monkeypatch: pytest.MonkeyPatch) -> None:
@@ -64,6 +64,7 @@ def test_batch_conversion_equals_the_rosbags_path(fmt: str, logs: dict[str, Path
     assert reference.batched == 0
     assert {s["decoder"] for s in reference.meta["streams"].values()} == {"generic"}
     _assert_same_dataset(fast, reference)
+    assert fast.warnings == ()  # a ROS 2 bag's counts match its metadata.yaml, read in groups
 
 
 def _varying(g1: RobotModel) -> Any:
