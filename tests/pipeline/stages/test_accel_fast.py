@@ -85,14 +85,15 @@ def test_fast_solve_with_feet_lifted_and_chunks(g1, bench):
             blk = replace(blk, weight=weight)
         blocks.append(blk)
     problem = replace(bench, blocks=tuple(blocks))
-    chunk = ac.SCHUR_CHUNK
-    try:
-        ac.SCHUR_CHUNK = 64  # several chunks and a partial one
-        fast = ac.solve_numpy(problem)
-    finally:
-        ac.SCHUR_CHUNK = chunk
+    fast = ac.solve_numpy(problem)
     assert _relative(fast, ac.solve_dense(problem)).max() < TOLERANCE
     assert _relative(fast, ac.solve_numpy(bench)).max() > 1e-6  # the weights mattered
+    diagonal, g_identity = ac._identity_terms(problem)
+    layout = ac.schur_layout(problem, diagonal)
+    chunked = np.full_like(fast, np.nan)
+    assert ac.solve_schur(problem, layout, diagonal, g_identity, chunked, chunk=64)
+    coupled = layout.coupled  # several chunks and a partial one: the same numbers
+    np.testing.assert_array_equal(chunked[:, coupled], fast[:, coupled])
 
 
 def test_with_the_eom_block_the_dense_solve_runs(g1):

@@ -740,7 +740,7 @@ def _schur_kernel(U: FloatArray, beta: FloatArray, d: FloatArray, gamma: FloatAr
 
 
 def solve_schur(problem: AccelProblem, layout: SchurLayout, diagonal: FloatArray,
-                g_identity: FloatArray, out: FloatArray) -> bool:
+                g_identity: FloatArray, out: FloatArray, chunk: int = SCHUR_CHUNK) -> bool:
     """``out[:, layout.coupled]``: the coupled columns by a Schur complement on the base.
 
     With ``U = √Q A`` the stacked non-identity rows (m, c) and ``D`` the identity blocks'
@@ -751,16 +751,16 @@ def solve_schur(problem: AccelProblem, layout: SchurLayout, diagonal: FloatArray
     (``rhs = g_K − U₁Kᵀ C⁻¹ E g_L``), and ``a_L = D⁻¹ z − Eᵀ C⁻¹ E z`` with
     ``z = g_L − U₁Lᵀ U₁K a_K``: the dense normal equations' solution, exactly in exact
     arithmetic, with Cholesky factorizations of ``C`` and ``S`` instead of an LU of ``H``,
-    one sample at a time in compiled loops (numba). Returns False (``out`` partly written)
-    when a factorization fails — ``S`` not numerically positive definite (the base
-    unobservable in some sample) or NaN —, where ``solve_numpy`` falls back to
-    ``solve_dense`` (its result or its error).
+    one sample at a time in compiled loops (numba), ``chunk`` samples at once. Returns
+    False (``out`` partly written) when a factorization fails — ``S`` not numerically
+    positive definite (the base unobservable in some sample) or NaN —, where
+    ``solve_numpy`` falls back to ``solve_dense`` (its result or its error).
     """
     n = problem.n_samples
     order, m = layout.coupled, layout.m
     c = len(order)
-    for start in range(0, n, SCHUR_CHUNK):
-        stop = min(start + SCHUR_CHUNK, n)
+    for start in range(0, n, chunk):
+        stop = min(start + chunk, n)
         U = np.zeros((stop - start, m, c))
         beta = np.empty((stop - start, m))
         for k, local, at, place in layout.rows:
