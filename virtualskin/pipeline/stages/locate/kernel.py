@@ -10,7 +10,9 @@ reference cannot make in numpy:
   parent's plus the terms of the new columns (``G_c = G_p + U_p + U_pᵀ + U_N``), and
   ``b_l = J_S (P δE)_S`` the parent's plus the new columns' — exact algebra, only the order
   of the sums differs (rounding, ~1e-15 relative);
-- the line, its crossing, the point, moment and cost follow in registers.
+- the six-parameter fit's tail (Cholesky factor, triangular solves, line, spread) runs over
+  all links of a sample at once with the links innermost (they are independent: no
+  latency chain), then each link's crossing, point, moment and cost in registers.
 
 The numpy path stays the reference (``locate_samples(..., reference=True)``); the tests check
 that the two agree to 1e-9 (tests/pipeline/stages/test_locate_fast.py).
@@ -98,49 +100,6 @@ def _nan_to_num(x: float) -> float:
     if x == -np.inf:
         return -1.7976931348623157e308
     return x
-
-
-@_jit
-def _cholesky6(G: FloatArray, L: FloatArray, inv_diag: FloatArray) -> None:
-    """``lines._cholesky6`` on one 6×6 matrix (upper entries ``G[j, i]``, j ≤ i, read)."""
-    for j in range(6):
-        pivot = G[j, j]
-        for k in range(j):
-            pivot -= L[j, k] * L[j, k]
-        pivot = np.sqrt(pivot)
-        inv_diag[j] = 1.0 / pivot
-        for i in range(j + 1, 6):
-            entry = G[j, i]
-            for k in range(j):
-                entry -= L[i, k] * L[j, k]
-            entry *= inv_diag[j]
-            L[i, j] = entry
-        L[j, j] = pivot
-
-
-@_jit
-def _forward6(L: FloatArray, inv_diag: FloatArray, v: FloatArray, z: FloatArray) -> None:
-    """``L⁻¹ v`` into ``z`` (``lines._forward6``)."""
-    for i in range(6):
-        if i == 0:
-            value = v[0] * inv_diag[0]
-        else:
-            value = v[i] - L[i, 0] * z[0]
-            for k in range(1, i):
-                value -= L[i, k] * z[k]
-            value *= inv_diag[i]
-        z[i] = value
-
-
-@_jit
-def _backward6(L: FloatArray, inv_diag: FloatArray, z: FloatArray, x: FloatArray) -> None:
-    """``L⁻ᵀ z`` into ``x`` (``lines._backward6``)."""
-    for i in range(5, -1, -1):
-        value = z[i]
-        for k in range(i + 1, 6):
-            value -= L[k, i] * x[k]
-        value *= inv_diag[i]
-        x[i] = value
 
 
 @_jit
@@ -232,6 +191,25 @@ def cross_lines(P0: FloatArray, d: FloatArray, center: FloatArray, rotation: Flo
 
 
 @_jit
+def _forward_links(LT: FloatArray, invT: FloatArray, v: FloatArray, z: FloatArray) -> None:
+    """``L⁻¹ v`` into ``z`` for the factors of every link at once (``(6, 6, L)``, ``(6, L)``;
+    ``lines._forward6``'s operations, the links innermost)."""
+    n_links = v.shape[1]
+    for i in range(6):
+        for link in range(n_links):
+            if i == 0:
+                z[0, link] = v[0, link] * invT[0, link]
+            else:
+                z[i, link] = v[i, link] - LT[i, 0, link] * z[0, link]
+        for k in range(1, i):
+            for link in range(n_links):
+                z[i, link] -= LT[i, k, link] * z[k, link]
+        if i:
+            for link in range(n_links):
+                z[i, link] *= invT[i, link]
+
+
+@_jit
 def locate_wrench_ellipsoid(J: FloatArray, delta: FloatArray, precision: FloatArray,
                             magnitude: FloatArray, R: FloatArray, p: FloatArray,
                             order: IntArray, parent: IntArray, support_ptr: IntArray,
@@ -257,21 +235,28 @@ def locate_wrench_ellipsoid(J: FloatArray, delta: FloatArray, precision: FloatAr
     weighted = np.empty(nv)
     h = np.empty(6)
     g = np.empty(6)
-    Lf = np.zeros((6, 6))
-    inv_diag = np.empty(6)
-    z_b = np.empty(6)
-    w = np.empty(6)
-    v = np.empty(6)
-    z = np.empty(6)
+    GT = np.zeros((6, 6, n_links))  # entry-major, links innermost
+    LT = np.zeros((6, 6, n_links))
+    bT = np.empty((6, n_links))
+    invT = np.empty((6, n_links))
+    zT = np.empty((6, n_links))
+    wT = np.empty((6, n_links))
+    vT = np.empty((6, n_links))
+    mT = np.empty((3, n_links))
+    xT = np.empty((3, n_links))
+    leverT = np.empty((3, n_links))
+    pivot = np.empty(n_links)
+    rhoT = np.empty(n_links)
+    coupleT = np.empty(n_links)
+    invf2T = np.empty(n_links)
+    alongT = np.empty(n_links)
+    traceT = np.empty(n_links)
+    extraT = np.empty(n_links)
     y = np.empty(3)
     surface = np.empty(3)
     P0 = np.empty(3)
     d = np.empty(3)
     uu = np.empty(3)
-    x0 = np.empty(3)
-    lever = np.empty(3)
-    Fv = np.empty(3)
-    mv = np.empty(3)
     for n in range(m):
         Jn = J[n]
         base = 0.0
@@ -319,64 +304,98 @@ def locate_wrench_ellipsoid(J: FloatArray, delta: FloatArray, precision: FloatAr
                 wk = weighted[k]
                 for a in range(6):
                     b[a] += Jn[a, k] * wk
-            # ---- the wrench fit's tail (lines._wrench_tail)
-            _cholesky6(G, Lf, inv_diag)
-            _forward6(Lf, inv_diag, b, z_b)
-            _backward6(Lf, inv_diag, z_b, w)
+        # ---- the wrench fit's tail (lines._wrench_tail), over all links at once: the
+        # links are independent, so the innermost loops run across them (no latency chain)
+        for link in range(n_links):
+            for j in range(6):
+                bT[j, link] = b_all[link, j]
+                for i in range(j, 6):
+                    GT[j, i, link] = G_all[link, j, i]
+        for j in range(6):  # Cholesky (lines._cholesky6)
+            for link in range(n_links):
+                pivot[link] = GT[j, j, link]
+            for k in range(j):
+                for link in range(n_links):
+                    pivot[link] -= LT[j, k, link] * LT[j, k, link]
+            for link in range(n_links):
+                root_j = np.sqrt(pivot[link])
+                invT[j, link] = 1.0 / root_j
+                LT[j, j, link] = root_j
+            for i in range(j + 1, 6):
+                for link in range(n_links):
+                    pivot[link] = GT[j, i, link]
+                for k in range(j):
+                    for link in range(n_links):
+                        pivot[link] -= LT[i, k, link] * LT[j, k, link]
+                for link in range(n_links):
+                    LT[i, j, link] = pivot[link] * invT[j, link]
+        _forward_links(LT, invT, bT, zT)
+        for i in range(5, -1, -1):  # L⁻ᵀ z (lines._backward6)
+            for link in range(n_links):
+                pivot[link] = zT[i, link]
+            for k in range(i + 1, 6):
+                for link in range(n_links):
+                    pivot[link] -= LT[k, i, link] * wT[k, link]
+            for link in range(n_links):
+                wT[i, link] = pivot[link] * invT[i, link]
+        for link in range(n_links):
             rho_squared = base
             for i in range(6):
-                rho_squared -= z_b[i] * z_b[i]
-            F0, F1, F2 = w[0], w[1], w[2]
-            m0, m1, m2 = w[3], w[4], w[5]
+                rho_squared -= zT[i, link] * zT[i, link]
+            rhoT[link] = rho_squared
+            F0, F1, F2 = wT[0, link], wT[1, link], wT[2, link]
+            m0, m1, m2 = wT[3, link], wT[4, link], wT[5, link]
             norm = np.sqrt(F0 * F0 + F1 * F1 + F2 * F2)
             inv_norm = 1.0 / norm
             f0, f1, f2 = F0 * inv_norm, F1 * inv_norm, F2 * inv_norm
             couple = m0 * f0 + m1 * f1 + m2 * f2
-            v[0] = (m0 - couple * f0) * inv_norm
-            v[1] = (m1 - couple * f1) * inv_norm
-            v[2] = (m2 - couple * f2) * inv_norm
-            v[3], v[4], v[5] = f0, f1, f2
-            _forward6(Lf, inv_diag, v, z)
-            denominator = 0.0
-            for i in range(6):
-                denominator += z[i] * z[i]
-            extra = couple * couple / denominator
+            coupleT[link] = couple
+            vT[0, link] = (m0 - couple * f0) * inv_norm
+            vT[1, link] = (m1 - couple * f1) * inv_norm
+            vT[2, link] = (m2 - couple * f2) * inv_norm
+            vT[3, link], vT[4, link], vT[5, link] = f0, f1, f2
             c0, c1, c2 = p[n, link, 0], p[n, link, 1], p[n, link, 2]
             m0, m1, m2 = (m0 - (c1 * F2 - c2 * F1), m1 - (c2 * F0 - c0 * F2),
                           m2 - (c0 * F1 - c1 * F0))
+            mT[0, link], mT[1, link], mT[2, link] = m0, m1, m2
             inv_f2 = inv_norm * inv_norm
-            x0[0] = (F1 * m2 - F2 * m1) * inv_f2
-            x0[1] = (F2 * m0 - F0 * m2) * inv_f2
-            x0[2] = (F0 * m1 - F1 * m0) * inv_f2
-            lever[0] = 2.0 * x0[0] + c0
-            lever[1] = 2.0 * x0[1] + c1
-            lever[2] = 2.0 * x0[2] + c2
-            along_c = F0 * c0 + F1 * c1 + F2 * c2
-            Fv[0], Fv[1], Fv[2] = F0, F1, F2
-            mv[0], mv[1], mv[2] = m0, m1, m2
-            trace = 0.0
+            invf2T[link] = inv_f2
+            xT[0, link] = (F1 * m2 - F2 * m1) * inv_f2
+            xT[1, link] = (F2 * m0 - F0 * m2) * inv_f2
+            xT[2, link] = (F0 * m1 - F1 * m0) * inv_f2
             for i in range(3):
+                leverT[i, link] = 2.0 * xT[i, link] + p[n, link, i]
+            alongT[link] = F0 * c0 + F1 * c1 + F2 * c2
+            traceT[link] = 0.0
+        _forward_links(LT, invT, vT, zT)
+        for link in range(n_links):
+            denominator = 0.0
+            for i in range(6):
+                denominator += zT[i, link] * zT[i, link]
+            extraT[link] = coupleT[link] * coupleT[link] / denominator
+        for i in range(3):  # tr(C⊥): the rows across F of |F|² ∂x0/∂(F, m)
+            for link in range(n_links):
                 for j in range(3):
-                    entry = Fv[i] * x0[j] - lever[i] * Fv[j]
-                    if i != j:  # − S(m)_ij, S(m)_ij = −ε_ijk m_k
-                        k = 3 - i - j
-                        sign = 1.0 if (j - i) % 3 == 1 else -1.0  # ε_ijk
-                        entry += sign * mv[k]
-                    else:
-                        entry += along_c
-                    v[j] = entry
-                for j in range(3):  # S(F)_ij
-                    if i == j:
-                        v[3 + j] = 0.0
-                    else:
+                    entry = wT[i, link] * xT[j, link] - leverT[i, link] * wT[j, link]
+                    if i != j:  # − S(m)_ij = ε_ijk m_k
                         k = 3 - i - j
                         sign = 1.0 if (j - i) % 3 == 1 else -1.0
-                        v[3 + j] = -sign * Fv[k]
-                _forward6(Lf, inv_diag, v, z)
+                        entry += sign * mT[k, link]
+                        vT[3 + j, link] = -sign * wT[k, link]  # S(F)_ij
+                    else:
+                        entry += alongT[link]
+                        vT[3 + j, link] = 0.0
+                    vT[j, link] = entry
+            _forward_links(LT, invT, vT, zT)
+            for link in range(n_links):
                 for a in range(6):
-                    trace += z[a] * z[a]
-            trace *= inv_f2 * inv_f2
-            e1_line = np.sqrt(_positive(rho_squared + _nan_to_num(extra)))
+                    traceT[link] += zT[a, link] * zT[a, link]
+        for link in range(n_links):
+            F0, F1, F2 = wT[0, link], wT[1, link], wT[2, link]
+            m0, m1, m2 = mT[0, link], mT[1, link], mT[2, link]
+            inv_f2 = invf2T[link]
+            trace = traceT[link] * (inv_f2 * inv_f2)
+            e1_line = np.sqrt(_positive(rhoT[link] + _nan_to_num(extraT[link])))
             spread[n, link] = np.sqrt(_positive(trace) / 2.0)
             e1[n, link] = e1_line
             # ---- the line in the link frame and its crossing (ellipsoid.cross_ellipsoids)
@@ -384,7 +403,7 @@ def locate_wrench_ellipsoid(J: FloatArray, delta: FloatArray, precision: FloatAr
             norm_link = np.sqrt(F0 * F0 + F1 * F1 + F2 * F2)
             d_world = (F0 / norm_link, F1 / norm_link, F2 / norm_link)
             for i in range(3):  # Rᵀ x0, Rᵀ d
-                P0[i] = Rn[0, i] * x0[0] + Rn[1, i] * x0[1] + Rn[2, i] * x0[2]
+                P0[i] = Rn[0, i] * xT[0, link] + Rn[1, i] * xT[1, link] + Rn[2, i] * xT[2, link]
                 d[i] = Rn[0, i] * d_world[0] + Rn[1, i] * d_world[1] + Rn[2, i] * d_world[2]
             gap_line, is_hit = _cross(P0, d, center[link], rotation[link], semi_axes[link],
                                       push, point_link[n, link], y, uu, surface)
