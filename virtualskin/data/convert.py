@@ -1,7 +1,8 @@
 """Convert a robot log into a dataset: ``signals.parquet`` on one clock plus ``meta.json``.
 
-``convert_log`` streams the log once: every message of a mapped topic is turned into a
-row of its stream (``topicmap``), stamped with its header stamp (log time when it has no
+``convert_log`` streams the log once (``LogReader.message_groups``): every message of a
+mapped topic is turned into a row of its stream (``topicmap``; a topic of the standard types
+in batches, ``logs.fastdecode``), stamped with its header stamp (log time when it has no
 header or a zero stamp), sorted within a bounded window and resampled onto the reference
 clock chunk by chunk (``align``); each chunk is written as a Parquet row group. Memory is
 bounded by the chunk size, not the log length. The dataset is written into a temporary
