@@ -1,13 +1,16 @@
-"""The simulator's fast per-step path against its reference: controller torques, sensor draws, log bytes."""
+"""The simulator's fast per-step path against its reference: controller torques, sensor draws, log values."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
+from typing import Any
 
 import mujoco
 import numpy as np
 import pytest
 
+from virtualskin.data.messages import reference_typestore
 from virtualskin.data.sim import SimulationOptions, simulate
 from virtualskin.data.sim.controller import (
     BalanceController,
@@ -30,6 +33,12 @@ from virtualskin.models.robot import RobotModel
 
 STEPS = 400
 """Physics steps (1 kHz) of the closed-loop controller comparison."""
+TORQUE_TOLERANCE = 1e-9
+"""[N·m] Largest allowed torque difference per step, fast against reference (docs/simulate.md)."""
+LOG_ABSOLUTE, LOG_RELATIVE = 1e-8, 1e-6
+"""Allowed difference of a numeric log field (SI units): ``|fast − ref| ≤ LOG_ABSOLUTE +
+LOG_RELATIVE |ref|``; the relative part covers a float32 field rounding to the neighbouring
+float32 (docs/simulate.md)."""
 PUSH_N = 60.0
 """[N] Horizontal push on the torso: strong enough that foot wrench limits become active."""
 
@@ -89,11 +98,35 @@ def _closed_loop(robot: RobotModel, with_targets: bool
 @pytest.mark.parametrize("with_targets", [False, True], ids=["stance", "motion"])
 def test_controller_torques_match_reference(g1: RobotModel, with_targets: bool) -> None:
     """400 closed-loop steps under a push (limits active) with and without a reference
-    motion: the fast controller's torques equal the reference's to 1e-12 N·m."""
+    motion: the fast controller's torques (block elimination) equal the reference's (LU of
+    the whole KKT system) to 1e-9 N·m every step."""
     fast, ref, on_limit = _closed_loop(g1, with_targets)
     assert on_limit >= 20, "the push must drive foot wrenches onto their limits"
     assert np.all(np.isfinite(ref))
-    np.testing.assert_allclose(fast, ref, rtol=0.0, atol=1e-12)
+    assert np.abs(ref).max() > 10.0
+    np.testing.assert_allclose(fast, ref, rtol=0.0, atol=TORQUE_TOLERANCE)
+
+
+def test_controller_falls_back_to_the_reference_solve(g1: RobotModel) -> None:
+    """A KKT system whose normal matrix is not positive definite (the block elimination's
+    Cholesky fails) is solved by the reference's LU: the same result."""
+    fast = BalanceController(g1)
+    ref = ReferenceBalanceController(g1)
+    q0 = stance_configuration(g1)
+    fast.reset(q0)
+    ref.reset(q0)
+    captured: list[tuple[np.ndarray, np.ndarray]] = []
+    solve = ReferenceBalanceController._solve
+
+    def spy(self: ReferenceBalanceController, K: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+        captured.append((K.copy(), rhs.copy()))
+        return solve(self, K, rhs)
+
+    ref._solve = spy.__get__(ref)  # type: ignore[method-assign]
+    ref.torques(q0, np.zeros(g1.nv))
+    K, rhs = captured[0]
+    K[0, 0] = -1.0  # H indefinite; the KKT matrix stays regular
+    assert np.array_equal(fast._solve(K, rhs), solve(ref, K, rhs))
 
 
 def test_sensor_sample_equals_the_four_calls() -> None:
@@ -119,21 +152,58 @@ def test_sensor_sample_equals_the_four_calls() -> None:
         assert (a.odom_yaw_drift != 0.0) == (spec is REALISTIC)
 
 
-def _messages(path: Path) -> list[tuple[str, int, bytes]]:
-    from mcap.reader import make_reader
+def _numbers(value: Any, out: list[float], text: list[str]) -> None:
+    """Flatten a deserialized message (or a parsed JSON value) into its numbers and strings."""
+    if isinstance(value, str):
+        try:
+            parsed = json.loads(value)
+        except ValueError:
+            text.append(value)
+            return
+        if isinstance(parsed, dict | list):
+            _numbers(parsed, out, text)
+            return
+        text.append(value)
+    elif isinstance(value, bool | int | float | np.integer | np.floating):
+        out.append(float(value))
+    elif isinstance(value, np.ndarray):
+        out.extend(np.asarray(value, dtype=float).ravel().tolist())
+    elif isinstance(value, dict):
+        for key in sorted(value):
+            text.append(str(key))
+            _numbers(value[key], out, text)
+    elif isinstance(value, list | tuple):
+        for item in value:
+            _numbers(item, out, text)
+    else:
+        for name in value.__dataclass_fields__:
+            _numbers(getattr(value, name), out, text)
 
+
+def _messages(path: Path) -> list[tuple[str, int, str, np.ndarray, list[str]]]:
+    """Every message of an MCAP log (CRCs checked): topic, log time, type, its numbers and
+    its strings, deserialized with rosbags (independent of virtualskin's encoder)."""
+    from mcap.reader import make_reader
+    store = reference_typestore("cdr")  # rosbags' own deserializer
+    out = []
     with path.open("rb") as stream:
-        return [(channel.topic, message.log_time, message.data)
-                for _, channel, message in make_reader(stream, validate_crcs=True)
-                .iter_messages()]
+        for schema, channel, message in make_reader(stream, validate_crcs=True).iter_messages():
+            assert schema is not None
+            msg = store.deserialize_cdr(message.data, schema.name)
+            numbers: list[float] = []
+            text: list[str] = []
+            _numbers(msg, numbers, text)
+            out.append((channel.topic, message.log_time, schema.name, np.array(numbers), text))
+    return out
 
 
 @pytest.mark.parametrize("robot_name", ["g1", pytest.param("g1-stock", marks=pytest.mark.slow)])
 def test_fast_log_equals_reference_log(tmp_path: Path, g1: RobotModel,
                                        robot_name: str) -> None:
     """A short realistic-noise run with two contacts at once (merged truth), written by
-    both implementations: every message, topic and log time the same, byte for byte
-    (read back with the mcap reader). g1-stock (slow) covers the LowState path."""
+    both implementations: the same messages on the same topics at the same log times, the
+    same strings, and every numeric field within ``LOG_ABSOLUTE`` + ``LOG_RELATIVE`` (read back with the mcap
+    reader, deserialized with rosbags). g1-stock (slow) covers the LowState path."""
     robot = g1 if robot_name == "g1" else RobotModel.load(robot_name)
     scenario = Scenario("speed", episodes=(
         Episode("torso_link", magnitude=25.0, start=0.02, ramp=0.05, hold=0.1),
@@ -144,9 +214,19 @@ def test_fast_log_equals_reference_log(tmp_path: Path, g1: RobotModel,
         simulate(robot, scenario, path, SimulationOptions(
             duration=0.25, noise="realistic", implementation=implementation))
         logs[implementation] = _messages(path)
-    assert len(logs["fast"]) > 500
-    assert {m[0] for m in logs["fast"]} >= {"/truth/contacts", "/truth/external_wrench"}
-    assert logs["fast"] == logs["reference"]
+    fast, ref = logs["fast"], logs["reference"]
+    assert len(fast) > 500
+    assert {m[0] for m in fast} >= {"/truth/contacts", "/truth/external_wrench"}
+    assert [m[0:3] for m in fast] == [m[0:3] for m in ref]
+    worst = 0.0
+    for a, b in zip(fast, ref, strict=True):
+        assert a[4] == b[4], a[0:3]
+        assert a[3].shape == b[3].shape, a[0:3]
+        np.testing.assert_allclose(a[3], b[3], rtol=LOG_RELATIVE, atol=LOG_ABSOLUTE,
+                                   err_msg=str(a[0:3]))
+        if a[3].size:
+            worst = max(worst, float(np.abs(a[3] - b[3]).max()))
+    print(f"largest difference of a numeric log field: {worst:.3g}")
 
 
 def test_unknown_implementation_names_the_choices(g1: RobotModel, tmp_path: Path) -> None:

@@ -448,8 +448,82 @@ MARK_NAME = "virtualskin"
 """Name of the metadata record that marks an MCAP file virtualskin wrote (docs/simulate.md)."""
 
 
+_MESSAGE_HEAD = struct.Struct("<BQHIQQ")
+"""A Message record's opcode, length, channel id, sequence, log time and publish time."""
+_MESSAGE_OPCODE = 0x05
+_MESSAGE_FIXED = 22
+"""[bytes] Length of a Message record's fields before its data."""
+
+
+class _ChunkAppender:
+    """``mcap.writer.Writer.add_message`` of a chunked writer with the record packed by one
+    ``struct`` call: the same state updates (statistics, the chunk's times and message
+    index, the chunk flush at ``chunk_size``) and the same bytes, at about a third of the
+    library's cost per message. Built on the library's private state; ``attach`` returns
+    None where that is not as expected (another ``mcap`` version), and the sink then calls
+    the library."""
+
+    def __init__(self, writer: Any) -> None:
+        self._stats = writer._Writer__statistics
+        self._builder = writer._Writer__chunk_builder
+        self._chunk_size = int(writer._Writer__chunk_size)
+        self._finalize = writer._Writer__finalize_chunk
+        from mcap.records import MessageIndex
+
+        self._index = MessageIndex
+        for name in ("message_count", "message_start_time", "message_end_time",
+                     "channel_message_counts"):
+            getattr(self._stats, name)
+        for name in ("num_messages", "message_start_time", "message_end_time",
+                     "message_indices", "record_writer"):
+            getattr(self._builder, name)
+        if not isinstance(self._builder.record_writer._buffer, io.BytesIO):
+            raise AttributeError("_buffer")
+
+    @classmethod
+    def attach(cls, writer: Any) -> _ChunkAppender | None:
+        """The appender of ``writer`` (started, chunked), or None."""
+        try:
+            appender = cls(writer)
+        except AttributeError:
+            return None
+        return appender if appender._builder is not None else None
+
+    def add(self, channel_id: int, log_time: int, data: bytes) -> None:
+        """``add_message(channel_id, log_time, data, publish_time=log_time, sequence=0)``."""
+        stats, builder = self._stats, self._builder
+        if stats.message_count == 0:
+            stats.message_start_time = log_time
+        elif log_time < stats.message_start_time:
+            stats.message_start_time = log_time
+        if log_time > stats.message_end_time:
+            stats.message_end_time = log_time
+        stats.channel_message_counts[channel_id] += 1
+        stats.message_count += 1
+        if builder.num_messages == 0:
+            builder.message_start_time = log_time
+        elif log_time < builder.message_start_time:
+            builder.message_start_time = log_time
+        if log_time > builder.message_end_time:
+            builder.message_end_time = log_time
+        index = builder.message_indices.get(channel_id)
+        if index is None:
+            index = builder.message_indices[channel_id] = self._index(
+                channel_id=channel_id, records=[])
+        buffer = builder.record_writer._buffer
+        offset = buffer.tell()
+        index.records.append((log_time, offset))
+        builder.num_messages += 1
+        buffer.write(_MESSAGE_HEAD.pack(_MESSAGE_OPCODE, _MESSAGE_FIXED + len(data),
+                                        channel_id, 0, log_time, log_time))
+        buffer.write(data)
+        if offset + 31 + len(data) > self._chunk_size:
+            self._finalize()
+
+
 class McapSink:
-    """An MCAP file written with the ``mcap`` library (``ros2`` or ``ros1`` profile)."""
+    """An MCAP file written with the ``mcap`` library (``ros2`` or ``ros1`` profile); its
+    messages appended by ``_ChunkAppender`` (the library's bytes, less overhead)."""
 
     def __init__(self, target: Path, options: WriteOptions) -> None:
         from mcap.writer import CompressionType, Writer
@@ -466,6 +540,7 @@ class McapSink:
         self._writer = Writer(self._stream, compression=choices[name])
         self._writer.start(profile="ros2" if self.encoding == "cdr" else "ros1",
                            library=LIBRARY)
+        self._appender = _ChunkAppender.attach(self._writer)
 
     def add_topic(self, topic: str, msgtype: str, definition: str, digest: str) -> int:
         """Register the type's schema (once) and the topic's channel; returns the channel id."""
@@ -482,7 +557,10 @@ class McapSink:
 
     def write(self, handle: int, stamp_ns: int, data: bytes) -> None:
         """Append one message; its publish time is its log time."""
-        self._writer.add_message(handle, stamp_ns, data, stamp_ns)
+        if self._appender is not None:
+            self._appender.add(handle, stamp_ns, data)
+        else:
+            self._writer.add_message(handle, stamp_ns, data, stamp_ns)
 
     def mark(self, info: dict[str, str]) -> None:
         """Record that virtualskin wrote this file: a metadata record ``MARK_NAME``."""

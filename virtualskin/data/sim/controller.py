@@ -36,9 +36,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 import pinocchio as pin
-from scipy.linalg import lapack
 
-from virtualskin.data.sim.kernel import assemble_kkt, observe
+from virtualskin.data.sim.kernel import assemble_kkt, observe, solve_active_set
 from virtualskin.models.conventions import FloatArray, symmetrized_from_upper
 
 if TYPE_CHECKING:
@@ -591,6 +590,7 @@ class BalanceController(ReferenceBalanceController):
         super()._constant_terms()
         self._zero_rates = np.zeros((4, 3))
         self._foot_z_rows = np.empty((len(self.foot_frames), 3))
+        self._x = np.empty(self.nx)
 
     def reset(self, q: FloatArray, stance_q: FloatArray | None = None) -> None:
         """``ReferenceBalanceController.reset``, and the references as ``assemble_kkt``
@@ -629,41 +629,16 @@ class BalanceController(ReferenceBalanceController):
                 self.wrench_ext_world)
 
     def _solve(self, K: FloatArray, rhs: FloatArray) -> FloatArray:
-        """The reference's ``_solve``: the same systems, the same active set."""
-        nv, nx = self.nv, self.nx
-        G1 = self._constraint_rows
-        offset = self._limit_offset
-        _, _, solution, info = lapack.dgesv(K, rhs)
-        if info != 0:
-            raise np.linalg.LinAlgError("Singular matrix")  # as np.linalg.solve
-        x = solution[:nx]
-        n = K.shape[0]
-        active: list[tuple[int, int]] = []
-        for _ in range(ACTIVE_SET_ITERATIONS):
-            violation = x[nv:].reshape(-1, 6) @ G1.T + offset  # (feet, rows)
-            rows = violation.argmax(axis=1)
-            added = False
-            for foot, row in enumerate(rows.tolist()):
-                if violation[foot, row] > 1e-6 and (foot, row) not in active:
-                    active.append((foot, row))
-                    added = True
-            if not added:
-                break
-            m = n + len(active)
-            Ka = np.zeros((m, m))
-            Ka[:n, :n] = K
-            ra = np.zeros(m)
-            ra[:n] = rhs
-            for i, (foot, row) in enumerate(active):
-                Ka[n + i, nv + 6 * foot: nv + 6 * foot + 6] = G1[row]
-                Ka[nv + 6 * foot: nv + 6 * foot + 6, n + i] = G1[row]
-                ra[n + i] = -offset[row]
-            _, _, solution, info = lapack.dgesv(Ka, ra)
-            if info != 0:
-                x = np.asarray(np.linalg.lstsq(Ka, ra, rcond=None)[0][:nx], dtype=float)
-            else:
-                x = solution[:nx]
-        return np.asarray(x, dtype=float)
+        """The reference's ``_solve`` (the same systems, the same active set) by block
+        elimination (``kernel.solve_active_set``); the reference's own solve where the
+        normal matrix is not positive definite or a Schur complement is singular."""
+        x = self._x
+        try:
+            solve_active_set(K, rhs, self.nx, self.nv, self._constraint_rows,
+                             self._limit_offset, ACTIVE_SET_ITERATIONS, x)
+        except np.linalg.LinAlgError:
+            return super()._solve(K, rhs)
+        return x.copy()
 
 
 @dataclass(frozen=True)

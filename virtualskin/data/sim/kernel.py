@@ -1,22 +1,52 @@
-"""Compiled assembly of the balancing controller's KKT system (numba), the reference's operations in order.
+"""Compiled parts of the balancing controller (numba): the KKT assembly, its structured solve, the observer.
 
 ``assemble_kkt`` is the part of ``ReferenceBalanceController.torques`` between the
 Pinocchio calls and the solve: task rows ``A``, ``b``, the normal equations ``H``, ``c``
 and the KKT matrix and right-hand side. It runs the same array expressions in the same order
 (elementwise IEEE operations; the products through the same BLAS routines), so its results
-equal the numpy code's bit for bit (tests/data/sim/test_sim_speed.py). numba removes the
-per-call overhead of about sixty small numpy calls per control step.
+equal the numpy code's bit for bit. ``solve_active_set`` solves the same KKT systems as the
+reference's ``_solve`` by block elimination (a Cholesky factor of the normal matrix, the
+Schur complement on the equalities, grown by one row per active wrench limit); it agrees
+with the reference's LU to rounding (≤ 1e-9 N·m in torque, tests/data/sim/test_sim_speed.py).
+
+numba is imported, and each kernel compiled (or loaded from numba's cache), at the first
+call, so that importing the simulator stays cheap (a CLI checks its arguments first).
 """
 
 from __future__ import annotations
 
-import numba
+import functools
+from collections.abc import Callable
+from typing import Any
+
 import numpy as np
 
 from virtualskin.models.conventions import FloatArray
 
 
-@numba.njit(cache=True, error_model="numpy")
+class _Compiled:
+    """A function compiled with ``numba.njit`` at its first call (``py_func``: the Python one)."""
+
+    def __init__(self, py_func: Callable[..., Any]) -> None:
+        self.py_func = py_func
+        functools.update_wrapper(self, py_func)
+
+    @functools.cached_property
+    def compiled(self) -> Callable[..., Any]:
+        """The njit dispatcher (imports numba)."""
+        import numba
+
+        return numba.njit(cache=True, error_model="numpy")(self.py_func)  # type: ignore[no-any-return]
+
+    def __call__(self, *args: Any) -> Any:
+        return self.compiled(*args)
+
+
+def _njit(py_func: Callable[..., Any]) -> _Compiled:
+    return _Compiled(py_func)
+
+
+@_njit
 def assemble_kkt(K: FloatArray, rhs: FloatArray, A: FloatArray, b: FloatArray,
                  M: FloatArray, h: FloatArray, com: FloatArray, J_com: FloatArray,
                  com_acc_drift: FloatArray, J_c: FloatArray, drift_c: FloatArray,
@@ -87,7 +117,7 @@ def assemble_kkt(K: FloatArray, rhs: FloatArray, A: FloatArray, b: FloatArray,
     rhs[nx + 6:] = -drift_c - foot_damping * (J_c @ v)
 
 
-@numba.njit(cache=True, error_model="numpy")
+@_njit
 def observe(M: FloatArray, h: FloatArray, J_c: FloatArray, vdot: FloatArray,
             foot_wrenches: FloatArray, foot_z_rows: FloatArray, foot_weight: FloatArray,
             foot_com: FloatArray, tau_last: FloatArray, alpha: float,
@@ -134,3 +164,134 @@ def observe(M: FloatArray, h: FloatArray, J_c: FloatArray, vdot: FloatArray,
     lean_y = -(-moment_com[0] + height * force[1]) / support
     lean[0] = min(max(lean_x, -max_lean), max_lean)
     lean[1] = min(max(lean_y, -max_lean), max_lean)
+
+
+@_njit
+def solve_active_set(K: FloatArray, rhs: FloatArray, nx: int, nv: int, G1: FloatArray,
+                     offset: FloatArray, iterations: int, x: FloatArray) -> int:
+    """``x`` (nx,) ← the solution of ``ReferenceBalanceController._solve``'s KKT systems
+    ``[[H, Eᵀ], [E, 0]] [x; λ] = [c; e]`` (``K`` (n, n), ``rhs`` (n,) as assembled, ``H``
+    its upper-left (nx, nx) block, symmetric positive definite) by block elimination:
+    ``H = L Lᵀ``, ``W = L⁻¹ Eᵀ``, the Schur complement ``S = Wᵀ W`` solved for ``λ``, then
+    ``x = L⁻ᵀ (L⁻¹ c − W λ)``. The same primal active set: while a foot's worst wrench limit
+    (``G1`` (k, 6) ``w + offset ≤ 0``) is violated by more than 1e-6 and not yet active, it
+    joins as an equality row (on that foot's six wrench entries, right-hand side
+    ``−offset``), at most ``iterations`` times. Returns the number of active limits."""
+    n = K.shape[0]
+    m0 = n - nx
+    n_feet = (nx - nv) // 6
+    n_rows = G1.shape[0]
+    max_rows = m0 + n_feet * iterations
+    H = np.empty((nx, nx))
+    for i in range(nx):
+        for j in range(nx):
+            H[i, j] = K[i, j]
+    L = np.linalg.cholesky(H)
+    E0 = np.ascontiguousarray(K[nx:, :nx])
+    W = np.zeros((nx, max_rows + 1))  # L⁻¹ [Eᵀ, c, limit columns]
+    for i in range(nx):
+        for j in range(m0):
+            W[i, j] = K[nx + j, i]
+        W[i, max_rows] = rhs[i]
+    e = np.zeros(max_rows)
+    for j in range(m0):
+        e[j] = rhs[nx + j]
+    k_cols = max_rows + 1
+    for i in range(nx):  # W ← L⁻¹ W (forward substitution)
+        for p in range(i):
+            lip = L[i, p]
+            if lip != 0.0:
+                for j in range(k_cols):
+                    W[i, j] -= lip * W[p, j]
+        d = L[i, i]
+        for j in range(k_cols):
+            W[i, j] /= d
+    wc = W[:, max_rows].copy()
+    active_foot = np.empty(n_feet * iterations, dtype=np.int64)
+    active_row = np.empty(n_feet * iterations, dtype=np.int64)
+    n_active = 0
+    m = m0
+    col = np.zeros(nx)
+    y = np.empty(nx)
+    ex = np.empty(nx)
+    rx = np.empty(nx)
+    for it in range(iterations + 1):
+        Wm = np.ascontiguousarray(W[:, :m])
+        S = Wm.T @ Wm
+        em = e[:m]
+        lam = np.linalg.solve(S, Wm.T @ wc - em)
+        y[:] = wc - Wm @ lam
+        for i in range(nx - 1, -1, -1):  # x ← L⁻ᵀ y (back substitution)
+            t = y[i]
+            for p in range(i + 1, nx):
+                t -= L[p, i] * x[p]
+            x[i] = t / L[i, i]
+        # one step of iterative refinement on the whole system: r = [c; e] − K_m [x; λ]
+        # with the assembled rows E of K and the active limits
+        for i in range(nx):
+            ex[i] = 0.0
+        rx[:] = rhs[:nx] - H @ x - E0.T @ lam[:m0]
+        re = em - np.zeros(m)
+        re[:m0] -= E0 @ x
+        for a in range(n_active):
+            first = nv + 6 * active_foot[a]
+            gx = 0.0
+            for c in range(6):
+                g = G1[active_row[a], c]
+                rx[first + c] -= g * lam[m0 + a]
+                gx += g * x[first + c]
+            re[m0 + a] -= gx
+        for i in range(nx):  # L⁻¹ rx
+            t = rx[i]
+            for p in range(i):
+                t -= L[i, p] * rx[p]
+            rx[i] = t / L[i, i]
+        dlam = np.linalg.solve(S, Wm.T @ rx - re)
+        y[:] = rx - Wm @ dlam
+        for i in range(nx - 1, -1, -1):
+            t = y[i]
+            for p in range(i + 1, nx):
+                t -= L[p, i] * ex[p]
+            ex[i] = t / L[i, i]
+        x += ex
+        if it == iterations:
+            break
+        added = False
+        for foot in range(n_feet):
+            best = 0
+            best_v = -np.inf
+            for r in range(n_rows):
+                viol = 0.0
+                for c in range(6):
+                    viol += x[nv + 6 * foot + c] * G1[r, c]
+                viol += offset[r]
+                if viol > best_v:
+                    best_v = viol
+                    best = r
+            if best_v > 1e-6:
+                seen = False
+                for a in range(n_active):
+                    if active_foot[a] == foot and active_row[a] == best:
+                        seen = True
+                if not seen:
+                    active_foot[n_active] = foot
+                    active_row[n_active] = best
+                    n_active += 1
+                    first = nv + 6 * foot
+                    col[:] = 0.0
+                    for c in range(6):
+                        col[first + c] = G1[best, c]
+                    for i in range(first, nx):  # L⁻¹ col: zero above its foot's rows
+                        t = col[i]
+                        for p in range(first, i):
+                            t -= L[i, p] * col[p]
+                        col[i] = t / L[i, i]
+                    for i in range(nx):
+                        W[i, m] = col[i]
+                    e[m] = -offset[best]
+                    m += 1
+                    added = True
+        if not added:
+            break
+    return n_active
+
