@@ -529,10 +529,10 @@ class BalanceController(ReferenceBalanceController):
         h = data.nle.copy()
         com = data.com[0].copy()
         J_com = data.Jcom.copy()
-        zero = self._zero_v
-        pin.forwardKinematics(model, data, q, v, zero)
+        # computeAllTerms left the joint accelerations of v̇ = 0 in data.a (the drift), the
+        # same numbers forwardKinematics(q, v, 0) computes: the CoM drift from them
         pin.updateFramePlacements(model, data)
-        pin.centerOfMass(model, data, q, v, zero, False)
+        pin.centerOfMass(model, data, pin.KinematicLevel.ACCELERATION, False)
         com_acc_drift = data.acom[0]
         LOCAL = pin.ReferenceFrame.LOCAL
         LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
