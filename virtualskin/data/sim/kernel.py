@@ -176,84 +176,60 @@ def solve_active_set(K: FloatArray, rhs: FloatArray, nx: int, nv: int, G1: Float
     ``x = L⁻ᵀ (L⁻¹ c − W λ)``. The same primal active set: while a foot's worst wrench limit
     (``G1`` (k, 6) ``w + offset ≤ 0``) is violated by more than 1e-6 and not yet active, it
     joins as an equality row (on that foot's six wrench entries, right-hand side
-    ``−offset``), at most ``iterations`` times. Returns the number of active limits."""
+    ``−offset``), at most ``iterations`` times; ``S`` grows by its row. The final system
+    gets one step of iterative refinement against the assembled rows. Returns the number
+    of active limits."""
     n = K.shape[0]
     m0 = n - nx
     n_feet = (nx - nv) // 6
     n_rows = G1.shape[0]
     max_rows = m0 + n_feet * iterations
-    H = np.empty((nx, nx))
-    for i in range(nx):
-        for j in range(nx):
-            H[i, j] = K[i, j]
+    H = np.ascontiguousarray(K[:nx, :nx])
     L = np.linalg.cholesky(H)
     E0 = np.ascontiguousarray(K[nx:, :nx])
-    W = np.zeros((nx, max_rows + 1))  # L⁻¹ [Eᵀ, c, limit columns]
+    B = np.empty((nx, m0 + 1))  # [Eᵀ, c] ← L⁻¹ [Eᵀ, c] (forward substitution, row updates)
     for i in range(nx):
         for j in range(m0):
-            W[i, j] = K[nx + j, i]
-        W[i, max_rows] = rhs[i]
-    e = np.zeros(max_rows)
-    for j in range(m0):
-        e[j] = rhs[nx + j]
-    k_cols = max_rows + 1
-    for i in range(nx):  # W ← L⁻¹ W (forward substitution)
+            B[i, j] = E0[j, i]
+        B[i, m0] = rhs[i]
+    for i in range(nx):
         for p in range(i):
             lip = L[i, p]
             if lip != 0.0:
-                for j in range(k_cols):
-                    W[i, j] -= lip * W[p, j]
+                for j in range(m0 + 1):
+                    B[i, j] -= lip * B[p, j]
         d = L[i, i]
-        for j in range(k_cols):
-            W[i, j] /= d
-    wc = W[:, max_rows].copy()
+        for j in range(m0 + 1):
+            B[i, j] /= d
+    Wt = np.zeros((max_rows, nx))  # rows: L⁻¹ of each equality row of E (then the limits)
+    Wt[:m0] = B[:, :m0].T
+    wc = np.ascontiguousarray(B[:, m0])
+    e = np.zeros(max_rows)
+    for j in range(m0):
+        e[j] = rhs[nx + j]
+    S = np.zeros((max_rows, max_rows))
+    g = np.zeros(max_rows)
+    W0 = Wt[:m0]
+    S[:m0, :m0] = W0 @ W0.T
+    g[:m0] = W0 @ wc
     active_foot = np.empty(n_feet * iterations, dtype=np.int64)
     active_row = np.empty(n_feet * iterations, dtype=np.int64)
     n_active = 0
     m = m0
-    col = np.zeros(nx)
     y = np.empty(nx)
-    ex = np.empty(nx)
-    rx = np.empty(nx)
+    lam = np.zeros(max_rows)
+
+    def back(y: FloatArray, out: FloatArray) -> None:
+        for i in range(nx - 1, -1, -1):  # out ← L⁻ᵀ y (back substitution)
+            t = y[i]
+            for p in range(i + 1, nx):
+                t -= L[p, i] * out[p]
+            out[i] = t / L[i, i]
+
     for it in range(iterations + 1):
-        Wm = np.ascontiguousarray(W[:, :m])
-        S = Wm.T @ Wm
-        em = e[:m]
-        lam = np.linalg.solve(S, Wm.T @ wc - em)
-        y[:] = wc - Wm @ lam
-        for i in range(nx - 1, -1, -1):  # x ← L⁻ᵀ y (back substitution)
-            t = y[i]
-            for p in range(i + 1, nx):
-                t -= L[p, i] * x[p]
-            x[i] = t / L[i, i]
-        # one step of iterative refinement on the whole system: r = [c; e] − K_m [x; λ]
-        # with the assembled rows E of K and the active limits
-        for i in range(nx):
-            ex[i] = 0.0
-        rx[:] = rhs[:nx] - H @ x - E0.T @ lam[:m0]
-        re = em - np.zeros(m)
-        re[:m0] -= E0 @ x
-        for a in range(n_active):
-            first = nv + 6 * active_foot[a]
-            gx = 0.0
-            for c in range(6):
-                g = G1[active_row[a], c]
-                rx[first + c] -= g * lam[m0 + a]
-                gx += g * x[first + c]
-            re[m0 + a] -= gx
-        for i in range(nx):  # L⁻¹ rx
-            t = rx[i]
-            for p in range(i):
-                t -= L[i, p] * rx[p]
-            rx[i] = t / L[i, i]
-        dlam = np.linalg.solve(S, Wm.T @ rx - re)
-        y[:] = rx - Wm @ dlam
-        for i in range(nx - 1, -1, -1):
-            t = y[i]
-            for p in range(i + 1, nx):
-                t -= L[p, i] * ex[p]
-            ex[i] = t / L[i, i]
-        x += ex
+        lam[:m] = np.linalg.solve(S[:m, :m], g[:m] - e[:m])
+        y[:] = wc - Wt[:m].T @ lam[:m]
+        back(y, x)
         if it == iterations:
             break
         added = False
@@ -278,20 +254,44 @@ def solve_active_set(K: FloatArray, rhs: FloatArray, nx: int, nv: int, G1: Float
                     active_row[n_active] = best
                     n_active += 1
                     first = nv + 6 * foot
-                    col[:] = 0.0
+                    row = Wt[m]
                     for c in range(6):
-                        col[first + c] = G1[best, c]
-                    for i in range(first, nx):  # L⁻¹ col: zero above its foot's rows
-                        t = col[i]
+                        row[first + c] = G1[best, c]
+                    for i in range(first, nx):  # L⁻¹ of the limit row: zero above its foot
+                        t = row[i]
                         for p in range(first, i):
-                            t -= L[i, p] * col[p]
-                        col[i] = t / L[i, i]
-                    for i in range(nx):
-                        W[i, m] = col[i]
+                            t -= L[i, p] * row[p]
+                        row[i] = t / L[i, i]
                     e[m] = -offset[best]
+                    g[m] = row @ wc
+                    for b in range(m + 1):
+                        S[m, b] = row @ Wt[b]
+                        S[b, m] = S[m, b]
                     m += 1
                     added = True
         if not added:
             break
+    # one step of iterative refinement: r = [c; e] − K_active [x; λ], with the assembled
+    # rows E of K and the active limits
+    rx = rhs[:nx] - H @ x - E0.T @ lam[:m0]
+    re = e[:m].copy()
+    re[:m0] -= E0 @ x
+    for a in range(n_active):
+        first = nv + 6 * active_foot[a]
+        gx = 0.0
+        for c in range(6):
+            gv = G1[active_row[a], c]
+            rx[first + c] -= gv * lam[m0 + a]
+            gx += gv * x[first + c]
+        re[m0 + a] -= gx
+    for i in range(nx):  # L⁻¹ rx
+        t = rx[i]
+        for p in range(i):
+            t -= L[i, p] * rx[p]
+        rx[i] = t / L[i, i]
+    dlam = np.linalg.solve(S[:m, :m], Wt[:m] @ rx - re)
+    y[:] = rx - Wt[:m].T @ dlam
+    dx = np.empty(nx)
+    back(y, dx)
+    x += dx
     return n_active
-
