@@ -12,6 +12,7 @@
 #include <pinocchio/algorithm/frames.hpp>
 #include <pinocchio/algorithm/jacobian.hpp>
 #include <pinocchio/algorithm/kinematics.hpp>
+#include <pinocchio/algorithm/rnea.hpp>
 #include <pinocchio/multibody/data.hpp>
 #include <pinocchio/multibody/model.hpp>
 #include <pinocchio/serialization/model.hpp>
@@ -19,6 +20,7 @@
 #include <boost/archive/binary_iarchive.hpp>
 
 #include <algorithm>
+#include <cstring>
 #include <cstdint>
 #include <exception>
 #include <sstream>
@@ -34,7 +36,6 @@ namespace {
 using Model = pinocchio::Model;
 using Data = pinocchio::Data;
 using RowMajor6x = Eigen::Matrix<double, 6, Eigen::Dynamic, Eigen::RowMajor>;
-using RowMajorX = Eigen::Matrix<double, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>;
 using RowMajor4 = Eigen::Matrix<double, 4, 4, Eigen::RowMajor>;
 // the argument types of libpinocchio's explicit instantiations: calls with exactly these
 // types link to the library's compiled algorithms instead of instantiating them here
@@ -115,8 +116,10 @@ class KernelModel {
   int nframes() const { return model_.nframes; }
 
   // Per sample: forwardKinematics(q, v, 0), computeJointJacobians, per frame
-  // getFrameJacobian / getFrameAcceleration / updateFramePlacement (LOCAL), optionally crba
-  // (upper triangle, as Pinocchio leaves it; the caller symmetrizes).
+  // getFrameJacobian / getFrameAcceleration / updateFramePlacement (LOCAL), optionally crba.
+  // crba fills the upper triangle; the strict lower one is mirrored from it here, so `mass`
+  // holds exactly what symmetrized_from_upper makes of it (M[i, j] = upper(min, max), bit for
+  // bit). A symmetric matrix reads the same in row and column order: one contiguous copy.
   void frame_terms(ConstArray q, ConstArray v, Index frame_ids, Array jacobian, Array drift,
                    Array T_world_frame, Array J_world, nb::object mass_obj, int threads) const {
     const std::size_t n = q.shape(0), nf = frame_ids.shape(0);
@@ -169,10 +172,15 @@ class KernelModel {
           const pinocchio::SE3& T = pinocchio::updateFramePlacement(model_, data, frames[i]);
           Eigen::Map<RowMajor4>(Tp + ki * 16) = T.toHomogeneousMatrix();
         }
-        if (Mp != nullptr) {
-          pinocchio::crba(model_, data, qk, pinocchio::Convention::LOCAL);
-          Eigen::Map<RowMajorX>(Mp + k * nv * nv, nv, nv) = data.M;
-        }
+      }
+      // crba in a pass of its own (it recomputes the joint placements it needs): each pass
+      // keeps its own part of Data in cache
+      for (std::size_t k = begin; Mp != nullptr && k < end; ++k) {
+        const ConstVector qk(Eigen::Map<const Eigen::VectorXd>(qp + k * nq, nq));
+        pinocchio::crba(model_, data, qk, pinocchio::Convention::LOCAL);
+        data.M.triangularView<Eigen::StrictlyLower>() =
+            data.M.transpose().triangularView<Eigen::StrictlyLower>();
+        std::memcpy(Mp + k * nv * nv, data.M.data(), sizeof(double) * nv * nv);
       }
     });
   }
@@ -189,6 +197,29 @@ class KernelModel {
         const ConstVector qk(Eigen::Map<const Eigen::VectorXd>(qp + k * nq, nq));
         pinocchio::computeJointJacobians(model_, data, qk);
         Eigen::Map<RowMajor6x>(Jwp + k * 6 * nv, 6, nv) = data.J;
+      }
+    });
+  }
+
+  // Per sample: rnea(q, v, a), the generalized forces data.tau (nv), from and into (N, ·)
+  // sample-major arrays (pin.rneaInParallel takes and gives sample columns).
+  void rnea(ConstArray q, ConstArray v, ConstArray a, Array tau, int threads) const {
+    const std::size_t n = q.shape(0), nq = model_.nq, nv = model_.nv;
+    expect("q", q, {n, nq});
+    expect("v", v, {n, nv});
+    expect("a", a, {n, nv});
+    expect("tau", tau, {n, nv});
+    const double* qp = q.data();
+    const double* vp = v.data();
+    const double* ap = a.data();
+    double* taup = tau.data();
+    over_samples(model_, n, threads, [&](Data& data, std::size_t begin, std::size_t end) {
+      for (std::size_t k = begin; k < end; ++k) {
+        const ConstVector qk(Eigen::Map<const Eigen::VectorXd>(qp + k * nq, nq));
+        const ConstVector vk(Eigen::Map<const Eigen::VectorXd>(vp + k * nv, nv));
+        const ConstVector ak(Eigen::Map<const Eigen::VectorXd>(ap + k * nv, nv));
+        pinocchio::rnea(model_, data, qk, vk, ak);
+        std::memcpy(taup + k * nv, data.tau.data(), sizeof(double) * nv);
       }
     });
   }
@@ -218,6 +249,8 @@ class KernelModel {
 
 NB_MODULE(_kernels, m) {
   m.doc() = "Batched Pinocchio kernels over samples (virtualskin.pipeline.kernels is their face).";
+  // the interface revision kernels.py expects (a stale build of an editable install differs)
+  m.attr("ABI") = 2;
   nb::class_<KernelModel>(m, "KernelModel")
       .def(nb::init<nb::bytes>(), nb::arg("serialized"),
            "A C++ copy of a Pinocchio model from its binary serialization (saveToBinary).")
@@ -229,6 +262,8 @@ NB_MODULE(_kernels, m) {
            nb::arg("frame_ids"), nb::arg("jacobian"), nb::arg("drift"), nb::arg("T_world_frame"),
            nb::arg("J_world"), nb::arg("mass").none(), nb::arg("threads"))
       .def("joint_jacobians", &KernelModel::joint_jacobians, nb::arg("q"), nb::arg("J_world"),
+           nb::arg("threads"))
+      .def("rnea", &KernelModel::rnea, nb::arg("q"), nb::arg("v"), nb::arg("a"), nb::arg("tau"),
            nb::arg("threads"))
       .def("placements", &KernelModel::placements, nb::arg("q"), nb::arg("T_world_joint"),
            nb::arg("threads"));

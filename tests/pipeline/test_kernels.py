@@ -6,6 +6,7 @@ import pinocchio as pin
 import pytest
 
 from virtualskin.errors import PipelineError
+from virtualskin.models.conventions import symmetrized_from_upper
 from virtualskin.pipeline import dynamics as dyn
 from virtualskin.pipeline import kernels
 
@@ -42,7 +43,9 @@ def test_frame_terms_match_pinocchios_python_loop(robots, name):
         assert got.shape == want.shape, field
         scale = max(1.0, float(np.max(np.abs(want))))
         assert np.max(np.abs(got - want)) <= 1e-9 * scale, field
+    # mirrored in C++: exactly what the one symmetrization makes of it (DESIGN), bit for bit
     assert np.array_equal(compiled.mass_matrix, np.swapaxes(compiled.mass_matrix, 1, 2))
+    assert np.array_equal(symmetrized_from_upper(compiled.mass_matrix), compiled.mass_matrix)
     # and the dispatch of dynamics.frame_terms takes the compiled path
     dispatched = dyn.frame_terms(est, q, v, frames)
     assert dispatched.mass_matrix is None
@@ -61,6 +64,21 @@ def test_threads_give_the_same_bits(robots):
             assert np.array_equal(getattr(one, field), getattr(many, field)), (threads, field)
     assert np.array_equal(kernels.joint_jacobians(est, q, threads=1),
                           kernels.joint_jacobians(est, q, threads=2))
+
+
+@pytest.mark.parametrize("name", ["g1", "talos"])
+def test_rnea_gives_the_bits_of_pinocchios_rnea_in_parallel(robots, name):
+    robot = robots[name]
+    est = dyn.estimator_model(robot, threads=2)
+    q, v = _states(est.model, 37, seed=13)
+    a = np.random.default_rng(14).normal(scale=5.0, size=v.shape)
+    want = dyn.rnea_reference(est, q, v, a)
+    assert np.max(np.abs(want)) > 1.0  # not a trivial case
+    for threads in (1, 2, 64):
+        assert np.array_equal(kernels.rnea(est, q, v, a, threads=threads), want), threads
+    assert np.array_equal(dyn.rnea(est, q, v, a), want)  # the dispatch
+    with pytest.raises(PipelineError, match="samples"):
+        kernels.rnea(est, q, v, a[:-1])
 
 
 @pytest.mark.parametrize("name", ["g1", "icub"])

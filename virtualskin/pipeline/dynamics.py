@@ -10,11 +10,11 @@ Three things live here, shared by ``state``, ``accel``, ``wrench``, ``momentum``
   on above, sensor frame, about the sensor origin) at the sensor frame; this is exactly
   equivalent to adding the foot's inertial wrench to the reading to get the ground wrench
   (docs/estimator.md, "F/T sensors and the foot").
-- Batched kernels: RNEA over samples in C++ (``pin.ModelPool`` + ``pin.rneaInParallel``),
-  and the per-sample frame terms (``crba``, frame Jacobians and their drift, placements) in
-  the compiled kernels of ``kernels`` (C++ against Pinocchio's API, ``threads`` threads),
-  with the Python loop kept as the reference they are tested against
-  (``frame_terms_reference``, ``joint_jacobians_reference``). ``StateTerms`` holds the
+- Batched kernels: RNEA and the per-sample frame terms (``crba``, frame Jacobians and
+  their drift, placements) over samples in the compiled kernels of ``kernels`` (C++ against
+  Pinocchio's API, ``threads`` threads), with Pinocchio's own paths kept as the reference
+  they are tested against (``rnea_reference``: ``pin.ModelPool`` + ``pin.rneaInParallel``;
+  the Python loops ``frame_terms_reference``, ``joint_jacobians_reference``). ``StateTerms`` holds the
   result for one state: built once per estimator run and handed to every stage that needs
   it, never persisted.
 """
@@ -245,9 +245,10 @@ class EstimatorModel:
     module docstring); ``removed_mass``: (n_ft,) mass taken out below each sensor [kg].
     ``imu_on_base``: whether the IMU frame is rigidly fixed to the base body; then
     ``R_base_imu`` (3, 3) and ``p_base_imu`` (3,) [m] give its constant pose in B.
-    ``threads``: the threads of ``rnea`` (its ``pool`` holds one model data per thread) and
-    of the compiled kernels (``frame_terms``); results do not depend on it.
-    ``kernel``: the C++ copy of ``model`` the compiled kernels run on, made on first use.
+    ``threads``: the threads of the compiled kernels (``rnea``, ``frame_terms``) and of
+    ``rnea_reference`` (its ``pool`` holds one model data per thread); results do not depend
+    on it. ``kernel``: the C++ copy of ``model`` the compiled kernels run on, made on first
+    use (like ``pool``, a copy: build a new ``EstimatorModel`` after editing ``model``).
     """
 
     robot: RobotModel
@@ -370,7 +371,17 @@ def R_world_base_of(q: FloatArray) -> FloatArray:
 
 
 def rnea(est: EstimatorModel, q: FloatArray, v: FloatArray, a: FloatArray) -> FloatArray:
-    """Inverse dynamics ``M(q) a + h(q, v)`` (N, nv) of the estimator model over samples, in C++."""
+    """Inverse dynamics ``M(q) a + h(q, v)`` (N, nv) of the estimator model over samples, in C++:
+    the compiled kernel (``kernels.rnea``, ``est.threads`` threads, on ``est.kernel``) when
+    installed, else ``rnea_reference``; the two give the same bits."""
+    if kernels.AVAILABLE:
+        return kernels.rnea(est, q, v, a, threads=est.threads)
+    return rnea_reference(est, q, v, a)
+
+
+def rnea_reference(est: EstimatorModel, q: FloatArray, v: FloatArray, a: FloatArray
+                   ) -> FloatArray:
+    """``rnea`` by Pinocchio's ``rneaInParallel`` over ``est.pool`` (sample columns)."""
     # (nq, N) in C order: measured faster than the Fortran-ordered equivalent (pin 4.1).
     q_cols = np.ascontiguousarray(q.T)
     v_cols = np.ascontiguousarray(v.T)

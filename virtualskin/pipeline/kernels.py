@@ -2,14 +2,17 @@
 
 Public interface (issue 19; others code against it):
 
-- ``AVAILABLE``: True when the compiled extension imported. It is built at install
-  (scikit-build-core + nanobind, cpp/kernels.cpp), so False means a broken install;
-  ``dynamics`` then runs its Python reference loops and the test suite fails.
+- ``AVAILABLE``: True when the compiled extension imported and is of this module's
+  interface revision ``ABI``. It is built at install (scikit-build-core + nanobind,
+  cpp/kernels.cpp), so False means a broken or stale install (``pip install -e .`` again);
+  ``dynamics`` then runs its reference paths and the test suite fails.
 - ``KernelModel.of(model)``: a C++ copy of a ``pin.Model`` (passed serialized); build it
   once per model and keep it (``EstimatorModel.kernel`` does).
 - ``frame_terms(est, q, v, frame_ids, *, with_mass=False, threads=1) -> FrameTerms``: the
   per-sample loop of ``dynamics.frame_terms_reference`` in C++ (same Pinocchio calls).
 - ``joint_jacobians(est_or_model, q, *, threads=1) -> (N, 6, nv)``: ``data.J`` per sample.
+- ``rnea(est_or_model, q, v, a, *, threads=1) -> (N, nv)``: inverse dynamics per sample
+  (what ``pin.rneaInParallel`` gives, bit for bit, without its sample-column transposes).
 - ``placements(est_or_model, q, *, threads=1) -> (N, njoints, 4, 4)``: every joint's world
   placement ``data.oMi`` (forward kinematics of the configuration only).
 
@@ -28,11 +31,18 @@ import numpy as np
 import pinocchio as pin  # first: loads libpinocchio and boost, which the extension links to
 
 from virtualskin.errors import PipelineError
-from virtualskin.models.conventions import FloatArray, symmetrized_from_upper
+from virtualskin.models.conventions import FloatArray
+
+ABI = 2
+"""The interface revision of the extension this module calls (``_kernels.ABI``)."""
 
 try:
     from virtualskin import _kernels  # type: ignore[attr-defined]
 except ImportError:  # a broken install; tests/pipeline/test_kernels.py fails on it
+    _kernels = None
+if _kernels is not None and getattr(_kernels, "ABI", None) != ABI:
+    # a stale build (an editable install whose cpp/ changed since): its kernels would be
+    # called with another interface; the reference paths run and the tests fail
     _kernels = None
 
 AVAILABLE: bool = _kernels is not None
@@ -77,8 +87,8 @@ class KernelModel:
 
     def __init__(self, model: pin.Model) -> None:
         if _kernels is None:
-            raise PipelineError("the compiled kernels (virtualskin._kernels) are not installed: "
-                                "reinstall virtualskin (pip install -e .)")
+            raise PipelineError("the compiled kernels (virtualskin._kernels) are not installed or "
+                                "stale: reinstall virtualskin (pip install -e .)")
         buffer = pin.serialization.StreamBuffer()
         model.saveToBinary(buffer)
         self.compiled = _kernels.KernelModel(buffer.tobytes())
@@ -128,8 +138,9 @@ def frame_terms(est: _HasKernel | KernelModel, q: FloatArray, v: FloatArray,
                 ) -> FrameTerms:
     """``dynamics.frame_terms_reference`` in C++: per sample ``forwardKinematics(q, v, 0)``,
     ``computeJointJacobians``, per frame ``getFrameJacobian``, ``getFrameAcceleration`` and
-    ``updateFramePlacement`` (LOCAL) and, with ``with_mass``, ``crba`` symmetrized from its
-    upper triangle by the same ``symmetrized_from_upper``; ``threads`` std::threads."""
+    ``updateFramePlacement`` (LOCAL) and, with ``with_mass``, ``crba`` with its strict lower
+    triangle mirrored from the upper one in C++ (what ``symmetrized_from_upper`` makes of
+    it, bit for bit: tests/pipeline/test_kernels.py); ``threads`` std::threads."""
     kernel = _kernel_of(est)
     q = _configurations(q, kernel.nq, "q")
     v = _configurations(v, kernel.nv, "v")
@@ -149,8 +160,6 @@ def frame_terms(est: _HasKernel | KernelModel, q: FloatArray, v: FloatArray,
         raise PipelineError(f"frame_terms: {err}") from err
     R_world_frame = np.ascontiguousarray(T_world_frame[:, :, 0:3, 0:3])
     p_world_frame = np.ascontiguousarray(T_world_frame[:, :, 0:3, 3])
-    if mass is not None:  # DESIGN: every mass matrix through the one symmetrization
-        symmetrized_from_upper(mass, out=mass)
     return FrameTerms(tuple(frame_ids), jacobian, drift, R_world_frame, p_world_frame, mass,
                       J_world)
 
@@ -163,6 +172,23 @@ def joint_jacobians(est_or_model: Any, q: FloatArray, *, threads: int = 1) -> Fl
     J_world = np.empty((q.shape[0], 6, kernel.nv))
     kernel.compiled.joint_jacobians(q, J_world, _threads(threads))
     return J_world
+
+
+def rnea(est_or_model: Any, q: FloatArray, v: FloatArray, a: FloatArray, *,
+         threads: int = 1) -> FloatArray:
+    """Inverse dynamics ``M(q) a + h(q, v)`` (N, nv) of configurations ``q`` (N, nq),
+    velocities ``v`` and accelerations ``a`` (N, nv): Pinocchio's ``rnea`` per sample, in C++
+    (the same instantiation ``pin.rneaInParallel`` runs: equal bits)."""
+    kernel = _kernel_of(est_or_model)
+    q = _configurations(q, kernel.nq, "q")
+    v = _configurations(v, kernel.nv, "v")
+    a = _configurations(a, kernel.nv, "a")
+    if not q.shape[0] == v.shape[0] == a.shape[0]:
+        raise PipelineError(f"q, v and a have {q.shape[0]}, {v.shape[0]} and {a.shape[0]} "
+                            "samples")
+    tau = np.empty((q.shape[0], kernel.nv))
+    kernel.compiled.rnea(q, v, a, tau, _threads(threads))
+    return tau
 
 
 def placements(est_or_model: Any, q: FloatArray, *, threads: int = 1) -> FloatArray:
