@@ -38,7 +38,7 @@ so under ``if __name__ == "__main__":`` (spawned workers re-import the main modu
 ``scheduler="tcp://host:8786"``: on a ``dask.distributed`` cluster; logs and OUTDIR must
 then be on a file system that every worker sees at the same path. Either way the outputs
 are the same. Local workers die with the batch process, even when it is SIGKILLed
-(``workers.die_with_parent``). Only one batch may write an OUTDIR at a time (``lock``: it
+(``virtualskin.lifeline.die_with_parent``). Only one batch may write an OUTDIR at a time (``lock``: it
 names the batch and its workers, and is taken over only when all of them are dead).
 """
 

@@ -2,18 +2,14 @@
 
 from __future__ import annotations
 
-import ctypes
 import os
-import signal
-import sys
-import threading
-import time
 from collections import deque
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from typing import Any
 
 from virtualskin.errors import PipelineError
+from virtualskin.lifeline import die_with_parent
 from virtualskin.pipeline.batch.jobs import WORKER_ENV, LogTask
 from virtualskin.pipeline.batch.one_log import RobotCache, run_log
 from virtualskin.pipeline.batch.records import crash_record, one_line
@@ -22,36 +18,6 @@ Done = Callable[[int, dict[str, Any]], None]
 """Called in this process with a task's index and its record as each log finishes."""
 OnWorkers = Callable[[list[int]], None]
 """Called in this process with the pids of the pool's worker processes as they start."""
-PR_SET_PDEATHSIG = 1
-"""Linux ``prctl`` option: the signal a process gets when its parent dies."""
-WATCH_PARENT_S = 0.5
-"""[s] How often a worker checks its parent where ``PR_SET_PDEATHSIG`` is not available."""
-
-
-def die_with_parent(parent: int) -> None:
-    """Make this worker process die as soon as its parent ``parent`` (the batch) dies, even
-    by SIGKILL (the OOM killer): on Linux the kernel sends SIGKILL
-    (``prctl(PR_SET_PDEATHSIG)``), elsewhere a daemon thread polls the parent's pid. A
-    parent already gone before that (``os.getppid()`` is not ``parent``) ends the worker
-    at once. The initializer of the local pool's workers."""
-    armed = False
-    if sys.platform.startswith("linux"):
-        try:
-            libc = ctypes.CDLL(None, use_errno=True)
-            armed = libc.prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0) == 0
-        except (OSError, AttributeError):
-            armed = False
-    if os.getppid() != parent:
-        os._exit(1)
-    if not armed:
-        def watch() -> None:
-            while os.getppid() == parent:
-                time.sleep(WATCH_PARENT_S)
-            os._exit(1)
-
-        threading.Thread(target=watch, name="watch-parent", daemon=True).start()
-
-
 def pool_workers() -> list[int]:
     """The pids of this process's live multiprocessing children (the pool's workers)."""
     import multiprocessing
