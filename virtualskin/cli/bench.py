@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from typing import Any
 
 import click
 
@@ -19,7 +20,9 @@ import click
               help="Synthetic samples of two pushes at once, on which the multi-contact "
                    "search is timed per tested sample (K = 2 and 3).")
 @click.option("--simulate", "simulate_s", type=click.FloatRange(min=0), default=0.0,
-              help="Also time simulating this many seconds of a push at 1 kHz (real-time ratio).")
+              help="Also time simulating this many seconds of a push at 1 kHz: simulate_speed "
+                   "(simulated s per wall s, best of 2 after a warm-up) and the reference "
+                   "implementation's, in one process.")
 @click.option("--convert", "convert_s", type=click.FloatRange(min=0), default=0.0,
               help="Also time converting synthetic 1 kHz logs of S/2 and S seconds against a "
                    "plain rosbags AnyReader loop (messages/s, peak memory), and a 3 s log "
@@ -99,8 +102,11 @@ def bench_cmd(robot: str, samples: int, cvxpy_samples: int, repeats: int, multi_
             click.echo(f"  {key} = {value:.2f}")
 
 
-def _simulate_bench(robot: str, seconds: float) -> dict[str, float]:
-    """Simulate a torso push for ``seconds`` at a 1 kHz log rate; wall and CPU time."""
+def _simulate_bench(robot: str, seconds: float, repeats: int = 2) -> dict[str, float]:
+    """Simulate a torso push for ``seconds`` at a 1 kHz log rate: the best of ``repeats``
+    runs of the default (fast) implementation, after a 0.3 s warm-up run (the compiled
+    kernels' first calls load or build their cache), and one run of the reference
+    implementation in the same process; wall and CPU time."""
     import tempfile
     from pathlib import Path
 
@@ -108,11 +114,22 @@ def _simulate_bench(robot: str, seconds: float) -> dict[str, float]:
     from virtualskin.models.robot import RobotModel
 
     model = RobotModel.load(robot)
-    with tempfile.TemporaryDirectory() as tmp:
-        result = simulate(model, load_scenario("push"), Path(tmp) / "bench.mcap",
-                          SimulationOptions(duration=seconds, noise="realistic"))
+    scenario = load_scenario("push")
+
+    def run(duration: float, implementation: str) -> Any:
+        with tempfile.TemporaryDirectory() as tmp:
+            return simulate(model, scenario, Path(tmp) / "bench.mcap",
+                            SimulationOptions(duration=duration, noise="realistic",
+                                              implementation=implementation))
+
+    run(0.3, "fast")
+    result = min((run(seconds, "fast") for _ in range(max(repeats, 1))),
+                 key=lambda r: r.wall_time)
+    reference = run(seconds, "reference")
     return {"duration_s": result.duration, "wall_s": result.wall_time,
             "cpu_s": result.cpu_time, "wall_ratio": result.wall_time / result.duration,
             "cpu_ratio": result.cpu_time / result.duration,
             "simulate_speed": result.duration / result.wall_time,
-            "simulate_speed_cpu": result.duration / result.cpu_time}
+            "simulate_speed_cpu": result.duration / result.cpu_time,
+            "reference_simulate_speed": reference.duration / reference.wall_time,
+            "fast_over_reference": reference.wall_time / result.wall_time}
