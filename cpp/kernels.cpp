@@ -241,6 +241,39 @@ class KernelModel {
     });
   }
 
+  // Per sample: forwardKinematics(q); the world rotation R (3, 3) and translation p (3) of
+  // data.oMi of each joint of joint_ids, in that order (what placements gives for them).
+  void joint_poses(ConstArray q, Index joint_ids, Array R_world_joint, Array p_world_joint,
+                   int threads) const {
+    const std::size_t n = q.shape(0), nq = model_.nq, nl = joint_ids.shape(0);
+    expect("q", q, {n, nq});
+    expect("R_world_joint", R_world_joint, {n, nl, 3, 3});
+    expect("p_world_joint", p_world_joint, {n, nl, 3});
+    std::vector<pinocchio::JointIndex> joints(nl);
+    for (std::size_t i = 0; i < nl; ++i) {
+      const std::int64_t j = joint_ids(i);
+      if (j < 0 || j >= model_.njoints)
+        throw std::invalid_argument("joint id " + std::to_string(j) + " is not in the model (" +
+                                    std::to_string(model_.njoints) + " joints)");
+      joints[i] = static_cast<pinocchio::JointIndex>(j);
+    }
+    const double* qp = q.data();
+    double* Rp = R_world_joint.data();
+    double* pp = p_world_joint.data();
+    using RowMajor3 = Eigen::Matrix<double, 3, 3, Eigen::RowMajor>;
+    over_samples(model_, n, threads, [&](Data& data, std::size_t begin, std::size_t end) {
+      for (std::size_t k = begin; k < end; ++k) {
+        const ConstVector qk(Eigen::Map<const Eigen::VectorXd>(qp + k * nq, nq));
+        pinocchio::forwardKinematics(model_, data, qk);
+        for (std::size_t i = 0; i < nl; ++i) {
+          const pinocchio::SE3& T = data.oMi[joints[i]];
+          Eigen::Map<RowMajor3>(Rp + (k * nl + i) * 9) = T.rotation();
+          Eigen::Map<Eigen::Vector3d>(pp + (k * nl + i) * 3) = T.translation();
+        }
+      }
+    });
+  }
+
  private:
   Model model_;
 };
@@ -250,7 +283,7 @@ class KernelModel {
 NB_MODULE(_kernels, m) {
   m.doc() = "Batched Pinocchio kernels over samples (virtualskin.pipeline.kernels is their face).";
   // the interface revision kernels.py expects (a stale build of an editable install differs)
-  m.attr("ABI") = 2;
+  m.attr("ABI") = 3;
   nb::class_<KernelModel>(m, "KernelModel")
       .def(nb::init<nb::bytes>(), nb::arg("serialized"),
            "A C++ copy of a Pinocchio model from its binary serialization (saveToBinary).")
@@ -266,5 +299,7 @@ NB_MODULE(_kernels, m) {
       .def("rnea", &KernelModel::rnea, nb::arg("q"), nb::arg("v"), nb::arg("a"), nb::arg("tau"),
            nb::arg("threads"))
       .def("placements", &KernelModel::placements, nb::arg("q"), nb::arg("T_world_joint"),
-           nb::arg("threads"));
+           nb::arg("threads"))
+      .def("joint_poses", &KernelModel::joint_poses, nb::arg("q"), nb::arg("joint_ids"),
+           nb::arg("R_world_joint"), nb::arg("p_world_joint"), nb::arg("threads"));
 }

@@ -95,6 +95,10 @@ def test_joint_jacobians_and_placements_match_pinocchio(robots, name):
         pin.forwardKinematics(robot.model, data, q[k])
         for j in range(robot.model.njoints):
             assert np.max(np.abs(T[k, j] - data.oMi[j].homogeneous)) <= 1e-12
+    joints = [robot.model.njoints - 1, 1, 3]  # any order, a subset
+    R, p = kernels.joint_poses(robot.model, q, joints, threads=2)
+    assert np.array_equal(R, T[:, joints][..., 0:3, 0:3])
+    assert np.array_equal(p, T[:, joints][..., 0:3, 3])
 
 
 def test_the_kernel_copies_the_estimator_models_inertias(robots):
@@ -124,6 +128,8 @@ def test_bad_arguments_are_pipeline_errors(robots):
         kernels.joint_jacobians(est, q[:, :-1])
     with pytest.raises(PipelineError, match="samples"):
         kernels.frame_terms(est, q, v[:1], (1,))
+    with pytest.raises(PipelineError, match="joint id 999"):
+        kernels.joint_poses(est, q, [1, 999])
 
 
 def test_batch_workers_divide_the_cpus_between_them():

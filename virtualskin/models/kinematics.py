@@ -16,14 +16,14 @@ from virtualskin.models.robot import RobotModel
 
 def link_support(robot: RobotModel, links: tuple[str, ...]) -> BoolArray:
     """``(L, nv)`` bool: the velocity columns on each link's path to the root."""
-    model = robot.model
+    model = robot.model  # its vectors read once: each boost.python access costs µs
+    parents, idx_v, nv = list(model.parents), list(model.idx_vs), list(model.nvs)
     support = np.zeros((len(links), robot.nv), dtype=bool)
     for k, name in enumerate(links):
         joint = robot.link(name).joint_id
         while joint > 0:
-            jm = model.joints[joint]
-            support[k, jm.idx_v: jm.idx_v + jm.nv] = True
-            joint = model.parents[joint]
+            support[k, idx_v[joint]: idx_v[joint] + nv[joint]] = True
+            joint = parents[joint]
     return support
 
 

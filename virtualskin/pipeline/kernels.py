@@ -15,6 +15,8 @@ Public interface (issue 19; others code against it):
   (what ``pin.rneaInParallel`` gives, bit for bit, without its sample-column transposes).
 - ``placements(est_or_model, q, *, threads=1) -> (N, njoints, 4, 4)``: every joint's world
   placement ``data.oMi`` (forward kinematics of the configuration only).
+- ``joint_poses(est_or_model, q, joint_ids, *, threads=1) -> (R (N, L, 3, 3), p (N, L, 3))``:
+  the rotations and translations of ``placements`` for the L joints ``joint_ids`` only.
 
 ``est_or_model`` is an ``EstimatorModel`` (anything with a ``kernel``), a ``KernelModel`` or a
 ``pin.Model`` (serialized for that one call). Samples are split over ``threads`` std::threads,
@@ -33,7 +35,7 @@ import pinocchio as pin  # first: loads libpinocchio and boost, which the extens
 from virtualskin.errors import PipelineError
 from virtualskin.models.conventions import FloatArray
 
-ABI = 2
+ABI = 3
 """The interface revision of the extension this module calls (``_kernels.ABI``)."""
 
 try:
@@ -200,3 +202,20 @@ def placements(est_or_model: Any, q: FloatArray, *, threads: int = 1) -> FloatAr
     T_world_joint = np.empty((q.shape[0], kernel.njoints, 4, 4))
     kernel.compiled.placements(q, T_world_joint, _threads(threads))
     return T_world_joint
+
+
+def joint_poses(est_or_model: Any, q: FloatArray, joint_ids: tuple[int, ...] | list[int], *,
+                threads: int = 1) -> tuple[FloatArray, FloatArray]:
+    """World rotations ``R_world_joint`` (N, L, 3, 3) and positions ``p_world_joint`` (N, L, 3)
+    [m] of the joints ``joint_ids`` (L,) at configurations ``q`` (N, nq): ``data.oMi`` after
+    ``forwardKinematics(q)`` per sample, in C++ (the entries of ``placements``, bit for bit)."""
+    kernel = _kernel_of(est_or_model)
+    q = _configurations(q, kernel.nq, "q")
+    ids = np.asarray(joint_ids, dtype=np.int64).reshape(-1)
+    R_world_joint = np.empty((q.shape[0], len(ids), 3, 3))
+    p_world_joint = np.empty((q.shape[0], len(ids), 3))
+    try:
+        kernel.compiled.joint_poses(q, ids, R_world_joint, p_world_joint, _threads(threads))
+    except ValueError as err:  # nanobind's std::invalid_argument: a joint id
+        raise PipelineError(f"joint_poses: {err}") from err
+    return R_world_joint, p_world_joint
