@@ -214,7 +214,7 @@ def savgol_derivative(x: FloatArray, dt: float, window: int, polyorder: int) -> 
     low-passes the rest. On a symmetric window the slope of an even order equals that of
     the order below (order 2 = a centred local line): its bias is ``x⃛ Σk⁴/(6 Σk²) dt²``.
     """
-    from scipy.signal import savgol_coeffs, savgol_filter
+    from scipy.signal import savgol_coeffs
 
     x = np.asarray(x, dtype=float)
     n, half = x.shape[0], window // 2
@@ -224,12 +224,25 @@ def savgol_derivative(x: FloatArray, dt: float, window: int, polyorder: int) -> 
     # the centre: Σ_k c_k (x[n+k] − x[n−k]), c odd in k (the derivative of a centred fit)
     coeffs = np.asarray(savgol_coeffs(window, polyorder, deriv=1, delta=dt, use="dot"))
     _odd_correlate(np.ascontiguousarray(x), coeffs[half + 1:], out)
-    # the ends: scipy's polynomial fits to the first and last windows, as on the whole log
-    out[:half] = savgol_filter(x[:window], window, polyorder, deriv=1, delta=dt, axis=0,
-                               mode="interp")[:half]
-    out[n - half:] = savgol_filter(x[n - window:], window, polyorder, deriv=1, delta=dt,
-                                   axis=0, mode="interp")[window - half:]
+    # the ends: the polynomial fits to the first and last windows (scipy's "interp" mode),
+    # each a fixed linear map of the window's samples
+    edge = _edge_derivative_matrix(dt, window, polyorder)
+    out[:half] = edge[:half] @ x[:window]
+    out[n - half:] = edge[window - half:] @ x[n - window:]
     return out
+
+
+def _edge_derivative_matrix(dt: float, window: int, polyorder: int) -> FloatArray:
+    """(window, window) [1/s]: row ``i`` maps a window's samples to the derivative, at its
+    sample ``i``, of their least-squares polynomial of degree ``polyorder`` (positions
+    centred and scaled to [−1, 1] for conditioning)."""
+    half = window // 2
+    u = (np.arange(window) - half) / max(half, 1)
+    powers = np.arange(polyorder + 1)
+    V = u[:, None] ** powers  # (window, p + 1)
+    dV = np.zeros_like(V)
+    dV[:, 1:] = powers[1:] * u[:, None] ** (powers[1:] - 1)
+    return np.asarray(dV @ np.linalg.pinv(V)) / (max(half, 1) * dt)
 
 
 def savgol_derivative_reference(x: FloatArray, dt: float, window: int, polyorder: int
