@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 from virtualskin.data.logs.base import (
+    GROUP_MESSAGES,
     LogBackend,
     MessageSource,
     RawMessage,
@@ -313,6 +314,39 @@ class BagIndexedSource:
 
     def messages(self, wanted: set[str] | None) -> Iterator[RawMessage]:
         """Raw messages of the ``wanted`` topics (all when None) in log-time order."""
+        names = self._names
+        for conn, log_time, data in self._records(wanted):
+            topic, msgtype = names[conn]
+            yield RawMessage(topic, msgtype, log_time, data, "ros1")
+
+    def message_groups(self, wanted: set[str] | None
+                       ) -> Iterator[tuple[int, dict[str, list[Any]]]]:
+        """The messages of ``messages`` in groups of ``GROUP_MESSAGES``
+        (``LogReader.message_groups``), without a ``RawMessage`` each."""
+        names = self._names
+        groups: dict[str, list[Any]] = {}
+        heads: dict[int, list[Any]] = {}  # connection id -> its topic's group
+        count = 0
+        for conn, log_time, data in self._records(wanted):
+            group = heads.get(conn)
+            if group is None:
+                topic, msgtype = names[conn]
+                group = groups.get(topic)
+                if group is None:
+                    group = groups[topic] = [msgtype, "ros1", [], []]
+                heads[conn] = group
+            group[2].append(log_time)
+            group[3].append(data)
+            count += 1
+            if count == GROUP_MESSAGES:
+                yield count, groups
+                groups, heads, count = {}, {}, 0
+        if count:
+            yield count, groups
+
+    def _records(self, wanted: set[str] | None) -> Iterator[ChunkRecord]:
+        """(connection id, log time [ns], data) of the ``wanted`` topics' messages in
+        log-time order (damage checked and summarised as ``messages`` says)."""
         connections = [c for c in self.reader.connections
                        if wanted is None or c.topic in wanted]
         self._done = 0
@@ -340,13 +374,12 @@ class BagIndexedSource:
                             f"{damaged[current_pos]}", state.messages, state.first_ns,
                             state.last_ns, current_pos, self.size))
                     continue
-                conn, log_time, data = record
-                topic, msgtype = self._names[conn]
+                log_time = record[1]
                 state.messages += 1
                 if state.first_ns is None:
                     state.first_ns = log_time
                 state.last_ns = log_time
-                yield RawMessage(topic, msgtype, log_time, data, "ros1")
+                yield record
         if damaged:
             places = [(pos, f"the chunk at byte {pos}: {why}")
                       for pos, why in sorted(damaged.items())]

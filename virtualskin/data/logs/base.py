@@ -295,6 +295,11 @@ def decompress_chunk(compression: str, data: bytes | memoryview, declared: int) 
 
 
 # --------------------------------------------------------------------------- helpers
+GROUP_MESSAGES = 2048
+"""Messages per group of ``LogReader.message_groups`` from a source that reads no chunks
+(``group_messages``; the ROS 1 bag's own ``message_groups``)."""
+
+
 def group_messages(messages: Iterator[RawMessage], size: int = 2048
                    ) -> Iterator[tuple[int, dict[str, Any]]]:
     """Messages in groups of ``size``: (messages, topic -> [msgtype, encoding, log times

@@ -137,7 +137,7 @@ class McapSource:
         channels come from the summary or from the records before).
         """
         make = tuple.__new__  # RawMessage(...) without its Python-level __new__
-        for batch, channels in self._batches():
+        for _, _, batch, channels in self._batches():
             for channel_id, log_time, data in batch:
                 channel = channels[channel_id]
                 if wanted is None or channel.topic in wanted:
@@ -149,8 +149,16 @@ class McapSource:
         chunk's messages read, per topic [type, encoding, log times [ns], data]). Each
         topic's messages keep their file order; topics are not interleaved (``messages``
         is). Salvage as in ``messages``."""
-        for batch, channels in self._batches():
+        for count, by_channel, batch, channels in self._batches(grouped=True):
             groups: MessageGroups = {}
+            if batch is None:  # each topic's messages on one channel of the chunk
+                for channel_id, (times, datas) in by_channel.items():
+                    channel = channels[channel_id]
+                    if wanted is None or channel.topic in wanted:
+                        groups[channel.topic] = [channel.msgtype, channel.encoding, times,
+                                                 datas]
+                yield count, groups
+                continue
             heads: dict[int, list[Any] | None] = {}  # channel id -> its group, None: unwanted
             for channel_id, log_time, data in batch:
                 group = heads.get(channel_id, _UNSEEN)
@@ -166,10 +174,12 @@ class McapSource:
                 if group is not None:
                     group[2].append(log_time)
                     group[3].append(data)
-            yield len(batch), groups
+            yield count, groups
 
-    def _batches(self) -> Iterator[tuple[list[tuple[int, int, Any]], dict[int, McapChannel]]]:
-        """Every file's record batches with the channels known so far (salvage reported)."""
+    def _batches(self, grouped: bool = False) -> Iterator[tuple[
+            int, ChannelGroups, list[tuple[int, int, Any]], dict[int, McapChannel]]]:
+        """Every file's record batches with the channels known so far (salvage reported),
+        as ``record_batches`` yields them (``grouped``: by channel where it can)."""
         self._done_bytes = 0
         for path, size in zip(self._files_readable, self._sizes, strict=False):
             channels = dict(self._known.get(path, {}))
@@ -178,8 +188,9 @@ class McapSource:
             self._position = lambda state=state: state.offset  # type: ignore[misc]
             final = None
             try:
-                for batch in record_batches(path, channels, state, skipped):
-                    yield batch, channels
+                for count, by_channel, batch in record_batches(path, channels, state, skipped,
+                                                               grouped):
+                    yield count, by_channel, batch, channels
             except Damage as damage:
                 if not self.salvage:
                     raise TruncatedLogError(damage.truncation) from damage
@@ -198,6 +209,8 @@ class McapSource:
 
 MessageGroups = dict[str, list[Any]]
 """Topic -> [msgtype, encoding, log times [ns], data] of one chunk's messages."""
+ChannelGroups = dict[int, tuple[list[int], list[Any]]]
+"""Channel id -> (log times [ns], data) of one chunk's messages, each in file order."""
 _UNSEEN: Any = object()
 """A channel not met yet in the chunk being grouped."""
 
@@ -277,15 +290,20 @@ def records(path: Path, channels: dict[int, McapChannel], state: ScanState,
             ) -> Iterator[tuple[int, int, bytes | memoryview]]:
     """(channel id, log time [ns], data) of every message of an MCAP file, in file order
     (``record_batches``, one at a time)."""
-    for batch in record_batches(path, channels, state, skipped):
+    for _, _, batch in record_batches(path, channels, state, skipped):
         yield from batch
 
 
 def record_batches(path: Path, channels: dict[int, McapChannel], state: ScanState,
-                   skipped: list[tuple[int, str]] | None = None
-                   ) -> Iterator[list[tuple[int, int, Any]]]:
-    """(channel id, log time [ns], data) of every message of an MCAP file, in file order, a
-    chunk's messages (or one lone Message record) at a time.
+                   skipped: list[tuple[int, str]] | None = None, grouped: bool = False
+                   ) -> Iterator[tuple[int, ChannelGroups, Any]]:
+    """(messages, {}, [(channel id, log time [ns], data)]) of every message of an MCAP file,
+    in file order, a chunk's messages (or one lone Message record) at a time.
+
+    ``grouped``: a chunk whose channels are all known and whose topics are each on one
+    channel is yielded as (messages, {channel id: (log times, data)}, None) instead, each
+    channel's messages in file order (``chunk_groups``: no per-message tuple); any other
+    chunk as above.
 
     Fills ``channels`` as Channel records appear and ``state`` as it reads; raises
     ``Damage`` at the first record that is cut short or fails its CRC. Stops at DataEnd /
@@ -340,6 +358,18 @@ def record_batches(path: Path, channels: dict[int, McapChannel], state: ScanStat
                                  len(chunk.data), chunk.uncompressed_size)
                 try:
                     content = chunk_content(chunk)
+                    if grouped:
+                        count, first, last, by_channel = chunk_groups(content, schemas,
+                                                                      on_channel)
+                        if _distinct_topics(by_channel, channels):
+                            state.offset += 9 + length
+                            if count:
+                                state.messages += count
+                                if state.first_ns is None:
+                                    state.first_ns = first
+                                state.last_ns = last
+                                yield count, by_channel, None
+                            continue
                     batch = chunk_messages(content, schemas, on_channel)
                 except Exception as err:  # DataError, or the mcap library's parsing errors
                     detail = str(err) if isinstance(err, DataError) else error_text(err)
@@ -364,7 +394,7 @@ def record_batches(path: Path, channels: dict[int, McapChannel], state: ScanStat
                     if state.first_ns is None:
                         state.first_ns = batch[0][1]
                     state.last_ns = batch[-1][1]
-                    yield batch
+                    yield len(batch), {}, batch
                 if bad is not None:
                     raise damage(f"a message refers to unknown channel {bad}")
                 continue
@@ -384,7 +414,7 @@ def record_batches(path: Path, channels: dict[int, McapChannel], state: ScanStat
                     if state.first_ns is None:
                         state.first_ns = message.log_time
                     state.last_ns = message.log_time
-                    yield [(message.channel_id, message.log_time, message.data)]
+                    yield 1, {}, [(message.channel_id, message.log_time, message.data)]
                     continue
             except (struct.error, UnicodeDecodeError, ValueError) as err:
                 raise damage(f"a record cannot be parsed: {err}") from err
@@ -441,6 +471,64 @@ def chunk_messages(content: memoryview, schemas: dict[int, Any],
         elif opcode == _OP_CHANNEL:
             on_channel(Channel.read(ReadDataStream(io.BytesIO(content[body:pos]))))
     return out
+
+
+def chunk_groups(content: memoryview, schemas: dict[int, Any],
+                 on_channel: Callable[[Any], None]
+                 ) -> tuple[int, int | None, int | None, ChannelGroups]:
+    """A chunk's Message records as ``chunk_messages`` reads them, grouped by channel:
+    (messages, the first and last log times [ns] in file order, {channel id: (log times,
+    data)})."""
+    groups: ChannelGroups = {}
+    count, first, last = 0, None, None
+    pos, end = 0, len(content)
+    unpack_message = _S_MESSAGE_HEAD.unpack_from
+    while pos < end:
+        if content[pos] == _OP_MESSAGE and pos + 31 <= end:  # opcode, length, the fields
+            _, length, channel_id, _, last = unpack_message(content, pos)
+            body = pos + 9
+            pos = body + length
+            if pos > end:
+                raise DataError("a record runs past the end of its chunk")
+            group = groups.get(channel_id)
+            if group is None:
+                group = groups[channel_id] = ([], [])
+            group[0].append(last)
+            group[1].append(content[body + 22:pos])
+            count += 1
+            if first is None:
+                first = last
+            continue
+        start = pos
+        opcode, length = _S_BQ.unpack_from(content, pos)
+        pos += 9 + length
+        if opcode in (_OP_MESSAGE, _OP_SCHEMA, _OP_CHANNEL):  # the general reading
+            batch = chunk_messages(content[start:], schemas, on_channel)
+            for channel_id, log_time, data in batch:
+                group = groups.get(channel_id)
+                if group is None:
+                    group = groups[channel_id] = ([], [])
+                group[0].append(log_time)
+                group[1].append(data)
+            if batch:
+                count += len(batch)
+                first = batch[0][1] if first is None else first
+                last = batch[-1][1]
+            return count, first, last, groups
+        if pos > end:
+            raise DataError("a record runs past the end of its chunk")
+    return count, first, last, groups
+
+
+def _distinct_topics(by_channel: ChannelGroups, channels: dict[int, McapChannel]) -> bool:
+    """Whether every channel of ``by_channel`` is known and on a topic of its own there."""
+    topics = set()
+    for channel_id in by_channel:
+        channel = channels.get(channel_id)
+        if channel is None or channel.topic in topics:
+            return False
+        topics.add(channel.topic)
+    return True
 
 
 # --------------------------------------------------------------------------- writing

@@ -23,6 +23,7 @@ from typing import Any
 from virtualskin.data.logs import bag, mcap, rosbag2
 from virtualskin.data.logs.backends import BACKENDS
 from virtualskin.data.logs.base import (
+    GROUP_MESSAGES,
     DecodedMessage,
     MessageSource,
     RawMessage,
@@ -108,8 +109,6 @@ def open_log(path: str | Path, *, salvage: bool = False) -> LogReader:
 
 
 # --------------------------------------------------------------------------- the reader
-GROUP_MESSAGES = 2048
-"""Messages per group of ``LogReader.message_groups`` from a source without its own groups."""
 
 
 class LogReader:
