@@ -355,16 +355,18 @@ class BagIndexedSource:
         lost = 0
         current = ChunkRecords({}, [], None)
         current_pos = -1
+        names, by_offset = self._names, current.by_offset
         with self.path.open("rb") as stream:
             for entry in _time_order([self.reader.indexes[c.id] for c in connections]):
                 self._done += 1
                 if entry.chunk_pos != current_pos:
                     current_pos = entry.chunk_pos
                     current = self._chunk(stream, current_pos)
+                    by_offset = current.by_offset
                     if current.damage is not None:
                         damaged[current_pos] = current.damage
-                record = current.by_offset.get(entry.offset)
-                if record is None or record[1] != entry.time or record[0] not in self._names:
+                record = by_offset.get(entry.offset)
+                if record is None or record[1] != entry.time or record[0] not in names:
                     damaged.setdefault(current_pos, f"no message at byte {entry.offset} of "
                                                     "the chunk where the index points")
                     lost += 1
