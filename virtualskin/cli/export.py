@@ -2,39 +2,13 @@
 
 from __future__ import annotations
 
-import sys
 import time
 from pathlib import Path
-from typing import Any
 
 import click
 
 from virtualskin.cli.params import POSITIVE
-
-
-class _Progress:
-    """A click progress bar on stderr (a terminal only) fed ``(done, total)`` reports."""
-
-    def __init__(self, label: str) -> None:
-        self.label = label
-        self.bar: Any = None
-        self.done = 0
-
-    def update(self, done: int, total: int) -> None:
-        if self.bar is None:
-            if not sys.stderr.isatty():  # no progress noise in pipes and CI logs
-                return
-            self.bar = click.progressbar(length=max(total, 1), label=self.label, file=sys.stderr)
-            self.bar.__enter__()
-        step = min(done, total) - self.done
-        if step > 0:
-            self.bar.update(step)
-            self.done += step
-
-    def close(self) -> None:
-        if self.bar is not None:
-            self.bar.__exit__(None, None, None)
-            self.bar = None
+from virtualskin.cli.progress import StderrProgress
 
 
 @click.command("export")
@@ -79,12 +53,12 @@ def export_cmd(dataset: Path, output: Path, variant: str | None, with_log: bool,
     check_output(output, EXPORT_MARKER, overwrite=overwrite, inputs=inputs)
     check_output(layout_suffix_path(output), LAYOUT_MARKER, overwrite=overwrite, inputs=inputs)
     started = time.perf_counter()
-    bar = _Progress("exporting")
+    bar = StderrProgress("exporting")
     try:
         summary = export_dataset(
             dataset, output, variant=variant, rate_hz=rate_hz,
             log_messages=iter_raw_messages(log) if log is not None else None,
-            overwrite=overwrite, progress=bar.update, inputs=logs)
+            overwrite=overwrite, progress=bar.counted, inputs=logs)
     finally:
         bar.close()
     elapsed = time.perf_counter() - started

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -12,6 +11,7 @@ from typing import Any
 import click
 
 from virtualskin.cli.params import POSITIVE
+from virtualskin.cli.progress import StderrProgress
 
 
 def _human_bytes(size: int) -> str:
@@ -128,33 +128,6 @@ def _summary_dict(summary: Any, expected: dict[str, Any] | None) -> dict[str, An
     }
 
 
-class _LazyProgress:
-    """A click progress bar on stderr (a terminal only), shown from the first report."""
-
-    def __init__(self, label: str, steps: int = 1000) -> None:
-        self.label = label
-        self.steps = steps
-        self.done = 0
-        self.bar: Any = None
-
-    def update(self, fraction: float) -> None:
-        if self.bar is None:
-            if not sys.stderr.isatty():  # no progress noise in pipes and CI logs
-                return
-            bar: Any = click.progressbar(length=self.steps, label=self.label, file=sys.stderr)
-            bar.__enter__()
-            self.bar = bar
-        step = min(self.steps, int(fraction * self.steps)) - self.done
-        if step > 0:
-            self.bar.update(step)
-            self.done += step
-
-    def close(self) -> None:
-        if self.bar is not None:
-            self.bar.__exit__(None, None, None)
-            self.bar = None
-
-
 @click.command("convert")
 @click.argument("log", type=click.Path(path_type=Path))
 @click.option("--robot", required=True, metavar="NAME|PATH",
@@ -179,11 +152,11 @@ def convert_cmd(log: Path, robot: str, output: Path, reference: str | None,
     from virtualskin.data.convert import convert_log
 
     started = time.perf_counter()
-    bar = _LazyProgress("converting")
+    bar = StderrProgress("converting")
     try:
         result = convert_log(log, robot, output, reference=reference, rate_hz=rate_hz,
                              topic_map=topic_map, salvage=salvage, allow_nan=allow_nan,
-                             overwrite=overwrite, progress=bar.update)
+                             overwrite=overwrite, progress=bar.fraction)
     finally:
         bar.close()
     elapsed = time.perf_counter() - started
