@@ -282,19 +282,11 @@ class FastStates:
 
     def vdot(self, qpos: FloatArray, qvel: FloatArray, qacc: FloatArray) -> FloatArray:
         """Pinocchio ``v̇`` (nv,) from MuJoCo ``qacc``, as ``pin_acceleration``."""
-        R_world_base = self.rotation(qpos[3:7])
-        v_base = R_world_base.T @ qvel[0:3]
-        w = qvel[3:6]
-        lin = R_world_base.T @ qacc[0:3] - np.array([
-            w[1] * v_base[2] - w[2] * v_base[1], w[2] * v_base[0] - w[0] * v_base[2],
-            w[0] * v_base[1] - w[1] * v_base[0]])
-        return np.concatenate([lin, qacc[3:6], qacc[self.dof_idx]])
+        return self.vdot_from(self.rotation(qpos[3:7]), qvel, qacc)
 
     def q_v(self, qpos: FloatArray, qvel: FloatArray) -> tuple[FloatArray, FloatArray]:
         """Pinocchio ``q`` (nq,) and ``v`` (nv,) from MuJoCo ``qpos``, ``qvel``."""
-        q = np.concatenate([qpos[0:3], qpos[4:7], qpos[3:4], qpos[self.qpos_idx]])
-        R_world_base = self.rotation(qpos[3:7])
-        v = np.concatenate([R_world_base.T @ qvel[0:3], qvel[3:6], qvel[self.dof_idx]])
+        q, v, _ = self.q_v_rotation(qpos, qvel)
         return q, v
 
     def q_v_rotation(self, qpos: FloatArray, qvel: FloatArray
