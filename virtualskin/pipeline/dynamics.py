@@ -443,11 +443,7 @@ def frame_terms_reference(est: EstimatorModel, q: FloatArray, v: FloatArray,
     model = est.model
     data = model.createData()
     n, nf, nv = q.shape[0], len(frame_ids), model.nv
-    jacobian = np.empty((n, nf, 6, nv))
-    drift = np.empty((n, nf, 6))
-    T_world_frame = np.empty((n, nf, 4, 4))
-    J_world = np.empty((n, 6, nv))
-    mass = np.empty((n, nv, nv)) if with_mass else None
+    jacobian, drift, T_world_frame, J_world, mass = FrameTerms.buffers(n, nf, nv, with_mass)
     zero = np.zeros(nv)
     local = pin.ReferenceFrame.LOCAL
     for k in range(n):
@@ -460,11 +456,9 @@ def frame_terms_reference(est: EstimatorModel, q: FloatArray, v: FloatArray,
             T_world_frame[k, i] = pin.updateFramePlacement(model, data, fid).homogeneous
         if mass is not None:
             mass[k] = pin.crba(model, data, q[k])
-    R_world_frame = np.ascontiguousarray(T_world_frame[:, :, 0:3, 0:3])
-    p_world_frame = np.ascontiguousarray(T_world_frame[:, :, 0:3, 3])
     if mass is not None:  # DESIGN: every mass matrix through the one symmetrization
         symmetrized_from_upper(mass, out=mass)
-    return FrameTerms(frame_ids, jacobian, drift, R_world_frame, p_world_frame, mass, J_world)
+    return FrameTerms.of(frame_ids, jacobian, drift, T_world_frame, J_world, mass)
 
 
 def joint_jacobians(model: pin.Model | EstimatorModel, q: FloatArray, *,

@@ -78,6 +78,24 @@ class FrameTerms:
         """Positions along axis 1 of the given frames."""
         return [self.frame_ids.index(f) for f in frame_ids]
 
+    @staticmethod
+    def buffers(n: int, nf: int, nv: int, with_mass: bool
+                ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray | None]:
+        """Uninitialized outputs of ``n`` samples, ``nf`` frames, ``nv`` DoF: ``jacobian``
+        (n, nf, 6, nv), ``drift`` (n, nf, 6), ``T_world_frame`` (n, nf, 4, 4), ``J_world``
+        (n, 6, nv), ``mass`` (n, nv, nv) or None; what a frame-terms loop fills."""
+        return (np.empty((n, nf, 6, nv)), np.empty((n, nf, 6)), np.empty((n, nf, 4, 4)),
+                np.empty((n, 6, nv)), np.empty((n, nv, nv)) if with_mass else None)
+
+    @classmethod
+    def of(cls, frame_ids: tuple[int, ...], jacobian: FloatArray, drift: FloatArray,
+           T_world_frame: FloatArray, J_world: FloatArray, mass: FloatArray | None
+           ) -> FrameTerms:
+        """The terms of filled ``buffers``, the placements split into R and p."""
+        return cls(tuple(frame_ids), jacobian, drift,
+                   np.ascontiguousarray(T_world_frame[:, :, 0:3, 0:3]),
+                   np.ascontiguousarray(T_world_frame[:, :, 0:3, 3]), mass, J_world)
+
 
 class KernelModel:
     """A C++ copy of one Pinocchio model, the handle every kernel runs on.
@@ -149,21 +167,14 @@ def frame_terms(est: _HasKernel | KernelModel, q: FloatArray, v: FloatArray,
     if v.shape[0] != q.shape[0]:
         raise PipelineError(f"q has {q.shape[0]} samples, v {v.shape[0]}")
     n, nf, nv = q.shape[0], len(frame_ids), kernel.nv
-    jacobian = np.empty((n, nf, 6, nv))
-    drift = np.empty((n, nf, 6))
-    T_world_frame = np.empty((n, nf, 4, 4))
-    J_world = np.empty((n, 6, nv))
-    mass = np.empty((n, nv, nv)) if with_mass else None
+    jacobian, drift, T_world_frame, J_world, mass = FrameTerms.buffers(n, nf, nv, with_mass)
     ids = np.asarray(frame_ids, dtype=np.int64).reshape(-1)
     try:
         kernel.compiled.frame_terms(q, v, ids, jacobian, drift, T_world_frame, J_world, mass,
                                     _threads(threads))
     except ValueError as err:  # nanobind's std::invalid_argument: a frame or shape
         raise PipelineError(f"frame_terms: {err}") from err
-    R_world_frame = np.ascontiguousarray(T_world_frame[:, :, 0:3, 0:3])
-    p_world_frame = np.ascontiguousarray(T_world_frame[:, :, 0:3, 3])
-    return FrameTerms(tuple(frame_ids), jacobian, drift, R_world_frame, p_world_frame, mass,
-                      J_world)
+    return FrameTerms.of(frame_ids, jacobian, drift, T_world_frame, J_world, mass)
 
 
 def joint_jacobians(est_or_model: Any, q: FloatArray, *, threads: int = 1) -> FloatArray:
