@@ -402,21 +402,11 @@ def _integrate_stance_reference(t: FloatArray, R_world_base: FloatArray,
                                 stance: NDArray[np.bool_], height: float
                                 ) -> tuple[FloatArray, FloatArray]:
     """``_integrate_stance`` in Python, one sample at a time (the reference)."""
-    n, n_c = stance.shape
-    count = stance.sum(axis=1)
-    v_base = np.zeros((n, 3))
-    has = count > 0
-    v_base[has] = (np.einsum("nc,nci->ni", stance, v_from_foot)[has] / count[has, None])
+    n = stance.shape[0]
     # Flight: hold the last stance velocity in the world frame.
-    p_world_base = np.zeros((n, 3))
-    anchors = np.full((n_c, 3), np.nan)
+    p_world_base, v_base, anchors = _stance_start(R_world_base, p_base_contact, v_from_foot,
+                                                  stance, height)
     v_world_last = np.zeros(3)
-    p_foot_world0 = np.einsum("cij,cj->ci", np.broadcast_to(R_world_base[0], (n_c, 3, 3)),
-                              p_base_contact[0])
-    if stance[0].any():
-        p_world_base[0, 2] = height - float(np.min(p_foot_world0[stance[0], 2]))
-    else:
-        p_world_base[0, 2] = height - float(np.min(p_foot_world0[:, 2]))
     for k in range(n):
         R = R_world_base[k]
         if k > 0:
