@@ -315,6 +315,27 @@ class ReferenceBalanceController:
             ("torso", g.torso_orientation_kp))}
         self._d_com = 2.0 * g.damping_ratio * np.sqrt(g.com_stiffness * self.mass)
 
+    def _frame_rows(self, q: FloatArray, M: FloatArray, h: FloatArray,
+                    vdot: FloatArray | None, foot_wrenches: FloatArray | None, dt: float
+                    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """On the placements of this step: the feet's Jacobians and drifts into ``_J_c``,
+        ``_drift_c`` (LOCAL), the observer's update (with ``vdot`` and ``foot_wrenches``),
+        and the torso's angular Jacobian (3, nv) and drift (3,) (LOCAL_WORLD_ALIGNED), its
+        rotation and the pelvis's (3, 3)."""
+        model, data = self.model, self.data
+        LOCAL = pin.ReferenceFrame.LOCAL
+        LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+        J_c = self._J_c
+        drift_c = self._drift_c
+        for k, fid in enumerate(self.foot_frames):
+            J_c[6 * k: 6 * k + 6] = pin.getFrameJacobian(model, data, fid, LOCAL)
+            drift_c[6 * k: 6 * k + 6] = pin.getFrameAcceleration(model, data, fid, LOCAL).vector
+        if vdot is not None and foot_wrenches is not None:
+            self._observe(q, M, h, J_c, vdot, foot_wrenches, dt)
+        J_torso = pin.getFrameJacobian(model, data, self.torso_frame, LWA)[3:6]
+        torso_acc_drift = pin.getFrameAcceleration(model, data, self.torso_frame, LWA).angular
+        return J_torso, torso_acc_drift, data.oMf[self.torso_frame].rotation, data.oMi[1].rotation
+
     def torques(self, q: FloatArray, v: FloatArray, targets: Targets | None = None,
                 vdot: FloatArray | None = None, foot_wrenches: FloatArray | None = None,
                 dt: float = 0.001) -> tuple[FloatArray, FloatArray]:
@@ -342,19 +363,9 @@ class ReferenceBalanceController:
         pin.updateFramePlacements(model, data)
         pin.centerOfMass(model, data, q, v, zero, False)
         com_acc_drift = data.acom[0]
-        LOCAL = pin.ReferenceFrame.LOCAL
-        LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
-        J_c = self._J_c
-        drift_c = self._drift_c
-        for k, fid in enumerate(self.foot_frames):
-            J_c[6 * k: 6 * k + 6] = pin.getFrameJacobian(model, data, fid, LOCAL)
-            drift_c[6 * k: 6 * k + 6] = pin.getFrameAcceleration(model, data, fid, LOCAL).vector
-        if vdot is not None and foot_wrenches is not None:
-            self._observe(q, M, h, J_c, vdot, foot_wrenches, dt)
-        J_torso = pin.getFrameJacobian(model, data, self.torso_frame, LWA)[3:6]
-        torso_acc_drift = pin.getFrameAcceleration(model, data, self.torso_frame, LWA).angular
-        R_world_torso = data.oMf[self.torso_frame].rotation
-        R_world_pelvis = data.oMi[1].rotation
+        J_c, drift_c = self._J_c, self._drift_c
+        J_torso, torso_acc_drift, R_world_torso, R_world_pelvis = self._frame_rows(
+            q, M, h, vdot, foot_wrenches, dt)
         w_base = v[3:6]
 
         A, b = self._A_var, self._b_var
@@ -534,19 +545,9 @@ class BalanceController(ReferenceBalanceController):
         pin.updateFramePlacements(model, data)
         pin.centerOfMass(model, data, pin.KinematicLevel.ACCELERATION, False)
         com_acc_drift = data.acom[0]
-        LOCAL = pin.ReferenceFrame.LOCAL
-        LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
-        J_c = self._J_c
-        drift_c = self._drift_c
-        for k, fid in enumerate(self.foot_frames):
-            J_c[6 * k: 6 * k + 6] = pin.getFrameJacobian(model, data, fid, LOCAL)
-            drift_c[6 * k: 6 * k + 6] = pin.getFrameAcceleration(model, data, fid, LOCAL).vector
-        if vdot is not None and foot_wrenches is not None:
-            self._observe(q, M, h, J_c, vdot, foot_wrenches, dt)
-        J_torso = pin.getFrameJacobian(model, data, self.torso_frame, LWA)[3:6]
-        torso_acc_drift = pin.getFrameAcceleration(model, data, self.torso_frame, LWA).angular
-        R_world_torso = data.oMf[self.torso_frame].rotation
-        R_world_pelvis = data.oMi[1].rotation
+        J_c, drift_c = self._J_c, self._drift_c
+        J_torso, torso_acc_drift, R_world_torso, R_world_pelvis = self._frame_rows(
+            q, M, h, vdot, foot_wrenches, dt)
 
         if targets is None:
             z_t = dz_t = ddz_t = 0.0
