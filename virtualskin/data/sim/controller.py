@@ -429,11 +429,16 @@ class ReferenceBalanceController:
         rhs[:nx] = c
         rhs[nx: nx + 6] = -h[0:6] + self.wrench_ext_base
         rhs[nx + 6:] = -drift_c - g.foot_damping * (J_c @ v)
-        x = self._solve(K, rhs)
-        vdot_plan = x[:nv]
-        f = x[nv:]
+        return self._torques_of(self._solve(K, rhs), M, h, J_c)
+
+    def _torques_of(self, x: FloatArray, M: FloatArray, h: FloatArray, J_c: FloatArray
+                    ) -> tuple[FloatArray, FloatArray]:
+        """The joint torques (n_joints,) [N·m], within the effort limits, and the foot
+        wrenches (2, 6) of the KKT solution ``x`` = (v̇ planned, foot wrenches)."""
+        vdot_plan = x[:self.nv]
+        f = x[self.nv:]
         tau = (M[6:] @ vdot_plan + h[6:] - J_c[:, 6:].T @ f
-               - g.joint_disturbance_compensation * self.tau_ext_joint)
+               - self.gains.joint_disturbance_compensation * self.tau_ext_joint)
         tau = np.minimum(np.maximum(tau, -self.effort_limit), self.effort_limit)
         self._tau_last = tau
         return tau, f.reshape(-1, 6)
@@ -533,8 +538,7 @@ class BalanceController(ReferenceBalanceController):
         frames): ``ReferenceBalanceController.torques``, the same arguments and law."""
         if not self.reference_set:
             raise RuntimeError(f"{type(self).__name__}.reset must be called before torques")
-        model, data, g = self.model, self.data, self.gains
-        nv = self.nv
+        model, data = self.model, self.data
         pin.computeAllTerms(model, data, q, v)
         M = symmetrized_from_upper(data.M)
         h = data.nle.copy()
@@ -577,14 +581,7 @@ class BalanceController(ReferenceBalanceController):
                      self._com_ref_xy, self.lean, self.joint_stiffness, self._q_ref_j,
                      self.posture_weight, self._w_var, self._H_const, self._c_const,
                      self.wrench_ext_base)
-        x = self._solve(K, rhs)
-        vdot_plan = x[:nv]
-        f = x[nv:]
-        tau = (M[6:] @ vdot_plan + h[6:] - J_c[:, 6:].T @ f
-               - g.joint_disturbance_compensation * self.tau_ext_joint)
-        tau = np.minimum(np.maximum(tau, -self.effort_limit), self.effort_limit)
-        self._tau_last = tau
-        return tau, f.reshape(-1, 6)
+        return self._torques_of(self._solve(K, rhs), M, h, J_c)
 
     def _constant_terms(self) -> None:
         """The reference's constant terms, and the buffers of ``torques``."""
