@@ -57,6 +57,15 @@ from virtualskin.models.conventions import FloatArray
 from virtualskin.models.inertia import Payload, inertia_about_origin, pseudo_inertia
 
 
+class RefusedError(PipelineError):
+    """The data cannot identify a payload (too short, no motion, ill-conditioned): the
+    refusal, with the condition number when it was computed (``condition_number``, else nan)."""
+
+    def __init__(self, message: str, condition_number: float = math.nan) -> None:
+        super().__init__(message)
+        self.condition_number = condition_number
+
+
 @dataclass(frozen=True)
 class IdentifyParams:
     """Parameters of the identification.
@@ -105,7 +114,9 @@ class Identification:
     folds [mixed N and N·m];
     ``heldout_group_rms``: the same per group (``base_force`` [N], ``base_moment`` [N·m],
     ``joints`` [N·m]) as (before, after). ``biases``: name → fitted constant bias.
-    ``rows``: the DoF rows fitted.
+    ``rows``: the DoF rows fitted. ``explained_share``: ``1 − energy after / before`` of the
+    filtered residual on the link's rows (biases removed) over the fitted samples where the
+    payload is fully present (``presence`` ≥ 0.999; all fitted samples without ``presence``).
     """
 
     payload: Payload
@@ -126,6 +137,7 @@ class Identification:
     biases: dict[str, float] = field(default_factory=dict)
     selection: LinkSelection | None = None
     notes: tuple[str, ...] = field(default_factory=tuple)
+    explained_share: float = math.nan
 
     @property
     def heldout_reduction(self) -> float:
@@ -157,8 +169,9 @@ ACCEL_BIAS_PASSES = 4
 def identify_payload(robot: RobotModel, t: FloatArray, q: FloatArray, v: FloatArray, a: FloatArray,
                      residual: FloatArray, params: IdentifyParams | None = None,
                      nuisance: FloatArray | None = None, nuisance_names: Sequence[str] = (),
-                     kernel: FloatArray | None = None, accel_response: FloatArray | None = None
-                     ) -> Identification:
+                     kernel: FloatArray | None = None, accel_response: FloatArray | None = None,
+                     *, presence: FloatArray | None = None,
+                     sample_mask: NDArray[np.bool_] | None = None) -> Identification:
     """Identify a payload from the untared residual of the equation of motion.
 
     Arguments as ``identify_once``, and ``accel_response``: (N, nv, 3) the change of ``a`` per
@@ -172,8 +185,10 @@ def identify_payload(robot: RobotModel, t: FloatArray, q: FloatArray, v: FloatAr
     than ``ACCEL_BIAS_TOL`` (at most ``ACCEL_BIAS_PASSES`` passes more; the regressor's bias
     leaks into ``b̂``, a fraction of the error at each pass). The ``imu.b*`` biases
     reported are the total ``b̂``; the held-out check uses ``b̂`` from the whole window.
+    ``presence``, ``sample_mask``: as ``identify_once``, on every pass.
     """
-    result = identify_once(robot, t, q, v, a, residual, params, nuisance, nuisance_names, kernel)
+    result = identify_once(robot, t, q, v, a, residual, params, nuisance, nuisance_names, kernel,
+                           presence=presence, sample_mask=sample_mask)
     p = params or IdentifyParams()
     names = list(nuisance_names)
     if (accel_response is None or nuisance is None or not p.biases
@@ -187,7 +202,8 @@ def identify_payload(robot: RobotModel, t: FloatArray, q: FloatArray, v: FloatAr
         step = accelerometer_bias(result)
         bias = bias + step
         result = identify_once(robot, t, q, v, a - accel_response @ bias, residual - columns @ bias,
-                               fixed, nuisance, nuisance_names, kernel)
+                               fixed, nuisance, nuisance_names, kernel,
+                               presence=presence, sample_mask=sample_mask)
         if np.max(np.abs(accelerometer_bias(result))) <= ACCEL_BIAS_TOL:
             break
     biases = dict(result.biases)
@@ -208,7 +224,8 @@ def accelerometer_bias(result: Identification) -> FloatArray:
 def identify_once(robot: RobotModel, t: FloatArray, q: FloatArray, v: FloatArray, a: FloatArray,
                   residual: FloatArray, params: IdentifyParams | None = None,
                   nuisance: FloatArray | None = None, nuisance_names: Sequence[str] = (),
-                  kernel: FloatArray | None = None) -> Identification:
+                  kernel: FloatArray | None = None, *, presence: FloatArray | None = None,
+                  sample_mask: NDArray[np.bool_] | None = None) -> Identification:
     """Identify a payload from the untared residual of the equation of motion, in one pass.
 
     ``t``: (N,) time [s], uniformly sampled; ``q`` (N, nq), ``v`` (N, nv), ``a`` (N, nv): the
@@ -221,6 +238,13 @@ def identify_once(robot: RobotModel, t: FloatArray, q: FloatArray, v: FloatArray
     (``prepared_regressor``). None: the plain ``Y(q, v, a)`` (accelerations taken as exact).
     The reported payload is the fit on the whole window; the held-out check cross-fits
     ``folds`` folds of interleaved ``block_s`` blocks (each predicted by a fit without it).
+
+    ``presence``: (N,) in [0, 1], the share of the payload present at each sample (a payload
+    that comes and goes): the payload regressor is multiplied by it before filtering, so the
+    samples with presence 0 pin the constant biases alone. ``sample_mask``: (N,) bool, the
+    samples that enter the fit, the held-out folds and the bootstrap (the others, e.g.
+    transitions, are only filtered through). None: presence 1 and every sample.
+    Too short, unmoving or ill-conditioned data raise ``RefusedError``.
     """
     p = params or IdentifyParams()
     method = method_spec(p.method)  # an unknown method fails first
@@ -237,10 +261,22 @@ def identify_once(robot: RobotModel, t: FloatArray, q: FloatArray, v: FloatArray
                             f"{nuisance.shape} and {len(nuisance_names)} names")
     if p.link is not None:
         robot.link(p.link)  # raises ModelError listing the valid links
+    if presence is not None:
+        presence = np.asarray(presence, dtype=float)
+        if presence.shape != (n,) or not np.all((presence >= 0) & (presence <= 1)):
+            raise PipelineError(f"presence must be (N,) = ({n},) with values in [0, 1], got shape "
+                                f"{presence.shape}")
+    used = np.ones(n, dtype=bool)
+    if sample_mask is not None:
+        used = np.asarray(sample_mask, dtype=bool)
+        if used.shape != (n,):
+            raise PipelineError(f"sample_mask must be (N,) = ({n},), got {used.shape}")
     duration = float(t[-1] - t[0]) if n > 1 else 0.0
-    if n < p.min_samples or duration < p.min_duration_s:
-        raise PipelineError(
-            f"the window is too short to identify a payload: {n} samples over {duration:.2f} s "
+    n_used = int(np.sum(used))
+    duration_used = duration * n_used / n if n > 1 else 0.0
+    if n_used < p.min_samples or duration_used < p.min_duration_s:
+        raise RefusedError(
+            f"the window is too short to identify a payload: {n_used} samples over {duration_used:.2f} s "
             f"(need ≥ {p.min_samples} samples and ≥ {p.min_duration_s:g} s of varied motion)")
     if not np.all(np.isfinite(residual)):
         raise PipelineError("the residual δE holds NaN or inf values in the window")
@@ -256,6 +292,7 @@ def identify_once(robot: RobotModel, t: FloatArray, q: FloatArray, v: FloatArray
                             f"{p.block_s:g} s; need at least {p.folds}")
     pre, stride = sampling_strides(n, dt, p.max_samples)
     keep = np.arange(0, n, stride, dtype=np.int64)
+    keep = keep[used[keep]]
     blocks = blocks_all[keep]
     residual_f = lowpass(residual, dt, p.lowpass_hz)[keep]
     n_keep = len(keep)
@@ -284,7 +321,8 @@ def identify_once(robot: RobotModel, t: FloatArray, q: FloatArray, v: FloatArray
         b_proj = b_proj.reshape(n_keep, robot.nv)
         stats: dict[str, tuple[FloatArray, FloatArray]] = {}
         for name in candidates:
-            reg_c = prepared_regressor(robot, q, v, a, name, dt, p.lowpass_hz, keep, pre, kernel)
+            reg_c = prepared_regressor(robot, q, v, a, name, dt, p.lowpass_hz, keep, pre, kernel,
+                                       presence)
             A_c = embed_rows(reg_c, all_rows)
             A_proj, _ = project_out(A_c.reshape(-1, 10), np.zeros(A_c.shape[0] * robot.nv), basis)
             H_c, g_c, _ = block_statistics(A_proj.reshape(A_c.shape), b_proj, np.ones(robot.nv), blocks)
@@ -294,11 +332,11 @@ def identify_once(robot: RobotModel, t: FloatArray, q: FloatArray, v: FloatArray
         link = selection.best
     else:
         link = p.link
-    reg = prepared_regressor(robot, q, v, a, link, dt, p.lowpass_hz, keep, pre, kernel)
+    reg = prepared_regressor(robot, q, v, a, link, dt, p.lowpass_hz, keep, pre, kernel, presence)
 
     rotation_rms = float(np.sqrt(np.mean(np.sum(reg.omega_link ** 2, axis=1))))
     if rotation_rms < p.min_rotation_rad_s:
-        raise PipelineError(
+        raise RefusedError(
             f"no motion: {link} hardly rotates (RMS angular velocity {rotation_rms:.4f} rad/s); "
             f"a payload's inertia needs motion: {excitation_hint(['mc_z', 'I_xx', 'I_yy', 'I_zz'], link)}")
 
@@ -315,10 +353,10 @@ def identify_once(robot: RobotModel, t: FloatArray, q: FloatArray, v: FloatArray
     cond = condition_number(A_unit)
     if not math.isfinite(cond) or cond > p.max_condition:
         weak = weak_parameters(A_unit)
-        raise PipelineError(
+        raise RefusedError(
             f"the data cannot identify a payload on {link}: condition number of the scaled "
             f"regressor {cond:.3g} > {p.max_condition:g} (weakest: {', '.join(weak)}). "
-            f"Motion that would help: {excitation_hint(weak, link)}")
+            f"Motion that would help: {excitation_hint(weak, link)}", cond)
 
     wgroups = weight_groups(rows)
     offsets_used = None if offset_rows is None else offset_rows[rows]
@@ -380,6 +418,17 @@ def identify_once(robot: RobotModel, t: FloatArray, q: FloatArray, v: FloatArray
         if np.any(sel):
             group_rms[gname] = (rms(before[:, sel]), rms(after[:, sel]))
 
+    # Explained share on the samples where the payload is fully there: the filtered residual
+    # (biases of the whole fit removed) before and after adding the payload force.
+    present = np.ones(n_fit, dtype=bool) if presence is None else presence[keep] >= 0.999
+    explained = math.nan
+    if np.any(present):
+        debiased = force[present] - fit.offset - (nuis[present] @ fit.beta if nuis is not None else 0.0)
+        left = debiased - Y[present] @ fit.params
+        energy_before = float(np.sum(debiased[:, link_pos] ** 2))
+        explained = (1.0 - float(np.sum(left[:, link_pos] ** 2)) / energy_before if energy_before > 0
+                     else math.nan)
+
     payload = Payload.from_params(link, fit.params)
     eigs = np.linalg.eigvalsh(pseudo_inertia(fit.params))
     min_eig = float(eigs.min())
@@ -395,5 +444,5 @@ def identify_once(robot: RobotModel, t: FloatArray, q: FloatArray, v: FloatArray
         n_samples_fit=n_fit, n_samples_heldout=int(before.shape[0]),
         window=(float(t_used[0]), float(t_used[-1])), rows=rows,
         biases=_bias_values(robot, rows, fit, names),
-        selection=selection, notes=tuple(notes),
+        selection=selection, notes=tuple(notes), explained_share=explained,
     )

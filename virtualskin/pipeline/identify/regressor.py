@@ -122,9 +122,13 @@ def sampling_strides(n: int, dt: float, max_samples: int) -> tuple[int, int]:
 
 def prepared_regressor(robot: RobotModel, q: FloatArray, v: FloatArray, a: FloatArray, link: str,
                        dt: float, lowpass_hz: float | None, keep: IntArray, pre: int = 1,
-                       kernel: FloatArray | None = None) -> LinkRegressor:
+                       kernel: FloatArray | None = None, presence: FloatArray | None = None
+                       ) -> LinkRegressor:
     """One link's regressor on every ``pre``-th sample, low-passed, then taken at ``keep``
     (sample indices, multiples of ``pre``).
+
+    ``presence``: (N,) in [0, 1], the share of the payload present at each sample; the
+    regressor is multiplied by it before filtering (None: 1 everywhere).
 
     ``kernel``: the filter ``K`` (at period ``dt``) that the accelerations ``a`` carry
     (``derivative_kernel``); the regressor is then ``Y(q, v, a) − Y(q, v, 0) + K * Y(q, v, 0)``
@@ -135,7 +139,13 @@ def prepared_regressor(robot: RobotModel, q: FloatArray, v: FloatArray, a: Float
     regressor = full.regressor
     if kernel is not None:
         still = link_regressors(robot, q[grid], v[grid], np.zeros((len(grid), robot.nv)), [link])[link]
-        regressor = kernel_consistent(regressor, still.regressor, decimated_kernel(kernel, pre))
+        still_regressor = still.regressor
+        if presence is not None:
+            regressor = regressor * np.asarray(presence, dtype=float)[grid, None, None]
+            still_regressor = still_regressor * np.asarray(presence, dtype=float)[grid, None, None]
+        regressor = kernel_consistent(regressor, still_regressor, decimated_kernel(kernel, pre))
+    elif presence is not None:
+        regressor = regressor * np.asarray(presence, dtype=float)[grid, None, None]
     at = keep // pre
     return full._replace(regressor=lowpass(regressor, dt * pre, lowpass_hz)[at],
                          omega_link=full.omega_link[at])
