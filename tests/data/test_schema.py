@@ -38,7 +38,7 @@ def test_column_helpers() -> None:
     with pytest.raises(DataError, match="kinds: q, dq, tau"):
         schema.joint_columns("ddq", ["a"])
     assert len(schema.ESTIMATES_COLUMNS) == len(set(schema.ESTIMATES_COLUMNS)) == 20
-    assert len(schema.EVENTS_COLUMNS) == len(set(schema.EVENTS_COLUMNS)) == 27  # slot, partners
+    assert len(schema.EVENTS_COLUMNS) == len(set(schema.EVENTS_COLUMNS)) == 28  # ..., kind
 
 
 def test_file_names_of_a_label(tmp_path: Path) -> None:

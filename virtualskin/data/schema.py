@@ -273,7 +273,7 @@ EVENTS_COLUMNS: tuple[str, ...] = (
     "px", "py", "pz", "lx", "ly", "lz", "cost_mean", "samples",
     "stance", "force_std_n", "unobservable", "candidates",
     "link_probability", "runner_up", "runner_up_probability", "ambiguous", "link_set",
-    "slot", "partners")
+    "slot", "partners", "kind")
 """Columns of ``events-<label>.parquet``, in order, one row per contact event (a maximal
 run of samples in which one link is among the tracked contacts; events overlap in time when
 several contacts do, and are ordered by ``start``, then ``slot``):
@@ -304,31 +304,42 @@ with partners, ``fx fy fz``, ``force_mean_n`` and the points are that contact's 
 the posterior columns also weigh the multi-contact hypotheses (docs/several-contacts.md,
 "Tracking"): a pair the Jacobians cannot separate, or a near-tied rival set, makes its
 events ``ambiguous`` with ``link_set`` naming the alternatives.
+``kind`` (string, ``EVENT_KINDS``) ``"contact"``, or ``"payload"`` for a load the track
+judged carried rather than pressed (long, steady, along gravity: ``TrackParams``, docs/
+estimator-locate.md, "Payload events"); the estimates table's samples of a payload event
+report no contact (``contact`` False, ``link`` and the ``c<k>.link`` slots ``""``) and keep
+the force ``fx fy fz``.
 Tables written before the posterior columns existed lack them; readers take them as NaN,
 ``""``, NaN, False and the link; tables written before ``slot`` and ``partners`` take 0 and
-``""`` (``with_event_defaults``).
+``""``, before ``kind`` ``"contact"`` (``with_event_defaults``).
 """
+
+EVENT_KINDS: tuple[str, ...] = ("contact", "payload")
+"""The values of the events' ``kind`` column."""
 
 EVENTS_POSTERIOR_COLUMNS: tuple[str, ...] = (
     "link_probability", "runner_up", "runner_up_probability", "ambiguous", "link_set")
-"""The events' posterior columns (the last five of ``EVENTS_COLUMNS``)."""
+"""The events' posterior columns (five of ``EVENTS_COLUMNS``, before the contact columns)."""
 
 EVENTS_CONTACT_COLUMNS: tuple[str, ...] = ("slot", "partners")
-"""The events' columns of several contacts (the last two of ``EVENTS_COLUMNS``)."""
+"""The events' columns of several contacts (after the posterior columns)."""
+
+EVENTS_KIND = "kind"
+"""The events' column of what an event is (``EVENT_KINDS``; the last of ``EVENTS_COLUMNS``)."""
 
 EVENTS_DEFAULTS: dict[str, Any] = {
     "link_probability": float("nan"), "runner_up": "", "runner_up_probability": float("nan"),
-    "ambiguous": False, "slot": 0, "partners": ""}
-"""The value a reader takes for a posterior or contact column that an older events table
-lacks (``link_set``: the event's link)."""
+    "ambiguous": False, "slot": 0, "partners": "", EVENTS_KIND: "contact"}
+"""The value a reader takes for a posterior, contact or kind column that an older events
+table lacks (``link_set``: the event's link)."""
 
 
 def with_event_defaults(events: pd.DataFrame) -> pd.DataFrame:
-    """``events`` with each posterior or contact column that an older table lacks added at
-    its default (``EVENTS_DEFAULTS``, ``link_set`` the link; ``slot`` int64, ``partners`` a
-    string), the columns in ``EVENTS_COLUMNS`` order (others after them); a table that has
-    them all is returned as is."""
-    missing = [c for c in (*EVENTS_POSTERIOR_COLUMNS, *EVENTS_CONTACT_COLUMNS)
+    """``events`` with each posterior, contact or kind column that an older table lacks
+    added at its default (``EVENTS_DEFAULTS``, ``link_set`` the link; ``slot`` int64,
+    ``partners`` and ``kind`` strings), the columns in ``EVENTS_COLUMNS`` order (others
+    after them); a table that has them all is returned as is."""
+    missing = [c for c in (*EVENTS_POSTERIOR_COLUMNS, *EVENTS_CONTACT_COLUMNS, EVENTS_KIND)
                if c not in events.columns]
     if not missing:
         return events
@@ -338,7 +349,8 @@ def with_event_defaults(events: pd.DataFrame) -> pd.DataFrame:
                      else EVENTS_DEFAULTS[name])
     if "slot" in missing:
         out["slot"] = out["slot"].astype("int64")
-    if "partners" in missing:
-        out["partners"] = out["partners"].astype(str)
+    for name in ("partners", EVENTS_KIND):
+        if name in missing:
+            out[name] = out[name].astype(str)
     known = [c for c in EVENTS_COLUMNS if c in out.columns]
     return out[known + [c for c in out.columns if c not in set(known)]]

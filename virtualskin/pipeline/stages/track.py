@@ -44,6 +44,10 @@ per-sample winners. Instead:
    then a maximal run in which one link is tracked (events overlap), each keeps one slot for
    its life (``contact_events``: by decreasing mean |F|, the lowest slot free), and a pair
    not separable or a rival set near-tied makes its events ``ambiguous``.
+6. **Payloads** (``payload_runs``): a contact that lasts long, pulls along gravity and
+   stays steady is a load the robot carries (a backpack strapped on, a box put into its
+   hands), not something touching it: its events are of ``kind`` ``"payload"``, and its
+   samples report no contact (the force itself is kept; ``pipeline.identify`` explains it).
 """
 
 from __future__ import annotations
@@ -55,7 +59,7 @@ import numba
 import numpy as np
 import pandas as pd
 
-from virtualskin.data.schema import EVENTS_COLUMNS
+from virtualskin.data.schema import EVENT_KINDS, EVENTS_COLUMNS
 from virtualskin.errors import PipelineError
 from virtualskin.models.conventions import BoolArray, FloatArray, IntArray
 from virtualskin.pipeline.stages import observability
@@ -73,6 +77,16 @@ _jit = numba.njit(cache=True, error_model="numpy", nogil=True)
 
 BIAS_RATIO = 0.055
 """Default ``TrackParams.bias_ratio`` (fitted: docs/estimator-locate.md, "Link posterior")."""
+
+PAYLOAD_MIN_S = 6.0
+"""Default ``TrackParams.payload_min_s`` [s]: longer than any force of the built-in scenarios
+(the longest, ``push``'s and ``two-hands``' 3 s holds with their 0.8 s ramps, last 4.6 s)."""
+
+GRAVITY_DIRECTION = np.array([0.0, 0.0, -1.0])
+"""The direction of gravity in the world frame (z up, DESIGN.md)."""
+
+EVENT_CONTACT, EVENT_PAYLOAD = EVENT_KINDS
+"""The events' ``kind`` values (``data.schema.EVENT_KINDS``)."""
 
 
 @dataclass(frozen=True)
@@ -95,6 +109,13 @@ class TrackParams:
     than this joins a neighbour. ``separable_share``: an event of several contacts whose
     chosen hypothesis the Jacobians separate on less than this share of its samples is
     ``ambiguous`` (docs/several-contacts.md, "Tracking").
+    ``payload_min_s`` [s], ``payload_max_angle_deg`` [°], ``payload_max_spread``: a contact
+    (a run of the hysteresis) is a payload carried by the robot, not a contact, when it
+    lasts at least ``payload_min_s``, its mean world force points down within
+    ``payload_max_angle_deg`` of gravity, and its world-vertical force is steady: its
+    standard deviation over the contact at most ``payload_max_spread`` times its mean's
+    magnitude (room for the payload's inertial terms as the robot moves, and the ramps of
+    its attach and detach) (``payload_runs``, docs/estimator-locate.md, "Payload events").
     """
 
     on_threshold_n: float = 8.0
@@ -109,6 +130,9 @@ class TrackParams:
     count_switch_penalty: float = 60.0
     min_count_s: float = 0.15
     separable_share: float = 0.5
+    payload_min_s: float = PAYLOAD_MIN_S
+    payload_max_angle_deg: float = 30.0
+    payload_max_spread: float = 0.35
 
     def __post_init__(self) -> None:
         if not self.on_threshold_n >= self.off_threshold_n >= 0.0:
@@ -128,6 +152,14 @@ class TrackParams:
         if not 0.0 <= self.separable_share <= 1.0:
             raise PipelineError("track separable_share must be in [0, 1], got "
                                 f"{self.separable_share}")
+        if not self.payload_min_s > 0.0:
+            raise PipelineError(f"track payload_min_s must be > 0, got {self.payload_min_s}")
+        if not 0.0 <= self.payload_max_angle_deg <= 180.0:
+            raise PipelineError("track payload_max_angle_deg must be in [0, 180], got "
+                                f"{self.payload_max_angle_deg}")
+        if not self.payload_max_spread >= 0.0:
+            raise PipelineError("track payload_max_spread must be ≥ 0, got "
+                                f"{self.payload_max_spread}")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -203,7 +235,9 @@ class Track:
     single-contact sample the total force; NaN where empty, or where the chosen hypothesis
     was not among the sample's kept ones); ``slot_point_world``, ``slot_point_link
     (N, S, 3)`` [m]: its point, world and link frames. Built without the slot arrays, they
-    are the single-contact ones (``link`` in slot 0, force and points NaN).
+    are the single-contact ones (``link`` in slot 0, force and points NaN). The samples of a
+    payload event (``payload_runs``) are no contact: ``contact`` False, ``link`` −1, slots
+    empty, ``count`` 0.
     """
 
     contact: BoolArray
@@ -263,6 +297,33 @@ def _hysteresis(t: FloatArray, magnitude: FloatArray, on_threshold: float,
                 run_start = -1
                 continue
         contact[i] = on
+
+
+def payload_runs(t: FloatArray, force_world: FloatArray, contact: BoolArray,
+                 params: TrackParams) -> BoolArray:
+    """``(N,)`` bool: the samples of the contacts (runs of ``contact (N,)``, at times ``t
+    (N,)`` [s]) that are payloads carried by the robot rather than contacts, judged on the
+    ungated world force ``force_world (N, 3)`` [N] over each run (``TrackParams``): the run
+    lasts ≥ ``payload_min_s``, its mean force is within ``payload_max_angle_deg`` of gravity,
+    and the standard deviation of its downward force is ≤ ``payload_max_spread`` times that
+    force's mean (samples with a non-finite force are left out of the means)."""
+    t = np.asarray(t, dtype=float)
+    payload = np.zeros(len(t), dtype=bool)
+    cos_max = float(np.cos(np.radians(params.payload_max_angle_deg)))
+    for start, stop in true_runs(contact):
+        if t[stop - 1] - t[start] < params.payload_min_s:
+            continue
+        force = np.asarray(force_world[start:stop], dtype=float)
+        force = force[np.isfinite(force).all(axis=1)]
+        if not len(force):
+            continue
+        mean = force.mean(axis=0)
+        down = force @ GRAVITY_DIRECTION  # [N] the downward component of each sample
+        norm = float(np.linalg.norm(mean))
+        if (norm > 0.0 and float(mean @ GRAVITY_DIRECTION) >= cos_max * norm
+                and float(down.std()) <= params.payload_max_spread * float(down.mean())):
+            payload[start:stop] = True
+    return payload
 
 
 def link_evidence(e1: FloatArray, gap: FloatArray, geometry_sigma: FloatArray, dof: int,
@@ -664,9 +725,10 @@ def run_track(t: FloatArray, force_world: FloatArray, located: LocateResult,
     for start, stop in true_runs(count == 1):
         _single_links(located, start, stop, params, noise, sigma_g, link, evidence)
     tracked = _tracked_contacts(force_world, located, contacts, link, count, runs)
+    payload = payload_runs(t, force_world, contact, params)
     events, slot_of_event, spans = contact_events(t, force_world, located, contact, tracked,
-                                                  noise, evidence, params)
-    track = _with_slots(contact, tracked, events, slot_of_event, spans)
+                                                  noise, evidence, params, payload)
+    track = _with_slots(contact, tracked, events, slot_of_event, spans, payload)
     if robot is not None and q is not None:
         track = replace(track, events=flag_observability(track.events, robot, t, q))
     return track
@@ -710,10 +772,16 @@ def _tracked_contacts(force_world: FloatArray, located: LocateResult,
 
 
 def _with_slots(contact: BoolArray, tracked: TrackedContacts, events: pd.DataFrame,
-                slot_of_event: list[int], spans: list[tuple[int, int, int, IntArray]]
-                ) -> Track:
-    """The ``Track``: each event's contact written into its slot over its samples."""
+                slot_of_event: list[int], spans: list[tuple[int, int, int, IntArray]],
+                payload: BoolArray | None = None) -> Track:
+    """The ``Track``: each event's contact written into its slot over its samples; the
+    samples of ``payload (N,)`` (``payload_runs``; None: none) are no contact, their slots
+    empty."""
     n = len(contact)
+    if payload is not None and payload.any():
+        contact = contact & ~payload
+        spans = [(-1 if payload[start] else k, start, stop, column)
+                 for k, start, stop, column in spans]
     slots = max([*slot_of_event, 0]) + 1
     slot_link = np.full((n, slots), -1, dtype=np.int64)
     slot_force = np.full((n, slots, 3), np.nan)
@@ -795,7 +863,7 @@ def contact_events(t: FloatArray, force_world: FloatArray, located: LocateResult
                    contact: BoolArray, tracked: TrackedContacts,
                    noise: EventNoise | None = None,
                    evidence: tuple[FloatArray, FloatArray] | None = None,
-                   params: TrackParams | None = None
+                   params: TrackParams | None = None, payload: BoolArray | None = None
                    ) -> tuple[pd.DataFrame, list[int], list[tuple[int, int, int, IntArray]]]:
     """One row per contact event: a maximal run of samples in contact in which one link is
     among the tracked contacts (a contact without any location: a run without a link).
@@ -817,8 +885,10 @@ def contact_events(t: FloatArray, force_world: FloatArray, located: LocateResult
     ``ambiguous`` and ``link_set`` (``event_posterior`` over its single-contact samples,
     ``_hypothesis_posterior`` over each run of several contacts it crosses; without: NaN,
     ``""``, NaN, False, the link); ``slot``; ``partners``: the links of the events
-    overlapping it, ``;``-joined in order of their start. An event without a sample of
-    several contacts has exactly the values of a single-contact track.
+    overlapping it, ``;``-joined in order of their start; ``kind``: ``"payload"`` for an event
+    within the samples of ``payload (N,)`` (``payload_runs``; None: none), else
+    ``"contact"``. An event without a sample of several contacts has exactly the values of a
+    single-contact track.
     """
     spans: list[tuple[int, int, int, IntArray]] = []
     unlocated = contact & ~tracked.multi & (tracked.links[:, 0] < 0)
@@ -847,14 +917,15 @@ def contact_events(t: FloatArray, force_world: FloatArray, located: LocateResult
         else:
             values = _single_event_row(t, force_world, located, magnitude, k,
                                        slice(start, stop), noise, evidence, params)
+        kind = EVENT_PAYLOAD if payload is not None and payload[start] else EVENT_CONTACT
         for name, value in zip(EVENTS_COLUMNS, (*values, slot,
-                                                ";".join(dict.fromkeys(partners))),
+                                                ";".join(dict.fromkeys(partners)), kind),
                                strict=True):
             columns[name].append(value)
     typed: dict[str, Any] = {"link": str, "samples": np.int64, "stance": str,
                              "unobservable": bool, "candidates": str, "runner_up": str,
                              "ambiguous": bool, "link_set": str, "slot": np.int64,
-                             "partners": str}
+                             "partners": str, "kind": str}
     table = pd.DataFrame({name: (pd.Series(columns[name], dtype=typed[name]) if name in typed
                                  and typed[name] is str else
                                  np.asarray(columns[name], dtype=typed.get(name, float)))
