@@ -284,18 +284,13 @@ def locate_samples(kin: Kinematics, delta_E: FloatArray, force_world: FloatArray
         raise PipelineError(f"locate: delta_E {delta_E.shape}, force_world {force_world.shape} "
                             f"and Jacobians {kin.J_world.shape} disagree on samples")
     n_links = len(links)
-    shape = (n, n_links)
-    cost = np.full(shape, np.nan)
-    e1 = np.full(shape, np.nan)
-    gap = np.full(shape, np.nan)
-    hit = np.zeros(shape, dtype=bool)
-    point_link = np.full((*shape, 3), np.nan)
-    point_world = np.full((*shape, 3), np.nan)
-    moment_world = np.full((*shape, 3), np.nan)
-    spread = np.full(shape, np.nan)
     magnitude = np.linalg.norm(force_world, axis=1)
     finite = np.all(np.isfinite(delta_E), axis=1) & np.all(np.isfinite(force_world), axis=1)
-    active = np.flatnonzero(finite & (magnitude >= max(params.min_force, 1e-9)))
+    located = finite & (magnitude >= max(params.min_force, 1e-9))
+    active = np.flatnonzero(located)
+    # every row of a located sample is written below; only the others are filled here
+    cost, e1, gap, hit, point_link, point_world, moment_world, spread = outputs = (
+        _unlocated_outputs((n, n_links), ~located))
     trees = ([vertex_tree(g) for g in geometries] if params.geometry == "mesh"
              else [None] * n_links)
     stack = EllipsoidStack.of([g.ellipsoid for g in geometries])
@@ -356,8 +351,7 @@ def locate_samples(kin: Kinematics, delta_E: FloatArray, force_world: FloatArray
         p = kin.p_world_link[idx]
         if tree is not None:
             job = (idx, J, delta_idx, identity if precision is None else precision,
-                   magnitude[idx], R, p, tree, stack, params.contact == "push",
-                   (cost, e1, gap, hit, point_link, point_world, moment_world, spread))
+                   magnitude[idx], R, p, tree, stack, params.contact == "push", outputs)
             if pool is None:
                 _compiled_chunk(*job)
                 continue
@@ -414,22 +408,43 @@ def locate_samples(kin: Kinematics, delta_E: FloatArray, force_world: FloatArray
                         geometry_sigma=geometry_sigmas(geometries, params), noise_unit=unit)
 
 
+def _unlocated_outputs(shape: tuple[int, int], unlocated: BoolArray
+                       ) -> tuple[FloatArray, ...]:
+    """``LocateResult``'s per-link outputs (cost, e1, gap, hit, point_link, point_world,
+    moment_world, spread) of ``shape`` (N, L), allocated but not written except on the
+    ``unlocated`` samples (N,): NaN there (``hit`` False). The located samples' rows are
+    all written by the closed form, so they are not filled first."""
+    outputs = (np.empty(shape), np.empty(shape), np.empty(shape), np.empty(shape, dtype=bool),
+               np.empty((*shape, 3)), np.empty((*shape, 3)), np.empty((*shape, 3)),
+               np.empty(shape))
+    rows = np.flatnonzero(unlocated)
+    for whole in outputs:
+        whole[rows] = False if whole.dtype == bool else np.nan
+    return outputs
+
+
 def _compiled_chunk(idx: slice | IntArray, J: FloatArray, delta: FloatArray,
                     precision: FloatArray, magnitude: FloatArray, R: FloatArray,
                     p: FloatArray, tree: Tree, stack: EllipsoidStack, push: bool,
                     outputs: tuple[FloatArray, ...]) -> None:
     """One chunk of samples through ``kernel.locate_wrench_ellipsoid``, its rows of the
-    outputs (cost, e1, gap, hit, point_link, point_world, moment_world, spread) filled."""
+    outputs (cost, e1, gap, hit, point_link, point_world, moment_world, spread) filled:
+    written in place when ``idx`` is a slice (rows of C-ordered arrays: contiguous views),
+    else into parts copied to their rows."""
     m, n_links = len(magnitude), len(tree.order)
-    parts = [np.empty((m, n_links)), np.empty((m, n_links)), np.empty((m, n_links)),
-             np.empty((m, n_links), dtype=bool), np.empty((m, n_links, 3)),
-             np.empty((m, n_links, 3)), np.empty((m, n_links, 3)), np.empty((m, n_links))]
+    if isinstance(idx, slice):
+        parts = [whole[idx] for whole in outputs]
+    else:
+        parts = [np.empty((m, n_links)), np.empty((m, n_links)), np.empty((m, n_links)),
+                 np.empty((m, n_links), dtype=bool), np.empty((m, n_links, 3)),
+                 np.empty((m, n_links, 3)), np.empty((m, n_links, 3)), np.empty((m, n_links))]
     c = np.ascontiguousarray
     locate_wrench_ellipsoid(c(J), c(delta), c(precision), c(magnitude), c(R), c(p), *tree,
                             c(stack.center), c(stack.rotation), c(stack.semi_axes), push,
                             *parts)
-    for whole, part in zip(outputs, parts, strict=True):
-        whole[idx] = part
+    if not isinstance(idx, slice):
+        for whole, part in zip(outputs, parts, strict=True):
+            whole[idx] = part
 
 
 def _unit(delta_E: FloatArray, force_world: FloatArray, params: LocateParams,
