@@ -66,9 +66,10 @@ from collections import deque
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from virtualskin.errors import PipelineError
 from virtualskin.models.conventions import BoolArray, FloatArray, IntArray
@@ -408,8 +409,12 @@ def locate_samples(kin: Kinematics, delta_E: FloatArray, force_world: FloatArray
                         geometry_sigma=geometry_sigmas(geometries, params), noise_unit=unit)
 
 
-def _unlocated_outputs(shape: tuple[int, int], unlocated: BoolArray
-                       ) -> tuple[FloatArray, ...]:
+_Outputs = tuple[FloatArray, FloatArray, FloatArray, BoolArray, FloatArray, FloatArray,
+                 FloatArray, FloatArray]
+"""cost, e1, gap, hit, point_link, point_world, moment_world, spread of ``LocateResult``."""
+
+
+def _unlocated_outputs(shape: tuple[int, int], unlocated: BoolArray) -> _Outputs:
     """``LocateResult``'s per-link outputs (cost, e1, gap, hit, point_link, point_world,
     moment_world, spread) of ``shape`` (N, L), allocated but not written except on the
     ``unlocated`` samples (N,): NaN there (``hit`` False). The located samples' rows are
@@ -418,6 +423,7 @@ def _unlocated_outputs(shape: tuple[int, int], unlocated: BoolArray
                np.empty((*shape, 3)), np.empty((*shape, 3)), np.empty((*shape, 3)),
                np.empty(shape))
     rows = np.flatnonzero(unlocated)
+    whole: NDArray[Any]
     for whole in outputs:
         whole[rows] = False if whole.dtype == bool else np.nan
     return outputs
@@ -426,12 +432,13 @@ def _unlocated_outputs(shape: tuple[int, int], unlocated: BoolArray
 def _compiled_chunk(idx: slice | IntArray, J: FloatArray, delta: FloatArray,
                     precision: FloatArray, magnitude: FloatArray, R: FloatArray,
                     p: FloatArray, tree: Tree, stack: EllipsoidStack, push: bool,
-                    outputs: tuple[FloatArray, ...]) -> None:
+                    outputs: _Outputs) -> None:
     """One chunk of samples through ``kernel.locate_wrench_ellipsoid``, its rows of the
     outputs (cost, e1, gap, hit, point_link, point_world, moment_world, spread) filled:
     written in place when ``idx`` is a slice (rows of C-ordered arrays: contiguous views),
     else into parts copied to their rows."""
     m, n_links = len(magnitude), len(tree.order)
+    parts: list[NDArray[Any]]
     if isinstance(idx, slice):
         parts = [whole[idx] for whole in outputs]
     else:
