@@ -295,3 +295,80 @@ def solve_active_set(K: FloatArray, rhs: FloatArray, nx: int, nv: int, G1: Float
     back(y, dx)
     x += dx
     return n_active
+
+
+@_njit
+def sensor_sample(z: FloatArray, position: FloatArray, velocity: FloatArray,
+                  effort: FloatArray, wrenches: FloatArray, accel: FloatArray,
+                  gyro: FloatArray, R_world_imu: FloatArray, base_position: FloatArray,
+                  R_world_base: FloatArray, linear: FloatArray, angular: FloatArray,
+                  scalars: FloatArray, torque_offset: FloatArray, ft_bias: FloatArray,
+                  ft_sigma: FloatArray, accel_bias: FloatArray, gyro_bias: FloatArray,
+                  odom_position_drift: FloatArray, imu_yaw_drift: float,
+                  odom_yaw_drift: float) -> tuple[Any, ...]:
+    """The arithmetic of ``SensorModel.sample`` on its block of standard normals ``z``,
+    the same operations in the same order: the eleven readings of ``Readings``, then the
+    new IMU yaw drift and odometry yaw drift [rad]; ``odom_position_drift`` (3,) is
+    updated in place. ``scalars``: joint position, velocity and torque noise, encoder
+    step, accelerometer and gyro sigma, orientation yaw walk, √dt, orientation yaw and
+    tilt, odometry position walk, yaw walk, position noise, tilt, linear and angular
+    noise (``SensorModel._kernel_scalars``)."""
+    (s_pos, s_vel, s_tau, step, accel_sigma, gyro_sigma, yaw_walk, sqrt_dt, s_yaw, s_tilt,
+     odom_walk, odom_yaw_walk, odom_pos, odom_tilt, odom_lin, odom_ang) = (
+        scalars[0], scalars[1], scalars[2], scalars[3], scalars[4], scalars[5],
+        scalars[6], scalars[7], scalars[8], scalars[9], scalars[10], scalars[11],
+        scalars[12], scalars[13], scalars[14], scalars[15])
+
+    def rotation(x: float, y: float, z: float) -> FloatArray:
+        # sensors._small_rotation: the rotation vector's matrix, the same scalar operations
+        angle = np.sqrt(x * x + y * y + z * z)
+        R = np.zeros((3, 3))
+        if angle < 1e-12:
+            R[0, 0] = R[1, 1] = R[2, 2] = 1.0
+            return R
+        kx, ky, kz = x / angle, y / angle, z / angle
+        s, c = np.sin(angle), np.cos(angle)
+        t = 1.0 - c
+        R[0, 0] = c + t * kx * kx
+        R[0, 1] = t * kx * ky - s * kz
+        R[0, 2] = t * kx * kz + s * ky
+        R[1, 0] = t * kx * ky + s * kz
+        R[1, 1] = c + t * ky * ky
+        R[1, 2] = t * ky * kz - s * kx
+        R[2, 0] = t * kx * kz - s * ky
+        R[2, 1] = t * ky * kz + s * kx
+        R[2, 2] = c + t * kz * kz
+        return R
+
+    n = position.shape[0]
+    n_ft = wrenches.size
+    pos = position + s_pos * z[0:n]
+    if step:
+        pos = np.round(pos / step) * step
+    vel = velocity + s_vel * z[n: 2 * n]
+    eff = effort + torque_offset + s_tau * z[2 * n: 3 * n]
+    k = 3 * n
+    ft = wrenches + ft_bias + z[k: k + n_ft].reshape(wrenches.shape) * ft_sigma
+    k += n_ft
+    acc = accel + accel_bias + accel_sigma * z[k: k + 3]
+    gyr = gyro + gyro_bias + gyro_sigma * z[k + 3: k + 6]
+    imu_yaw_drift += yaw_walk * sqrt_dt * z[k + 6]
+    yaw = imu_yaw_drift + s_yaw * z[k + 9]
+    R_imu = rotation(s_tilt * z[k + 7], s_tilt * z[k + 8], yaw) @ R_world_imu
+    odom_position_drift += odom_walk * sqrt_dt * z[k + 10: k + 13]
+    odom_yaw_drift += odom_yaw_walk * sqrt_dt * z[k + 13]
+    c, s = np.cos(odom_yaw_drift), np.sin(odom_yaw_drift)
+    R_drift = np.zeros((3, 3))
+    R_drift[0, 0] = c
+    R_drift[0, 1] = -s
+    R_drift[1, 0] = s
+    R_drift[1, 1] = c
+    R_drift[2, 2] = 1.0
+    odom_position = (R_drift @ base_position + odom_position_drift
+                     + odom_pos * z[k + 14: k + 17])
+    R_odom = (rotation(odom_tilt * z[k + 17], odom_tilt * z[k + 18], 0.0)
+              @ R_drift @ R_world_base)
+    lin = linear + odom_lin * z[k + 19: k + 22]
+    ang = angular + odom_ang * z[k + 22: k + 25]
+    return (pos, vel, eff, ft, acc, gyr, R_imu, odom_position, R_odom, lin, ang,
+            imu_yaw_drift, odom_yaw_drift)

@@ -15,6 +15,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from virtualskin.data.sim.kernel import sensor_sample
 from virtualskin.errors import SimulationError
 from virtualskin.models.conventions import FloatArray
 
@@ -239,6 +240,12 @@ class SensorModel:
         self.imu_yaw_drift = 0.0
         self.odom_position_drift = np.zeros(3)
         self.odom_yaw_drift = 0.0
+        s = spec
+        self._kernel_scalars = np.array([
+            s.joint_position, s.joint_velocity, s.joint_torque, s.encoder_step,
+            self.accel_sigma, self.gyro_sigma, s.orientation_yaw_walk, np.sqrt(self.dt),
+            s.orientation_yaw, s.orientation_tilt, s.odom_position_walk, s.odom_yaw_walk,
+            s.odom_position, s.odom_tilt, s.odom_linear, s.odom_angular], dtype=float)
 
     # ------------------------------------------------------------------ per stream
     def joints(self, position: FloatArray, velocity: FloatArray, effort: FloatArray
@@ -317,37 +324,15 @@ class SensorModel:
                linear: FloatArray, angular: FloatArray) -> Readings:
         """``joints``, ``ft``, ``imu`` and ``odometry`` of one sample, in that order, from
         one draw of the generator: the same numbers as the four calls (a block of standard
-        normals is the sequence of the draws it replaces), with a quarter of the calls."""
+        normals is the sequence of the draws it replaces), the arithmetic compiled
+        (``kernel.sensor_sample``)."""
         if self.ideal:
             return Readings(position, velocity, effort, wrenches, accel, gyro, R_world_imu,
                             base_position, R_world_base, linear, angular)
-        s, n = self.spec, self.n_joints
-        n_ft = wrenches.size
-        z = self.rng.standard_normal(3 * n + n_ft + 25)
-        pos = position + s.joint_position * z[0:n]
-        step = s.encoder_step
-        if step:
-            pos = np.round(pos / step) * step
-        vel = velocity + s.joint_velocity * z[n: 2 * n]
-        eff = effort + self.torque_offset + s.joint_torque * z[2 * n: 3 * n]
-        k = 3 * n
-        ft = wrenches + self.ft_bias + z[k: k + n_ft].reshape(wrenches.shape) * self.ft_sigma
-        k += n_ft
-        u = z[k:].tolist()
-        acc = accel + self.accel_bias + self.accel_sigma * z[k: k + 3]
-        gyr = gyro + self.gyro_bias + self.gyro_sigma * z[k + 3: k + 6]
-        self.imu_yaw_drift += s.orientation_yaw_walk * np.sqrt(self.dt) * z[k + 6]
-        yaw = self.imu_yaw_drift + s.orientation_yaw * z[k + 9]
-        R_imu = _small_rotation(float(s.orientation_tilt * u[7]),
-                                float(s.orientation_tilt * u[8]), float(yaw)) @ R_world_imu
-        root_dt = np.sqrt(self.dt)
-        self.odom_position_drift += s.odom_position_walk * root_dt * z[k + 10: k + 13]
-        self.odom_yaw_drift += s.odom_yaw_walk * root_dt * z[k + 13]
-        R_drift = _yaw(self.odom_yaw_drift)
-        odom_pos = (R_drift @ base_position + self.odom_position_drift
-                    + s.odom_position * z[k + 14: k + 17])
-        R = (_small_rotation(float(s.odom_tilt * u[17]), float(s.odom_tilt * u[18]), 0.0)
-             @ R_drift @ R_world_base)
-        lin = linear + s.odom_linear * z[k + 19: k + 22]
-        ang = angular + s.odom_angular * z[k + 22: k + 25]
-        return Readings(pos, vel, eff, ft, acc, gyr, R_imu, odom_pos, R, lin, ang)
+        z = self.rng.standard_normal(3 * self.n_joints + wrenches.size + 25)
+        *readings, self.imu_yaw_drift, self.odom_yaw_drift = sensor_sample(
+            z, position, velocity, effort, wrenches, accel, gyro, R_world_imu, base_position,
+            R_world_base, linear, angular, self._kernel_scalars, self.torque_offset,
+            self.ft_bias, self.ft_sigma, self.accel_bias, self.gyro_bias,
+            self.odom_position_drift, float(self.imu_yaw_drift), float(self.odom_yaw_drift))
+        return Readings(*readings)
