@@ -13,7 +13,14 @@ push of a log with several counts at its own strength. Metrics (medians unless s
 - ``point_err_median_m`` [m]: distance between the reported point and the truth point,
   over plateau samples with a reported point (``point_samples`` of them).
 - ``false_force_rms_n`` [N]: RMS of |F̂| over samples with no truth force, outside the tare
-  window and at least ``quiet_guard_s`` from any truth force (``quiet_samples``).
+  window and at least ``quiet_guard_s`` from any truth force and from any payload event
+  (``quiet_samples``).
+- Payloads: the truth never includes a payload (DESIGN.md), so the events of kind
+  ``payload`` (``data.schema.EVENT_KINDS``: a load the track judged carried) are neither
+  false force nor false events, and count in none of the event metrics below.
+  ``payload_events``: how many there are; ``payload_duration_s`` [s]: the time they cover
+  (overlaps once); ``payload_samples``: their samples. An events table written before
+  ``kind`` has none.
 
 Each metric comes with its sample count; a metric without samples is None.
 
@@ -153,9 +160,10 @@ def _runs(labels: np.ndarray) -> list[tuple[int, int]]:
 
 
 def event_confidence(events: pd.DataFrame) -> pd.DataFrame:
-    """``events`` with ``link_probability`` (float), ``ambiguous`` (bool) and ``link_set``
-    (str) filled in the way an events table without them (written before they existed)
-    reads: probability NaN, not ambiguous, set = the link."""
+    """``events`` with ``link_probability`` (float), ``ambiguous`` (bool), ``link_set``
+    (str) and ``kind`` (str) filled in the way an events table without them (written before
+    they existed) reads: probability NaN, not ambiguous, set = the link, kind
+    ``"contact"``."""
     missing = [c for c in EVENT_COLUMNS if c not in events.columns]
     if missing:
         raise PipelineError("the events table lacks " + ", ".join(missing))
@@ -174,7 +182,45 @@ def event_confidence(events: pd.DataFrame) -> pd.DataFrame:
         out["link_set"] = sets.where(sets != "", out["link"])
     else:
         out["link_set"] = out["link"]
+    default = schema.EVENTS_DEFAULTS[schema.EVENTS_KIND]
+    out[schema.EVENTS_KIND] = (out[schema.EVENTS_KIND].fillna(default).astype(str)
+                               if schema.EVENTS_KIND in out.columns else default)
     return out
+
+
+def split_payload_events(events: pd.DataFrame | None
+                         ) -> tuple[pd.DataFrame | None, pd.DataFrame | None]:
+    """``(contacts, payloads)``: the rows of ``events`` (as ``event_confidence`` returns it;
+    None: no events table, then both None) of kind ``"contact"`` and of kind ``"payload"``."""
+    if events is None:
+        return None, None
+    payload = events[schema.EVENTS_KIND].to_numpy() == "payload"
+    return (events[~payload].reset_index(drop=True), events[payload].reset_index(drop=True))
+
+
+def event_mask(t: np.ndarray, events: pd.DataFrame | None, margin: float = 0.0) -> np.ndarray:
+    """``(N,)`` bool: the samples at times ``t`` [s] (N,) within ``margin`` [s] of an event's
+    ``[start, end]`` (None or no rows: none)."""
+    inside = np.zeros(len(t), dtype=bool)
+    for start, end in (zip(events["start"].to_numpy(dtype=float),
+                           events["end"].to_numpy(dtype=float), strict=True)
+                       if events is not None else ()):
+        inside |= (t >= start - margin - 1e-9) & (t <= end + margin + 1e-9)
+    return inside
+
+
+def covered_duration(events: pd.DataFrame | None) -> float:
+    """[s] the time the events' ``[start, end]`` spans cover, overlaps counted once."""
+    if events is None or not len(events):
+        return 0.0
+    spans = sorted(zip(events["start"].to_numpy(dtype=float),
+                       events["end"].to_numpy(dtype=float), strict=True))
+    total, (lo, hi) = 0.0, spans[0]
+    for start, end in spans[1:]:
+        if start > hi:
+            total, lo = total + hi - lo, start
+        hi = max(hi, end)
+    return float(total + hi - lo)
 
 
 def _optional(value: float) -> float | None:
@@ -491,9 +537,11 @@ def evaluate_frames(estimates: pd.DataFrame, signals: pd.DataFrame,
         before = np.abs(t - times[np.clip(index - 1, 0, len(times) - 1)])
         after = np.abs(times[np.clip(index, 0, len(times) - 1)] - t)
         near = np.minimum(before, after) <= params.quiet_guard_s
+    rated, payloads = split_payload_events(event_confidence(events) if events is not None
+                                           else None)
+    near |= event_mask(t, payloads, params.quiet_guard_s)  # the truth has no payload
     quiet = ~near & (t >= t[0] + params.tare_s)
     n_plateau = int(plateau.sum())
-    rated = event_confidence(events) if events is not None else None
     reliability, false_events, unrated = reliability_table(t, truth_link, rated)
     return {
         "plateau_samples": n_plateau,
@@ -514,6 +562,9 @@ def evaluate_frames(estimates: pd.DataFrame, signals: pd.DataFrame,
         "reliability": reliability,
         "false_events": false_events,
         "unrated_events": unrated,
+        "payload_events": len(payloads) if payloads is not None else 0,
+        "payload_duration_s": covered_duration(payloads),
+        "payload_samples": int(event_mask(t, payloads).sum()),
         "contacts": contact_metrics(t, truth_contacts(signals), *estimated_contacts(estimates),
                                     params.plateau_fraction),
         "params": params.to_dict(),
