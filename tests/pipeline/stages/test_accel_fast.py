@@ -94,6 +94,12 @@ def test_fast_solve_with_feet_lifted_and_chunks(g1, bench):
     assert ac.solve_schur(problem, layout, diagonal, g_identity, chunked, chunk=64)
     coupled = layout.coupled  # several chunks and a partial one: the same numbers
     np.testing.assert_array_equal(chunked[:, coupled], fast[:, coupled])
+    for threads in (2, 3, 8):  # the chunks on threads: the same numbers
+        threaded = np.full_like(fast, np.nan)
+        assert ac.solve_schur(problem, layout, diagonal, g_identity, threaded, chunk=64,
+                              threads=threads)
+        np.testing.assert_array_equal(threaded[:, coupled], fast[:, coupled])
+    np.testing.assert_array_equal(ac.solve_numpy(problem, threads=2), fast)
 
 
 def test_with_the_eom_block_the_dense_solve_runs(g1):

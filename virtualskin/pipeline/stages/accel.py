@@ -23,7 +23,9 @@ the derivative filter are discussed in docs/estimator.md.
 from __future__ import annotations
 
 import math
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
+from functools import partial
 from typing import TYPE_CHECKING, Any
 
 import numba
@@ -753,7 +755,8 @@ def _schur_kernel(U: FloatArray, beta: FloatArray, d: FloatArray, gamma: FloatAr
 
 
 def solve_schur(problem: AccelProblem, layout: SchurLayout, diagonal: FloatArray,
-                g_identity: FloatArray, out: FloatArray, chunk: int = SCHUR_CHUNK) -> bool:
+                g_identity: FloatArray, out: FloatArray, chunk: int = SCHUR_CHUNK,
+                threads: int = 1) -> bool:
     """``out[:, layout.coupled]``: the coupled columns by a Schur complement on the base.
 
     With ``U = √Q A`` the stacked non-identity rows (m, c) and ``D`` the identity blocks'
@@ -764,38 +767,52 @@ def solve_schur(problem: AccelProblem, layout: SchurLayout, diagonal: FloatArray
     (``rhs = g_K − U₁Kᵀ C⁻¹ E g_L``), and ``a_L = D⁻¹ z − Eᵀ C⁻¹ E z`` with
     ``z = g_L − U₁Lᵀ U₁K a_K``: the dense normal equations' solution, exactly in exact
     arithmetic, with Cholesky factorizations of ``C`` and ``S`` instead of an LU of ``H``,
-    one sample at a time in compiled loops (numba), ``chunk`` samples at once. Returns
-    False (``out`` partly written) when a factorization fails — ``S`` not numerically
-    positive definite (the base unobservable in some sample) or NaN —, where
-    ``solve_numpy`` falls back to ``solve_dense`` (its result or its error).
+    one sample at a time in compiled loops (numba), ``chunk`` samples at once, the chunks
+    on ``threads`` threads (the kernels release the GIL; a sample's result does not depend
+    on the thread). Returns False (``out`` not written) when a factorization fails — ``S``
+    not numerically positive definite (the base unobservable in some sample) or NaN —,
+    where ``solve_numpy`` falls back to ``solve_dense`` (its result or its error).
     """
     n = problem.n_samples
-    order, m = layout.coupled, layout.m
-    c = len(order)
-    for start in range(0, n, chunk):
-        stop = min(start + chunk, n)
-        U = np.zeros((stop - start, m, c))
-        beta = np.empty((stop - start, m))
-        for k, local, at, place in layout.rows:
-            blk = problem.blocks[k]
-            _scatter_rows(U, beta, blk.A, blk.b, blk.weight, local, at, place, start)
-        solved = np.empty((stop - start, c))
-        failed = _schur_kernel(U, beta, np.ascontiguousarray(diagonal[start:stop, order]),
-                               np.ascontiguousarray(g_identity[start:stop, order]),
-                               layout.n_joints, layout.m_joint, layout.row_ptr,
-                               layout.col_ptr, solved)
-        if failed >= 0:
-            return False
-        out[start:stop, order] = solved
-    return True
+    order = layout.coupled
+    solved = np.empty((n, len(order)))  # (N, c), the columns in ``order``
+    starts = range(0, n, chunk)
+    solve = partial(_schur_chunk, problem, layout, diagonal, g_identity, solved, chunk)
+    if threads > 1 and len(starts) > 1:
+        with ThreadPoolExecutor(min(threads, len(starts))) as pool:
+            intact = all(list(pool.map(solve, starts)))
+    else:
+        intact = all(solve(start) for start in starts)
+    if intact:
+        out[:, order] = solved
+    return intact
 
 
-def solve_numpy(problem: AccelProblem) -> FloatArray:
+def _schur_chunk(problem: AccelProblem, layout: SchurLayout, diagonal: FloatArray,
+                 g_identity: FloatArray, solved: FloatArray, chunk: int, start: int) -> bool:
+    """``solve_schur`` on the samples ``start:start + chunk``, into their rows of ``solved``
+    (N, c); False when a factorization fails."""
+    stop = min(start + chunk, problem.n_samples)
+    order = layout.coupled
+    U = np.zeros((stop - start, layout.m, len(order)))
+    beta = np.empty((stop - start, layout.m))
+    for k, local, at, place in layout.rows:
+        blk = problem.blocks[k]
+        _scatter_rows(U, beta, blk.A, blk.b, blk.weight, local, at, place, start)
+    failed = _schur_kernel(U, beta, np.ascontiguousarray(diagonal[start:stop, order]),
+                           np.ascontiguousarray(g_identity[start:stop, order]),
+                           layout.n_joints, layout.m_joint, layout.row_ptr, layout.col_ptr,
+                           solved[start:stop])
+    return bool(failed < 0)
+
+
+def solve_numpy(problem: AccelProblem, threads: int = 1) -> FloatArray:
     """Solve every sample's problem: (N, nv), ``solve_dense``'s solution by a faster route.
 
     Columns only identity blocks touch are a diagonal (as in ``solve_dense``); the coupled
-    ones go through ``solve_schur`` when its split is cheaper (``schur_layout``: the
-    default problem, without ``eom``), else through the dense normal equations.
+    ones go through ``solve_schur`` (on ``threads`` threads) when its split is cheaper
+    (``schur_layout``: the default problem, without ``eom``), else through the dense normal
+    equations.
     """
     n, nv = problem.n_samples, problem.nv
     diagonal, g_identity = _identity_terms(problem)
@@ -804,7 +821,7 @@ def solve_numpy(problem: AccelProblem) -> FloatArray:
         return solve_dense(problem)
     out = np.empty((n, nv))
     _solve_free(problem, np.sort(layout.coupled), diagonal, g_identity, out)
-    if not solve_schur(problem, layout, diagonal, g_identity, out):
+    if not solve_schur(problem, layout, diagonal, g_identity, out, threads=threads):
         return solve_dense(problem)
     return out
 
@@ -912,7 +929,8 @@ def run_accel(robot: RobotModel, signals: Signals, state: State, params: AccelPa
                                              params.derivative_polyorder)
     problem = build_problem(robot, state.q, state.v, signals.tau_joints, signals.ft,
                             measurements, weights, terms=terms, est=shared.est)
-    a = solve_numpy(problem) if params.solver == "numpy" else solve_cvxpy(problem)
+    a = (solve_numpy(problem, threads=shared.est.threads) if params.solver == "numpy"
+         else solve_cvxpy(problem))
     return Accel(a=a, contact=contact)
 
 
