@@ -621,7 +621,8 @@ class _Conversion:
             "warnings": list(self.warnings),
         }
         if self.payload is not None:
-            meta["truth"] = {"payload": _parse_payload(self.payload[1])}
+            meta["truth"] = {"payload": _payload_in_dataset_time(
+                _parse_payload(self.payload[1]), (self.payload[0] - first) / 1e9)}
         if self.joints_truth is not None:
             meta["truth_joints"] = _parse_payload(self.joints_truth, "/truth/joints")
         return _json_safe(meta)
@@ -807,6 +808,29 @@ def _parse_payload(text: str, topic: str = "/truth/payload") -> Any:
         return json.loads(text)
     except json.JSONDecodeError as err:
         raise DataError(f"{topic} does not hold JSON: {err}: {text[:80]!r}") from err
+
+
+PAYLOAD_TIMES = ("attach", "detach")
+"""The ``/truth/payload`` keys that are times: seconds after the message's own stamp in the
+log, dataset time in meta.json."""
+
+
+def _payload_in_dataset_time(payload: Any, offset: float) -> Any:
+    """The ``/truth/payload`` content with its ``attach``/``detach`` [s] moved from the
+    message's clock (seconds after its log time) to dataset time (``offset`` [s]: the
+    message's log time minus the dataset's t0); null and absent keys stay so."""
+    if not isinstance(payload, dict):
+        return payload
+    out = dict(payload)
+    for key in PAYLOAD_TIMES:
+        value = out.get(key)
+        if value is None:
+            continue
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise DataError(f"/truth/payload: '{key}' must be a number of seconds or null, "
+                            f"got {value!r}")
+        out[key] = float(value) + offset
+    return out
 
 
 def _json_safe(value: Any) -> Any:

@@ -331,6 +331,27 @@ def _truth(value: Any) -> str | None:
     return problem
 
 
+def truth_payload_times(meta: Mapping[str, Any]) -> tuple[float | None, float | None]:
+    """The true payload's ``(attach, detach)`` [s, dataset time] from ``meta``'s
+    ``truth.payload`` (the midpoints of the simulator's support ramps); ``None`` for one
+    present from the log's start / until its end, and ``(None, None)`` without a payload."""
+    truth = meta.get("truth")
+    payload = truth.get("payload") if isinstance(truth, Mapping) else None
+    if not isinstance(payload, Mapping):
+        return None, None
+
+    def time(key: str) -> float | None:
+        value = payload.get(key)
+        if value is None:
+            return None
+        if isinstance(value, bool) or not _is_number(value):
+            raise DataError(f"meta.json truth.payload.{key} is {_kind(value)}, not a time [s] "
+                            "or null")
+        return float(value)
+
+    return time("attach"), time("detach")
+
+
 def _checksums(value: Any) -> str | None:
     if not isinstance(value, dict) or not all(
             isinstance(k, str) and isinstance(v, str) and _SHA256.fullmatch(v)

@@ -48,6 +48,8 @@ from virtualskin.data.sim.sensors import SensorModel, noise_model, with_ideal_se
 from virtualskin.data.sim.world import (
     FastStates,
     Payload,
+    PayloadCarrier,
+    PayloadPresence,
     WeldedStates,
     apply_point_force,
     build_sim_world,
@@ -237,6 +239,16 @@ class SimulationResult:
         return self.wall_time / self.duration if self.duration else math.nan
 
 
+def payload_truth(payload: Payload, presence: PayloadPresence | None) -> dict[str, Any]:
+    """The ``/truth/payload`` JSON: the payload (``Payload.as_json_dict``), and for one that
+    comes and goes its ``attach`` and ``detach`` [s, sim time: seconds after this message,
+    which is published with the first sample] and, held by several links, ``links``."""
+    out = payload.as_json_dict()
+    if presence is not None:
+        out.update(presence.as_json_dict())
+    return out
+
+
 def _stamp(stamp_ns: int) -> dict[str, int]:
     return {"sec": stamp_ns // 1_000_000_000, "nanosec": stamp_ns % 1_000_000_000}
 
@@ -320,6 +332,12 @@ def plan_run(robot: RobotModel, scenario: Scenario,
     duration = options.duration if options.duration is not None else scenario.end_time()
     if not duration > 0:
         raise SimulationError(f"--duration must be > 0 s, got {duration}")
+    presence = scenario.presence if scenario.payload is not None else None
+    if presence is not None and presence.detach is not None and (
+            presence.detach + 0.5 * presence.ramp > duration):
+        raise SimulationError(f"the payload's detach ramp ends at "
+                              f"{presence.detach + 0.5 * presence.ramp:g} s, after the run's "
+                              f"{duration:g} s; give a --duration of at least that")
     phys_hz, steps_per_sample = physics_rate(rate)
     n_samples = sample_count(duration, rate)
     if not (isinstance(options.control_decimation, int) and options.control_decimation >= 1):
@@ -370,9 +388,11 @@ def simulate(robot: RobotModel, scenario: Scenario, output: str | Path,
 
     friction = options.friction and has_friction(robot)
     scales = friction_scales(robot, options.friction_scale, options.leg_friction_scale)
+    presence = scenario.presence if scenario.payload is not None else None
     world, _ = build_sim_world(robot, timestep=dt, mismatch=options.mismatch,
                                mismatch_seed=options.mismatch_seed, payload=scenario.payload,
-                               joint_friction=friction, friction_scale=scales)
+                               joint_friction=friction, friction_scale=scales,
+                               presence=presence)
     sole = sole_box(world, robot)
     q0 = stance_configuration(robot, sole_box=sole)
     controller: ReferenceBalanceController | JointTracker
@@ -381,7 +401,8 @@ def simulate(robot: RobotModel, scenario: Scenario, output: str | Path,
         world, _ = build_sim_world(robot, timestep=dt, mismatch=options.mismatch,
                                    mismatch_seed=options.mismatch_seed,
                                    payload=scenario.payload, joint_friction=friction,
-                                   friction_scale=scales, welded_base=q0[0:7])
+                                   friction_scale=scales, welded_base=q0[0:7],
+                                   presence=presence)
         model = world.model
         data = mujoco.MjData(model)
         data.qpos[world.index.mj_qpos] = q0[7:]
@@ -393,6 +414,10 @@ def simulate(robot: RobotModel, scenario: Scenario, output: str | Path,
         data.qpos[:] = pin_to_mujoco_q(q0, world.index, model.nq)
         states = FastStates(world.index)
         controller = impl.controller(robot, ControllerGains(sole_box=sole))
+    carrier = (PayloadCarrier(model, scenario.payload, presence)
+               if presence is not None and scenario.payload is not None else None)
+    if carrier is not None:
+        carrier.place(model, data)
     mujoco.mj_forward(model, data)
     rng = np.random.default_rng(options.seed)
     episodes = tuple(resolve_episode(robot, e, q0, rng) for e in scenario.episodes)
@@ -430,7 +455,7 @@ def simulate(robot: RobotModel, scenario: Scenario, output: str | Path,
     base_frame = robot.config.base_link
     imu_frame = robot.config.imu_frame
     actuator = world.actuator
-    payload_json = (json.dumps(scenario.payload.as_json_dict())
+    payload_json = (json.dumps(payload_truth(scenario.payload, presence))
                     if scenario.payload is not None else None)
 
     nominal_height = float(q0[2])
@@ -465,6 +490,8 @@ def simulate(robot: RobotModel, scenario: Scenario, output: str | Path,
             t = step * dt
             if step == 0:  # the real-time ratio counts the logged steps only
                 started, started_cpu = time.perf_counter(), time.process_time()
+            if carrier is not None:
+                carrier.step(model, data, t)
             mujoco.mj_step1(model, data)
             qpos = data.qpos.copy()
             qvel = data.qvel.copy()
@@ -481,6 +508,8 @@ def simulate(robot: RobotModel, scenario: Scenario, output: str | Path,
             data.xfrc_applied[:] = 0.0
             for contact in contacts:
                 apply_point_force(model, data, contact.body, contact.point, contact.force)
+            if carrier is not None:
+                carrier.support_force(data, t)
             mujoco.mj_step2(model, data)
             vdot = impl.vdot(states, R_world_base, qpos, qvel, data.qacc)
             sd = data.sensordata

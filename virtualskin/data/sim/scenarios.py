@@ -19,11 +19,11 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
-from virtualskin.data.sim.controller import G1_STANCE, Targets
-from virtualskin.data.sim.world import BACKPACK_DEFAULT
+from virtualskin.data.sim.controller import G1_STANCE, Targets, stance_configuration
+from virtualskin.data.sim.world import BACKPACK_DEFAULT, SUPPORT_RAMP, PayloadPresence
 from virtualskin.errors import ModelError, SimulationError
 from virtualskin.models.conventions import FloatArray
-from virtualskin.models.inertia import Payload, box_inertia
+from virtualskin.models.inertia import Payload, box_inertia, inertia_matrix, inertia_vector
 from virtualskin.models.tables import unknown_message
 
 BoolArray = NDArray[np.bool_]
@@ -164,27 +164,61 @@ class Schedule:
         return self.offset - a * c, a * w * s, a * w * w * c
 
 
+def _smoothstep(s: float, ramp: float, sign: float = 1.0) -> tuple[float, float, float]:
+    """``3s² − 2s³`` clipped to [0, 1] and its two derivatives in time, for
+    ``s = ±(t − t₀) / ramp`` (``sign`` the ±)."""
+    if s >= 1.0:
+        return 1.0, 0.0, 0.0
+    if s <= 0.0:
+        return 0.0, 0.0, 0.0
+    return 3 * s * s - 2 * s ** 3, sign * (6 * s - 6 * s * s) / ramp, (6 - 12 * s) / ramp ** 2
+
+
 @dataclass(frozen=True)
 class Motion:
     """Reference motion: channels and schedules summed, faded in by a smoothstep over
-    ``ramp`` [s] from ``start`` [s]; schedules begin when the fade-in ends."""
+    ``ramp`` [s] from ``start`` [s]; schedules begin when the fade-in ends.
+
+    ``windows``: spans ``(start, stop)`` [s] in which the motion plays, each faded in over
+    ``ramp`` from its start and out over ``ramp`` to its stop, the channels and schedules
+    starting afresh in each (the same excitation in every window); between them the
+    references rest at the stance. ``()``: one window from ``start`` on, never faded out.
+    """
 
     channels: tuple[Channel, ...] = ()
     start: float = SETTLE
     ramp: float = 1.0
     schedules: tuple[Schedule, ...] = ()
+    windows: tuple[tuple[float, float], ...] = ()
+
+    def spans(self) -> tuple[tuple[float, float], ...]:
+        """The windows ``(start, stop)`` [s]: ``windows``, or ``((start, inf),)``."""
+        return self.windows or ((self.start, math.inf),)
+
+    def _envelope(self, t: float) -> tuple[float, float, float, float] | None:
+        """The window holding ``t``: its start [s] and the fade envelope's value and two
+        time derivatives at ``t``; ``None`` outside every window."""
+        for start, stop in self.spans():
+            if start < t < stop:
+                break
+        else:
+            return None
+        if self.ramp <= 0:
+            return start, 1.0, 0.0, 0.0
+        a, da, dda = _smoothstep((t - start) / self.ramp, self.ramp)
+        if math.isinf(stop):
+            return start, a, da, dda
+        b, db, ddb = _smoothstep((stop - t) / self.ramp, self.ramp, -1.0)
+        return start, a * b, da * b + a * db, dda * b + 2 * da * db + a * ddb
 
     def targets(self, t: float, joint_index: dict[str, int]) -> Targets | None:
         """Controller references (values and two derivatives) at time ``t`` [s]."""
-        if (not self.channels and not self.schedules) or t <= self.start:
+        if not self.channels and not self.schedules:
             return None
-        s = (t - self.start) / self.ramp if self.ramp > 0 else 1.0
-        if s >= 1.0:
-            env, d_env, dd_env = 1.0, 0.0, 0.0
-        else:
-            env = 3 * s * s - 2 * s ** 3
-            d_env = (6 * s - 6 * s * s) / self.ramp
-            dd_env = (6 - 12 * s) / self.ramp ** 2
+        window = self._envelope(t)
+        if window is None:
+            return None
+        origin, env, d_env, dd_env = window
         values: dict[str, list[float]] = {}
         posture = np.zeros((3, len(joint_index)))
 
@@ -199,13 +233,13 @@ class Motion:
 
         for ch in self.channels:
             w = 2.0 * math.pi / ch.period
-            arg = w * (t - self.start) + ch.phase
+            arg = w * (t - origin) + ch.phase
             f = ch.offset + ch.amplitude * math.sin(arg)
             df = ch.amplitude * w * math.cos(arg)
             ddf = -ch.amplitude * w * w * math.sin(arg)
             add(ch.target, f, df, ddf)
         for sch in self.schedules:
-            add(sch.target, *sch.value(t - self.start - self.ramp))
+            add(sch.target, *sch.value(t - origin - self.ramp))
 
         def rpy(prefix: str, k: int) -> FloatArray:
             return np.array([values.get(f"{prefix}_{axis}", [0.0] * 3)[k]
@@ -251,10 +285,21 @@ class Scenario:
     calibration: str | None = None
     """``"standing"`` or ``"hanging"``: ``expand`` adds the joint calibration schedules
     (``calibration_schedules``) of the robot."""
+    presence: PayloadPresence | None = None
+    """When the payload is carried and by which links (``None``: fixed to its link for the
+    whole run)."""
+    payload_frame: str = "link"
+    """``"link"``: the payload's CoM and inertia are in its link's frame; ``"between"``:
+    about the midpoint of its links' origins (``presence.links``) in the stance, world
+    axes, which ``expand`` turns into the first link's frame."""
 
     def expand(self, robot: RobotModel) -> Scenario:
-        """The scenario with its sweep (if any) turned into episodes and its calibration (if
-        any) into schedules for ``robot``."""
+        """The scenario with its sweep (if any) turned into episodes, its calibration (if
+        any) into schedules for ``robot``, and a payload given ``"between"`` its links
+        expressed in the first link's frame."""
+        if self.payload_frame == "between" and self.payload is not None:
+            payload = between_links(robot, self.payload, self.presence)
+            return replace(self, payload=payload, payload_frame="link").expand(robot)
         if self.calibration is not None:
             schedules = calibration_schedules(robot, self.calibration)
             motion = replace(self.motion, schedules=self.motion.schedules + schedules)
@@ -277,9 +322,39 @@ class Scenario:
         if self.duration is not None:
             return self.duration
         ends = [e.end for e in self.episodes]
+        moving = bool(self.motion.channels or self.motion.schedules)
+        ends += [stop for _, stop in self.motion.windows if moving and math.isfinite(stop)]
+        if self.presence is not None:
+            ends += [x + 0.5 * self.presence.ramp
+                     for x in (self.presence.attach, self.presence.detach) if x is not None]
         if not ends:
-            return 20.0 if self.motion.channels or self.motion.schedules else 5.0
+            return 20.0 if moving else 5.0
         return max(5.0, max(ends) + TAIL)
+
+
+def between_links(robot: RobotModel, payload: Payload,
+                  presence: PayloadPresence | None) -> Payload:
+    """``payload`` with its CoM and inertia, given about the midpoint of its links' origins
+    in the stance (``stance_configuration``) in world axes, expressed in the first link's
+    frame."""
+    import pinocchio as pin
+
+    links = presence.weld_links(payload) if presence is not None else (payload.link,)
+    for link in links:
+        try:
+            robot.link(link)
+        except ModelError as err:
+            raise SimulationError(f"payload.links: {err}") from err
+    data = robot.model.createData()
+    pin.framesForwardKinematics(robot.model, data, stance_configuration(robot))
+    placements = [data.oMf[robot.link(link).frame_id] for link in links]
+    middle = np.mean([T.translation for T in placements], axis=0)
+    R_world_link = placements[0].rotation
+    com = R_world_link.T @ (middle + np.asarray(payload.com) - placements[0].translation)
+    inertia = inertia_vector(R_world_link.T @ inertia_matrix(np.asarray(payload.inertia))
+                             @ R_world_link)
+    return Payload(links[0], payload.mass, (float(com[0]), float(com[1]), float(com[2])),
+                   tuple(float(x) for x in inertia))  # type: ignore[arg-type]
 
 
 # --------------------------------------------------------------------------- calibration
@@ -388,6 +463,53 @@ def _backpack_motion() -> Motion:
     ), start=SETTLE, ramp=1.0)
 
 
+PICKUP_WINDOWS = ((2.0, 14.0), (17.0, 29.0), (32.0, 44.0))
+"""[s] The excitation windows of ``pickup`` and ``tool``: stand 2 s, excite 12 s, stand 3 s
+(attach), excite, stand 3 s (detach), excite, stand 1 s."""
+PICKUP_ATTACH = 15.5
+"""[s] Attach midpoint of ``pickup``/``tool``/``box-in-hands``: the middle of the first stand."""
+PICKUP_DETACH = 30.5
+"""[s] Detach midpoint: the middle of the second stand."""
+PICKUP_DURATION = 45.0
+TOOL = Payload("left_wrist_yaw_link", 1.5, (0.08, 0.0, 0.0),
+               box_inertia(1.5, (0.20, 0.07, 0.07)))
+"""The ``tool`` scenario's payload: 1.5 kg, a 20 × 7 × 7 cm box (a drill-sized tool) whose
+CoM lies 8 cm along the wrist link's x axis (out of the hand)."""
+HELD_BOX = Payload("left_wrist_yaw_link", 2.0, (0.0, 0.0, 0.0),
+                   box_inertia(2.0, (0.25, 0.45, 0.20)))
+"""The ``box-in-hands`` payload as given ``"between"`` the wrists: 2 kg, a 25 (x) × 45 (y,
+between the hands) × 20 (z) cm box, CoM midway between the wrist links in the stance."""
+HELD_LINKS = ("left_wrist_yaw_link", "right_wrist_yaw_link")
+
+
+def _left_arm_motion() -> Motion:
+    """The ``tool`` excitation: every left-arm joint a sum of sinusoids of incommensurate
+    periods (1.3–3.7 s) about the stance, within the joint limits (shoulder roll kept away
+    from the body), so that the wrist's orientation and acceleration span every axis; the
+    same in each of ``PICKUP_WINDOWS``."""
+    return Motion(channels=(
+        Channel("left_shoulder_pitch_joint", amplitude=0.45, period=3.7),
+        Channel("left_shoulder_pitch_joint", amplitude=0.2, period=1.9, phase=1.1),
+        Channel("left_shoulder_roll_joint", amplitude=0.25, period=3.1, phase=0.4,
+                offset=0.2),
+        Channel("left_shoulder_yaw_joint", amplitude=0.5, period=2.9, phase=2.0),
+        Channel("left_elbow_joint", amplitude=0.45, period=2.3, phase=0.8),
+        Channel("left_wrist_roll_joint", amplitude=0.7, period=2.1, phase=2.5),
+        Channel("left_wrist_pitch_joint", amplitude=0.6, period=1.7, phase=0.3),
+        Channel("left_wrist_yaw_joint", amplitude=0.6, period=1.3, phase=1.6),
+    ), ramp=1.0, windows=PICKUP_WINDOWS)
+
+
+def _held_motion() -> Motion:
+    """The ``box-in-hands`` excitation: ``backpack``'s pelvis and torso channels only. The
+    arms hold their stance, because moving them (even symmetrically: G1's shoulder axes are
+    not collinear) changes the hands' relative pose, which the box's two welds resist."""
+    backpack = _backpack_motion()
+    return Motion(channels=tuple(ch for ch in backpack.channels
+                                 if ch.target in MOTION_TARGETS),
+                  ramp=1.0, windows=PICKUP_WINDOWS)
+
+
 def _builtin(name: str) -> Scenario:
     if name == "stand":
         return Scenario("stand", duration=5.0, description="quiet standing")
@@ -427,6 +549,27 @@ def _builtin(name: str) -> Scenario:
         return Scenario("backpack", motion=_backpack_motion(), payload=BACKPACK_DEFAULT,
                         duration=40.0,
                         description="3 kg payload on the torso during an exciting motion")
+    if name == "pickup":
+        return Scenario("pickup", motion=replace(_backpack_motion(), windows=PICKUP_WINDOWS),
+                        payload=BACKPACK_DEFAULT,
+                        presence=PayloadPresence(PICKUP_ATTACH, PICKUP_DETACH),
+                        duration=PICKUP_DURATION,
+                        description="backpack's excitation three times; the 3 kg backpack "
+                                    "is put on the torso before the second, taken off "
+                                    "before the third")
+    if name == "tool":
+        return Scenario("tool", motion=_left_arm_motion(), payload=TOOL,
+                        presence=PayloadPresence(PICKUP_ATTACH, PICKUP_DETACH),
+                        duration=PICKUP_DURATION,
+                        description="left-arm excitation three times; a 1.5 kg tool is in "
+                                    "the left hand during the second")
+    if name == "box-in-hands":
+        return Scenario("box-in-hands", motion=_held_motion(), payload=HELD_BOX,
+                        presence=PayloadPresence(PICKUP_ATTACH, PICKUP_DETACH,
+                                                 links=HELD_LINKS),
+                        payload_frame="between", duration=PICKUP_DURATION,
+                        description="torso excitation three times; a 2 kg box welded to "
+                                    "both wrists during the second")
     if name == "two-hands":
         hands = (
             Episode("left_elbow_link", magnitude=20.0, direction="push", start=1.0, hold=3.0),
@@ -452,8 +595,8 @@ def _builtin(name: str) -> Scenario:
 
 
 BUILTINS: tuple[str, ...] = ("stand", "push", "sweep-links", "thigh-directions", "dynamic",
-                             "backpack", "two-hands", "calibrate",
-                             "calibrate-hanging")
+                             "backpack", "pickup", "tool", "box-in-hands", "two-hands",
+                             "calibrate", "calibrate-hanging")
 
 
 def builtin_scenario(name: str) -> Scenario:
@@ -569,7 +712,7 @@ def scenario_from_dict(data: dict[str, Any], name: str) -> Scenario:
         m = data["motion"]
         if not isinstance(m, dict):
             raise _type_error("motion", "a table", m)
-        _check_keys(m, {"start", "ramp", "channels", "schedules"}, "motion")
+        _check_keys(m, {"start", "ramp", "channels", "schedules", "windows"}, "motion")
         channels = []
         for where, ch in _table_array(m, "channels", "motion",
                                       {"target", "amplitude", "period", "phase", "offset"}):
@@ -599,10 +742,11 @@ def scenario_from_dict(data: dict[str, Any], name: str) -> Scenario:
         motion = Motion(tuple(channels), start=_number(m, "start", "motion", SETTLE,
                                                        nonnegative=True),
                         ramp=_number(m, "ramp", "motion", 1.0, nonnegative=True),
-                        schedules=tuple(schedules))
-    payload = None
+                        schedules=tuple(schedules), windows=_windows(m.get("windows", [])))
+    payload = presence = None
     if "payload" in data:
         payload = payload_from_dict(data["payload"], "payload")
+        presence = presence_from_dict(data["payload"], "payload")
     sweep = None
     if "sweep" in data:
         sw = data["sweep"]
@@ -630,25 +774,72 @@ def scenario_from_dict(data: dict[str, Any], name: str) -> Scenario:
     return Scenario(name=_string(data, "name", name, name), episodes=episodes, motion=motion,
                     payload=payload, sweep=sweep, duration=duration,
                     description=_string(data, "description", name, ""), hanging=hanging,
-                    calibration=calibration)
+                    calibration=calibration, presence=presence,
+                    payload_frame="between" if presence is not None and presence.links
+                    else "link")
+
+
+def _windows(raw: Any) -> tuple[tuple[float, float], ...]:
+    """``motion.windows``: ``[[start, stop], ...]`` [s], increasing, not overlapping."""
+    expected = "a list of [start, stop] pairs [s], 0 ≤ start < stop, in increasing order"
+    if not isinstance(raw, list):
+        raise _type_error("motion.windows", expected, raw)
+    out: list[tuple[float, float]] = []
+    for i, pair in enumerate(raw):
+        if (not isinstance(pair, list) or len(pair) != 2
+                or not all(isinstance(x, int | float) and not isinstance(x, bool)
+                           and math.isfinite(x) for x in pair)
+                or not 0 <= pair[0] < pair[1] or (out and pair[0] < out[-1][1])):
+            raise _type_error(f"motion.windows[{i}]", expected, pair)
+        out.append((float(pair[0]), float(pair[1])))
+    return tuple(out)
+
+
+PAYLOAD_KEYS = {"link", "mass", "com", "inertia", "size", "attach", "detach", "ramp", "links"}
+
+
+def presence_from_dict(table: dict[str, Any], where: str) -> PayloadPresence | None:
+    """The payload table's ``attach``, ``detach`` [s] (ramp midpoints), ``ramp`` [s] and
+    ``links`` (a payload held by several links); ``None`` when it has none of them (the
+    payload is fixed to its link for the whole run)."""
+    if not {"attach", "detach", "ramp", "links"} & set(table):
+        return None
+    ramp = _number(table, "ramp", where, SUPPORT_RAMP, positive=True)
+    attach = _number(table, "attach", where, nonnegative=True) if "attach" in table else None
+    detach = _number(table, "detach", where, nonnegative=True) if "detach" in table else None
+    links = table.get("links", [])
+    if (not isinstance(links, list) or len(links) == 1
+            or not all(isinstance(x, str) for x in links) or len(set(links)) != len(links)):
+        raise _type_error(f"{where}.links", "a list of two or more different link names",
+                          links)
+    if links and "link" in table and table["link"] != links[0]:
+        raise SimulationError(f"{where}.link must be the first of {where}.links "
+                              f"({links[0]!r}), got {table['link']!r}")
+    return PayloadPresence(attach, detach, ramp, tuple(links))
 
 
 def payload_from_dict(table: Any, where: str) -> Payload:
-    """A payload table: ``link``, ``mass``, ``com``, and ``inertia`` (6) or ``size`` (3)."""
+    """A payload table: ``link``, ``mass``, ``com``, and ``inertia`` (6) or ``size`` (3)
+    (``presence_from_dict`` reads its ``attach``, ``detach``, ``ramp`` and ``links``; with
+    ``links``, ``com`` and ``inertia`` are about the links' midpoint, world axes, and
+    ``com`` defaults to 0)."""
     if not isinstance(table, dict):
         raise _type_error(where, "a table", table)
-    _check_keys(table, {"link", "mass", "com", "inertia", "size"}, where)
+    _check_keys(table, PAYLOAD_KEYS, where)
     d = BACKPACK_DEFAULT
+    links = table.get("links")
+    held = isinstance(links, list) and len(links) > 1 and isinstance(links[0], str)
     mass = _number(table, "mass", where, d.mass, positive=True)
-    com = _vector(table, "com", where) if "com" in table else d.com
+    com = (_vector(table, "com", where) if "com" in table
+           else (0.0, 0.0, 0.0) if held else d.com)
     if "inertia" in table:
         inertia = _vector(table, "inertia", where, 6)
     elif "size" in table:
         inertia = box_inertia(mass, _vector(table, "size", where))  # type: ignore[arg-type]
     else:
         inertia = tuple(np.asarray(d.inertia) * mass / d.mass)
-    return Payload(_string(table, "link", where, d.link), mass,
-                   com, inertia)  # type: ignore[arg-type]
+    link = _string(table, "link", where, links[0] if held else d.link)  # type: ignore[index]
+    return Payload(link, mass, com, inertia)  # type: ignore[arg-type]
 
 
 def load_scenario(name_or_path: str | Path) -> Scenario:
@@ -700,6 +891,22 @@ def validate(scenario: Scenario, robot: RobotModel) -> None:
     if scenario.payload is not None and scenario.payload.link not in names:
         raise SimulationError(f"payload.link: link '{scenario.payload.link}' does not exist "
                               f"in {robot.name}; links: " + ", ".join(names))
+    presence = scenario.presence
+    if scenario.payload is None or presence is None:
+        return
+    for link in presence.links:
+        if link not in names:
+            raise SimulationError(f"payload.links: link '{link}' does not exist in "
+                                  f"{robot.name}; links: " + ", ".join(names))
+    half = 0.5 * presence.ramp
+    if presence.attach is not None and presence.attach < half:
+        raise SimulationError(f"payload.attach must be ≥ half the ramp ({half:g} s), so that "
+                              f"the attach ramp lies in the log, got {presence.attach:g}")
+    if (presence.attach is not None and presence.detach is not None
+            and presence.detach - presence.attach < presence.ramp):
+        raise SimulationError(f"payload.detach must be at least one ramp ({presence.ramp:g} "
+                              f"s) after payload.attach ({presence.attach:g} s), got "
+                              f"{presence.detach:g}")
 
 
 # --------------------------------------------------------------------------- resolving

@@ -113,6 +113,200 @@ def add_payload(spec: mujoco.MjSpec, payload: Payload) -> None:
     body.fullinertia = list(payload.inertia)
 
 
+SUPPORT_RAMP = 0.5
+"""[s] Default duration of the supporting force's ramp when a payload is attached (m·g → 0)
+and detached (0 → m·g)."""
+WELD_SOLREF = (0.004, 1.0)
+"""MuJoCo ``solref`` (time constant [s], damping ratio) of a carried payload's weld: as
+stiff as the 1 kHz physics allows (MuJoCo's floor is two time steps)."""
+HELD_WELD_SOLREF = (0.02, 1.0)
+"""``solref`` of the welds of a payload held by two links (``PayloadPresence.links``): the
+closed loop through two arms is softer, so that the arms' tracking errors do not build a
+large internal force."""
+
+
+@dataclass(frozen=True)
+class PayloadPresence:
+    """When a scenario's payload is carried, and by which links.
+
+    ``attach`` / ``detach`` [s, sim time]: the midpoints of the supporting force's ramps
+    (``None``: carried from the log's start / until its end); ``ramp`` [s]: each ramp's
+    duration; ``links``: the links the payload is welded to when it is held by more than one
+    (the first is ``Payload.link``, whose frame the payload's parameters are about; ``()``:
+    that link alone). A scenario without a ``PayloadPresence`` fixes its payload as a child
+    body of the link (``add_payload``) for the whole run.
+    """
+
+    attach: float | None = None
+    detach: float | None = None
+    ramp: float = SUPPORT_RAMP
+    links: tuple[str, ...] = ()
+
+    def weld_links(self, payload: Payload) -> tuple[str, ...]:
+        """The links the payload is welded to: ``links``, or ``payload.link`` alone."""
+        return self.links or (payload.link,)
+
+    def support(self, t: float) -> float:
+        """Fraction of the payload's weight the supporting force carries at ``t`` [s]:
+        1 before the attach ramp, 0 while carried, 1 after the detach ramp (cosine ramps
+        centred on ``attach`` and ``detach``)."""
+        half = 0.5 * self.ramp
+        if self.attach is not None and t < self.attach + half:
+            if t <= self.attach - half:
+                return 1.0
+            return 0.5 + 0.5 * math.cos(math.pi * (t - self.attach + half) / self.ramp)
+        if self.detach is not None and t > self.detach - half:
+            if t >= self.detach + half:
+                return 1.0
+            return 0.5 - 0.5 * math.cos(math.pi * (t - self.detach + half) / self.ramp)
+        return 0.0
+
+    def welded(self, t: float) -> bool:
+        """Whether the welds are active at ``t`` [s]: from the start of the attach ramp to
+        the end of the detach ramp."""
+        half = 0.5 * self.ramp
+        return ((self.attach is None or t >= self.attach - half)
+                and (self.detach is None or t < self.detach + half))
+
+    def as_json_dict(self) -> dict[str, object]:
+        """The keys this adds to the ``/truth/payload`` JSON (docs/simulate.md)."""
+        out: dict[str, object] = {"attach": self.attach, "detach": self.detach}
+        if len(self.links) > 1:
+            out["links"] = list(self.links)
+        return out
+
+
+def add_carried_payload(spec: mujoco.MjSpec, payload: Payload,
+                        presence: PayloadPresence) -> None:
+    """Add ``payload`` as a free body after the robot (its DoF come last in ``qpos`` and
+    ``qvel``; the robot's indexing is unchanged), joined to each of its links by a weld
+    equality, inactive until ``PayloadCarrier`` turns it on. The body's frame is the
+    first link's frame when welded, so its CoM and inertia are the payload's as given; it
+    has no collision geometry (a box of the payload's size for display, contype and
+    conaffinity 0). The first weld has the relative pose identity, the others theirs at
+    the attach (``PayloadCarrier.attach``)."""
+    import mujoco
+
+    if payload.mass <= 0:
+        raise SimulationError(f"payload mass must be > 0 kg, got {payload.mass}")
+    links = presence.weld_links(payload)
+    for link in links:
+        if spec.body(link) is None:
+            raise SimulationError(f"payload link '{link}' is not a body of the world")
+    body = spec.worldbody.add_body()
+    body.name = PAYLOAD_BODY
+    body.add_freejoint().name = PAYLOAD_BODY
+    body.explicitinertial = True
+    body.mass = payload.mass
+    body.ipos = list(payload.com)
+    body.fullinertia = list(payload.inertia)
+    geom = body.add_geom()
+    geom.type = mujoco.mjtGeom.mjGEOM_BOX
+    geom.size = list(0.5 * _equivalent_box(payload.mass, np.asarray(payload.inertia)) + 1e-3)
+    geom.pos = list(payload.com)
+    geom.contype = 0
+    geom.conaffinity = 0
+    geom.group = 3
+    solref = HELD_WELD_SOLREF if len(links) > 1 else WELD_SOLREF
+    for k, link in enumerate(links):
+        weld = spec.add_equality()
+        weld.name = f"{PAYLOAD_BODY}_weld_{k}"
+        weld.type = mujoco.mjtEq.mjEQ_WELD
+        weld.objtype = mujoco.mjtObj.mjOBJ_BODY
+        weld.name1 = link
+        weld.name2 = PAYLOAD_BODY
+        # anchor 0; relative pose of the payload in the link frame (identity; the others'
+        # are set at the attach); torque scale 1
+        weld.data = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0])
+        weld.solref = list(solref)
+        weld.active = False
+
+
+class PayloadCarrier:
+    """The run-time side of a carried payload (``add_carried_payload``): before each physics
+    step, ``step`` turns the welds on or off and sets the supporting force.
+
+    Until the attach the payload floats, its weight carried by an upward force m·g at its
+    CoM (``xfrc_applied``). When the welds turn on (the attach ramp's start) the payload is
+    placed at its first link's pose with that link's velocity, so nothing snaps; the other
+    welds take their links' relative poses of that instant. The force then ramps to 0
+    (``PayloadPresence.support``), and back to m·g over the detach ramp, at whose end the
+    welds turn off and the payload stops where it is.
+    """
+
+    def __init__(self, model: mujoco.MjModel, payload: Payload,
+                 presence: PayloadPresence) -> None:
+        import mujoco
+
+        self.presence = presence
+        self.body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, PAYLOAD_BODY)
+        joint = model.body_jntadr[self.body]
+        self.qpos = int(model.jnt_qposadr[joint])
+        self.dof = int(model.jnt_dofadr[joint])
+        self.links = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, link)
+                      for link in presence.weld_links(payload)]
+        self.welds = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_EQUALITY,
+                                        f"{PAYLOAD_BODY}_weld_{k}")
+                      for k in range(len(self.links))]
+        self.weight = float(-model.opt.gravity[2]) * payload.mass
+        self.attached = False
+
+    def place(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
+        """Put the payload at its first link's pose, at rest (the start of a run)."""
+        import mujoco
+
+        mujoco.mj_kinematics(model, data)
+        data.qpos[self.qpos: self.qpos + 3] = data.xpos[self.links[0]]
+        data.qpos[self.qpos + 3: self.qpos + 7] = data.xquat[self.links[0]]
+        data.qvel[self.dof: self.dof + 6] = 0.0
+
+    def attach(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
+        """Turn the welds on: the payload takes its first link's pose and velocity, the
+        other welds their links' relative poses now (call before ``mj_step1``)."""
+        import mujoco
+
+        mujoco.mj_kinematics(model, data)
+        mujoco.mj_comPos(model, data)
+        mujoco.mj_comVel(model, data)
+        first = self.links[0]
+        velocity = np.zeros(6)
+        mujoco.mj_objectVelocity(model, data, mujoco.mjtObj.mjOBJ_XBODY, first, velocity, 0)
+        R_world_link = data.xmat[first].reshape(3, 3)
+        data.qpos[self.qpos: self.qpos + 3] = data.xpos[first]
+        data.qpos[self.qpos + 3: self.qpos + 7] = data.xquat[first]
+        data.qvel[self.dof: self.dof + 3] = velocity[3:6]
+        data.qvel[self.dof + 3: self.dof + 6] = R_world_link.T @ velocity[0:3]
+        for link, weld in zip(self.links[1:], self.welds[1:], strict=True):
+            R_world_other = data.xmat[link].reshape(3, 3)
+            relative = np.zeros(4)
+            mujoco.mju_mat2Quat(relative, (R_world_other.T @ R_world_link).reshape(9))
+            model.eq_data[weld, 3:6] = R_world_other.T @ (data.xpos[first] - data.xpos[link])
+            model.eq_data[weld, 6:10] = relative
+        data.eq_active[self.welds] = True
+        self.attached = True
+
+    def detach(self, data: mujoco.MjData) -> None:
+        """Turn the welds off and stop the payload where it is."""
+        data.eq_active[self.welds] = False
+        data.qvel[self.dof: self.dof + 6] = 0.0
+        self.attached = False
+
+    def step(self, model: mujoco.MjModel, data: mujoco.MjData, t: float) -> None:
+        """Before the physics step at ``t`` [s]: the welds as ``presence.welded(t)`` says
+        (attaching or detaching on a change)."""
+        welded = self.presence.welded(t)
+        if welded and not self.attached:
+            self.attach(model, data)
+        elif self.attached and not welded:
+            self.detach(data)
+
+    def support_force(self, data: mujoco.MjData, t: float) -> None:
+        """Set the payload's ``xfrc_applied``: the upward supporting force at its CoM."""
+        data.xfrc_applied[self.body, 0:5] = 0.0
+        data.xfrc_applied[self.body, 2] = self.presence.support(t) * self.weight
+        data.xfrc_applied[self.body, 5] = 0.0
+
+
 def foot_wrench_sensors(robot: RobotModel) -> tuple[str, ...]:
     """Site names of the wrench sensors the controller reads, one per foot, contact order.
 
@@ -185,9 +379,13 @@ def weld_base(spec: mujoco.MjSpec, robot: RobotModel, base_q: FloatArray) -> Non
 def build_sim_world(robot: RobotModel, *, timestep: float, mismatch: float = 0.0,
                     mismatch_seed: int = 0, payload: Payload | None = None,
                     joint_friction: bool = False, friction_scale: FloatArray | None = None,
-                    welded_base: FloatArray | None = None
+                    welded_base: FloatArray | None = None,
+                    presence: PayloadPresence | None = None
                     ) -> tuple[MujocoWorld, Mismatch | None]:
     """The compiled world: robot, floor, sensors, then mismatch and payload as asked.
+
+    ``presence``: the payload comes and goes (``add_carried_payload``); ``None``: it is a
+    child body of its link for the whole run (``add_payload``).
 
     ``joint_friction``: the joints get the config's dry and viscous friction priors
     (``mujoco_model.set_joint_friction``), each multiplied by ``friction_scale``
@@ -209,12 +407,17 @@ def build_sim_world(robot: RobotModel, *, timestep: float, mismatch: float = 0.0
         _add_controller_sensors(spec, robot)
     applied = apply_mismatch(spec, mismatch, mismatch_seed) if mismatch > 0 else None
     if payload is not None:
-        if payload.link not in {link.name for link in robot.links} and spec.body(
-                payload.link) is None:
-            raise SimulationError(f"payload link '{payload.link}' does not exist in "
-                                  f"{robot.name}; links: "
-                                  + ", ".join(link.name for link in robot.links))
-        add_payload(spec, payload)
+        links = presence.weld_links(payload) if presence is not None else (payload.link,)
+        names = {link.name for link in robot.links}
+        for link in links:
+            if link not in names and spec.body(link) is None:
+                raise SimulationError(f"payload link '{link}' does not exist in "
+                                      f"{robot.name}; links: "
+                                      + ", ".join(link.name for link in robot.links))
+        if presence is None:
+            add_payload(spec, payload)
+        else:
+            add_carried_payload(spec, payload, presence)
     try:
         world = compile_world(robot, spec, dropped)
     except ModelError as err:
