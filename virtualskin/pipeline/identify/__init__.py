@@ -4,8 +4,8 @@
 one module per concept (docs/identify.md): ``series`` (what a dataset gives: untared δE,
 kinematic accelerations, bias columns), ``filters`` ("filter both sides", low-pass),
 ``regressor`` (``J_Lᵀ Y_L``), ``fit`` (OLS, WLS, LMI with sensor biases), ``uncertainty``
-(covariance, block bootstrap), ``selection`` (which link), ``excitation`` (what motion would
-help), ``identification`` (the whole fit and its checks), ``baseline`` (a log without the
+(covariance, block bootstrap), ``selection`` (which link), ``detect`` (payload segments of a
+log), ``excitation`` (what motion would help), ``identification`` (the whole fit and its checks), ``baseline`` (a log without the
 payload) and ``document`` (``payload.toml``); ``joints`` fits joint friction and torque
 constants (``vskin identify --joints``). The inertia maths is ``virtualskin.models.inertia``.
 """
@@ -25,6 +25,13 @@ from virtualskin.pipeline.identify.baseline import (
     correct_accelerometer_bias,
     subtract_baseline,
     subtract_baseline_debiased,
+)
+from virtualskin.pipeline.identify.detect import (
+    Detection,
+    DetectParams,
+    Segment,
+    detect_segments,
+    world_load,
 )
 from virtualskin.pipeline.identify.document import (
     identification_document,
@@ -115,12 +122,14 @@ from virtualskin.pipeline.identify.uncertainty import (
 
 __all__ = [
     "ACCEL_BIAS_PASSES", "ACCEL_BIAS_TOL", "IMU_BIAS_NAMES", "METHODS", "PARAM_NAMES", "REGRESSOR_RATE_HZ",
-    "SUPPORTS", "BoundingBox", "Fit", "Identification", "IdentifyParams", "IdentifyResult", "JointFit",
+    "SUPPORTS", "BoundingBox", "DetectParams", "Detection", "Fit", "Identification", "IdentifyParams",
+    "IdentifyResult", "JointFit",
     "JointIdentifyParams", "JointIdentifyResult", "JointSeries", "LinkRegressor", "LinkSelection",
-    "LmiProblem", "Method", "Payload", "ResidualSeries", "Window", "acceleration_kernel",
+    "LmiProblem", "Method", "Payload", "ResidualSeries", "Segment", "Window", "acceleration_kernel",
     "accelerometer_bias", "accelerometer_response", "bias_columns", "block_statistics", "bootstrap_params",
     "column_scale", "condition_number", "convolve_time", "correct_accelerometer_bias", "decimated_kernel",
-    "delta_method_std", "derivative_kernel", "derived_quantities", "excitation_hint", "fit_joints",
+    "delta_method_std", "derivative_kernel", "derived_quantities", "detect_segments", "excitation_hint",
+    "fit_joints",
     "fit_payload", "free_rows", "group_weights", "identification_document", "identify_dataset",
     "identify_joints_dataset", "identify_once", "identify_payload", "inertia_about_origin",
     "inertia_matrix", "inertia_vector", "inertial_from_params", "is_physically_consistent", "joint_series",
@@ -129,5 +138,5 @@ __all__ = [
     "project_out", "pseudo_inertia", "residual_series", "resolve_window", "row_groups", "select_link",
     "solve_lmi", "solve_ols", "subtract_baseline", "subtract_baseline_debiased", "support_of",
     "time_blocks", "to_toml", "truth_joints", "truth_payload", "urdf_snippet", "weak_parameters",
-    "weight_groups", "write_document",
+    "weight_groups", "world_load", "write_document",
 ]
