@@ -5,9 +5,10 @@ one module per concept (docs/identify.md): ``series`` (what a dataset gives: unt
 kinematic accelerations, bias columns), ``filters`` ("filter both sides", low-pass),
 ``regressor`` (``J_Lᵀ Y_L``), ``fit`` (OLS, WLS, LMI with sensor biases), ``uncertainty``
 (covariance, block bootstrap), ``selection`` (which link), ``detect`` (payload segments of a
-log), ``excitation`` (what motion would help), ``identification`` (the whole fit and its checks), ``baseline`` (a log without the
-payload) and ``document`` (``payload.toml``); ``joints`` fits joint friction and torque
-constants (``vskin identify --joints``). The inertia maths is ``virtualskin.models.inertia``.
+log), ``excitation`` (what motion would help), ``identification`` (the whole fit and its
+checks), ``baseline`` (a log without the payload) and ``document`` (``payload.toml``);
+``joints`` fits joint friction and torque constants (``vskin identify --joints``). The inertia
+maths is ``virtualskin.models.inertia``.
 """
 
 from virtualskin.models.inertia import (
