@@ -25,13 +25,19 @@ def _figures() -> tuple[str, ...]:
               help="Estimates to show (repeatable; default: every estimates-<variant>.parquet).")
 @click.option("--robot", default=None,
               help="Robot name or config TOML (default: the one meta.json names).")
+@click.option("--payload", "payload", type=click.Path(dir_okay=False, path_type=Path),
+              default=None,
+              help="An identify document (payload.toml of `vskin identify --detect`) whose "
+                   "[[segments]] the force timeline and the summary show [default: "
+                   "DATASET/payload.toml's, if any].")
 def report_cmd(dataset: Path, output: Path | None, png_dir: Path | None,
-               variants: tuple[str, ...], robot: str | None) -> None:
+               variants: tuple[str, ...], robot: str | None, payload: Path | None) -> None:
     """Write the PDF report of DATASET's estimation runs (tables, plots, one page per event)."""
     from virtualskin.reports.report import available_variants, export_command, write_report
 
     target = output if output is not None else dataset / "report.pdf"
-    result = write_report(dataset, target, variants=variants, png_dir=png_dir, robot=robot)
+    result = write_report(dataset, target, variants=variants, png_dir=png_dir, robot=robot,
+                          payload=payload)
     click.echo(f"wrote {result.pdf} ({len(result.pages)} pages: {', '.join(result.pages)}) "
                f"in {result.seconds:.1f} s")
     if available_variants(dataset):

@@ -185,6 +185,52 @@ def used_links(robot: RobotModel | None, columns: Sequence[pd.Series | Sequence[
 
 
 # =========================================================================== time series
+class TimeSpan(NamedTuple):
+    """A labelled interval of the force timeline: ``start``, ``end`` [s] (dataset time) and
+    the ``label`` written over it."""
+
+    start: float
+    end: float
+    label: str
+
+
+PAYLOAD_EVENT_COLOUR = "tab:olive"
+"""Shading of the track's payload events (events of kind ``payload``) on the timeline."""
+PAYLOAD_SEGMENT_COLOUR = "tab:purple"
+"""Outline of the payload segments of an identify document (``[[segments]]``)."""
+
+
+def shade_spans(axes: Sequence[Any], spans: Sequence[TimeSpan], colour: str, *,
+                outline: bool = False, label_y: float = 0.97) -> None:
+    """Each of ``spans`` over every one of ``axes``: a light band (``outline``: a dashed
+    frame instead), its label written once, at the top of the first axis (``label_y``: the
+    height, a share of that axis)."""
+    for ax in axes:
+        for span in spans:
+            if outline:
+                ax.axvspan(span.start, span.end, facecolor="none", edgecolor=colour,
+                           linestyle="--", linewidth=0.9)
+            else:
+                ax.axvspan(span.start, span.end, color=colour, alpha=0.14, linewidth=0)
+    if not axes:
+        return
+    for span in spans:
+        axes[0].text(0.5 * (span.start + span.end), label_y, span.label, color=colour,
+                     fontsize=7, ha="center", va="top", clip_on=True,
+                     transform=axes[0].get_xaxis_transform())
+
+
+def payload_event_spans(events: pd.DataFrame, variant: str = "") -> list[TimeSpan]:
+    """The events of kind ``payload`` of an events table as ``TimeSpan``, labelled
+    ``payload`` (with ``variant`` in brackets when given)."""
+    if schema.EVENTS_KIND not in events.columns or not len(events):
+        return []
+    label = f"payload ({variant})" if variant else "payload"
+    rows = events[events[schema.EVENTS_KIND].astype(str) == "payload"]
+    return [TimeSpan(float(a), float(b), label)
+            for a, b in zip(rows["start"], rows["end"], strict=True)]
+
+
 def _shade_truth(ax: Any, signals: pd.DataFrame | None) -> None:
     if not has_truth(signals) or signals is None or "truth.link" not in signals.columns:
         return
@@ -210,11 +256,14 @@ def robust_ylim(ax: Any, series: Sequence[Any], *, floor: float | None = None,
 
 
 def plot_force(axes: Sequence[Any], estimates: Mapping[str, pd.DataFrame],
-               signals: pd.DataFrame | None) -> None:
+               signals: pd.DataFrame | None, *, payloads: Sequence[TimeSpan] = (),
+               segments: Sequence[TimeSpan] = ()) -> None:
     """Force over time on four axes: |F|, then fx, fy, fz [N], world frame.
 
     Each variant's ungated estimate is a coloured line, the truth (if any) a black dashed
-    one; grey bands mark when a true force acts.
+    one; grey bands mark when a true force acts. ``payloads``: the track's payload events,
+    shaded (``PAYLOAD_EVENT_COLOUR``) and labelled; ``segments``: payload segments of an
+    identification, framed (``PAYLOAD_SEGMENT_COLOUR``) and labelled below them.
     """
     if len(axes) != 4:
         raise ReportError(f"plot_force needs 4 axes (|F|, fx, fy, fz), got {len(axes)}")
@@ -251,6 +300,8 @@ def plot_force(axes: Sequence[Any], estimates: Mapping[str, pd.DataFrame],
         ax.set_ylabel(name)
         ax.grid(True, linewidth=0.3)
         _shade_truth(ax, signals)
+    shade_spans(axes, payloads, PAYLOAD_EVENT_COLOUR)
+    shade_spans(axes, segments, PAYLOAD_SEGMENT_COLOUR, outline=True, label_y=0.86)
     axes[-1].set_xlabel("time [s]")
     axes[0].legend(loc="upper right", fontsize="small", ncol=len(estimates) + int(truth))
 

@@ -8,10 +8,14 @@ section (the summary may run over several when its tables are long):
 
 1. summary: log, robot, duration, variants and their parameters, stage cache keys, the
    contact-event table of every variant (an ambiguous event's link as "A or B", with its
-   link probability) and, with truth, the metrics table, the episode accuracy (strict,
+   link probability; a payload event, kind ``payload``, as "payload: LINK"), the payload
+   segments of an identify document (``--payload FILE.toml``, or ``payload.toml``'s
+   ``[[segments]]``) and, with truth, the metrics table, the episode accuracy (strict,
    set, share of "A or B", one row per episode) and the reliability table (real text,
    TrueType fonts: searchable);
-2. force magnitude and components over time, every variant against the truth;
+2. force magnitude and components over time, every variant against the truth, the payload
+   events shaded and labelled "payload", the identified payload segments framed and
+   labelled with their link and mass;
 3. reported link over time (one panel per variant, truth overlaid) and margin to the
    runner-up link;
 4. with truth: point error and force error over time; where events carry a link
@@ -104,6 +108,10 @@ class ReportInputs:
     """``(manifest file, stage, key)`` per stage cache manifest."""
     payload: dict[str, Any] | None = None
     """``payload.toml`` when identification ran."""
+    segments: tuple[PayloadSegment, ...] = ()
+    """The payload segments shown on the force timeline (``payload_segments``)."""
+    segments_source: str = ""
+    """The identify document the segments come from."""
 
     @property
     def truth(self) -> bool:
@@ -112,6 +120,75 @@ class ReportInputs:
     @property
     def estimates(self) -> dict[str, pd.DataFrame]:
         return {v.name: v.estimates for v in self.variants}
+
+
+@dataclass(frozen=True)
+class PayloadSegment:
+    """One ``[[segments]]`` table of an identify document (``vskin identify --detect``,
+    docs/identify.md): ``start``, ``end`` [s] dataset time, ``link``, ``mass`` [kg], and
+    ``explained_share``, ``condition_number`` (None when the table lacks them)."""
+
+    start: float
+    end: float
+    link: str
+    mass: float
+    explained_share: float | None = None
+    condition_number: float | None = None
+
+
+SEGMENT_KEYS = ("start", "end", "link", "mass")
+"""The keys of a ``[[segments]]`` table the report needs."""
+
+
+def _number(value: Any) -> float | None:
+    """``value`` as a finite float (None: not a finite number)."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return None
+    return float(value) if np.isfinite(value) else None
+
+
+def payload_segments(document: Mapping[str, Any], source: str) -> tuple[PayloadSegment, ...]:
+    """The ``[[segments]]`` of an identify document (parsed TOML) read from ``source``; a
+    document without them has none. A segment without a finite ``start ≤ end``, a ``link``
+    or a finite ``mass`` is a ``ReportError`` naming it."""
+    tables = document.get("segments", [])
+    if not isinstance(tables, list) or not all(isinstance(x, Mapping) for x in tables):
+        raise ReportError(f"{source}: 'segments' must be an array of tables ([[segments]]) "
+                          f"with {', '.join(SEGMENT_KEYS)}")
+    out = []
+    for k, table in enumerate(tables):
+        start, end, mass = (_number(table.get(key)) for key in ("start", "end", "mass"))
+        link = table.get("link")
+        if start is None or end is None or mass is None or not isinstance(link, str) \
+                or not link or start > end:
+            raise ReportError(f"{source}: segment {k + 1} needs start ≤ end [s], a link and a "
+                              f"mass [kg] (numbers), got " + ", ".join(
+                                  f"{key}={table.get(key)!r}" for key in SEGMENT_KEYS))
+        out.append(PayloadSegment(start, end, link, mass, _number(table.get("explained_share")),
+                                  _number(table.get("condition_number"))))
+    return tuple(out)
+
+
+def read_payload_segments(path: str | Path) -> tuple[PayloadSegment, ...]:
+    """The payload segments of the identify document ``path`` (``payload_segments``); a
+    missing or unreadable file, or a TOML that is no identify document with ``[[segments]]``,
+    is a ``ReportError``."""
+    path = Path(path)
+    if not path.is_file():
+        raise ReportError(f"payload file {path} does not exist (give the payload.toml that "
+                          "`vskin identify DATASET --detect` wrote)")
+    try:
+        document = tomllib.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as err:
+        raise ReportError(f"cannot read payload file {path}: {err}") from err
+    if "segments" not in document:
+        if "link" in document and "mass" in document:
+            raise ReportError(f"payload file {path} has no [[segments]]: it was identified "
+                              "without --detect (run `vskin identify DATASET --detect`)")
+        raise ReportError(f"payload file {path} is not an identify document: it has no "
+                          f"[[segments]] tables ({', '.join(SEGMENT_KEYS)}); keys: "
+                          + (", ".join(sorted(document)) or "none"))
+    return payload_segments(document, str(path))
 
 
 EVENT_ALIASES: dict[str, tuple[str, ...]] = {
@@ -130,8 +207,9 @@ fills them for tables written before they existed)."""
 def normalize_events(events: pd.DataFrame, source: str) -> pd.DataFrame:
     """An events table with the columns ``start end link fx fy fz px py pz lx ly lz``
     (and ``force_mean_n``, the mean |F| [N], when the source has it), ``slot`` and
-    ``partners`` (0 and ``""`` when the source predates them), and ``link_probability``,
-    ``ambiguous`` and ``link_set`` (NaN, False and the link when the source predates them)."""
+    ``partners`` (0 and ``""`` when the source predates them), ``kind`` (``"contact"``
+    when it predates it), and ``link_probability``, ``ambiguous`` and ``link_set`` (NaN,
+    False and the link when the source predates them)."""
     out = {}
     for name, aliases in EVENT_ALIASES.items():
         found = next((a for a in aliases if a in events.columns), None)
@@ -154,6 +232,8 @@ def normalize_events(events: pd.DataFrame, source: str) -> pd.DataFrame:
         column = contacts[name]
         frame[name] = (column.fillna(0).astype(np.int64) if name == "slot"
                        else column.fillna("").astype(str)).to_numpy()
+    frame[schema.EVENTS_KIND] = contacts[schema.EVENTS_KIND].fillna(
+        schema.EVENTS_DEFAULTS[schema.EVENTS_KIND]).astype(str).to_numpy()
     confidence = events[[c for c in CONFIDENCE_COLUMNS if c in events.columns]]
     return event_confidence(pd.concat([frame, confidence.reset_index(drop=True)], axis=1))
 
@@ -192,17 +272,21 @@ def available_variants(dataset: Path) -> list[str]:
     return sorted(names, key=_variant_sort_key)
 
 
-def load_report_inputs(dataset: str | Path, variants: Sequence[str] = ()) -> ReportInputs:
+def load_report_inputs(dataset: str | Path, variants: Sequence[str] = (),
+                       payload: str | Path | None = None) -> ReportInputs:
     """Read what ``write_report`` shows from a dataset folder.
 
     ``variants``: which estimates to include (default: all, ``dynamic static momentum``
-    first). A dataset without estimates gives inputs without variants (a signals report).
+    first). ``payload``: an identify document whose ``[[segments]]`` the force timeline
+    shows (``read_payload_segments``; None: those of ``DATASET/payload.toml``, if any).
+    A dataset without estimates gives inputs without variants (a signals report).
     Raises ``ReportError`` when the folder is no dataset or a requested variant is missing
     (naming the available ones).
     """
     dataset = Path(dataset)
     if not dataset.is_dir():
         raise ReportError(f"dataset folder {dataset} does not exist")
+    segments = read_payload_segments(payload) if payload is not None else ()
     signals, meta = read_signals(dataset)
     available = available_variants(dataset)
     if variants and not available:
@@ -236,14 +320,18 @@ def load_report_inputs(dataset: str | Path, variants: Sequence[str] = ()) -> Rep
         content = _read_json(manifest)
         cache_keys.append((manifest.name, str(content.get("stage", manifest.stem)),
                            str(content.get("key", content.get("cache_key", "?")))))
-    payload = None
+    document = None
     payload_path = dataset / "payload.toml"
     if payload_path.exists():
         try:
-            payload = tomllib.loads(payload_path.read_text())
+            document = tomllib.loads(payload_path.read_text())
         except (OSError, tomllib.TOMLDecodeError) as err:
             raise ReportError(f"cannot read {payload_path}: {err}") from err
-    return ReportInputs(dataset, signals, meta, tuple(results), tuple(cache_keys), payload)
+    source = str(payload) if payload is not None else ""
+    if payload is None and document is not None:
+        segments, source = payload_segments(document, str(payload_path)), str(payload_path)
+    return ReportInputs(dataset, signals, meta, tuple(results), tuple(cache_keys), document,
+                        segments, source if segments else "")
 
 
 # =========================================================================== formatting
@@ -373,10 +461,40 @@ def probability_text(value: Any) -> str:
 
 def event_link_text(event: Any) -> str:
     """An event's link as the report writes it: "A or B" (its ``link_set``, most probable
-    first) when it is ambiguous, "-" when it has none."""
-    if bool(event.ambiguous) and str(event.link_set):
-        return " or ".join(str(event.link_set).split(";"))
-    return str(event.link) or "-"
+    first) when it is ambiguous, "-" when it has none; a payload event's (kind ``payload``)
+    after "payload: "."""
+    text = (" or ".join(str(event.link_set).split(";"))
+            if bool(event.ambiguous) and str(event.link_set) else str(event.link) or "-")
+    return f"payload: {text}" if is_payload(event) else text
+
+
+def is_payload(event: Any) -> bool:
+    """Whether an event row is of kind ``payload`` (a load carried, not a contact)."""
+    return str(getattr(event, schema.EVENTS_KIND, "contact")) == "payload"
+
+
+def payload_event_lines(events: pd.DataFrame) -> list[str]:
+    """The summary's line on an events table's payload events (none: no line)."""
+    spans = F.payload_event_spans(events)
+    if not spans:
+        return []
+    total = sum(span.end - span.start for span in spans)
+    return [f"{len(spans)} payload event(s), {total:.1f} s: a long, steady force along "
+            "gravity the track takes for a load the robot carries, not a contact (no "
+            "contact in the estimates; shaded on the force page)"]
+
+
+def segment_rows(segments: Sequence[PayloadSegment]) -> list[list[str]]:
+    """The payload segments as text rows: #, start, end, link, mass, explained share,
+    condition number."""
+    return [[str(k + 1), f"{s.start:.2f}", f"{s.end:.2f}", s.link, f"{s.mass:.3f}",
+             _share(s.explained_share), fmt(s.condition_number, 3)]
+            for k, s in enumerate(segments)]
+
+
+def segment_spans(segments: Sequence[PayloadSegment]) -> list[F.TimeSpan]:
+    """The payload segments as the force timeline labels them: link and mass."""
+    return [F.TimeSpan(s.start, s.end, f"{s.link} {s.mass:.2f} kg") for s in segments]
 
 
 def several_contacts(events: pd.DataFrame) -> bool:
@@ -539,7 +657,14 @@ def summary_pages(inputs: ReportInputs, robot: RobotModel) -> list[Figure]:
                         "lasts (c0 the strongest); with: the links of the events overlapping "
                         "it"])
         header, widths = event_table_layout(inputs.truth, multi)
+        flow.lines(payload_event_lines(variant.events))
         flow.table(header, event_rows(inputs, variant), widths)
+    if inputs.segments:
+        flow.heading(f"Payload segments: {_shorten(inputs.segments_source, 80)} "
+                     f"({len(inputs.segments)})")
+        flow.table(["#", "start [s]", "end [s]", "link", "mass [kg]", "explained",
+                    "condition number"], segment_rows(inputs.segments),
+                   [0.04, 0.1, 0.1, 0.34, 0.12, 0.12, 0.18])
     with_metrics = [v for v in inputs.variants if v.metrics]
     if with_metrics:
         flow.heading("Metrics (vskin evaluate)")
@@ -748,10 +873,18 @@ def force_page(inputs: ReportInputs) -> Figure:
     """Force magnitude and components over time, every variant against the truth."""
     fig = _new_figure(A4_PORTRAIT)
     axes = fig.subplots(4, 1, sharex=True, gridspec_kw={"height_ratios": [1.4, 1, 1, 1]})
-    F.plot_force(list(axes), inputs.estimates, inputs.signals)
+    several = len(inputs.variants) > 1
+    payloads = [span for v in inputs.variants
+                for span in F.payload_event_spans(v.events, v.name if several else "")]
+    F.plot_force(list(axes), inputs.estimates, inputs.signals, payloads=payloads,
+                 segments=segment_spans(inputs.segments))
     _page_title(fig, "External force over time (world frame)",
                 "Ungated estimates; " + ("dashed: truth; grey bands: a true force acts. "
                                          if inputs.truth else "no truth in this dataset. ")
+                + ("Olive bands: payload events (a load carried, not a contact). "
+                   if payloads else "")
+                + ("Dashed frames: the identified payload segments (link, mass). "
+                   if inputs.segments else "")
                 + f"Y axes cover {F.ROBUST_PERCENTILE:g} % of the samples (start-up "
                   "transients may leave the plot).")
     fig.subplots_adjust(left=0.1, right=0.96, top=0.91, bottom=0.06, hspace=0.12)
@@ -1220,12 +1353,13 @@ PDF_MARKER = Marker("report", f"PDF with /Creator ({PDF_CREATOR} ...)", is_virtu
 
 def write_report(dataset: str | Path, output: str | Path, *, variants: Sequence[str] = (),
                  png_dir: str | Path | None = None, robot: RobotModel | str | None = None,
-                 png_dpi: int = 110) -> ReportResult:
+                 png_dpi: int = 110, payload: str | Path | None = None) -> ReportResult:
     """Write the PDF report of a dataset folder to ``output`` (atomically), PNGs to ``png_dir``.
 
     ``variants``: which estimates to show (default all). ``robot``: a loaded model or a robot
     name/config path (default: the one ``meta.json`` names). ``png_dpi``: PNG resolution
-    (110 keeps A4 text sharp on screen).
+    (110 keeps A4 text sharp on screen). ``payload``: an identify document whose
+    ``[[segments]]`` the force timeline and the summary show (``load_report_inputs``).
     """
     import time
 
@@ -1235,7 +1369,7 @@ def write_report(dataset: str | Path, output: str | Path, *, variants: Sequence[
     from virtualskin.models.robot import RobotModel
 
     start = time.perf_counter()
-    inputs = load_report_inputs(dataset, variants)
+    inputs = load_report_inputs(dataset, variants, payload)
     model = robot if isinstance(robot, RobotModel) else RobotModel.load(robot or robot_entry(inputs.meta))
     output = Path(output)
     target = check_output(output, PDF_MARKER, overwrite=True)  # replaces only its own PDFs
