@@ -212,7 +212,7 @@ def shade_spans(axes: Sequence[Any], spans: Sequence[TimeSpan], colour: str, *,
                            linestyle="--", linewidth=0.9)
             else:
                 ax.axvspan(span.start, span.end, color=colour, alpha=0.14, linewidth=0)
-    if not axes:
+    if not len(axes):
         return
     for span in spans:
         axes[0].text(0.5 * (span.start + span.end), label_y, span.label, color=colour,
