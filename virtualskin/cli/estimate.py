@@ -124,7 +124,7 @@ def estimate_cmd(ctx: click.Context, dataset: str, variants: tuple[str, ...], so
         click.echo(f"{result.label}: {result.estimates_path}")
         events = result.events
         if events is not None and len(events):
-            click.echo(events[["start", "end", "link", "force_mean_n", "px", "py", "pz"]]
+            click.echo(events[["start", "end", "link", "kind", "force_mean_n", "px", "py", "pz"]]
                        .to_string(index=False, float_format=lambda v: f"{v:.3f}"))
         else:
             click.echo("  no contact events")
@@ -158,6 +158,7 @@ METRIC_ROWS = (
     ("link_raw_accuracy", "link accuracy (single sample)", "plateau_samples"),
     ("point_err_median_m", "median point error [m]", "point_samples"),
     ("false_force_rms_n", "false force RMS [N]", "quiet_samples"),
+    ("payload_duration_s", "payload events [s]", "payload_samples"),
 )
 
 
