@@ -191,3 +191,60 @@ def test_batches_of_real_logs_equal_rosbags(name: str, topic: str) -> None:
         np.testing.assert_array_equal(batch.values, expected)
     # one message of another length in the batch: the batch declines, whatever its place
     assert decode([*datas[:50], datas[50] + b"\0", *datas[51:100]]) is None
+
+
+def _bag_groups(path: Path, salvage: bool, reference: bool) -> tuple[Any, Any]:
+    """A ROS 1 bag's ``message_groups`` (or ``message_groups_reference``) as plain lists,
+    and the truncation it reported (or the TruncatedLogError's text)."""
+    from virtualskin.data.logs import TruncatedLogError
+    from virtualskin.data.logs.bag import BagIndexedSource, open_bag
+
+    source = open_bag(path, salvage)
+    assert isinstance(source, BagIndexedSource)
+    read = source.message_groups_reference if reference else source.message_groups
+    out: list[Any] = []
+    try:
+        for count, groups in read(None):
+            out.append((count, [(topic, group[0], group[1], list(group[2]), list(group[3]))
+                                for topic, group in groups.items()]))
+    except TruncatedLogError as err:
+        return out, f"error: {err}"
+    finally:
+        source.close()
+    return out, source.truncation
+
+
+def _damaged_bag(source: Path, out: Path, chunk: int, at: int) -> Path:
+    """A copy of ``source`` with byte ``at`` of its ``chunk``-th chunk's content changed
+    (the bag uncompressed: a record header or data there), its index intact."""
+    from rosbags.rosbag1 import Reader
+
+    with Reader(source) as reader:
+        pos = sorted(reader.chunks)[chunk]
+    data = bytearray(source.read_bytes())
+    (hlen,) = np.frombuffer(bytes(data[pos:pos + 4]), "<u4")
+    content = pos + 4 + int(hlen) + 4  # the chunk record's data: its records
+    data[content + at] ^= 0x55
+    out.write_bytes(bytes(data))
+    return out
+
+
+def test_bag_groups_equal_the_one_message_at_a_time_reference(logs: dict[str, Path],
+                                                              tmp_path: Path) -> None:
+    """The ROS 1 bag's run-at-a-time groups (chunks tiled by their index, read as arrays)
+    equal ``message_groups_reference``'s: the same groups, topics in the same order, the
+    same log times and bytes, the same damage report or error, intact and damaged (a
+    record's header length, its conn field, a message's data bytes; salvaged or not), and on
+    the real bags (bz2 chunks, a chunk starting with connection records)."""
+    cases = [logs["bag"]]
+    cases += [_damaged_bag(logs["bag"], tmp_path / f"d{k}.bag", chunk, at)
+              for k, (chunk, at) in enumerate([(1, 0), (2, 4 + 12), (1, 300), (0, 60)])]
+    cases += sorted(SHARED_LOGS.glob("*.bag")) if SHARED_LOGS.is_dir() else []
+    for path in cases:
+        for salvage in (False, True):
+            fast, reference = (_bag_groups(path, salvage, ref) for ref in (False, True))
+            assert fast == reference, (path, salvage)
+    intact, _ = _bag_groups(logs["bag"], False, False)
+    assert sum(count for count, _ in intact) > 2048  # several groups
+    damaged = [_bag_groups(path, True, False)[1] for path in cases[1:5]]
+    assert any(report is not None for report in damaged)  # a damage the test could miss

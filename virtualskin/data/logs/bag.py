@@ -10,11 +10,15 @@ reading goes on (chunks are independent). Bags are written through rosbags' writ
 from __future__ import annotations
 
 import io
+import itertools
 import struct
 from collections.abc import Callable, Iterator
 from dataclasses import replace
 from pathlib import Path
 from typing import Any, NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
 
 from virtualskin.data.logs.base import (
     GROUP_MESSAGES,
@@ -33,6 +37,7 @@ from virtualskin.data.logs.base import (
     ros2_name,
 )
 from virtualskin.errors import DataError
+from virtualskin.models.conventions import BoolArray, IntArray
 
 MAGIC = b"#ROSBAG V2.0\n"
 """The first line of a ROS 1 bag of the one version read (2.0)."""
@@ -322,7 +327,28 @@ class BagIndexedSource:
     def message_groups(self, wanted: set[str] | None
                        ) -> Iterator[tuple[int, dict[str, list[Any]]]]:
         """The messages of ``messages`` in groups of ``GROUP_MESSAGES``
-        (``LogReader.message_groups``), without a ``RawMessage`` each."""
+        (``LogReader.message_groups``), without a ``RawMessage`` each: the groups of
+        ``message_groups_reference``, built a run of messages at a time (``_spans``)."""
+        names = self._names
+        groups: dict[str, list[Any]] = {}
+        count = 0
+        for conns, times, data in self._spans(wanted):
+            start, m = 0, len(times)
+            while start < m:
+                stop = min(m, start + GROUP_MESSAGES - count)
+                _extend_groups(groups, names, conns[start:stop], times[start:stop],
+                               data[start:stop])
+                count += stop - start
+                start = stop
+                if count == GROUP_MESSAGES:
+                    yield count, groups
+                    groups, count = {}, 0
+        if count:
+            yield count, groups
+
+    def message_groups_reference(self, wanted: set[str] | None
+                                 ) -> Iterator[tuple[int, dict[str, list[Any]]]]:
+        """``message_groups`` one message at a time from ``_records`` (the reference)."""
         names = self._names
         groups: dict[str, list[Any]] = {}
         heads: dict[int, list[Any]] = {}  # connection id -> its topic's group
@@ -387,9 +413,226 @@ class BagIndexedSource:
                       for pos, why in sorted(damaged.items())]
             self.truncation = _damage_summary(self.path, places, lost, state, self.size)
 
+    def _spans(self, wanted: set[str] | None
+               ) -> Iterator[tuple[IntArray, IntArray, list[bytes]]]:
+        """The records of ``_records`` (same order, damage handled alike) in runs: per run of
+        index entries in one chunk, (connection ids (m,), log times [ns] (m,), data).
+
+        A chunk whose content is exactly its indexed message records, all of one header
+        shape (``_tabled_chunk``), is read by whole-array arithmetic on its bytes; any other
+        goes through ``_split_chunk``. A run whose every entry finds its record is one span;
+        otherwise its entries are taken one at a time as ``_records`` takes them."""
+        every = self.reader.connections
+        indexes = [self.reader.indexes[c.id] for c in every]
+        times, chunk_pos, offsets = _index_arrays(indexes)
+        in_chunk = _chunk_offsets(chunk_pos, offsets)
+        chosen = np.repeat([wanted is None or c.topic in wanted for c in every],
+                           [len(index) for index in indexes])
+        times, chunk_pos, offsets = times[chosen], chunk_pos[chosen], offsets[chosen]
+        order = np.argsort(times, kind="stable")  # the order of ``_time_order``
+        times, chunk_pos, offsets = times[order], chunk_pos[order], offsets[order]
+        known = np.fromiter(self._names, np.int64, len(self._names))
+        self._done = 0
+        state = ScanState()
+        damaged: dict[int, str] = {}
+        lost = 0
+        table: _ChunkTable | None = None
+        current_pos = -1
+        bounds = [0, *(np.flatnonzero(np.diff(chunk_pos)) + 1).tolist(), len(times)]
+        with self.path.open("rb") as stream:
+            for i, j in itertools.pairwise(bounds):
+                if i == j:
+                    continue
+                if chunk_pos[i] != current_pos or table is None:
+                    current_pos = int(chunk_pos[i])
+                    table = self._table(stream, current_pos, in_chunk.get(current_pos))
+                    if table.damage is not None:
+                        damaged[current_pos] = table.damage
+                at, found = table.find(offsets[i:j])
+                conns, stamps = table.conn[at], table.time[at]
+                ok = found & (stamps == times[i:j]) & np.isin(conns, known)
+                if ok.all():
+                    self._done += j - i
+                    state.messages += j - i
+                    if state.first_ns is None:
+                        state.first_ns = int(stamps[0])
+                    state.last_ns = int(stamps[-1])
+                    yield conns, stamps, table.data(at)
+                    continue
+                for k in range(j - i):  # one entry at a time, as ``_records``
+                    self._done += 1
+                    if not ok[k]:
+                        damaged.setdefault(current_pos, f"no message at byte {offsets[i + k]} "
+                                                        "of the chunk where the index points")
+                        lost += 1
+                        if not self.salvage:
+                            raise TruncatedLogError(Truncation(
+                                self.path, f"the chunk at byte {current_pos}: "
+                                f"{damaged[current_pos]}", state.messages, state.first_ns,
+                                state.last_ns, current_pos, self.size))
+                        continue
+                    state.messages += 1
+                    if state.first_ns is None:
+                        state.first_ns = int(stamps[k])
+                    state.last_ns = int(stamps[k])
+                    yield conns[k:k + 1], stamps[k:k + 1], table.data(at[k:k + 1])
+        if damaged:
+            places = [(pos, f"the chunk at byte {pos}: {why}")
+                      for pos, why in sorted(damaged.items())]
+            self.truncation = _damage_summary(self.path, places, lost, state, self.size)
+
+    def _table(self, stream: Any, pos: int, indexed: IntArray | None) -> _ChunkTable:
+        """The message records of the chunk at byte ``pos`` as a ``_ChunkTable``: read from
+        the ``indexed`` offsets when they tile its content (``_tabled_chunk``), else by
+        ``_split_chunk``."""
+        stream.seek(pos)
+        try:
+            head = _record_head(stream, self.size - pos)
+            if head is None:
+                return _ChunkTable.of(ChunkRecords({}, [], "the index points past the end of "
+                                                           "the file"))
+            fields, dlen = head
+            if fields.get("op", b"\0")[:1] != bytes([_OP_CHUNK]):
+                return _ChunkTable.of(ChunkRecords({}, [], "the index points at a record "
+                                                           "that is not a chunk"))
+            data = stream.read(dlen)
+            content = _chunk_content(fields, data, f"{self.path}: the chunk at byte {pos}")
+        except RefusedChunkError:
+            raise  # a decompression bomb is refused, not salvaged
+        except (DataError, _BadChunk) as err:
+            return _ChunkTable.of(ChunkRecords({}, [], str(err)))
+        tabled = _tabled_chunk(content, indexed) if indexed is not None else None
+        if tabled is not None:
+            return tabled
+        return _ChunkTable.of(_split_chunk(content, lambda fields, data: None))
+
     def close(self) -> None:
         """Close the rosbags reader."""
         self.reader.close()
+
+
+def _index_arrays(indexes: list[list[Any]]) -> tuple[IntArray, IntArray, IntArray]:
+    """The entries of rosbags' per-connection indexes (``IndexData``: time, chunk_pos,
+    offset), concatenated in ``indexes`` order: times [ns], chunk positions, offsets."""
+    count = sum(len(index) for index in indexes)
+    flat = itertools.chain.from_iterable(itertools.chain.from_iterable(indexes))
+    table = np.fromiter(flat, np.int64, 3 * count).reshape(count, 3)
+    return table[:, 0], table[:, 1], table[:, 2]
+
+
+def _chunk_offsets(chunk_pos: IntArray, offsets: IntArray) -> dict[int, IntArray]:
+    """Per chunk (its byte in the file), the sorted distinct offsets of the index entries
+    (``chunk_pos``, ``offsets``: every connection's) that point into it."""
+    order = np.lexsort((offsets, chunk_pos))
+    chunk_pos, offsets = chunk_pos[order], offsets[order]
+    bounds = [0, *(np.flatnonzero(np.diff(chunk_pos)) + 1).tolist(), len(offsets)]
+    return {int(chunk_pos[i]): np.unique(offsets[i:j])
+            for i, j in itertools.pairwise(bounds) if i < j}
+
+
+def _extend_groups(groups: dict[str, list[Any]], names: dict[int, tuple[str, str]],
+                   conns: IntArray, times: IntArray, data: list[bytes]) -> None:
+    """Append a run of records to ``groups`` (topic -> [type, "ros1", log times, data]) as
+    ``message_groups_reference`` appends them one by one: each topic's messages in run
+    order, a new topic's group made by its first message's connection."""
+    unique, first, inverse = np.unique(conns, return_index=True, return_inverse=True)
+    topic_of = [names[int(c)][0] for c in unique]
+    seen: dict[str, list[int]] = {}
+    for u in np.argsort(first, kind="stable").tolist():
+        seen.setdefault(topic_of[u], []).append(u)
+    for topic, members in seen.items():
+        picked = (np.flatnonzero(inverse == members[0]) if len(members) == 1
+                  else np.flatnonzero(np.isin(inverse, members)))
+        group = groups.get(topic)
+        if group is None:
+            group = groups[topic] = [names[int(conns[picked[0]])][1], "ros1", [], []]
+        group[2].extend(times[picked].tolist())
+        group[3].extend([data[k] for k in picked.tolist()])
+
+
+class _ChunkTable(NamedTuple):
+    """A chunk's message records by offset: ``offset`` (sorted), ``conn``, ``time`` [ns];
+    the records' data as ``content[start:end]`` or, from ``_split_chunk``, in ``records``;
+    ``damage`` as ``ChunkRecords``."""
+
+    offset: IntArray
+    conn: IntArray
+    time: IntArray
+    start: IntArray
+    end: IntArray
+    content: bytes
+    records: list[bytes] | None
+    damage: str | None
+
+    @staticmethod
+    def of(chunk: ChunkRecords) -> _ChunkTable:
+        """The table of ``_split_chunk``'s records (a connection record's offset included)."""
+        at = sorted(chunk.by_offset)
+        rows = [chunk.by_offset[k] for k in at]
+        if not at:  # a one-row stand-in that matches no entry (``find``)
+            none = np.full(1, -1, dtype=np.int64)
+            return _ChunkTable(np.zeros(0, dtype=np.int64), none, none, none, none, b"", [b""],
+                               chunk.damage)
+        empty = np.zeros(len(at), dtype=np.int64)
+        return _ChunkTable(np.array(at, dtype=np.int64),
+                           np.array([r[0] for r in rows], dtype=np.int64),
+                           np.array([r[1] for r in rows], dtype=np.int64),
+                           empty, empty, b"", [r[2] for r in rows], chunk.damage)
+
+    def find(self, offsets: IntArray) -> tuple[IntArray, BoolArray]:
+        """The rows of ``offsets`` and whether each has one (where not: any row, or with
+        none at all, a row of a one-row stand-in whose offset, conn and time are −1)."""
+        if not len(self.offset):
+            return np.zeros(len(offsets), dtype=np.intp), np.zeros(len(offsets), dtype=bool)
+        at = np.minimum(np.searchsorted(self.offset, offsets), len(self.offset) - 1)
+        return at, self.offset[at] == offsets
+
+    def data(self, rows: IntArray) -> list[bytes]:
+        """The data of ``rows``."""
+        if self.records is not None:
+            return [self.records[k] for k in rows.tolist()]
+        content = self.content
+        return [content[a:b] for a, b in zip(self.start[rows].tolist(),
+                                             self.end[rows].tolist(), strict=True)]
+
+
+def _u32(buf: NDArray[np.uint8], at: IntArray) -> IntArray:
+    """The little-endian uint32 at each byte ``at`` of ``buf`` (every ``at + 4 ≤ len``)."""
+    b = buf[at[:, None] + np.arange(4)].astype(np.int64)
+    return b[:, 0] | (b[:, 1] << 8) | (b[:, 2] << 16) | (b[:, 3] << 24)
+
+
+def _tabled_chunk(content: bytes, offsets: IntArray) -> _ChunkTable | None:
+    """The chunk's records from the index's ``offsets`` (sorted, distinct) when they tile
+    its ``content`` exactly (the first at byte 0, each ending where the next starts, the
+    last at the end) and every header has the first one's ``_template`` shape: then the
+    records are exactly those ``_split_chunk`` would find, with no damage. None otherwise
+    (e.g. connection records between them, another header shape, a cut)."""
+    size = len(content)
+    if not len(offsets) or offsets[0] != 0 or offsets[-1] + 4 > size or size < 4:
+        return None
+    buf = np.frombuffer(content, dtype=np.uint8)
+    (hlen,) = _S_U32.unpack_from(content, 0)
+    template = _template(content[4:4 + hlen])
+    if template is None:
+        return None
+    _, s0, e0, p0, s1, e1, p1, s2, e2, p2, conn_at, time_at = template
+    if not np.all(_u32(buf, offsets) == hlen):
+        return None
+    heads = offsets + 4
+    if heads[-1] + hlen + 4 > size:
+        return None
+    fixed = np.concatenate([np.arange(s0, e0), np.arange(s1, e1), np.arange(s2, e2)])
+    if len(fixed) and not np.all(buf[heads[:, None] + fixed]
+                                 == np.frombuffer(p0 + p1 + p2, dtype=np.uint8)):
+        return None
+    starts = heads + hlen + 4
+    ends = starts + _u32(buf, heads + hlen)
+    if ends[-1] != size or not np.array_equal(ends[:-1], offsets[1:]):
+        return None
+    conn = _u32(buf, heads + conn_at)
+    time = _u32(buf, heads + time_at) * 1_000_000_000 + _u32(buf, heads + time_at + 4)
+    return _ChunkTable(offsets, conn, time, starts, ends, content, None, None)
 
 
 def _time_order(indexes: list[list[Any]]) -> Iterator[Any]:
