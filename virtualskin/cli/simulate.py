@@ -90,7 +90,8 @@ def _default(name: str) -> LibraryDefault:
               help="push: push (into the surface), pull (out of it) or random.")
 @click.option("--payload", "payload_mode", type=click.Choice(["default", "none"]),
               default="default", show_default=True,
-              help="backpack: 'none' runs the same motion without the payload.")
+              help="backpack, pickup, tool, box-in-hands: 'none' runs the same motion "
+                   "without the payload.")
 @click.option("--payload-mass", default=None, type=POSITIVE, help="Payload mass [kg].")
 @click.option("--payload-com", default=None, type=(float, float, float),
               help="Payload CoM in the link frame [m].")
@@ -118,8 +119,8 @@ def simulate_cmd(scenario: str, scenario_toml: str | None, output: str,
                  payload_link: str | None, storage: str, friction_scale: float,
                  leg_friction_scale: float, overwrite: bool) -> None:
     """Simulate SCENARIO (stand, push, sweep-links, thigh-directions, dynamic, backpack,
-    two-hands, calibrate, calibrate-hanging, or a scenario .toml; a TOML may also follow the name) and
-    write a log with /truth/* topics."""
+    pickup, tool, box-in-hands, two-hands, calibrate, calibrate-hanging, or a scenario
+    .toml; a TOML may also follow the name) and write a log with /truth/* topics."""
     from virtualskin.data.convert import robot_files
     from virtualskin.data.logs.writer import LOG_MARKER
     from virtualskin.data.sim.run import SimulationOptions, plan_run, simulate

@@ -135,7 +135,8 @@ class Payload:
 
     @classmethod
     def from_dict(cls, values: Mapping[str, Any]) -> Payload:
-        """From ``{"link", "mass", "com", "inertia"}`` (the ``/truth/payload`` JSON)."""
+        """From ``{"link", "mass", "com", "inertia"}`` (the ``/truth/payload`` JSON); other
+        keys (``attach``, ``detach``, ``links`` of a payload that comes and goes) are ignored."""
         try:
             com = [float(x) for x in values["com"]]
             inertia = [float(x) for x in values["inertia"]]

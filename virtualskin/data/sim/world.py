@@ -117,12 +117,9 @@ SUPPORT_RAMP = 0.5
 """[s] Default duration of the supporting force's ramp when a payload is attached (m·g → 0)
 and detached (0 → m·g)."""
 WELD_SOLREF = (0.004, 1.0)
-"""MuJoCo ``solref`` (time constant [s], damping ratio) of a carried payload's weld: as
-stiff as the 1 kHz physics allows (MuJoCo's floor is two time steps)."""
-HELD_WELD_SOLREF = (0.02, 1.0)
-"""``solref`` of the welds of a payload held by two links (``PayloadPresence.links``): the
-closed loop through two arms is softer, so that the arms' tracking errors do not build a
-large internal force."""
+"""MuJoCo ``solref`` (time constant [s], damping ratio) of a carried payload's welds: as
+stiff as the 1 kHz physics allows (MuJoCo's floor is two time steps), also for a payload
+held by two links (docs/simulate.md, "Payloads that come and go")."""
 
 
 @dataclass(frozen=True)
@@ -207,7 +204,6 @@ def add_carried_payload(spec: mujoco.MjSpec, payload: Payload,
     geom.contype = 0
     geom.conaffinity = 0
     geom.group = 3
-    solref = HELD_WELD_SOLREF if len(links) > 1 else WELD_SOLREF
     for k, link in enumerate(links):
         weld = spec.add_equality()
         weld.name = f"{PAYLOAD_BODY}_weld_{k}"
@@ -218,7 +214,7 @@ def add_carried_payload(spec: mujoco.MjSpec, payload: Payload,
         # anchor 0; relative pose of the payload in the link frame (identity; the others'
         # are set at the attach); torque scale 1
         weld.data = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0])
-        weld.solref = list(solref)
+        weld.solref = list(WELD_SOLREF)
         weld.active = False
 
 
