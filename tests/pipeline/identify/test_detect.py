@@ -191,3 +191,84 @@ def test_two_payloads_one_after_the_other_are_two_segments(g1, series):
     assert times == pytest.approx((2.5, 8.5, 13.0, 20.0), abs=0.1)
     assert first.mass_kg == pytest.approx(sp.BACKPACK.mass, abs=0.1)
     assert second.mass_kg == pytest.approx(sp.TOOL.mass, abs=0.1)
+
+
+# --------------------------------------------------------------------------- simulated logs (slow)
+def _simulated(g1, directory, name, seed, *, payload=True, duration=None):
+    """simulate NAME (realistic sensors, 5 % mass mismatch of seed ``seed``) → convert →
+    ``residual_series``: the dataset and the series."""
+    import dataclasses
+
+    from virtualskin.data.convert import convert_log
+    from virtualskin.data.dataset import load_dataset
+    from virtualskin.data.sim.run import SimulationOptions, simulate
+    from virtualskin.data.sim.scenarios import builtin_scenario
+    from virtualskin.pipeline.identify.series import residual_series
+
+    scenario = builtin_scenario(name)
+    if not payload:
+        scenario = dataclasses.replace(scenario, payload=None, presence=None)
+    log = directory / f"{name}-{seed}.mcap"
+    simulate(g1, scenario, log, SimulationOptions(noise="realistic", seed=seed, mismatch=0.05,
+                                                  mismatch_seed=seed, duration=duration))
+    convert_log(log, g1, directory / f"{name}-{seed}")
+    dataset = load_dataset(directory / f"{name}-{seed}", log=None)
+    return dataset, residual_series(g1, dataset.signals, biases=False)
+
+
+def _largest_level_change(g1, series, params):
+    """The largest change [N] of the downward load's median over windows of
+    ``min_duration_s`` (low-passed as the level fit sees it): what a false segment would need
+    to exceed ``min_step_n``."""
+    from virtualskin.pipeline.identify.filters import lowpass
+
+    t = series.t
+    down = -lowpass(det.world_load(g1, series), float(np.median(np.diff(t))), params.lowpass_hz)[:, 2]
+    width = int(params.min_duration_s / float(np.median(np.diff(t))))
+    medians = [np.median(down[i:i + width]) for i in range(0, len(t) - width, width // 8)]
+    return float(np.max(medians) - np.min(medians))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", range(10))
+def test_no_false_segment_on_simulated_excitation(g1, tmp_path, seed):
+    """pickup's motion without the payload, 20 s (stand, excitation, stand, excitation),
+    realistic sensors, 5 % mismatch: no segment, and the load's level moves by less than half
+    the smallest payload step."""
+    _, series = _simulated(g1, tmp_path, "pickup", seed, payload=False, duration=20.0)
+    params = det.DetectParams()
+    found = det.detect_segments(g1, series, params)
+    assert found.segments == ()
+    assert _largest_level_change(g1, series, params) < 0.5 * params.min_step_n
+    assert found.free.mean() > 0.95
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["dynamic", "two-hands"])
+def test_pushes_are_not_payloads_on_simulated_logs(g1, tmp_path, name):
+    """dynamic (four 2 s forces during squats) and two-hands (overlapping 3 s pushes): no
+    segment; every force episode of the truth lies in a transient."""
+    dataset, series = _simulated(g1, tmp_path, name, 0)
+    found = det.detect_segments(g1, series)
+    assert found.segments == ()
+    truth = np.linalg.norm(dataset.signals[["truth.fx", "truth.fy", "truth.fz"]].to_numpy(), axis=1)
+    strong = truth > 12.0
+    assert strong.any()
+    assert not found.free[strong].any()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["pickup", "tool"])
+def test_simulated_payload_times(g1, tmp_path, name):
+    """pickup (3 kg backpack) and tool (1.5 kg in the left hand), realistic sensors, 5 %
+    mismatch: one segment whose midpoints are the truth's within 0.1 s (the issue asks 0.2 s)
+    and whose load is the payload's weight within 5 %."""
+    from virtualskin.data.dataset import truth_payload_times
+
+    dataset, series = _simulated(g1, tmp_path, name, 1)
+    attach, detach = truth_payload_times(dataset.meta)
+    mass = dataset.meta["truth"]["payload"]["mass"]
+    (seg,) = det.detect_segments(g1, series).segments
+    assert (seg.start, seg.end) == pytest.approx((attach, detach), abs=0.1)
+    assert seg.changes == ()
+    assert seg.mass_kg == pytest.approx(mass, rel=0.05)

@@ -21,13 +21,16 @@ horizontal. ``detect_segments`` (docs/identify.md, "Finding payload segments"):
    inside a run is a ``change`` (two payloads overlap). Each transition's midpoint is where
    the load (low-passed at ``transition_lowpass_hz``) crosses half-way between the two
    levels, the crossing nearest the fitted change. A segment shorter than
-   ``min_duration_s`` or whose mean load change points further than ``max_angle_deg`` from
-   straight down is no payload: its levels are dropped and the fit is redone.
+   ``min_duration_s``, whose load (at ``transition_lowpass_hz``) stays above half its lowest
+   level on less than ``persistence`` of its steady samples, or whose mean load change points
+   further than ``max_angle_deg`` from straight down is no payload: its levels are dropped
+   and the fit is redone.
 4. **Transients and the free mask.** The load less the levels (a step function changing at
    the transition midpoints; zero within ``guard_s`` of a transition), low-passed at
    ``transient_lowpass_hz``, goes through ``track``'s hysteresis (``contact_hysteresis``)
-   on its magnitude: the transient contacts. The free samples are those outside every
-   segment widened by ``guard_s`` and every transient widened by ``transient_guard_s``.
+   on its magnitude: the transient contacts; each level is then taken again without them
+   (``TRANSIENT_PASSES``). The free samples are those outside every segment widened by
+   ``guard_s`` and every transient widened by ``transient_guard_s``.
 """
 
 from __future__ import annotations
@@ -54,6 +57,9 @@ G = float(-cv.GRAVITY_WORLD[2])
 MAX_FIT_POINTS = 4000
 """The piecewise-constant fit runs on at most this many points (quadratic cost): a long log
 is decimated further than ``rate_hz``."""
+TRANSIENT_PASSES = 3
+"""Transients are found on the load less its levels, the levels then taken again without the
+transients' samples, this many times (many pushes would otherwise move a level)."""
 
 
 @dataclass(frozen=True)
@@ -63,8 +69,10 @@ class DetectParams:
     ``min_step_kg`` [kg]: smallest payload, as a step of the downward load of
     ``min_step_kg`` × g [N]; ``min_duration_s`` [s]: shortest payload segment (and shortest
     level: anything shorter is a transient); ``max_angle_deg`` [deg]: largest angle from
-    straight down of a segment's mean load change; ``untared_min_kg`` [kg]: untared load of
-    the lowest level from which a payload counts as present for the whole log;
+    straight down of a segment's mean load change; ``persistence``: smallest share of a
+    segment's steady samples whose load stays above half its lowest level;
+    ``untared_min_kg`` [kg]: untared load of the lowest level from which a payload counts as
+    present for the whole log;
     ``lowpass_hz`` [Hz]: low-pass of the load for the level fit; ``rate_hz`` [Hz]: rate of
     the level fit; ``min_piece_s`` [s]: shortest piece of the level fit; ``min_end_s`` [s]:
     shortest level at the log's start or end (elsewhere: ``min_duration_s``);
@@ -80,6 +88,7 @@ class DetectParams:
     min_step_kg: float = 0.5
     min_duration_s: float = 4.0
     max_angle_deg: float = 30.0
+    persistence: float = 0.9
     untared_min_kg: float = 2.0
     lowpass_hz: float = 1.0
     rate_hz: float = 10.0
@@ -103,6 +112,8 @@ class DetectParams:
         for name in ("guard_s", "transient_guard_s", "untared_min_kg"):
             if not getattr(self, name) >= 0:
                 raise PipelineError(f"detection {name} must be >= 0, got {getattr(self, name)}")
+        if not 0 < self.persistence <= 1:
+            raise PipelineError(f"detection persistence must be in (0, 1], got {self.persistence}")
         if not 0 < self.max_angle_deg <= 90:
             raise PipelineError(f"detection max_angle_deg must be in (0, 90], got {self.max_angle_deg}")
         if self.min_piece_s > self.min_duration_s:
@@ -334,7 +345,9 @@ def _detect_pass(loads: _Loads, pieces: list[list[tuple[int, int]]], dropped: se
         i1 = n if open_end else int(np.searchsorted(t, end - params.guard_s, side="right"))
         members = {p for r in runs[first:last + 1] for p in r}
         change3 = np.mean(loads.smooth[i0:i1], axis=0) - free3 if i1 > i0 else np.zeros(3)
-        if free_untared and (end - start < params.min_duration_s
+        half = free_level + 0.5 * (float(np.min(levels[first:last + 1])) - free_level)
+        held = float(np.mean(loads.fine[i0:i1] >= half)) if i1 > i0 else 0.0
+        if free_untared and (end - start < params.min_duration_s or held < params.persistence
                              or _angle_from_down(change3) > params.max_angle_deg):
             if not members <= dropped:
                 return members
@@ -374,16 +387,22 @@ def _finish(loads: _Loads, levels3: FloatArray, mids: list[float], segments: lis
     bounds = [0, *(int(np.searchsorted(t, m)) for m in mids), n]
     for r in range(len(levels3)):
         level_of[bounds[r]:bounds[r + 1]] = levels3[r]
-    rest = np.linalg.norm(loads.quick - level_of, axis=1)
     near_transition = np.zeros(n, dtype=bool)
     for m in mids:
         near_transition |= np.abs(t - m) < params.guard_s
-    rest[near_transition] = 0.0
-    spans = true_runs(contact_hysteresis(t, rest, params.hysteresis()))
+    quiet = ~near_transition
+    for _ in range(TRANSIENT_PASSES):
+        rest = np.linalg.norm(loads.quick - level_of, axis=1)
+        rest[near_transition] = 0.0
+        spans = true_runs(contact_hysteresis(t, rest, params.hysteresis()))
+        quiet = ~near_transition
+        for a, b in spans:
+            quiet[a:b] = False
+        for r in range(len(levels3)):  # each level again, without the transients' samples
+            part = slice(bounds[r], bounds[r + 1])
+            if np.any(quiet[part]):
+                level_of[part] = np.median(loads.quick[part][quiet[part]], axis=0)
     transient = tuple((int(a), int(b)) for a, b in spans)
-    quiet = np.ones(n, dtype=bool)
-    for a, b in transient:
-        quiet[a:b] = False
     reference = free_level if free_untared else 0.0
     out = []
     for seg in segments:
