@@ -226,5 +226,7 @@ def test_residual_equals_the_copied_jacobians_form(g1):
                  - dyn.joint_torques_full(signals.tau_joints)
                  - dyn.jacobian_transpose_wrench(copied, signals.ft))
     np.testing.assert_allclose(wr.residual(g1, signals, state, a, terms), reference,
-                               rtol=1e-12, atol=1e-9)
+                               rtol=1e-12, atol=1e-9)  # the compiled pass
+    np.testing.assert_array_equal(wr.residual_reference(g1, signals, state, a, terms),
+                                  reference)
     assert np.shares_memory(wr.frame_jacobians(frames, g1.ft_frame_ids), frames.jacobian)

@@ -39,6 +39,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 from typing import TYPE_CHECKING, Any
 
+import numba
 import numpy as np
 
 from virtualskin.errors import PipelineError
@@ -221,13 +222,51 @@ def moment_about(force_world: FloatArray, moment_world: FloatArray, p_world: Flo
 
 def residual(robot: RobotModel, signals: Signals, state: State, a: FloatArray,
              state_terms: dyn.StateTerms | None = None) -> FloatArray:
-    """Untared ``δE`` (N, nv) [N, N·m] for accelerations ``a`` (N, nv)."""
+    """Untared ``δE`` (N, nv) [N, N·m] for accelerations ``a`` (N, nv): ``RNEA`` less the
+    joint torques and the F/T wrenches' generalized forces, in one compiled pass
+    (``_residual_kernel``; ``residual_reference``: the numpy form, the same to rounding)."""
+    shared = dyn.state_terms(robot, state.q, state.v, state_terms)
+    terms = shared.frames()
+    inverse = dyn.rnea(shared.est, state.q, state.v, a)
+    jacobian = frame_jacobians(terms, robot.ft_frame_ids)
+    tau, ft = np.asarray(signals.tau_joints, dtype=float), np.asarray(signals.ft, dtype=float)
+    if (tau.shape != (len(inverse), inverse.shape[1] - 6) or ft.shape != jacobian.shape[:3]
+            or jacobian.shape[0] != len(inverse)):
+        return residual_reference(robot, signals, state, a, shared)
+    out = np.empty_like(inverse)
+    _residual_kernel(inverse, tau, jacobian, ft, out)
+    return out
+
+
+def residual_reference(robot: RobotModel, signals: Signals, state: State, a: FloatArray,
+                       state_terms: dyn.StateTerms | None = None) -> FloatArray:
+    """``residual`` by numpy: ``rnea − joint_torques_full − jacobian_transpose_wrench``."""
     shared = dyn.state_terms(robot, state.q, state.v, state_terms)
     terms = shared.frames()
     inverse = dyn.rnea(shared.est, state.q, state.v, a)
     return (inverse - dyn.joint_torques_full(signals.tau_joints)
             - dyn.jacobian_transpose_wrench(frame_jacobians(terms, robot.ft_frame_ids),
                                             signals.ft))
+
+
+@numba.njit(cache=True, error_model="numpy", nogil=True)
+def _residual_kernel(inverse: FloatArray, tau: FloatArray, jacobian: FloatArray,
+                     wrench: FloatArray, out: FloatArray) -> None:  # pragma: no cover
+    """``out = inverse − [0, tau] − Σ_f J_fᵀ w_f`` per sample: ``inverse`` (N, nv),
+    ``tau`` (N, nv − 6), ``jacobian`` (N, nf, 6, nv), ``wrench`` (N, nf, 6)."""
+    n, nf, _, nv = jacobian.shape
+    acc = np.empty(nv)
+    for s in range(n):
+        acc[:] = 0.0
+        for f in range(nf):
+            for r in range(6):
+                w = wrench[s, f, r]
+                for v in range(nv):
+                    acc[v] += jacobian[s, f, r, v] * w
+        for v in range(6):
+            out[s, v] = (inverse[s, v] - 0.0) - acc[v]
+        for v in range(6, nv):
+            out[s, v] = (inverse[s, v] - tau[s, v - 6]) - acc[v]
 
 
 def frame_jacobians(terms: dyn.FrameTerms, frame_ids: tuple[int, ...]) -> FloatArray:
