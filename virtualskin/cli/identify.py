@@ -117,6 +117,47 @@ def result_table(result: Any, truth: Any | None) -> str:
     return "\n".join(lines)
 
 
+def segments_table(segments: Any, truth: Any | None, truth_times: tuple[float | None, float | None]
+                   ) -> str:
+    """The table of ``vskin identify --detect``: one line per identified segment (number, link,
+    start, end [s], mass [kg], explained share) and, with a truth, its errors (start, end [s],
+    mass [%], CoM [mm]); then one ``refused:`` line per refused segment."""
+    import numpy as np
+
+    header = (f"{'segment':>7s} {'link':24s} {'start [s]':>9s} {'end [s]':>9s} {'mass [kg]':>9s} "
+              f"{'explained':>9s}")
+    if truth is not None:
+        header += f" {'start err':>9s} {'end err':>9s} {'mass err':>9s} {'CoM err':>8s}"
+    lines = [header]
+    refused = []
+    for k, item in enumerate(segments, start=1):
+        seg = item.segment
+        if item.identification is None:
+            refused.append(f"refused: {item.refusal}")
+            continue
+        pay = item.identification.payload
+        start = "open" if seg.open_start else f"{seg.start:.2f}"
+        end = "open" if seg.open_end else f"{seg.end:.2f}"
+        line = (f"{k:>7d} {pay.link:24s} {start:>9s} {end:>9s} {pay.mass:>9.3f} "
+                f"{100 * item.explained_share:>7.1f} %")
+        if truth is not None:
+            def err(value: float, true: float | None, is_open: bool) -> str:
+                if true is None:
+                    return "open ok" if is_open else "-"
+                return "-" if is_open else f"{value - true:+.3f}"
+            com = float(np.linalg.norm(np.array(pay.com) - np.array(truth.com)))
+            line += (f" {err(seg.start, truth_times[0], seg.open_start):>9s}"
+                     f" {err(seg.end, truth_times[1], seg.open_end):>9s}"
+                     f" {100 * (pay.mass / truth.mass - 1):>+7.1f} %"
+                     f" {1000 * com:>5.1f} mm" + ("" if pay.link == truth.link else " (wrong link)"))
+        lines.append(line)
+    if truth is not None:
+        times = ", ".join(f"{label} {'-' if x is None else f'{x:.2f} s'}"
+                          for label, x in zip(("attach", "detach"), truth_times, strict=True))
+        lines.append(f"truth: {truth.link}, {truth.mass:.3f} kg, {times}")
+    return "\n".join(lines + refused)
+
+
 def _supports() -> tuple[str, ...]:
     from virtualskin.pipeline.identify import SUPPORTS
 
@@ -220,6 +261,10 @@ def identify_joints_command(dataset: str, window: tuple[float | None, float | No
                    "accelerometer biases (the fit then uses every DoF row). Default: on "
                    "without --baseline, off with it (the baseline cancels them).")
 @click.option("--robot", "robot_name", default=None, help="Robot config (default: the dataset's).")
+@click.option("--detect", is_flag=True,
+              help="Find the payload segments (attach, detach, link) in the log and identify each, "
+                   "with the log's payload-free stretches as the baseline (not with --baseline; "
+                   "--window restricts the log the detection sees).")
 @click.option("--joints", is_flag=True,
               help="Identify joint friction and torque constants instead of a payload, from a "
                    "force-free calibration log (vskin simulate calibrate / calibrate-hanging).")
@@ -234,7 +279,8 @@ def identify_joints_command(dataset: str, window: tuple[float | None, float | No
 def identify_cmd(ctx: click.Context, dataset: str, link: str | None,
                  window: tuple[float | None, float | None] | None,
                  baseline: str | None, method: str, box: Any, lowpass_hz: float, max_condition: float,
-                 bootstrap: int, biases: bool | None, robot_name: str | None, joints: bool, support: str,
+                 bootstrap: int, biases: bool | None, robot_name: str | None, detect: bool, joints: bool,
+                 support: str,
                  sign_velocity: float, output: str) -> None:
     """Identify a payload (mass, CoM, inertia) rigidly fixed on a link from DATASET; with
     --joints, each joint's torque offset, Coulomb and viscous friction and torque-constant scale."""
@@ -247,7 +293,8 @@ def identify_cmd(ctx: click.Context, dataset: str, link: str | None,
 
     if joints:
         payload_only = [f"--{name.replace('_', '-')}" for name in
-                        ("link", "baseline", "method", "box", "max_condition", "bootstrap", "biases")
+                        ("link", "baseline", "method", "box", "max_condition", "bootstrap", "biases",
+                         "detect")
                         if given(name)]
         if payload_only:
             raise click.UsageError(f"{', '.join(payload_only)} apply to payload identification, not --joints")
@@ -261,12 +308,21 @@ def identify_cmd(ctx: click.Context, dataset: str, link: str | None,
         raise click.UsageError(f"{', '.join(joint_only)} need --joints")
     if box is not None and not METHODS[method].constrained:
         raise click.UsageError(f"--box needs --method lmi (got {method})")
+    if detect and baseline is not None:
+        raise click.UsageError("--detect uses the log's own payload-free stretches as the baseline; "
+                               "it cannot be combined with --baseline")
     outcome = identify_dataset(dataset, robot=robot_name, link=link, window=window, baseline=baseline,
                                method=method, box=box, lowpass_hz=lowpass_hz,
-                               max_condition=max_condition, bootstrap=bootstrap, biases=biases)
+                               max_condition=max_condition, bootstrap=bootstrap, biases=biases,
+                               detect=detect)
     write_document(output, outcome.document)
 
     result, truth = outcome.identification, outcome.truth
+    if detect:
+        click.echo(segments_table(outcome.segments, truth, outcome.truth_times))
+        for note in outcome.notes:
+            click.echo(f"note: {note}")
+        click.echo("strongest segment:")
     if result.selection is not None:
         click.echo(f"link: {result.selection.verdict()}")
     else:

@@ -6,7 +6,8 @@ kinematic accelerations, bias columns), ``filters`` ("filter both sides", low-pa
 ``regressor`` (``J_Lᵀ Y_L``), ``fit`` (OLS, WLS, LMI with sensor biases), ``uncertainty``
 (covariance, block bootstrap), ``selection`` (which link), ``detect`` (payload segments of a
 log), ``excitation`` (what motion would help), ``identification`` (the whole fit and its
-checks), ``baseline`` (a log without the payload) and ``document`` (``payload.toml``);
+checks), ``segments`` (each payload segment against the log's free stretches), ``baseline``
+(a log without the payload) and ``document`` (``payload.toml``);
 ``joints`` fits joint friction and torque constants (``vskin identify --joints``). The inertia
 maths is ``virtualskin.models.inertia``.
 """
@@ -37,6 +38,7 @@ from virtualskin.pipeline.identify.detect import (
 from virtualskin.pipeline.identify.document import (
     identification_document,
     payload_errors,
+    segments_document,
     to_toml,
     urdf_snippet,
     write_document,
@@ -69,6 +71,7 @@ from virtualskin.pipeline.identify.identification import (
     ACCEL_BIAS_TOL,
     Identification,
     IdentifyParams,
+    RefusedError,
     accelerometer_bias,
     identify_once,
     identify_payload,
@@ -103,6 +106,14 @@ from virtualskin.pipeline.identify.run import (
     resolve_window,
     truth_payload,
 )
+from virtualskin.pipeline.identify.segments import (
+    SegmentIdentification,
+    SegmentRun,
+    identify_segment,
+    identify_segments,
+    posture_corrected,
+    segment_window,
+)
 from virtualskin.pipeline.identify.selection import LinkSelection, select_link
 from virtualskin.pipeline.identify.series import (
     IMU_BIAS_NAMES,
@@ -126,17 +137,21 @@ __all__ = [
     "SUPPORTS", "BoundingBox", "DetectParams", "Detection", "Fit", "Identification", "IdentifyParams",
     "IdentifyResult", "JointFit",
     "JointIdentifyParams", "JointIdentifyResult", "JointSeries", "LinkRegressor", "LinkSelection",
-    "LmiProblem", "Method", "Payload", "ResidualSeries", "Segment", "Window", "acceleration_kernel",
+    "LmiProblem", "Method", "Payload", "RefusedError", "ResidualSeries", "Segment",
+    "SegmentIdentification", "SegmentRun", "Window", "acceleration_kernel",
     "accelerometer_bias", "accelerometer_response", "bias_columns", "block_statistics", "bootstrap_params",
     "column_scale", "condition_number", "convolve_time", "correct_accelerometer_bias", "decimated_kernel",
     "delta_method_std", "derivative_kernel", "derived_quantities", "detect_segments", "excitation_hint",
     "fit_joints",
     "fit_payload", "free_rows", "group_weights", "identification_document", "identify_dataset",
-    "identify_joints_dataset", "identify_once", "identify_payload", "inertia_about_origin",
+    "identify_joints_dataset", "identify_once", "identify_payload", "identify_segment",
+    "identify_segments", "inertia_about_origin",
     "inertia_matrix", "inertia_vector", "inertial_from_params", "is_physically_consistent", "joint_series",
     "kernel_consistent", "link_regressors", "link_rows", "lowpass", "ols_covariance", "orthonormal_basis",
-    "params_from_inertial", "payload_errors", "payload_generalized_force", "prepared_regressor",
-    "project_out", "pseudo_inertia", "residual_series", "resolve_window", "row_groups", "select_link",
+    "params_from_inertial", "payload_errors", "payload_generalized_force", "posture_corrected",
+    "prepared_regressor",
+    "project_out", "pseudo_inertia", "residual_series", "resolve_window", "row_groups", "segment_window",
+    "segments_document", "select_link",
     "solve_lmi", "solve_ols", "subtract_baseline", "subtract_baseline_debiased", "support_of",
     "time_blocks", "to_toml", "truth_joints", "truth_payload", "urdf_snippet", "weak_parameters",
     "weight_groups", "world_load", "write_document",

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -13,6 +13,7 @@ from virtualskin.files import atomic_write_text
 from virtualskin.models.inertia import Payload, inertia_about_origin
 from virtualskin.models.tables import plain
 from virtualskin.pipeline.identify.identification import Identification
+from virtualskin.pipeline.identify.segments import SegmentIdentification
 
 
 def urdf_snippet(payload: Payload, name: str = "payload") -> str:
@@ -102,6 +103,35 @@ def identification_document(result: Identification, *, dataset: str = "", baseli
     if result.notes:
         doc["notes"] = list(result.notes)
     return doc
+
+
+def segments_document(segments: Sequence[SegmentIdentification]) -> dict[str, list[dict[str, Any]]]:
+    """``[[segments]]`` (one table per identified segment: ``start``, ``end`` [s, dataset time],
+    ``link``, ``mass``, ``com``, ``inertia`` as the top-level keys, ``condition_number``,
+    ``explained_share``, ``load_n``, ``open_start``, ``open_end``) and ``[[refused]]`` (``start``,
+    ``end``, ``reason``) of ``identify_segments``; empty lists are left out."""
+    done: list[dict[str, Any]] = []
+    refused: list[dict[str, Any]] = []
+    for item in segments:
+        seg = item.segment
+        if item.identification is None:
+            refused.append({"start": seg.start, "end": seg.end, "reason": item.refusal or ""}
+                           | ({"condition_number": item.condition_number}
+                              if np.isfinite(item.condition_number) else {}))
+            continue
+        pay = item.identification.payload
+        done.append({"start": seg.start, "end": seg.end, "link": pay.link, "mass": pay.mass,
+                     "com": list(pay.com), "inertia": list(pay.inertia),
+                     "inertia_origin": list(inertia_about_origin(item.identification.params)),
+                     "condition_number": item.condition_number,
+                     "explained_share": item.explained_share, "load_n": seg.load_n,
+                     "open_start": seg.open_start, "open_end": seg.open_end})
+    out: dict[str, list[dict[str, Any]]] = {}
+    if done:
+        out["segments"] = done
+    if refused:
+        out["refused"] = refused
+    return out
 
 
 def to_toml(document: Mapping[str, Any]) -> str:

@@ -314,16 +314,19 @@ def identify_once(robot: RobotModel, t: FloatArray, q: FloatArray, v: FloatArray
         candidates = list(p.candidate_links or [lk.name for lk in robot.links])
         # Joint-torque offsets stay out of the selection: a payload's mean gravity torque on
         # the joint just below it is what tells a link from its parent, and an offset would
-        # absorb it (docs/identify.md, "Which link").
-        b_sel = -residual_f
-        basis = orthonormal_basis(nuis.reshape(-1, nuis.shape[2])) if nuis is not None else None
+        # absorb it (docs/identify.md, "Which link"). With ``presence``, the payload-free
+        # samples pin the offsets, so they are fitted (eliminated by demeaning) here too.
+        sel_offsets = offset_rows if presence is not None else None
+        b_sel = demean_rows(-residual_f, sel_offsets)
+        basis = (orthonormal_basis(demean_rows(nuis, sel_offsets).reshape(-1, nuis.shape[2]))
+                 if nuis is not None else None)
         _, b_proj = project_out(np.zeros((b_sel.size, 0)), b_sel.reshape(-1), basis)
         b_proj = b_proj.reshape(n_keep, robot.nv)
         stats: dict[str, tuple[FloatArray, FloatArray]] = {}
         for name in candidates:
             reg_c = prepared_regressor(robot, q, v, a, name, dt, p.lowpass_hz, keep, pre, kernel,
                                        presence)
-            A_c = embed_rows(reg_c, all_rows)
+            A_c = demean_rows(embed_rows(reg_c, all_rows), sel_offsets)
             A_proj, _ = project_out(A_c.reshape(-1, 10), np.zeros(A_c.shape[0] * robot.nv), basis)
             H_c, g_c, _ = block_statistics(A_proj.reshape(A_c.shape), b_proj, np.ones(robot.nv), blocks)
             stats[name] = (H_c, g_c)

@@ -9,15 +9,17 @@ from typing import Any
 
 import numpy as np
 
-from virtualskin.data.dataset import Dataset, load_dataset, robot_entry
+from virtualskin.data.dataset import Dataset, load_dataset, robot_entry, truth_payload_times
 from virtualskin.errors import PipelineError
 from virtualskin.models.conventions import FloatArray
 from virtualskin.models.inertia import Payload
 from virtualskin.models.robot import RobotModel
 from virtualskin.pipeline.identify.baseline import subtract_baseline_debiased
-from virtualskin.pipeline.identify.document import identification_document
+from virtualskin.pipeline.identify.detect import DetectParams
+from virtualskin.pipeline.identify.document import identification_document, segments_document
 from virtualskin.pipeline.identify.fit import BoundingBox, method_spec
 from virtualskin.pipeline.identify.identification import Identification, IdentifyParams, identify_payload
+from virtualskin.pipeline.identify.segments import SegmentIdentification, identify_segments, refusal_summary
 from virtualskin.pipeline.identify.series import residual_series
 
 Window = tuple[float | None, float | None]
@@ -30,11 +32,17 @@ DEFAULTS = IdentifyParams()
 @dataclass(frozen=True)
 class IdentifyResult:
     """What ``identify_dataset`` found: the identification, the simulator's truth when the
-    dataset holds one (``meta.json``'s ``truth.payload``), and the ``payload.toml`` document."""
+    dataset holds one (``meta.json``'s ``truth.payload``), and the ``payload.toml`` document.
+    With ``detect``: ``segments``, one per payload segment found (``identification`` is the
+    strongest identified one), ``truth_times`` the truth's ``(attach, detach)`` [s, dataset
+    time; None: from the log's start / until its end], and ``notes``."""
 
     identification: Identification
     truth: Payload | None
     document: dict[str, Any]
+    segments: tuple[SegmentIdentification, ...] = ()
+    truth_times: tuple[float | None, float | None] = (None, None)
+    notes: tuple[str, ...] = ()
 
 
 def truth_payload(meta: Mapping[str, Any]) -> Payload | None:
@@ -73,7 +81,8 @@ def identify_dataset(dataset: Dataset | str | Path, *, robot: RobotModel | str |
                      baseline: Dataset | str | Path | None = None, method: str = DEFAULTS.method,
                      box: BoundingBox | None = None, lowpass_hz: float | None = DEFAULTS.lowpass_hz,
                      max_condition: float = DEFAULTS.max_condition, bootstrap: int = DEFAULTS.bootstrap,
-                     biases: bool | None = None) -> IdentifyResult:
+                     biases: bool | None = None, detect: bool = False,
+                     detect_params: DetectParams | None = None) -> IdentifyResult:
     """Identify a payload rigidly fixed on a link from a dataset (``vskin identify``).
 
     ``dataset``, ``baseline``: a dataset folder or a loaded ``Dataset``; ``baseline`` is a log
@@ -85,9 +94,19 @@ def identify_dataset(dataset: Dataset | str | Path, *, robot: RobotModel | str |
     ``max_condition``: refuse above this condition number of the scaled regressor.
     ``bootstrap``: block-bootstrap resamples (≤ 0: OLS covariance). ``biases``: fit constant
     sensor biases alongside; None: on without a baseline, off with one.
+
+    ``detect``: find the payload segments (attach and detach times) in the log and identify
+    each with the log's payload-free stretches as the baseline (``identify_segments``;
+    ``detect_params`` for the detection); ``window`` then restricts the log the detection
+    sees, ``link`` fixes every segment's link, and ``baseline`` is refused (the free stretches
+    are the baseline). Raises PipelineError naming each segment's refusal when none can be
+    identified.
     """
     if box is not None and not method_spec(method).constrained:
         raise PipelineError(f"a bounding box needs --method lmi (got '{method}')")
+    if detect and baseline is not None:
+        raise PipelineError("detect uses the log's own payload-free stretches as its baseline; "
+                            "a separate baseline log cannot be combined with it (drop one of them)")
     fit_biases = baseline is None if biases is None else biases
     data, name = _dataset(dataset)
     if isinstance(robot, RobotModel):
@@ -112,9 +131,24 @@ def identify_dataset(dataset: Dataset | str | Path, *, robot: RobotModel | str |
     if not np.any(mask):
         raise PipelineError(f"window {t0:g}:{t1:g} s holds no sample")
     series = series.select(mask)
+    truth = truth_payload(data.meta)
+    if detect:
+        run = identify_segments(model, series, params, detect_params)
+        best = run.strongest()
+        if best is None or best.identification is None:
+            raise PipelineError(f"{name}: {refusal_summary(run)}")
+        times = truth_payload_times(data.meta) if truth is not None else (None, None)
+        document = identification_document(best.identification, dataset=name, truth=truth)
+        document |= segments_document(run.segments)
+        document["detect"] = {"posture_correction": "base-parameters" if run.posture is not None else "off"}
+        if truth is not None:
+            document["truth"] |= {key: value for key, value in zip(("attach", "detach"), times, strict=True)
+                                  if value is not None}
+        if run.notes:
+            document["notes"] = [*document.get("notes", []), *run.notes]
+        return IdentifyResult(best.identification, truth, document, run.segments, times, run.notes)
     result = identify_payload(model, series.t, series.q, series.v, series.a, series.residual, params,
                               nuisance=series.nuisance, nuisance_names=series.nuisance_names,
                               kernel=series.kernel, accel_response=series.accel_response)
-    truth = truth_payload(data.meta)
     document = identification_document(result, dataset=name, baseline=baseline_name, truth=truth)
     return IdentifyResult(result, truth, document)
