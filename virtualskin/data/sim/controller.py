@@ -37,7 +37,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pinocchio as pin
 
-from virtualskin.data.sim.kernel import assemble_kkt, observe, solve_active_set
+from virtualskin.data.sim.kernel import control_step, solve_active_set
 from virtualskin.models.conventions import FloatArray, symmetrized_from_upper
 
 if TYPE_CHECKING:
@@ -197,7 +197,7 @@ class ReferenceBalanceController:
     """Weighted whole-body inverse dynamics for a floating-base robot standing on two feet.
 
     The plain numpy implementation, kept as the reference that ``BalanceController`` (the
-    one the simulator runs) is tested against: torques agree to 1e-12 N·m.
+    one the simulator runs) is tested against: torques agree to 1e-9 N·m.
 
     ``robot``: the nominal model (the URDF); ``gains``: see ``ControllerGains``;
     ``torso_link``: link whose orientation is a task (G1: ``torso_link``).
@@ -523,12 +523,11 @@ class BalanceController(ReferenceBalanceController):
     """The balancing controller the simulator runs: ``ReferenceBalanceController``'s control
     law and arithmetic with less Python and numpy overhead per step.
 
-    The KKT systems go to LAPACK's ``dgesv`` directly (the routine ``np.linalg.solve``
-    calls, without its argument handling), the grown systems of the active set are
-    assembled in place, and the observer's small vectors are computed with fewer array
-    operations. The torques equal the reference's to 1e-12 N·m
-    (tests/data/sim/test_sim_speed.py); the same LU of the same matrices is factorized,
-    so they agree bit for bit unless BLAS reorders a sum.
+    Python makes the Pinocchio calls and reads their results; everything after them (the
+    mass matrix mirrored, the observer, the KKT assembly, its structured solve, the
+    torques) is one compiled call, ``kernel.control_step``. The torques equal the
+    reference's to 1e-9 N·m (tests/data/sim/test_sim_speed.py; the solve is not the
+    reference's LU, docs/simulate.md states the rule).
     """
 
     def torques(self, q: FloatArray, v: FloatArray, targets: Targets | None = None,
@@ -540,18 +539,27 @@ class BalanceController(ReferenceBalanceController):
             raise RuntimeError(f"{type(self).__name__}.reset must be called before torques")
         model, data = self.model, self.data
         pin.computeAllTerms(model, data, q, v)
-        M = symmetrized_from_upper(data.M)
-        h = data.nle.copy()
-        com = data.com[0].copy()
-        J_com = data.Jcom.copy()
         # computeAllTerms left the joint accelerations of v̇ = 0 in data.a (the drift), the
         # same numbers forwardKinematics(q, v, 0) computes: the CoM drift from them
         pin.updateFramePlacements(model, data)
         pin.centerOfMass(model, data, pin.KinematicLevel.ACCELERATION, False)
-        com_acc_drift = data.acom[0]
-        J_c, drift_c = self._J_c, self._drift_c
+        M, h = self._M, data.nle
+        J_c = self._J_c
+        # the observer runs inside control_step, on the mass matrix it mirrors
         J_torso, torso_acc_drift, R_world_torso, R_world_pelvis = self._frame_rows(
-            q, M, h, vdot, foot_wrenches, dt)
+            q, M, h, None, None, dt)
+        observing = vdot is not None and foot_wrenches is not None
+        rows = self._foot_z_rows
+        floor_z = 0.0
+        if observing:
+            heights = []
+            for k, fid in enumerate(self.foot_frames):
+                placement = data.oMf[fid]
+                rows[k] = placement.rotation[2]
+                heights.append(float(placement.translation[2]))
+            floor_z = 0.5 * (heights[0] + heights[1])
+            if self.wrench_ext_world.shape != (6,):
+                self.wrench_ext_world = np.zeros(6)
 
         if targets is None:
             z_t = dz_t = ddz_t = 0.0
@@ -572,22 +580,39 @@ class BalanceController(ReferenceBalanceController):
             dd_post = self._zero_j if targets.dd_posture is None else targets.dd_posture
         err_torso = pin.log3(R_torso_des @ R_world_torso.T)
         err_pelvis = pin.log3(R_pelvis_des @ R_world_pelvis.T)
-        K, rhs = self._K, self._rhs
-        assemble_kkt(K, rhs, self._A_var, self._b_var, M, h, com, J_com, com_acc_drift, J_c,
-                     drift_c, J_torso, torso_acc_drift, R_world_pelvis, q, v, err_torso,
-                     err_pelvis, float(z_t), float(dz_t), float(ddz_t), rates, has_posture,
-                     np.asarray(posture, dtype=float), np.asarray(d_post, dtype=float),
-                     np.asarray(dd_post, dtype=float), self._kernel_scalars,
-                     self._com_ref_xy, self.lean, self.joint_stiffness, self._q_ref_j,
-                     self.posture_weight, self._w_var, self._H_const, self._c_const,
-                     self.wrench_ext_base)
-        return self._torques_of(self._solve(K, rhs), M, h, J_c)
+        K, rhs, g = self._K, self._rhs, self.gains
+        alpha = min(1.0, 2.0 * np.pi * g.observer_hz * dt)
+        try:
+            tau = control_step(
+                K, rhs, self._A_var, self._b_var, data.M, M, h, data.com[0], data.Jcom.copy(),
+                data.acom[0], J_c, self._drift_c, J_torso, torso_acc_drift, R_world_pelvis,
+                q, v, err_torso, err_pelvis, float(z_t), float(dz_t), float(ddz_t), rates,
+                has_posture, np.asarray(posture, dtype=float), np.asarray(d_post, dtype=float),
+                np.asarray(dd_post, dtype=float), self._kernel_scalars, self._com_ref_xy,
+                self.lean, self.joint_stiffness, self._q_ref_j, self.posture_weight,
+                self._w_var, self._H_const, self._c_const, self.wrench_ext_base, observing,
+                self._zero_v if vdot is None else vdot,
+                self._zero_feet if foot_wrenches is None
+                else np.ascontiguousarray(foot_wrenches, dtype=float),
+                rows, self._foot_weight, self._foot_com_array, self._tau_last, float(alpha),
+                self.tau_ext_joint, floor_z, float(g.sole_box[4]), float(self.mass),
+                float(g.max_lean), self.wrench_ext_world, self._constraint_rows,
+                self._limit_offset, ACTIVE_SET_ITERATIONS, self._x,
+                float(g.joint_disturbance_compensation), self.effort_limit)
+        except np.linalg.LinAlgError:
+            # the normal matrix is not positive definite: the reference's solve
+            return self._torques_of(ReferenceBalanceController._solve(self, K, rhs), M,
+                                    h.copy(), J_c)
+        self._tau_last = tau
+        return tau, self._x[self.nv:].reshape(-1, 6).copy()
 
     def _constant_terms(self) -> None:
         """The reference's constant terms, and the buffers of ``torques``."""
         super()._constant_terms()
         self._zero_rates = np.zeros((4, 3))
         self._foot_z_rows = np.empty((len(self.foot_frames), 3))
+        self._zero_feet = np.zeros((len(self.foot_frames), 6))
+        self._M = np.empty((self.nv, self.nv))
         self._x = np.empty(self.nx)
 
     def reset(self, q: FloatArray, stance_q: FloatArray | None = None) -> None:
@@ -604,27 +629,6 @@ class BalanceController(ReferenceBalanceController):
         self._foot_weight = np.array([9.81 * m for m in self.foot_mass])
         self._foot_com_array = np.array(self.foot_com, dtype=float).reshape(-1, 3)
         self._q_ref_j = np.ascontiguousarray(self.q_ref[7:])
-
-    def _observe(self, q: FloatArray, M: FloatArray, h: FloatArray, J_c: FloatArray,
-                 vdot: FloatArray, foot_wrenches: FloatArray, dt: float) -> None:
-        """``ReferenceBalanceController._observe`` (the same observer and lean): the
-        Pinocchio placements read here, the arithmetic compiled (``kernel.observe``)."""
-        g = self.gains
-        data = self.data
-        rows = self._foot_z_rows
-        for k, fid in enumerate(self.foot_frames):
-            rows[k] = data.oMf[fid].rotation[2]
-        floor_z = 0.5 * (data.oMf[self.foot_frames[0]].translation[2]
-                         + data.oMf[self.foot_frames[1]].translation[2])
-        alpha = min(1.0, 2.0 * np.pi * g.observer_hz * dt)
-        if self.wrench_ext_world.shape != (6,):
-            self.wrench_ext_world = np.zeros(6)
-        observe(M, h, J_c, vdot, np.ascontiguousarray(foot_wrenches, dtype=float), rows,
-                self._foot_weight, self._foot_com_array, self._tau_last, float(alpha),
-                self.wrench_ext_base, self.tau_ext_joint, data.oMi[1].rotation,
-                data.com[0], np.ascontiguousarray(q[0:3]), float(floor_z),
-                float(g.sole_box[4]), float(self.mass), float(g.max_lean), self.lean,
-                self.wrench_ext_world)
 
     def _solve(self, K: FloatArray, rhs: FloatArray) -> FloatArray:
         """The reference's ``_solve`` (the same systems, the same active set) by block

@@ -16,6 +16,7 @@ call, so that importing the simulator stays cheap (a CLI checks its arguments fi
 from __future__ import annotations
 
 import functools
+import types
 from collections.abc import Callable
 from typing import Any
 
@@ -33,10 +34,20 @@ class _Compiled:
 
     @functools.cached_property
     def compiled(self) -> Callable[..., Any]:
-        """The njit dispatcher (imports numba)."""
+        """The njit dispatcher (imports numba). The other kernels of this module that the
+        function calls are compiled too and called as compiled functions."""
         import numba
 
-        return numba.njit(cache=True, error_model="numpy")(self.py_func)  # type: ignore[no-any-return]
+        func = self.py_func
+        scope = dict(func.__globals__)
+        for name in func.__code__.co_names:
+            kernel = scope.get(name)
+            if isinstance(kernel, _Compiled) and kernel is not self:
+                scope[name] = kernel.compiled
+        clone = types.FunctionType(func.__code__, scope, func.__name__, func.__defaults__,
+                                   func.__closure__)
+        clone.__module__, clone.__qualname__ = func.__module__, func.__qualname__
+        return numba.njit(cache=True, error_model="numpy")(clone)  # type: ignore[no-any-return]
 
     def __call__(self, *args: Any) -> Any:
         return self.compiled(*args)
@@ -372,3 +383,52 @@ def sensor_sample(z: FloatArray, position: FloatArray, velocity: FloatArray,
     ang = angular + odom_ang * z[k + 22: k + 25]
     return (pos, vel, eff, ft, acc, gyr, R_imu, odom_position, R_odom, lin, ang,
             imu_yaw_drift, odom_yaw_drift)
+
+
+@_njit
+def control_step(K: FloatArray, rhs: FloatArray, A: FloatArray, b: FloatArray,
+                 M_upper: FloatArray, M: FloatArray, h: FloatArray, com: FloatArray,
+                 J_com: FloatArray, com_acc_drift: FloatArray, J_c: FloatArray,
+                 drift_c: FloatArray, J_torso: FloatArray, torso_acc_drift: FloatArray,
+                 R_world_pelvis: FloatArray, q: FloatArray, v: FloatArray,
+                 err_torso: FloatArray, err_pelvis: FloatArray, z_t: float, dz_t: float,
+                 ddz_t: float, rates: FloatArray, has_posture: bool, posture: FloatArray,
+                 d_post: FloatArray, dd_post: FloatArray, scalars: FloatArray,
+                 com_ref: FloatArray, lean: FloatArray, kj: FloatArray, q_ref_j: FloatArray,
+                 posture_weight: FloatArray, w: FloatArray, H_const: FloatArray,
+                 c_const: FloatArray, wrench_ext_base: FloatArray, observing: bool,
+                 vdot: FloatArray, foot_wrenches: FloatArray, foot_z_rows: FloatArray,
+                 foot_weight: FloatArray, foot_com: FloatArray, tau_last: FloatArray,
+                 alpha: float, tau_ext_joint: FloatArray, floor_z: float, sole_z: float,
+                 mass: float, max_lean: float, wrench_ext_world: FloatArray, G1: FloatArray,
+                 offset: FloatArray, iterations: int, x: FloatArray, compensation: float,
+                 effort_limit: FloatArray) -> FloatArray:
+    """One step of ``BalanceController.torques`` after the Pinocchio calls: ``M`` (nv, nv)
+    ← the mass matrix from the upper triangle of ``M_upper``; the observer (``observe``,
+    when ``observing``); the KKT system (``assemble_kkt``); its solution ``x`` (nx,)
+    (``solve_active_set``); returns the joint torques (n_joints,) [N·m] of
+    ``ReferenceBalanceController._torques_of``, ``M_j v̇ + h_j − J_c,jᵀ f`` less
+    ``compensation`` × the observed joint torques, within ``±effort_limit``. The
+    arguments are those of the three kernels; ``R_world_pelvis`` is the observer's base
+    rotation and ``q[0:3]`` its base position. A normal matrix that is not positive
+    definite raises ``LinAlgError`` with ``M``, ``K``, ``rhs`` and the observer updated."""
+    nv = M.shape[0]
+    for i in range(nv):
+        for j in range(i, nv):
+            M[i, j] = M_upper[i, j]
+            M[j, i] = M_upper[i, j]
+    if observing:
+        observe(M, h, J_c, vdot, foot_wrenches, foot_z_rows, foot_weight, foot_com,
+                tau_last, alpha, wrench_ext_base, tau_ext_joint, R_world_pelvis, com,
+                np.ascontiguousarray(q[0:3]), floor_z, sole_z, mass, max_lean, lean,
+                wrench_ext_world)
+    assemble_kkt(K, rhs, A, b, M, h, com, J_com, com_acc_drift, J_c, drift_c, J_torso,
+                 torso_acc_drift, R_world_pelvis, q, v, err_torso, err_pelvis, z_t, dz_t,
+                 ddz_t, rates, has_posture, posture, d_post, dd_post, scalars, com_ref, lean,
+                 kj, q_ref_j, posture_weight, w, H_const, c_const, wrench_ext_base)
+    nx = x.shape[0]
+    solve_active_set(K, rhs, nx, nv, G1, offset, iterations, x)
+    f = np.ascontiguousarray(x[nv:])
+    tau = (np.ascontiguousarray(M[6:]) @ np.ascontiguousarray(x[:nv]) + h[6:]
+           - np.ascontiguousarray(J_c[:, 6:].T) @ f - compensation * tau_ext_joint)
+    return np.minimum(np.maximum(tau, -effort_limit), effort_limit)
