@@ -242,3 +242,22 @@ def test_pickup_simulates_and_converts_with_truth_times(g1: RobotModel, tmp_path
     attach, detach = truth_payload_times(meta)
     assert attach == pytest.approx(15.5, abs=1e-6) and detach == pytest.approx(30.5, abs=1e-6)
     assert Payload.from_dict(meta["truth"]["payload"]) == BACKPACK_DEFAULT
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["tool", "box-in-hands"])
+def test_tool_and_box_simulate_with_their_truth(g1: RobotModel, tmp_path: Path,
+                                                name: str) -> None:
+    """tool and box-in-hands (45 s each, realistic sensors, 5 % mismatch, 200 Hz): the robot
+    stands, and the truth names the attach, the detach and (box) both hands."""
+    result = simulate(g1, builtin_scenario(name), tmp_path / "log.mcap",
+                      SimulationOptions(noise="realistic", mismatch=0.05, rate=200.0))
+    assert not result.fell and result.min_limit_margin > 0.01
+    meta = convert_log(tmp_path / "log.mcap", g1, tmp_path / "dataset").meta
+    truth = meta["truth"]["payload"]
+    assert truth_payload_times(meta) == (pytest.approx(15.5), pytest.approx(30.5))
+    if name == "box-in-hands":
+        assert truth["links"] == list(HELD_LINKS) and truth["link"] == HELD_LINKS[0]
+    else:
+        assert "links" not in truth and truth["link"] == "left_wrist_yaw_link"
+    assert Payload.from_dict(truth) == result.payload
