@@ -13,7 +13,7 @@ from virtualskin.data.convert import convert_log
 from virtualskin.data.dataset import truth_payload_times
 from virtualskin.data.sim import SimulationOptions, simulate
 from virtualskin.data.sim.controller import stance_configuration
-from virtualskin.data.sim.run import plan_run
+from virtualskin.data.sim.run import payload_truth, plan_run
 from virtualskin.data.sim.scenarios import (
     HELD_LINKS,
     Channel,
@@ -125,6 +125,21 @@ def test_truth_times_absent_for_the_old_backpack_and_no_payload() -> None:
     extra = {**BACKPACK_DEFAULT.as_json_dict(), "attach": 1.0, "detach": None,
              "links": ["torso_link", "pelvis"]}
     assert Payload.from_dict(extra) == BACKPACK_DEFAULT
+
+
+def test_truth_json_keys_and_their_move_to_dataset_time() -> None:
+    from virtualskin.data.convert import _payload_in_dataset_time
+
+    assert payload_truth(BACKPACK_DEFAULT, None) == BACKPACK_DEFAULT.as_json_dict()
+    held = payload_truth(BACKPACK_DEFAULT, PayloadPresence(1.0, None, links=HELD_LINKS))
+    assert held["attach"] == 1.0 and held["detach"] is None
+    assert held["links"] == list(HELD_LINKS)
+    moved = _payload_in_dataset_time(held, 0.25)
+    assert moved["attach"] == 1.25 and moved["detach"] is None and moved["mass"] == 3.0
+    assert _payload_in_dataset_time(BACKPACK_DEFAULT.as_json_dict(), 0.25) == (
+        BACKPACK_DEFAULT.as_json_dict())
+    with pytest.raises(DataError, match="'detach' must be a number of seconds or null"):
+        _payload_in_dataset_time({"detach": "later"}, 0.0)
 
 
 def test_motion_windows_replay_the_same_excitation_and_rest_between() -> None:
