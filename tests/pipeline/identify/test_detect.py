@@ -123,6 +123,16 @@ def test_a_payload_that_comes_and_goes_is_found(g1, series, body, attach, detach
     assert found.free[~inside].mean() > 0.95
 
 
+def test_short_free_stretches_at_both_ends_are_the_free_level(g1):
+    """11 s, the payload 2.5–8.5 s: 2.5 s free at each end (``min_end_s``) is enough."""
+    short = sp.excitation_series(g1, seed=4, duration=11.0)
+    found = det.detect_segments(g1, sp.inject_payload(g1, short, sp.BACKPACK, 2.5, 8.5))
+    (seg,) = found.segments
+    assert (seg.start, seg.end) == pytest.approx((2.5, 8.5), abs=0.1)
+    assert not seg.open_start and not seg.open_end
+    assert found.free_untared and found.free[short.t < 1.5].all() and found.free[short.t > 9.5].all()
+
+
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_no_payload_no_segment(g1, seed):
     clean = sp.excitation_series(g1, seed=seed, duration=20.0, model_error=((sp.TOOL, 0.5),))

@@ -11,8 +11,9 @@ horizontal. ``detect_segments`` (docs/identify.md, "Finding payload segments"):
    (``rate_hz``), is fitted by a piecewise-constant function: optimal partitioning with
    pieces of at least ``min_piece_s`` and a penalty per change equal to the squared-error
    gain of a step of ``min_step / 2`` between two such pieces. Adjacent pieces whose levels
-   differ by less than ``min_step`` are merged. Pieces shorter than ``min_duration_s`` are
-   not levels (a push, a ramp); the levels around them are merged again if they agree.
+   differ by less than ``min_step`` are merged. Pieces shorter than ``min_duration_s``
+   (``min_end_s`` at the log's two ends) are not levels (a push, a ramp); the levels around
+   them are merged again if they agree.
 2. **Free level.** The lowest level is the payload-free one, unless its untared load is at
    least ``untared_min_kg`` g: the robot's own model error is a constant of either sign
    and a few newtons on a calibrated robot, so only a level above that threshold says that
@@ -309,9 +310,6 @@ def _detect_pass(loads: _Loads, pieces: list[list[tuple[int, int]]], dropped: se
     def duration(group: list[tuple[int, int]]) -> float:
         return sum(hi - lo for lo, hi in group) * loads.dt_grid
 
-    def level(group: list[tuple[int, int]]) -> float:
-        return float(np.mean(np.concatenate([y[lo:hi] for lo, hi in group])))
-
     kept = []
     for group in pieces:
         group = [p for p in group if p not in dropped]
@@ -321,9 +319,6 @@ def _detect_pass(loads: _Loads, pieces: list[list[tuple[int, int]]], dropped: se
             kept.append(group)
     if not kept:  # nothing lasts: one level over the whole log
         kept = [[(0, n_grid)]]
-    floor = min([level(g) for g in kept if duration(g) >= params.min_duration_s]
-                or [level(g) for g in kept])
-    kept = [g for g in kept if level(g) > floor - step]  # a short end piece below: a pull
     runs = [sorted(g) for g in merge_close(kept, y, step)]
     # A run's level is its median: a push within it does not move it.
     levels = np.array([np.median(np.concatenate([y[lo:hi] for lo, hi in g])) for g in runs])
