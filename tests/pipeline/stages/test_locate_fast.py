@@ -348,3 +348,23 @@ def test_estimates_agree_through_contacts_and_track(g1):
             assert list(a) == list(b), column
     np.testing.assert_allclose(fast.slot_point_world, reference.slot_point_world,
                                rtol=TOLERANCE, atol=TOLERANCE)
+
+
+def test_sample_chunks_cover_every_sample_once_long_runs_as_slices():
+    """Long contiguous runs become slices of at most ``size``; short runs' samples are
+    gathered in order; every sample exactly once (checked against the samples themselves)."""
+    rng = np.random.default_rng(3)
+    mask = np.zeros(3000, dtype=bool)
+    mask[100:1500] = True  # a push
+    mask[rng.choice(3000, 60, replace=False)] = True  # scattered quiet samples
+    mask[2000:2040] = True  # a short contact, just above min_run
+    active = np.flatnonzero(mask)
+    chunks = loc.sample_chunks(active, 256, min_run=32)
+    covered = np.concatenate([np.arange(c.start, c.stop) if isinstance(c, slice) else c
+                              for c in chunks])
+    assert sorted(covered.tolist()) == active.tolist() and len(covered) == len(active)
+    lengths = [(c.stop - c.start) if isinstance(c, slice) else len(c) for c in chunks]
+    assert max(lengths) <= 256
+    in_slices = sum(n for c, n in zip(chunks, lengths, strict=True) if isinstance(c, slice))
+    assert in_slices >= 1400 + 40  # the push and the short contact, no gather
+    assert loc.sample_chunks(active[:0], 256) == []

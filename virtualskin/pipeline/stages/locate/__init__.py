@@ -62,6 +62,7 @@ per-link cost, point and moment, not Jacobians.
 
 from __future__ import annotations
 
+import itertools
 from collections import deque
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -328,13 +329,11 @@ def locate_samples(kin: Kinematics, delta_E: FloatArray, force_world: FloatArray
     # the kernel releases the GIL: chunks on ``threads`` threads, a few in flight at a time
     pool = ThreadPoolExecutor(threads) if tree is not None and threads > 1 else None
     pending: deque[Future[None]] = deque()
-    for count, start in enumerate(range(0, len(active), params.chunk)):
-        chosen = active[start: start + params.chunk]
-        # a contiguous run of samples (the usual case: a push) is a slice: views, no gathers
-        idx: slice | IntArray = (slice(int(chosen[0]), int(chosen[-1]) + 1)
-                                 if chosen[-1] - chosen[0] + 1 == len(chosen) else chosen)
+    done = 0
+    for count, idx in enumerate(sample_chunks(active, params.chunk)):
         if progress is not None and count % 5 == 0 and len(active) > params.chunk:
-            progress(f"  locate: {start}/{len(active)} samples")
+            progress(f"  locate: {done}/{len(active)} samples")
+        done += _chunk_length(idx)
         F = force_world[idx]
         if full:  # the full precision enters the fit itself
             J = kin.J_world[idx]
@@ -407,6 +406,41 @@ def locate_samples(kin: Kinematics, delta_E: FloatArray, force_world: FloatArray
     return LocateResult(tuple(links), cost, e1, gap, hit, point_link, point_world, moment_world,
                         best, runner, margin, dof=dof, row_scale=scale, spread=spread,
                         geometry_sigma=geometry_sigmas(geometries, params), noise_unit=unit)
+
+
+RUN_SAMPLES = 32
+"""Contiguous runs of at least this many located samples are located as slices (views of
+the inputs and outputs); shorter ones, e.g. scattered quiet samples just above
+``min_force``, are gathered into chunks of their own."""
+
+
+def sample_chunks(active: IntArray, size: int, min_run: int = RUN_SAMPLES
+                  ) -> list[slice | IntArray]:
+    """The sorted sample indices ``active`` as chunks of at most ``size`` samples: a
+    contiguous run of ≥ ``min_run`` samples (the usual case: a push) in slices, no gathers;
+    the samples of shorter runs gathered, in order, into index arrays. Every sample once; a
+    sample's result does not depend on its chunk."""
+    if not len(active):
+        return []
+    starts = np.flatnonzero(np.diff(active) != 1) + 1
+    bounds = [0, *starts.tolist(), len(active)]
+    chunks: list[slice | IntArray] = []
+    scattered: list[IntArray] = []
+    for a, b in itertools.pairwise(bounds):
+        if b - a < min_run:
+            scattered.append(active[a:b])
+            continue
+        first = int(active[a])
+        chunks.extend(slice(first + k, first + min(k + size, b - a))
+                      for k in range(0, b - a, size))
+    if scattered:
+        rest = np.concatenate(scattered)
+        chunks.extend(rest[k:k + size] for k in range(0, len(rest), size))
+    return chunks
+
+
+def _chunk_length(idx: slice | IntArray) -> int:
+    return int(idx.stop - idx.start) if isinstance(idx, slice) else len(idx)
 
 
 _Outputs = tuple[FloatArray, FloatArray, FloatArray, BoolArray, FloatArray, FloatArray,
