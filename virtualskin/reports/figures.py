@@ -216,7 +216,9 @@ def shade_spans(axes: Sequence[Any], spans: Sequence[TimeSpan], colour: str, *,
         return
     for span in spans:
         axes[0].text(0.5 * (span.start + span.end), label_y, span.label, color=colour,
-                     fontsize=7, ha="center", va="top", clip_on=True,
+                     fontsize=7, ha="center", va="top", clip_on=True, zorder=10,
+                     bbox={"facecolor": "white", "alpha": 0.85, "edgecolor": colour,
+                           "linewidth": 0.5, "pad": 1.5},
                      transform=axes[0].get_xaxis_transform())
 
 
@@ -262,8 +264,8 @@ def plot_force(axes: Sequence[Any], estimates: Mapping[str, pd.DataFrame],
 
     Each variant's ungated estimate is a coloured line, the truth (if any) a black dashed
     one; grey bands mark when a true force acts. ``payloads``: the track's payload events,
-    shaded (``PAYLOAD_EVENT_COLOUR``) and labelled; ``segments``: payload segments of an
-    identification, framed (``PAYLOAD_SEGMENT_COLOUR``) and labelled below them.
+    shaded (``PAYLOAD_EVENT_COLOUR``) and labelled at the top; ``segments``: payload
+    segments of an identification, framed (``PAYLOAD_SEGMENT_COLOUR``) and labelled low.
     """
     if len(axes) != 4:
         raise ReportError(f"plot_force needs 4 axes (|F|, fx, fy, fz), got {len(axes)}")
@@ -301,7 +303,7 @@ def plot_force(axes: Sequence[Any], estimates: Mapping[str, pd.DataFrame],
         ax.grid(True, linewidth=0.3)
         _shade_truth(ax, signals)
     shade_spans(axes, payloads, PAYLOAD_EVENT_COLOUR)
-    shade_spans(axes, segments, PAYLOAD_SEGMENT_COLOUR, outline=True, label_y=0.86)
+    shade_spans(axes, segments, PAYLOAD_SEGMENT_COLOUR, outline=True, label_y=0.2)
     axes[-1].set_xlabel("time [s]")
     axes[0].legend(loc="upper right", fontsize="small", ncol=len(estimates) + int(truth))
 
