@@ -45,7 +45,7 @@ import numpy as np
 
 from virtualskin.errors import PipelineError
 from virtualskin.models import conventions as cv
-from virtualskin.models.conventions import BoolArray, FloatArray
+from virtualskin.models.conventions import BoolArray, FloatArray, IntArray
 from virtualskin.pipeline.identify.filters import lowpass
 from virtualskin.pipeline.identify.series import ResidualSeries
 from virtualskin.pipeline.stages.track import TrackParams, contact_hysteresis, true_runs
@@ -255,13 +255,14 @@ class _Loads:
     """The world load of one series as the steps read it: ``t`` (N,) [s]; ``smooth`` (N, 3)
     low-passed at ``lowpass_hz``; ``fine`` (N,) the downward load low-passed at
     ``transition_lowpass_hz``; ``quick`` (N, 3) low-passed at ``transient_lowpass_hz``;
-    ``grid`` the samples of the level fit and ``y`` the downward ``smooth`` on them [N]."""
+    ``grid`` the samples of the level fit, ``y`` the downward ``smooth`` on them [N] and
+    ``dt_grid`` their period [s]."""
 
     t: FloatArray
     smooth: FloatArray
     fine: FloatArray
     quick: FloatArray
-    grid: Any
+    grid: IntArray
     y: FloatArray
     dt_grid: float
 
@@ -281,7 +282,7 @@ def detect_segments(robot: RobotModel, series: ResidualSeries,
     load = np.nan_to_num(world_load(robot, series))
     dt = float(np.median(np.diff(t)))
     stride = max(1, round(1.0 / (dt * params.rate_hz)), math.ceil(n / MAX_FIT_POINTS))
-    grid = np.arange(0, n, stride)
+    grid = np.arange(0, n, stride, dtype=np.int64)
     smooth = lowpass(load, dt, params.lowpass_hz)
     loads = _Loads(t, smooth, -lowpass(load[:, 2], dt, params.transition_lowpass_hz),
                    lowpass(load, dt, params.transient_lowpass_hz), grid, -smooth[grid, 2], dt * stride)
