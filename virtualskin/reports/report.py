@@ -479,9 +479,8 @@ def payload_event_lines(events: pd.DataFrame) -> list[str]:
     if not spans:
         return []
     total = sum(span.end - span.start for span in spans)
-    return [f"{len(spans)} payload event(s), {total:.1f} s: a long, steady force along "
-            "gravity the track takes for a load the robot carries, not a contact (no "
-            "contact in the estimates; shaded on the force page)"]
+    return [f"{len(spans)} payload event(s), {total:.1f} s: a load carried (long, steady, "
+            "along gravity), not a contact; shaded on the force page"]
 
 
 def segment_rows(segments: Sequence[PayloadSegment]) -> list[list[str]]:
