@@ -140,3 +140,17 @@ def test_payload_events_of_an_old_table_read_as_contacts(payload_dataset):
     old = pd.read_parquet(payload_dataset / "events-dynamic.parquet").drop(columns=["kind"])
     assert normalize_events(old, "old")["kind"].tolist() == ["contact", "contact"]
     assert np.isfinite(events["start"]).all()
+
+
+def test_the_events_of_one_load_are_one_band():
+    """A carried load the tracker split where its link changed (wrist, elbow for 70 ms,
+    wrist: the tool log) is one band; a second load later is another."""
+    from virtualskin.reports.figures import payload_event_spans
+
+    events = pd.DataFrame({"start": [15.526, 17.078, 17.149, 40.0, 1.0],
+                           "end": [17.077, 17.148, 30.567, 48.0, 3.0],
+                           "kind": ["payload"] * 4 + ["contact"]})
+    spans = payload_event_spans(events, "dynamic")
+    assert [(s.start, s.end, s.label) for s in spans] == [
+        (15.526, 30.567, "payload (dynamic)"), (40.0, 48.0, "payload (dynamic)")]
+    assert payload_event_spans(events.drop(columns=["kind"])) == []

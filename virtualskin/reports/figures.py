@@ -222,15 +222,27 @@ def shade_spans(axes: Sequence[Any], spans: Sequence[TimeSpan], colour: str, *,
                      transform=axes[0].get_xaxis_transform())
 
 
+PAYLOAD_JOIN_S = 0.1
+"""[s] Payload events closer than this are one span on the timeline (the events of one
+carried load, which the tracker split where its link changed)."""
+
+
 def payload_event_spans(events: pd.DataFrame, variant: str = "") -> list[TimeSpan]:
-    """The events of kind ``payload`` of an events table as ``TimeSpan``, labelled
-    ``payload`` (with ``variant`` in brackets when given)."""
+    """The events of kind ``payload`` of an events table as ``TimeSpan``, those within
+    ``PAYLOAD_JOIN_S`` of each other joined, labelled ``payload`` (with ``variant`` in
+    brackets when given)."""
     if schema.EVENTS_KIND not in events.columns or not len(events):
         return []
     label = f"payload ({variant})" if variant else "payload"
     rows = events[events[schema.EVENTS_KIND].astype(str) == "payload"]
-    return [TimeSpan(float(a), float(b), label)
-            for a, b in zip(rows["start"], rows["end"], strict=True)]
+    spans: list[TimeSpan] = []
+    for start, end in sorted(zip(rows["start"].astype(float), rows["end"].astype(float),
+                                 strict=True)):
+        if spans and start <= spans[-1].end + PAYLOAD_JOIN_S:
+            spans[-1] = spans[-1]._replace(end=max(spans[-1].end, end))
+        else:
+            spans.append(TimeSpan(start, end, label))
+    return spans
 
 
 def _shade_truth(ax: Any, signals: pd.DataFrame | None) -> None:

@@ -479,7 +479,8 @@ def payload_event_lines(events: pd.DataFrame) -> list[str]:
     if not spans:
         return []
     total = sum(span.end - span.start for span in spans)
-    return [f"{len(spans)} payload event(s), {total:.1f} s: a load carried (long, steady, "
+    count = int((events[schema.EVENTS_KIND] == "payload").sum())
+    return [f"{count} payload event(s), {total:.1f} s: a load carried (long, steady, "
             "along gravity), not a contact; shaded on the force page"]
 
 
