@@ -178,6 +178,38 @@ def observe(M: FloatArray, h: FloatArray, J_c: FloatArray, vdot: FloatArray,
 
 
 @_njit
+def _cholesky_row(S: FloatArray, L: FloatArray, i: int) -> None:
+    """Row ``i`` of the Cholesky factor ``L`` of ``S`` (rows ``0..i-1`` of ``L`` done): the
+    factor of ``S[:i+1, :i+1]``. Raises ``LinAlgError`` where ``S`` is not positive definite
+    (a singular Schur complement)."""
+    for j in range(i + 1):
+        t = S[i, j]
+        for p in range(j):
+            t -= L[i, p] * L[j, p]
+        if i == j:
+            if not t > 0.0:
+                raise np.linalg.LinAlgError("singular Schur complement")
+            L[i, i] = np.sqrt(t)
+        else:
+            L[i, j] = t / L[j, j]
+
+
+@_njit
+def _cholesky_solve(L: FloatArray, m: int, b: FloatArray, out: FloatArray) -> None:
+    """``out[:m]`` ← ``(L Lᵀ)⁻¹ b`` with ``L`` the leading (m, m) Cholesky factor."""
+    for i in range(m):
+        t = b[i]
+        for p in range(i):
+            t -= L[i, p] * out[p]
+        out[i] = t / L[i, i]
+    for i in range(m - 1, -1, -1):
+        t = out[i]
+        for p in range(i + 1, m):
+            t -= L[p, i] * out[p]
+        out[i] = t / L[i, i]
+
+
+@_njit
 def solve_active_set(K: FloatArray, rhs: FloatArray, nx: int, nv: int, G1: FloatArray,
                      offset: FloatArray, iterations: int, x: FloatArray) -> int:
     """``x`` (nx,) ← the solution of ``ReferenceBalanceController._solve``'s KKT systems
@@ -187,16 +219,34 @@ def solve_active_set(K: FloatArray, rhs: FloatArray, nx: int, nv: int, G1: Float
     ``x = L⁻ᵀ (L⁻¹ c − W λ)``. The same primal active set: while a foot's worst wrench limit
     (``G1`` (k, 6) ``w + offset ≤ 0``) is violated by more than 1e-6 and not yet active, it
     joins as an equality row (on that foot's six wrench entries, right-hand side
-    ``−offset``), at most ``iterations`` times; ``S`` grows by its row. The final system
-    gets one step of iterative refinement against the assembled rows. Returns the number
-    of active limits."""
+    ``−offset``), at most ``iterations`` times; ``S`` and its Cholesky factor grow by its
+    row. The final system gets one step of iterative refinement against the assembled
+    rows. Returns the number of active limits. Raises ``LinAlgError`` where ``H`` or ``S``
+    is not positive definite."""
     n = K.shape[0]
     m0 = n - nx
     n_feet = (nx - nv) // 6
     n_rows = G1.shape[0]
     max_rows = m0 + n_feet * iterations
     H = np.ascontiguousarray(K[:nx, :nx])
-    L = np.linalg.cholesky(H)
+    L = np.zeros((nx, nx))
+    start = np.empty(nx, dtype=np.int64)  # each row's first non-zero column: L's envelope
+    for i in range(nx):
+        j = 0
+        while j < i and H[i, j] == 0.0:
+            j += 1
+        start[i] = j
+    for i in range(nx):  # H = L Lᵀ (Cholesky–Banachiewicz, row by row, in the envelope)
+        for j in range(start[i], i + 1):
+            t = H[i, j]
+            for p in range(max(start[i], start[j]), j):
+                t -= L[i, p] * L[j, p]
+            if i == j:
+                if not t > 0.0:
+                    raise np.linalg.LinAlgError("the normal matrix is not positive definite")
+                L[i, i] = np.sqrt(t)
+            else:
+                L[i, j] = t / L[j, j]
     E0 = np.ascontiguousarray(K[nx:, :nx])
     B = np.empty((nx, m0 + 1))  # [Eᵀ, c] ← L⁻¹ [Eᵀ, c] (forward substitution, row updates)
     for i in range(nx):
@@ -204,7 +254,7 @@ def solve_active_set(K: FloatArray, rhs: FloatArray, nx: int, nv: int, G1: Float
             B[i, j] = E0[j, i]
         B[i, m0] = rhs[i]
     for i in range(nx):
-        for p in range(i):
+        for p in range(start[i], i):
             lip = L[i, p]
             if lip != 0.0:
                 for j in range(m0 + 1):
@@ -223,6 +273,9 @@ def solve_active_set(K: FloatArray, rhs: FloatArray, nx: int, nv: int, G1: Float
     W0 = Wt[:m0]
     S[:m0, :m0] = W0 @ W0.T
     g[:m0] = W0 @ wc
+    Ls = np.zeros((max_rows, max_rows))  # S = Ls Lsᵀ, grown by a row per active limit
+    for i in range(m0):
+        _cholesky_row(S, Ls, i)
     active_foot = np.empty(n_feet * iterations, dtype=np.int64)
     active_row = np.empty(n_feet * iterations, dtype=np.int64)
     n_active = 0
@@ -238,7 +291,7 @@ def solve_active_set(K: FloatArray, rhs: FloatArray, nx: int, nv: int, G1: Float
             out[i] = t / L[i, i]
 
     for it in range(iterations + 1):
-        lam[:m] = np.linalg.solve(S[:m, :m], g[:m] - e[:m])
+        _cholesky_solve(Ls, m, g[:m] - e[:m], lam)
         y[:] = wc - Wt[:m].T @ lam[:m]
         back(y, x)
         if it == iterations:
@@ -278,6 +331,7 @@ def solve_active_set(K: FloatArray, rhs: FloatArray, nx: int, nv: int, G1: Float
                     for b in range(m + 1):
                         S[m, b] = row @ Wt[b]
                         S[b, m] = S[m, b]
+                    _cholesky_row(S, Ls, m)
                     m += 1
                     added = True
         if not added:
@@ -297,10 +351,11 @@ def solve_active_set(K: FloatArray, rhs: FloatArray, nx: int, nv: int, G1: Float
         re[m0 + a] -= gx
     for i in range(nx):  # L⁻¹ rx
         t = rx[i]
-        for p in range(i):
+        for p in range(start[i], i):
             t -= L[i, p] * rx[p]
         rx[i] = t / L[i, i]
-    dlam = np.linalg.solve(S[:m, :m], Wt[:m] @ rx - re)
+    dlam = np.empty(m)
+    _cholesky_solve(Ls, m, Wt[:m] @ rx - re, dlam)
     y[:] = rx - Wt[:m].T @ dlam
     dx = np.empty(nx)
     back(y, dx)
