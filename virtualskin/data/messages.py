@@ -188,14 +188,14 @@ def same_definition(store_a: Any, store_b: Any, msgtype: str) -> bool:
 
 # --------------------------------------------------------------------------- encoding
 def _xyz(value: Any) -> tuple[float, float, float]:
-    if isinstance(value, Mapping):
+    if type(value) is not tuple and isinstance(value, Mapping):  # a tuple skips the ABC check
         return value["x"], value["y"], value["z"]
     x, y, z = value
     return x, y, z
 
 
 def _xyzw(value: Any) -> tuple[float, float, float, float]:
-    if isinstance(value, Mapping):
+    if type(value) is not tuple and isinstance(value, Mapping):
         return value["x"], value["y"], value["z"], value["w"]
     x, y, z, w = value
     return x, y, z, w
