@@ -583,7 +583,7 @@ class BalanceController(ReferenceBalanceController):
         K, rhs, g = self._K, self._rhs, self.gains
         alpha = min(1.0, 2.0 * np.pi * g.observer_hz * dt)
         try:
-            tau = control_step(
+            tau = self._control_step(
                 K, rhs, self._A_var, self._b_var, data.M, M, h, data.com[0], data.Jcom.copy(),
                 data.acom[0], J_c, self._drift_c, J_torso, torso_acc_drift, R_world_pelvis,
                 q, v, err_torso, err_pelvis, float(z_t), float(dz_t), float(ddz_t), rates,
@@ -619,6 +619,7 @@ class BalanceController(ReferenceBalanceController):
         """``ReferenceBalanceController.reset``, and the references as ``assemble_kkt``
         takes them."""
         super().reset(q, stance_q)
+        self._control_step = control_step.compiled  # the dispatcher itself (numba loaded)
         g, kd = self.gains, self._kd
         self._kernel_scalars = np.array([
             g.com_stiffness, self._d_com, self.mass, g.pelvis_height_kp, kd["height"],
