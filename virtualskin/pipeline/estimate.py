@@ -231,7 +231,8 @@ def estimates_table(t: np.ndarray, force_world: np.ndarray, located: LocateResul
 def fit_warnings(table: pd.DataFrame, events: pd.DataFrame) -> list[str]:
     """Warnings about the fit: a large residual moment over the samples of one contact,
     ambiguous events (the posterior's "A or B", a pair of contacts not told apart, else a
-    small median margin to the runner-up of an event of one contact)."""
+    small median margin to the runner-up of an event of one contact); payload events name no
+    contact, so they are not warned of."""
     out: list[str] = []
     count = (table[schema.CONTACT_COUNT].to_numpy() if schema.CONTACT_COUNT in table.columns
              else np.ones(len(table), dtype=np.int64))
@@ -248,6 +249,8 @@ def fit_warnings(table: pd.DataFrame, events: pd.DataFrame) -> list[str]:
                        "applied moment, or a link that is not searched?)")
     t = table["t"].to_numpy()
     for event in events.itertuples(index=False):
+        if str(getattr(event, "kind", "contact")) == "payload":  # a load carried: no contact
+            continue
         partners = str(getattr(event, "partners", "") or "")
         if bool(getattr(event, "ambiguous", False)):  # the posterior says "A or B"
             alternatives = " or ".join(repr(k) for k in event.link_set.split(";"))
