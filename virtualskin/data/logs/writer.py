@@ -202,7 +202,17 @@ class LogWriter:
         ``msgtype``: ROS 2 name (``sensor_msgs/msg/JointState``). ``stamp_ns``: log (record)
         time [ns]. ``msg``: plain dict of the message fields (see ``messages.py``).
         """
-        self.write_raw(topic, msgtype, stamp_ns, self._encoder.encode(msgtype, msg, topic))
+        data = self._encoder.encode(msgtype, msg, topic)
+        entry = self._topics.get(topic)
+        sink = self._sink
+        if entry is None or entry[0] != msgtype or sink is None:
+            self.write_raw(topic, msgtype, stamp_ns, data)  # a new topic, or the error
+            return
+        try:
+            sink.write(entry[1], stamp_ns, data)
+        except (OSError, sqlite3.Error) as err:
+            raise _storage_error(err, self.path) from err
+        self.message_count += 1
 
     def write_raw(self, topic: str, msgtype: str, stamp_ns: int, data: bytes) -> None:
         """Append one message already serialized in this log's encoding; ``stamp_ns`` [ns]."""
