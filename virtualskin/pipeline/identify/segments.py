@@ -83,16 +83,18 @@ class SegmentRun:
 def posture_corrected(robot: RobotModel, series: ResidualSeries, free: BoolArray,
                       base: BaseParameters | None = None) -> tuple[ResidualSeries, PostureBias]:
     """``series`` minus the robot's own model error that the posture model fits on the ``free``
-    samples (N,): ``δE − Y_b θ``, the prediction filtered like ``residual_series`` filters δE
-    (``kernel_consistent``: the part linear in the accelerations as it is, the rest through
-    ``K``). The per-row constant of the fit is left in (the sensor biases are fitted later).
-    ``base``: the robot's ``BaseParameters`` if already computed."""
+    samples (N,): ``δE − Y_b θ − c``, the prediction filtered like ``residual_series`` filters
+    δE (``kernel_consistent``: the part linear in the accelerations as it is, the rest through
+    ``K``), and ``c`` the fit's per-row constant (the free level: the weight of the robot's
+    own mass error, which a nearly upright base cannot tell from a constant, and the sensor
+    offsets), so that the free stretches read zero load. ``base``: the robot's
+    ``BaseParameters`` if already computed."""
     bias = fit_posture_bias(robot, series.q, series.v, series.a, series.residual, free, base=base)
     predicted = bias.predict(series.q, series.v, series.a)
     if series.kernel is not None:
         still = bias.predict(series.q, series.v, np.zeros_like(series.a))
         predicted = kernel_consistent(predicted, still, series.kernel)
-    return series._replace(residual=series.residual - predicted), bias
+    return series._replace(residual=series.residual - predicted - bias.offset[None, :]), bias
 
 
 def _span(segment: Segment) -> str:
