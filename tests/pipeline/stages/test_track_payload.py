@@ -79,6 +79,21 @@ def test_a_carried_load_is_a_payload_event_and_a_push_stays_a_contact():
     assert (table["c0.link"][on_push] == "torso_link").all()
 
 
+def test_payload_events_are_not_warned_of_as_ambiguous_contacts():
+    """An ambiguous event is warned of when it is a contact, not when it is a payload (it
+    names no contact: the warnings of the box-in-hands log were eleven such)."""
+    from virtualskin.pipeline.estimate import fit_warnings
+
+    t, force = _log()
+    tracked = run_track(t, force, _located(len(t)), TrackParams())
+    table = estimates_table(t, force, _located(len(t)), tracked)
+    doubtful = tracked.events.assign(ambiguous=True, link_set="torso_link;pelvis",
+                                     link_probability=0.5)
+    warned = fit_warnings(table, doubtful)
+    assert len(warned) == 1 and warned[0].startswith("event 1.")  # the push (1.3-4.4 s) alone
+    assert len(fit_warnings(table, doubtful.assign(kind="contact"))) == 2
+
+
 def _payload_share(t: np.ndarray, force: np.ndarray, params: TrackParams) -> float:
     contact = np.linalg.norm(force, axis=1) > 8.0
     return float(payload_runs(t, force, contact, params)[contact].mean())
@@ -133,3 +148,52 @@ def test_old_tables_read_as_contacts_and_bad_params():
                 {"payload_max_spread": -0.1}):
         with pytest.raises(PipelineError, match=next(iter(bad))):
             TrackParams(**bad)
+
+
+def _estimated(g1, directory, name: str, seed: int):
+    """simulate NAME (realistic sensors, 5 % mass mismatch of seed ``seed``) → convert →
+    estimate (dynamic) → evaluate: the dataset folder, its events and its metrics."""
+    from virtualskin.data.convert import convert_log
+    from virtualskin.data.sim.run import SimulationOptions, simulate
+    from virtualskin.pipeline.estimate import estimate
+    from virtualskin.pipeline.evaluate import evaluate_dataset
+
+    log = directory / f"{name}-{seed}.mcap"
+    simulate(g1, builtin_scenario(name), log, SimulationOptions(
+        noise="realistic", seed=seed, mismatch=0.05, mismatch_seed=seed))
+    dataset = directory / f"{name}-{seed}"
+    convert_log(log, g1, dataset)
+    estimate(dataset, ("dynamic",), robot=g1, log=None)
+    metrics = evaluate_dataset(dataset, "dynamic")
+    return dataset, pd.read_parquet(schema.events_path(dataset, "dynamic")), metrics
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["pickup", "tool", "box-in-hands"])
+def test_simulated_payloads_are_payload_events(g1, tmp_path, name):
+    """pickup (3 kg backpack), tool (1.5 kg in the left hand), box-in-hands (2 kg in both):
+    every event is a payload, together from the attach to the detach of the truth (within
+    0.2 s), no sample reports a contact, and evaluate counts no false event and a false
+    force of the sensors' noise (measured 1.4–1.5 N; 9–17 N without the payload rule)."""
+    from virtualskin.data.dataset import load_dataset, truth_payload_times
+
+    dataset, events, metrics = _estimated(g1, tmp_path, name, 3)
+    attach, detach = truth_payload_times(load_dataset(dataset, log=None).meta)
+    assert len(events) and set(events["kind"]) == {"payload"}
+    assert (events["start"].min(), events["end"].max()) == pytest.approx((attach, detach),
+                                                                         abs=0.2)
+    estimates = pd.read_parquet(schema.estimates_path(dataset, "dynamic"))
+    assert not estimates["contact"].any()
+    assert metrics["false_events"] == 0 and metrics["payload_events"] == len(events)
+    assert metrics["false_force_rms_n"] < 2.5
+    assert metrics["payload_duration_s"] == pytest.approx(detach - attach, abs=0.4)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["dynamic", "two-hands"])
+def test_simulated_pushes_stay_contacts(g1, tmp_path, name):
+    """dynamic (four 2 s forces during squats) and two-hands (overlapping 3 s pushes),
+    realistic sensors, 5 % mismatch: every event is a contact."""
+    _, events, metrics = _estimated(g1, tmp_path, name, 0)
+    assert len(events) >= 4 and set(events["kind"]) == {"contact"}
+    assert metrics["payload_events"] == 0
