@@ -1,16 +1,20 @@
-"""Compiled parts of the balancing controller (numba): the KKT assembly, its structured solve, the observer.
+"""Compiled parts of the simulator's per-step work (numba): the balancing controller's step, the sensor draw.
 
 ``assemble_kkt`` is the part of ``ReferenceBalanceController.torques`` between the
 Pinocchio calls and the solve: task rows ``A``, ``b``, the normal equations ``H``, ``c``
 and the KKT matrix and right-hand side. It runs the same array expressions in the same order
-(elementwise IEEE operations; the products through the same BLAS routines), so its results
-equal the numpy code's bit for bit. ``solve_active_set`` solves the same KKT systems as the
-reference's ``_solve`` by block elimination (a Cholesky factor of the normal matrix, the
-Schur complement on the equalities, grown by one row per active wrench limit); it agrees
-with the reference's LU to rounding (≤ 1e-9 N·m in torque, tests/data/sim/test_sim_speed.py).
+(elementwise IEEE operations; the products through BLAS). ``solve_active_set`` solves the
+same KKT systems as the reference's ``_solve`` by block elimination (a Cholesky factor of
+the normal matrix, the Schur complement on the equalities and its Cholesky factor, grown by
+one row per active wrench limit); it agrees with the reference's LU to rounding (≤ 1e-9 N·m
+in torque, tests/data/sim/test_sim_speed.py). ``control_step`` is the whole step after the
+Pinocchio calls: the mass matrix mirrored, ``observe``, ``assemble_kkt``,
+``solve_active_set`` and the torques. ``sensor_sample`` is the arithmetic of
+``SensorModel.sample`` on its block of standard normals (bit for bit the numpy code).
 
 numba is imported, and each kernel compiled (or loaded from numba's cache), at the first
-call, so that importing the simulator stays cheap (a CLI checks its arguments first).
+call, so that importing the simulator stays cheap (a CLI checks its arguments first). A
+kernel calls the others of this module as compiled functions.
 """
 
 from __future__ import annotations
