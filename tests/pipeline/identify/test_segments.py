@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import tomllib
 
 import numpy as np
@@ -207,7 +208,10 @@ def test_cli_detect_refuses_with_one_error_line_when_no_segment_can_be_identifie
     assert result.exit_code == 1, (result.output, result.exception)
     lines = [line for line in result.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and lines[0].startswith("error: "), lines
-    assert "no payload segment" in lines[0] and ("no motion" in lines[0] or "found" in lines[0])
+    assert "no payload segment could be identified" in lines[0] and "no motion" in lines[0]
+    # The segment is named by the load's ramp midpoints (0.5 s ramps from 3 s and to 9 s).
+    start, end = (float(x) for x in re.search(r"segment ([\d.]+)–([\d.]+) s", lines[0]).groups())
+    assert abs(start - 3.25) < 0.1 and abs(end - 8.75) < 0.1
     assert not out.exists()
 
 
