@@ -129,6 +129,44 @@ def test_controller_falls_back_to_the_reference_solve(g1: RobotModel) -> None:
     assert np.array_equal(fast._solve(K, rhs), solve(ref, K, rhs))
 
 
+def test_controller_step_falls_back_with_the_observer_updated_once(
+        g1: RobotModel, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Negative wrench weights make every step's normal matrix indefinite: the compiled
+    step raises after its observer update and the reference's solve gives the torques.
+    Over six steps with the observer running (measured accelerations and foot wrenches
+    given), the fast torques, the observed wrench and the lean equal the reference's
+    (an observer updated twice or not at all would drift from it step by step)."""
+    solve = ReferenceBalanceController._solve
+    fallbacks: list[str] = []
+
+    def spy(self: ReferenceBalanceController, K: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+        fallbacks.append(type(self).__name__)
+        return solve(self, K, rhs)
+
+    monkeypatch.setattr(ReferenceBalanceController, "_solve", spy)
+    gains = ControllerGains(force_weight=-1e-2)
+    fast = BalanceController(g1, gains)
+    ref = ReferenceBalanceController(g1, gains)
+    q0 = stance_configuration(g1)
+    fast.reset(q0)
+    ref.reset(q0)
+    rng = np.random.default_rng(11)
+    v = np.zeros(g1.nv)
+    weight = np.array([0.0, 0.0, -0.5 * g1.mass * 9.81, 0.0, 0.0, 0.0])
+    for _ in range(6):
+        vdot = 0.05 * rng.standard_normal(g1.nv)
+        feet = np.stack([weight, weight]) + rng.standard_normal((2, 6))
+        tau, _ = fast.torques(q0, v, vdot=vdot, foot_wrenches=feet)
+        tau_ref, _ = ref.torques(q0, v, vdot=vdot, foot_wrenches=feet)
+        np.testing.assert_allclose(tau, tau_ref, rtol=0.0, atol=TORQUE_TOLERANCE)
+        np.testing.assert_allclose(fast.wrench_ext_base, ref.wrench_ext_base, atol=1e-12)
+        np.testing.assert_allclose(fast.lean, ref.lean, atol=1e-12)
+    assert fallbacks.count("BalanceController") == 6, "every fast step must fall back"
+    assert np.abs(ref.wrench_ext_base).max() > 1.0, "the observer must have seen something"
+    K = fast._K[:fast.nx, :fast.nx]
+    assert np.linalg.eigvalsh(0.5 * (K + K.T)).min() < 0.0, "the normal matrix must be indefinite"
+
+
 def test_sensor_sample_equals_the_four_calls() -> None:
     """``SensorModel.sample`` draws the same numbers as ``joints``, ``ft``, ``imu`` and
     ``odometry`` called in turn on a twin model (same seed), bit for bit, over 50 samples."""
