@@ -19,7 +19,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
@@ -486,73 +486,89 @@ def simulate(robot: RobotModel, scenario: Scenario, output: str | Path,
         # warm-up (not logged): the feet sink into MuJoCo's soft contacts and the controller's
         # integrators settle, so the log starts from a robot standing still
         warmup = round(WARMUP_S * phys_hz)
+        # the loop's per-step lookups hoisted: MuJoCo's functions and arrays (views that
+        # stay valid for ``data``'s life), the implementation's callables
+        mj_step1, mj_step2 = mujoco.mj_step1, mujoco.mj_step2
+        d_qpos, d_qvel, d_qacc, d_ctrl = data.qpos, data.qvel, data.qacc, data.ctrl
+        d_xpos, d_xmat, d_xfrc, sd = data.xpos, data.xmat, data.xfrc_applied, data.sensordata
+        state_of, vdot_of, motion = impl.state, impl.vdot, scenario.motion
+        decimation = options.control_decimation
+        control_dt = dt * decimation
+        ft_sign_col = ft_sign[:, None]
+        emitter = impl.emitter()
+        applied = True  # xfrc_applied may hold forces (zeroed before the first step)
         for step in range(-warmup, n_steps):
             t = step * dt
             if step == 0:  # the real-time ratio counts the logged steps only
                 started, started_cpu = time.perf_counter(), time.process_time()
             if carrier is not None:
                 carrier.step(model, data, t)
-            mujoco.mj_step1(model, data)
-            qpos = data.qpos.copy()
-            qvel = data.qvel.copy()
-            q, v, R_world_base = impl.state(states, qpos, qvel)
-            targets = scenario.motion.targets(t, joint_index)
-            if (step + warmup) % options.control_decimation == 0:
+            mj_step1(model, data)
+            qpos = d_qpos.copy()
+            qvel = d_qvel.copy()
+            q, v, R_world_base = state_of(states, qpos, qvel)
+            targets = motion.targets(t, joint_index)
+            if (step + warmup) % decimation == 0:
                 tau, _ = controller.torques(q, v, targets, vdot=vdot, foot_wrenches=ft_true,
-                                            dt=dt * options.control_decimation)
-                data.ctrl[actuator] = tau
+                                            dt=control_dt)
+                d_ctrl[actuator] = tau
             # External forces: one contact per link (its episodes merged), each applied
             # where the truth says it acts.
-            contacts = slots.contacts(merged_contacts(episodes, bodies, t, data.xpos,
-                                                      data.xmat))
-            data.xfrc_applied[:] = 0.0
+            contacts = slots.contacts(merged_contacts(episodes, bodies, t, d_xpos, d_xmat))
+            if applied or contacts:
+                d_xfrc[:] = 0.0
+                applied = bool(contacts) or carrier is not None
             for contact in contacts:
                 apply_point_force(model, data, contact.body, contact.point, contact.force)
             if carrier is not None:
                 carrier.support_force(data, t)
-            mujoco.mj_step2(model, data)
-            vdot = impl.vdot(states, R_world_base, qpos, qvel, data.qacc)
-            sd = data.sensordata
+            mj_step2(model, data)
+            vdot = vdot_of(states, R_world_base, qpos, qvel, d_qacc)
             # MuJoCo reports the parent's (leg's) wrench on the child (foot): negate to get
             # the foot's wrench on the leg above, virtualskin's convention.
             np.negative(sd[ft_index], out=ft_true)
             targ_z = targets.pelvis_z if targets is not None else 0.0
-            max_dev = max(max_dev, abs(float(q[2]) - nominal_height - targ_z))
+            dev = abs(float(q[2]) - nominal_height - targ_z)
+            if dev > max_dev:
+                max_dev = dev
             if max_dev > 0.5:
                 when = f"t = {t:.2f} s" if t >= 0 else "the warm-up before the log"
                 raise SimulationError(f"the robot fell at {when} (pelvis "
                                       f"{q[2]:.2f} m, nominal {nominal_height:.2f} m)")
-            if step < 0:
-                continue
-            if step % steps_per_sample == 0:
-                margin = min(margin, float(np.min(q[7:] - lower)), float(np.min(upper - q[7:])))
+            if step >= 0 and step % steps_per_sample == 0:
+                joints = q[7:]
+                margin = min(margin, float((joints - lower).min()),
+                             float((upper - joints).min()))
                 sample = step // steps_per_sample
                 stamp_ns = START_STAMP_NS + round(sample * 1e9 / rate)
                 if probe is not None:
                     probe(sample, model, data, qpos, qvel)
-                effort = tau
-                if friction and lowstate is None:  # a torque sensor reads the joint's torque
-                    effort = (motor_torque(model, data, actuator)
-                              + friction_torque(model, data, index.mj_dof)
-                              + damping_torque(data, index.mj_dof))
-            if step % steps_per_sample == 0 and lowstate is not None:
-                lowstate.flush(writer, stamp_ns)
-                lowstate.publish(stamp_ns, stamp_ns - START_STAMP_NS, q[7:], v[6:],
-                                 motor_torque(model, data, actuator),
-                                 sd[acc_adr: acc_adr + 3].copy(),
-                                 sd[gyro_adr: gyro_adr + 3].copy(),
-                                 states.rotation(sd[quat_adr: quat_adr + 4]), states.quat_wxyz)
-                _emit_truth(writer, stamp_ns, q, v, contacts, base_frame,
-                            payload_json if sample == 0 else None,
-                            joints_json if sample == 0 else None, impl.totals)
-            elif step % steps_per_sample == 0:
-                impl.emit(writer, stamp_ns, sensors, names, q, v, effort,
-                          ft_true * ft_sign[:, None],
-                          sd[acc_adr: acc_adr + 3].copy(), sd[gyro_adr: gyro_adr + 3].copy(),
-                          states.rotation(sd[quat_adr: quat_adr + 4]),
-                          contacts, ft_cfg, topics, base_frame,
-                          imu_frame, payload_json if sample == 0 else None, states,
-                          joints_json if sample == 0 else None, R_world_base)
+                first = sample == 0
+                if lowstate is not None:
+                    lowstate.flush(writer, stamp_ns)
+                    lowstate.publish(stamp_ns, stamp_ns - START_STAMP_NS, joints, v[6:],
+                                     motor_torque(model, data, actuator),
+                                     sd[acc_adr: acc_adr + 3].copy(),
+                                     sd[gyro_adr: gyro_adr + 3].copy(),
+                                     states.rotation(sd[quat_adr: quat_adr + 4]),
+                                     states.quat_wxyz)
+                    emitter.truth(writer, stamp_ns, q, v, contacts, base_frame,
+                                  payload_json if first else None,
+                                  joints_json if first else None)
+                else:
+                    effort = tau
+                    if friction:  # a torque sensor reads the joint's torque
+                        effort = (motor_torque(model, data, actuator)
+                                  + friction_torque(model, data, index.mj_dof)
+                                  + damping_torque(data, index.mj_dof))
+                    emitter.sample(writer, stamp_ns, sensors, names, q, v, effort,
+                                   ft_true * ft_sign_col,
+                                   sd[acc_adr: acc_adr + 3].copy(),
+                                   sd[gyro_adr: gyro_adr + 3].copy(),
+                                   states.rotation(sd[quat_adr: quat_adr + 4]),
+                                   contacts, ft_cfg, topics, base_frame, imu_frame,
+                                   payload_json if first else None, states,
+                                   joints_json if first else None, R_world_base)
             pending += 1
             if progress is not None and pending >= report_every:
                 progress(pending)
@@ -579,7 +595,7 @@ def _emit(writer: Any, stamp_ns: int, sensors: SensorModel, names: list[str], q:
           payload_json: str | None, states: FastStates, joints_json: str | None,
           R_world_base: FloatArray | None = None) -> None:
     """Write one log sample: the robot's sensors and the truth topics (the reference of
-    ``_emit_fast``; ``R_world_base`` is unused, recomputed from ``q``)."""
+    ``FastEmitter.sample``; ``R_world_base`` is unused, recomputed from ``q``)."""
     stamp = _stamp(stamp_ns)
     pos, vel, eff = sensors.joints(q[7:], v[6:], tau)
     writer.write(topics.joint_states, JOINT_STATE, stamp_ns, {
@@ -603,39 +619,6 @@ def _emit(writer: Any, stamp_ns: int, sensors: SensorModel, names: list[str], q:
     _emit_truth(writer, stamp_ns, q, v, contacts, base_frame, payload_json, joints_json)
 
 
-def _emit_fast(writer: Any, stamp_ns: int, sensors: SensorModel, names: list[str],
-               q: FloatArray, v: FloatArray, tau: FloatArray, ft: FloatArray,
-               accel: FloatArray, gyro: FloatArray, R_world_imu: FloatArray,
-               contacts: list[TruthContact], ft_cfg: Any, topics: Any, base_frame: str,
-               imu_frame: str, payload_json: str | None, states: FastStates,
-               joints_json: str | None, R_world_base: FloatArray | None = None) -> None:
-    """``_emit``'s messages, the sensors drawn in one call (``SensorModel.sample``) and the
-    base rotation of this step (``FastStates.q_v_rotation``) reused."""
-    stamp = _stamp(stamp_ns)
-    if R_world_base is None:
-        R_world_base = states.rotation(np.array([q[6], q[3], q[4], q[5]]))
-    r = sensors.sample(q[7:], v[6:], tau, ft, accel, gyro, R_world_imu, q[0:3], R_world_base,
-                       v[0:3], v[3:6])
-    writer.write(topics.joint_states, JOINT_STATE, stamp_ns, {
-        "header": {"stamp": stamp, "frame_id": ""}, "name": names,
-        "position": r.position, "velocity": r.velocity, "effort": r.effort})
-    readings = r.ft.tolist()
-    for k, cfg in enumerate(ft_cfg):
-        w = readings[k]
-        writer.write(cfg.topic, WRENCH, stamp_ns, {
-            "header": {"stamp": stamp, "frame_id": cfg.frame},
-            "wrench": {"force": (w[0], w[1], w[2]), "torque": (w[3], w[4], w[5])}})
-    writer.write(topics.imu, IMU, stamp_ns, {
-        "header": {"stamp": stamp, "frame_id": imu_frame},
-        "orientation": _xyzw(r.R_imu, states), "angular_velocity": tuple(r.gyro.tolist()),
-        "linear_acceleration": tuple(r.accel.tolist())})
-    writer.write(topics.odom, ODOMETRY, stamp_ns, _odometry(
-        {"stamp": stamp, "frame_id": "odom"}, r.odom_position, _xyzw(r.odom_R, states),
-        r.odom_linear, r.odom_angular, base_frame))
-    _emit_truth(writer, stamp_ns, q, v, contacts, base_frame, payload_json, joints_json,
-                _truth_totals_fast)
-
-
 def _truth_totals(contacts: list[TruthContact]
                   ) -> tuple[FloatArray, FloatArray, FloatArray, str]:
     """Total force ``(3,)`` [N] world, torque about the world origin ``(3,)`` [N·m], the
@@ -650,21 +633,6 @@ def _truth_totals(contacts: list[TruthContact]
                          if m >= (1.0 - STRONGEST_TIE) * max(magnitudes))
         point_world, link_name = strongest.point, strongest.link
     return force_world, torque_origin, point_world, link_name
-
-
-def _truth_totals_fast(contacts: list[TruthContact]
-                       ) -> tuple[FloatArray, FloatArray, FloatArray, str]:
-    """``_truth_totals`` with the cases of no and of one contact (nearly every sample) in
-    scalar arithmetic: the sum of one term is that term, and it is the strongest."""
-    if len(contacts) > 1:
-        return _truth_totals(contacts)
-    if not contacts:
-        return np.zeros(3), np.zeros(3), np.zeros(3), ""
-    c = contacts[0]
-    px, py, pz = c.point.tolist()
-    fx, fy, fz = c.force.tolist()
-    torque = np.array([py * fz - pz * fy, pz * fx - px * fz, px * fy - py * fx])
-    return c.force, torque, c.point, c.link
 
 
 def _emit_truth(writer: Any, stamp_ns: int, q: FloatArray, v: FloatArray,
@@ -697,32 +665,210 @@ def _emit_truth(writer: Any, stamp_ns: int, q: FloatArray, v: FloatArray,
         writer.write(TRUTH_TOPICS["joints"], STRING, stamp_ns, {"data": joints_json})
 
 
+_NO_CONTACTS_JSON = json.dumps({"contacts": []})
+_ZERO3 = (0.0, 0.0, 0.0)
+
+
+def contacts_json(contacts: list[TruthContact]) -> str:
+    """``/truth/contacts``' text, the same string as ``json.dumps`` of the contacts'
+    ``as_json_dict`` (finite floats are written as ``repr``, which is what ``json`` does;
+    anything else goes through ``json.dumps``)."""
+    if not contacts:
+        return _NO_CONTACTS_JSON
+    parts = []
+    for c in contacts:
+        fx, fy, fz = c.force.tolist()
+        px, py, pz = c.point.tolist()
+        if not (math.isfinite(fx + fy + fz + px + py + pz) and type(c.slot) is int):
+            return json.dumps({"contacts": [k.as_json_dict() for k in contacts]})
+        parts.append(f'{{"slot": {c.slot}, "link": {json.dumps(c.link)}, "force": '
+                     f'[{fx!r}, {fy!r}, {fz!r}], "point": [{px!r}, {py!r}, {pz!r}]}}')
+    return '{"contacts": [' + ", ".join(parts) + "]}"
+
+
+class FastEmitter:
+    """``_emit`` and ``_emit_truth`` for the ``fast`` implementation: the same messages,
+    from message dictionaries built at the first sample and updated in place (the writer
+    encodes a message before ``write`` returns), the sensors drawn in one call
+    (``SensorModel.sample``), the step's base rotation reused, the quaternions converted
+    straight to floats (``FastStates.quat_xyzw``), the truth totals of zero or one contact in
+    float arithmetic and ``/truth/contacts`` formatted without ``json`` (``contacts_json``)."""
+
+    def __init__(self) -> None:
+        self._stamp: dict[str, int] = {"sec": 0, "nanosec": 0}
+        self._msgs: dict[str, Any] | None = None
+
+    def _build(self, names: list[str], ft_cfg: Any, base_frame: str, imu_frame: str
+               ) -> dict[str, Any]:
+        stamp = self._stamp
+
+        def odometry(frame: str) -> dict[str, Any]:
+            return _odometry({"stamp": stamp, "frame_id": frame}, np.zeros(3),
+                             (0.0, 0.0, 0.0, 1.0), np.zeros(3), np.zeros(3), base_frame)
+
+        return {
+            "joints": {"header": {"stamp": stamp, "frame_id": ""}, "name": names,
+                       "position": (), "velocity": (), "effort": ()},
+            "ft": [{"header": {"stamp": stamp, "frame_id": cfg.frame},
+                    "wrench": {"force": _ZERO3, "torque": _ZERO3}} for cfg in ft_cfg],
+            "imu": {"header": {"stamp": stamp, "frame_id": imu_frame},
+                    "orientation": (0.0, 0.0, 0.0, 1.0), "angular_velocity": _ZERO3,
+                    "linear_acceleration": _ZERO3},
+            "odom": odometry("odom"),
+            "truth_odom": odometry("world"),
+            "wrench": {"header": {"stamp": stamp, "frame_id": "world"},
+                       "wrench": {"force": _ZERO3, "torque": _ZERO3}},
+            "point": {"header": {"stamp": stamp, "frame_id": "world"}, "point": _ZERO3},
+            "link": {"data": ""},
+            "contacts": {"data": _NO_CONTACTS_JSON},
+        }
+
+    def _set_stamp(self, stamp_ns: int) -> None:
+        self._stamp["sec"], self._stamp["nanosec"] = divmod(stamp_ns, 1_000_000_000)
+
+    def sample(self, writer: Any, stamp_ns: int, sensors: SensorModel, names: list[str],
+               q: FloatArray, v: FloatArray, tau: FloatArray, ft: FloatArray,
+               accel: FloatArray, gyro: FloatArray, R_world_imu: FloatArray,
+               contacts: list[TruthContact], ft_cfg: Any, topics: Any, base_frame: str,
+               imu_frame: str, payload_json: str | None, states: FastStates,
+               joints_json: str | None, R_world_base: FloatArray | None = None) -> None:
+        """One log sample (``_emit``'s signature and messages)."""
+        msgs = self._msgs
+        if msgs is None:
+            msgs = self._msgs = self._build(names, ft_cfg, base_frame, imu_frame)
+        self._set_stamp(stamp_ns)
+        if R_world_base is None:
+            R_world_base = states.rotation(np.array([q[6], q[3], q[4], q[5]]))
+        r = sensors.sample(q[7:], v[6:], tau, ft, accel, gyro, R_world_imu, q[0:3],
+                           R_world_base, v[0:3], v[3:6])
+        write = writer.write
+        m = msgs["joints"]
+        m["position"], m["velocity"], m["effort"] = r.position, r.velocity, r.effort
+        write(topics.joint_states, JOINT_STATE, stamp_ns, m)
+        readings = r.ft.tolist()
+        for k, cfg in enumerate(ft_cfg):
+            w = readings[k]
+            m = msgs["ft"][k]["wrench"]
+            m["force"], m["torque"] = (w[0], w[1], w[2]), (w[3], w[4], w[5])
+            write(cfg.topic, WRENCH, stamp_ns, msgs["ft"][k])
+        m = msgs["imu"]
+        m["orientation"] = states.quat_xyzw(r.R_imu)
+        m["angular_velocity"], m["linear_acceleration"] = (tuple(r.gyro.tolist()),
+                                                           tuple(r.accel.tolist()))
+        write(topics.imu, IMU, stamp_ns, m)
+        m = msgs["odom"]
+        m["pose"]["pose"]["position"] = tuple(r.odom_position.tolist())
+        m["pose"]["pose"]["orientation"] = states.quat_xyzw(r.odom_R)
+        m["twist"]["twist"]["linear"] = tuple(r.odom_linear.tolist())
+        m["twist"]["twist"]["angular"] = tuple(r.odom_angular.tolist())
+        write(topics.odom, ODOMETRY, stamp_ns, m)
+        self._truth(write, stamp_ns, q, v, contacts, payload_json, joints_json, msgs)
+
+    def truth(self, writer: Any, stamp_ns: int, q: FloatArray, v: FloatArray,
+              contacts: list[TruthContact], base_frame: str, payload_json: str | None,
+              joints_json: str | None = None) -> None:
+        """The truth topics of one sample (``_emit_truth``'s messages)."""
+        msgs = self._msgs
+        if msgs is None:
+            msgs = self._msgs = self._build([], (), base_frame, "")
+        self._set_stamp(stamp_ns)
+        self._truth(writer.write, stamp_ns, q, v, contacts, payload_json, joints_json, msgs)
+
+    @staticmethod
+    def _truth(write: Callable[..., None], stamp_ns: int, q: FloatArray, v: FloatArray,
+               contacts: list[TruthContact], payload_json: str | None,
+               joints_json: str | None, msgs: dict[str, Any]) -> None:
+        m = msgs["truth_odom"]
+        x, y, z, qx, qy, qz, qw = q[0:7].tolist()
+        m["pose"]["pose"]["position"], m["pose"]["pose"]["orientation"] = (x, y, z), (
+            qx, qy, qz, qw)
+        m["twist"]["twist"]["linear"] = tuple(v[0:3].tolist())
+        m["twist"]["twist"]["angular"] = tuple(v[3:6].tolist())
+        write(TRUTH_TOPICS["odom"], ODOMETRY, stamp_ns, m)
+        if len(contacts) > 1:
+            f, t, p, link = _truth_totals(contacts)
+            force, torque, point = _vec(f), _vec(t), _vec(p)
+        elif contacts:
+            c = contacts[0]
+            px, py, pz = point = tuple(c.point.tolist())
+            fx, fy, fz = force = tuple(c.force.tolist())
+            torque = (py * fz - pz * fy, pz * fx - px * fz, px * fy - py * fx)
+            link = c.link
+        else:
+            force = torque = point = _ZERO3
+            link = ""
+        m = msgs["wrench"]
+        m["wrench"]["force"], m["wrench"]["torque"] = force, torque
+        write(TRUTH_TOPICS["wrench"], WRENCH, stamp_ns, m)
+        msgs["point"]["point"] = point
+        write(TRUTH_TOPICS["point"], POINT, stamp_ns, msgs["point"])
+        msgs["link"]["data"] = link
+        write(TRUTH_TOPICS["link"], STRING, stamp_ns, msgs["link"])
+        msgs["contacts"]["data"] = contacts_json(contacts)
+        write(TRUTH_TOPICS["contacts"], STRING, stamp_ns, msgs["contacts"])
+        if payload_json is not None:
+            write(TRUTH_TOPICS["payload"], STRING, stamp_ns, {"data": payload_json})
+        if joints_json is not None:
+            write(TRUTH_TOPICS["joints"], STRING, stamp_ns, {"data": joints_json})
+
+
+class ReferenceEmitter:
+    """``_emit`` and ``_emit_truth`` (with ``_truth_totals``) as an emitter: the plain code
+    ``FastEmitter`` is tested against."""
+
+    sample = staticmethod(_emit)
+
+    @staticmethod
+    def truth(writer: Any, stamp_ns: int, q: FloatArray, v: FloatArray,
+              contacts: list[TruthContact], base_frame: str, payload_json: str | None,
+              joints_json: str | None = None) -> None:
+        """``_emit_truth`` with the reference totals."""
+        _emit_truth(writer, stamp_ns, q, v, contacts, base_frame, payload_json, joints_json,
+                    _truth_totals)
+
+
+class Emitter(Protocol):
+    """Writes a run's log samples: ``sample`` (``_emit``'s signature) for a robot with its
+    own sensor messages, ``truth`` (``_emit_truth``'s, without ``totals``) for the truth
+    topics alone (a ``[lowstate]`` robot, whose publisher writes its sensors)."""
+
+    def sample(self, writer: Any, stamp_ns: int, sensors: SensorModel, names: list[str],
+               q: FloatArray, v: FloatArray, tau: FloatArray, ft: FloatArray,
+               accel: FloatArray, gyro: FloatArray, R_world_imu: FloatArray,
+               contacts: list[TruthContact], ft_cfg: Any, topics: Any, base_frame: str,
+               imu_frame: str, payload_json: str | None, states: FastStates,
+               joints_json: str | None, R_world_base: FloatArray | None = None) -> None: ...
+
+    def truth(self, writer: Any, stamp_ns: int, q: FloatArray, v: FloatArray,
+              contacts: list[TruthContact], base_frame: str, payload_json: str | None,
+              joints_json: str | None = None) -> None: ...
+
+
 @dataclass(frozen=True)
 class Implementation:
     """One implementation of the per-step work of ``simulate``: the balancing controller
     class, the state conversion ``state(states, qpos, qvel) -> (q, v, R_world_base or
     None)``, the measured acceleration ``vdot(states, R_world_base, qpos, qvel, qacc)``,
-    the sample emission (``_emit``'s signature) and the truth totals (``_truth_totals``)."""
+    and the sample emission (``emitter()``: a new ``Emitter`` per run)."""
 
     controller: type[ReferenceBalanceController]
     state: Callable[[FastStates, FloatArray, FloatArray],
                     tuple[FloatArray, FloatArray, FloatArray | None]]
     vdot: Callable[[FastStates, Any, FloatArray, FloatArray, FloatArray], FloatArray]
-    emit: Callable[..., None]
-    totals: Callable[[list[TruthContact]], tuple[FloatArray, FloatArray, FloatArray, str]]
+    emitter: Callable[[], Emitter]
 
 
 IMPLEMENTATIONS: dict[str, Implementation] = {
     "fast": Implementation(
         BalanceController,
-        lambda states, qpos, qvel: states.q_v_rotation(qpos, qvel),
-        lambda states, R, qpos, qvel, qacc: states.vdot_from(R, qvel, qacc),
-        _emit_fast, _truth_totals_fast),
+        lambda states, qpos, qvel: states.step_state(qpos, qvel),
+        lambda states, R, qpos, qvel, qacc: states.step_vdot(R, qvel, qacc),
+        FastEmitter),
     "reference": Implementation(
         ReferenceBalanceController,
         lambda states, qpos, qvel: (*states.q_v(qpos, qvel), None),
         lambda states, R, qpos, qvel, qacc: states.vdot(qpos, qvel, qacc),
-        _emit, _truth_totals),
+        ReferenceEmitter),
 }
 """``SimulationOptions.implementation`` → the per-step code; docs/performance.md, "simulate"."""
 

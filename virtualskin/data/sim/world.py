@@ -468,6 +468,10 @@ class FastStates:
         self.dof_idx = np.asarray(index.mj_dof)
         self._mat = np.zeros(9)
         self._quat = np.zeros(4)
+        # q (position, quaternion x y z w, joints) and v/v̇ (base six, joints) taken from
+        # MuJoCo's arrays in one indexing each (``step_state``, ``step_vdot``)
+        self._q_take = np.concatenate([[0, 1, 2, 4, 5, 6, 3], self.qpos_idx]).astype(np.intp)
+        self._v_take = np.concatenate([np.arange(6), self.dof_idx]).astype(np.intp)
 
     def rotation(self, quat_wxyz: FloatArray) -> FloatArray:
         """``R`` (3, 3) of a unit quaternion w x y z."""
@@ -478,6 +482,12 @@ class FastStates:
         """Unit quaternion w x y z (w ≥ 0) of a rotation matrix."""
         self._mju_mat2Quat(self._quat, np.ascontiguousarray(R, dtype=float).reshape(9))
         return self._quat.copy() if self._quat[0] >= 0 else -self._quat
+
+    def quat_xyzw(self, R: FloatArray) -> tuple[float, float, float, float]:
+        """``quat_wxyz(R)`` as the floats x y z w (w ≥ 0) of a message's orientation."""
+        self._mju_mat2Quat(self._quat, R.reshape(9))
+        w, x, y, z = self._quat.tolist()
+        return (x, y, z, w) if w >= 0 else (-x, -y, -z, -w)
 
     def vdot(self, qpos: FloatArray, qvel: FloatArray, qacc: FloatArray) -> FloatArray:
         """Pinocchio ``v̇`` (nv,) from MuJoCo ``qacc``, as ``pin_acceleration``."""
@@ -506,6 +516,29 @@ class FastStates:
             w[1] * v_base[2] - w[2] * v_base[1], w[2] * v_base[0] - w[0] * v_base[2],
             w[0] * v_base[1] - w[1] * v_base[0]])
         return np.concatenate([lin, qacc[3:6], qacc[self.dof_idx]])
+
+    def step_state(self, qpos: FloatArray, qvel: FloatArray
+                   ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """``q_v_rotation``'s numbers (bit for bit) in fewer numpy calls: the loop's
+        per-step conversion. ``qpos`` (nq_mj,) must be float64 and contiguous."""
+        q = qpos[self._q_take]
+        self._mju_quat2Mat(self._mat, qpos[3:7])
+        R_world_base = self._mat.reshape(3, 3).copy()
+        v = qvel[self._v_take]
+        v[0:3] = R_world_base.T @ qvel[0:3]
+        return q, v, R_world_base
+
+    def step_vdot(self, R_world_base: FloatArray, qvel: FloatArray, qacc: FloatArray
+                  ) -> FloatArray:
+        """``vdot_from``'s numbers (bit for bit) in fewer numpy calls."""
+        bx, by, bz = (R_world_base.T @ qvel[0:3]).tolist()
+        ax, ay, az = (R_world_base.T @ qacc[0:3]).tolist()
+        wx, wy, wz = qvel[3:6].tolist()
+        out = qacc[self._v_take]
+        out[0] = ax - (wy * bz - wz * by)
+        out[1] = ay - (wz * bx - wx * bz)
+        out[2] = az - (wx * by - wy * bx)
+        return out
 
 
 def sole_box(world: MujocoWorld, robot: RobotModel) -> tuple[float, float, float, float, float]:
@@ -551,6 +584,7 @@ class WeldedStates(FastStates):
         super().__init__(index)
         self.base_q = np.asarray(base_q, dtype=float).copy()
         self._zero6 = np.zeros(6)
+        self._R_base = self.rotation(np.array([base_q[6], base_q[3], base_q[4], base_q[5]]))
 
     def vdot(self, qpos: FloatArray, qvel: FloatArray, qacc: FloatArray) -> FloatArray:
         return np.concatenate([self._zero6, qacc[self.dof_idx]])
@@ -567,3 +601,12 @@ class WeldedStates(FastStates):
     def vdot_from(self, R_world_base: FloatArray, qvel: FloatArray, qacc: FloatArray
                   ) -> FloatArray:
         return np.concatenate([self._zero6, qacc[self.dof_idx]])
+
+    def step_state(self, qpos: FloatArray, qvel: FloatArray
+                   ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        q, v = self.q_v(qpos, qvel)
+        return q, v, self._R_base.copy()
+
+    def step_vdot(self, R_world_base: FloatArray, qvel: FloatArray, qacc: FloatArray
+                  ) -> FloatArray:
+        return self.vdot_from(R_world_base, qvel, qacc)
