@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from virtualskin.models.conventions import FloatArray
+from virtualskin.models.conventions import FloatArray, IntArray
 
 
 class _Compiled:
@@ -182,17 +182,18 @@ def observe(M: FloatArray, h: FloatArray, J_c: FloatArray, vdot: FloatArray,
 
 
 @_njit
-def _cholesky_row(S: FloatArray, L: FloatArray, i: int) -> None:
+def _cholesky_row(S: FloatArray, L: FloatArray, i: int, start: IntArray) -> None:
     """Row ``i`` of the Cholesky factor ``L`` of ``S`` (rows ``0..i-1`` of ``L`` done): the
-    factor of ``S[:i+1, :i+1]``. Raises ``LinAlgError`` where ``S`` is not positive definite
-    (a singular Schur complement)."""
-    for j in range(i + 1):
+    factor of ``S[:i+1, :i+1]`` (Cholesky–Banachiewicz). ``start[k]``: the first column of
+    row ``k`` that may be non-zero (``S``'s envelope; zeros for a dense ``S``). Raises
+    ``LinAlgError`` where ``S`` is not positive definite (e.g. a singular Schur complement)."""
+    for j in range(start[i], i + 1):
         t = S[i, j]
-        for p in range(j):
+        for p in range(max(start[i], start[j]), j):
             t -= L[i, p] * L[j, p]
         if i == j:
             if not t > 0.0:
-                raise np.linalg.LinAlgError("singular Schur complement")
+                raise np.linalg.LinAlgError("the matrix is not positive definite")
             L[i, i] = np.sqrt(t)
         else:
             L[i, j] = t / L[j, j]
@@ -240,17 +241,8 @@ def solve_active_set(K: FloatArray, rhs: FloatArray, nx: int, nv: int, G1: Float
         while j < i and H[i, j] == 0.0:
             j += 1
         start[i] = j
-    for i in range(nx):  # H = L Lᵀ (Cholesky–Banachiewicz, row by row, in the envelope)
-        for j in range(start[i], i + 1):
-            t = H[i, j]
-            for p in range(max(start[i], start[j]), j):
-                t -= L[i, p] * L[j, p]
-            if i == j:
-                if not t > 0.0:
-                    raise np.linalg.LinAlgError("the normal matrix is not positive definite")
-                L[i, i] = np.sqrt(t)
-            else:
-                L[i, j] = t / L[j, j]
+    for i in range(nx):  # H = L Lᵀ, row by row, in the envelope
+        _cholesky_row(H, L, i, start)
     E0 = np.ascontiguousarray(K[nx:, :nx])
     B = np.empty((nx, m0 + 1))  # [Eᵀ, c] ← L⁻¹ [Eᵀ, c] (forward substitution, row updates)
     for i in range(nx):
@@ -278,8 +270,9 @@ def solve_active_set(K: FloatArray, rhs: FloatArray, nx: int, nv: int, G1: Float
     S[:m0, :m0] = W0 @ W0.T
     g[:m0] = W0 @ wc
     Ls = np.zeros((max_rows, max_rows))  # S = Ls Lsᵀ, grown by a row per active limit
+    dense = np.zeros(max_rows, dtype=np.int64)
     for i in range(m0):
-        _cholesky_row(S, Ls, i)
+        _cholesky_row(S, Ls, i, dense)
     active_foot = np.empty(n_feet * iterations, dtype=np.int64)
     active_row = np.empty(n_feet * iterations, dtype=np.int64)
     n_active = 0
@@ -335,7 +328,7 @@ def solve_active_set(K: FloatArray, rhs: FloatArray, nx: int, nv: int, G1: Float
                     for b in range(m + 1):
                         S[m, b] = row @ Wt[b]
                         S[b, m] = S[m, b]
-                    _cholesky_row(S, Ls, m)
+                    _cholesky_row(S, Ls, m, dense)
                     m += 1
                     added = True
         if not added:
