@@ -66,6 +66,7 @@ FAST_FIELDS: dict[str, tuple[str, ...]] = {
 
 _S_I = struct.Struct("<I")
 _S_iII = struct.Struct("<iII")
+_S_iI = struct.Struct("<iI")
 _S_IIII = struct.Struct("<IIII")
 _S_6d = struct.Struct("<6d")
 _S_3d = struct.Struct("<3d")
@@ -232,6 +233,7 @@ class Encoder:
         self._names_key: tuple[list[str] | tuple[str, ...], int] | None = None
         self._names_block = b""
         self._seq: dict[str, int] = {}
+        self._frames: dict[str, bytes] = {}
         cdr = encoding == "cdr"
         self._encoders: dict[str, Callable[[Mapping[str, Any], str], bytes]] = {
             JOINT_STATE: self._joint_state_cdr if cdr else self._joint_state_ros1,
@@ -254,11 +256,14 @@ class Encoder:
                             f"{type(err).__name__}: {err}") from err
 
     # ---------------------------------------------------------------- headers
-    @staticmethod
-    def _header_cdr(header: Mapping[str, Any]) -> bytes:
+    def _header_cdr(self, header: Mapping[str, Any]) -> bytes:
         stamp = header["stamp"]
-        frame = header.get("frame_id", "").encode()
-        return _S_iII.pack(stamp["sec"], stamp["nanosec"], len(frame) + 1) + frame + b"\0"
+        frame_id = header.get("frame_id", "")
+        tail = self._frames.get(frame_id)
+        if tail is None:  # the frame's length and bytes, once per frame id
+            frame = frame_id.encode()
+            tail = self._frames[frame_id] = _S_I.pack(len(frame) + 1) + frame + b"\0"
+        return _S_iI.pack(stamp["sec"], stamp["nanosec"]) + tail
 
     def _header_ros1(self, header: Mapping[str, Any], topic: str) -> bytes:
         stamp = header["stamp"]

@@ -160,6 +160,9 @@ class TruthSlots:
     def contacts(self, active: dict[str, tuple[int, FloatArray, FloatArray]]
                  ) -> list[TruthContact]:
         """The contacts ``active`` now (``merged_contacts``) with their slots, by slot."""
+        if not active:
+            self._slot = {}
+            return []
         self._slot = {link: slot for link, slot in self._slot.items() if link in active}
         used = set(self._slot.values())
         for link in active:
@@ -496,6 +499,7 @@ def simulate(robot: RobotModel, scenario: Scenario, output: str | Path,
         control_dt = dt * decimation
         ft_sign_col = ft_sign[:, None]
         emitter = impl.emitter()
+        windows = [(e.start, e.end) for e in episodes]
         applied = True  # xfrc_applied may hold forces (zeroed before the first step)
         for step in range(-warmup, n_steps):
             t = step * dt
@@ -514,7 +518,14 @@ def simulate(robot: RobotModel, scenario: Scenario, output: str | Path,
                 d_ctrl[actuator] = tau
             # External forces: one contact per link (its episodes merged), each applied
             # where the truth says it acts.
-            contacts = slots.contacts(merged_contacts(episodes, bodies, t, d_xpos, d_xmat))
+            # (an episode's scale is 0 outside its open window: no merging outside them all)
+            live = False
+            for start, end in windows:
+                if start < t < end:
+                    live = True
+                    break
+            contacts = slots.contacts(merged_contacts(episodes, bodies, t, d_xpos, d_xmat)
+                                      if live else {})
             if applied or contacts:
                 d_xfrc[:] = 0.0
                 applied = bool(contacts) or carrier is not None
@@ -669,19 +680,25 @@ _NO_CONTACTS_JSON = json.dumps({"contacts": []})
 _ZERO3 = (0.0, 0.0, 0.0)
 
 
-def contacts_json(contacts: list[TruthContact]) -> str:
+def contacts_json(contacts: list[TruthContact], links: dict[str, str] | None = None) -> str:
     """``/truth/contacts``' text, the same string as ``json.dumps`` of the contacts'
     ``as_json_dict`` (finite floats are written as ``repr``, which is what ``json`` does;
-    anything else goes through ``json.dumps``)."""
+    anything else goes through ``json.dumps``). ``links``: a cache of the links' JSON
+    strings, filled as it goes."""
     if not contacts:
         return _NO_CONTACTS_JSON
+    if links is None:
+        links = {}
     parts = []
     for c in contacts:
         fx, fy, fz = c.force.tolist()
         px, py, pz = c.point.tolist()
         if not (math.isfinite(fx + fy + fz + px + py + pz) and type(c.slot) is int):
             return json.dumps({"contacts": [k.as_json_dict() for k in contacts]})
-        parts.append(f'{{"slot": {c.slot}, "link": {json.dumps(c.link)}, "force": '
+        link = links.get(c.link)
+        if link is None:
+            link = links[c.link] = json.dumps(c.link)
+        parts.append(f'{{"slot": {c.slot}, "link": {link}, "force": '
                      f'[{fx!r}, {fy!r}, {fz!r}], "point": [{px!r}, {py!r}, {pz!r}]}}')
     return '{"contacts": [' + ", ".join(parts) + "]}"
 
@@ -697,6 +714,7 @@ class FastEmitter:
     def __init__(self) -> None:
         self._stamp: dict[str, int] = {"sec": 0, "nanosec": 0}
         self._msgs: dict[str, Any] | None = None
+        self._links: dict[str, str] = {}
 
     def _build(self, names: list[str], ft_cfg: Any, base_frame: str, imu_frame: str
                ) -> dict[str, Any]:
@@ -762,7 +780,8 @@ class FastEmitter:
         m["twist"]["twist"]["linear"] = tuple(r.odom_linear.tolist())
         m["twist"]["twist"]["angular"] = tuple(r.odom_angular.tolist())
         write(topics.odom, ODOMETRY, stamp_ns, m)
-        self._truth(write, stamp_ns, q, v, contacts, payload_json, joints_json, msgs)
+        self._truth(write, stamp_ns, q, v, contacts, payload_json, joints_json, msgs,
+                    self._links)
 
     def truth(self, writer: Any, stamp_ns: int, q: FloatArray, v: FloatArray,
               contacts: list[TruthContact], base_frame: str, payload_json: str | None,
@@ -772,12 +791,13 @@ class FastEmitter:
         if msgs is None:
             msgs = self._msgs = self._build([], (), base_frame, "")
         self._set_stamp(stamp_ns)
-        self._truth(writer.write, stamp_ns, q, v, contacts, payload_json, joints_json, msgs)
+        self._truth(writer.write, stamp_ns, q, v, contacts, payload_json, joints_json, msgs,
+                    self._links)
 
     @staticmethod
     def _truth(write: Callable[..., None], stamp_ns: int, q: FloatArray, v: FloatArray,
                contacts: list[TruthContact], payload_json: str | None,
-               joints_json: str | None, msgs: dict[str, Any]) -> None:
+               joints_json: str | None, msgs: dict[str, Any], links: dict[str, str]) -> None:
         m = msgs["truth_odom"]
         x, y, z, qx, qy, qz, qw = q[0:7].tolist()
         m["pose"]["pose"]["position"], m["pose"]["pose"]["orientation"] = (x, y, z), (
@@ -804,7 +824,7 @@ class FastEmitter:
         write(TRUTH_TOPICS["point"], POINT, stamp_ns, msgs["point"])
         msgs["link"]["data"] = link
         write(TRUTH_TOPICS["link"], STRING, stamp_ns, msgs["link"])
-        msgs["contacts"]["data"] = contacts_json(contacts)
+        msgs["contacts"]["data"] = contacts_json(contacts, links)
         write(TRUTH_TOPICS["contacts"], STRING, stamp_ns, msgs["contacts"])
         if payload_json is not None:
             write(TRUTH_TOPICS["payload"], STRING, stamp_ns, {"data": payload_json})
