@@ -48,6 +48,7 @@ from virtualskin.models import conventions as cv
 from virtualskin.models.conventions import BoolArray, FloatArray, IntArray
 from virtualskin.pipeline.identify.filters import lowpass
 from virtualskin.pipeline.identify.series import ResidualSeries
+from virtualskin.pipeline.stages import feet as feet_model
 from virtualskin.pipeline.stages.track import TrackParams, contact_hysteresis, true_runs
 
 if TYPE_CHECKING:
@@ -58,6 +59,9 @@ G = float(-cv.GRAVITY_WORLD[2])
 MAX_FIT_POINTS = 4000
 """The piecewise-constant fit runs on at most this many points (quadratic cost): a long log
 is decimated further than ``rate_hz``."""
+BASE_RCOND = 1e-8
+"""Directions of the base wrench that the per-sample columns absorb to within this share
+(``base_wrench``'s eigenvalues of ``Eᵀ P⊥ E``) are not fitted (minimum norm)."""
 TRANSIENT_PASSES = 3
 """Transients are found on the load less its levels, the levels then taken again without the
 transients' samples, this many times (many pushes would otherwise move a level)."""
@@ -179,14 +183,43 @@ class Detection:
 
 def world_load(robot: RobotModel, series: ResidualSeries) -> FloatArray:
     """The external force (N, 3) [N, world frame] that the residual implies: ``R_world_base``
-    times the base's translation rows of δE (``series.q``'s base quaternion, x y z w)."""
+    times the force of the base wrench ``w`` (``series.q``'s base quaternion, x y z w).
+
+    Every foot sensed (``series.sample_nuisance`` None): ``w`` is the base's rows of δE.
+    Otherwise the unsensed stance feet's wrenches are unknowns free at every sample
+    (``sample_nuisance``: their columns ``U``), fitted jointly with ``w`` on the base's six
+    columns ``E``: ``[w, f] = argmin |δE − E w − U f|²``, so ``w = (Eᵀ P⊥ E)⁺ Eᵀ P⊥ δE`` with
+    ``P⊥`` the projector off ``U`` (``base_wrench``). The base and leg rows then read the
+    total external wrench through the stance legs' joint torques (the feet's six unknowns
+    each are pinned by the leg's six joints).
+    """
     q = np.asarray(series.q, dtype=float)
     residual = np.asarray(series.residual, dtype=float)
     if q.ndim != 2 or q.shape[1] != robot.nq or residual.shape != (q.shape[0], robot.nv):
         raise PipelineError(f"the series must hold q (N, {robot.nq}) and residual (N, {robot.nv}); "
                             f"got {q.shape} and {residual.shape}")
     R_world_base = cv.quat_wxyz_to_matrix(cv.quat_xyzw_to_wxyz(q[:, 3:7]))
-    return np.asarray(np.einsum("nij,nj->ni", R_world_base, residual[:, 0:3]))
+    if series.sample_nuisance is None:
+        force = residual[:, 0:3]
+    else:
+        force = base_wrench(residual, np.asarray(series.sample_nuisance, dtype=float))[:, 0:3]
+    return np.asarray(np.einsum("nij,nj->ni", R_world_base, force))
+
+
+def base_wrench(residual: FloatArray, columns: FloatArray) -> FloatArray:
+    """The floating base's wrench ``w`` (N, 6) [N, N·m; base frame, Pinocchio's order] fitted
+    per sample jointly with unknowns on ``columns`` (N, nv, k): the least squares of
+    ``residual (N, nv) ≈ E w + columns f``, ``E`` the base's six rows (``world_load``);
+    the minimum-norm ``w`` where the columns absorb part of the base's rows."""
+    if columns.shape[:2] != residual.shape:
+        raise PipelineError(f"the per-sample columns must be (N, nv, k) = {residual.shape} + (k,); "
+                            f"got {columns.shape}")
+    basis = feet_model.foot_basis(columns)
+    projected = feet_model.project_out(basis, residual)
+    base = basis[:, 0:6, :]
+    normal = np.eye(6)[None] - np.einsum("nim,njm->nij", base, base)  # Eᵀ P⊥ E
+    inverse = np.linalg.pinv(normal, rcond=BASE_RCOND, hermitian=True)
+    return np.asarray(np.einsum("nij,nj->ni", inverse, projected[:, 0:6]))
 
 
 # --------------------------------------------------------------------------- level fit
@@ -268,18 +301,24 @@ class _Loads:
 
 
 def detect_segments(robot: RobotModel, series: ResidualSeries,
-                    params: DetectParams | None = None) -> Detection:
+                    params: DetectParams | None = None, *, load: FloatArray | None = None) -> Detection:
     """Payload segments, transient contacts and free samples of ``series`` (module docstring).
 
     Works on whatever residual it is given (untared, or corrected for the robot's own model
-    errors). ``params``: ``DetectParams()`` when None.
+    errors). ``params``: ``DetectParams()`` when None. ``load``: the external force (N, 3)
+    [N, world frame] to read; None: ``world_load(robot, series)`` (the base rows, with the
+    unsensed feet's wrenches fitted out when the series carries their columns).
     """
     params = params or DetectParams()
     t = np.asarray(series.t, dtype=float)
     n = len(t)
     if n < 3 or not np.all(np.diff(t) > 0):
         raise PipelineError(f"payload detection needs at least 3 samples in increasing time, got {n}")
-    load = np.nan_to_num(world_load(robot, series))
+    if load is None:
+        load = world_load(robot, series)
+    elif np.shape(load) != (n, 3):
+        raise PipelineError(f"the load must be (N, 3) = ({n}, 3) [N, world frame], got {np.shape(load)}")
+    load = np.nan_to_num(np.asarray(load, dtype=float))
     dt = float(np.median(np.diff(t)))
     stride = max(1, round(1.0 / (dt * params.rate_hz)), math.ceil(n / MAX_FIT_POINTS))
     grid = np.arange(0, n, stride, dtype=np.int64)

@@ -12,6 +12,7 @@ from virtualskin.models.conventions import FloatArray
 from virtualskin.pipeline import dynamics as dyn
 from virtualskin.pipeline.identify.filters import convolve_time, derivative_kernel, kernel_consistent
 from virtualskin.pipeline.stages import accel as accel_stage
+from virtualskin.pipeline.stages import feet as feet_model
 from virtualskin.pipeline.stages import state as state_stage
 from virtualskin.pipeline.stages import wrench as wrench_stage
 
@@ -30,7 +31,11 @@ class ResidualSeries(NamedTuple):
     period of ``t``) that ``a`` carries and that ``residual`` and ``nuisance`` were made
     consistent with (``residual_series``), to give ``identify_payload``; None: no filter;
     ``accel_response`` (N, nv, 3): the change of ``a`` per unit accelerometer bias on each IMU
-    axis (``accelerometer_response``; with the bias columns only)."""
+    axis (``accelerometer_response``; with the bias columns only); ``sample_nuisance``
+    (N, nv, k): columns whose unknowns are free at every sample, projected out sample by
+    sample by ``identify_payload`` and ``world_load``: the ``J_cᵀ`` of each stance foot
+    without an F/T sensor (``foot_columns``, k = 6 per such foot; None: every foot is
+    sensed)."""
 
     t: FloatArray
     q: FloatArray
@@ -41,13 +46,15 @@ class ResidualSeries(NamedTuple):
     nuisance_names: tuple[str, ...] = ()
     kernel: FloatArray | None = None
     accel_response: FloatArray | None = None
+    sample_nuisance: FloatArray | None = None
 
     def select(self, mask: NDArray[np.bool_]) -> ResidualSeries:
         """The samples where ``mask`` (N,) is true."""
         return ResidualSeries(self.t[mask], self.q[mask], self.v[mask], self.a[mask], self.residual[mask],
                               None if self.nuisance is None else self.nuisance[mask], self.nuisance_names,
                               self.kernel,
-                              None if self.accel_response is None else self.accel_response[mask])
+                              None if self.accel_response is None else self.accel_response[mask],
+                              None if self.sample_nuisance is None else self.sample_nuisance[mask])
 
 
 def residual_series(robot: RobotModel, frame: Any, *, biases: bool = True,
@@ -71,6 +78,10 @@ def residual_series(robot: RobotModel, frame: Any, *, biases: bool = True,
     low-passed accelerations and the robot's own ``M(q) (â − a)`` is read as payload
     (docs/identify.md). ``kernel`` is returned for ``identify_payload``.
     ``consistent=False``: the plain ``RNEA(q, v, â) − τ − Σ J_sᵀ f_s``.
+
+    A stance foot without an F/T sensor leaves its ground wrench ``J_cᵀ f_c`` in δE; its
+    columns (``foot_columns``) come as ``sample_nuisance``, the unknown wrench free at every
+    sample (docs/identify.md, "Stock robots (no foot F/T)").
     """
     signals = dyn.signals_from_frame(robot, frame)
     state = state_stage.run_state(robot, signals, state_stage.StateParams())
@@ -83,12 +94,34 @@ def residual_series(robot: RobotModel, frame: Any, *, biases: bool = True,
     if kernel is not None:
         still = np.asarray(wrench_stage.residual(robot, signals, state, np.zeros_like(accel.a)))
         delta = kernel_consistent(delta, still, kernel)
-    series = ResidualSeries(signals.t, state.q, state.v, accel.a, delta, kernel=kernel)
+    series = ResidualSeries(signals.t, state.q, state.v, accel.a, delta, kernel=kernel,
+                            sample_nuisance=foot_columns(robot, state, kernel))
     if not biases:
         return series
     response = accelerometer_response(robot, signals, state, accel.a, accel_params)
     nuisance, names = bias_columns(robot, signals, state, accel.a, accel_params, kernel, response)
     return series._replace(nuisance=nuisance, nuisance_names=names, accel_response=response)
+
+
+def foot_columns(robot: RobotModel, state: Any, kernel: FloatArray | None = None) -> FloatArray | None:
+    """The columns ``J_cᵀ`` (N, nv, 6 k) of the k contacts without an F/T sensor
+    (``feet.unsensed_contacts``; LOCAL contact-frame Jacobians, wrench in the contact frame),
+    zero where the state's ``stance`` mask has the foot off the ground, through the filter
+    ``kernel`` when given (the foot wrench is a measured-side term of δE, filtered by ``K``
+    in ``residual_series``: ``K * (J_cᵀ f_c) ≈ (K * J_cᵀ) f_c`` for a wrench that changes
+    slowly across the 0.1 s filter). None when every contact is sensed."""
+    contacts = feet_model.unsensed_contacts(robot)
+    if not contacts:
+        return None
+    n = len(state.q)
+    n_c = len(robot.config.contacts)
+    stance = state.stance if state.stance.shape == (n, n_c) else np.zeros((n, n_c), dtype=bool)
+    est = dyn.estimator_model(robot)
+    terms = dyn.frame_terms(est, state.q, state.v, dyn.stage_frames(robot, est))
+    columns = feet_model.foot_columns(
+        feet_model.contact_jacobians(robot, terms.jacobian, terms.frame_ids, contacts),
+        stance[:, list(contacts)])
+    return convolve_time(columns, kernel) if kernel is not None else columns
 
 
 def accelerometer_response(robot: RobotModel, signals: Any, state: Any, a: FloatArray, accel_params: Any
