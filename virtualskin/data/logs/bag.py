@@ -370,6 +370,17 @@ class BagIndexedSource:
         if count:
             yield count, groups
 
+    def _lost_entry(self, damaged: dict[int, str], chunk_pos: int, offset: int,
+                    state: ScanState) -> None:
+        """An index entry at ``offset`` of the chunk at ``chunk_pos`` finds no message: noted
+        in ``damaged`` (the chunk's first reason kept); without salvage, the scan stops."""
+        damaged.setdefault(chunk_pos, f"no message at byte {offset} of the chunk where the "
+                                      "index points")
+        if not self.salvage:
+            raise TruncatedLogError(Truncation(
+                self.path, f"the chunk at byte {chunk_pos}: {damaged[chunk_pos]}",
+                state.messages, state.first_ns, state.last_ns, chunk_pos, self.size))
+
     def _records(self, wanted: set[str] | None) -> Iterator[ChunkRecord]:
         """(connection id, log time [ns], data) of the ``wanted`` topics' messages in
         log-time order (damage checked and summarised as ``messages`` says)."""
@@ -393,20 +404,10 @@ class BagIndexedSource:
                         damaged[current_pos] = current.damage
                 record = by_offset.get(entry.offset)
                 if record is None or record[1] != entry.time or record[0] not in names:
-                    damaged.setdefault(current_pos, f"no message at byte {entry.offset} of "
-                                                    "the chunk where the index points")
+                    self._lost_entry(damaged, current_pos, entry.offset, state)
                     lost += 1
-                    if not self.salvage:
-                        raise TruncatedLogError(Truncation(
-                            self.path, f"the chunk at byte {current_pos}: "
-                            f"{damaged[current_pos]}", state.messages, state.first_ns,
-                            state.last_ns, current_pos, self.size))
                     continue
-                log_time = record[1]
-                state.messages += 1
-                if state.first_ns is None:
-                    state.first_ns = log_time
-                state.last_ns = log_time
+                state.count(1, record[1], record[1])
                 yield record
         if damaged:
             places = [(pos, f"the chunk at byte {pos}: {why}")
@@ -453,28 +454,16 @@ class BagIndexedSource:
                 ok = found & (stamps == times[i:j]) & np.isin(conns, known)
                 if ok.all():
                     self._done += j - i
-                    state.messages += j - i
-                    if state.first_ns is None:
-                        state.first_ns = int(stamps[0])
-                    state.last_ns = int(stamps[-1])
+                    state.count(j - i, int(stamps[0]), int(stamps[-1]))
                     yield conns, stamps, table.data(at)
                     continue
                 for k in range(j - i):  # one entry at a time, as ``_records``
                     self._done += 1
                     if not ok[k]:
-                        damaged.setdefault(current_pos, f"no message at byte {offsets[i + k]} "
-                                                        "of the chunk where the index points")
+                        self._lost_entry(damaged, current_pos, int(offsets[i + k]), state)
                         lost += 1
-                        if not self.salvage:
-                            raise TruncatedLogError(Truncation(
-                                self.path, f"the chunk at byte {current_pos}: "
-                                f"{damaged[current_pos]}", state.messages, state.first_ns,
-                                state.last_ns, current_pos, self.size))
                         continue
-                    state.messages += 1
-                    if state.first_ns is None:
-                        state.first_ns = int(stamps[k])
-                    state.last_ns = int(stamps[k])
+                    state.count(1, int(stamps[k]), int(stamps[k]))
                     yield conns[k:k + 1], stamps[k:k + 1], table.data(at[k:k + 1])
         if damaged:
             places = [(pos, f"the chunk at byte {pos}: {why}")
@@ -744,10 +733,7 @@ class BagScanSource:
         def emit(conn: int, log_time: int) -> bool:
             if conn not in connections:
                 return False
-            state.messages += 1
-            if state.first_ns is None:
-                state.first_ns = log_time
-            state.last_ns = log_time
+            state.count(1, log_time, log_time)
             return True
 
         with path.open("rb") as stream:

@@ -105,6 +105,13 @@ class ScanState:
     last_ns: int | None = None
     offset: int = 0
 
+    def count(self, messages: int, first_ns: int, last_ns: int) -> None:
+        """``messages`` more read, in log-time order from ``first_ns`` to ``last_ns`` [ns]."""
+        self.messages += messages
+        if self.first_ns is None:
+            self.first_ns = first_ns
+        self.last_ns = last_ns
+
 
 class Damage(Exception):
     """Raised inside a record scan at the first damaged record (becomes TruncatedLogError)."""

@@ -363,11 +363,8 @@ def record_batches(path: Path, channels: dict[int, McapChannel], state: ScanStat
                                                                       on_channel)
                         if _distinct_topics(by_channel, channels):
                             state.offset += 9 + length
-                            if count:
-                                state.messages += count
-                                if state.first_ns is None:
-                                    state.first_ns = first
-                                state.last_ns = last
+                            if count and first is not None and last is not None:
+                                state.count(count, first, last)
                                 yield count, by_channel, None
                             continue
                     batch = chunk_messages(content, schemas, on_channel)
@@ -390,10 +387,7 @@ def record_batches(path: Path, channels: dict[int, McapChannel], state: ScanStat
                     good = next(i for i, m in enumerate(batch) if m[0] not in channels)
                     batch, bad = batch[:good], batch[good][0]
                 if batch:
-                    state.messages += len(batch)
-                    if state.first_ns is None:
-                        state.first_ns = batch[0][1]
-                    state.last_ns = batch[-1][1]
+                    state.count(len(batch), batch[0][1], batch[-1][1])
                     yield len(batch), {}, batch
                 if bad is not None:
                     raise damage(f"a message refers to unknown channel {bad}")
@@ -410,10 +404,7 @@ def record_batches(path: Path, channels: dict[int, McapChannel], state: ScanStat
                     if message.channel_id not in channels:
                         raise damage(f"a message refers to unknown channel {message.channel_id}")
                     state.offset += 9 + length
-                    state.messages += 1
-                    if state.first_ns is None:
-                        state.first_ns = message.log_time
-                    state.last_ns = message.log_time
+                    state.count(1, message.log_time, message.log_time)
                     yield 1, {}, [(message.channel_id, message.log_time, message.data)]
                     continue
             except (struct.error, UnicodeDecodeError, ValueError) as err:
