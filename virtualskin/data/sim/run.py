@@ -499,6 +499,8 @@ def simulate(robot: RobotModel, scenario: Scenario, output: str | Path,
         control_dt = dt * decimation
         ft_sign_col = ft_sign[:, None]
         emitter = impl.emitter()
+        # the actuators in joint order, all of them (g1): the torques set by one slice copy
+        ctrl_at = (slice(None) if np.array_equal(actuator, np.arange(model.nu)) else actuator)
         windows = [(e.start, e.end) for e in episodes]
         applied = True  # xfrc_applied may hold forces (zeroed before the first step)
         for step in range(-warmup, n_steps):
@@ -515,7 +517,7 @@ def simulate(robot: RobotModel, scenario: Scenario, output: str | Path,
             if (step + warmup) % decimation == 0:
                 tau, _ = controller.torques(q, v, targets, vdot=vdot, foot_wrenches=ft_true,
                                             dt=control_dt)
-                d_ctrl[actuator] = tau
+                d_ctrl[ctrl_at] = tau
             # External forces: one contact per link (its episodes merged), each applied
             # where the truth says it acts.
             # (an episode's scale is 0 outside its open window: no merging outside them all)
