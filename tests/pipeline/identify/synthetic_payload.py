@@ -16,6 +16,7 @@ from collections.abc import Sequence
 import numpy as np
 import pinocchio as pin
 
+from tests.states import multisine_motion
 from virtualskin.models.conventions import FloatArray
 from virtualskin.models.inertia import Payload
 from virtualskin.pipeline.identify.regressor import link_regressors, payload_generalized_force
@@ -43,31 +44,10 @@ def excitation_series(robot, *, seed: int = 0, duration: float = 20.0, rate_hz: 
     """
     rng = np.random.default_rng(seed)
     t = np.arange(0.0, duration, 1.0 / rate_hz)
-    n_comp = 3
     n_dof = robot.nv
-    freq = rng.uniform(0.15, 0.9, size=(n_dof, n_comp))
-    phase = rng.uniform(0, 2 * np.pi, size=(n_dof, n_comp))
-    amp = amplitude * rng.uniform(0.3, 1.0, size=(n_dof, n_comp)) / n_comp
-    w = 2 * np.pi * freq
-    arg = w[None] * t[:, None, None] + phase[None]
-    x = np.sum(amp * np.sin(arg), axis=2)
-    dx = np.sum(amp * w * np.cos(arg), axis=2)
-    ddx = -np.sum(amp * w**2 * np.sin(arg), axis=2)
+    q, v, a = multisine_motion(robot, rng, t, amplitude=amplitude, linear=0.05,
+                               angular=0.3, sway=0.05, height_channel=2)
     n = len(t)
-    q = np.zeros((n, robot.nq))
-    v = np.zeros((n, robot.nv))
-    a = np.zeros((n, robot.nv))
-    q[:, 0:2] = 0.05 * x[:, 0:2]
-    q[:, 2] = 0.75 + 0.05 * x[:, 2]
-    rpy = 0.3 * x[:, 3:6]
-    q[:, 3:7] = np.array([pin.Quaternion(pin.rpy.rpyToMatrix(*r)).coeffs() for r in rpy])
-    v[:, 0:3] = 0.05 * dx[:, 0:3]
-    v[:, 3:6] = 0.3 * dx[:, 3:6]
-    a[:, 0:3] = 0.05 * ddx[:, 0:3]
-    a[:, 3:6] = 0.3 * ddx[:, 3:6]
-    q[:, 7:] = x[:, 6:]
-    v[:, 6:] = dx[:, 6:]
-    a[:, 6:] = ddx[:, 6:]
     sigma = np.concatenate([np.full(3, noise_std[0]), np.full(3, noise_std[1]),
                             np.full(n_dof - 6, noise_std[2])])
     residual = rng.normal(size=(n, n_dof)) * sigma + rng.normal(size=n_dof) * offset_std

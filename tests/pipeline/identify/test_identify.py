@@ -9,7 +9,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from tests.states import random_state
+from tests.states import multisine_motion, random_state
 from virtualskin.errors import ModelError, PipelineError
 from virtualskin.models import conventions as cv
 from virtualskin.models.mujoco_model import build_spec, compile_world
@@ -36,33 +36,7 @@ def _trajectory(robot, rng, duration=24.0, rate=200.0, amplitude=0.4):
     Returns t (N,), q (N, nq), v (N, nv), a (N, nv), consistent (v, a are exact derivatives).
     """
     t = np.arange(0.0, duration, 1.0 / rate)
-    n_comp = 3
-    nj = robot.nv - 6
-    freq = rng.uniform(0.15, 0.9, size=(nj + 6, n_comp))
-    phase = rng.uniform(0, 2 * np.pi, size=(nj + 6, n_comp))
-    amp = amplitude * rng.uniform(0.3, 1.0, size=(nj + 6, n_comp)) / n_comp
-    w = 2 * np.pi * freq
-    arg = w[None] * t[:, None, None] + phase[None]
-    x = np.sum(amp * np.sin(arg), axis=2)
-    dx = np.sum(amp * w * np.cos(arg), axis=2)
-    ddx = -np.sum(amp * w**2 * np.sin(arg), axis=2)
-    n = len(t)
-    q = np.zeros((n, robot.nq))
-    v = np.zeros((n, robot.nv))
-    a = np.zeros((n, robot.nv))
-    q[:, 2] = 0.75 + 0.05 * x[:, 0]
-    # Base: position bobs; orientation from roll/pitch/yaw sines. Velocities come from
-    # finite-free formulas: we only need q, v, a to be a plausible sample set, the regressor
-    # identity holds sample by sample, so v and a need not integrate q exactly for the base.
-    rpy = 0.5 * x[:, 3:6]
-    q[:, 3:7] = np.array([pin.Quaternion(pin.rpy.rpyToMatrix(*r)).coeffs() for r in rpy])
-    v[:, 0:3] = 0.3 * dx[:, 0:3]
-    v[:, 3:6] = 0.5 * dx[:, 3:6]
-    a[:, 0:3] = 0.3 * ddx[:, 0:3]
-    a[:, 3:6] = 0.5 * ddx[:, 3:6]
-    q[:, 7:] = x[:, 6:]
-    v[:, 6:] = dx[:, 6:]
-    a[:, 6:] = ddx[:, 6:]
+    q, v, a = multisine_motion(robot, rng, t, amplitude=amplitude)
     return t, q, v, a
 
 
