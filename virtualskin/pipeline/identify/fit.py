@@ -4,7 +4,9 @@ The method registry ``METHODS`` names the solvers: ``ols``; ``wls`` (rows weight
 inverse residual variance of their group); ``lmi`` (WLS subject to the 4×4 pseudo-inertia
 ``J(π) ⪰ 0``, Wensing, Kim & Slotine 2018, optionally inside a bounding box of the link frame;
 cvxpy + Clarabel). Constant offsets and nuisance columns (sensor biases) are eliminated first
-(Frisch–Waugh–Lovell), so the LMI constrains ``π`` alone.
+(Frisch–Waugh–Lovell), so the LMI constrains ``π`` alone; so are per-sample nuisance columns
+(unknowns free at each sample, e.g. the internal wrench of a body held by two links), by a
+projection of each sample's rows (``sample_basis``, ``project_samples``).
 """
 
 from __future__ import annotations
@@ -244,6 +246,43 @@ def project_out(A: FloatArray, b: FloatArray, basis: FloatArray | None) -> tuple
     return A - basis @ (basis.T @ A), b - basis @ (basis.T @ b)
 
 
+def sample_basis(columns: FloatArray, row_weight: FloatArray | None = None, rtol: float = 1e-10
+                 ) -> FloatArray:
+    """Per-sample orthonormal bases ``U`` (N, k, s) of the columns (N, k, s), rank-revealing.
+
+    Sample ``i``'s basis spans ``W^½ S_i`` (``W`` = diag(``row_weight``), None: identity);
+    columns of a direction with singular value below ``rtol`` times the largest (over all
+    samples) are zero, so an all-zero sample projects nothing out.
+    """
+    S = np.asarray(columns, dtype=float)
+    if row_weight is not None:
+        S = S * np.sqrt(np.asarray(row_weight, dtype=float))[None, :, None]
+    if S.shape[2] == 0:
+        return S
+    U, sv, _ = np.linalg.svd(S, full_matrices=False)
+    top = float(sv.max()) if sv.size else 0.0
+    return np.asarray(U * (sv > rtol * max(top, 1e-300))[:, None, :])
+
+
+def project_samples(x: FloatArray, basis: FloatArray | None) -> FloatArray:
+    """Each sample's rows of ``x`` (N, k) or (N, k, m) with its basis ``U_i`` (``sample_basis``)
+    projected out: ``(I − U_i U_iᵀ) x_i``, what the per-sample unknowns cannot explain."""
+    if basis is None or basis.shape[2] == 0:
+        return x
+    x = np.asarray(x, dtype=float)
+    if x.ndim == 2:
+        return x - np.einsum("nks,ns->nk", basis, np.einsum("nks,nk->ns", basis, x))
+    return x - np.einsum("nks,nsm->nkm", basis, np.einsum("nks,nkm->nsm", basis, x))
+
+
+def offset_columns(n: int, offset_rows: NDArray[np.bool_]) -> FloatArray:
+    """Columns ``(n, k, n_off)`` of one constant unknown per offset row (1 on that row)."""
+    rows = np.flatnonzero(offset_rows)
+    out = np.zeros((n, len(offset_rows), len(rows)))
+    out[:, rows, np.arange(len(rows))] = 1.0
+    return out
+
+
 def demean_rows(x: FloatArray, offset_rows: NDArray[np.bool_] | None) -> FloatArray:
     """Subtract the time mean on ``offset_rows`` (axis 1) of ``x`` (N, k, ...)."""
     if offset_rows is None or not np.any(offset_rows):
@@ -265,58 +304,89 @@ def _nuisance_coefficients(N: FloatArray, r: FloatArray, rtol: float = 1e-10) ->
 
 def fit_payload(regressor: FloatArray, force: FloatArray, groups: IntArray, method: str = "lmi",
                 box: BoundingBox | None = None, wls_iterations: int = 2,
-                nuisance: FloatArray | None = None, offset_rows: NDArray[np.bool_] | None = None
-                ) -> Fit:
-    """Fit ``force ≈ regressor @ π + nuisance @ β + c`` over samples and rows.
+                nuisance: FloatArray | None = None, offset_rows: NDArray[np.bool_] | None = None,
+                sample_nuisance: FloatArray | None = None) -> Fit:
+    """Fit ``force ≈ regressor @ π + nuisance @ β + c + S_i w_i`` over samples and rows.
 
     ``regressor``: (N, k, 10); ``force``: (N, k) payload generalized force (``−δE`` on the
     rows used) [N, N·m]; ``groups``: (k,) row groups for the WLS weights; ``nuisance``:
     (N, k, n_b) columns of constant unknowns fitted alongside (sensor biases), or None;
     ``offset_rows``: (k,) bool, rows that carry an unknown constant ``c`` (joint torque
-    offsets). Offsets (by demeaning) and nuisance (by projection) are eliminated first
-    (Frisch–Waugh–Lovell), so ``lmi`` constrains ``π`` alone. ``lmi`` uses the WLS weights.
+    offsets); ``sample_nuisance``: (N, k, s) columns ``S_i`` of unknowns ``w_i`` free at each
+    sample, or None. Per-sample unknowns (by projecting each sample's rows, in the weighted
+    metric), offsets (by demeaning; with per-sample unknowns, as columns of ``nuisance``)
+    and nuisance (by projection) are eliminated first (Frisch–Waugh–Lovell), so ``lmi``
+    constrains ``π`` alone. ``lmi`` uses the WLS weights.
     """
     spec = method_spec(method)
-    n_b = 0 if nuisance is None else nuisance.shape[2]
     k = regressor.shape[1]
-    Yd = demean_rows(regressor, offset_rows)
-    fd = demean_rows(force, offset_rows)
-    Nd = demean_rows(nuisance, offset_rows) if nuisance is not None else None
+    n = regressor.shape[0]
+    n_given = 0 if nuisance is None else nuisance.shape[2]
+    offsets_as_columns = (sample_nuisance is not None and offset_rows is not None
+                          and bool(np.any(offset_rows)))
+    if offsets_as_columns:
+        assert offset_rows is not None
+        extra = offset_columns(n, offset_rows)
+        nuisance = extra if nuisance is None else np.concatenate([nuisance, extra], axis=2)
+        demean_mask: NDArray[np.bool_] | None = None
+    else:
+        demean_mask = offset_rows
+    n_b = 0 if nuisance is None else nuisance.shape[2]
+    Yd = demean_rows(regressor, demean_mask)
+    fd = demean_rows(force, demean_mask)
+    Nd = demean_rows(nuisance, demean_mask) if nuisance is not None else None
 
     def solve(weight: FloatArray | None, final: bool
               ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-        A, b = _flatten(Yd, fd, weight)
+        w = np.ones(k) if weight is None else np.sqrt(np.asarray(weight, dtype=float))
+        Yw, fw = Yd * w[None, :, None], fd * w[None, :]
+        Nw = None if Nd is None else Nd * w[None, :, None]
+        if sample_nuisance is not None:
+            U = sample_basis(sample_nuisance, weight)
+            Yw, fw = project_samples(Yw, U), project_samples(fw, U)
+            Nw = None if Nw is None else project_samples(Nw, U)
+        A, b = Yw.reshape(-1, 10), fw.reshape(-1)
         beta = np.zeros(0)
-        if Nd is None:
+        if Nw is None:
             A_eff, b_eff = A, b
         else:
-            w = np.ones(k) if weight is None else np.sqrt(np.asarray(weight, dtype=float))
-            N = (Nd * w[None, :, None]).reshape(-1, n_b)
+            N = Nw.reshape(-1, n_b)
             A_eff, b_eff = project_out(A, b, orthonormal_basis(N))
         params = solve_lmi(A_eff, b_eff, box) if final and spec.constrained else solve_ols(A_eff, b_eff)
-        if Nd is not None:
+        if Nw is not None:
             beta = _nuisance_coefficients(N, b - A @ params)
         return params, beta, A_eff, b_eff
 
-    def residual_of(params: FloatArray, beta: FloatArray) -> tuple[FloatArray, FloatArray]:
+    def residual_of(params: FloatArray, beta: FloatArray, weight: FloatArray | None = None
+                    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """The fit's residual (N, k) (per-sample unknowns fitted), offsets (k,), biases."""
         r = force - regressor @ params
         if nuisance is not None:
             r = r - nuisance @ beta
         offset = np.zeros(k)
-        if offset_rows is not None and np.any(offset_rows):
+        if offsets_as_columns:
+            assert offset_rows is not None
+            offset[offset_rows] = beta[n_given:]
+        elif offset_rows is not None and np.any(offset_rows):
             offset[offset_rows] = r[:, offset_rows].mean(axis=0)
-        return r - offset, offset
+            r = r - offset
+        if sample_nuisance is not None:
+            w = np.ones(k) if weight is None else np.sqrt(np.asarray(weight, dtype=float))
+            r = project_samples(r * w, sample_basis(sample_nuisance, weight)) / w
+        return r, offset, beta[:n_given]
 
     ones = np.ones(k)
     if not spec.weighted:
         params, beta, A_eff, b_eff = solve(None, True)
-        return Fit(params, ones, beta, residual_of(params, beta)[1], A_eff, b_eff)
+        _, offset, given = residual_of(params, beta)
+        return Fit(params, ones, given, offset, A_eff, b_eff)
     params, beta, _, _ = solve(None, False)
     weight = ones
     wls_iterations = max(1, wls_iterations)
     for it in range(wls_iterations):
-        residual, _ = residual_of(params, beta)
+        residual, _, _ = residual_of(params, beta, weight)
         weight = group_weights(residual, groups)
         weight = weight / weight.max()
         params, beta, A_eff, b_eff = solve(weight, it == wls_iterations - 1)
-    return Fit(params, weight, beta, residual_of(params, beta)[1], A_eff, b_eff)
+    _, offset, given = residual_of(params, beta, weight)
+    return Fit(params, weight, given, offset, A_eff, b_eff)

@@ -26,8 +26,11 @@ from virtualskin.pipeline.identify.fit import (
     demean_rows,
     fit_payload,
     method_spec,
+    offset_columns,
     orthonormal_basis,
     project_out,
+    project_samples,
+    sample_basis,
     solve_ols,
 )
 from virtualskin.pipeline.identify.regressor import (
@@ -166,12 +169,47 @@ ACCEL_BIAS_PASSES = 4
 """At most this many accelerometer-bias passes of ``identify_payload`` after the first."""
 
 
+class _Elimination:
+    """What the fit eliminates before solving for ``π``, applied to (N, k, …) arrays: the
+    per-sample unknowns (each sample's rows projected, ``sample_basis``), the constant offsets
+    of ``offset_rows`` (demeaned; with per-sample unknowns, as constant columns) and the
+    constant bias columns ``nuis`` (N, k, n_b) (projected out of the stacked problem)."""
+
+    def __init__(self, nuis: FloatArray | None, offset_rows: NDArray[np.bool_] | None,
+                 per_sample: FloatArray | None, n: int) -> None:
+        self.offset_rows = offset_rows
+        self.samples: FloatArray | None = None
+        columns = nuis
+        if per_sample is not None:
+            self.samples = sample_basis(per_sample)
+            if offset_rows is not None and np.any(offset_rows):
+                extra = offset_columns(n, offset_rows)
+                columns = extra if columns is None else np.concatenate([columns, extra], axis=2)
+            self.offset_rows = None
+            columns = None if columns is None else project_samples(columns, self.samples)
+        self.basis = (None if columns is None else
+                      orthonormal_basis(demean_rows(columns, self.offset_rows).reshape(-1, columns.shape[2])))
+
+    def regressor(self, A: FloatArray) -> FloatArray:
+        """``A`` (N, k, 10) with everything eliminated."""
+        A = project_samples(demean_rows(A, self.offset_rows), self.samples)
+        flat, _ = project_out(A.reshape(-1, 10), np.zeros(A.shape[0] * A.shape[1]), self.basis)
+        return flat.reshape(A.shape)
+
+    def residual(self, b: FloatArray) -> FloatArray:
+        """``b`` (N, k) with everything eliminated."""
+        b = project_samples(demean_rows(b, self.offset_rows), self.samples)
+        _, flat = project_out(np.zeros((b.size, 0)), b.reshape(-1), self.basis)
+        return flat.reshape(b.shape)
+
+
 def identify_payload(robot: RobotModel, t: FloatArray, q: FloatArray, v: FloatArray, a: FloatArray,
                      residual: FloatArray, params: IdentifyParams | None = None,
                      nuisance: FloatArray | None = None, nuisance_names: Sequence[str] = (),
                      kernel: FloatArray | None = None, accel_response: FloatArray | None = None,
                      *, presence: FloatArray | None = None,
-                     sample_mask: NDArray[np.bool_] | None = None) -> Identification:
+                     sample_mask: NDArray[np.bool_] | None = None,
+                     sample_nuisance: FloatArray | None = None) -> Identification:
     """Identify a payload from the untared residual of the equation of motion.
 
     Arguments as ``identify_once``, and ``accel_response``: (N, nv, 3) the change of ``a`` per
@@ -185,10 +223,10 @@ def identify_payload(robot: RobotModel, t: FloatArray, q: FloatArray, v: FloatAr
     than ``ACCEL_BIAS_TOL`` (at most ``ACCEL_BIAS_PASSES`` passes more; the regressor's bias
     leaks into ``b̂``, a fraction of the error at each pass). The ``imu.b*`` biases
     reported are the total ``b̂``; the held-out check uses ``b̂`` from the whole window.
-    ``presence``, ``sample_mask``: as ``identify_once``, on every pass.
+    ``presence``, ``sample_mask``, ``sample_nuisance``: as ``identify_once``, on every pass.
     """
     result = identify_once(robot, t, q, v, a, residual, params, nuisance, nuisance_names, kernel,
-                           presence=presence, sample_mask=sample_mask)
+                           presence=presence, sample_mask=sample_mask, sample_nuisance=sample_nuisance)
     p = params or IdentifyParams()
     names = list(nuisance_names)
     if (accel_response is None or nuisance is None or not p.biases
@@ -203,7 +241,8 @@ def identify_payload(robot: RobotModel, t: FloatArray, q: FloatArray, v: FloatAr
         bias = bias + step
         result = identify_once(robot, t, q, v, a - accel_response @ bias, residual - columns @ bias,
                                fixed, nuisance, nuisance_names, kernel,
-                               presence=presence, sample_mask=sample_mask)
+                               presence=presence, sample_mask=sample_mask,
+                               sample_nuisance=sample_nuisance)
         if np.max(np.abs(accelerometer_bias(result))) <= ACCEL_BIAS_TOL:
             break
     biases = dict(result.biases)
@@ -225,7 +264,8 @@ def identify_once(robot: RobotModel, t: FloatArray, q: FloatArray, v: FloatArray
                   residual: FloatArray, params: IdentifyParams | None = None,
                   nuisance: FloatArray | None = None, nuisance_names: Sequence[str] = (),
                   kernel: FloatArray | None = None, *, presence: FloatArray | None = None,
-                  sample_mask: NDArray[np.bool_] | None = None) -> Identification:
+                  sample_mask: NDArray[np.bool_] | None = None,
+                  sample_nuisance: FloatArray | None = None) -> Identification:
     """Identify a payload from the untared residual of the equation of motion, in one pass.
 
     ``t``: (N,) time [s], uniformly sampled; ``q`` (N, nq), ``v`` (N, nv), ``a`` (N, nv): the
@@ -244,6 +284,11 @@ def identify_once(robot: RobotModel, t: FloatArray, q: FloatArray, v: FloatArray
     samples with presence 0 pin the constant biases alone. ``sample_mask``: (N,) bool, the
     samples that enter the fit, the held-out folds and the bootstrap (the others, e.g.
     transitions, are only filtered through). None: presence 1 and every sample.
+    ``sample_nuisance``: (N, nv, s) columns of unknowns free at each sample (e.g. the wrenches
+    of stance feet without F/T): low-passed like the residual (pass them unfiltered), then
+    projected out of each sample's rows of the regressor, the residual and the bias columns
+    (least squares per sample) before the link selection, the stacked fit, the held-out folds
+    (each held-out sample's own unknowns fitted) and the bootstrap. None: no such unknowns.
     Too short, unmoving or ill-conditioned data raise ``RefusedError``.
     """
     p = params or IdentifyParams()
@@ -259,6 +304,10 @@ def identify_once(robot: RobotModel, t: FloatArray, q: FloatArray, v: FloatArray
                                  or len(nuisance_names) != nuisance.shape[2]):
         raise PipelineError(f"nuisance must be (N, {robot.nv}, n_b) with n_b names; got "
                             f"{nuisance.shape} and {len(nuisance_names)} names")
+    if sample_nuisance is not None and (np.ndim(sample_nuisance) != 3
+                                        or np.shape(sample_nuisance)[:2] != (n, robot.nv)):
+        raise PipelineError(f"sample_nuisance must be (N, {robot.nv}, s) = ({n}, {robot.nv}, s), got "
+                            f"{np.shape(sample_nuisance)}")
     if p.link is not None:
         robot.link(p.link)  # raises ModelError listing the valid links
     if presence is not None:
@@ -296,6 +345,9 @@ def identify_once(robot: RobotModel, t: FloatArray, q: FloatArray, v: FloatArray
     blocks = blocks_all[keep]
     residual_f = lowpass(residual, dt, p.lowpass_hz)[keep]
     n_keep = len(keep)
+    per_sample: FloatArray | None = None
+    if sample_nuisance is not None and np.shape(sample_nuisance)[2]:
+        per_sample = lowpass(np.asarray(sample_nuisance, dtype=float), dt, p.lowpass_hz)[keep]
 
     # Constant biases on every row: a torque offset per joint row (eliminated by demeaning)
     # and the given nuisance columns (F/T, accelerometer), filtered like the rest.
@@ -317,17 +369,14 @@ def identify_once(robot: RobotModel, t: FloatArray, q: FloatArray, v: FloatArray
         # absorb it (docs/identify.md, "Which link"). With ``presence``, the payload-free
         # samples pin the offsets, so they are fitted (eliminated by demeaning) here too.
         sel_offsets = offset_rows if presence is not None else None
-        b_sel = demean_rows(-residual_f, sel_offsets)
-        basis = (orthonormal_basis(demean_rows(nuis, sel_offsets).reshape(-1, nuis.shape[2]))
-                 if nuis is not None else None)
-        _, b_proj = project_out(np.zeros((b_sel.size, 0)), b_sel.reshape(-1), basis)
-        b_proj = b_proj.reshape(n_keep, robot.nv)
+        eliminate = _Elimination(nuis, sel_offsets, per_sample, n_keep)
+        b_proj = eliminate.residual(-residual_f)
         stats: dict[str, tuple[FloatArray, FloatArray]] = {}
         for name in candidates:
             reg_c = prepared_regressor(robot, q, v, a, name, dt, p.lowpass_hz, keep, pre, kernel,
                                        presence)
-            A_c = demean_rows(embed_rows(reg_c, all_rows), sel_offsets)
-            A_proj, _ = project_out(A_c.reshape(-1, 10), np.zeros(A_c.shape[0] * robot.nv), basis)
+            A_c = embed_rows(reg_c, all_rows)
+            A_proj = eliminate.regressor(A_c)
             H_c, g_c, _ = block_statistics(A_proj.reshape(A_c.shape), b_proj, np.ones(robot.nv), blocks)
             stats[name] = (H_c, g_c)
         energy = np.array([float(np.sum(b_proj[blocks == b] ** 2)) for b in np.unique(blocks)])
@@ -349,10 +398,9 @@ def identify_once(robot: RobotModel, t: FloatArray, q: FloatArray, v: FloatArray
     fold = blocks % p.folds
     n_fit = len(blocks)
 
-    A_unit = demean_rows(Y, offset_rows).reshape(-1, 10)
-    if nuis is not None:
-        basis_all = orthonormal_basis(demean_rows(nuis, offset_rows).reshape(-1, nuis.shape[2]))
-        A_unit, _ = project_out(A_unit, np.zeros(A_unit.shape[0]), basis_all)
+    sn = None if per_sample is None else per_sample[:, rows]
+    offsets_used = None if offset_rows is None else offset_rows[rows]
+    A_unit = _Elimination(nuis, offsets_used, sn, n_fit).regressor(Y).reshape(-1, 10)
     cond = condition_number(A_unit)
     if not math.isfinite(cond) or cond > p.max_condition:
         weak = weak_parameters(A_unit)
@@ -362,11 +410,12 @@ def identify_once(robot: RobotModel, t: FloatArray, q: FloatArray, v: FloatArray
             f"Motion that would help: {excitation_hint(weak, link)}", cond)
 
     wgroups = weight_groups(rows)
-    offsets_used = None if offset_rows is None else offset_rows[rows]
+    basis_s = None if sn is None else sample_basis(sn)
 
     def fit_on(mask: NDArray[np.bool_]) -> Fit:
         return fit_payload(Y[mask], force[mask], wgroups, p.method, p.box,
-                           nuisance=None if nuis is None else nuis[mask], offset_rows=offsets_used)
+                           nuisance=None if nuis is None else nuis[mask], offset_rows=offsets_used,
+                           sample_nuisance=None if sn is None else sn[mask])
 
     fit = fit_on(np.ones(n_fit, dtype=bool))
     cov = ols_covariance(fit.A_eff, fit.b_eff, solve_ols(fit.A_eff, fit.b_eff))
@@ -407,8 +456,9 @@ def identify_once(robot: RobotModel, t: FloatArray, q: FloatArray, v: FloatArray
             continue
         fit_f = fit_on(~test)
         corrected = force[test] - fit_f.offset - (nuis[test] @ fit_f.beta if nuis is not None else 0.0)
-        before_parts.append(corrected[:, link_pos])
-        after_parts.append((corrected - Y[test] @ fit_f.params)[:, link_pos])
+        basis_t = None if basis_s is None else basis_s[test]
+        before_parts.append(project_samples(corrected, basis_t)[:, link_pos])
+        after_parts.append(project_samples(corrected - Y[test] @ fit_f.params, basis_t)[:, link_pos])
     before = np.concatenate(before_parts)
     after = np.concatenate(after_parts)
 
@@ -428,6 +478,9 @@ def identify_once(robot: RobotModel, t: FloatArray, q: FloatArray, v: FloatArray
     if np.any(present):
         debiased = force[present] - fit.offset - (nuis[present] @ fit.beta if nuis is not None else 0.0)
         left = debiased - Y[present] @ fit.params
+        if basis_s is not None:
+            debiased = project_samples(debiased, basis_s[present])
+            left = project_samples(left, basis_s[present])
         energy_before = float(np.sum(debiased[:, link_pos] ** 2))
         explained = (1.0 - float(np.sum(left[:, link_pos] ** 2)) / energy_before if energy_before > 0
                      else math.nan)

@@ -1,0 +1,88 @@
+"""Per-sample nuisance unknowns in the payload fit (against a brute-force stacked fit) and a body held by two links."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tests.pipeline.identify.synthetic_payload import BACKPACK, excitation_series, payload_force
+from virtualskin.pipeline import identify as ident
+from virtualskin.pipeline.identify.fit import fit_payload
+
+
+def _brute_force(Y, force, nuisance, offset_rows, per_sample, weight=None):
+    """The stacked least squares with every unknown explicit: π (10), β (n_b), one offset per
+    offset row and ``s`` unknowns per sample; returns π and β."""
+    n, k, _ = Y.shape
+    s = per_sample.shape[2]
+    n_b = 0 if nuisance is None else nuisance.shape[2]
+    off = np.flatnonzero(offset_rows) if offset_rows is not None else np.zeros(0, dtype=int)
+    cols = 10 + n_b + len(off) + n * s
+    A = np.zeros((n, k, cols))
+    A[:, :, :10] = Y
+    if n_b:
+        A[:, :, 10:10 + n_b] = nuisance
+    for j, r in enumerate(off):
+        A[:, r, 10 + n_b + j] = 1.0
+    for i in range(n):
+        A[i, :, 10 + n_b + len(off) + i * s: 10 + n_b + len(off) + (i + 1) * s] = per_sample[i]
+    b = np.array(force, dtype=float)
+    if weight is not None:
+        w = np.sqrt(weight)
+        A, b = A * w[None, :, None], b * w[None, :]
+    A = A.reshape(n * k, cols)
+    used = np.any(A != 0, axis=0)  # a sample without per-sample columns has no unknowns
+    Q, R = np.linalg.qr(A[:, used])  # then full column rank: the plain QR solve
+    x = np.zeros(cols)
+    x[used] = np.linalg.solve(R, Q.T @ b.reshape(-1))
+    return x[:10], x[10:10 + n_b]
+
+
+def _synthetic(rng, n=60, k=9, n_b=2, s=3):
+    Y = rng.normal(size=(n, k, 10))
+    nuisance = rng.normal(size=(n, k, n_b)) + 0.5
+    per_sample = rng.normal(size=(n, k, s))
+    per_sample[::7] = 0.0  # samples without per-sample unknowns (e.g. a foot in swing)
+    force = rng.normal(size=(n, k)) + Y @ rng.normal(size=10)
+    offset_rows = np.arange(k) >= 4
+    return Y, force, nuisance, offset_rows, per_sample
+
+
+@pytest.mark.parametrize("method", ["ols", "wls"])
+def test_per_sample_unknowns_agree_with_the_brute_force_stacked_fit(method):
+    rng = np.random.default_rng(7)
+    Y, force, nuisance, offset_rows, per_sample = _synthetic(rng)
+    fit = fit_payload(Y, force, np.arange(Y.shape[1]), method, nuisance=nuisance,
+                      offset_rows=offset_rows, sample_nuisance=per_sample)
+    params, beta = _brute_force(Y, force, nuisance, offset_rows, per_sample,
+                                None if method == "ols" else fit.row_weight)
+    assert np.max(np.abs(fit.params - params)) < 1e-8 * max(1.0, np.max(np.abs(params)))
+    assert np.max(np.abs(fit.beta - beta)) < 1e-8 * max(1.0, np.max(np.abs(beta)))
+    # The per-sample unknowns change the answer (the test is not vacuous).
+    plain = fit_payload(Y, force, np.arange(Y.shape[1]), method, nuisance=nuisance, offset_rows=offset_rows)
+    assert np.max(np.abs(plain.params - params)) > 1e-3
+
+
+def test_identify_once_with_per_sample_unknowns_is_the_stacked_fit(g1):
+    """identify_once (OLS, no filter) with random per-sample columns on every DoF row: π and the
+    torque offsets of the brute-force stacked fit, and a residual the per-sample unknowns
+    explain leaves the payload untouched."""
+    rng = np.random.default_rng(3)
+    series = excitation_series(g1, seed=3, duration=5.0, rate_hz=40.0, noise_std=(0.5, 0.2, 0.1))
+    n = len(series.t)
+    per_sample = rng.normal(size=(n, g1.nv, 2))
+    w = rng.normal(size=(n, 2)) * 5.0
+    residual = series.residual - payload_force(g1, series, BACKPACK) - np.einsum("nks,ns->nk", per_sample, w)
+    params = ident.IdentifyParams(method="ols", link="torso_link", lowpass_hz=None, bootstrap=0,
+                                  max_samples=100000)
+    got = ident.identify_once(g1, series.t, series.q, series.v, series.a, residual, params,
+                              sample_nuisance=per_sample)
+    reg = ident.link_regressors(g1, series.q, series.v, series.a, ["torso_link"])["torso_link"]
+    Y = np.zeros((n, g1.nv, 10))
+    Y[:, reg.rows] = reg.regressor
+    expected, _ = _brute_force(Y, -residual, None, np.arange(g1.nv) >= 6, per_sample)
+    assert np.max(np.abs(got.params - expected)) < 1e-8 * np.max(np.abs(expected))
+    mass_error = abs(got.payload.mass - BACKPACK.mass)
+    assert mass_error < 0.01
+    without = ident.identify_once(g1, series.t, series.q, series.v, series.a, residual, params)
+    assert abs(without.payload.mass - BACKPACK.mass) > 5 * mass_error
