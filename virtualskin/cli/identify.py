@@ -138,7 +138,7 @@ def segments_table(segments: Any, truth: Any | None, truth_times: tuple[float | 
         pay = item.identification.payload
         start = "open" if seg.open_start else f"{seg.start:.2f}"
         end = "open" if seg.open_end else f"{seg.end:.2f}"
-        line = (f"{k:>7d} {pay.link:24s} {start:>9s} {end:>9s} {pay.mass:>9.3f} "
+        line = (f"{k:>7d} {item.identification.holder:24s} {start:>9s} {end:>9s} {pay.mass:>9.3f} "
                 f"{100 * item.explained_share:>7.1f} %")
         if truth is not None:
             def err(value: float, true: float | None, is_open: bool) -> str:
@@ -239,8 +239,9 @@ def identify_joints_command(dataset: str, window: tuple[float | None, float | No
 
 @click.command("identify")
 @click.argument("dataset", type=click.Path(exists=True, file_okay=False))
-@click.option("--link", default=None, help="Link the payload is fixed to (default: the link that "
-              "best explains the persistent residual).")
+@click.option("--link", default=None, help="Link the payload is fixed to, or A+B for a body held by "
+              "two links (default: the link, or the pair of the two hands, that best explains the "
+              "persistent residual).")
 @click.option("--window", type=WindowType(), default=None, metavar="T0:T1",
               help="Time window [s] (either side may be empty).")
 @click.option("--baseline", type=click.Path(exists=True, file_okay=False), default=None,
@@ -326,7 +327,9 @@ def identify_cmd(ctx: click.Context, dataset: str, link: str | None,
     if result.selection is not None:
         click.echo(f"link: {result.selection.verdict()}")
     else:
-        click.echo(f"link: {result.payload.link} (given)")
+        click.echo(f"link: {result.holder} (given)"
+                   + (f"; a body held by two links, parameters about {result.payload.link}"
+                      if result.links else ""))
     click.echo(result_table(result, truth))
     click.echo(f"method {result.method}, window {result.window[0]:.2f}:{result.window[1]:.2f} s, "
                f"condition number {result.condition_number:.3g}, "

@@ -8,6 +8,7 @@ import pytest
 from tests.pipeline.identify.synthetic_payload import BACKPACK, excitation_series, payload_force
 from virtualskin.pipeline import identify as ident
 from virtualskin.pipeline.identify.fit import fit_payload
+from virtualskin.pipeline.identify.selection import hand_pair
 
 
 def _brute_force(Y, force, nuisance, offset_rows, per_sample, weight=None):
@@ -86,3 +87,52 @@ def test_identify_once_with_per_sample_unknowns_is_the_stacked_fit(g1):
     assert mass_error < 0.01
     without = ident.identify_once(g1, series.t, series.q, series.v, series.a, residual, params)
     assert abs(without.payload.mass - BACKPACK.mass) > 5 * mass_error
+
+
+# --------------------------------------------------------------------------- two links
+HANDS = ("left_wrist_yaw_link", "right_wrist_yaw_link")
+
+
+def test_internal_wrench_columns_span_mujocos_equal_and_opposite_wrench_pair(g1):
+    """An internal wrench of a body held by both hands is an equal and opposite wrench pair on
+    the two wrists: MuJoCo's generalized force of such a pair (mj_applyFT) lies in the span of
+    ``(J_B − X_BA J_A)ᵀ`` at each state, a wrench on one wrist alone does not."""
+    import mujoco
+
+    from tests.states import random_state
+    from virtualskin.models import conventions as cv
+    from virtualskin.models.mujoco_model import build_spec, compile_world
+
+    spec, dropped = build_spec(g1, floor=False)
+    world = compile_world(g1, spec, dropped)
+    data = mujoco.MjData(world.model)
+    bodies = [mujoco.mj_name2id(world.model, mujoco.mjtObj.mjOBJ_BODY, name) for name in HANDS]
+    rng = np.random.default_rng(5)
+    assert hand_pair(g1) == "+".join(HANDS)
+    worst_pair, best_single = 0.0, np.inf
+    for _ in range(8):
+        q, v = random_state(g1, rng)
+        reg = ident.link_regressors(g1, q[None], v[None], np.zeros((1, g1.nv)), ["+".join(HANDS)])
+        pair = reg["+".join(HANDS)]
+        S = np.zeros((g1.nv, 6))
+        S[pair.rows] = pair.internal[0]
+        data.qpos[:] = cv.pin_to_mujoco_q(q, world.index, world.model.nq)
+        data.qvel[:] = cv.pin_to_mujoco_v(q, v, world.index, world.model.nv)
+        mujoco.mj_forward(world.model, data)
+        T = cv.velocity_map(data.qpos, world.index, world.model.nv)
+        columns = T.T @ S  # MuJoCo's generalized force per unit internal wrench
+        force, torque = rng.normal(size=3) * 20, rng.normal(size=3) * 3
+        point = data.xpos[bodies[0]] + rng.normal(size=3) * 0.1
+        on_pair, on_one = np.zeros(world.model.nv), np.zeros(world.model.nv)
+        mujoco.mj_applyFT(world.model, data, force, torque, point, bodies[1], on_pair)
+        mujoco.mj_applyFT(world.model, data, -force, -torque, point, bodies[0], on_pair)
+        mujoco.mj_applyFT(world.model, data, force, torque, point, bodies[1], on_one)
+        for target, name in ((on_pair, "pair"), (on_one, "one")):
+            w, *_ = np.linalg.lstsq(columns, target, rcond=None)
+            left = np.linalg.norm(columns @ w - target) / np.linalg.norm(target)
+            if name == "pair":
+                worst_pair = max(worst_pair, left)
+            else:
+                best_single = min(best_single, left)
+    assert worst_pair < 1e-9
+    assert best_single > 0.05

@@ -17,7 +17,8 @@ from virtualskin.pipeline.identify.segments import SegmentIdentification
 
 
 def urdf_snippet(payload: Payload, name: str = "payload") -> str:
-    """A URDF fixed joint and link that add ``payload`` to its link (inertial about the CoM)."""
+    """A URDF fixed joint and link that add ``payload`` to its link (inertial about the CoM;
+    a body held by two links goes on the first: a URDF tree holds it on one parent)."""
     ixx, iyy, izz, ixy, ixz, iyz = payload.inertia
     cx, cy, cz = payload.com
     return (
@@ -88,6 +89,8 @@ def identification_document(result: Identification, *, dataset: str = "", baseli
         "heldout_groups": {f"{k}_before": v[0] for k, v in result.heldout_group_rms.items()}
         | {f"{k}_after": v[1] for k, v in result.heldout_group_rms.items()},
     }
+    if result.links:
+        doc["links"] = list(result.links)
     if result.biases:
         doc["biases"] = dict(result.biases)
     if result.selection is not None:
@@ -120,12 +123,13 @@ def segments_document(segments: Sequence[SegmentIdentification]) -> dict[str, li
                               if np.isfinite(item.condition_number) else {}))
             continue
         pay = item.identification.payload
-        done.append({"start": seg.start, "end": seg.end, "link": pay.link, "mass": pay.mass,
-                     "com": list(pay.com), "inertia": list(pay.inertia),
-                     "inertia_origin": list(inertia_about_origin(item.identification.params)),
-                     "condition_number": item.condition_number,
-                     "explained_share": item.explained_share, "load_n": seg.load_n,
-                     "open_start": seg.open_start, "open_end": seg.open_end})
+        done.append({"start": seg.start, "end": seg.end, "link": pay.link}
+                    | ({"links": list(item.identification.links)} if item.identification.links else {})
+                    | {"mass": pay.mass, "com": list(pay.com), "inertia": list(pay.inertia),
+                       "inertia_origin": list(inertia_about_origin(item.identification.params)),
+                       "condition_number": item.condition_number,
+                       "explained_share": item.explained_share, "load_n": seg.load_n,
+                       "open_start": seg.open_start, "open_end": seg.open_end})
     out: dict[str, list[dict[str, Any]]] = {}
     if done:
         out["segments"] = done

@@ -35,13 +35,17 @@ from virtualskin.pipeline.identify.fit import (
 )
 from virtualskin.pipeline.identify.regressor import (
     IntArray,
+    check_holder,
+    embed_internal,
     embed_rows,
+    holder_links,
+    holder_name,
     prepared_regressor,
     row_groups,
     sampling_strides,
     weight_groups,
 )
-from virtualskin.pipeline.identify.selection import LinkSelection, select_link
+from virtualskin.pipeline.identify.selection import LinkSelection, hand_pair, select_link
 from virtualskin.pipeline.identify.series import IMU_BIAS_NAMES
 from virtualskin.pipeline.identify.uncertainty import (
     block_statistics,
@@ -120,6 +124,8 @@ class Identification:
     ``rows``: the DoF rows fitted. ``explained_share``: ``1 − energy after / before`` of the
     filtered residual on the link's rows (biases removed) over the fitted samples where the
     payload is fully present (``presence`` ≥ 0.999; all fitted samples without ``presence``).
+    ``links``: of a body held by two links, both (``payload.link`` is the first, the frame of
+    ``params``); () for one link.
     """
 
     payload: Payload
@@ -141,6 +147,12 @@ class Identification:
     selection: LinkSelection | None = None
     notes: tuple[str, ...] = field(default_factory=tuple)
     explained_share: float = math.nan
+    links: tuple[str, ...] = ()
+
+    @property
+    def holder(self) -> str:
+        """The link, or ``"A+B"`` of a body held by two links (``IdentifyParams.link``)."""
+        return holder_name(self.links) if self.links else self.payload.link
 
     @property
     def heldout_reduction(self) -> float:
@@ -167,6 +179,13 @@ bias by less than this on every axis."""
 
 ACCEL_BIAS_PASSES = 4
 """At most this many accelerometer-bias passes of ``identify_payload`` after the first."""
+
+
+def _joined(a: FloatArray | None, b: FloatArray | None) -> FloatArray | None:
+    """Per-sample columns (N, k, s) side by side; None when neither is given."""
+    if a is None or b is None:
+        return b if a is None else a
+    return np.concatenate([a, b], axis=2)
 
 
 class _Elimination:
@@ -233,7 +252,7 @@ def identify_payload(robot: RobotModel, t: FloatArray, q: FloatArray, v: FloatAr
             or not all(name in names for name in IMU_BIAS_NAMES)):
         return result
     columns = nuisance[:, :, [names.index(name) for name in IMU_BIAS_NAMES]]
-    fixed = replace(p, link=result.payload.link)
+    fixed = replace(p, link=result.holder)
     selection = result.selection
     bias = np.zeros(3)
     for _ in range(ACCEL_BIAS_PASSES):
@@ -309,7 +328,7 @@ def identify_once(robot: RobotModel, t: FloatArray, q: FloatArray, v: FloatArray
         raise PipelineError(f"sample_nuisance must be (N, {robot.nv}, s) = ({n}, {robot.nv}, s), got "
                             f"{np.shape(sample_nuisance)}")
     if p.link is not None:
-        robot.link(p.link)  # raises ModelError listing the valid links
+        check_holder(robot, p.link)  # raises ModelError listing the valid links
     if presence is not None:
         presence = np.asarray(presence, dtype=float)
         if presence.shape != (n,) or not np.all((presence >= 0) & (presence <= 1)):
@@ -363,7 +382,10 @@ def identify_once(robot: RobotModel, t: FloatArray, q: FloatArray, v: FloatArray
 
     selection: LinkSelection | None = None
     if p.link is None:
-        candidates = list(p.candidate_links or [lk.name for lk in robot.links])
+        pair = hand_pair(robot)
+        candidates = list(p.candidate_links or [lk.name for lk in robot.links] + ([pair] if pair else []))
+        for name in candidates:
+            check_holder(robot, name)
         # Joint-torque offsets stay out of the selection: a payload's mean gravity torque on
         # the joint just below it is what tells a link from its parent, and an offset would
         # absorb it (docs/identify.md, "Which link"). With ``presence``, the payload-free
@@ -376,8 +398,14 @@ def identify_once(robot: RobotModel, t: FloatArray, q: FloatArray, v: FloatArray
             reg_c = prepared_regressor(robot, q, v, a, name, dt, p.lowpass_hz, keep, pre, kernel,
                                        presence)
             A_c = embed_rows(reg_c, all_rows)
-            A_proj = eliminate.regressor(A_c)
-            H_c, g_c, _ = block_statistics(A_proj.reshape(A_c.shape), b_proj, np.ones(robot.nv), blocks)
+            internal_c = embed_internal(reg_c, all_rows)
+            if internal_c is None:
+                own, b_c = eliminate, b_proj
+            else:  # the candidate's own per-sample unknowns: its problem with them eliminated
+                own = _Elimination(nuis, sel_offsets, _joined(per_sample, internal_c), n_keep)
+                b_c = own.residual(-residual_f)
+            A_proj = own.regressor(A_c)
+            H_c, g_c, _ = block_statistics(A_proj.reshape(A_c.shape), b_c, np.ones(robot.nv), blocks)
             stats[name] = (H_c, g_c)
         energy = np.array([float(np.sum(b_proj[blocks == b] ** 2)) for b in np.unique(blocks)])
         selection = select_link(stats, energy, n_resamples=max(p.bootstrap, 50), seed=p.seed)
@@ -398,7 +426,7 @@ def identify_once(robot: RobotModel, t: FloatArray, q: FloatArray, v: FloatArray
     fold = blocks % p.folds
     n_fit = len(blocks)
 
-    sn = None if per_sample is None else per_sample[:, rows]
+    sn = _joined(None if per_sample is None else per_sample[:, rows], embed_internal(reg, rows))
     offsets_used = None if offset_rows is None else offset_rows[rows]
     A_unit = _Elimination(nuis, offsets_used, sn, n_fit).regressor(Y).reshape(-1, 10)
     cond = condition_number(A_unit)
@@ -485,7 +513,8 @@ def identify_once(robot: RobotModel, t: FloatArray, q: FloatArray, v: FloatArray
         explained = (1.0 - float(np.sum(left[:, link_pos] ** 2)) / energy_before if energy_before > 0
                      else math.nan)
 
-    payload = Payload.from_params(link, fit.params)
+    holder = holder_links(link)
+    payload = Payload.from_params(holder[0], fit.params)
     eigs = np.linalg.eigvalsh(pseudo_inertia(fit.params))
     min_eig = float(eigs.min())
     if min_eig < -1e-7 * max(float(np.abs(eigs).max()), 1e-12):  # below the LMI solver's tolerance
@@ -501,4 +530,5 @@ def identify_once(robot: RobotModel, t: FloatArray, q: FloatArray, v: FloatArray
         window=(float(t_used[0]), float(t_used[-1])), rows=rows,
         biases=_bias_values(robot, rows, fit, names),
         selection=selection, notes=tuple(notes), explained_share=explained,
+        links=holder if len(holder) > 1 else (),
     )

@@ -19,6 +19,7 @@ from virtualskin.pipeline.identify.detect import DetectParams
 from virtualskin.pipeline.identify.document import identification_document, segments_document
 from virtualskin.pipeline.identify.fit import BoundingBox, method_spec
 from virtualskin.pipeline.identify.identification import Identification, IdentifyParams, identify_payload
+from virtualskin.pipeline.identify.regressor import check_holder
 from virtualskin.pipeline.identify.segments import SegmentIdentification, identify_segments, refusal_summary
 from virtualskin.pipeline.identify.series import residual_series
 
@@ -43,6 +44,21 @@ class IdentifyResult:
     segments: tuple[SegmentIdentification, ...] = ()
     truth_times: tuple[float | None, float | None] = (None, None)
     notes: tuple[str, ...] = ()
+
+
+def truth_links(meta: Mapping[str, Any]) -> tuple[str, ...]:
+    """The links holding a simulated log's payload when more than one (``truth.payload.links``), else ()."""
+    payload = (meta.get("truth") or {}).get("payload") or {}
+    links = tuple(str(link) for link in payload.get("links") or ())
+    return links if len(links) > 1 else ()
+
+
+def _add_truth_links(document: dict[str, Any], result: Identification, meta: Mapping[str, Any]) -> None:
+    """``truth.links`` and whether the fit's holder is the truth's (a body held by two links)."""
+    links = truth_links(meta)
+    if "truth" in document and (links or result.links):
+        document["truth"]["links"] = list(links)
+        document["truth"]["link_correct"] = tuple(result.links) == links
 
 
 def truth_payload(meta: Mapping[str, Any]) -> Payload | None:
@@ -114,7 +130,7 @@ def identify_dataset(dataset: Dataset | str | Path, *, robot: RobotModel | str |
     else:
         model = RobotModel.load(robot or robot_entry(data.meta))
     if link is not None:
-        model.link(link)  # raises ModelError listing the valid links
+        check_holder(model, link)  # raises ModelError listing the valid links
     if "t" not in data.signals.columns or len(data.signals) < 2:
         raise PipelineError(f"dataset {name} has no time column or fewer than 2 samples")
     t0, t1 = resolve_window(window, data.signals["t"].to_numpy(dtype=float))
@@ -139,6 +155,7 @@ def identify_dataset(dataset: Dataset | str | Path, *, robot: RobotModel | str |
             raise PipelineError(f"{name}: {refusal_summary(run)}")
         times = truth_payload_times(data.meta) if truth is not None else (None, None)
         document = identification_document(best.identification, dataset=name, truth=truth)
+        _add_truth_links(document, best.identification, data.meta)
         document |= segments_document(run.segments)
         document["detect"] = {"posture_correction": "base-parameters" if run.posture is not None else "off"}
         if truth is not None:
@@ -151,4 +168,5 @@ def identify_dataset(dataset: Dataset | str | Path, *, robot: RobotModel | str |
                               nuisance=series.nuisance, nuisance_names=series.nuisance_names,
                               kernel=series.kernel, accel_response=series.accel_response)
     document = identification_document(result, dataset=name, baseline=baseline_name, truth=truth)
+    _add_truth_links(document, result, data.meta)
     return IdentifyResult(result, truth, document)

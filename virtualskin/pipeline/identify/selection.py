@@ -5,11 +5,32 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from virtualskin.errors import PipelineError
 from virtualskin.models.conventions import FloatArray
+from virtualskin.pipeline.identify.regressor import holder_name
+
+if TYPE_CHECKING:
+    from virtualskin.models.robot import RobotModel
+
+
+def end_links(robot: RobotModel) -> tuple[str, ...]:
+    """The leaves of the kinematic tree that carry no foot contact (G1: the two wrists)."""
+    model = robot.model
+    parents = {int(model.parents[j]) for j in range(1, model.njoints)}
+    feet = {robot.link_of_frame(contact.frame).name for contact in robot.config.contacts}
+    return tuple(link.name for link in robot.links
+                 if link.joint_id not in parents and link.name not in feet)
+
+
+def hand_pair(robot: RobotModel) -> str | None:
+    """The holder name ``"A+B"`` of the two end links (``end_links``) when there are exactly
+    two (a body held in both hands), else None."""
+    ends = end_links(robot)
+    return holder_name(ends) if len(ends) == 2 else None
 
 
 @dataclass(frozen=True)
@@ -48,7 +69,9 @@ def select_link(stats: Mapping[str, tuple[FloatArray, FloatArray]], block_energy
     ``stats``: link → per-block normal equations ``(H (B, 10, 10), g (B, 10))`` of that link's
     unweighted OLS problem (``block_statistics``); ``block_energy``: (B,) ``Σ‖δE‖²`` per block
     over all DoF rows. A link's cost is the residual energy left after its OLS fit, the rows
-    it cannot touch included.
+    it cannot touch included. A candidate with per-sample unknowns of its own (a body held by
+    two links and its internal wrench) gives the normal equations of its problem with them
+    eliminated, so its cost counts only what its ten parameters explain.
     """
     names = list(stats)
     if len(names) < 2:
