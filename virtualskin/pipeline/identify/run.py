@@ -166,7 +166,8 @@ def identify_dataset(dataset: Dataset | str | Path, *, robot: RobotModel | str |
         return IdentifyResult(best.identification, truth, document, run.segments, times, run.notes)
     result = identify_payload(model, series.t, series.q, series.v, series.a, series.residual, params,
                               nuisance=series.nuisance, nuisance_names=series.nuisance_names,
-                              kernel=series.kernel, accel_response=series.accel_response)
+                              kernel=series.kernel, accel_response=series.accel_response,
+                              sample_nuisance=series.sample_nuisance)
     document = identification_document(result, dataset=name, baseline=baseline_name, truth=truth)
     _add_truth_links(document, result, data.meta)
     return IdentifyResult(result, truth, document)
