@@ -1,4 +1,4 @@
-"""Per-sample nuisance unknowns in the payload fit (against a brute-force stacked fit) and a body held by two links."""
+"""Per-sample nuisance unknowns in the payload fit; a body held by two links."""
 
 from __future__ import annotations
 
@@ -136,3 +136,29 @@ def test_internal_wrench_columns_span_mujocos_equal_and_opposite_wrench_pair(g1)
                 best_single = min(best_single, left)
     assert worst_pair < 1e-9
     assert best_single > 0.05
+
+
+def test_a_body_held_in_both_hands_is_found_and_fitted_through_any_internal_wrench(g1):
+    """Known answer: a 2 kg box on the two wrists, its wrench split between them by a random
+    internal wrench at every sample. The pair fits it (mass, CoM) and the selection prefers
+    the pair over either wrist alone; a fit on the left wrist alone misses the CoM."""
+    pair = "+".join(HANDS)
+    box = ident.Payload(HANDS[0], 2.0, (-0.07, -0.24, 0.03), (0.042, 0.019, 0.041, -0.007, 0.0, 0.003))
+    series = excitation_series(g1, seed=4, duration=8.0, rate_hz=50.0, offset_std=0.0)  # no base bias
+    reg = ident.link_regressors(g1, series.q, series.v, series.a, [pair])[pair]
+    rng = np.random.default_rng(4)
+    internal = np.zeros((len(series.t), g1.nv))
+    internal[:, reg.rows] = np.einsum("nks,ns->nk", reg.internal, rng.normal(size=(len(series.t), 6)) * 5.0)
+    residual = series.residual - payload_force(g1, series, box) - internal
+    params = ident.IdentifyParams(method="ols", bootstrap=0, lowpass_hz=None,
+                                  candidate_links=(*HANDS, pair, "torso_link"))
+    got = ident.identify_once(g1, series.t, series.q, series.v, series.a, residual, params)
+    assert got.selection is not None and got.selection.best == pair
+    assert got.links == HANDS and got.holder == pair and got.payload.link == HANDS[0]
+    com_error = np.linalg.norm(np.subtract(got.payload.com, box.com))
+    assert abs(got.payload.mass - box.mass) < 0.02 * box.mass
+    assert com_error < 0.005
+    single = ident.identify_once(g1, series.t, series.q, series.v, series.a, residual,
+                                 ident.IdentifyParams(method="ols", bootstrap=0, lowpass_hz=None,
+                                                      link=HANDS[0]))
+    assert np.linalg.norm(np.subtract(single.payload.com, box.com)) > 3 * com_error

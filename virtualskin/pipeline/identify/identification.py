@@ -197,6 +197,7 @@ class _Elimination:
     def __init__(self, nuis: FloatArray | None, offset_rows: NDArray[np.bool_] | None,
                  per_sample: FloatArray | None, n: int) -> None:
         self.offset_rows = offset_rows
+        self.n = n
         self.samples: FloatArray | None = None
         columns = nuis
         if per_sample is not None:
@@ -208,6 +209,12 @@ class _Elimination:
             columns = None if columns is None else project_samples(columns, self.samples)
         self.basis = (None if columns is None else
                       orthonormal_basis(demean_rows(columns, self.offset_rows).reshape(-1, columns.shape[2])))
+
+    def sample_rank(self) -> FloatArray:
+        """(N,) the dimensions the per-sample unknowns take out of each sample's rows."""
+        if self.samples is None:
+            return np.zeros(self.n)
+        return np.count_nonzero(np.any(self.samples != 0, axis=1), axis=1).astype(float)
 
     def regressor(self, A: FloatArray) -> FloatArray:
         """``A`` (N, k, 10) with everything eliminated."""
@@ -394,6 +401,9 @@ def identify_once(robot: RobotModel, t: FloatArray, q: FloatArray, v: FloatArray
         eliminate = _Elimination(nuis, sel_offsets, per_sample, n_keep)
         b_proj = eliminate.residual(-residual_f)
         stats: dict[str, tuple[FloatArray, FloatArray]] = {}
+        own_energy: dict[str, tuple[FloatArray, FloatArray]] = {}
+        block_ids = np.unique(blocks)
+        shared_rank = eliminate.sample_rank()
         for name in candidates:
             reg_c = prepared_regressor(robot, q, v, a, name, dt, p.lowpass_hz, keep, pre, kernel,
                                        presence)
@@ -404,11 +414,16 @@ def identify_once(robot: RobotModel, t: FloatArray, q: FloatArray, v: FloatArray
             else:  # the candidate's own per-sample unknowns: its problem with them eliminated
                 own = _Elimination(nuis, sel_offsets, _joined(per_sample, internal_c), n_keep)
                 b_c = own.residual(-residual_f)
+                removed = own.sample_rank() - shared_rank
+                own_energy[name] = (np.array([float(np.sum(b_c[blocks == b] ** 2)) for b in block_ids]),
+                                    np.array([float(np.sum(removed[blocks == b])) for b in block_ids]))
             A_proj = own.regressor(A_c)
             H_c, g_c, _ = block_statistics(A_proj.reshape(A_c.shape), b_c, np.ones(robot.nv), blocks)
             stats[name] = (H_c, g_c)
-        energy = np.array([float(np.sum(b_proj[blocks == b] ** 2)) for b in np.unique(blocks)])
-        selection = select_link(stats, energy, n_resamples=max(p.bootstrap, 50), seed=p.seed)
+        energy = np.array([float(np.sum(b_proj[blocks == b] ** 2)) for b in block_ids])
+        block_rows = np.array([float(np.sum(blocks == b)) * robot.nv for b in block_ids])
+        selection = select_link(stats, energy, n_resamples=max(p.bootstrap, 50), seed=p.seed,
+                                own=own_energy, block_rows=block_rows)
         link = selection.best
     else:
         link = p.link

@@ -8,6 +8,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
+from numpy.typing import NDArray
 
 from virtualskin.errors import PipelineError
 from virtualskin.models.conventions import FloatArray
@@ -63,15 +64,20 @@ class LinkSelection:
 
 
 def select_link(stats: Mapping[str, tuple[FloatArray, FloatArray]], block_energy: FloatArray,
-                n_resamples: int = 200, seed: int = 0) -> LinkSelection:
+                n_resamples: int = 200, seed: int = 0,
+                own: Mapping[str, tuple[FloatArray, FloatArray]] | None = None,
+                block_rows: FloatArray | None = None) -> LinkSelection:
     """Rank links by how well a payload on each explains the residual.
 
     ``stats``: link → per-block normal equations ``(H (B, 10, 10), g (B, 10))`` of that link's
     unweighted OLS problem (``block_statistics``); ``block_energy``: (B,) ``Σ‖δE‖²`` per block
     over all DoF rows. A link's cost is the residual energy left after its OLS fit, the rows
-    it cannot touch included. A candidate with per-sample unknowns of its own (a body held by
-    two links and its internal wrench) gives the normal equations of its problem with them
-    eliminated, so its cost counts only what its ten parameters explain.
+    it cannot touch included. ``own``: for a candidate with per-sample unknowns of its own (a
+    body held by two links and its internal wrench), ``(block energy (B,), dimensions removed
+    per block (B,))`` of the residual with them eliminated, and ``stats`` then holds the
+    normal equations of that problem; ``block_rows`` (B,): residual dimensions per block. Its
+    cost is its residual energy per remaining dimension scaled to all ``block_rows``
+    (unknowns free at each sample also absorb noise: compared per degree of freedom left).
     """
     names = list(stats)
     if len(names) < 2:
@@ -85,7 +91,22 @@ def select_link(stats: Mapping[str, tuple[FloatArray, FloatArray]], block_energy
         x = np.linalg.lstsq(H / np.outer(scale, scale), g / scale, rcond=None)[0]
         return float(x @ (g / scale))
 
-    cost = {n: energy - explained_energy(stats[n][0].sum(0), stats[n][1].sum(0)) for n in names}
+    own = own or {}
+    if own and block_rows is None:
+        raise PipelineError("candidates with their own per-sample unknowns need block_rows")
+
+    def cost_of(name: str, pick: slice | NDArray[np.int64]) -> float:
+        H, g = stats[name]
+        if name not in own:
+            return float(np.sum(block_energy[pick])) - explained_energy(H[pick].sum(0), g[pick].sum(0))
+        assert block_rows is not None
+        energy_c, removed = own[name]
+        rows_total = float(np.sum(block_rows[pick]))
+        left = float(np.sum(energy_c[pick])) - explained_energy(H[pick].sum(0), g[pick].sum(0))
+        return left * rows_total / max(rows_total - float(np.sum(removed[pick])), 1.0)
+
+    everything = slice(None)
+    cost = {n: cost_of(n, everything) for n in names}
     order = sorted(names, key=lambda n: cost[n])
     best, runner = order[0], order[1]
     rng = np.random.default_rng(seed)
@@ -93,8 +114,8 @@ def select_link(stats: Mapping[str, tuple[FloatArray, FloatArray]], block_energy
     wins = 0
     for _ in range(n_resamples):
         pick = rng.integers(0, n_blocks, n_blocks)
-        gain = {n: explained_energy(stats[n][0][pick].sum(0), stats[n][1][pick].sum(0)) for n in names}
-        wins += int(max(gain, key=lambda n: gain[n]) == best)
+        costs = {n: cost_of(n, pick) for n in names}
+        wins += int(min(costs, key=lambda n: costs[n]) == best)
     return LinkSelection(
         best=best, runner_up=runner, cost=cost,
         explained={n: 1.0 - cost[n] / energy for n in names},
