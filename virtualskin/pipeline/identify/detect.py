@@ -62,6 +62,17 @@ is decimated further than ``rate_hz``."""
 BASE_RCOND = 1e-8
 """Directions of the base wrench that the per-sample columns absorb to within this share
 (``base_wrench``'s eigenvalues of ``Eᵀ P⊥ E``) are not fitted (minimum norm)."""
+LOAD_BIAS_PREFIXES = ("friction.",)
+"""The constant-bias columns (``series.nuisance_names`` prefixes) fitted out of the load read
+through the legs: the drives' friction. The accelerometer's columns are left out: read as
+load they are nearly constant, and with the constant force beside them the fit on a short
+free stretch diverges (hundreds of N on the pickup log)."""
+MIN_BIAS_FREE_S = 4.0
+"""[s] A detection with fewer free seconds than this does not refit the biases."""
+BIAS_PASSES = 3
+"""With unsensed feet, the constant biases' part of the load is fitted on the previous
+detection's free samples (every sample first) and the detection redone, at most this many
+times (``detect_segments``)."""
 TRANSIENT_PASSES = 3
 """Transients are found on the load less its levels, the levels then taken again without the
 transients' samples, this many times (many pushes would otherwise move a level)."""
@@ -189,37 +200,65 @@ def world_load(robot: RobotModel, series: ResidualSeries) -> FloatArray:
     Otherwise the unsensed stance feet's wrenches are unknowns free at every sample
     (``sample_nuisance``: their columns ``U``), fitted jointly with ``w`` on the base's six
     columns ``E``: ``[w, f] = argmin |δE − E w − U f|²``, so ``w = (Eᵀ P⊥ E)⁺ Eᵀ P⊥ δE`` with
-    ``P⊥`` the projector off ``U`` (``base_wrench``). The base and leg rows then read the
+    ``P⊥`` the projector off ``U`` (``base_wrench_map``). The base and leg rows then read the
     total external wrench through the stance legs' joint torques (the feet's six unknowns
     each are pinned by the leg's six joints).
     """
+    q, residual = _checked(robot, series)
+    if series.sample_nuisance is None:
+        return _to_world(q, residual[:, 0:3])
+    gain = base_wrench_map(np.asarray(series.sample_nuisance, dtype=float))
+    return _to_world(q, np.einsum("nij,nj->ni", gain[:, 0:3], residual))
+
+
+def bias_loads(robot: RobotModel, series: ResidualSeries) -> tuple[FloatArray, FloatArray]:
+    """``world_load`` (N, 3) and the same of each of the series' constant-bias columns
+    (``series.nuisance``): (N, 3, n_b) [N per unit bias, world frame], (N, 3, 0) without
+    them; the per-sample fit of the feet computed once for both."""
+    q, residual = _checked(robot, series)
+    n_b = 0 if series.nuisance is None else series.nuisance.shape[2]
+    nuisance = np.asarray(series.nuisance, dtype=float) if n_b else np.zeros((len(q), robot.nv, 0))
+    if series.sample_nuisance is None:
+        force, columns = residual[:, 0:3], nuisance[:, 0:3, :]
+    else:
+        gain = base_wrench_map(np.asarray(series.sample_nuisance, dtype=float))[:, 0:3]
+        force = np.einsum("nij,nj->ni", gain, residual)
+        columns = np.einsum("nij,njk->nik", gain, nuisance)
+    R_world_base = cv.quat_wxyz_to_matrix(cv.quat_xyzw_to_wxyz(q[:, 3:7]))
+    world = np.asarray(np.einsum("nij,njk->nik", R_world_base, columns))
+    return _to_world(q, force), world
+
+
+def _checked(robot: RobotModel, series: ResidualSeries) -> tuple[FloatArray, FloatArray]:
     q = np.asarray(series.q, dtype=float)
     residual = np.asarray(series.residual, dtype=float)
     if q.ndim != 2 or q.shape[1] != robot.nq or residual.shape != (q.shape[0], robot.nv):
         raise PipelineError(f"the series must hold q (N, {robot.nq}) and residual (N, {robot.nv}); "
                             f"got {q.shape} and {residual.shape}")
+    return q, residual
+
+
+def _to_world(q: FloatArray, force: FloatArray) -> FloatArray:
     R_world_base = cv.quat_wxyz_to_matrix(cv.quat_xyzw_to_wxyz(q[:, 3:7]))
-    if series.sample_nuisance is None:
-        force = residual[:, 0:3]
-    else:
-        force = base_wrench(residual, np.asarray(series.sample_nuisance, dtype=float))[:, 0:3]
     return np.asarray(np.einsum("nij,nj->ni", R_world_base, force))
 
 
-def base_wrench(residual: FloatArray, columns: FloatArray) -> FloatArray:
-    """The floating base's wrench ``w`` (N, 6) [N, N·m; base frame, Pinocchio's order] fitted
-    per sample jointly with unknowns on ``columns`` (N, nv, k): the least squares of
-    ``residual (N, nv) ≈ E w + columns f``, ``E`` the base's six rows (``world_load``);
-    the minimum-norm ``w`` where the columns absorb part of the base's rows."""
-    if columns.shape[:2] != residual.shape:
-        raise PipelineError(f"the per-sample columns must be (N, nv, k) = {residual.shape} + (k,); "
-                            f"got {columns.shape}")
+def base_wrench_map(columns: FloatArray) -> FloatArray:
+    """The map ``G`` (N, 6, nv) from a residual to the floating base's wrench ``w = G r``
+    [N, N·m; base frame, Pinocchio's order] fitted per sample jointly with unknowns on
+    ``columns`` (N, nv, k): the least squares of ``r ≈ E w + columns f``, ``E`` the base's six
+    rows (``world_load``); the minimum-norm ``w`` where the columns absorb part of the base's
+    rows (``BASE_RCOND``)."""
+    columns = np.asarray(columns, dtype=float)
+    if columns.ndim != 3 or columns.shape[1] < 6:
+        raise PipelineError(f"the per-sample columns must be (N, nv, k), got {columns.shape}")
     basis = feet_model.foot_basis(columns)
-    projected = feet_model.project_out(basis, residual)
     base = basis[:, 0:6, :]
-    normal = np.eye(6)[None] - np.einsum("nim,njm->nij", base, base)  # Eᵀ P⊥ E
+    complement = -np.einsum("nim,njm->nij", base, basis)  # rows 0..5 of P⊥ = I − Q Qᵀ
+    complement[:, :, 0:6] += np.eye(6)[None]
+    normal = complement[:, :, 0:6]  # Eᵀ P⊥ E
     inverse = np.linalg.pinv(normal, rcond=BASE_RCOND, hermitian=True)
-    return np.asarray(np.einsum("nij,nj->ni", inverse, projected[:, 0:6]))
+    return np.asarray(np.einsum("nij,njk->nik", inverse, complement))
 
 
 # --------------------------------------------------------------------------- level fit
@@ -314,10 +353,45 @@ def detect_segments(robot: RobotModel, series: ResidualSeries,
     n = len(t)
     if n < 3 or not np.all(np.diff(t) > 0):
         raise PipelineError(f"payload detection needs at least 3 samples in increasing time, got {n}")
-    if load is None:
-        load = world_load(robot, series)
-    elif np.shape(load) != (n, 3):
-        raise PipelineError(f"the load must be (N, 3) = ({n}, 3) [N, world frame], got {np.shape(load)}")
+    if load is not None:
+        if np.shape(load) != (n, 3):
+            raise PipelineError(f"the load must be (N, 3) = ({n}, 3) [N, world frame], got {np.shape(load)}")
+        return _detect_load(t, np.asarray(load, dtype=float), params)
+    if series.sample_nuisance is None or series.nuisance is None or not series.nuisance.shape[2]:
+        return _detect_load(t, world_load(robot, series), params)
+    # Unsensed feet: the load is read through the legs' joint torques, which carry the drives'
+    # friction and the other constant biases: fitted on the free samples and taken off.
+    raw, columns = bias_loads(robot, series)
+    chosen = [k for k, name in enumerate(series.nuisance_names) if name.startswith(LOAD_BIAS_PREFIXES)]
+    columns = columns[:, :, chosen]
+    dt = float(np.median(np.diff(t)))
+    free = np.ones(n, dtype=bool)
+    detection = _detect_load(t, raw - bias_load(raw, columns, free), params)
+    for _ in range(BIAS_PASSES - 1):
+        if np.sum(detection.free) * dt < MIN_BIAS_FREE_S or np.array_equal(detection.free, free):
+            break
+        free = detection.free
+        detection = _detect_load(t, raw - bias_load(raw, columns, free), params)
+    return detection
+
+
+def bias_load(load: FloatArray, columns: FloatArray, free: BoolArray) -> FloatArray:
+    """The part (N, 3) of ``load`` (N, 3) [N] that the constant biases explain: the least
+    squares of ``load ≈ columns β + c`` on the ``free`` samples (N,), ``columns`` (N, 3, n_b)
+    (``bias_loads``), ``c`` a constant force; returns ``columns β + c`` on every sample (the
+    accelerometer's columns are nearly constant, so only the sum is determined: the free
+    samples then read zero load)."""
+    free = np.asarray(free, dtype=bool)
+    m = int(np.sum(free))
+    design = np.concatenate([columns[free].reshape(3 * m, -1), np.tile(np.eye(3), (m, 1))], axis=1)
+    finite = np.all(np.isfinite(design), axis=1) & np.isfinite(load[free].reshape(-1))
+    beta = np.linalg.lstsq(design[finite], load[free].reshape(-1)[finite], rcond=None)[0]
+    return np.asarray(columns @ beta[:-3] + beta[-3:])
+
+
+def _detect_load(t: FloatArray, load: FloatArray, params: DetectParams) -> Detection:
+    """Steps 1–4 on the external force ``load`` (N, 3) [N, world frame] at times ``t``."""
+    n = len(t)
     load = np.nan_to_num(np.asarray(load, dtype=float))
     dt = float(np.median(np.diff(t)))
     stride = max(1, round(1.0 / (dt * params.rate_hz)), math.ceil(n / MAX_FIT_POINTS))

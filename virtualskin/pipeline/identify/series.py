@@ -9,6 +9,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from virtualskin.models.conventions import FloatArray
+from virtualskin.models.joints import DEFAULT_SIGN_VELOCITY, sign_smooth
 from virtualskin.pipeline import dynamics as dyn
 from virtualskin.pipeline.identify.filters import convolve_time, derivative_kernel, kernel_consistent
 from virtualskin.pipeline.stages import accel as accel_stage
@@ -161,6 +162,12 @@ def bias_columns(robot: RobotModel, signals: Any, state: Any, a: FloatArray, acc
       again with the bias added) and δE by ``M(q) Δa_k = RNEA(q, v, a + Δa_k) − RNEA(q, v, a)``
       (a constant passes ``K`` unchanged, so ``signals`` may hold the filtered accelerometer);
       ``response``: ``Δa`` (N, nv, 3) if already computed (``accelerometer_response``).
+    - ``friction.<joint>.coulomb`` [per N·m], ``friction.<joint>.viscous`` [per N·m·s/rad]:
+      with torques from motor current (``joint_torque.source = "motor_current"``) the
+      reported torque carries the drive's friction, ``coulomb sign_smooth(dq) + viscous dq``
+      (``models.joints``), so per unit of each a column ``−sign_smooth(dq_j)`` or ``−dq_j`` on
+      the joint's row (through ``kernel``), for every joint with a friction prior in the
+      config (``friction_columns``).
 
     Joint-torque offsets are constant per joint row and handled by ``fit_payload`` itself.
     """
@@ -179,4 +186,33 @@ def bias_columns(robot: RobotModel, signals: Any, state: Any, a: FloatArray, acc
     for k, name in enumerate(IMU_BIAS_NAMES):
         columns.append(dyn.rnea(est, state.q, state.v, a + response[:, :, k]) - base)
         names.append(name)
+    friction, friction_names = friction_columns(robot, state.v, kernel)
+    columns.extend(np.moveaxis(friction, 2, 0))
+    names.extend(friction_names)
+    return np.stack(columns, axis=2), tuple(names)
+
+
+def friction_columns(robot: RobotModel, v: FloatArray, kernel: FloatArray | None = None
+                     ) -> tuple[FloatArray, tuple[str, ...]]:
+    """The change of δE (N, nv, n_f) per unit drive friction of each joint with a Coulomb or
+    viscous prior, when the torques come from motor current (``bias_columns``), and the
+    names; (N, nv, 0) otherwise. ``v`` (N, nv) the state's velocities."""
+    torque = robot.config.joint_torque
+    v = np.asarray(v, dtype=float)
+    n = v.shape[0]
+    columns: list[FloatArray] = []
+    names: list[str] = []
+    if torque.source == "motor_current":
+        for j, joint in enumerate(robot.joint_names):
+            dq = v[:, 6 + j]
+            for kind, prior, feature in (("coulomb", torque.coulomb_of(joint),
+                                          sign_smooth(dq, DEFAULT_SIGN_VELOCITY)),
+                                         ("viscous", torque.viscous_of(joint), dq)):
+                if prior > 0:
+                    column = np.zeros((n, robot.nv))
+                    column[:, 6 + j] = -feature
+                    columns.append(convolve_time(column, kernel) if kernel is not None else column)
+                    names.append(f"friction.{joint}.{kind}")
+    if not columns:
+        return np.zeros((n, robot.nv, 0)), ()
     return np.stack(columns, axis=2), tuple(names)

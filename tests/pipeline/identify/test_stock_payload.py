@@ -1,0 +1,140 @@
+"""Payloads on a robot without foot F/T (g1-stock): the stance feet's wrenches as per-sample unknowns.
+
+Known answers on synthetic residuals: the external force read back through the legs whatever
+the (large, changing) foot wrenches, a payload's segment and mass found through them with the
+drives' friction in the joint torques, and the payload identified with the feet projected.
+"""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from tests.pipeline.identify import synthetic_payload as sp
+from virtualskin.errors import PipelineError
+from virtualskin.models.joints import DEFAULT_SIGN_VELOCITY, sign_smooth
+from virtualskin.models.robot import RobotModel
+from virtualskin.pipeline.identify import detect as det
+from virtualskin.pipeline.identify import series as series_module
+from virtualskin.pipeline.identify.identification import IdentifyParams, identify_payload
+
+BENT = {"hip_pitch": -0.3, "knee": 0.6, "ankle_pitch": -0.3}
+"""[rad] Added to the legs' joints of the synthetic motion: a standing robot's bent knees (the
+straight-legged neutral pose is a singularity of the legs)."""
+
+
+@pytest.fixture(scope="module")
+def stock():
+    return RobotModel.load("g1-stock")
+
+
+def _stock_series(robot, *, seed, duration, rate_hz=50.0, amplitude=0.3):
+    series = sp.excitation_series(robot, seed=seed, duration=duration, rate_hz=rate_hz,
+                                  amplitude=amplitude)
+    q = series.q.copy()
+    for j, joint in enumerate(robot.joint_names):
+        for key, angle in BENT.items():
+            if key in joint:
+                q[:, 7 + j] += angle
+    state = SimpleNamespace(q=q, v=series.v, stance=np.ones((len(series.t), 2), dtype=bool))
+    columns = series_module.foot_columns(robot, state)
+    return series._replace(q=q, sample_nuisance=columns)
+
+
+def _with_foot_wrenches(series, seed, scale=150.0):
+    """δE plus smooth random wrenches of both feet (N, 12) through their columns."""
+    rng = np.random.default_rng(seed)
+    k = series.sample_nuisance.shape[2]
+    freq = rng.uniform(0.1, 1.0, size=k)
+    phase = rng.uniform(0, 2 * np.pi, size=k)
+    wrench = scale * (rng.uniform(-1, 1, size=k) + 0.5 * np.sin(2 * np.pi * freq * series.t[:, None] + phase))
+    added = np.einsum("nvk,nk->nv", series.sample_nuisance, wrench)
+    return series._replace(residual=series.residual + added)
+
+
+def test_foot_columns_are_the_stance_feet_only(stock, g1):
+    series = _stock_series(stock, seed=0, duration=2.0)
+    assert series.sample_nuisance.shape == (len(series.t), stock.nv, 12)
+    state = SimpleNamespace(q=series.q, v=series.v, stance=np.array([[True, False]] * len(series.t)))
+    one = series_module.foot_columns(stock, state)
+    np.testing.assert_array_equal(one[:, :, 6:], 0.0)
+    np.testing.assert_allclose(one[:, :, :6], series.sample_nuisance[:, :, :6])
+    assert series_module.foot_columns(g1, state) is None  # every foot of the G1 has its F/T
+
+
+def test_world_load_reads_the_force_through_the_legs(stock):
+    """A push on the torso or an arm reads back whole from the base and leg rows whatever the
+    feet carry; the base rows alone are off by the feet's wrenches."""
+    base = _stock_series(stock, seed=1, duration=4.0)
+    quiet = _with_foot_wrenches(base._replace(residual=np.zeros_like(base.residual)), seed=2)
+    force = np.array([12.0, -7.0, 25.0])
+    on = (base.t > 1.1) & (base.t < 2.9)
+    for link in ("torso_link", "left_elbow_link"):
+        pushed = sp.inject_force(stock, quiet, link, force, 1.0, 3.0, ramp_s=0.1)
+        load = det.world_load(stock, pushed)
+        np.testing.assert_allclose(load[on], np.broadcast_to(force, (on.sum(), 3)), atol=1e-6)
+        np.testing.assert_allclose(load[base.t < 0.9], 0.0, atol=1e-6)
+        plain = det.world_load(stock, pushed._replace(sample_nuisance=None))
+        assert np.min(np.abs(plain[on] - force).max(axis=1)) > 10.0
+
+
+def test_friction_columns_follow_the_torque_source(stock, g1):
+    v = np.random.default_rng(0).normal(scale=0.1, size=(50, stock.nv))
+    columns, names = series_module.friction_columns(stock, v)
+    assert len(names) == columns.shape[2] == 2 * len(stock.joint_names)
+    k = names.index("friction.left_knee_joint.coulomb")
+    j = 6 + stock.joint_names.index("left_knee_joint")
+    np.testing.assert_allclose(columns[:, j, k], -sign_smooth(v[:, j], DEFAULT_SIGN_VELOCITY))
+    assert np.count_nonzero(columns[:, :, k]) == np.count_nonzero(columns[:, j, k])
+    assert series_module.friction_columns(g1, v[:, :g1.nv])[1] == ()  # torque sensors
+
+
+def _friction(robot, series, seed):
+    """δE's drive friction (the reported motor torque carries it): −(C sign + b dq) per joint,
+    with the friction columns' names and the true coefficients."""
+    columns, names = series_module.friction_columns(robot, series.v)
+    rng = np.random.default_rng(seed)
+    truth = np.array([rng.uniform(1.0, 2.5) if n.endswith("coulomb") else rng.uniform(0.1, 0.3)
+                      for n in names])
+    return columns @ truth, columns, names
+
+
+def test_a_payload_is_found_through_the_legs_despite_friction(stock):
+    """The 3 kg backpack on for 10–22 s of a 32 s log: its segment and weight from the legs'
+    torques, the friction (1–2.5 N·m Coulomb on every joint, about 60 N of load) fitted away."""
+    series = _with_foot_wrenches(_stock_series(stock, seed=3, duration=32.0), seed=4)
+    friction, columns, names = _friction(stock, series, seed=5)
+    loaded = sp.inject_payload(stock, series, sp.BACKPACK, 10.0, 22.0)
+    loaded = loaded._replace(residual=loaded.residual + friction, nuisance=columns, nuisance_names=names)
+    detection = det.detect_segments(stock, loaded)
+    assert len(detection.segments) == 1
+    seg = detection.segments[0]
+    assert abs(seg.start - 10.0) < 0.2 and abs(seg.end - 22.0) < 0.2
+    assert seg.mass_kg == pytest.approx(3.0, rel=0.05)
+    # Without the friction columns the same log's load swings by the friction: it must matter.
+    raw = det.world_load(stock, loaded)
+    fitted = det.bias_load(raw, det.bias_loads(stock, loaded)[1], detection.free)
+    assert np.std(fitted[:, 2]) > 5.0
+
+
+def test_a_payload_is_identified_with_the_feet_projected(stock):
+    """The backpack identified on a log whose feet carry large changing wrenches: the feet as
+    per-sample unknowns give its mass and CoM; without them the fit is refused or far off.
+    Without the low-pass: the feet's term ``J_cᵀ f`` with ``f`` free per sample does not
+    commute with a filter (docs/identify.md, "Stock robots (no foot F/T)")."""
+    series = _with_foot_wrenches(_stock_series(stock, seed=6, duration=16.0), seed=7)
+    loaded = sp.inject_payload(stock, series, sp.BACKPACK, 5.0, 11.0)
+    presence = sp.presence(loaded.t, 5.0, 11.0)
+    params = IdentifyParams(link="torso_link", bootstrap=0, method="ols", lowpass_hz=None)
+    result = identify_payload(stock, loaded.t, loaded.q, loaded.v, loaded.a, loaded.residual, params,
+                              presence=presence, sample_nuisance=loaded.sample_nuisance)
+    assert result.payload.mass == pytest.approx(3.0, rel=0.02)
+    assert np.linalg.norm(np.asarray(result.payload.com) - np.asarray(sp.BACKPACK.com)) < 0.01
+    try:
+        plain = identify_payload(stock, loaded.t, loaded.q, loaded.v, loaded.a, loaded.residual, params,
+                                 presence=presence)
+    except PipelineError:
+        return
+    assert abs(plain.payload.mass - 3.0) > 0.3
