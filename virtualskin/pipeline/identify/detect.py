@@ -98,7 +98,10 @@ class DetectParams:
     and of the free samples; ``transient_on_n``, ``transient_off_n`` [N], ``transient_min_on_s``,
     ``transient_min_off_s`` [s]: the hysteresis of the transients (``track``'s rule) on the
     load less its levels low-passed at ``transient_lowpass_hz`` [Hz]; ``transient_guard_s``
-    [s]: the widening of a transient, out of the free samples.
+    [s]: the widening of a transient, out of the free samples; ``still_rad_s`` [rad/s]: with
+    unsensed feet, the RMS joint speed of the stance legs (low-passed at
+    ``transition_lowpass_hz``) below which the load read through them is not read (the
+    drives' stiction holds any torque up to their Coulomb level).
     """
 
     min_step_kg: float = 0.5
@@ -119,13 +122,14 @@ class DetectParams:
     transient_min_off_s: float = 0.2
     transient_lowpass_hz: float = 2.0
     transient_guard_s: float = 0.3
+    still_rad_s: float = 0.05
 
     def __post_init__(self) -> None:
         for name in ("min_step_kg", "min_duration_s", "lowpass_hz", "rate_hz", "min_piece_s", "min_end_s",
                      "transition_lowpass_hz", "search_s", "transient_lowpass_hz"):
             if not getattr(self, name) > 0:
                 raise PipelineError(f"detection {name} must be > 0, got {getattr(self, name)}")
-        for name in ("guard_s", "transient_guard_s", "untared_min_kg"):
+        for name in ("guard_s", "transient_guard_s", "untared_min_kg", "still_rad_s"):
             if not getattr(self, name) >= 0:
                 raise PipelineError(f"detection {name} must be >= 0, got {getattr(self, name)}")
         if not 0 < self.persistence <= 1:
@@ -365,14 +369,62 @@ def detect_segments(robot: RobotModel, series: ResidualSeries,
     chosen = [k for k, name in enumerate(series.nuisance_names) if name.startswith(LOAD_BIAS_PREFIXES)]
     columns = columns[:, :, chosen]
     dt = float(np.median(np.diff(t)))
+    readable = legs_moving(series, params)
+    if not np.any(readable):
+        readable = np.ones(n, dtype=bool)
+
+    def detect(free: BoolArray) -> Detection:
+        return _detect_readable(t, raw - bias_load(raw, columns, free & readable), readable, params)
+
     free = np.ones(n, dtype=bool)
-    detection = _detect_load(t, raw - bias_load(raw, columns, free), params)
+    detection = detect(free)
     for _ in range(BIAS_PASSES - 1):
         if np.sum(detection.free) * dt < MIN_BIAS_FREE_S or np.array_equal(detection.free, free):
             break
         free = detection.free
-        detection = _detect_load(t, raw - bias_load(raw, columns, free), params)
+        detection = detect(free)
     return detection
+
+
+def legs_moving(series: ResidualSeries, params: DetectParams) -> BoolArray:
+    """The samples (N,) where the joints the unsensed feet's columns reach (the stance legs)
+    move: their RMS speed, low-passed at ``transition_lowpass_hz``, at least ``still_rad_s``.
+    Every sample without such columns."""
+    n = len(series.t)
+    if series.sample_nuisance is None:
+        return np.ones(n, dtype=bool)
+    reach = np.any(np.asarray(series.sample_nuisance) != 0, axis=(0, 2))
+    reach[0:6] = False
+    if not np.any(reach):
+        return np.ones(n, dtype=bool)
+    speed = np.sqrt(np.mean(np.asarray(series.v, dtype=float)[:, reach] ** 2, axis=1))
+    dt = float(np.median(np.diff(series.t)))
+    return np.asarray(lowpass(speed, dt, params.transition_lowpass_hz) >= params.still_rad_s)
+
+
+def _detect_readable(t: FloatArray, load: FloatArray, readable: BoolArray, params: DetectParams) -> Detection:
+    """``_detect_load`` on the ``readable`` samples (N,) alone, its indices mapped back to the
+    whole log: the unreadable samples are neither free nor steady (a segment's steady part
+    then starts and ends on readable samples), and a transition between two readable
+    stretches has its midpoint in the gap, where the load crosses half-way on the straight
+    line between them (the attach or detach lies somewhere in the gap)."""
+    if np.all(readable):
+        return _detect_load(t, load, params)
+    index = np.flatnonzero(readable)
+    sub = _detect_load(t[index], load[index], params)
+    free = np.zeros(len(t), dtype=bool)
+    free[index] = sub.free
+
+    def span(lo: int, hi: int) -> tuple[int, int]:
+        if hi > lo:
+            return int(index[lo]), int(index[hi - 1]) + 1
+        at = int(index[min(lo, len(index) - 1)])
+        return at, at
+
+    segments = tuple(replace(seg, i0=i0, i1=i1) for seg in sub.segments
+                     for i0, i1 in [span(seg.i0, seg.i1)])
+    transient = tuple(span(lo, hi) for lo, hi in sub.transient)
+    return replace(sub, segments=segments, free=free, transient=transient)
 
 
 def bias_load(load: FloatArray, columns: FloatArray, free: BoolArray) -> FloatArray:
