@@ -7,13 +7,16 @@ from δE everywhere; detection again on the corrected residual; then, per segmen
 fit of ``identify_payload`` over the segment and its neighbouring free stretches, with the
 payload's ``presence`` 1 on the segment and 0 on the free samples, transitions and
 transients masked out: the constant sensor biases are pinned by the free stretches, the
-payload by the difference (docs/identify.md, "Payloads that come and go").
+payload by the difference. The holder link's own inertial-parameter error enters that fit as ten
+constant unknowns of its own (``own_link_columns``): the posture correction, fitted on the
+unfiltered free samples, leaves an error along the link's own parameters that the low-passed
+payload fit would otherwise read as payload (docs/identify.md, "Payloads that come and go").
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -27,8 +30,14 @@ from virtualskin.pipeline.identify.identification import (
     RefusedError,
     identify_payload,
 )
+from virtualskin.pipeline.identify.regressor import embed_rows, holder_links, prepared_regressor
 from virtualskin.pipeline.identify.series import ResidualSeries
-from virtualskin.pipeline.stages.posture import BaseParameters, PostureBias, fit_posture_bias
+from virtualskin.pipeline.stages.posture import (
+    PARAMETER_NAMES,
+    BaseParameters,
+    PostureBias,
+    fit_posture_bias,
+)
 
 if TYPE_CHECKING:
     from virtualskin.models.robot import RobotModel
@@ -97,6 +106,28 @@ def posture_corrected(robot: RobotModel, series: ResidualSeries, free: BoolArray
     return series._replace(residual=series.residual - predicted - bias.offset[None, :]), bias
 
 
+OWN_PREFIX = "own"
+"""Nuisance names of the holder link's own parameter error: ``own.<link>.<parameter>``."""
+
+
+def own_link_columns(robot: RobotModel, series: ResidualSeries, holder: str
+                     ) -> tuple[FloatArray, tuple[str, ...]]:
+    """The holder's own inertial-parameter error as constant unknowns: ``(N, nv, 10 k)`` columns
+    ``J_Lᵀ Y_L`` of each of its ``k`` links (one, or two for ``"A+B"``), built like the payload
+    regressor (``kernel_consistent`` with ``series.kernel``, no presence: the link's model error
+    is there with or without the payload, unfiltered: ``identify_once`` low-passes nuisance
+    columns itself), and their names ``own.<link>.<parameter>`` (``PARAMETER_NAMES``)."""
+    n = len(series.t)
+    dt = float(np.median(np.diff(series.t))) if n > 1 else 1.0
+    blocks, names = [], []
+    for link in holder_links(holder):
+        reg = prepared_regressor(robot, series.q, series.v, series.a, link, dt, None,
+                                 np.arange(n, dtype=np.int64), 1, series.kernel, None)
+        blocks.append(embed_rows(reg, np.arange(robot.nv, dtype=np.int64)))
+        names += [f"{OWN_PREFIX}.{link}.{x}" for x in PARAMETER_NAMES]
+    return np.concatenate(blocks, axis=2), tuple(names)
+
+
 def _span(segment: Segment) -> str:
     return f"{segment.start:.2f}–{segment.end:.2f} s"
 
@@ -123,11 +154,15 @@ def segment_window(detection: Detection, index: int, t: FloatArray
 
 
 def identify_segment(robot: RobotModel, series: ResidualSeries, detection: Detection, index: int,
-                     params: IdentifyParams | None = None) -> SegmentIdentification:
+                     params: IdentifyParams | None = None, *, own_link: bool = True
+                     ) -> SegmentIdentification:
     """Identify segment ``index`` of ``detection`` on ``series`` (``segment_window``), or refuse
     it: two payloads overlapping in it (``changes``), a steady part shorter than
     ``params.min_duration_s``, too little motion or a condition number above
-    ``params.max_condition`` (``RefusedError``)."""
+    ``params.max_condition`` (``RefusedError``). ``own_link``: fit the holder link's own
+    parameter error alongside (``own_link_columns``; the link selected first when
+    ``params.link`` is None) when the window holds at least ``MIN_FREE_S`` of free samples
+    (without them it is the payload itself)."""
     p = params or IdentifyParams()
     seg = detection.segments[index]
     if seg.changes:
@@ -147,11 +182,29 @@ def identify_segment(robot: RobotModel, series: ResidualSeries, detection: Detec
     inside = np.zeros(len(t), dtype=bool)
     inside[window] = True
     part = series.select(inside)
+    free_s = float(np.sum(mask & (presence == 0.0))) * dt
+
+    def fit(params_: IdentifyParams, nuisance: FloatArray | None, names: tuple[str, ...]) -> Identification:
+        return identify_payload(robot, part.t, part.q, part.v, part.a, part.residual, params_,
+                                nuisance=nuisance, nuisance_names=names, kernel=part.kernel,
+                                accel_response=part.accel_response, presence=presence,
+                                sample_mask=mask)
+
+    given = tuple(part.nuisance_names)
     try:
-        result = identify_payload(robot, part.t, part.q, part.v, part.a, part.residual, p,
-                                  nuisance=part.nuisance, nuisance_names=part.nuisance_names,
-                                  kernel=part.kernel, accel_response=part.accel_response,
-                                  presence=presence, sample_mask=mask)
+        if not (own_link and p.biases and free_s >= MIN_FREE_S):
+            result = fit(p, part.nuisance, given)
+        else:
+            first: Identification | None = None
+            link = p.link
+            if link is None:  # the selection first (its own resamples), then the joint fit
+                first = fit(replace(p, bootstrap=0), part.nuisance, given)
+                link = first.payload.link
+            columns, names = own_link_columns(robot, part, link)
+            nuisance = columns if part.nuisance is None else np.concatenate([part.nuisance, columns], axis=2)
+            result = fit(replace(p, link=link), nuisance, given + names)
+            if first is not None:
+                result = replace(result, selection=first.selection)
     except RefusedError as err:
         return SegmentIdentification(seg, None, f"segment {_span(seg)}: {err}",
                                      condition_number=err.condition_number)
@@ -160,12 +213,13 @@ def identify_segment(robot: RobotModel, series: ResidualSeries, detection: Detec
 
 def identify_segments(robot: RobotModel, series: ResidualSeries, params: IdentifyParams | None = None,
                       detect_params: DetectParams | None = None, *, posture: bool = True,
-                      base: BaseParameters | None = None) -> SegmentRun:
+                      base: BaseParameters | None = None, own_link: bool = True) -> SegmentRun:
     """Find the payload segments of ``series`` (untared, ``residual_series``) and identify each
     with the log's free stretches as its baseline (module docstring). ``posture``: fit and
     subtract the posture correction (off: the constant sensor biases alone are the
     baseline; ``base``: the robot's ``BaseParameters`` if already computed). ``params.link``:
-    the link of every segment (None: selected per segment)."""
+    the link of every segment (None: selected per segment). ``own_link``: as
+    ``identify_segment``."""
     p = params or IdentifyParams()
     first = detect_segments(robot, series, detect_params)
     notes: list[str] = []
@@ -180,7 +234,7 @@ def identify_segments(robot: RobotModel, series: ResidualSeries, params: Identif
     detection = detect_segments(robot, corrected, detect_params) if bias is not None else first
     if not detection.segments:
         return SegmentRun((), detection, first, bias, corrected, tuple(notes))
-    results = tuple(identify_segment(robot, corrected, detection, k, p)
+    results = tuple(identify_segment(robot, corrected, detection, k, p, own_link=own_link)
                     for k in range(len(detection.segments)))
     return SegmentRun(results, detection, first, bias, corrected, tuple(notes))
 
@@ -193,5 +247,5 @@ def refusal_summary(run: SegmentRun) -> str:
         s.refusal or "" for s in run.segments)
 
 
-__all__ = ["MIN_FREE_S", "SegmentIdentification", "SegmentRun", "identify_segment", "identify_segments",
-           "posture_corrected", "refusal_summary", "segment_window"]
+__all__ = ["MIN_FREE_S", "OWN_PREFIX", "SegmentIdentification", "SegmentRun", "identify_segment",
+           "identify_segments", "own_link_columns", "posture_corrected", "refusal_summary", "segment_window"]
