@@ -124,7 +124,9 @@ def segments_table(segments: Any, truth: Any | None, truth_times: tuple[float | 
     mass [%], CoM [mm]); then one ``refused:`` line per refused segment."""
     import numpy as np
 
-    header = (f"{'segment':>7s} {'link':24s} {'start [s]':>9s} {'end [s]':>9s} {'mass [kg]':>9s} "
+    width = max([24] + [len(item.identification.holder) for item in segments
+                        if item.identification is not None])
+    header = (f"{'segment':>7s} {'link':{width}s} {'start [s]':>9s} {'end [s]':>9s} {'mass [kg]':>9s} "
               f"{'explained':>9s}")
     if truth is not None:
         header += f" {'start err':>9s} {'end err':>9s} {'mass err':>9s} {'CoM err':>8s}"
@@ -138,7 +140,7 @@ def segments_table(segments: Any, truth: Any | None, truth_times: tuple[float | 
         pay = item.identification.payload
         start = "open" if seg.open_start else f"{seg.start:.2f}"
         end = "open" if seg.open_end else f"{seg.end:.2f}"
-        line = (f"{k:>7d} {item.identification.holder:24s} {start:>9s} {end:>9s} {pay.mass:>9.3f} "
+        line = (f"{k:>7d} {item.identification.holder:{width}s} {start:>9s} {end:>9s} {pay.mass:>9.3f} "
                 f"{100 * item.explained_share:>7.1f} %")
         if truth is not None:
             def err(value: float, true: float | None, is_open: bool) -> str:

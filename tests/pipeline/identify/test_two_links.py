@@ -162,3 +162,33 @@ def test_a_body_held_in_both_hands_is_found_and_fitted_through_any_internal_wren
                                  ident.IdentifyParams(method="ols", bootstrap=0, lowpass_hz=None,
                                                       link=HANDS[0]))
     assert np.linalg.norm(np.subtract(single.payload.com, box.com)) > 3 * com_error
+
+
+@pytest.mark.slow
+def test_simulated_box_in_hands(g1, tmp_path):
+    """vskin simulate box-in-hands --noise realistic --mismatch 0.05 → convert → identify
+    --detect (link selected): the pair of wrists, times within 0.2 s, mass 2 %, CoM 1 cm, LMI
+    consistent (the log of /tmp/p20/box)."""
+    import tomllib
+
+    from click.testing import CliRunner
+
+    from virtualskin.cli import main
+    from virtualskin.data.convert import convert_log
+    from virtualskin.data.sim.run import SimulationOptions, simulate
+    from virtualskin.data.sim.scenarios import builtin_scenario
+
+    simulate(g1, builtin_scenario("box-in-hands"), tmp_path / "box.mcap",
+             SimulationOptions(noise="realistic", mismatch=0.05))
+    convert_log(tmp_path / "box.mcap", g1, tmp_path / "box")
+    out = tmp_path / "payload.toml"
+    result = CliRunner().invoke(main, ["identify", str(tmp_path / "box"), "--detect", "-o", str(out)])
+    assert result.exit_code == 0, (result.output, result.exception)
+    doc = tomllib.loads(out.read_text())
+    truth = doc["truth"]
+    assert doc["links"] == list(HANDS) and truth["links"] == list(HANDS) and truth["link_correct"]
+    (seg,) = doc["segments"]
+    assert abs(seg["start"] - truth["attach"]) <= 0.2 and abs(seg["end"] - truth["detach"]) <= 0.2
+    assert abs(doc["mass"] / truth["mass"] - 1.0) <= 0.02
+    assert np.linalg.norm(np.array(doc["com"]) - np.array(truth["com"])) <= 0.01
+    assert doc["min_eig_pseudo_inertia"] >= -1e-7
