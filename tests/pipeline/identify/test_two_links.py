@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tests.pipeline.identify.synthetic_payload import BACKPACK, excitation_series, payload_force
+from tests.pipeline.identify.synthetic_payload import BACKPACK, TOOL, excitation_series, payload_force
 from virtualskin.pipeline import identify as ident
 from virtualskin.pipeline.identify.fit import fit_payload
 from virtualskin.pipeline.identify.selection import hand_pair
@@ -162,6 +162,10 @@ def test_a_body_held_in_both_hands_is_found_and_fitted_through_any_internal_wren
                                  ident.IdentifyParams(method="ols", bootstrap=0, lowpass_hz=None,
                                                       link=HANDS[0]))
     assert np.linalg.norm(np.subtract(single.payload.com, box.com)) > 3 * com_error
+    # A tool in the left hand alone: the left wrist, not the pair (which contains it, w = 0).
+    residual = series.residual - payload_force(g1, series, TOOL)
+    one_hand = ident.identify_once(g1, series.t, series.q, series.v, series.a, residual, params)
+    assert one_hand.selection is not None and one_hand.selection.best == HANDS[0] and not one_hand.links
 
 
 @pytest.mark.slow
