@@ -196,3 +196,15 @@ def test_simulated_box_in_hands(g1, tmp_path):
     assert abs(doc["mass"] / truth["mass"] - 1.0) <= 0.02
     assert np.linalg.norm(np.array(doc["com"]) - np.array(truth["com"])) <= 0.01
     assert doc["min_eig_pseudo_inertia"] >= -1e-7
+
+
+def test_a_malformed_or_unknown_pair_is_refused_naming_the_choices(g1):
+    from virtualskin.errors import ModelError, PipelineError
+    from virtualskin.pipeline.identify.regressor import check_holder
+
+    assert check_holder(g1, "+".join(HANDS)) == HANDS
+    for bad in ("a+b+c", "torso_link+torso_link", "torso_link+"):
+        with pytest.raises(PipelineError, match="pair of two different links"):
+            check_holder(g1, bad)
+    with pytest.raises(ModelError, match="right_wrist_yaw_link"):  # the valid links listed
+        check_holder(g1, "left_wrist_yaw_link+nope")
