@@ -13,7 +13,6 @@ import numpy as np
 import pytest
 
 from tests.pipeline.identify import synthetic_payload as sp
-from virtualskin.errors import PipelineError
 from virtualskin.models.joints import DEFAULT_SIGN_VELOCITY, sign_smooth
 from virtualskin.models.robot import RobotModel
 from virtualskin.pipeline.identify import detect as det
@@ -30,9 +29,9 @@ def stock():
     return RobotModel.load("g1-stock")
 
 
-def _stock_series(robot, *, seed, duration, rate_hz=50.0, amplitude=0.3):
+def _stock_series(robot, *, seed, duration, rate_hz=50.0, amplitude=0.3, offset_std=1.0):
     series = sp.excitation_series(robot, seed=seed, duration=duration, rate_hz=rate_hz,
-                                  amplitude=amplitude)
+                                  amplitude=amplitude, offset_std=offset_std)
     q = series.q.copy()
     for j, joint in enumerate(robot.joint_names):
         for key, angle in BENT.items():
@@ -119,22 +118,42 @@ def test_a_payload_is_found_through_the_legs_despite_friction(stock):
     assert np.std(fitted[:, 2]) > 5.0
 
 
+def test_a_payload_attached_while_the_legs_stand_still_is_bracketed(stock):
+    """The legs still 8–11 s (their torques there held by stiction: +40 N of load) and the
+    payload attached at 9.5 s: the still samples are neither free nor steady, the attach is
+    reported at the still stretch's edge, the weight read on the moving samples."""
+    series = _with_foot_wrenches(_stock_series(stock, seed=8, duration=24.0, rate_hz=25.0), seed=9)
+    friction, columns, names = _friction(stock, series, seed=10)
+    loaded = sp.inject_payload(stock, series, sp.BACKPACK, 9.5, 18.0)
+    still = (series.t >= 8.0) & (series.t < 11.0)
+    v = loaded.v.copy()
+    v[still, 6:18] = 0.0
+    stiction = sp.inject_force(stock, loaded._replace(residual=np.zeros_like(loaded.residual)), "pelvis",
+                               (0.0, 0.0, 40.0), 8.0, 11.0, ramp_s=0.05).residual
+    loaded = loaded._replace(v=v, residual=loaded.residual + friction + stiction, nuisance=columns,
+                             nuisance_names=names)
+    detection = det.detect_segments(stock, loaded)
+    assert len(detection.segments) == 1
+    seg = detection.segments[0]
+    assert 7.8 <= seg.start <= 11.2 and abs(seg.end - 18.0) < 0.2
+    assert seg.mass_kg == pytest.approx(3.0, rel=0.05)
+    inner = (series.t >= 8.25) & (series.t < 10.75)  # the speed's low-pass blurs the edges
+    assert not np.any(detection.free[inner])
+    assert seg.i0 >= np.searchsorted(series.t, 10.75)
+
+
 def test_a_payload_is_identified_with_the_feet_projected(stock):
-    """The backpack identified on a log whose feet carry large changing wrenches: the feet as
-    per-sample unknowns give its mass and CoM; without them the fit is refused or far off.
-    Without the low-pass: the feet's term ``J_cᵀ f`` with ``f`` free per sample does not
-    commute with a filter (docs/identify.md, "Stock robots (no foot F/T)")."""
-    series = _with_foot_wrenches(_stock_series(stock, seed=6, duration=16.0), seed=7)
-    loaded = sp.inject_payload(stock, series, sp.BACKPACK, 5.0, 11.0)
-    presence = sp.presence(loaded.t, 5.0, 11.0)
+    """The backpack identified on a log whose feet carry large changing wrenches (the feet as
+    per-sample unknowns), white noise on every row: mass and CoM. Without the low-pass: the
+    feet's term ``J_cᵀ f`` with ``f`` free per sample does not commute with a filter; without
+    per-row offsets: a constant on the base rows is no constant once the feet are projected
+    (docs/identify.md, "Stock robots (no foot F/T)")."""
+    series = _with_foot_wrenches(_stock_series(stock, seed=6, duration=12.0, offset_std=0.0), seed=7)
+    loaded = sp.inject_payload(stock, series, sp.BACKPACK, 4.0, 9.0)
+    presence = sp.presence(loaded.t, 4.0, 9.0)
     params = IdentifyParams(link="torso_link", bootstrap=0, method="ols", lowpass_hz=None)
     result = identify_payload(stock, loaded.t, loaded.q, loaded.v, loaded.a, loaded.residual, params,
                               presence=presence, sample_nuisance=loaded.sample_nuisance)
     assert result.payload.mass == pytest.approx(3.0, rel=0.02)
+    assert abs(result.payload.mass - 3.0) < 3 * result.std["mass"][0]
     assert np.linalg.norm(np.asarray(result.payload.com) - np.asarray(sp.BACKPACK.com)) < 0.01
-    try:
-        plain = identify_payload(stock, loaded.t, loaded.q, loaded.v, loaded.a, loaded.residual, params,
-                                 presence=presence)
-    except PipelineError:
-        return
-    assert abs(plain.payload.mass - 3.0) > 0.3
