@@ -177,6 +177,26 @@ def test_overlapping_short_and_ill_conditioned_segments_are_refused(g1, comes_an
     assert "\n" not in item.refusal
 
 
+def test_the_links_own_parameter_error_is_fitted_with_the_payload(g1):
+    """Known answer: the torso's own model error (0.8 kg, everywhere) and the backpack (on the
+    segment) on the same link, no posture correction: with the link's own parameters as
+    constant unknowns the joint fit returns the backpack and the model error apart; without
+    them the free stretches' unexplained error is read into the payload."""
+    series = excitation_series(g1, seed=1, duration=DURATION, rate_hz=RATE,
+                               noise_std=(0.01, 0.003, 0.002), model_error=[(MODEL_ERROR, 1.0)])
+    s = _with_base_constants(inject_payload(g1, series, BACKPACK, ATTACH, DETACH))
+    detection = _detection(s.t, [_segment(s.t, ATTACH, DETACH)])
+    params = ident.IdentifyParams(link="torso_link", method="wls", bootstrap=0)
+    joint = identify_segment(g1, s, detection, 0, params)
+    mass, com, inertia = _errors(joint.identification.payload, BACKPACK)
+    assert mass < 0.005 and com < 0.002 and np.all(inertia < 0.05), (mass, com, inertia)
+    own = joint.identification.biases
+    assert abs(abs(own["own.torso_link.m"]) - MODEL_ERROR.mass) < 0.02, own["own.torso_link.m"]
+    alone = identify_segment(g1, s, detection, 0, params, own_link=False)
+    mass_alone, com_alone, _ = _errors(alone.identification.payload, BACKPACK)
+    assert mass_alone > 10 * mass or com_alone > 10 * com, (mass_alone, com_alone, mass, com)
+
+
 def _invoke(*args):
     from click.testing import CliRunner
 

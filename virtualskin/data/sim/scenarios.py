@@ -463,14 +463,23 @@ def _backpack_motion() -> Motion:
     ), start=SETTLE, ramp=1.0)
 
 
-PICKUP_WINDOWS = ((2.0, 14.0), (17.0, 29.0), (32.0, 44.0))
-"""[s] The excitation windows of ``pickup`` and ``tool``: stand 2 s, excite 12 s, stand 3 s
-(attach), excite, stand 3 s (detach), excite, stand 1 s."""
-PICKUP_ATTACH = 15.5
-"""[s] Attach midpoint of ``pickup``/``tool``/``box-in-hands``: the middle of the first stand."""
-PICKUP_DETACH = 30.5
+CYCLE_WINDOWS = ((2.0, 14.0), (17.0, 29.0), (32.0, 44.0))
+"""[s] The excitation windows of ``tool`` and ``box-in-hands``: stand 2 s, excite 12 s, stand
+3 s (attach), excite, stand 3 s (detach), excite, stand 1 s."""
+CYCLE_ATTACH = 15.5
+"""[s] Attach midpoint of ``tool``/``box-in-hands``: the middle of the first stand."""
+CYCLE_DETACH = 30.5
 """[s] Detach midpoint: the middle of the second stand."""
-PICKUP_DURATION = 45.0
+CYCLE_DURATION = 45.0
+PICKUP_WINDOWS = ((2.0, 27.0), (30.0, 55.0), (58.0, 83.0))
+"""[s] The excitation windows of ``pickup``: the same timeline with 25 s windows, so that the
+payload inertia about the CoM is determined to the issue's 15 % (docs/identify.md, "Payloads
+that come and go")."""
+PICKUP_ATTACH = 28.5
+"""[s] Attach midpoint of ``pickup``: the middle of the first stand."""
+PICKUP_DETACH = 56.5
+"""[s] Detach midpoint of ``pickup``: the middle of the second stand."""
+PICKUP_DURATION = 84.0
 TOOL = Payload("left_wrist_yaw_link", 1.5, (0.08, 0.0, 0.0),
                box_inertia(1.5, (0.20, 0.07, 0.07)))
 """The ``tool`` scenario's payload: 1.5 kg, a 20 × 7 × 7 cm box (a drill-sized tool) whose
@@ -486,7 +495,7 @@ def _left_arm_motion() -> Motion:
     """The ``tool`` excitation: every left-arm joint a sum of sinusoids of incommensurate
     periods (1.3–3.7 s) about the stance, within the joint limits (shoulder roll kept away
     from the body), so that the wrist's orientation and acceleration span every axis; the
-    same in each of ``PICKUP_WINDOWS``."""
+    same in each of ``CYCLE_WINDOWS``."""
     return Motion(channels=(
         Channel("left_shoulder_pitch_joint", amplitude=0.45, period=3.7),
         Channel("left_shoulder_pitch_joint", amplitude=0.2, period=1.9, phase=1.1),
@@ -497,7 +506,7 @@ def _left_arm_motion() -> Motion:
         Channel("left_wrist_roll_joint", amplitude=0.7, period=2.1, phase=2.5),
         Channel("left_wrist_pitch_joint", amplitude=0.6, period=1.7, phase=0.3),
         Channel("left_wrist_yaw_joint", amplitude=0.6, period=1.3, phase=1.6),
-    ), ramp=1.0, windows=PICKUP_WINDOWS)
+    ), ramp=1.0, windows=CYCLE_WINDOWS)
 
 
 def _held_motion() -> Motion:
@@ -507,7 +516,7 @@ def _held_motion() -> Motion:
     backpack = _backpack_motion()
     return Motion(channels=tuple(ch for ch in backpack.channels
                                  if ch.target in MOTION_TARGETS),
-                  ramp=1.0, windows=PICKUP_WINDOWS)
+                  ramp=1.0, windows=CYCLE_WINDOWS)
 
 
 def _builtin(name: str) -> Scenario:
@@ -559,15 +568,15 @@ def _builtin(name: str) -> Scenario:
                                     "before the third")
     if name == "tool":
         return Scenario("tool", motion=_left_arm_motion(), payload=TOOL,
-                        presence=PayloadPresence(PICKUP_ATTACH, PICKUP_DETACH),
-                        duration=PICKUP_DURATION,
+                        presence=PayloadPresence(CYCLE_ATTACH, CYCLE_DETACH),
+                        duration=CYCLE_DURATION,
                         description="left-arm excitation three times; a 1.5 kg tool is in "
                                     "the left hand during the second")
     if name == "box-in-hands":
         return Scenario("box-in-hands", motion=_held_motion(), payload=HELD_BOX,
-                        presence=PayloadPresence(PICKUP_ATTACH, PICKUP_DETACH,
+                        presence=PayloadPresence(CYCLE_ATTACH, CYCLE_DETACH,
                                                  links=HELD_LINKS),
-                        payload_frame="between", duration=PICKUP_DURATION,
+                        payload_frame="between", duration=CYCLE_DURATION,
                         description="torso excitation three times; a 2 kg box welded to "
                                     "both wrists during the second")
     if name == "two-hands":
