@@ -157,3 +157,43 @@ def test_a_payload_is_identified_with_the_feet_projected(stock):
     assert result.payload.mass == pytest.approx(3.0, rel=0.02)
     assert abs(result.payload.mass - 3.0) < 3 * result.std["mass"][0]
     assert np.linalg.norm(np.asarray(result.payload.com) - np.asarray(sp.BACKPACK.com)) < 0.01
+
+
+# --------------------------------------------------------------------------- simulated (slow)
+@pytest.mark.slow
+def test_simulated_stock_pickup(stock, tmp_path):
+    """g1-stock pickup (realistic sensors, drive friction, 5 % mass mismatch, seeds 3/2): the
+    segment brackets the attach and detach (the robot stands still around both), its weight
+    and the fitted payload's mass within 10 %, the CoM within 1 cm (docs/identify.md, "Stock
+    robots (no foot F/T)": 2.95 kg, 2.88 kg, 4.2 mm measured)."""
+    from virtualskin.data.convert import convert_log
+    from virtualskin.data.dataset import load_dataset, truth_payload_times
+    from virtualskin.data.sim.run import SimulationOptions, simulate
+    from virtualskin.data.sim.scenarios import builtin_scenario
+    from virtualskin.pipeline.identify.run import truth_payload
+    from virtualskin.pipeline.identify.segments import segment_window
+
+    log = tmp_path / "pickup.mcap"
+    simulate(stock, builtin_scenario("pickup"), log,
+             SimulationOptions(noise="realistic", seed=3, mismatch=0.05, mismatch_seed=2))
+    convert_log(log, stock, tmp_path / "pickup")
+    dataset = load_dataset(tmp_path / "pickup", log=None)
+    series = series_module.residual_series(stock, dataset.signals)
+    truth = truth_payload(dataset.meta)
+    attach, detach = truth_payload_times(dataset.meta)
+    detection = det.detect_segments(stock, series)
+    assert len(detection.segments) == 1
+    seg = detection.segments[0]
+    assert seg.start - 2.0 <= attach <= seg.start + 2.0 and seg.end - 2.0 <= detach <= seg.end + 2.0
+    assert seg.mass_kg == pytest.approx(truth.mass, rel=0.10)
+    window, presence, mask = segment_window(detection, 0, series.t)
+    inside = np.zeros(len(series.t), dtype=bool)
+    inside[window] = True
+    part = series.select(inside)
+    result = identify_payload(stock, part.t, part.q, part.v, part.a, part.residual,
+                              IdentifyParams(link=truth.link, bootstrap=0), nuisance=part.nuisance,
+                              nuisance_names=part.nuisance_names, kernel=part.kernel,
+                              accel_response=part.accel_response, presence=presence, sample_mask=mask,
+                              sample_nuisance=part.sample_nuisance)
+    assert result.payload.mass == pytest.approx(truth.mass, rel=0.10)
+    assert np.linalg.norm(np.asarray(result.payload.com) - np.asarray(truth.com)) < 0.01

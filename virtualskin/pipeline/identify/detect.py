@@ -32,6 +32,12 @@ horizontal. ``detect_segments`` (docs/identify.md, "Finding payload segments"):
    on its magnitude: the transient contacts; each level is then taken again without them
    (``TRANSIENT_PASSES``). The free samples are those outside every segment widened by
    ``guard_s`` and every transient widened by ``transient_guard_s``.
+
+Feet without an F/T sensor (``series.sample_nuisance``, docs/identify.md, "Stock robots (no
+foot F/T)"): the load is the base wrench fitted jointly with the feet's wrenches per sample,
+read through the stance legs' joint torques; the drives' friction in those torques is fitted
+on the free samples and taken off (``BIAS_PASSES``), and the samples where the legs stand
+still (``still_rad_s``: stiction) are not read.
 """
 
 from __future__ import annotations
