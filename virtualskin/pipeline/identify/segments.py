@@ -188,7 +188,7 @@ def identify_segment(robot: RobotModel, series: ResidualSeries, detection: Detec
         return identify_payload(robot, part.t, part.q, part.v, part.a, part.residual, params_,
                                 nuisance=nuisance, nuisance_names=names, kernel=part.kernel,
                                 accel_response=part.accel_response, presence=presence,
-                                sample_mask=mask)
+                                sample_mask=mask, sample_nuisance=part.sample_nuisance)
 
     given = tuple(part.nuisance_names)
     try:
@@ -217,7 +217,8 @@ def identify_segments(robot: RobotModel, series: ResidualSeries, params: Identif
     """Find the payload segments of ``series`` (untared, ``residual_series``) and identify each
     with the log's free stretches as its baseline (module docstring). ``posture``: fit and
     subtract the posture correction (off: the constant sensor biases alone are the
-    baseline; ``base``: the robot's ``BaseParameters`` if already computed). ``params.link``:
+    baseline; also off, with a note, when ``series.sample_nuisance`` holds per-sample unknowns;
+    ``base``: the robot's ``BaseParameters`` if already computed). ``params.link``:
     the link of every segment (None: selected per segment). ``own_link``: as
     ``identify_segment``."""
     p = params or IdentifyParams()
@@ -226,7 +227,10 @@ def identify_segments(robot: RobotModel, series: ResidualSeries, params: Identif
     bias: PostureBias | None = None
     corrected = series
     free_s = float(np.sum(first.free)) * (float(np.median(np.diff(series.t))) if len(series.t) > 1 else 0.0)
-    if posture and free_s >= MIN_FREE_S:
+    if posture and series.sample_nuisance is not None:
+        notes.append("the robot's own model error is not corrected: per-sample unknowns (feet "
+                     "without F/T) are in the residual, which the posture model cannot fit")
+    elif posture and free_s >= MIN_FREE_S:
         corrected, bias = posture_corrected(robot, series, first.free, base)
     elif posture:
         notes.append(f"only {free_s:.1f} s of the log are payload-free (< {MIN_FREE_S:g} s): the "
