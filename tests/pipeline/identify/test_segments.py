@@ -267,8 +267,8 @@ def _check_detected(doc, max_mass, max_com):
 
 @pytest.fixture(scope="module")
 def pickup_document(g1, tmp_path_factory):
-    """vskin simulate pickup --noise realistic --mismatch 0.05 --seed 3 --mismatch-seed 2 →
-    convert → vskin identify --detect: the payload.toml (the log of /tmp/p20/pickup)."""
+    """vskin simulate pickup --noise realistic --mismatch 0.05 --seed 3 --mismatch-seed 2 (84 s,
+    25 s windows) → convert → vskin identify --detect: the payload.toml."""
     directory = tmp_path_factory.mktemp("pickup")
     dataset, _ = _simulated(g1, directory, "pickup", mismatch=0.05, mismatch_seed=2, seed=3)
     out = directory / "payload.toml"
@@ -284,8 +284,6 @@ def test_simulated_pickup_with_mismatch_and_no_second_log(pickup_document):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="measured +14, +25, +16 % (docs/identify.md, 'Payloads that "
-                   "come and go'): 12 s of payload motion with realistic sensors")
 def test_simulated_pickup_inertia_about_the_com(pickup_document):
     """The issue's inertia bound on pickup: about the CoM, diagonal, ≤ 15 %."""
     doc = pickup_document
