@@ -233,7 +233,7 @@ def test_box_between_the_hands_is_placed_at_their_midpoint(g1: RobotModel) -> No
 def test_builtin_timelines_fit_their_durations(g1: RobotModel) -> None:
     for name in ("pickup", "tool", "box-in-hands"):
         sc = builtin_scenario(name)
-        assert sc.presence is not None and sc.duration is not None and sc.duration <= 50.0
+        assert sc.presence is not None and sc.duration is not None and sc.duration <= 90.0
         windows = sc.motion.windows
         assert len(windows) == 3
         # attach and detach (with their ramps) in the stands between the excitations
@@ -246,7 +246,7 @@ def test_builtin_timelines_fit_their_durations(g1: RobotModel) -> None:
 
 @pytest.mark.slow
 def test_pickup_simulates_and_converts_with_truth_times(g1: RobotModel, tmp_path: Path) -> None:
-    """The full pickup (45 s) with realistic sensors and 5 % mismatch: the robot stands, and
+    """The full pickup (84 s) with realistic sensors and 5 % mismatch: the robot stands, and
     meta.json holds the ramp midpoints in dataset time."""
     sc = builtin_scenario("pickup")
     result = simulate(g1, sc, tmp_path / "pickup.mcap",
@@ -255,7 +255,7 @@ def test_pickup_simulates_and_converts_with_truth_times(g1: RobotModel, tmp_path
     assert not result.fell and result.max_height_deviation < 0.05
     meta = convert_log(tmp_path / "pickup.mcap", g1, tmp_path / "dataset").meta
     attach, detach = truth_payload_times(meta)
-    assert attach == pytest.approx(15.5, abs=1e-6) and detach == pytest.approx(30.5, abs=1e-6)
+    assert attach == pytest.approx(28.5, abs=1e-6) and detach == pytest.approx(56.5, abs=1e-6)
     assert Payload.from_dict(meta["truth"]["payload"]) == BACKPACK_DEFAULT
 
 
