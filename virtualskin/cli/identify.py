@@ -290,6 +290,7 @@ def identify_cmd(ctx: click.Context, dataset: str, link: str | None,
     from click.core import ParameterSource
 
     from virtualskin.pipeline.identify import METHODS, identify_dataset, write_document
+    from virtualskin.pipeline.identify.segments import OWN_PREFIX
 
     def given(name: str) -> bool:
         return ctx.get_parameter_source(name) not in (ParameterSource.DEFAULT, None)
@@ -338,9 +339,15 @@ def identify_cmd(ctx: click.Context, dataset: str, link: str | None,
                f"{result.n_samples_fit} samples fitted, {result.n_samples_heldout} held out")
     click.echo(f"held-out residual RMS {result.heldout_rms_before:.4g} -> {result.heldout_rms_after:.4g} "
                f"({100 * result.heldout_reduction:.1f} % reduction)")
-    sensor_biases = {k: v for k, v in result.biases.items() if not k.startswith("tau_offset.")}
+    own = f"{OWN_PREFIX}."
+    sensor_biases = {k: v for k, v in result.biases.items()
+                     if not k.startswith(("tau_offset.", own))}
     if sensor_biases:
         click.echo("fitted sensor biases: " + ", ".join(f"{k} {v:+.3g}" for k, v in sensor_biases.items()))
+    own_error = {k.removeprefix(own): v for k, v in result.biases.items() if k.startswith(own)}
+    if own_error:
+        click.echo("holder link's own parameter error, fitted with the payload: "
+                   + ", ".join(f"{k} {v:+.3g}" for k, v in own_error.items()))
     for note in result.notes:
         click.echo(f"note: {note}")
     click.echo(f"wrote {output}")

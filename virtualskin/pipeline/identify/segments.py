@@ -199,7 +199,7 @@ def identify_segment(robot: RobotModel, series: ResidualSeries, detection: Detec
             link = p.link
             if link is None:  # the selection first (its own resamples), then the joint fit
                 first = fit(replace(p, bootstrap=0), part.nuisance, given)
-                link = first.payload.link
+                link = first.holder
             columns, names = own_link_columns(robot, part, link)
             nuisance = columns if part.nuisance is None else np.concatenate([part.nuisance, columns], axis=2)
             result = fit(replace(p, link=link), nuisance, given + names)
