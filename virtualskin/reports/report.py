@@ -366,6 +366,11 @@ def _shorten(text: str, width: int) -> str:
     return text if len(text) <= width else text[: width - 1] + "…"
 
 
+def _shorten_path(path: str, width: int) -> str:
+    """``path`` in at most ``width`` characters, its end (the file's name) kept."""
+    return path if len(path) <= width else "…" + path[-(width - 1):]
+
+
 # =========================================================================== page flow
 class PageFlow:
     """Lays text blocks and tables top to bottom on A4 pages, starting a page when one is full."""
@@ -618,7 +623,7 @@ def summary_pages(inputs: ReportInputs, robot: RobotModel) -> list[Figure]:
     flow.heading("Log")
     lines = [
         f"dataset: {inputs.dataset.resolve()}",
-        f"source log: {_shorten(source, 110)}",
+        f"source log: {_shorten_path(source, 110)}",
         *([f"source sha256: {sha}"] if sha else []),
         f"robot: {robot.name}, {robot.mass:.1f} kg, {len(robot.joint_names)} joints, "
         f"{len(robot.geometry)} searched links"
@@ -660,7 +665,7 @@ def summary_pages(inputs: ReportInputs, robot: RobotModel) -> list[Figure]:
         flow.lines(payload_event_lines(variant.events))
         flow.table(header, event_rows(inputs, variant), widths)
     if inputs.segments:
-        flow.heading(f"Payload segments: {_shorten(inputs.segments_source, 80)} "
+        flow.heading(f"Payload segments: {_shorten_path(inputs.segments_source, 80)} "
                      f"({len(inputs.segments)})")
         flow.table(["#", "start [s]", "end [s]", "link", "mass [kg]", "explained",
                     "condition number"], segment_rows(inputs.segments),
