@@ -55,7 +55,7 @@ from virtualskin.models.conventions import BoolArray, FloatArray, IntArray
 from virtualskin.pipeline.identify.filters import lowpass
 from virtualskin.pipeline.identify.series import ResidualSeries
 from virtualskin.pipeline.stages import feet as feet_model
-from virtualskin.pipeline.stages.track import TrackParams, contact_hysteresis, true_runs
+from virtualskin.pipeline.stages.track import TrackParams, angle_from_down, contact_hysteresis, true_runs
 
 if TYPE_CHECKING:
     from virtualskin.models.robot import RobotModel
@@ -515,7 +515,7 @@ def _detect_pass(loads: _Loads, pieces: list[list[tuple[int, int]]], dropped: se
         half = free_level + 0.5 * (float(np.min(levels[first:last + 1])) - free_level)
         held = float(np.mean(loads.fine[i0:i1] >= half)) if i1 > i0 else 0.0
         if free_untared and (end - start < params.min_duration_s or held < params.persistence
-                             or _angle_from_down(change3) > params.max_angle_deg):
+                             or angle_from_down(change3) > params.max_angle_deg):
             if not members <= dropped:
                 return members
             continue
@@ -534,14 +534,6 @@ def _midpoint(loads: _Loads, run_a: list[tuple[int, int]], run_b: list[tuple[int
     lo = int(np.searchsorted(t, t[end_a] - params.search_s, side="left"))
     hi = int(np.searchsorted(t, t[start_b] + params.search_s, side="right"))
     return _crossing(t, loads.fine, half, lo, hi, 0.5 * (t[end_a] + t[start_b]))
-
-
-def _angle_from_down(force: FloatArray) -> float:
-    """Angle [deg] of ``force`` (3,) from straight down (180 for a zero force)."""
-    norm = float(np.linalg.norm(force))
-    if norm <= 0:
-        return 180.0
-    return math.degrees(math.acos(min(1.0, max(-1.0, -float(force[2]) / norm))))
 
 
 def _finish(loads: _Loads, levels3: FloatArray, mids: list[float], segments: list[Segment],

@@ -309,7 +309,6 @@ def payload_runs(t: FloatArray, force_world: FloatArray, contact: BoolArray,
     force's mean (samples with a non-finite force are left out of the means)."""
     t = np.asarray(t, dtype=float)
     payload = np.zeros(len(t), dtype=bool)
-    cos_max = float(np.cos(np.radians(params.payload_max_angle_deg)))
     for start, stop in true_runs(contact):
         if t[stop - 1] - t[start] < params.payload_min_s:
             continue
@@ -317,13 +316,20 @@ def payload_runs(t: FloatArray, force_world: FloatArray, contact: BoolArray,
         force = force[np.isfinite(force).all(axis=1)]
         if not len(force):
             continue
-        mean = force.mean(axis=0)
         down = force @ GRAVITY_DIRECTION  # [N] the downward component of each sample
-        norm = float(np.linalg.norm(mean))
-        if (norm > 0.0 and float(mean @ GRAVITY_DIRECTION) >= cos_max * norm
+        if (angle_from_down(force.mean(axis=0)) <= params.payload_max_angle_deg
                 and float(down.std()) <= params.payload_max_spread * float(down.mean())):
             payload[start:stop] = True
     return payload
+
+
+def angle_from_down(force: FloatArray) -> float:
+    """Angle [deg] of ``force`` (3,) [N, world frame] from ``GRAVITY_DIRECTION`` (180 for a
+    zero force)."""
+    norm = float(np.linalg.norm(force))
+    if not norm > 0.0:
+        return 180.0
+    return float(np.degrees(np.arccos(np.clip(float(force @ GRAVITY_DIRECTION) / norm, -1.0, 1.0))))
 
 
 def link_evidence(e1: FloatArray, gap: FloatArray, geometry_sigma: FloatArray, dof: int,
