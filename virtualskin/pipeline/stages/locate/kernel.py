@@ -10,9 +10,10 @@ reference cannot make in numpy:
   parent's plus the terms of the new columns (``G_c = G_p + U_p + U_pᵀ + U_N``), and
   ``b_l = J_S (P δE)_S`` the parent's plus the new columns' — exact algebra, only the order
   of the sums differs (rounding, ~1e-15 relative);
-- the six-parameter fit's tail (Cholesky factor, triangular solves, line, spread) runs over
-  all links of a sample at once with the links innermost (they are independent: no
-  latency chain), then each link's crossing, point, moment and cost in registers.
+- the six-parameter fit's tail (Cholesky factor, triangular solves, line, spread) and the
+  crossings run over all links of a sample at once with the links innermost (they are
+  independent: no latency chain); the misses' nearest surface points in one Newton
+  iteration over their lanes, each lane with the reference's steps and stopping rule.
 
 The numpy path stays the reference (``locate_samples(..., reference=True)``); the tests check
 that the two agree to 1e-9 (tests/pipeline/stages/test_locate_fast.py).
@@ -103,75 +104,109 @@ def _nan_to_num(x: float) -> float:
 
 
 @_jit
-def _nearest(e: FloatArray, y: FloatArray, out: FloatArray) -> None:
-    """``ellipsoid.nearest_in_principal_axes`` for one point ``y`` outside the ellipsoid of
-    semi-axes ``e`` (the same Newton iteration and stopping rule)."""
-    e2_0, e2_1, e2_2 = e[0] * e[0], e[1] * e[1], e[2] * e[2]
-    ey_0, ey_1, ey_2 = e[0] * y[0], e[1] * y[1], e[2] * y[2]
-    scale = max(max(e2_0, e2_1), e2_2)
-    t = _positive(np.sqrt(ey_0 * ey_0 + ey_1 * ey_1 + ey_2 * ey_2) - scale)
+def _nearest_lanes(e2: FloatArray, ey: FloatArray, scale: FloatArray, t: FloatArray,
+                   moving: FloatArray, count: int) -> None:
+    """``ellipsoid.nearest_in_principal_axes``' Newton iteration for ``count`` points at
+    once (lanes innermost): ``e2 (3, L)`` the squared semi-axes, ``ey (3, L)`` semi-axis
+    times point, ``scale (L,)`` the largest ``e2``; the root ``t`` of each lane into
+    ``t (L,)`` (``moving (L,)``: scratch). Each lane runs the reference's own steps and
+    stopping rule: it stops after the first step that does not move it (that step
+    applied), as the reference's loop breaks; the others go on."""
+    for k in range(count):
+        t[k] = _positive(np.sqrt(ey[0, k] * ey[0, k] + ey[1, k] * ey[1, k]
+                                 + ey[2, k] * ey[2, k]) - scale[k])
+        moving[k] = 1.0
     for _ in range(NEWTON_ITERATIONS):
-        d_0, d_1, d_2 = t + e2_0, t + e2_1, t + e2_2
-        r_0, r_1, r_2 = ey_0 / d_0, ey_1 / d_1, ey_2 / d_2
-        r_0 *= r_0
-        r_1 *= r_1
-        r_2 *= r_2
-        f = r_0 + r_1 + r_2 - 1.0
-        slope = -2.0 * (r_0 / d_0 + r_1 / d_1 + r_2 / d_2)
-        step = _positive(-f / slope)
-        moving = step > 1e-12 * (t + scale)
-        t += step
-        if not moving:
+        still = 0.0
+        for k in range(count):
+            t_k = t[k]
+            d_0, d_1, d_2 = t_k + e2[0, k], t_k + e2[1, k], t_k + e2[2, k]
+            r_0, r_1, r_2 = ey[0, k] / d_0, ey[1, k] / d_1, ey[2, k] / d_2
+            r_0 *= r_0
+            r_1 *= r_1
+            r_2 *= r_2
+            f = r_0 + r_1 + r_2 - 1.0
+            slope = -2.0 * (r_0 / d_0 + r_1 / d_1 + r_2 / d_2)
+            step = _positive(-f / slope)
+            active = moving[k] != 0.0
+            t[k] = t_k + step if active else t_k
+            moving[k] = 1.0 if (active and step > 1e-12 * (t_k + scale[k])) else 0.0
+            still += moving[k]
+        if still == 0.0:
             break
-    out[0] = e2_0 * y[0] / (t + e2_0)
-    out[1] = e2_1 * y[1] / (t + e2_1)
-    out[2] = e2_2 * y[2] / (t + e2_2)
 
 
 @_jit
-def _cross(P0: FloatArray, d: FloatArray, center: FloatArray, rot: FloatArray,
-           e: FloatArray, push: bool, out: FloatArray, y: FloatArray, uu: FloatArray,
-           surface: FloatArray) -> tuple[float, bool]:
-    """``ellipsoid.cross_ellipsoids`` for one line ``P0 + s d`` (link frame, unit d) and one
-    ellipsoid (``center``, ``rot`` = R_link_ellipsoid, semi-axes ``e``): the surface point
-    into ``out`` (link frame), returns the gap [m] and the hit flag (``y``, ``uu``,
-    ``surface``: scratch 3-vectors)."""
-    rel0 = P0[0] - center[0]
-    rel1 = P0[1] - center[1]
-    rel2 = P0[2] - center[2]
-    a_q = 0.0
-    half_b = 0.0
-    c_q = 0.0
-    for i in range(3):
-        y[i] = rot[0, i] * rel0 + rot[1, i] * rel1 + rot[2, i] * rel2
-        qi = y[i] / e[i]
-        ui = (rot[0, i] * d[0] + rot[1, i] * d[1] + rot[2, i] * d[2]) / e[i]
-        uu[i] = ui
-        a_q += ui * ui
-        half_b += qi * ui
-        c_q += qi * qi
-    c_q -= 1.0
-    disc = half_b * half_b - a_q * c_q
-    root = np.sqrt(_positive(disc))
-    t_root = -(half_b + math.copysign(root, half_b))
-    first = t_root / a_q
-    second = c_q / t_root if t_root != 0.0 else first
-    is_hit = disc >= 0.0
-    if is_hit:
-        s_line = np.fmin(first, second) if push else np.fmax(first, second)
-    else:
-        s_line = -half_b / a_q  # a miss: the discriminant-zero point
-    for i in range(3):
-        y[i] = y[i] + s_line * (uu[i] * e[i])
-    gap_line = 0.0
-    if not is_hit:
-        _nearest(e, y, surface)
-        o0, o1, o2 = y[0] - surface[0], y[1] - surface[1], y[2] - surface[2]
-        gap_line = np.sqrt(o0 * o0 + o1 * o1 + o2 * o2)
-        y[0], y[1], y[2] = surface[0], surface[1], surface[2]
-    for i in range(3):  # back to the link frame
-        out[i] = rot[i, 0] * y[0] + rot[i, 1] * y[1] + rot[i, 2] * y[2] + center[i]
-    return gap_line, is_hit
+def _cross_links(P0: FloatArray, d: FloatArray, center: FloatArray, rotation: FloatArray,
+                 semi_axes: FloatArray, push: bool, point: FloatArray, gap: FloatArray,
+                 hit: BoolArray, work: FloatArray, lanes: IntArray) -> None:
+    """``ellipsoid.cross_ellipsoids`` for the lines ``P0 + s d`` (``(3, L)``, link frame,
+    unit d) of L links, each against its ellipsoid (``center (L, 3)``, ``rotation (L, 3,
+    3)`` = R_link_ellipsoid, ``semi_axes (L, 3)``): the surface points into ``point (L,
+    3)`` (link frame), the gaps [m] into ``gap (L,)``, the hit flags into ``hit (L,)``.
+    The reference's operations per line, the links innermost (independent: no latency
+    chain), the misses' nearest surface points in one Newton over their lanes.
+    ``work (15, L)``, ``lanes (L,)``: scratch."""
+    n_links = P0.shape[1]
+    y, uu = work[0:3], work[3:6]  # the point in the ellipsoid's axes, the line's direction
+    for link in range(n_links):
+        rel0 = P0[0, link] - center[link, 0]
+        rel1 = P0[1, link] - center[link, 1]
+        rel2 = P0[2, link] - center[link, 2]
+        a_q = 0.0
+        half_b = 0.0
+        c_q = 0.0
+        for i in range(3):
+            y_i = (rotation[link, 0, i] * rel0 + rotation[link, 1, i] * rel1
+                   + rotation[link, 2, i] * rel2)
+            e_i = semi_axes[link, i]
+            qi = y_i / e_i
+            ui = (rotation[link, 0, i] * d[0, link] + rotation[link, 1, i] * d[1, link]
+                  + rotation[link, 2, i] * d[2, link]) / e_i
+            y[i, link] = y_i
+            uu[i, link] = ui
+            a_q += ui * ui
+            half_b += qi * ui
+            c_q += qi * qi
+        c_q -= 1.0
+        disc = half_b * half_b - a_q * c_q
+        root = np.sqrt(_positive(disc))
+        t_root = -(half_b + math.copysign(root, half_b))
+        first = t_root / a_q
+        second = c_q / t_root if t_root != 0.0 else first
+        is_hit = disc >= 0.0
+        if is_hit:
+            s_line = np.fmin(first, second) if push else np.fmax(first, second)
+        else:
+            s_line = -half_b / a_q  # a miss: the discriminant-zero point
+        for i in range(3):
+            y[i, link] = y[i, link] + s_line * (uu[i, link] * semi_axes[link, i])
+        hit[link] = is_hit
+        gap[link] = 0.0
+    count = 0
+    e2, ey, scale, t, moving = work[6:9], work[9:12], work[12], work[13], work[14]
+    for link in range(n_links):  # the misses, gathered into lanes
+        if not hit[link]:
+            lanes[count] = link
+            for i in range(3):
+                e_i = semi_axes[link, i]
+                e2[i, count] = e_i * e_i
+                ey[i, count] = e_i * y[i, link]
+            scale[count] = max(max(e2[0, count], e2[1, count]), e2[2, count])
+            count += 1
+    _nearest_lanes(e2, ey, scale, t, moving, count)
+    for k in range(count):
+        link = lanes[k]
+        s0 = e2[0, k] * y[0, link] / (t[k] + e2[0, k])
+        s1 = e2[1, k] * y[1, link] / (t[k] + e2[1, k])
+        s2 = e2[2, k] * y[2, link] / (t[k] + e2[2, k])
+        o0, o1, o2 = y[0, link] - s0, y[1, link] - s1, y[2, link] - s2
+        gap[link] = np.sqrt(o0 * o0 + o1 * o1 + o2 * o2)
+        y[0, link], y[1, link], y[2, link] = s0, s1, s2
+    for link in range(n_links):  # back to the link frame
+        for i in range(3):
+            point[link, i] = (rotation[link, i, 0] * y[0, link] + rotation[link, i, 1] * y[1, link]
+                              + rotation[link, i, 2] * y[2, link] + center[link, i])
 
 
 @_jit
@@ -180,14 +215,18 @@ def cross_lines(P0: FloatArray, d: FloatArray, center: FloatArray, rotation: Flo
                 hit: BoolArray) -> None:
     """``ellipsoid.cross_ellipsoids`` compiled: lines ``P0, d (m, L, 3)`` against the L
     ellipsoids of a stack, into ``point (m, L, 3)``, ``gap (m, L)``, ``hit (m, L)``."""
-    y = np.empty(3)
-    uu = np.empty(3)
-    surface = np.empty(3)
+    n_links = P0.shape[1]
+    P0T = np.empty((3, n_links))
+    dT = np.empty((3, n_links))
+    work = np.empty((15, n_links))
+    lanes = np.empty(n_links, dtype=np.int64)
     for n in range(P0.shape[0]):
-        for link in range(P0.shape[1]):
-            gap[n, link], hit[n, link] = _cross(P0[n, link], d[n, link], center[link],
-                                                rotation[link], semi_axes[link], push,
-                                                point[n, link], y, uu, surface)
+        for link in range(n_links):
+            for i in range(3):
+                P0T[i, link] = P0[n, link, i]
+                dT[i, link] = d[n, link, i]
+        _cross_links(P0T, dT, center, rotation, semi_axes, push, point[n], gap[n], hit[n],
+                     work, lanes)
 
 
 @_jit
@@ -252,11 +291,10 @@ def locate_wrench_ellipsoid(J: FloatArray, delta: FloatArray, precision: FloatAr
     alongT = np.empty(n_links)
     traceT = np.empty(n_links)
     extraT = np.empty(n_links)
-    y = np.empty(3)
-    surface = np.empty(3)
-    P0 = np.empty(3)
-    d = np.empty(3)
-    uu = np.empty(3)
+    P0T = np.empty((3, n_links))
+    dT = np.empty((3, n_links))
+    work = np.empty((15, n_links))
+    lanes = np.empty(n_links, dtype=np.int64)
     for n in range(m):
         Jn = J[n]
         base = 0.0
@@ -390,33 +428,34 @@ def locate_wrench_ellipsoid(J: FloatArray, delta: FloatArray, precision: FloatAr
             for link in range(n_links):
                 for a in range(6):
                     traceT[link] += zT[a, link] * zT[a, link]
-        for link in range(n_links):
+        for link in range(n_links):  # e1, the spread, the line in the link frame
             F0, F1, F2 = wT[0, link], wT[1, link], wT[2, link]
-            m0, m1, m2 = mT[0, link], mT[1, link], mT[2, link]
             inv_f2 = invf2T[link]
             trace = traceT[link] * (inv_f2 * inv_f2)
-            e1_line = np.sqrt(_positive(rhoT[link] + _nan_to_num(extraT[link])))
+            e1[n, link] = np.sqrt(_positive(rhoT[link] + _nan_to_num(extraT[link])))
             spread[n, link] = np.sqrt(_positive(trace) / 2.0)
-            e1[n, link] = e1_line
-            # ---- the line in the link frame and its crossing (ellipsoid.cross_ellipsoids)
-            Rn = R[n, link]
             norm_link = np.sqrt(F0 * F0 + F1 * F1 + F2 * F2)
-            d_world = (F0 / norm_link, F1 / norm_link, F2 / norm_link)
+            d0, d1, d2 = F0 / norm_link, F1 / norm_link, F2 / norm_link
+            x0, x1, x2 = xT[0, link], xT[1, link], xT[2, link]
             for i in range(3):  # Rᵀ x0, Rᵀ d
-                P0[i] = Rn[0, i] * xT[0, link] + Rn[1, i] * xT[1, link] + Rn[2, i] * xT[2, link]
-                d[i] = Rn[0, i] * d_world[0] + Rn[1, i] * d_world[1] + Rn[2, i] * d_world[2]
-            gap_line, is_hit = _cross(P0, d, center[link], rotation[link], semi_axes[link],
-                                      push, point_link[n, link], y, uu, surface)
-            hit[n, link] = is_hit
-            gap[n, link] = gap_line
-            q_l = point_link[n, link]
-            rel = (Rn[0, 0] * q_l[0] + Rn[0, 1] * q_l[1] + Rn[0, 2] * q_l[2],
-                   Rn[1, 0] * q_l[0] + Rn[1, 1] * q_l[1] + Rn[1, 2] * q_l[2],
-                   Rn[2, 0] * q_l[0] + Rn[2, 1] * q_l[1] + Rn[2, 2] * q_l[2])
-            for i in range(3):
-                point_world[n, link, i] = p[n, link, i] + rel[i]
-            moment_world[n, link, 0] = m0 + (F1 * rel[2] - F2 * rel[1])
-            moment_world[n, link, 1] = m1 + (F2 * rel[0] - F0 * rel[2])
-            moment_world[n, link, 2] = m2 + (F0 * rel[1] - F1 * rel[0])
-            lever_error = e1_line / magnitude[n]
+                r0, r1, r2 = R[n, link, 0, i], R[n, link, 1, i], R[n, link, 2, i]
+                P0T[i, link] = r0 * x0 + r1 * x1 + r2 * x2
+                dT[i, link] = r0 * d0 + r1 * d1 + r2 * d2
+        _cross_links(P0T, dT, center, rotation, semi_axes, push, point_link[n], gap[n], hit[n],
+                     work, lanes)
+        magnitude_n = magnitude[n]
+        for link in range(n_links):  # the point in the world, its moment, the cost
+            F0, F1, F2 = wT[0, link], wT[1, link], wT[2, link]
+            q0, q1, q2 = point_link[n, link, 0], point_link[n, link, 1], point_link[n, link, 2]
+            rel0 = R[n, link, 0, 0] * q0 + R[n, link, 0, 1] * q1 + R[n, link, 0, 2] * q2
+            rel1 = R[n, link, 1, 0] * q0 + R[n, link, 1, 1] * q1 + R[n, link, 1, 2] * q2
+            rel2 = R[n, link, 2, 0] * q0 + R[n, link, 2, 1] * q1 + R[n, link, 2, 2] * q2
+            point_world[n, link, 0] = p[n, link, 0] + rel0
+            point_world[n, link, 1] = p[n, link, 1] + rel1
+            point_world[n, link, 2] = p[n, link, 2] + rel2
+            moment_world[n, link, 0] = mT[0, link] + (F1 * rel2 - F2 * rel1)
+            moment_world[n, link, 1] = mT[1, link] + (F2 * rel0 - F0 * rel2)
+            moment_world[n, link, 2] = mT[2, link] + (F0 * rel1 - F1 * rel0)
+            lever_error = e1[n, link] / magnitude_n
+            gap_line = gap[n, link]
             cost[n, link] = np.sqrt(lever_error * lever_error + gap_line * gap_line)
