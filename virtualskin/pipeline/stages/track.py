@@ -401,6 +401,95 @@ def evidence_parts(e1: FloatArray, gap: FloatArray, geometry_sigma: FloatArray, 
     return np.asarray(torque), np.asarray(geometry)
 
 
+def stretch_evidence(e1: FloatArray, gap: FloatArray, geometry_sigma: FloatArray, dof: int,
+                     params: TrackParams, spread: FloatArray | None = None,
+                     parts: tuple[FloatArray, FloatArray] | None = None
+                     ) -> FloatArray | None:
+    """``link_evidence`` ``(n, L)`` [nats] of one contact, with ``evidence_parts`` written into
+    ``parts`` (two ``(n, L)`` arrays; None: not kept), both from the one σ² they share, in one
+    compiled pass (``_evidence``: the same operations in the same order as the two numpy
+    functions, which stay the reference). None, and ``parts`` untouched, when no sample of
+    the contact has a location."""
+    e1 = np.ascontiguousarray(e1, dtype=float)
+    best_torque = np.empty(e1.shape[0])
+    _best_torque(e1, best_torque)
+    located = np.isfinite(best_torque)
+    if not located.any():
+        return None
+    variance = _torque_variance(best_torque[located], dof, params)
+    sigma_g = np.ascontiguousarray(np.broadcast_to(np.asarray(geometry_sigma, dtype=float),
+                                                   e1.shape[1:]))
+    has_spread = spread is not None
+    torque, geometry = parts if parts is not None else (np.empty(e1.shape), np.empty(e1.shape))
+    evidence = np.empty(e1.shape)
+    _evidence(e1, np.ascontiguousarray(gap, dtype=float),
+              np.ascontiguousarray(spread, dtype=float) if has_spread else e1, has_spread,
+              sigma_g, best_torque, float(variance), float(params.max_evidence), evidence,
+              torque, geometry)
+    return evidence
+
+
+@_jit
+def _best_torque(e1: FloatArray, best: FloatArray) -> None:
+    """Each row's smallest finite ``e1²`` into ``best (n,)`` (inf: none)."""
+    n, n_links = e1.shape
+    for i in range(n):
+        smallest = np.inf
+        for j in range(n_links):
+            value = e1[i, j]
+            if np.isfinite(value):
+                squared = value * value
+                if squared < smallest:
+                    smallest = squared
+        best[i] = smallest
+
+
+@_jit
+def _evidence(e1: FloatArray, gap: FloatArray, spread: FloatArray, has_spread: bool,
+              sigma_g: FloatArray, best_torque: FloatArray, variance: float,
+              cap: float, evidence: FloatArray, torque: FloatArray,
+              geometry: FloatArray) -> None:
+    """``stretch_evidence``' sample loop (compiled): ``link_evidence`` into ``evidence``,
+    ``evidence_parts`` into ``torque`` and ``geometry`` (all ``(n, L)``)."""
+    n, n_links = e1.shape
+    total = np.empty(n_links)
+    twice = 2.0 * variance
+    for i in range(n):
+        if not np.isfinite(best_torque[i]):  # not located: no evidence, no parts
+            for j in range(n_links):
+                evidence[i, j] = 0.0
+                torque[i, j] = np.nan
+                geometry[i, j] = np.nan
+            continue
+        smallest = np.inf
+        has_nan = False
+        for j in range(n_links):
+            value = e1[i, j]
+            finite = np.isfinite(value)
+            squared = value * value if finite else np.inf
+            g = gap[i, j]
+            g = 0.0 if g != g else g  # np.nan_to_num(nan=0): ±inf square to inf either way
+            line = 0.0
+            if has_spread:
+                s = spread[i, j]
+                s = 0.0 if s != s else s
+                line = variance * (s * s)
+            misfit = (g * g) / (2.0 * (sigma_g[j] * sigma_g[j] + line))
+            value_total = squared / twice + misfit
+            total[j] = value_total
+            if value_total != value_total:
+                has_nan = True
+            elif value_total < smallest:
+                smallest = value_total
+            excess = (squared - best_torque[i]) / twice
+            torque[i, j] = min(excess, cap) if np.isfinite(excess) else cap
+            geometry[i, j] = misfit if finite else cap
+        for j in range(n_links):
+            # np.min propagates NaN: a row holding one has no finite excess
+            excess = total[j] - smallest if not has_nan else np.nan
+            evidence[i, j] = min(excess, cap) if np.isfinite(excess) else cap
+
+
 def effective_evidence(effective: float, bias: float) -> float:
     """How many samples' worth [count] an event's mean evidence counts: ``n_eff / (1 + n_eff ·
     bias)``, from ``effective`` independent samples ``n_eff`` and the ``bias`` share of the
@@ -420,7 +509,12 @@ def link_posterior(torque: FloatArray, geometry: FloatArray, weight: float) -> F
     torque = np.asarray(torque, dtype=float)
     if torque.shape[0] == 0:
         return np.full(torque.shape[1], np.nan)
-    log_likelihood = -weight * torque.mean(axis=0) - np.asarray(geometry).mean(axis=0)
+    return _posterior_of_means(torque.mean(axis=0), np.asarray(geometry).mean(axis=0), weight)
+
+
+def _posterior_of_means(torque: FloatArray, geometry: FloatArray, weight: float) -> FloatArray:
+    """``link_posterior`` from the mean evidence parts ``(L,)`` [nats]."""
+    log_likelihood = -weight * torque - geometry
     log_likelihood -= log_likelihood.max()
     likelihood = np.exp(log_likelihood)
     return np.asarray(likelihood / likelihood.sum())
@@ -497,7 +591,8 @@ def _viterbi(evidence: FloatArray, switch_penalty: float, path: IntArray) -> Non
 
 
 def _most_probable(path: IntArray, evidence: tuple[FloatArray, FloatArray],
-                   noise: EventNoise | None, params: TrackParams, offset: int) -> IntArray:
+                   noise: EventNoise | None, params: TrackParams, offset: int,
+                   reference: bool = False) -> IntArray:
     """``path (n,)`` (samples ``offset`` … of the log) with each run of one link relabelled
     to its posterior's argmax (``event_posterior`` of the run) where it has one.
     ``run_track`` applies it to contacts that Viterbi did not split: in a split contact the
@@ -508,7 +603,7 @@ def _most_probable(path: IntArray, evidence: tuple[FloatArray, FloatArray],
     for start, stop in zip([0, *boundaries.tolist()], [*boundaries.tolist(), len(path)],
                            strict=True):
         probability = event_posterior(evidence, noise, slice(offset + start, offset + stop),
-                                      params)
+                                      params, reference)
         if np.isfinite(probability).all():
             out[start:stop] = int(np.argmax(probability))
     return out
@@ -647,26 +742,34 @@ def stretch_hypotheses(contacts: Contacts, start: int, stop: int, size: int,
 
 def _single_links(located: LocateResult, start: int, stop: int, params: TrackParams,
                   noise: EventNoise | None, sigma_g: FloatArray, link: IntArray,
-                  evidence: tuple[FloatArray, FloatArray]) -> None:
+                  evidence: tuple[FloatArray, FloatArray], reference: bool = False) -> None:
     """The link of one single-contact stretch ``start:stop`` into ``link`` (N,), its
     posterior's evidence parts into ``evidence`` ((N, L) each): the Viterbi path of
     ``link_evidence``; a path without a switch takes its posterior's argmax. A stretch with
-    no location keeps −1."""
+    no location keeps −1. The evidence by ``stretch_evidence`` (``reference``: by
+    ``link_evidence`` and ``evidence_parts``)."""
     part = located.e1[start:stop]
-    if not np.isfinite(part).any():  # no location at all: no link ("")
-        return
     spread = (located.spread[start:stop] if located.spread.shape == located.e1.shape
               else None)
     gap = located.gap[start:stop]
-    # σ² once for both (each would take the same median)
-    squared = np.where(np.isfinite(part), part**2, np.inf).min(axis=1)
-    variance = _torque_variance(squared[np.isfinite(squared)], located.dof, params)
-    path = viterbi_links(link_evidence(part, gap, sigma_g, located.dof, params, spread,
-                                       variance), params.switch_penalty)
-    evidence[0][start:stop], evidence[1][start:stop] = evidence_parts(
-        part, gap, sigma_g, located.dof, params, spread, variance)
+    if reference:
+        if not np.isfinite(part).any():  # no location at all: no link ("")
+            return
+        # σ² once for both (each would take the same median)
+        squared = np.where(np.isfinite(part), part**2, np.inf).min(axis=1)
+        variance = _torque_variance(squared[np.isfinite(squared)], located.dof, params)
+        scores = link_evidence(part, gap, sigma_g, located.dof, params, spread, variance)
+        evidence[0][start:stop], evidence[1][start:stop] = evidence_parts(
+            part, gap, sigma_g, located.dof, params, spread, variance)
+    else:
+        found = stretch_evidence(part, gap, sigma_g, located.dof, params, spread,
+                                 (evidence[0][start:stop], evidence[1][start:stop]))
+        if found is None:  # no location at all: no link ("")
+            return
+        scores = found
+    path = viterbi_links(scores, params.switch_penalty)
     # an unsplit contact takes its posterior's argmax; a switch Viterbi found stands
-    link[start:stop] = (_most_probable(path, evidence, noise, params, start)
+    link[start:stop] = (_most_probable(path, evidence, noise, params, start, reference)
                         if np.all(path == path[0]) else path)
 
 
@@ -689,13 +792,15 @@ class TrackedContacts:
 def run_track(t: FloatArray, force_world: FloatArray, located: LocateResult,
               params: TrackParams, noise: EventNoise | None = None,
               robot: RobotModel | None = None, q: FloatArray | None = None,
-              contacts: Contacts | None = None) -> Track:
+              contacts: Contacts | None = None, reference: bool = False) -> Track:
     """``track`` on N samples: ``t (N,)`` [s], ``force_world (N, 3)`` [N] (ungated, world),
     ``located`` the ``locate`` result of the same samples; ``noise``: the events' stance and
     force uncertainty (None: empty stance, NaN ``force_std_n``); ``robot`` and the state's
     ``q (N, nq)``: the events' observability (``flag_observability``; None: not flagged);
     ``contacts``: the ``contacts`` stage's model selection and multi-contact hypotheses of the
-    same samples (None, or K = 1: one contact at most)."""
+    same samples (None, or K = 1: one contact at most). ``reference``: the evidence and the
+    posteriors by the numpy functions (``link_evidence``, ``evidence_parts``, numpy means)
+    instead of their compiled passes, the reference these are tested against."""
     t = np.asarray(t, dtype=float)
     force_world = np.asarray(force_world, dtype=float)
     if force_world.shape != (len(t), 3) or len(located) != len(t):
@@ -729,11 +834,11 @@ def run_track(t: FloatArray, force_world: FloatArray, located: LocateResult,
                 else:
                     runs.append(found)
     for start, stop in true_runs(count == 1):
-        _single_links(located, start, stop, params, noise, sigma_g, link, evidence)
+        _single_links(located, start, stop, params, noise, sigma_g, link, evidence, reference)
     tracked = _tracked_contacts(force_world, located, contacts, link, count, runs)
     payload = payload_runs(t, force_world, contact, params)
     events, slot_of_event, spans = contact_events(t, force_world, located, contact, tracked,
-                                                  noise, evidence, params, payload)
+                                                  noise, evidence, params, payload, reference)
     track = _with_slots(contact, tracked, events, slot_of_event, spans, payload)
     if robot is not None and q is not None:
         track = replace(track, events=flag_observability(track.events, robot, t, q))
@@ -850,26 +955,61 @@ def flag_observability(events: pd.DataFrame, robot: RobotModel, t: FloatArray, q
 
 
 def event_posterior(evidence: tuple[FloatArray, FloatArray], noise: EventNoise | None,
-                    part: slice, params: TrackParams) -> FloatArray:
+                    part: slice, params: TrackParams, reference: bool = False) -> FloatArray:
     """The posterior ``(L,)`` over links of the event ``part`` from the per-sample evidence
     parts ``(torque, geometry)``, ``(N, L)`` each (``evidence_parts``; NaN rows: not
     located): its located samples' mean torque evidence counted with ``effective_evidence``
     of their effective number (``noise``; None: independent samples) and the bias share
     ``params.bias_ratio`` + the friction band's (``EventNoise.bias_share``), its mean
-    geometric evidence once (``link_posterior``)."""
+    geometric evidence once (``link_posterior``). The means are summed in one compiled pass
+    (``_located_sums``: the rows in order, as numpy's mean over them); ``reference``: by
+    numpy over the selected rows."""
     torque, geometry = evidence[0][part], evidence[1][part]
-    rows = np.isfinite(torque).all(axis=1) & np.isfinite(geometry).all(axis=1)
-    n = int(rows.sum())
+    if reference or not (torque.flags.c_contiguous and geometry.flags.c_contiguous):
+        rows = np.isfinite(torque).all(axis=1) & np.isfinite(geometry).all(axis=1)
+        n = int(rows.sum())
+        chosen: tuple[FloatArray, FloatArray] | None = (torque[rows], geometry[rows])
+    else:
+        sums = np.zeros((2, torque.shape[1]))
+        n = int(_located_sums(torque, geometry, sums))
+        chosen = None
     effective = noise.effective_samples(n) if noise is not None else float(n)
-    bias = params.bias_ratio + (noise.bias_share(part) if noise is not None else 0.0)
-    return link_posterior(torque[rows], geometry[rows], effective_evidence(effective, bias))
+    weight = effective_evidence(effective, params.bias_ratio
+                                + (noise.bias_share(part) if noise is not None else 0.0))
+    if chosen is not None:
+        return link_posterior(*chosen, weight)
+    if n == 0:
+        return np.full(torque.shape[1], np.nan)
+    return _posterior_of_means(sums[0] / n, sums[1] / n, weight)
+
+
+@_jit
+def _located_sums(torque: FloatArray, geometry: FloatArray, sums: FloatArray) -> int:
+    """The sums over the rows of ``torque`` and ``geometry`` ``(n, L)`` finite in both into
+    ``sums (2, L)``, row after row; returns how many rows."""
+    n, n_links = torque.shape
+    count = 0
+    for i in range(n):
+        finite = True
+        for j in range(n_links):
+            if not (np.isfinite(torque[i, j]) and np.isfinite(geometry[i, j])):
+                finite = False
+                break
+        if not finite:
+            continue
+        count += 1
+        for j in range(n_links):
+            sums[0, j] += torque[i, j]
+            sums[1, j] += geometry[i, j]
+    return count
 
 
 def contact_events(t: FloatArray, force_world: FloatArray, located: LocateResult,
                    contact: BoolArray, tracked: TrackedContacts,
                    noise: EventNoise | None = None,
                    evidence: tuple[FloatArray, FloatArray] | None = None,
-                   params: TrackParams | None = None, payload: BoolArray | None = None
+                   params: TrackParams | None = None, payload: BoolArray | None = None,
+                   reference: bool = False
                    ) -> tuple[pd.DataFrame, list[int], list[tuple[int, int, int, IntArray]]]:
     """One row per contact event: a maximal run of samples in contact in which one link is
     among the tracked contacts (a contact without any location: a run without a link).
@@ -894,7 +1034,8 @@ def contact_events(t: FloatArray, force_world: FloatArray, located: LocateResult
     overlapping it, ``;``-joined in order of their start; ``kind``: ``"payload"`` for an event
     within the samples of ``payload (N,)`` (``payload_runs``; None: none), else
     ``"contact"``. An event without a sample of several contacts has exactly the values of a
-    single-contact track.
+    single-contact track. ``reference``: the posteriors' means by numpy
+    (``event_posterior``).
     """
     spans: list[tuple[int, int, int, IntArray]] = []
     unlocated = contact & ~tracked.multi & (tracked.links[:, 0] < 0)
@@ -919,10 +1060,10 @@ def contact_events(t: FloatArray, force_world: FloatArray, located: LocateResult
                     and start < other[2]]
         if tracked.multi[start:stop].any():
             values = _several_event_row(t, located, tracked, span, noise, evidence, params,
-                                        partners)
+                                        partners, reference)
         else:
             values = _single_event_row(t, force_world, located, magnitude, k,
-                                       slice(start, stop), noise, evidence, params)
+                                       slice(start, stop), noise, evidence, params, reference)
         kind = EVENT_PAYLOAD if payload is not None and payload[start] else EVENT_CONTACT
         for name, value in zip(EVENTS_COLUMNS, (*values, slot,
                                                 ";".join(dict.fromkeys(partners)), kind),
@@ -970,7 +1111,7 @@ def _assign_slots(spans: list[tuple[int, int, int, IntArray]], strength: FloatAr
 def _single_event_row(t: FloatArray, force_world: FloatArray, located: LocateResult,
                       magnitude: FloatArray, k: int, part: slice, noise: EventNoise | None,
                       evidence: tuple[FloatArray, FloatArray] | None,
-                      params: TrackParams | None) -> tuple[Any, ...]:
+                      params: TrackParams | None, reference: bool = False) -> tuple[Any, ...]:
     """The values of an event of one contact alone, ``EVENTS_COLUMNS`` up to ``link_set``."""
     start, stop = int(part.start), int(part.stop)
     mean_world = mean_link = np.full(3, np.nan)
@@ -990,7 +1131,7 @@ def _single_event_row(t: FloatArray, force_world: FloatArray, located: LocateRes
     posterior: tuple[Any, ...] = (float("nan"), "", float("nan"), False,
                                   located.links[k] if k >= 0 else "")
     if k >= 0 and evidence is not None and params is not None:
-        single = _single_posterior(evidence, noise, part, params, k, located.links)
+        single = _single_posterior(evidence, noise, part, params, k, located.links, reference)
         if single is not None:
             probability, runner, runner_probability, members = single
             ambiguous = bool(probability < params.confidence)
@@ -1007,12 +1148,12 @@ def _single_event_row(t: FloatArray, force_world: FloatArray, located: LocateRes
 
 
 def _single_posterior(evidence: tuple[FloatArray, FloatArray], noise: EventNoise | None,
-                      part: slice, params: TrackParams, k: int, links: tuple[str, ...]
-                      ) -> tuple[float, str, float, list[str]] | None:
+                      part: slice, params: TrackParams, k: int, links: tuple[str, ...],
+                      reference: bool = False) -> tuple[float, str, float, list[str]] | None:
     """Link ``k``'s posterior over the single-contact samples of ``part``
     (``event_posterior``), the runner-up and its posterior, and the smallest link set
     reaching ``confidence`` (None: no such sample)."""
-    probability = event_posterior(evidence, noise, part, params)
+    probability = event_posterior(evidence, noise, part, params, reference)
     if not np.isfinite(probability[k]):
         return None
     rivals = np.where(np.arange(len(probability)) == k, -np.inf, probability)
@@ -1051,7 +1192,8 @@ def _hypothesis_posterior(run: Hypotheses, lo: int, hi: int, k: int, together: s
 def _several_event_row(t: FloatArray, located: LocateResult, tracked: TrackedContacts,
                        span: tuple[int, int, int, IntArray], noise: EventNoise | None,
                        evidence: tuple[FloatArray, FloatArray] | None,
-                       params: TrackParams | None, partners: list[str]) -> tuple[Any, ...]:
+                       params: TrackParams | None, partners: list[str],
+                       reference: bool = False) -> tuple[Any, ...]:
     """The values of an event that shares samples with other contacts, ``EVENTS_COLUMNS``
     up to ``link_set``: the contact's own force and points (means over the samples where
     they are known); its posterior pieces (its single-contact samples, each multi-contact
@@ -1078,7 +1220,7 @@ def _several_event_row(t: FloatArray, located: LocateResult, tracked: TrackedCon
     posterior: tuple[Any, ...] = (float("nan"), "", float("nan"), False, located.links[k])
     if evidence is not None and params is not None:
         posterior = _several_posterior(tracked, span, located.links, noise, evidence, params,
-                                       partners)
+                                       partners, reference)
     return (float(t[start]), float(t[stop - 1]), float(t[stop - 1] - t[start]),
             located.links[k], *mean_force.tolist(), force_mean, *means[0].tolist(),
             *means[1].tolist(), cost_mean, stop - start,
@@ -1090,14 +1232,14 @@ def _several_event_row(t: FloatArray, located: LocateResult, tracked: TrackedCon
 def _several_posterior(tracked: TrackedContacts, span: tuple[int, int, int, IntArray],
                        links: tuple[str, ...], noise: EventNoise | None,
                        evidence: tuple[FloatArray, FloatArray], params: TrackParams,
-                       partners: list[str]) -> tuple[Any, ...]:
+                       partners: list[str], reference: bool = False) -> tuple[Any, ...]:
     """The posterior columns of an event with partners (``_several_event_row``): each piece
     gives its link's probability, its samples and the probability of each rival link; the
     ``link_set`` is the links of every piece's smallest set reaching ``confidence``, most
     probable first, and the event's own link."""
     k, start, stop, _ = span
     pieces: list[tuple[float, int, dict[str, float]]] = []
-    single = event_posterior(evidence, noise, slice(start, stop), params)
+    single = event_posterior(evidence, noise, slice(start, stop), params, reference)
     if np.isfinite(single[k]):
         rows = (np.isfinite(evidence[0][start:stop]).all(axis=1)
                 & np.isfinite(evidence[1][start:stop]).all(axis=1))
