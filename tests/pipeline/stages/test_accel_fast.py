@@ -56,6 +56,33 @@ def test_schur_splits_the_g1_problem_by_foot(bench):
     assert sorted(layout.coupled.tolist()) == ac.coupled_columns(bench).tolist()
 
 
+def _scanned(problem):
+    """``problem`` without the blocks' ``support`` hints: ``schur_layout`` scans every sample."""
+    return replace(problem, blocks=tuple(replace(blk, support=None) for blk in problem.blocks))
+
+
+@pytest.mark.parametrize("name", ["g1", "talos", "icub"])
+def test_support_hints_are_exact_and_give_the_scanned_layout(robots, name):
+    """The frame Jacobians are exactly zero outside their blocks' ``support``, and the layout
+    from the hints is the one the scan of every sample finds (the same solution bits)."""
+    robot = robots[name]
+    rng = np.random.default_rng(3)
+    q = np.tile(syn.standing_configuration(robot, seed=1), (8, 1))
+    q[:, 7:] += rng.normal(size=(8, robot.nv - 6)) * 0.2
+    problem = bd.bench_problem(robot, q, rng.normal(size=(8, robot.nv)) * 0.5, 16)
+    hinted = [blk for blk in problem.blocks if blk.support is not None]
+    assert len(hinted) >= len(robot.config.contacts)
+    for blk in hinted:
+        assert not blk.A[:, :, ~blk.support].any()  # a superset of the nonzero columns
+    hint, scan = _layout(problem), _layout(_scanned(problem))
+    for field in ("coupled", "row_ptr", "col_ptr"):
+        np.testing.assert_array_equal(getattr(hint, field), getattr(scan, field))
+    assert (hint.n_joints, hint.m, hint.m_joint) == (scan.n_joints, scan.m, scan.m_joint)
+    for ours, theirs in zip(hint.rows, scan.rows, strict=True):
+        assert all(np.array_equal(x, y) for x, y in zip(ours, theirs, strict=True))
+    np.testing.assert_array_equal(ac.solve_numpy(problem), ac.solve_numpy(_scanned(problem)))
+
+
 def test_fast_solve_equals_the_dense_normal_equations_on_the_bench_problem(bench):
     fast, dense = ac.solve_numpy(bench), ac.solve_dense(bench)
     assert _relative(fast, dense).max() < TOLERANCE

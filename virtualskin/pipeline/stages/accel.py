@@ -32,7 +32,7 @@ import numba
 import numpy as np
 
 from virtualskin.errors import PipelineError
-from virtualskin.models.conventions import GRAVITY_WORLD, FloatArray, IntArray, skew
+from virtualskin.models.conventions import GRAVITY_WORLD, BoolArray, FloatArray, IntArray, skew
 from virtualskin.pipeline import dynamics as dyn
 from virtualskin.pipeline.stages.stance import contact_mask, contact_rules
 
@@ -135,6 +135,9 @@ class Block:
     col_start: int = 0
     identity: bool = False
     """``A`` is the identity (a hint the numpy solver uses; ``A`` is still stored)."""
+    support: BoolArray | None = None
+    """(w,) the columns of ``A`` that may be nonzero: the others are exactly zero in every
+    sample (a hint ``schur_layout`` reads instead of scanning ``A``; None: it scans)."""
 
     @property
     def cols(self) -> slice:
@@ -312,6 +315,20 @@ def frame_rows(values: FloatArray, index: list[int]) -> FloatArray:
     return values[:, index]
 
 
+def frame_support(est: dyn.EstimatorModel, frame_id: int) -> BoolArray:
+    """(nv,) the columns of ``a`` a frame's Jacobian can have nonzero: the velocity
+    coordinates of the joints that support the frame (the base and its chain). Pinocchio
+    writes only these columns of ``getFrameJacobian`` (the kernels and the reference loop
+    pass it a zeroed matrix), so the others are exactly zero, whatever the state."""
+    model = est.model
+    support = np.zeros(est.nv, dtype=bool)
+    for joint in model.supports[model.frames[frame_id].parentJoint]:
+        if joint > 0:
+            start = model.idx_vs[joint]
+            support[start:start + model.nvs[joint]] = True
+    return support
+
+
 def build_problem(robot: RobotModel, q: FloatArray, v: FloatArray, tau_joints: FloatArray,
                   ft: FloatArray, measurements: Measurements, weights: dict[str, FloatArray],
                   *, bias: FloatArray | None = None, terms: dyn.FrameTerms | None = None,
@@ -369,16 +386,18 @@ def build_problem(robot: RobotModel, q: FloatArray, v: FloatArray, tau_joints: F
         g_imu = np.einsum("nkj,k->nj", terms.R_world_frame[:, imu], GRAVITY_WORLD)
         b_imu = (measurements.imu_acc - drift_s[:, 0:3] - np.cross(v_s[:, 3:6], v_s[:, 0:3])
                  + g_imu)
-        blocks.append(Block("imu", J_s[:, 0:3], b_imu, full("imu", 3)))
+        support = frame_support(est, robot.imu_frame_id)
+        blocks.append(Block("imu", J_s[:, 0:3], b_imu, full("imu", 3), support=support))
         blocks.append(Block("gyro", J_s[:, 3:6], measurements.gyro_rate - drift_s[:, 3:6],
-                            full("gyro", 3)))
+                            full("gyro", 3), support=support))
     nj = nv - 6
     A_joints = np.broadcast_to(np.eye(nj), (n, nj, nj))
     blocks.append(Block("joints", A_joints, measurements.joint_acc, full("joints", nj), 6,
                         identity=True))
     for c, contact in enumerate(robot.config.contacts):
         w = full("contact", 6) * measurements.contact[:, c:c + 1]
-        blocks.append(Block(f"contact_{contact.name}", J_c[:, c], -drift_c[:, c], w))
+        blocks.append(Block(f"contact_{contact.name}", J_c[:, c], -drift_c[:, c], w,
+                            support=frame_support(est, robot.contact_frame_ids[c])))
     return AccelProblem(tuple(blocks), nv)
 
 
@@ -557,7 +576,8 @@ def schur_layout(problem: AccelProblem, diagonal: FloatArray) -> SchurLayout | N
     """The split of ``solve_schur``, or None when it is not cheaper than the dense solve
     (``SchurLayout.cost ≥ c³``, e.g. with the ``eom`` block, which touches every column),
     no coupled column has a diagonal, or a weight is negative (``D`` from
-    ``_identity_terms``, (N, nv)). One pass over each block's coefficients."""
+    ``_identity_terms``, (N, nv)). The blocks' nonzero pattern is their ``support`` hint
+    where they have one, else one pass over their coefficients."""
     nv = problem.nv
     patterns: list[tuple[int, NDArray[np.bool_]]] = []
     used = np.zeros(nv, dtype=bool)
@@ -566,8 +586,9 @@ def schur_layout(problem: AccelProblem, diagonal: FloatArray) -> SchurLayout | N
             return None
         if blk.identity:
             continue
-        pattern = np.zeros((blk.A.shape[1], nv), dtype=bool)
-        pattern[:, blk.cols] = np.any(blk.A, axis=0)  # (r, nv); NaN counts as nonzero
+        pattern = np.zeros((blk.A.shape[1], nv), dtype=bool)  # (r, nv)
+        pattern[:, blk.cols] = (blk.support if blk.support is not None
+                                else np.any(blk.A, axis=0))  # NaN counts as nonzero
         patterns.append((k, pattern))
         used |= pattern.any(axis=0)
     coupled = np.flatnonzero(used)
@@ -606,21 +627,6 @@ def schur_layout(problem: AccelProblem, diagonal: FloatArray) -> SchurLayout | N
         start += r
     layout = SchurLayout(order, len(joints), m, m_joint, row_ptr, col_ptr, tuple(rows))
     return layout if layout.cost() < len(coupled) ** 3 else None
-
-
-@numba.njit(cache=True, error_model="numpy", nogil=True)
-def _scatter_rows(U: FloatArray, beta: FloatArray, A: FloatArray, b: FloatArray,
-                  weight: FloatArray, local: IntArray, at: IntArray, place: IntArray,
-                  start: int) -> None:  # pragma: no cover (compiled)
-    """One block's rows into the stack: ``U[s, place[i], at[j]] = √w A[start + s, i, local[j]]``
-    and ``beta[s, place[i]] = √w b[start + s, i]``."""
-    for s in range(U.shape[0]):
-        for i in range(place.shape[0]):
-            root = math.sqrt(weight[start + s, i])
-            row = place[i]
-            beta[s, row] = b[start + s, i] * root
-            for j in range(local.shape[0]):
-                U[s, row, at[j]] = A[start + s, i, local[j]] * root
 
 
 @numba.njit(cache=True, error_model="numpy", nogil=True)
@@ -670,14 +676,27 @@ def _cholesky_solve(L: FloatArray, X: FloatArray) -> None:  # pragma: no cover (
 
 
 @numba.njit(cache=True, error_model="numpy", nogil=True)
-def _schur_kernel(U: FloatArray, beta: FloatArray, d: FloatArray, gamma: FloatArray,
-                  n_joints: int, m_joint: int, row_ptr: IntArray, col_ptr: IntArray,
+def _schur_kernel(As: Any, bs: Any, ws: Any, row_ptr_b: IntArray, col_ptr_b: IntArray,
+                  local: IntArray, at: IntArray, place: IntArray, diagonal: FloatArray,
+                  g_identity: FloatArray, order: IntArray, free: IntArray, n_joints: int,
+                  m_joint: int, row_ptr: IntArray, col_ptr: IntArray, start: int, stop: int,
                   out: FloatArray) -> int:  # pragma: no cover (compiled)
-    """``solve_schur``'s maths one sample at a time, ``C`` block-diagonal over the groups of
-    ``SchurLayout``; returns the first sample whose factorization fails, or −1."""
-    n, m, c = U.shape
+    """``solve_schur``'s maths one sample at a time on the samples ``start:stop``, ``C``
+    block-diagonal over the groups of ``SchurLayout``; returns the first sample whose
+    factorization fails (or whose free column has no positive diagonal), or −1.
+
+    Each sample's stack of rows ``U = √Q A`` (m, c), ``β = √Q b`` (m,) is scattered from
+    the blocks (``As``, ``bs``, ``ws``: the non-identity blocks' ``A``, ``b``, ``weight``;
+    block ``k``'s rows ``row_ptr_b[k]:row_ptr_b[k + 1]`` of ``place``, its kept columns
+    ``col_ptr_b[k]:col_ptr_b[k + 1]`` of ``local`` and ``at``, as ``SchurLayout.rows``) into
+    a buffer of its own, and ``out[s, free] = g / D`` on the columns outside ``order``."""
+    m = place.shape[0]
+    c = order.shape[0]
     nL, m1, nK = n_joints, m_joint, c - n_joints
     n_groups = row_ptr.shape[0] - 1
+    U = np.zeros((m, c))
+    beta = np.empty(m)
+    d = np.empty(c)
     g = np.empty(c)
     E = np.zeros((m1, nL))
     C = np.empty((m1, m1))
@@ -686,27 +705,37 @@ def _schur_kernel(U: FloatArray, beta: FloatArray, d: FloatArray, gamma: FloatAr
     aK = np.empty((nK, 1))
     z = np.empty(nL)
     w = np.empty((m1, 1))
-    for s in range(n):
+    for s in range(start, stop):
+        for k in range(len(As)):  # U = √Q A, β = √Q b, rows of each block in their places
+            A, rhs, weight = As[k], bs[k], ws[k]
+            r0 = row_ptr_b[k]
+            for i in range(r0, row_ptr_b[k + 1]):
+                root = math.sqrt(weight[s, i - r0])
+                row = place[i]
+                beta[row] = rhs[s, i - r0] * root
+                for j in range(col_ptr_b[k], col_ptr_b[k + 1]):
+                    U[row, at[j]] = A[s, i - r0, local[j]] * root
         for j in range(c):  # g = Uᵀ β + γ
-            acc = gamma[s, j]
+            d[j] = diagonal[s, order[j]]
+            acc = g_identity[s, order[j]]
             for i in range(m):
-                acc += U[s, i, j] * beta[s, i]
+                acc += U[i, j] * beta[i]
             g[j] = acc
         for q in range(n_groups):
             r0, r1, l0, l1 = row_ptr[q], row_ptr[q + 1], col_ptr[q], col_ptr[q + 1]
             for i in range(r0, r1):  # E = U₁L D⁻¹; X = [U₁K, y] with y = E g_L
                 acc = 0.0
                 for j in range(l0, l1):
-                    E[i, j] = U[s, i, j] / d[s, j]
+                    E[i, j] = U[i, j] / d[j]
                     acc += E[i, j] * g[j]
                 X[i, nK] = acc
                 for k in range(nK):
-                    X[i, k] = U[s, i, nL + k]
+                    X[i, k] = U[i, nL + k]
             for i in range(r0, r1):  # C = I + E U₁Lᵀ (the group's block, lower triangle)
                 for k in range(r0, i + 1):
                     acc = 1.0 if i == k else 0.0
                     for j in range(l0, l1):
-                        acc += E[i, j] * U[s, k, j]
+                        acc += E[i, j] * U[k, j]
                     C[i, k] = acc
             block = C[r0:r1, r0:r1]
             if not _cholesky(block):
@@ -714,9 +743,9 @@ def _schur_kernel(U: FloatArray, beta: FloatArray, d: FloatArray, gamma: FloatAr
             _forward(block, X[r0:r1])  # X = L_C⁻¹ [U₁K, y], C = L_C L_Cᵀ
         for a in range(nK):  # S = D_K + U₀Kᵀ U₀K + U₁Kᵀ C⁻¹ U₁K; rhs = g_K − U₁Kᵀ C⁻¹ y
             for b in range(a + 1):
-                acc = d[s, nL + a] if a == b else 0.0
+                acc = d[nL + a] if a == b else 0.0
                 for i in range(m1, m):
-                    acc += U[s, i, nL + a] * U[s, i, nL + b]
+                    acc += U[i, nL + a] * U[i, nL + b]
                 for i in range(m1):
                     acc += X[i, a] * X[i, b]
                 S[a, b] = acc
@@ -735,9 +764,9 @@ def _schur_kernel(U: FloatArray, beta: FloatArray, d: FloatArray, gamma: FloatAr
             for i in range(r0, r1):  # z = g_L − U₁Lᵀ U₁K a_K
                 acc = 0.0
                 for k in range(nK):
-                    acc += U[s, i, nL + k] * aK[k, 0]
+                    acc += U[i, nL + k] * aK[k, 0]
                 for j in range(l0, l1):
-                    z[j] -= U[s, i, j] * acc
+                    z[j] -= U[i, j] * acc
             for i in range(r0, r1):  # a_L = D⁻¹ z − Eᵀ C⁻¹ E z
                 acc = 0.0
                 for j in range(l0, l1):
@@ -745,18 +774,23 @@ def _schur_kernel(U: FloatArray, beta: FloatArray, d: FloatArray, gamma: FloatAr
                 w[i, 0] = acc
             _cholesky_solve(C[r0:r1, r0:r1], w[r0:r1])
             for j in range(l0, l1):
-                acc = z[j] / d[s, j]
+                acc = z[j] / d[j]
                 for i in range(r0, r1):
                     acc -= E[i, j] * w[i, 0]
-                out[s, j] = acc
+                out[s, order[j]] = acc
         for k in range(nK):
-            out[s, nL + k] = aK[k, 0]
+            out[s, order[nL + k]] = aK[k, 0]
+        for f in free:  # the columns only identity blocks touch: H diagonal there
+            diag = diagonal[s, f]
+            if not diag > 0.0:
+                return s
+            out[s, f] = g_identity[s, f] / diag
     return -1
 
 
 def solve_schur(problem: AccelProblem, layout: SchurLayout, diagonal: FloatArray,
                 g_identity: FloatArray, out: FloatArray, chunk: int = SCHUR_CHUNK,
-                threads: int = 1) -> bool:
+                threads: int = 1, free: NDArray[np.intp] | None = None) -> bool:
     """``out[:, layout.coupled]``: the coupled columns by a Schur complement on the base.
 
     With ``U = √Q A`` the stacked non-identity rows (m, c) and ``D`` the identity blocks'
@@ -767,52 +801,50 @@ def solve_schur(problem: AccelProblem, layout: SchurLayout, diagonal: FloatArray
     (``rhs = g_K − U₁Kᵀ C⁻¹ E g_L``), and ``a_L = D⁻¹ z − Eᵀ C⁻¹ E z`` with
     ``z = g_L − U₁Lᵀ U₁K a_K``: the dense normal equations' solution, exactly in exact
     arithmetic, with Cholesky factorizations of ``C`` and ``S`` instead of an LU of ``H``,
-    one sample at a time in compiled loops (numba), ``chunk`` samples at once, the chunks
-    on ``threads`` threads (the kernels release the GIL; a sample's result does not depend
-    on the thread). Returns False (``out`` not written) when a factorization fails — ``S``
-    not numerically positive definite (the base unobservable in some sample) or NaN —,
-    where ``solve_numpy`` falls back to ``solve_dense`` (its result or its error).
+    one sample at a time in compiled loops (numba) that read each sample's rows from the
+    blocks, ``chunk`` samples at once, the chunks on ``threads`` threads (the kernel
+    releases the GIL; a sample's result does not depend on the thread). ``free``: columns
+    only identity blocks touch, also solved (``out[:, free] = g / D``). Returns False
+    (``out`` partly written) when a factorization fails — ``S`` not numerically positive
+    definite (the base unobservable in some sample) or NaN — or a free column's ``D`` is
+    not positive, where ``solve_numpy`` falls back to ``solve_dense`` (its result or its
+    error).
     """
     n = problem.n_samples
-    order = layout.coupled
-    solved = np.empty((n, len(order)))  # (N, c), the columns in ``order``
+    blocks = [problem.blocks[k] for k, *_ in layout.rows]
+    As = numba.typed.List.empty_list(numba.types.Array(numba.float64, 3, "A"))
+    bs = numba.typed.List.empty_list(numba.types.Array(numba.float64, 2, "A"))
+    ws = numba.typed.List.empty_list(numba.types.Array(numba.float64, 2, "A"))
+    for blk in blocks:
+        As.append(blk.A)
+        bs.append(blk.b)
+        ws.append(blk.weight)
+    local, at, place = (np.concatenate([rows[i] for rows in layout.rows]) for i in (1, 2, 3))
+    row_ptr_b = np.cumsum([0] + [len(rows[3]) for rows in layout.rows], dtype=np.int64)
+    col_ptr_b = np.cumsum([0] + [len(rows[1]) for rows in layout.rows], dtype=np.int64)
+    kernel = partial(_schur_kernel, As, bs, ws, row_ptr_b, col_ptr_b, local, at, place,
+                     diagonal, g_identity, np.asarray(layout.coupled, dtype=np.int64),
+                     np.zeros(0, dtype=np.int64) if free is None
+                     else np.asarray(free, dtype=np.int64),
+                     layout.n_joints, layout.m_joint, layout.row_ptr, layout.col_ptr)
+
+    def solve(begin: int) -> bool:
+        return bool(kernel(begin, min(begin + chunk, n), out) < 0)
+
     starts = range(0, n, chunk)
-    solve = partial(_schur_chunk, problem, layout, diagonal, g_identity, solved, chunk)
     if threads > 1 and len(starts) > 1:
         with ThreadPoolExecutor(min(threads, len(starts))) as pool:
-            intact = all(list(pool.map(solve, starts)))
-    else:
-        intact = all(solve(start) for start in starts)
-    if intact:
-        out[:, order] = solved
-    return intact
-
-
-def _schur_chunk(problem: AccelProblem, layout: SchurLayout, diagonal: FloatArray,
-                 g_identity: FloatArray, solved: FloatArray, chunk: int, start: int) -> bool:
-    """``solve_schur`` on the samples ``start:start + chunk``, into their rows of ``solved``
-    (N, c); False when a factorization fails."""
-    stop = min(start + chunk, problem.n_samples)
-    order = layout.coupled
-    U = np.zeros((stop - start, layout.m, len(order)))
-    beta = np.empty((stop - start, layout.m))
-    for k, local, at, place in layout.rows:
-        blk = problem.blocks[k]
-        _scatter_rows(U, beta, blk.A, blk.b, blk.weight, local, at, place, start)
-    failed = _schur_kernel(U, beta, np.ascontiguousarray(diagonal[start:stop, order]),
-                           np.ascontiguousarray(g_identity[start:stop, order]),
-                           layout.n_joints, layout.m_joint, layout.row_ptr, layout.col_ptr,
-                           solved[start:stop])
-    return bool(failed < 0)
+            return all(list(pool.map(solve, starts)))
+    return all(solve(start) for start in starts)
 
 
 def solve_numpy(problem: AccelProblem, threads: int = 1) -> FloatArray:
     """Solve every sample's problem: (N, nv), ``solve_dense``'s solution by a faster route.
 
     Columns only identity blocks touch are a diagonal (as in ``solve_dense``); the coupled
-    ones go through ``solve_schur`` (on ``threads`` threads) when its split is cheaper
-    (``schur_layout``: the default problem, without ``eom``), else through the dense normal
-    equations.
+    ones go through ``solve_schur`` (on ``threads`` threads; the diagonal columns in the
+    same pass) when its split is cheaper (``schur_layout``: the default problem, without
+    ``eom``), else through the dense normal equations.
     """
     n, nv = problem.n_samples, problem.nv
     diagonal, g_identity = _identity_terms(problem)
@@ -820,8 +852,8 @@ def solve_numpy(problem: AccelProblem, threads: int = 1) -> FloatArray:
     if layout is None:
         return solve_dense(problem)
     out = np.empty((n, nv))
-    _solve_free(problem, np.sort(layout.coupled), diagonal, g_identity, out)
-    if not solve_schur(problem, layout, diagonal, g_identity, out, threads=threads):
+    free = np.setdiff1d(np.arange(nv), layout.coupled)
+    if not solve_schur(problem, layout, diagonal, g_identity, out, threads=threads, free=free):
         return solve_dense(problem)
     return out
 
