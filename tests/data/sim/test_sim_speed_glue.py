@@ -12,6 +12,7 @@ import pytest
 from virtualskin.data.messages import Encoder
 from virtualskin.data.sim.controller import stance_configuration
 from virtualskin.data.sim.run import (
+    CdrEmitter,
     Emitter,
     FastEmitter,
     ReferenceEmitter,
@@ -103,27 +104,43 @@ def test_contacts_json_is_json_dumps(count: int) -> None:
 
 
 class _RecordingWriter:
-    """The log writer's ``write`` with the real CDR encoder: each message's wire bytes."""
+    """The log writer's ``write`` with the real CDR encoder, ``write_raw``, ``topic`` and
+    ``write_records``: each message's wire bytes, and the order topics were registered."""
 
     def __init__(self) -> None:
         self.encoder = Encoder("cdr")
         self.messages: list[tuple[str, str, int, bytes]] = []
+        self.topics: list[tuple[str, str]] = []
 
     def write(self, topic: str, msgtype: str, stamp_ns: int, msg: Any) -> None:
-        self.messages.append((topic, msgtype, stamp_ns, self.encoder.encode(msgtype, msg,
-                                                                            topic)))
+        self.write_raw(topic, msgtype, stamp_ns, self.encoder.encode(msgtype, msg, topic))
+
+    def write_raw(self, topic: str, msgtype: str, stamp_ns: int, data: bytes) -> None:
+        self.messages.append((topic, msgtype, stamp_ns, data))
+        self.topic(topic, msgtype)
+
+    def topic(self, topic: str, msgtype: str) -> int:
+        if (topic, msgtype) not in self.topics:
+            self.topics.append((topic, msgtype))
+        return self.topics.index((topic, msgtype))
+
+    def write_records(self, stamp_ns: int, records: list[tuple[int, bytes]]) -> None:
+        for handle, data in records:
+            self.messages.append((*self.topics[handle], stamp_ns, data))
 
 
 def test_fast_emitter_writes_the_reference_bytes(g1: RobotModel) -> None:
     """Over samples with zero, one and two true contacts (the first with the payload and
-    joints JSON), ``FastEmitter`` and ``ReferenceEmitter`` write the same messages byte for
-    byte from sensor models of the same seed; the truth-only path likewise."""
+    joints JSON), ``FastEmitter``, ``CdrEmitter`` and ``ReferenceEmitter`` write the same
+    messages byte for byte from sensor models of the same seed, their topics registered in
+    the same order; the truth-only path likewise."""
     world, _ = build_sim_world(g1, timestep=0.001)
     n_joints, n_ft = len(g1.joint_names), len(g1.config.ft_sensors)
     states = FastStates(world.index)
     rng = np.random.default_rng(5)
-    writers = {"fast": _RecordingWriter(), "reference": _RecordingWriter()}
-    emitters: dict[str, Emitter] = {"fast": FastEmitter(), "reference": ReferenceEmitter()}
+    emitters: dict[str, Emitter] = {"fast": FastEmitter(), "cdr": CdrEmitter(),
+                                    "reference": ReferenceEmitter()}
+    writers = {name: _RecordingWriter() for name in emitters}
     models = {name: SensorModel(REALISTIC, n_joints, n_ft, 1000.0, 11) for name in writers}
     slots = TruthSlots()
     for sample in range(6):
@@ -151,6 +168,8 @@ def test_fast_emitter_writes_the_reference_bytes(g1: RobotModel) -> None:
     assert len(fast) > 6 * 14
     assert {m[0] for m in fast} >= {"/truth/contacts", "/truth/payload", "/truth/joints"}
     assert fast == ref
+    assert writers["cdr"].messages == ref
+    assert writers["cdr"].topics == writers["reference"].topics
 
 
 def test_truth_slots_empty_and_back() -> None:

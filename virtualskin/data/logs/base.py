@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple, Protocol
@@ -163,6 +163,10 @@ class MessageSink(Protocol):
         """Append one serialized message at log time ``stamp_ns`` [ns]."""
         ...
 
+    def write_many(self, stamp_ns: int, records: Sequence[tuple[Any, bytes]]) -> None:
+        """Append ``(handle, data)`` serialized messages in order, all at ``stamp_ns`` [ns]."""
+        ...
+
     def mark(self, info: dict[str, str]) -> None:
         """Record in the log that virtualskin wrote it (``info``: writer and version)."""
         ...
@@ -185,6 +189,12 @@ class RosbagsSink:
     def write(self, handle: Any, stamp_ns: int, data: bytes) -> None:
         """Append one message on the connection ``handle`` at log time ``stamp_ns`` [ns]."""
         self._writer.write(handle, stamp_ns, data)
+
+    def write_many(self, stamp_ns: int, records: Sequence[tuple[Any, bytes]]) -> None:
+        """Append ``(handle, data)`` messages in order, all at log time ``stamp_ns`` [ns]."""
+        write = self._writer.write
+        for handle, data in records:
+            write(handle, stamp_ns, data)
 
     def finish(self) -> None:
         """Complete the log (the bag's index, a bag folder's metadata.yaml) and close it."""

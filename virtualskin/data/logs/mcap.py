@@ -10,9 +10,11 @@ the library's ``iter_messages``.
 
 from __future__ import annotations
 
+import functools
 import io
+import itertools
 import struct
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -534,6 +536,27 @@ _MESSAGE_FIXED = 22
 """[bytes] Length of a Message record's fields before its data."""
 
 
+@functools.cache
+def _message_index_class() -> type:
+    """The library's ``MessageIndex`` record with ``write`` packing its entries in one
+    ``struct`` call (the library writes each time and offset with a call of its own): the
+    same bytes."""
+    from mcap.opcode import Opcode
+    from mcap.records import MessageIndex
+
+    class _MessageIndex(MessageIndex):  # type: ignore[misc]
+        def write(self, stream: Any) -> None:
+            records = self.records
+            stream.start_record(Opcode.MESSAGE_INDEX)
+            stream.write2(self.channel_id)
+            stream.write4(len(records) * 16)
+            stream.write(struct.pack(f"<{2 * len(records)}Q",
+                                     *itertools.chain.from_iterable(records)))
+            stream.finish_record()
+
+    return _MessageIndex
+
+
 class _ChunkAppender:
     """``mcap.writer.Writer.add_message`` of a chunked writer with the record packed by one
     ``struct`` call: the same state updates (statistics, the chunk's times and message
@@ -547,9 +570,7 @@ class _ChunkAppender:
         self._builder = writer._Writer__chunk_builder
         self._chunk_size = int(writer._Writer__chunk_size)
         self._finalize = writer._Writer__finalize_chunk
-        from mcap.records import MessageIndex
-
-        self._index = MessageIndex
+        self._index = _message_index_class()
         for name in ("message_count", "message_start_time", "message_end_time",
                      "channel_message_counts"):
             getattr(self._stats, name)
@@ -599,6 +620,47 @@ class _ChunkAppender:
         if offset + 31 + len(data) > self._chunk_size:
             self._finalize()
 
+    def add_many(self, log_time: int, records: Sequence[tuple[int, bytes]]) -> None:
+        """``add`` of each ``(channel_id, data)`` of ``records`` in order, all at
+        ``log_time``: the same state and bytes, the records of a chunk written at once."""
+        stats, builder = self._stats, self._builder
+        if stats.message_count == 0 or log_time < stats.message_start_time:
+            stats.message_start_time = log_time
+        if log_time > stats.message_end_time:
+            stats.message_end_time = log_time
+        stats.message_count += len(records)
+        counts, pack, index_of = stats.channel_message_counts, _MESSAGE_HEAD.pack, self._index
+        chunk_size = self._chunk_size
+        parts: list[bytes] = []
+        buffer: Any = None
+        indices: Any = None
+        offset = 0
+        for channel_id, data in records:
+            if buffer is None:  # a chunk's first record of this call
+                if builder.num_messages == 0 or log_time < builder.message_start_time:
+                    builder.message_start_time = log_time
+                if log_time > builder.message_end_time:
+                    builder.message_end_time = log_time
+                buffer = builder.record_writer._buffer
+                offset, indices = buffer.tell(), builder.message_indices
+            counts[channel_id] += 1
+            index = indices.get(channel_id)
+            if index is None:
+                index = indices[channel_id] = index_of(channel_id=channel_id, records=[])
+            index.records.append((log_time, offset))
+            builder.num_messages += 1
+            parts.append(pack(_MESSAGE_OPCODE, _MESSAGE_FIXED + len(data), channel_id, 0,
+                              log_time, log_time))
+            parts.append(data)
+            offset += 31 + len(data)
+            if offset > chunk_size:
+                buffer.write(b"".join(parts))
+                parts.clear()
+                buffer = None
+                self._finalize()
+        if parts:
+            buffer.write(b"".join(parts))
+
 
 class McapSink:
     """An MCAP file written with the ``mcap`` library (``ros2`` or ``ros1`` profile); its
@@ -639,6 +701,14 @@ class McapSink:
         if self._appender is not None:
             self._appender.add(handle, stamp_ns, data)
         else:
+            self._writer.add_message(handle, stamp_ns, data, stamp_ns)
+
+    def write_many(self, stamp_ns: int, records: Sequence[tuple[int, bytes]]) -> None:
+        """Append ``(handle, data)`` messages in order, all at log time ``stamp_ns``."""
+        if self._appender is not None:
+            self._appender.add_many(stamp_ns, records)
+            return
+        for handle, data in records:
             self._writer.add_message(handle, stamp_ns, data, stamp_ns)
 
     def mark(self, info: dict[str, str]) -> None:

@@ -216,6 +216,16 @@ class LogWriter:
 
     def write_raw(self, topic: str, msgtype: str, stamp_ns: int, data: bytes) -> None:
         """Append one message already serialized in this log's encoding; ``stamp_ns`` [ns]."""
+        handle = self.topic(topic, msgtype)
+        try:
+            self._sink.write(handle, stamp_ns, data)  # type: ignore[union-attr]
+        except (OSError, sqlite3.Error) as err:
+            raise _storage_error(err, self.path) from err
+        self.message_count += 1
+
+    def topic(self, topic: str, msgtype: str) -> Any:
+        """The handle of ``topic`` carrying ``msgtype`` for ``write_records``; a new topic is
+        registered now (``write`` and ``write_raw`` register one at its first message)."""
         sink = self._sink
         if sink is None:
             raise DataError(f"log writer for {self.path} is not open (use it in a with block)")
@@ -225,8 +235,16 @@ class LogWriter:
             entry = self._topics[topic] = (msgtype, sink.add_topic(topic, msgtype, text, digest))
         elif entry[0] != msgtype:
             raise DataError(f"topic '{topic}' carries {entry[0]}; cannot also write {msgtype}")
+        return entry[1]
+
+    def write_records(self, stamp_ns: int, records: Sequence[tuple[Any, bytes]]) -> None:
+        """Append messages already serialized in this log's encoding, in order, all at log
+        time ``stamp_ns`` [ns]: ``(handle, data)`` pairs, the handles from ``topic``."""
+        sink = self._sink
+        if sink is None:
+            raise DataError(f"log writer for {self.path} is not open (use it in a with block)")
         try:
-            sink.write(entry[1], stamp_ns, data)
+            sink.write_many(stamp_ns, records)
         except (OSError, sqlite3.Error) as err:
             raise _storage_error(err, self.path) from err
-        self.message_count += 1
+        self.message_count += len(records)

@@ -43,6 +43,14 @@ from virtualskin.data.sim.motors import (
     friction_torque,
     motor_torque,
 )
+from virtualskin.data.sim.records import (
+    JointStateRecord,
+    imu_record,
+    odometry_record,
+    point_record,
+    string_record,
+    wrench_record,
+)
 from virtualskin.data.sim.scenarios import ResolvedEpisode, Scenario, resolve_episode, validate
 from virtualskin.data.sim.sensors import SensorModel, noise_model, with_ideal_sensors
 from virtualskin.data.sim.world import (
@@ -498,7 +506,7 @@ def simulate(robot: RobotModel, scenario: Scenario, output: str | Path,
         decimation = options.control_decimation
         control_dt = dt * decimation
         ft_sign_col = ft_sign[:, None]
-        emitter = impl.emitter()
+        emitter = impl.emitter(writer.encoding)
         # the actuators in joint order, all of them (g1): the torques set by one slice copy
         ctrl_at = (slice(None) if np.array_equal(actuator, np.arange(model.nu)) else actuator)
         windows = [(e.start, e.end) for e in episodes]
@@ -834,6 +842,137 @@ class FastEmitter:
             write(TRUTH_TOPICS["joints"], STRING, stamp_ns, {"data": joints_json})
 
 
+class CdrEmitter(FastEmitter):
+    """``FastEmitter`` for a CDR log: each message packed straight from its values by a
+    record type of ``records`` (no message dictionaries, no ``Encoder``), and a sample's
+    messages handed to the writer in one ``write_records`` call. The first sample's
+    messages go one by one through ``write_raw``, which registers each topic before its
+    first message as ``write`` does: the same file, byte for byte."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._records: dict[str, Any] | None = None
+        self._handles: list[Any] | None = None
+        self._truth_handles: list[Any] | None = None
+        self._strings: dict[str, bytes] = {}
+
+    def _truth_records(self, base_frame: str) -> dict[str, Any]:
+        return {"truth_odom": odometry_record("world", base_frame),
+                "wrench": wrench_record("world"), "point": point_record("world")}
+
+    def _write(self, writer: Any, stamp_ns: int, topics: list[tuple[str, str]],
+               data: list[bytes], handles: list[Any] | None,
+               extra: list[tuple[str, str, bytes]]) -> list[Any]:
+        """Write ``data`` on ``topics`` (``handles`` their writer handles, None at the first
+        sample: written one by one, registering each topic), then ``extra`` (topic, type,
+        bytes) one by one; returns the handles."""
+        if handles is None:
+            handles = []
+            for (topic, msgtype), payload in zip(topics, data, strict=True):
+                writer.write_raw(topic, msgtype, stamp_ns, payload)
+                handles.append(writer.topic(topic, msgtype))
+        else:
+            writer.write_records(stamp_ns, list(zip(handles, data, strict=True)))
+        for topic, msgtype, payload in extra:
+            writer.write_raw(topic, msgtype, stamp_ns, payload)
+        return handles
+
+    def _truth_data(self, out: list[bytes], sec: int, nanosec: int, q: FloatArray,
+                    v: FloatArray, contacts: list[TruthContact], records: dict[str, Any]
+                    ) -> None:
+        """Append the five truth messages' bytes of one sample to ``out`` (``_truth``'s)."""
+        x, y, z, qx, qy, qz, qw = q[0:7].tolist()
+        vx, vy, vz, wx, wy, wz = v[0:6].tolist()
+        out.append(records["truth_odom"].pack(sec, nanosec, x, y, z, qx, qy, qz, qw, vx, vy,
+                                              vz, wx, wy, wz))
+        if len(contacts) > 1:
+            f, t, p, link = _truth_totals(contacts)
+            force, torque, point = _vec(f), _vec(t), _vec(p)
+        elif contacts:
+            c = contacts[0]
+            px, py, pz = point = tuple(c.point.tolist())
+            fx, fy, fz = force = tuple(c.force.tolist())
+            torque = (py * fz - pz * fy, pz * fx - px * fz, px * fy - py * fx)
+            link = c.link
+        else:
+            force = torque = point = _ZERO3
+            link = ""
+        out.append(records["wrench"].pack(sec, nanosec, *force, *torque))
+        out.append(records["point"].pack(sec, nanosec, *point))
+        strings = self._strings
+        text = strings.get(link)
+        if text is None:
+            text = strings[link] = string_record(link)
+        out.append(text)
+        out.append(_NO_CONTACTS_CDR if not contacts
+                   else string_record(contacts_json(contacts, self._links)))
+
+    @staticmethod
+    def _extra(payload_json: str | None, joints_json: str | None
+               ) -> list[tuple[str, str, bytes]]:
+        extra = []
+        if payload_json is not None:
+            extra.append((TRUTH_TOPICS["payload"], STRING, string_record(payload_json)))
+        if joints_json is not None:
+            extra.append((TRUTH_TOPICS["joints"], STRING, string_record(joints_json)))
+        return extra
+
+    def sample(self, writer: Any, stamp_ns: int, sensors: SensorModel, names: list[str],
+               q: FloatArray, v: FloatArray, tau: FloatArray, ft: FloatArray,
+               accel: FloatArray, gyro: FloatArray, R_world_imu: FloatArray,
+               contacts: list[TruthContact], ft_cfg: Any, topics: Any, base_frame: str,
+               imu_frame: str, payload_json: str | None, states: FastStates,
+               joints_json: str | None, R_world_base: FloatArray | None = None) -> None:
+        """One log sample (``_emit``'s signature and messages)."""
+        records = self._records
+        if records is None:
+            records = self._records = {
+                "joints": JointStateRecord("", names),
+                "ft": [wrench_record(cfg.frame) for cfg in ft_cfg],
+                "imu": imu_record(imu_frame), "odom": odometry_record("odom", base_frame),
+                **self._truth_records(base_frame),
+                "topics": [(topics.joint_states, JOINT_STATE),
+                           *((cfg.topic, WRENCH) for cfg in ft_cfg), (topics.imu, IMU),
+                           (topics.odom, ODOMETRY), *_TRUTH_RECORD_TOPICS]}
+        sec, nanosec = divmod(stamp_ns, 1_000_000_000)
+        if R_world_base is None:
+            R_world_base = states.rotation(np.array([q[6], q[3], q[4], q[5]]))
+        r = sensors.sample(q[7:], v[6:], tau, ft, accel, gyro, R_world_imu, q[0:3],
+                           R_world_base, v[0:3], v[3:6])
+        out = [records["joints"].pack(sec, nanosec, r.position, r.velocity, r.effort)]
+        for record, w in zip(records["ft"], r.ft.tolist(), strict=True):
+            out.append(record.pack(sec, nanosec, *w))
+        out.append(records["imu"].pack(sec, nanosec, *states.quat_xyzw(r.R_imu),
+                                       *r.gyro.tolist(), *r.accel.tolist()))
+        out.append(records["odom"].pack(sec, nanosec, *r.odom_position.tolist(),
+                                        *states.quat_xyzw(r.odom_R),
+                                        *r.odom_linear.tolist(), *r.odom_angular.tolist()))
+        self._truth_data(out, sec, nanosec, q, v, contacts, records)
+        self._handles = self._write(writer, stamp_ns, records["topics"], out, self._handles,
+                                    self._extra(payload_json, joints_json))
+
+    def truth(self, writer: Any, stamp_ns: int, q: FloatArray, v: FloatArray,
+              contacts: list[TruthContact], base_frame: str, payload_json: str | None,
+              joints_json: str | None = None) -> None:
+        """The truth topics of one sample (``_emit_truth``'s messages)."""
+        records = self._records
+        if records is None:
+            records = self._records = self._truth_records(base_frame)
+        sec, nanosec = divmod(stamp_ns, 1_000_000_000)
+        out: list[bytes] = []
+        self._truth_data(out, sec, nanosec, q, v, contacts, records)
+        self._truth_handles = self._write(writer, stamp_ns, _TRUTH_RECORD_TOPICS, out,
+                                          self._truth_handles,
+                                          self._extra(payload_json, joints_json))
+
+
+_TRUTH_RECORD_TOPICS = [(TRUTH_TOPICS["odom"], ODOMETRY), (TRUTH_TOPICS["wrench"], WRENCH),
+                        (TRUTH_TOPICS["point"], POINT), (TRUTH_TOPICS["link"], STRING),
+                        (TRUTH_TOPICS["contacts"], STRING)]
+"""The truth topics ``CdrEmitter`` writes at every sample, in ``_emit_truth``'s order."""
+_NO_CONTACTS_CDR = string_record(_NO_CONTACTS_JSON)
+
+
 class ReferenceEmitter:
     """``_emit`` and ``_emit_truth`` (with ``_truth_totals``) as an emitter: the plain code
     ``FastEmitter`` is tested against."""
@@ -866,18 +1005,24 @@ class Emitter(Protocol):
               joints_json: str | None = None) -> None: ...
 
 
+FAST_EMITTERS: dict[str, Callable[[], Emitter]] = {"cdr": CdrEmitter}
+"""The ``fast`` implementation's emitter of a log's wire encoding (``FastEmitter`` for any
+other: its messages go through the writer's encoder)."""
+
+
 @dataclass(frozen=True)
 class Implementation:
     """One implementation of the per-step work of ``simulate``: the balancing controller
     class, the state conversion ``state(states, qpos, qvel) -> (q, v, R_world_base or
     None)``, the measured acceleration ``vdot(states, R_world_base, qpos, qvel, qacc)``,
-    and the sample emission (``emitter()``: a new ``Emitter`` per run)."""
+    and the sample emission (``emitter(encoding)``: a new ``Emitter`` per run for a log of
+    that wire encoding)."""
 
     controller: type[ReferenceBalanceController]
     state: Callable[[FastStates, FloatArray, FloatArray],
                     tuple[FloatArray, FloatArray, FloatArray | None]]
     vdot: Callable[[FastStates, Any, FloatArray, FloatArray, FloatArray], FloatArray]
-    emitter: Callable[[], Emitter]
+    emitter: Callable[[str], Emitter]
 
 
 IMPLEMENTATIONS: dict[str, Implementation] = {
@@ -885,12 +1030,12 @@ IMPLEMENTATIONS: dict[str, Implementation] = {
         BalanceController,
         lambda states, qpos, qvel: states.step_state(qpos, qvel),
         lambda states, R, qpos, qvel, qacc: states.step_vdot(R, qvel, qacc),
-        FastEmitter),
+        lambda encoding: FAST_EMITTERS.get(encoding, FastEmitter)()),
     "reference": Implementation(
         ReferenceBalanceController,
         lambda states, qpos, qvel: (*states.q_v(qpos, qvel), None),
         lambda states, R, qpos, qvel, qacc: states.vdot(qpos, qvel, qacc),
-        ReferenceEmitter),
+        lambda encoding: ReferenceEmitter()),
 }
 """``SimulationOptions.implementation`` → the per-step code; docs/performance.md, "simulate"."""
 
