@@ -104,24 +104,25 @@ def _nan_to_num(x: float) -> float:
 
 
 @_jit
-def _nearest_lanes(e2: FloatArray, ey: FloatArray, scale: FloatArray, t: FloatArray,
+def _nearest_lanes(e2_0: FloatArray, e2_1: FloatArray, e2_2: FloatArray, ey_0: FloatArray,
+                   ey_1: FloatArray, ey_2: FloatArray, scale: FloatArray, t: FloatArray,
                    moving: FloatArray, count: int) -> None:
     """``ellipsoid.nearest_in_principal_axes``' Newton iteration for ``count`` points at
-    once (lanes innermost): ``e2 (3, L)`` the squared semi-axes, ``ey (3, L)`` semi-axis
-    times point, ``scale (L,)`` the largest ``e2``; the root ``t`` of each lane into
+    once (lanes innermost): ``e2_i (L,)`` the squared semi-axes, ``ey_i (L,)`` semi-axis
+    times point, ``scale (L,)`` the largest ``e2_i``; the root ``t`` of each lane into
     ``t (L,)`` (``moving (L,)``: scratch). Each lane runs the reference's own steps and
     stopping rule: it stops after the first step that does not move it (that step
     applied), as the reference's loop breaks; the others go on."""
     for k in range(count):
-        t[k] = _positive(np.sqrt(ey[0, k] * ey[0, k] + ey[1, k] * ey[1, k]
-                                 + ey[2, k] * ey[2, k]) - scale[k])
+        t[k] = _positive(np.sqrt(ey_0[k] * ey_0[k] + ey_1[k] * ey_1[k] + ey_2[k] * ey_2[k])
+                         - scale[k])
         moving[k] = 1.0
     for _ in range(NEWTON_ITERATIONS):
-        still = 0.0
+        still = 0
         for k in range(count):
             t_k = t[k]
-            d_0, d_1, d_2 = t_k + e2[0, k], t_k + e2[1, k], t_k + e2[2, k]
-            r_0, r_1, r_2 = ey[0, k] / d_0, ey[1, k] / d_1, ey[2, k] / d_2
+            d_0, d_1, d_2 = t_k + e2_0[k], t_k + e2_1[k], t_k + e2_2[k]
+            r_0, r_1, r_2 = ey_0[k] / d_0, ey_1[k] / d_1, ey_2[k] / d_2
             r_0 *= r_0
             r_1 *= r_1
             r_2 *= r_2
@@ -130,9 +131,10 @@ def _nearest_lanes(e2: FloatArray, ey: FloatArray, scale: FloatArray, t: FloatAr
             step = _positive(-f / slope)
             active = moving[k] != 0.0
             t[k] = t_k + step if active else t_k
-            moving[k] = 1.0 if (active and step > 1e-12 * (t_k + scale[k])) else 0.0
-            still += moving[k]
-        if still == 0.0:
+            keeps = active and step > 1e-12 * (t_k + scale[k])
+            moving[k] = 1.0 if keeps else 0.0
+            still += 1 if keeps else 0
+        if still == 0:
             break
 
 
@@ -141,72 +143,94 @@ def _cross_links(P0: FloatArray, d: FloatArray, center: FloatArray, rotation: Fl
                  semi_axes: FloatArray, push: bool, point: FloatArray, gap: FloatArray,
                  hit: BoolArray, work: FloatArray, lanes: IntArray) -> None:
     """``ellipsoid.cross_ellipsoids`` for the lines ``P0 + s d`` (``(3, L)``, link frame,
-    unit d) of L links, each against its ellipsoid (``center (L, 3)``, ``rotation (L, 3,
-    3)`` = R_link_ellipsoid, ``semi_axes (L, 3)``): the surface points into ``point (L,
-    3)`` (link frame), the gaps [m] into ``gap (L,)``, the hit flags into ``hit (L,)``.
-    The reference's operations per line, the links innermost (independent: no latency
-    chain), the misses' nearest surface points in one Newton over their lanes.
-    ``work (15, L)``, ``lanes (L,)``: scratch."""
+    unit d) of L links, each against its ellipsoid, given links last (``center (3, L)``,
+    ``rotation (3, 3, L)`` = R_link_ellipsoid, ``semi_axes (3, L)``, ``_links_last``): the
+    surface points into ``point (L, 3)`` (link frame), the gaps [m] into ``gap (L,)``, the
+    hit flags into ``hit (L,)``. The reference's operations per line, the links innermost
+    (independent: no latency chain), the misses' nearest surface points in one Newton over
+    their lanes. ``work (12, L)``, ``lanes (L,)``: scratch."""
     n_links = P0.shape[1]
-    y, uu = work[0:3], work[3:6]  # the point in the ellipsoid's axes, the line's direction
+    y_0, y_1, y_2 = work[0], work[1], work[2]  # the point in the ellipsoid's axes
+    P_0, P_1, P_2, d_0, d_1, d_2 = P0[0], P0[1], P0[2], d[0], d[1], d[2]
+    c_0, c_1, c_2 = center[0], center[1], center[2]
+    e_0, e_1, e_2 = semi_axes[0], semi_axes[1], semi_axes[2]
+    r00, r01, r02 = rotation[0, 0], rotation[0, 1], rotation[0, 2]
+    r10, r11, r12 = rotation[1, 0], rotation[1, 1], rotation[1, 2]
+    r20, r21, r22 = rotation[2, 0], rotation[2, 1], rotation[2, 2]
     for link in range(n_links):
-        rel0 = P0[0, link] - center[link, 0]
-        rel1 = P0[1, link] - center[link, 1]
-        rel2 = P0[2, link] - center[link, 2]
-        a_q = 0.0
-        half_b = 0.0
-        c_q = 0.0
-        for i in range(3):
-            y_i = (rotation[link, 0, i] * rel0 + rotation[link, 1, i] * rel1
-                   + rotation[link, 2, i] * rel2)
-            e_i = semi_axes[link, i]
-            qi = y_i / e_i
-            ui = (rotation[link, 0, i] * d[0, link] + rotation[link, 1, i] * d[1, link]
-                  + rotation[link, 2, i] * d[2, link]) / e_i
-            y[i, link] = y_i
-            uu[i, link] = ui
-            a_q += ui * ui
-            half_b += qi * ui
-            c_q += qi * qi
-        c_q -= 1.0
+        rel0 = P_0[link] - c_0[link]
+        rel1 = P_1[link] - c_1[link]
+        rel2 = P_2[link] - c_2[link]
+        # yᵢ = (rotᵀ rel)ᵢ, qᵢ = yᵢ/eᵢ, uᵢ = (rotᵀ d)ᵢ/eᵢ
+        y0 = r00[link] * rel0 + r10[link] * rel1 + r20[link] * rel2
+        y1 = r01[link] * rel0 + r11[link] * rel1 + r21[link] * rel2
+        y2 = r02[link] * rel0 + r12[link] * rel1 + r22[link] * rel2
+        q0, q1, q2 = y0 / e_0[link], y1 / e_1[link], y2 / e_2[link]
+        u0 = (r00[link] * d_0[link] + r10[link] * d_1[link] + r20[link] * d_2[link]) / e_0[link]
+        u1 = (r01[link] * d_0[link] + r11[link] * d_1[link] + r21[link] * d_2[link]) / e_1[link]
+        u2 = (r02[link] * d_0[link] + r12[link] * d_1[link] + r22[link] * d_2[link]) / e_2[link]
+        a_q = 0.0 + u0 * u0 + u1 * u1 + u2 * u2
+        half_b = 0.0 + q0 * u0 + q1 * u1 + q2 * u2
+        c_q = 0.0 + q0 * q0 + q1 * q1 + q2 * q2 - 1.0
         disc = half_b * half_b - a_q * c_q
         root = np.sqrt(_positive(disc))
         t_root = -(half_b + math.copysign(root, half_b))
         first = t_root / a_q
         second = c_q / t_root if t_root != 0.0 else first
         is_hit = disc >= 0.0
-        if is_hit:
-            s_line = np.fmin(first, second) if push else np.fmax(first, second)
-        else:
-            s_line = -half_b / a_q  # a miss: the discriminant-zero point
-        for i in range(3):
-            y[i, link] = y[i, link] + s_line * (uu[i, link] * semi_axes[link, i])
+        entering = np.fmin(first, second) if push else np.fmax(first, second)
+        s_line = entering if is_hit else -half_b / a_q  # a miss: the discriminant-zero point
+        y_0[link] = y0 + s_line * (u0 * e_0[link])
+        y_1[link] = y1 + s_line * (u1 * e_1[link])
+        y_2[link] = y2 + s_line * (u2 * e_2[link])
         hit[link] = is_hit
         gap[link] = 0.0
     count = 0
-    e2, ey, scale, t, moving = work[6:9], work[9:12], work[12], work[13], work[14]
+    e2_0, e2_1, e2_2, ey_0, ey_1, ey_2 = work[3], work[4], work[5], work[6], work[7], work[8]
+    scale, t, moving = work[9], work[10], work[11]
     for link in range(n_links):  # the misses, gathered into lanes
         if not hit[link]:
             lanes[count] = link
-            for i in range(3):
-                e_i = semi_axes[link, i]
-                e2[i, count] = e_i * e_i
-                ey[i, count] = e_i * y[i, link]
-            scale[count] = max(max(e2[0, count], e2[1, count]), e2[2, count])
+            e2_0[count] = e_0[link] * e_0[link]
+            e2_1[count] = e_1[link] * e_1[link]
+            e2_2[count] = e_2[link] * e_2[link]
+            ey_0[count] = e_0[link] * y_0[link]
+            ey_1[count] = e_1[link] * y_1[link]
+            ey_2[count] = e_2[link] * y_2[link]
+            scale[count] = max(max(e2_0[count], e2_1[count]), e2_2[count])
             count += 1
-    _nearest_lanes(e2, ey, scale, t, moving, count)
+    _nearest_lanes(e2_0, e2_1, e2_2, ey_0, ey_1, ey_2, scale, t, moving, count)
     for k in range(count):
         link = lanes[k]
-        s0 = e2[0, k] * y[0, link] / (t[k] + e2[0, k])
-        s1 = e2[1, k] * y[1, link] / (t[k] + e2[1, k])
-        s2 = e2[2, k] * y[2, link] / (t[k] + e2[2, k])
-        o0, o1, o2 = y[0, link] - s0, y[1, link] - s1, y[2, link] - s2
+        s0 = e2_0[k] * y_0[link] / (t[k] + e2_0[k])
+        s1 = e2_1[k] * y_1[link] / (t[k] + e2_1[k])
+        s2 = e2_2[k] * y_2[link] / (t[k] + e2_2[k])
+        o0, o1, o2 = y_0[link] - s0, y_1[link] - s1, y_2[link] - s2
         gap[link] = np.sqrt(o0 * o0 + o1 * o1 + o2 * o2)
-        y[0, link], y[1, link], y[2, link] = s0, s1, s2
+        y_0[link], y_1[link], y_2[link] = s0, s1, s2
     for link in range(n_links):  # back to the link frame
+        y0, y1, y2 = y_0[link], y_1[link], y_2[link]
+        point[link, 0] = r00[link] * y0 + r01[link] * y1 + r02[link] * y2 + c_0[link]
+        point[link, 1] = r10[link] * y0 + r11[link] * y1 + r12[link] * y2 + c_1[link]
+        point[link, 2] = r20[link] * y0 + r21[link] * y1 + r22[link] * y2 + c_2[link]
+
+
+@_jit
+def _links_last(center: FloatArray, rotation: FloatArray, semi_axes: FloatArray
+                ) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """An ellipsoid stack's ``center (L, 3)``, ``rotation (L, 3, 3)``, ``semi_axes (L, 3)``
+    as ``_cross_links`` reads them: links last, ``(3, L)``, ``(3, 3, L)``, ``(3, L)``."""
+    n_links = center.shape[0]
+    centerT = np.empty((3, n_links))
+    rotationT = np.empty((3, 3, n_links))
+    semi_axesT = np.empty((3, n_links))
+    for link in range(n_links):
         for i in range(3):
-            point[link, i] = (rotation[link, i, 0] * y[0, link] + rotation[link, i, 1] * y[1, link]
-                              + rotation[link, i, 2] * y[2, link] + center[link, i])
+            centerT[i, link] = center[link, i]
+            semi_axesT[i, link] = semi_axes[link, i]
+            for j in range(3):
+                rotationT[i, j, link] = rotation[link, i, j]
+    return centerT, rotationT, semi_axesT
 
 
 @_jit
@@ -214,18 +238,20 @@ def cross_lines(P0: FloatArray, d: FloatArray, center: FloatArray, rotation: Flo
                 semi_axes: FloatArray, push: bool, point: FloatArray, gap: FloatArray,
                 hit: BoolArray) -> None:
     """``ellipsoid.cross_ellipsoids`` compiled: lines ``P0, d (m, L, 3)`` against the L
-    ellipsoids of a stack, into ``point (m, L, 3)``, ``gap (m, L)``, ``hit (m, L)``."""
+    ellipsoids of a stack (``center (L, 3)``, ``rotation (L, 3, 3)``, ``semi_axes (L,
+    3)``), into ``point (m, L, 3)``, ``gap (m, L)``, ``hit (m, L)``."""
     n_links = P0.shape[1]
     P0T = np.empty((3, n_links))
     dT = np.empty((3, n_links))
-    work = np.empty((15, n_links))
+    work = np.empty((12, n_links))
     lanes = np.empty(n_links, dtype=np.int64)
+    centerT, rotationT, semi_axesT = _links_last(center, rotation, semi_axes)
     for n in range(P0.shape[0]):
         for link in range(n_links):
             for i in range(3):
                 P0T[i, link] = P0[n, link, i]
                 dT[i, link] = d[n, link, i]
-        _cross_links(P0T, dT, center, rotation, semi_axes, push, point[n], gap[n], hit[n],
+        _cross_links(P0T, dT, centerT, rotationT, semi_axesT, push, point[n], gap[n], hit[n],
                      work, lanes)
 
 
@@ -293,8 +319,9 @@ def locate_wrench_ellipsoid(J: FloatArray, delta: FloatArray, precision: FloatAr
     extraT = np.empty(n_links)
     P0T = np.empty((3, n_links))
     dT = np.empty((3, n_links))
-    work = np.empty((15, n_links))
+    work = np.empty((12, n_links))
     lanes = np.empty(n_links, dtype=np.int64)
+    centerT, rotationT, semi_axesT = _links_last(center, rotation, semi_axes)
     for n in range(m):
         Jn = J[n]
         base = 0.0
@@ -441,8 +468,8 @@ def locate_wrench_ellipsoid(J: FloatArray, delta: FloatArray, precision: FloatAr
                 r0, r1, r2 = R[n, link, 0, i], R[n, link, 1, i], R[n, link, 2, i]
                 P0T[i, link] = r0 * x0 + r1 * x1 + r2 * x2
                 dT[i, link] = r0 * d0 + r1 * d1 + r2 * d2
-        _cross_links(P0T, dT, center, rotation, semi_axes, push, point_link[n], gap[n], hit[n],
-                     work, lanes)
+        _cross_links(P0T, dT, centerT, rotationT, semi_axesT, push, point_link[n], gap[n],
+                     hit[n], work, lanes)
         magnitude_n = magnitude[n]
         for link in range(n_links):  # the point in the world, its moment, the cost
             F0, F1, F2 = wT[0, link], wT[1, link], wT[2, link]
