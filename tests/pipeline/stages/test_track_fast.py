@@ -15,7 +15,9 @@ from virtualskin.pipeline.stages.track import (
     event_posterior,
     evidence_parts,
     link_evidence,
+    nan_column_means,
     run_track,
+    span_values,
     stretch_evidence,
 )
 
@@ -130,3 +132,22 @@ def test_run_track_compiled_equals_reference() -> None:
     t, force, located, contacts = two_contacts()
     _same_track(run_track(t, force, located, TrackParams(), contacts=contacts),
                 run_track(t, force, located, TrackParams(), contacts=contacts, reference=True))
+
+
+def test_span_values_and_nan_column_means_equal_numpy() -> None:
+    """A span's values as the fancy gather gives them (one column: a view; several:
+    gathered); the compiled column means as ``np.nanmean`` bit for bit (NaN skipped, inf
+    kept, NaN where nothing is finite)."""
+    rng = np.random.default_rng(9)
+    values = rng.normal(size=(50, 3, 3))
+    for column in (np.full(20, 2), rng.integers(0, 3, 20)):
+        np.testing.assert_array_equal(span_values(values, 10, 30, column),
+                                      values[np.arange(10, 30), column])
+    points = rng.normal(size=(300, 4, 3)) * 10.0
+    points[rng.random((300, 4, 3)) < 0.2] = np.nan
+    points[5, 1, 0] = np.inf
+    for k in range(4):
+        with np.errstate(all="ignore"):
+            np.testing.assert_array_equal(nan_column_means(points[:, k]),
+                                          np.nanmean(points[:, k], axis=0))
+    assert np.isnan(nan_column_means(np.full((6, 3), np.nan))).all()

@@ -854,12 +854,13 @@ def _tracked_contacts(force_world: FloatArray, located: LocateResult,
     links = np.full((n, width), -1, dtype=np.int64)
     force = np.full((n, width, 3), np.nan)
     point_world, point_link = force.copy(), force.copy()
-    single = (count == 1) & (link >= 0)
-    rows = np.flatnonzero(single)
-    links[rows, 0] = link[rows]
-    force[rows, 0] = force_world[rows]
-    point_world[rows, 0] = located.point_world[rows, link[rows]]
-    point_link[rows, 0] = located.point_link[rows, link[rows]]
+    for start, stop in true_runs((count == 1) & (link >= 0)):  # the single samples
+        links[start:stop, 0] = link[start:stop]
+        force[start:stop, 0] = force_world[start:stop]
+        point_world[start:stop, 0] = span_values(located.point_world, start, stop,
+                                                 link[start:stop])
+        point_link[start:stop, 0] = span_values(located.point_link, start, stop,
+                                                link[start:stop])
     multi = np.zeros(n, dtype=bool)
     for run in runs:
         if contacts is None:
@@ -900,11 +901,12 @@ def _with_slots(contact: BoolArray, tracked: TrackedContacts, events: pd.DataFra
     for slot, (k, start, stop, column) in zip(slot_of_event, spans, strict=True):
         if k < 0:
             continue
-        rows = np.arange(start, stop)
-        slot_link[rows, slot] = k
-        slot_force[rows, slot] = tracked.force[rows, column]
-        slot_point_world[rows, slot] = tracked.point_world[rows, column]
-        slot_point_link[rows, slot] = tracked.point_link[rows, column]
+        slot_link[start:stop, slot] = k
+        slot_force[start:stop, slot] = span_values(tracked.force, start, stop, column)
+        slot_point_world[start:stop, slot] = span_values(tracked.point_world, start, stop,
+                                                         column)
+        slot_point_link[start:stop, slot] = span_values(tracked.point_link, start, stop,
+                                                        column)
     occupied = slot_link >= 0
     count = occupied.sum(axis=1).astype(np.int64)
     lowest = np.argmax(occupied, axis=1)
@@ -1073,7 +1075,7 @@ def contact_events(t: FloatArray, force_world: FloatArray, located: LocateResult
                              "unobservable": bool, "candidates": str, "runner_up": str,
                              "ambiguous": bool, "link_set": str, "slot": np.int64,
                              "partners": str, "kind": str}
-    table = pd.DataFrame({name: (pd.Series(columns[name], dtype=typed[name]) if name in typed
+    table = pd.DataFrame({name: (pd.array(columns[name], dtype="str") if name in typed
                                  and typed[name] is str else
                                  np.asarray(columns[name], dtype=typed.get(name, float)))
                           for name in EVENTS_COLUMNS})
@@ -1086,9 +1088,17 @@ def _mean_magnitude(tracked: TrackedContacts, magnitude: FloatArray,
     k, start, stop, column = span
     if k < 0:
         return float(magnitude[start:stop].mean())
-    rows = np.arange(start, stop)
-    norms = np.linalg.norm(tracked.force[rows, column], axis=1)
+    norms = np.linalg.norm(span_values(tracked.force, start, stop, column), axis=1)
     return float(np.nanmean(norms)) if np.isfinite(norms).any() else 0.0
+
+
+def span_values(values: FloatArray, start: int, stop: int, column: IntArray) -> FloatArray:
+    """``values[start + i, column[i]]`` over a span's samples, ``(stop − start, ...)`` from
+    ``values (N, C, ...)``: a view where the span keeps one column (the usual case), else
+    gathered."""
+    if column.size and bool((column == column[0]).all()):
+        return np.asarray(values[start:stop, int(column[0])])
+    return np.asarray(values[np.arange(start, stop), column])
 
 
 def _assign_slots(spans: list[tuple[int, int, int, IntArray]], strength: FloatArray,
@@ -1117,13 +1127,9 @@ def _single_event_row(t: FloatArray, force_world: FloatArray, located: LocateRes
     mean_world = mean_link = np.full(3, np.nan)
     cost_mean = np.nan
     if k >= 0:
+        mean_world = nan_column_means(located.point_world[part, k])
+        mean_link = nan_column_means(located.point_link[part, k])
         with np.errstate(all="ignore"):
-            point_world = located.point_world[part, k]
-            point_link = located.point_link[part, k]
-            if np.isfinite(point_world).any():
-                mean_world = np.nanmean(point_world, axis=0)
-            if np.isfinite(point_link).any():
-                mean_link = np.nanmean(point_link, axis=0)
             costs = located.cost[part, k]
             if np.isfinite(costs).any():
                 cost_mean = float(np.nanmean(costs))
@@ -1145,6 +1151,34 @@ def _single_event_row(t: FloatArray, force_world: FloatArray, located: LocateRes
             noise.stance_name(part) if noise is not None else "",
             noise.force_std(part) if noise is not None else float("nan"), False, "",
             *posterior)
+
+
+def nan_column_means(values: FloatArray) -> FloatArray:
+    """``np.nanmean(values, axis=0)`` of ``values (n, c)`` where one of them is finite, else
+    NaN ``(c,)``: the sums row after row, as numpy's (compiled, ``_nan_column_means``)."""
+    means = np.full(values.shape[1], np.nan)
+    _nan_column_means(values, means)
+    return means
+
+
+@_jit
+def _nan_column_means(values: FloatArray, means: FloatArray) -> None:
+    """``nan_column_means`` into ``means (c,)`` (NaN as allocated when nothing is finite)."""
+    n, columns = values.shape
+    sums = np.zeros(columns)
+    counts = np.zeros(columns)
+    finite = False
+    for i in range(n):
+        for j in range(columns):
+            value = values[i, j]
+            if value == value:
+                sums[j] += value
+                counts[j] += 1.0
+                if not finite and np.isfinite(value):
+                    finite = True
+    if finite:
+        for j in range(columns):
+            means[j] = sums[j] / counts[j]
 
 
 def _single_posterior(evidence: tuple[FloatArray, FloatArray], noise: EventNoise | None,
