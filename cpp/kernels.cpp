@@ -20,6 +20,7 @@
 #include <boost/archive/binary_iarchive.hpp>
 
 #include <algorithm>
+#include <array>
 #include <cstring>
 #include <cstdint>
 #include <exception>
@@ -37,6 +38,7 @@ using Model = pinocchio::Model;
 using Data = pinocchio::Data;
 using RowMajor6x = Eigen::Matrix<double, 6, Eigen::Dynamic, Eigen::RowMajor>;
 using RowMajor4 = Eigen::Matrix<double, 4, 4, Eigen::RowMajor>;
+using RowMajor3 = Eigen::Matrix<double, 3, 3, Eigen::RowMajor>;
 // the argument types of libpinocchio's explicit instantiations: calls with exactly these
 // types link to the library's compiled algorithms instead of instantiating them here
 using ConstVector = Eigen::Ref<const Eigen::VectorXd>;
@@ -116,41 +118,50 @@ class KernelModel {
   int nframes() const { return model_.nframes; }
 
   // Per sample: forwardKinematics(q, v, 0), computeJointJacobians, per frame
-  // getFrameJacobian / getFrameAcceleration / updateFramePlacement (LOCAL), optionally crba.
-  // crba fills the upper triangle; the strict lower one is mirrored from it here, so `mass`
-  // holds exactly what symmetrized_from_upper makes of it (M[i, j] = upper(min, max), bit for
-  // bit). A symmetric matrix reads the same in row and column order: one contiguous copy.
-  void frame_terms(ConstArray q, ConstArray v, Index frame_ids, Array jacobian, Array drift,
-                   Array T_world_frame, Array J_world, nb::object mass_obj, int threads) const {
-    const std::size_t n = q.shape(0), nf = frame_ids.shape(0);
+  // updateFramePlacement / getFrameJacobian / getFrameAcceleration (LOCAL), the placements
+  // data.oMi of the joints `joint_ids` (their rotations and translations), optionally crba.
+  // The frame Jacobian is getFrameJacobian's own sequence written straight into the
+  // row-major output: zeros, then oMf.actInv of each data.J column that supports the frame
+  // (the columns translateJointJacobian visits; a model with mimic joints calls
+  // getFrameJacobian itself). crba fills the upper triangle; the strict lower one is
+  // mirrored from it here, so `mass` holds exactly what symmetrized_from_upper makes of it
+  // (M[i, j] = upper(min, max), bit for bit). A symmetric matrix reads the same in row and
+  // column order: one contiguous copy.
+  void frame_terms(ConstArray q, ConstArray v, Index frame_ids, Index joint_ids, Array jacobian,
+                   Array drift, Array R_world_frame, Array p_world_frame, Array J_world,
+                   Array R_world_joint, Array p_world_joint, nb::object mass_obj,
+                   int threads) const {
+    const std::size_t n = q.shape(0), nf = frame_ids.shape(0), nl = joint_ids.shape(0);
     const std::size_t nq = model_.nq, nv = model_.nv;
     expect("q", q, {n, nq});
     expect("v", v, {n, nv});
     expect("jacobian", jacobian, {n, nf, 6, nv});
     expect("drift", drift, {n, nf, 6});
-    expect("T_world_frame", T_world_frame, {n, nf, 4, 4});
+    expect("R_world_frame", R_world_frame, {n, nf, 3, 3});
+    expect("p_world_frame", p_world_frame, {n, nf, 3});
     expect("J_world", J_world, {n, 6, nv});
+    expect("R_world_joint", R_world_joint, {n, nl, 3, 3});
+    expect("p_world_joint", p_world_joint, {n, nl, 3});
     const bool with_mass = !mass_obj.is_none();
     Array mass;
     if (with_mass) {
       mass = nb::cast<Array>(mass_obj);
       expect("mass", mass, {n, nv, nv});
     }
-    std::vector<pinocchio::FrameIndex> frames(nf);
-    for (std::size_t i = 0; i < nf; ++i) {
-      const std::int64_t f = frame_ids(i);
-      if (f < 0 || f >= model_.nframes)
-        throw std::invalid_argument("frame id " + std::to_string(f) + " is not in the model (" +
-                                    std::to_string(model_.nframes) + " frames)");
-      frames[i] = static_cast<pinocchio::FrameIndex>(f);
-    }
+    const std::vector<pinocchio::FrameIndex> frames = frame_indices(frame_ids);
+    const std::vector<pinocchio::JointIndex> joints = joint_indices(joint_ids);
+    const std::vector<std::vector<std::array<int, 2>>> support = frame_support(frames);
     const double* qp = q.data();
     const double* vp = v.data();
     double* Jp = jacobian.data();
     double* dp = drift.data();
-    double* Tp = T_world_frame.data();
+    double* Rfp = R_world_frame.data();
+    double* pfp = p_world_frame.data();
     double* Jwp = J_world.data();
+    double* Rjp = R_world_joint.data();
+    double* pjp = p_world_joint.data();
     double* Mp = with_mass ? mass.data() : nullptr;
+    using ConstColumn = Matrix6x::ConstColXpr;
     over_samples(model_, n, threads, [&](Data& data, std::size_t begin, std::size_t end) {
       const Eigen::VectorXd zero = Eigen::VectorXd::Zero(nv);
       const ConstVector a(zero);
@@ -163,14 +174,31 @@ class KernelModel {
         Eigen::Map<RowMajor6x>(Jwp + k * 6 * nv, 6, nv) = data.J;
         for (std::size_t i = 0; i < nf; ++i) {
           const std::size_t ki = k * nf + i;
-          J.setZero();
-          pinocchio::getFrameJacobian(model_, data, frames[i], pinocchio::LOCAL, J);
-          Eigen::Map<RowMajor6x>(Jp + ki * 6 * nv, 6, nv) = J;
-          const pinocchio::Motion a =
-              pinocchio::getFrameAcceleration(model_, data, frames[i], pinocchio::LOCAL);
-          Eigen::Map<Eigen::Matrix<double, 6, 1>>(dp + ki * 6) = a.toVector();
           const pinocchio::SE3& T = pinocchio::updateFramePlacement(model_, data, frames[i]);
-          Eigen::Map<RowMajor4>(Tp + ki * 16) = T.toHomogeneousMatrix();
+          double* out = Jp + ki * 6 * nv;
+          if (support.empty()) {  // mimic joints: Pinocchio's own call
+            J.setZero();
+            pinocchio::getFrameJacobian(model_, data, frames[i], pinocchio::LOCAL, J);
+            Eigen::Map<RowMajor6x>(out, 6, nv) = J;
+          } else {
+            std::memset(out, 0, sizeof(double) * 6 * nv);
+            const Matrix6x& J_in = data.J;
+            for (const auto& col : support[i]) {
+              const pinocchio::MotionRef<ConstColumn> v_in(J_in.col(col[0]));
+              const pinocchio::Motion m = T.actInv(v_in);
+              for (int r = 0; r < 6; ++r) out[r * nv + col[1]] = m.toVector()[r];
+            }
+          }
+          const pinocchio::Motion acc =
+              pinocchio::getFrameAcceleration(model_, data, frames[i], pinocchio::LOCAL);
+          Eigen::Map<Eigen::Matrix<double, 6, 1>>(dp + ki * 6) = acc.toVector();
+          Eigen::Map<RowMajor3>(Rfp + ki * 9) = T.rotation();
+          Eigen::Map<Eigen::Vector3d>(pfp + ki * 3) = T.translation();
+        }
+        for (std::size_t i = 0; i < nl; ++i) {
+          const pinocchio::SE3& T = data.oMi[joints[i]];
+          Eigen::Map<RowMajor3>(Rjp + (k * nl + i) * 9) = T.rotation();
+          Eigen::Map<Eigen::Vector3d>(pjp + (k * nl + i) * 3) = T.translation();
         }
       }
       // crba in a pass of its own (it recomputes the joint placements it needs): each pass
@@ -249,18 +277,10 @@ class KernelModel {
     expect("q", q, {n, nq});
     expect("R_world_joint", R_world_joint, {n, nl, 3, 3});
     expect("p_world_joint", p_world_joint, {n, nl, 3});
-    std::vector<pinocchio::JointIndex> joints(nl);
-    for (std::size_t i = 0; i < nl; ++i) {
-      const std::int64_t j = joint_ids(i);
-      if (j < 0 || j >= model_.njoints)
-        throw std::invalid_argument("joint id " + std::to_string(j) + " is not in the model (" +
-                                    std::to_string(model_.njoints) + " joints)");
-      joints[i] = static_cast<pinocchio::JointIndex>(j);
-    }
+    const std::vector<pinocchio::JointIndex> joints = joint_indices(joint_ids);
     const double* qp = q.data();
     double* Rp = R_world_joint.data();
     double* pp = p_world_joint.data();
-    using RowMajor3 = Eigen::Matrix<double, 3, 3, Eigen::RowMajor>;
     over_samples(model_, n, threads, [&](Data& data, std::size_t begin, std::size_t end) {
       for (std::size_t k = begin; k < end; ++k) {
         const ConstVector qk(Eigen::Map<const Eigen::VectorXd>(qp + k * nq, nq));
@@ -275,6 +295,49 @@ class KernelModel {
   }
 
  private:
+  std::vector<pinocchio::FrameIndex> frame_indices(const Index& frame_ids) const {
+    std::vector<pinocchio::FrameIndex> frames(frame_ids.shape(0));
+    for (std::size_t i = 0; i < frames.size(); ++i) {
+      const std::int64_t f = frame_ids(i);
+      if (f < 0 || f >= model_.nframes)
+        throw std::invalid_argument("frame id " + std::to_string(f) + " is not in the model (" +
+                                    std::to_string(model_.nframes) + " frames)");
+      frames[i] = static_cast<pinocchio::FrameIndex>(f);
+    }
+    return frames;
+  }
+
+  std::vector<pinocchio::JointIndex> joint_indices(const Index& joint_ids) const {
+    std::vector<pinocchio::JointIndex> joints(joint_ids.shape(0));
+    for (std::size_t i = 0; i < joints.size(); ++i) {
+      const std::int64_t j = joint_ids(i);
+      if (j < 0 || j >= model_.njoints)
+        throw std::invalid_argument("joint id " + std::to_string(j) + " is not in the model (" +
+                                    std::to_string(model_.njoints) + " joints)");
+      joints[i] = static_cast<pinocchio::JointIndex>(j);
+    }
+    return joints;
+  }
+
+  // Per frame, the (data.J column, output column) pairs getFrameJacobian (LOCAL) writes, in
+  // its order: translateJointJacobian's pass over the non-mimic parents of the frame's
+  // joint's last column. Empty (no frame) when the model has mimic joints.
+  std::vector<std::vector<std::array<int, 2>>> frame_support(
+      const std::vector<pinocchio::FrameIndex>& frames) const {
+    std::vector<std::vector<std::array<int, 2>>> support;
+    if (!model_.mimicking_joints.empty() || model_.nvExtended != model_.nv) return support;
+    const Data data(model_);
+    for (const pinocchio::FrameIndex f : frames) {
+      const pinocchio::JointIndex joint = model_.frames[f].parentJoint;
+      std::vector<std::array<int, 2>> columns;
+      for (int j = model_.idx_vExtendeds[joint] + model_.nvExtendeds[joint] - 1; j >= 0;
+           j = data.non_mimic_parents_fromRow[static_cast<std::size_t>(j)])
+        columns.push_back({j, data.idx_vExtended_to_idx_v_fromRow[static_cast<std::size_t>(j)]});
+      support.push_back(std::move(columns));
+    }
+    return support;
+  }
+
   Model model_;
 };
 
@@ -283,7 +346,7 @@ class KernelModel {
 NB_MODULE(_kernels, m) {
   m.doc() = "Batched Pinocchio kernels over samples (virtualskin.pipeline.kernels is their face).";
   // the interface revision kernels.py expects (a stale build of an editable install differs)
-  m.attr("ABI") = 3;
+  m.attr("ABI") = 4;
   nb::class_<KernelModel>(m, "KernelModel")
       .def(nb::init<nb::bytes>(), nb::arg("serialized"),
            "A C++ copy of a Pinocchio model from its binary serialization (saveToBinary).")
@@ -292,8 +355,10 @@ NB_MODULE(_kernels, m) {
       .def_prop_ro("njoints", &KernelModel::njoints)
       .def_prop_ro("nframes", &KernelModel::nframes)
       .def("frame_terms", &KernelModel::frame_terms, nb::arg("q"), nb::arg("v"),
-           nb::arg("frame_ids"), nb::arg("jacobian"), nb::arg("drift"), nb::arg("T_world_frame"),
-           nb::arg("J_world"), nb::arg("mass").none(), nb::arg("threads"))
+           nb::arg("frame_ids"), nb::arg("joint_ids"), nb::arg("jacobian"), nb::arg("drift"),
+           nb::arg("R_world_frame"), nb::arg("p_world_frame"), nb::arg("J_world"),
+           nb::arg("R_world_joint"), nb::arg("p_world_joint"), nb::arg("mass").none(),
+           nb::arg("threads"))
       .def("joint_jacobians", &KernelModel::joint_jacobians, nb::arg("q"), nb::arg("J_world"),
            nb::arg("threads"))
       .def("rnea", &KernelModel::rnea, nb::arg("q"), nb::arg("v"), nb::arg("a"), nb::arg("tau"),

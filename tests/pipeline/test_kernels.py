@@ -52,15 +52,60 @@ def test_frame_terms_match_pinocchios_python_loop(robots, name):
     assert np.array_equal(dispatched.jacobian, compiled.jacobian)
 
 
+@pytest.mark.parametrize("name", ["g1", "talos"])
+def test_frame_terms_keep_the_joint_poses_of_joint_poses(robots, name):
+    # the searched links' joints from the frame-terms pass: joint_poses' bits (one forward
+    # kinematics less), in the compiled kernel and in the reference loop alike
+    robot = robots[name]
+    est = dyn.estimator_model(robot)
+    q, v = _states(est.model, 23, seed=17)
+    frames = dyn.stage_frames(robot, est)
+    joints = (est.model.njoints - 1, 1, 3, 3)  # any order, a repeat
+    R, p = kernels.joint_poses(est, q, joints, threads=1)
+    compiled = kernels.frame_terms(est, q, v, frames, joint_ids=joints, threads=2)
+    reference = dyn.frame_terms_reference(est, q, v, frames, joint_ids=joints)
+    for terms in (compiled, reference):
+        assert terms.joint_ids == joints
+        assert np.array_equal(terms.R_world_joint, R)
+        assert np.array_equal(terms.p_world_joint, p)
+    # the frame Jacobians written straight into the output: getFrameJacobian's bits
+    for field in FIELDS[:4]:
+        assert np.array_equal(getattr(compiled, field), getattr(reference, field)), field
+    plain = kernels.frame_terms(est, q, v, frames)
+    assert plain.joint_ids == () and plain.R_world_joint is None
+    assert np.array_equal(plain.jacobian, compiled.jacobian)
+    with pytest.raises(PipelineError, match="joint id 999"):
+        kernels.frame_terms(est, q, v, frames, joint_ids=(1, 999))
+
+
+def test_state_terms_hand_out_the_searched_links_poses(robots):
+    robot = robots["g1"]
+    est = dyn.estimator_model(robot)
+    q, v = _states(est.model, 9, seed=19)
+    joints = tuple(robot.link(name).joint_id for name in robot.search_links)
+    R, p = kernels.joint_poses(est, q, joints, threads=1)
+    shared = dyn.StateTerms(est, q, v)
+    assert shared.joint_ids == joints
+    before = shared.joint_poses(joints)  # no frame terms yet: the kernel of its own
+    terms = shared.frames()
+    after = shared.joint_poses(joints)
+    assert after[0] is terms.R_world_joint and after[1] is terms.p_world_joint
+    other = shared.joint_poses(joints[:3])  # other links: the kernel of its own
+    for (R_got, p_got), sub in ((before, slice(None)), (after, slice(None)), (other, slice(0, 3))):
+        assert np.array_equal(R_got, R[:, sub]) and np.array_equal(p_got, p[:, sub])
+
+
 def test_threads_give_the_same_bits(robots):
     robot = robots["g1"]
     est = dyn.estimator_model(robot)
     q, v = _states(est.model, 33, seed=3)  # not a multiple of the threads
     frames = dyn.stage_frames(robot, est)
-    one = kernels.frame_terms(est, q, v, frames, with_mass=True, threads=1)
+    joints = (1, 5, 12)
+    one = kernels.frame_terms(est, q, v, frames, joint_ids=joints, with_mass=True, threads=1)
     for threads in (2, 5, 64):  # more threads than samples too
-        many = kernels.frame_terms(est, q, v, frames, with_mass=True, threads=threads)
-        for field in FIELDS:
+        many = kernels.frame_terms(est, q, v, frames, joint_ids=joints, with_mass=True,
+                                   threads=threads)
+        for field in (*FIELDS, "R_world_joint", "p_world_joint"):
             assert np.array_equal(getattr(one, field), getattr(many, field)), (threads, field)
     assert np.array_equal(kernels.joint_jacobians(est, q, threads=1),
                           kernels.joint_jacobians(est, q, threads=2))
@@ -162,3 +207,20 @@ def test_threads_on_the_command_line(tmp_path):
     assert not (tmp_path / "out").exists()
     assert "--threads" in one_error_line(run_cli("estimate", tmp_path, "--threads", "0"))
     assert "--threads N" in run_cli("estimate", "--help").output
+
+
+def test_locate_takes_the_default_links_poses_from_the_frame_terms(robots):
+    from virtualskin.pipeline.stages import locate
+
+    robot = robots["g1"]
+    est = dyn.estimator_model(robot)
+    q, v = _states(est.model, 7, seed=23)
+    links = tuple(robot.search_links)
+    shared = dyn.StateTerms(est, q, v)
+    terms = shared.frames()
+    kin = locate.kinematics(robot, q, links, shared)
+    assert kin.R_world_link is terms.R_world_joint and kin.p_world_link is terms.p_world_joint
+    R, p = kernels.joint_poses(est, q, [robot.link(name).joint_id for name in links])
+    assert np.array_equal(kin.R_world_link, R) and np.array_equal(kin.p_world_link, p)
+    some = locate.kinematics(robot, q, links[2:5], shared)  # other links: joint_poses
+    assert np.array_equal(some.R_world_link, R[:, 2:5])

@@ -414,27 +414,31 @@ def stage_frames(robot: RobotModel, est: EstimatorModel) -> tuple[int, ...]:
 
 
 def frame_terms(est: EstimatorModel, q: FloatArray, v: FloatArray, frame_ids: tuple[int, ...],
-                *, with_mass: bool = False, threads: int | None = None) -> FrameTerms:
-    """Frame Jacobians, drifts and placements (and M) over samples (see ``FrameTerms``).
+                *, joint_ids: tuple[int, ...] = (), with_mass: bool = False,
+                threads: int | None = None) -> FrameTerms:
+    """Frame Jacobians, drifts and placements (and M, and the placements of the joints
+    ``joint_ids``) over samples (see ``FrameTerms``).
 
     The compiled kernel (``kernels.frame_terms``, ``threads`` threads, default
     ``est.threads``) when installed, else the Python loop ``frame_terms_reference``; the two
-    agree to rounding (tests/pipeline/test_kernels.py).
+    give the same bits (tests/pipeline/test_kernels.py).
     """
     if kernels.AVAILABLE:
-        return kernels.frame_terms(est, q, v, frame_ids, with_mass=with_mass,
+        return kernels.frame_terms(est, q, v, frame_ids, joint_ids=joint_ids,
+                                   with_mass=with_mass,
                                    threads=est.threads if threads is None else threads)
-    return frame_terms_reference(est, q, v, frame_ids, with_mass=with_mass)
+    return frame_terms_reference(est, q, v, frame_ids, joint_ids=joint_ids, with_mass=with_mass)
 
 
 def frame_terms_reference(est: EstimatorModel, q: FloatArray, v: FloatArray,
-                          frame_ids: tuple[int, ...], *, with_mass: bool = False) -> FrameTerms:
+                          frame_ids: tuple[int, ...], *, joint_ids: tuple[int, ...] = (),
+                          with_mass: bool = False) -> FrameTerms:
     """Frame Jacobians, drifts and placements (and M) over samples: one Python loop, the
     reference of the compiled ``kernels.frame_terms``.
 
-    Per sample: ``forwardKinematics(q, v, 0)`` (placements and the drift),
-    ``computeJointJacobians`` on those placements (all joint Jacobians at once, kept as
-    ``J_world``), one ``getFrameJacobian``, ``getFrameAcceleration`` and
+    Per sample: ``forwardKinematics(q, v, 0)`` (placements and the drift; ``data.oMi`` of
+    ``joint_ids`` kept), ``computeJointJacobians`` on those placements (all joint Jacobians
+    at once, kept as ``J_world``), one ``getFrameJacobian``, ``getFrameAcceleration`` and
     ``updateFramePlacement`` per frame and, with ``with_mass``, ``crba`` (≈ half the loop's
     time) symmetrized from its upper triangle. ``StateTerms`` keeps the result for a run.
     """
@@ -442,12 +446,16 @@ def frame_terms_reference(est: EstimatorModel, q: FloatArray, v: FloatArray,
     v = np.asarray(v, dtype=float)
     model = est.model
     data = model.createData()
-    n, nf, nv = q.shape[0], len(frame_ids), model.nv
+    n, nf, nv, nl = q.shape[0], len(frame_ids), model.nv, len(joint_ids)
     jacobian, drift, T_world_frame, J_world, mass = FrameTerms.buffers(n, nf, nv, with_mass)
+    R_joint, p_joint = np.empty((n, nl, 3, 3)), np.empty((n, nl, 3))
     zero = np.zeros(nv)
     local = pin.ReferenceFrame.LOCAL
     for k in range(n):
         pin.forwardKinematics(model, data, q[k], v[k], zero)
+        for i, joint in enumerate(joint_ids):
+            R_joint[k, i] = data.oMi[joint].rotation
+            p_joint[k, i] = data.oMi[joint].translation
         pin.computeJointJacobians(model, data)  # on the placements just computed
         J_world[k] = data.J
         for i, fid in enumerate(frame_ids):
@@ -458,7 +466,8 @@ def frame_terms_reference(est: EstimatorModel, q: FloatArray, v: FloatArray,
             mass[k] = pin.crba(model, data, q[k])
     if mass is not None:  # DESIGN: every mass matrix through the one symmetrization
         symmetrized_from_upper(mass, out=mass)
-    return FrameTerms.of(frame_ids, jacobian, drift, T_world_frame, J_world, mass)
+    return FrameTerms.of(frame_ids, jacobian, drift, T_world_frame, J_world, mass, joint_ids,
+                         (R_joint, p_joint) if nl else None)
 
 
 def joint_jacobians(model: pin.Model | EstimatorModel, q: FloatArray, *,
@@ -489,8 +498,10 @@ class StateTerms:
     recomputes only what its remaining stages ask for.
 
     ``est``: the estimator model; ``q`` (N, nq), ``v`` (N, nv): the state's configurations
-    and velocities; the frames are ``stage_frames``. ``frames(with_mass=True)`` adds the
-    mass matrix, which is handed out but not kept (it is large and only ``accel`` needs it).
+    and velocities; the frames are ``stage_frames``, and the same pass keeps the placements
+    of ``joint_ids``, the joints of the robot's searched links (``robot.search_links``:
+    what ``locate`` searches by default). ``frames(with_mass=True)`` adds the mass matrix,
+    which is handed out but not kept (it is large and only ``accel`` needs it).
     """
 
     def __init__(self, est: EstimatorModel, q: FloatArray, v: FloatArray) -> None:
@@ -498,6 +509,7 @@ class StateTerms:
         self.q = np.asarray(q, dtype=float)
         self.v = np.asarray(v, dtype=float)
         self.frame_ids = stage_frames(est.robot, est)
+        self.joint_ids = tuple(est.robot.link(name).joint_id for name in est.robot.search_links)
         self._terms: FrameTerms | None = None
         self._J_world: FloatArray | None = None
 
@@ -505,9 +517,21 @@ class StateTerms:
         """The ``FrameTerms`` of ``stage_frames`` (with the mass matrix on request)."""
         if self._terms is not None and not with_mass:
             return self._terms
-        terms = frame_terms(self.est, self.q, self.v, self.frame_ids, with_mass=with_mass)
+        terms = frame_terms(self.est, self.q, self.v, self.frame_ids, joint_ids=self.joint_ids,
+                            with_mass=with_mass)
         self._terms = replace(terms, mass_matrix=None)
         return terms
+
+    def joint_poses(self, joint_ids: tuple[int, ...]) -> tuple[FloatArray, FloatArray]:
+        """World rotations (N, L, 3, 3) and positions (N, L, 3) [m] of the joints
+        ``joint_ids`` (``data.oMi``): from ``frames`` when computed with these joints (the
+        default searched links), else ``kernels.joint_poses`` (the same bits: one more
+        forward kinematics)."""
+        terms = self._terms
+        if (terms is not None and terms.joint_ids == tuple(joint_ids)
+                and terms.R_world_joint is not None and terms.p_world_joint is not None):
+            return terms.R_world_joint, terms.p_world_joint
+        return kernels.joint_poses(self.est, self.q, joint_ids, threads=self.est.threads)
 
     def check(self, robot: RobotModel, q: FloatArray) -> StateTerms:
         """``self``, after checking that it holds the terms of ``robot`` at ``q`` (N, nq)."""

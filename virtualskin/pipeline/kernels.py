@@ -8,8 +8,10 @@ Public interface (issue 19; others code against it):
   ``dynamics`` then runs its reference paths and the test suite fails.
 - ``KernelModel.of(model)``: a C++ copy of a ``pin.Model`` (passed serialized); build it
   once per model and keep it (``EstimatorModel.kernel`` does).
-- ``frame_terms(est, q, v, frame_ids, *, with_mass=False, threads=1) -> FrameTerms``: the
-  per-sample loop of ``dynamics.frame_terms_reference`` in C++ (same Pinocchio calls).
+- ``frame_terms(est, q, v, frame_ids, *, joint_ids=(), with_mass=False, threads=1) ->
+  FrameTerms``: the per-sample loop of ``dynamics.frame_terms_reference`` in C++ (same
+  Pinocchio calls), with the placements of the joints ``joint_ids`` from its forward
+  kinematics (``joint_poses``' bits, without a second forward kinematics).
 - ``joint_jacobians(est_or_model, q, *, threads=1) -> (N, 6, nv)``: ``data.J`` per sample.
 - ``rnea(est_or_model, q, v, a, *, threads=1) -> (N, nv)``: inverse dynamics per sample
   (what ``pin.rneaInParallel`` gives, bit for bit, without its sample-column transposes).
@@ -35,7 +37,7 @@ import pinocchio as pin  # first: loads libpinocchio and boost, which the extens
 from virtualskin.errors import PipelineError
 from virtualskin.models.conventions import FloatArray
 
-ABI = 3
+ABI = 4
 """The interface revision of the extension this module calls (``_kernels.ABI``)."""
 
 try:
@@ -64,6 +66,10 @@ class FrameTerms:
     velocity of the point at the world origin, then angular velocity, world frame; every
     column filled), a by-product of the loop that ``locate`` reuses (``world_jacobian``);
     None when not computed.
+    ``joint_ids``: the joints whose world placements ``data.oMi`` the loop kept, in the order
+    of axis 1 of ``R_world_joint`` (N, L, 3, 3) and ``p_world_joint`` (N, L, 3) [m] (the
+    searched links' joints, which ``locate`` reuses: ``StateTerms.joint_poses``); empty and
+    None when none were asked for.
     """
 
     frame_ids: tuple[int, ...]
@@ -73,6 +79,9 @@ class FrameTerms:
     p_world_frame: FloatArray
     mass_matrix: FloatArray | None
     J_world: FloatArray | None = None
+    joint_ids: tuple[int, ...] = ()
+    R_world_joint: FloatArray | None = None
+    p_world_joint: FloatArray | None = None
 
     def index(self, frame_ids: tuple[int, ...]) -> list[int]:
         """Positions along axis 1 of the given frames."""
@@ -89,12 +98,16 @@ class FrameTerms:
 
     @classmethod
     def of(cls, frame_ids: tuple[int, ...], jacobian: FloatArray, drift: FloatArray,
-           T_world_frame: FloatArray, J_world: FloatArray, mass: FloatArray | None
-           ) -> FrameTerms:
-        """The terms of filled ``buffers``, the placements split into R and p."""
+           T_world_frame: FloatArray, J_world: FloatArray, mass: FloatArray | None,
+           joint_ids: tuple[int, ...] = (),
+           joint_poses: tuple[FloatArray, FloatArray] | None = None) -> FrameTerms:
+        """The terms of filled ``buffers``, the placements split into R and p; the joints'
+        placements ``joint_poses`` (R, p) of ``joint_ids`` as they are."""
+        R_joint, p_joint = joint_poses if joint_poses is not None else (None, None)
         return cls(tuple(frame_ids), jacobian, drift,
                    np.ascontiguousarray(T_world_frame[:, :, 0:3, 0:3]),
-                   np.ascontiguousarray(T_world_frame[:, :, 0:3, 3]), mass, J_world)
+                   np.ascontiguousarray(T_world_frame[:, :, 0:3, 3]), mass, J_world,
+                   tuple(joint_ids), R_joint, p_joint)
 
 
 class KernelModel:
@@ -154,27 +167,33 @@ def _configurations(q: FloatArray, width: int, what: str) -> FloatArray:
 
 
 def frame_terms(est: _HasKernel | KernelModel, q: FloatArray, v: FloatArray,
-                frame_ids: tuple[int, ...], *, with_mass: bool = False, threads: int = 1
-                ) -> FrameTerms:
+                frame_ids: tuple[int, ...], *, joint_ids: tuple[int, ...] = (),
+                with_mass: bool = False, threads: int = 1) -> FrameTerms:
     """``dynamics.frame_terms_reference`` in C++: per sample ``forwardKinematics(q, v, 0)``,
-    ``computeJointJacobians``, per frame ``getFrameJacobian``, ``getFrameAcceleration`` and
-    ``updateFramePlacement`` (LOCAL) and, with ``with_mass``, ``crba`` with its strict lower
-    triangle mirrored from the upper one in C++ (what ``symmetrized_from_upper`` makes of
-    it, bit for bit: tests/pipeline/test_kernels.py); ``threads`` std::threads."""
+    ``computeJointJacobians``, per frame ``updateFramePlacement``, ``getFrameJacobian`` (its
+    own operations, written straight into the output) and ``getFrameAcceleration`` (LOCAL),
+    the placements ``data.oMi`` of ``joint_ids`` and, with ``with_mass``, ``crba`` with its
+    strict lower triangle mirrored from the upper one in C++ (what ``symmetrized_from_upper``
+    makes of it, bit for bit: tests/pipeline/test_kernels.py); ``threads`` std::threads."""
     kernel = _kernel_of(est)
     q = _configurations(q, kernel.nq, "q")
     v = _configurations(v, kernel.nv, "v")
     if v.shape[0] != q.shape[0]:
         raise PipelineError(f"q has {q.shape[0]} samples, v {v.shape[0]}")
-    n, nf, nv = q.shape[0], len(frame_ids), kernel.nv
-    jacobian, drift, T_world_frame, J_world, mass = FrameTerms.buffers(n, nf, nv, with_mass)
+    n, nf, nv, nl = q.shape[0], len(frame_ids), kernel.nv, len(joint_ids)
+    jacobian, drift, J_world = np.empty((n, nf, 6, nv)), np.empty((n, nf, 6)), np.empty((n, 6, nv))
+    R_frame, p_frame = np.empty((n, nf, 3, 3)), np.empty((n, nf, 3))
+    R_joint, p_joint = np.empty((n, nl, 3, 3)), np.empty((n, nl, 3))
+    mass = np.empty((n, nv, nv)) if with_mass else None
     ids = np.asarray(frame_ids, dtype=np.int64).reshape(-1)
+    joints = np.asarray(joint_ids, dtype=np.int64).reshape(-1)
     try:
-        kernel.compiled.frame_terms(q, v, ids, jacobian, drift, T_world_frame, J_world, mass,
-                                    _threads(threads))
-    except ValueError as err:  # nanobind's std::invalid_argument: a frame or shape
+        kernel.compiled.frame_terms(q, v, ids, joints, jacobian, drift, R_frame, p_frame,
+                                    J_world, R_joint, p_joint, mass, _threads(threads))
+    except ValueError as err:  # nanobind's std::invalid_argument: a frame, joint or shape
         raise PipelineError(f"frame_terms: {err}") from err
-    return FrameTerms.of(frame_ids, jacobian, drift, T_world_frame, J_world, mass)
+    return FrameTerms(tuple(frame_ids), jacobian, drift, R_frame, p_frame, mass, J_world,
+                      tuple(joint_ids), R_joint if nl else None, p_joint if nl else None)
 
 
 def joint_jacobians(est_or_model: Any, q: FloatArray, *, threads: int = 1) -> FloatArray:

@@ -226,9 +226,10 @@ def kinematics(robot: RobotModel, q: FloatArray, links: tuple[str, ...],
 
     ``q``: ``(N, nq)`` Pinocchio configurations. ``state_terms``: the run's frame terms of
     the same ``q``, whose joint Jacobians are reused (``StateTerms.world_jacobian``), and
-    whose estimator model's compiled kernel gives the link poses (``kernels.joint_poses``,
-    ``data.oMi``; ``models.kinematics.link_poses``, the same poses to rounding, without the
-    extension); without them one ``computeJointJacobians`` per sample here.
+    which give the link poses (``StateTerms.joint_poses``, ``data.oMi``: those of the frame
+    terms' pass for the robot's searched links, else ``kernels.joint_poses``;
+    ``models.kinematics.link_poses``, the same poses to rounding, without the extension);
+    without them one ``computeJointJacobians`` per sample here.
     """
     from virtualskin.pipeline import dynamics as dyn
 
@@ -238,9 +239,7 @@ def kinematics(robot: RobotModel, q: FloatArray, links: tuple[str, ...],
     J_world = (state_terms.check(robot, q).world_jacobian() if state_terms is not None
                else dyn.joint_jacobians(robot.model, q))
     if state_terms is not None and kernels.AVAILABLE:  # forward kinematics in C++
-        R, p = kernels.joint_poses(state_terms.est, q, [robot.link(name).joint_id
-                                                        for name in links],
-                                   threads=state_terms.est.threads)
+        R, p = state_terms.joint_poses(tuple(robot.link(name).joint_id for name in links))
     else:
         R, p = link_poses(robot, q, links)
     return Kinematics(J_world, link_support(robot, links), R, p)
