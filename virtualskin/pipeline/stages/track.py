@@ -1075,8 +1075,12 @@ def contact_events(t: FloatArray, force_world: FloatArray, located: LocateResult
                              "unobservable": bool, "candidates": str, "runner_up": str,
                              "ambiguous": bool, "link_set": str, "slot": np.int64,
                              "partners": str, "kind": str}
-    table = pd.DataFrame({name: (pd.array(columns[name], dtype="str") if name in typed
-                                 and typed[name] is str else
+    text = [name for name in EVENTS_COLUMNS if typed.get(name) is str]
+    # the text columns as slices of one string array: one conversion instead of seven
+    strings = pd.array([value for name in text for value in columns[name]], dtype="str")
+    rows = len(spans)
+    sliced = {name: strings[i * rows:(i + 1) * rows] for i, name in enumerate(text)}
+    table = pd.DataFrame({name: (sliced[name] if name in sliced else
                                  np.asarray(columns[name], dtype=typed.get(name, float)))
                           for name in EVENTS_COLUMNS})
     return table, slot_of_event, spans
