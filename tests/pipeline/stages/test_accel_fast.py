@@ -44,8 +44,15 @@ def bench(g1):
 
 
 def _layout(problem):
+    """``schur_layout`` with ``D`` given, which must be the layout it reads from the blocks."""
     diagonal, _ = ac._identity_terms(problem)
-    return ac.schur_layout(problem, diagonal)
+    layout = ac.schur_layout(problem, diagonal)
+    read = ac.schur_layout(problem)
+    assert (layout is None) == (read is None)
+    if layout is not None:
+        assert layout.coupled.tolist() == read.coupled.tolist()
+        assert layout.n_joints == read.n_joints
+    return layout
 
 
 def test_schur_splits_the_g1_problem_by_foot(bench):
@@ -115,18 +122,38 @@ def test_fast_solve_with_feet_lifted_and_chunks(g1, bench):
     fast = ac.solve_numpy(problem)
     assert _relative(fast, ac.solve_dense(problem)).max() < TOLERANCE
     assert _relative(fast, ac.solve_numpy(bench)).max() > 1e-6  # the weights mattered
-    diagonal, g_identity = ac._identity_terms(problem)
-    layout = ac.schur_layout(problem, diagonal)
+    layout = ac.schur_layout(problem)
     chunked = np.full_like(fast, np.nan)
-    assert ac.solve_schur(problem, layout, diagonal, g_identity, chunked, chunk=64)
+    assert ac.solve_schur(problem, layout, chunked, chunk=64)
     coupled = layout.coupled  # several chunks and a partial one: the same numbers
     np.testing.assert_array_equal(chunked[:, coupled], fast[:, coupled])
     for threads in (2, 3, 8):  # the chunks on threads: the same numbers
         threaded = np.full_like(fast, np.nan)
-        assert ac.solve_schur(problem, layout, diagonal, g_identity, threaded, chunk=64,
-                              threads=threads)
+        assert ac.solve_schur(problem, layout, threaded, chunk=64, threads=threads)
         np.testing.assert_array_equal(threaded[:, coupled], fast[:, coupled])
     np.testing.assert_array_equal(ac.solve_numpy(problem, threads=2), fast)
+
+
+def test_identity_blocks_read_in_the_solve_are_summed_as_the_reference(bench):
+    """A leg joint weighted zero in one sample (that column joins the base), then a second
+    identity block over some joints: ``D`` and ``γ`` read from the blocks in the compiled
+    solve, the dense solution."""
+    rng = np.random.default_rng(9)
+    n = bench.n_samples
+    joints = bench.block("joints")
+    weight = joints.weight.copy()
+    weight[5, 3] = 0.0  # column 9, a leg joint
+    zeroed = replace(bench, blocks=tuple(replace(blk, weight=weight) if blk is joints else blk
+                                         for blk in bench.blocks))
+    extra = ac.Block("extra", np.broadcast_to(np.eye(4), (n, 4, 4)), rng.normal(size=(n, 4)),
+                     np.full((n, 4), 2.0), 16, identity=True)  # a leg's last joints, the waist
+    doubled = replace(bench, blocks=(*bench.blocks, extra))
+    for problem, base in ((zeroed, 7), (doubled, 6)):
+        layout = _layout(problem)
+        assert layout is not None and len(layout.coupled) - layout.n_joints == base
+        fast = ac.solve_numpy(problem, threads=2)
+        assert _relative(fast, ac.solve_dense(problem)).max() < TOLERANCE
+    assert _relative(ac.solve_numpy(doubled), ac.solve_numpy(bench)).max() > 1e-6
 
 
 def test_with_the_eom_block_the_dense_solve_runs(g1):

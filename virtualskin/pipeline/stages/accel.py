@@ -572,12 +572,33 @@ def _groups(touch: NDArray[np.bool_]) -> NDArray[np.intp]:
     return np.asarray(group, dtype=np.intp)
 
 
-def schur_layout(problem: AccelProblem, diagonal: FloatArray) -> SchurLayout | None:
+def _positive_diagonal(problem: AccelProblem, columns: NDArray[np.intp]) -> BoolArray:
+    """(len(columns),) whether the identity blocks' diagonal ``D`` is positive in every
+    sample on each of ``columns``: ``np.all(D[:, columns] > 0, axis=0)`` with ``D`` from
+    ``_identity_terms``, read from the one identity block's weights where one block covers
+    a column (``D`` is then its weight: ``0 + w``), else from ``D`` itself."""
+    identity = [blk for blk in problem.blocks if blk.identity]
+    cover = np.zeros(problem.nv, dtype=np.int64)
+    for blk in identity:
+        cover[blk.cols] += 1
+    if np.any(cover[columns] > 1):
+        diagonal, _ = _identity_terms(problem)
+        return np.asarray(np.all(diagonal[:, columns] > 0.0, axis=0))
+    positive = np.zeros(len(columns), dtype=bool)  # no identity block: D = 0
+    for blk in identity:
+        inside = (columns >= blk.cols.start) & (columns < blk.cols.stop)
+        positive[inside] = np.all(blk.weight[:, columns[inside] - blk.col_start] > 0.0, axis=0)
+    return positive
+
+
+def schur_layout(problem: AccelProblem, diagonal: FloatArray | None = None
+                 ) -> SchurLayout | None:
     """The split of ``solve_schur``, or None when it is not cheaper than the dense solve
     (``SchurLayout.cost ≥ c³``, e.g. with the ``eom`` block, which touches every column),
-    no coupled column has a diagonal, or a weight is negative (``D`` from
-    ``_identity_terms``, (N, nv)). The blocks' nonzero pattern is their ``support`` hint
-    where they have one, else one pass over their coefficients."""
+    no coupled column has a diagonal, or a weight is negative. ``diagonal``: ``D`` (N, nv)
+    from ``_identity_terms`` when the caller has it (else read from the identity blocks,
+    ``_positive_diagonal``). The blocks' nonzero pattern is their ``support`` hint where
+    they have one, else one pass over their coefficients."""
     nv = problem.nv
     patterns: list[tuple[int, NDArray[np.bool_]]] = []
     used = np.zeros(nv, dtype=bool)
@@ -594,7 +615,8 @@ def schur_layout(problem: AccelProblem, diagonal: FloatArray) -> SchurLayout | N
     coupled = np.flatnonzero(used)
     if not len(coupled) or not patterns:
         return None
-    joint = np.all(diagonal[:, coupled] > 0.0, axis=0)  # (c,)
+    joint = (np.all(diagonal[:, coupled] > 0.0, axis=0) if diagonal is not None
+             else _positive_diagonal(problem, coupled))  # (c,)
     joints = coupled[joint]
     if not len(joints):
         return None
@@ -677,8 +699,8 @@ def _cholesky_solve(L: FloatArray, X: FloatArray) -> None:  # pragma: no cover (
 
 @numba.njit(cache=True, error_model="numpy", nogil=True)
 def _schur_kernel(As: Any, bs: Any, ws: Any, row_ptr_b: IntArray, col_ptr_b: IntArray,
-                  local: IntArray, at: IntArray, place: IntArray, diagonal: FloatArray,
-                  g_identity: FloatArray, order: IntArray, free: IntArray, n_joints: int,
+                  local: IntArray, at: IntArray, place: IntArray, id_bs: Any, id_ws: Any,
+                  id_start: IntArray, order: IntArray, free: IntArray, n_joints: int,
                   m_joint: int, row_ptr: IntArray, col_ptr: IntArray, start: int, stop: int,
                   out: FloatArray) -> int:  # pragma: no cover (compiled)
     """``solve_schur``'s maths one sample at a time on the samples ``start:stop``, ``C``
@@ -689,13 +711,18 @@ def _schur_kernel(As: Any, bs: Any, ws: Any, row_ptr_b: IntArray, col_ptr_b: Int
     the blocks (``As``, ``bs``, ``ws``: the non-identity blocks' ``A``, ``b``, ``weight``;
     block ``k``'s rows ``row_ptr_b[k]:row_ptr_b[k + 1]`` of ``place``, its kept columns
     ``col_ptr_b[k]:col_ptr_b[k + 1]`` of ``local`` and ``at``, as ``SchurLayout.rows``) into
-    a buffer of its own, and ``out[s, free] = g / D`` on the columns outside ``order``."""
+    a buffer of its own; the identity blocks (``id_bs``, ``id_ws``, their first columns
+    ``id_start``) give ``D`` and their share ``γ`` of ``g`` as ``_identity_terms`` sums them;
+    ``out[s, free] = γ / D`` on the columns outside ``order``."""
     m = place.shape[0]
     c = order.shape[0]
     nL, m1, nK = n_joints, m_joint, c - n_joints
     n_groups = row_ptr.shape[0] - 1
     U = np.zeros((m, c))
     beta = np.empty(m)
+    nv = out.shape[1]
+    diagonal = np.empty(nv)  # D and γ of the sample
+    gamma = np.empty(nv)
     d = np.empty(c)
     g = np.empty(c)
     E = np.zeros((m1, nL))
@@ -715,9 +742,17 @@ def _schur_kernel(As: Any, bs: Any, ws: Any, row_ptr_b: IntArray, col_ptr_b: Int
                 beta[row] = rhs[s, i - r0] * root
                 for j in range(col_ptr_b[k], col_ptr_b[k + 1]):
                     U[row, at[j]] = A[s, i - r0, local[j]] * root
+        for j in range(nv):
+            diagonal[j] = 0.0
+            gamma[j] = 0.0
+        for k in range(len(id_ws)):  # D += w, γ += w b, block after block
+            rhs, weight = id_bs[k], id_ws[k]
+            for j in range(weight.shape[1]):
+                diagonal[id_start[k] + j] += weight[s, j]
+                gamma[id_start[k] + j] += weight[s, j] * rhs[s, j]
         for j in range(c):  # g = Uᵀ β + γ
-            d[j] = diagonal[s, order[j]]
-            acc = g_identity[s, order[j]]
+            d[j] = diagonal[order[j]]
+            acc = gamma[order[j]]
             for i in range(m):
                 acc += U[i, j] * beta[i]
             g[j] = acc
@@ -781,22 +816,30 @@ def _schur_kernel(As: Any, bs: Any, ws: Any, row_ptr_b: IntArray, col_ptr_b: Int
         for k in range(nK):
             out[s, order[nL + k]] = aK[k, 0]
         for f in free:  # the columns only identity blocks touch: H diagonal there
-            diag = diagonal[s, f]
-            if not diag > 0.0:
+            if not diagonal[f] > 0.0:
                 return s
-            out[s, f] = g_identity[s, f] / diag
+            out[s, f] = gamma[f] / diagonal[f]
     return -1
 
 
-def solve_schur(problem: AccelProblem, layout: SchurLayout, diagonal: FloatArray,
-                g_identity: FloatArray, out: FloatArray, chunk: int = SCHUR_CHUNK,
-                threads: int = 1, free: NDArray[np.intp] | None = None) -> bool:
+def _typed_arrays(arrays: list[FloatArray], ndim: int) -> Any:
+    """``arrays`` (float, ``ndim`` dimensions, any strides) as a numba typed list."""
+    typed = numba.typed.List.empty_list(numba.types.Array(numba.float64, ndim, "A"))
+    for array in arrays:
+        typed.append(array)
+    return typed
+
+
+def solve_schur(problem: AccelProblem, layout: SchurLayout, out: FloatArray,
+                chunk: int = SCHUR_CHUNK, threads: int = 1,
+                free: NDArray[np.intp] | None = None) -> bool:
     """``out[:, layout.coupled]``: the coupled columns by a Schur complement on the base.
 
     With ``U = √Q A`` the stacked non-identity rows (m, c) and ``D`` the identity blocks'
-    diagonal, ``H = D + Uᵀ U``. On the joint columns L, ``D_L > 0`` and only the ``m_joint``
-    rows ``U₁`` touch them, so ``H_LL⁻¹ = D⁻¹ − Eᵀ C⁻¹ E`` (Woodbury) with ``E = U₁L D_L⁻¹``
-    and ``C = I + E U₁Lᵀ`` (m_joint², symmetric, eigenvalues ≥ 1). The base columns K then
+    diagonal (``_identity_terms``), ``H = D + Uᵀ U``. On the joint columns L, ``D_L > 0``
+    and only the ``m_joint`` rows ``U₁`` touch them, so ``H_LL⁻¹ = D⁻¹ − Eᵀ C⁻¹ E``
+    (Woodbury) with ``E = U₁L D_L⁻¹`` and ``C = I + E U₁Lᵀ`` (m_joint², symmetric,
+    eigenvalues ≥ 1). The base columns K then
     solve the Schur complement ``S = H_KK − H_KL H_LL⁻¹ H_LK = D_K + U₀Kᵀ U₀K + U₁Kᵀ C⁻¹ U₁K``
     (``rhs = g_K − U₁Kᵀ C⁻¹ E g_L``), and ``a_L = D⁻¹ z − Eᵀ C⁻¹ E z`` with
     ``z = g_L − U₁Lᵀ U₁K a_K``: the dense normal equations' solution, exactly in exact
@@ -811,19 +854,18 @@ def solve_schur(problem: AccelProblem, layout: SchurLayout, diagonal: FloatArray
     error).
     """
     n = problem.n_samples
-    blocks = [problem.blocks[k] for k, *_ in layout.rows]
-    As = numba.typed.List.empty_list(numba.types.Array(numba.float64, 3, "A"))
-    bs = numba.typed.List.empty_list(numba.types.Array(numba.float64, 2, "A"))
-    ws = numba.typed.List.empty_list(numba.types.Array(numba.float64, 2, "A"))
-    for blk in blocks:
-        As.append(blk.A)
-        bs.append(blk.b)
-        ws.append(blk.weight)
+    As = _typed_arrays([problem.blocks[k].A for k, *_ in layout.rows], 3)
+    bs = _typed_arrays([problem.blocks[k].b for k, *_ in layout.rows], 2)
+    ws = _typed_arrays([problem.blocks[k].weight for k, *_ in layout.rows], 2)
+    identity = [blk for blk in problem.blocks if blk.identity]
     local, at, place = (np.concatenate([rows[i] for rows in layout.rows]) for i in (1, 2, 3))
     row_ptr_b = np.cumsum([0] + [len(rows[3]) for rows in layout.rows], dtype=np.int64)
     col_ptr_b = np.cumsum([0] + [len(rows[1]) for rows in layout.rows], dtype=np.int64)
     kernel = partial(_schur_kernel, As, bs, ws, row_ptr_b, col_ptr_b, local, at, place,
-                     diagonal, g_identity, np.asarray(layout.coupled, dtype=np.int64),
+                     _typed_arrays([blk.b for blk in identity], 2),
+                     _typed_arrays([blk.weight for blk in identity], 2),
+                     np.array([blk.col_start for blk in identity], dtype=np.int64),
+                     np.asarray(layout.coupled, dtype=np.int64),
                      np.zeros(0, dtype=np.int64) if free is None
                      else np.asarray(free, dtype=np.int64),
                      layout.n_joints, layout.m_joint, layout.row_ptr, layout.col_ptr)
@@ -847,13 +889,12 @@ def solve_numpy(problem: AccelProblem, threads: int = 1) -> FloatArray:
     ``eom``), else through the dense normal equations.
     """
     n, nv = problem.n_samples, problem.nv
-    diagonal, g_identity = _identity_terms(problem)
-    layout = schur_layout(problem, diagonal)
+    layout = schur_layout(problem)
     if layout is None:
         return solve_dense(problem)
     out = np.empty((n, nv))
     free = np.setdiff1d(np.arange(nv), layout.coupled)
-    if not solve_schur(problem, layout, diagonal, g_identity, out, threads=threads, free=free):
+    if not solve_schur(problem, layout, out, threads=threads, free=free):
         return solve_dense(problem)
     return out
 
