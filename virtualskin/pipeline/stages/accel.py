@@ -698,24 +698,26 @@ def _cholesky_solve(L: FloatArray, X: FloatArray) -> None:  # pragma: no cover (
 
 
 @numba.njit(cache=True, error_model="numpy", nogil=True)
-def _schur_kernel(As: Any, bs: Any, ws: Any, row_ptr_b: IntArray, col_ptr_b: IntArray,
-                  local: IntArray, at: IntArray, place: IntArray, id_bs: Any, id_ws: Any,
-                  id_start: IntArray, order: IntArray, free: IntArray, n_joints: int,
-                  m_joint: int, row_ptr: IntArray, col_ptr: IntArray, start: int, stop: int,
-                  out: FloatArray) -> int:  # pragma: no cover (compiled)
+def _schur_kernel(As: Any, rows: Any, row_ptr_b: IntArray, col_ptr_b: IntArray,
+                  local: IntArray, at: IntArray, place: IntArray, id_start: IntArray,
+                  order: IntArray, free: IntArray, n_joints: int, m_joint: int,
+                  row_ptr: IntArray, col_ptr: IntArray, start: int, stop: int, out: FloatArray
+                  ) -> int:  # pragma: no cover (compiled)
     """``solve_schur``'s maths one sample at a time on the samples ``start:stop``, ``C``
     block-diagonal over the groups of ``SchurLayout``; returns the first sample whose
     factorization fails (or whose free column has no positive diagonal), or −1.
 
     Each sample's stack of rows ``U = √Q A`` (m, c), ``β = √Q b`` (m,) is scattered from
-    the blocks (``As``, ``bs``, ``ws``: the non-identity blocks' ``A``, ``b``, ``weight``;
-    block ``k``'s rows ``row_ptr_b[k]:row_ptr_b[k + 1]`` of ``place``, its kept columns
-    ``col_ptr_b[k]:col_ptr_b[k + 1]`` of ``local`` and ``at``, as ``SchurLayout.rows``) into
-    a buffer of its own; the identity blocks (``id_bs``, ``id_ws``, their first columns
-    ``id_start``) give ``D`` and their share ``γ`` of ``g`` as ``_identity_terms`` sums them;
+    the blocks into a buffer of its own: ``As`` are the non-identity blocks' ``A``;
+    ``rows`` their ``b``, then their ``weight``, then the identity blocks' ``b``, then
+    their ``weight``; block ``k``'s rows are ``row_ptr_b[k]:row_ptr_b[k + 1]`` of
+    ``place``, its kept columns ``col_ptr_b[k]:col_ptr_b[k + 1]`` of ``local`` and ``at``
+    (as ``SchurLayout.rows``). The identity blocks (their first columns ``id_start``) give
+    ``D`` and their share ``γ`` of ``g`` as ``_identity_terms`` sums them;
     ``out[s, free] = γ / D`` on the columns outside ``order``."""
     m = place.shape[0]
     c = order.shape[0]
+    n_blocks, n_identity = len(As), id_start.shape[0]
     nL, m1, nK = n_joints, m_joint, c - n_joints
     n_groups = row_ptr.shape[0] - 1
     U = np.zeros((m, c))
@@ -733,8 +735,8 @@ def _schur_kernel(As: Any, bs: Any, ws: Any, row_ptr_b: IntArray, col_ptr_b: Int
     z = np.empty(nL)
     w = np.empty((m1, 1))
     for s in range(start, stop):
-        for k in range(len(As)):  # U = √Q A, β = √Q b, rows of each block in their places
-            A, rhs, weight = As[k], bs[k], ws[k]
+        for k in range(n_blocks):  # U = √Q A, β = √Q b, rows of each block in their places
+            A, rhs, weight = As[k], rows[k], rows[n_blocks + k]
             r0 = row_ptr_b[k]
             for i in range(r0, row_ptr_b[k + 1]):
                 root = math.sqrt(weight[s, i - r0])
@@ -745,8 +747,9 @@ def _schur_kernel(As: Any, bs: Any, ws: Any, row_ptr_b: IntArray, col_ptr_b: Int
         for j in range(nv):
             diagonal[j] = 0.0
             gamma[j] = 0.0
-        for k in range(len(id_ws)):  # D += w, γ += w b, block after block
-            rhs, weight = id_bs[k], id_ws[k]
+        for k in range(n_identity):  # D += w, γ += w b, block after block
+            rhs = rows[2 * n_blocks + k]
+            weight = rows[2 * n_blocks + n_identity + k]
             for j in range(weight.shape[1]):
                 diagonal[id_start[k] + j] += weight[s, j]
                 gamma[id_start[k] + j] += weight[s, j] * rhs[s, j]
@@ -854,16 +857,15 @@ def solve_schur(problem: AccelProblem, layout: SchurLayout, out: FloatArray,
     error).
     """
     n = problem.n_samples
-    As = _typed_arrays([problem.blocks[k].A for k, *_ in layout.rows], 3)
-    bs = _typed_arrays([problem.blocks[k].b for k, *_ in layout.rows], 2)
-    ws = _typed_arrays([problem.blocks[k].weight for k, *_ in layout.rows], 2)
+    blocks = [problem.blocks[k] for k, *_ in layout.rows]
     identity = [blk for blk in problem.blocks if blk.identity]
+    rows = _typed_arrays([blk.b for blk in blocks] + [blk.weight for blk in blocks]
+                         + [blk.b for blk in identity] + [blk.weight for blk in identity], 2)
     local, at, place = (np.concatenate([rows[i] for rows in layout.rows]) for i in (1, 2, 3))
     row_ptr_b = np.cumsum([0] + [len(rows[3]) for rows in layout.rows], dtype=np.int64)
     col_ptr_b = np.cumsum([0] + [len(rows[1]) for rows in layout.rows], dtype=np.int64)
-    kernel = partial(_schur_kernel, As, bs, ws, row_ptr_b, col_ptr_b, local, at, place,
-                     _typed_arrays([blk.b for blk in identity], 2),
-                     _typed_arrays([blk.weight for blk in identity], 2),
+    kernel = partial(_schur_kernel, _typed_arrays([blk.A for blk in blocks], 3), rows,
+                     row_ptr_b, col_ptr_b, local, at, place,
                      np.array([blk.col_start for blk in identity], dtype=np.int64),
                      np.asarray(layout.coupled, dtype=np.int64),
                      np.zeros(0, dtype=np.int64) if free is None
