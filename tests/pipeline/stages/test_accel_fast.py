@@ -156,6 +156,19 @@ def test_identity_blocks_read_in_the_solve_are_summed_as_the_reference(bench):
     assert _relative(ac.solve_numpy(doubled), ac.solve_numpy(bench)).max() > 1e-6
 
 
+def test_imu_terms_are_the_numpy_ones_bit_for_bit(g1):
+    """The base-mounted IMU row's drift and gravity terms, compiled, against numpy's."""
+    rng = np.random.default_rng(8)
+    est = dyn.estimator_model(g1)
+    v = rng.normal(size=(500, g1.nv)) * 2.0
+    R = quat_wxyz_to_matrix(quat_normalize(rng.normal(size=(500, 4))))
+    for r, R_BS in ((est.p_base_imu, est.R_base_imu), (rng.normal(size=3), R[0])):
+        fast = ac.imu_terms(v, r, R_BS, R)
+        reference = ac.imu_terms_reference(v, r, R_BS, R)
+        for ours, theirs in zip(fast, reference, strict=True):
+            np.testing.assert_array_equal(ours, theirs)
+
+
 def test_with_the_eom_block_the_dense_solve_runs(g1):
     """``eom`` touches every column: no cheaper split, the dense solve (same numbers)."""
     rng = np.random.default_rng(6)

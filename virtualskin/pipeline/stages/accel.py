@@ -329,6 +329,49 @@ def frame_support(est: dyn.EstimatorModel, frame_id: int) -> BoolArray:
     return support
 
 
+def imu_terms_reference(v: FloatArray, r: FloatArray, R_BS: FloatArray,
+                        R_world_base: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """The base-mounted IMU row's drift ``ω × v_lin + ω × (ω × r)`` (N, 3) [m/s²] (in B)
+    and ``R_BSᵀ R_WBᵀ g`` (N, 3) [m/s²]: ``v`` (N, nv), the lever ``r`` (3,) [m],
+    ``R_BS`` (3, 3), ``R_world_base`` (N, 3, 3). numpy: the reference of ``imu_terms``."""
+    omega = v[:, 3:6]
+    drift = np.cross(omega, v[:, 0:3]) + np.cross(omega, np.cross(omega, r))
+    return drift, np.einsum("ij,nkj,k->ni", R_BS.T, R_world_base, GRAVITY_WORLD)
+
+
+def imu_terms(v: FloatArray, r: FloatArray, R_BS: FloatArray, R_world_base: FloatArray
+              ) -> tuple[FloatArray, FloatArray]:
+    """``imu_terms_reference`` in one compiled pass over the samples (the same bits)."""
+    n = v.shape[0]
+    drift, gravity = np.empty((n, 3)), np.empty((n, 3))
+    _imu_kernel(np.ascontiguousarray(v, dtype=float), np.asarray(r, dtype=float),
+                np.asarray(R_BS, dtype=float), np.ascontiguousarray(R_world_base, dtype=float),
+                GRAVITY_WORLD.astype(float), drift, gravity)
+    return drift, gravity
+
+
+@numba.njit(cache=True, error_model="numpy", nogil=True)
+def _imu_kernel(v: FloatArray, r: FloatArray, R_BS: FloatArray, R_world_base: FloatArray,
+                g: FloatArray, drift: FloatArray, gravity: FloatArray
+                ) -> None:  # pragma: no cover (compiled)
+    """``imu_terms_reference`` per sample with numpy's operations in its order: each cross
+    product ``(a₁b₂ − a₂b₁, a₂b₀ − a₀b₂, a₀b₁ − a₁b₀)``, the einsum's sum over ``k`` then
+    ``j`` of ``R_BS[j, i] R_WB[k, j] g[k]``."""
+    for s in range(v.shape[0]):
+        w0, w1, w2 = v[s, 3], v[s, 4], v[s, 5]
+        u0, u1, u2 = v[s, 0], v[s, 1], v[s, 2]
+        e0, e1, e2 = w1 * r[2] - w2 * r[1], w2 * r[0] - w0 * r[2], w0 * r[1] - w1 * r[0]
+        drift[s, 0] = (w1 * u2 - w2 * u1) + (w1 * e2 - w2 * e1)
+        drift[s, 1] = (w2 * u0 - w0 * u2) + (w2 * e0 - w0 * e2)
+        drift[s, 2] = (w0 * u1 - w1 * u0) + (w0 * e1 - w1 * e0)
+        for i in range(3):
+            acc = 0.0
+            for k in range(3):
+                for j in range(3):
+                    acc += R_BS[j, i] * R_world_base[s, k, j] * g[k]
+            gravity[s, i] = acc
+
+
 def build_problem(robot: RobotModel, q: FloatArray, v: FloatArray, tau_joints: FloatArray,
                   ft: FloatArray, measurements: Measurements, weights: dict[str, FloatArray],
                   *, bias: FloatArray | None = None, terms: dyn.FrameTerms | None = None,
@@ -364,16 +407,12 @@ def build_problem(robot: RobotModel, q: FloatArray, v: FloatArray, tau_joints: F
         rhs = dyn.joint_torques_full(tau_joints) + dyn.jacobian_transpose_wrench(J_ft, ft) - bias
         blocks.append(Block("eom", terms.mass_matrix, rhs, full("eom", nv)))
 
-    omega_base = v[:, 3:6]
     if est.imu_on_base:
         R_BS, r = est.R_base_imu, est.p_base_imu
         A_imu = np.zeros((n, 3, 6))
         A_imu[:, :, 0:3] = R_BS.T
         A_imu[:, :, 3:6] = -R_BS.T @ skew(r)
-        R_world_base = dyn.R_world_base_of(q)
-        accel_drift = (np.cross(omega_base, v[:, 0:3])
-                       + np.cross(omega_base, np.cross(omega_base, r)))
-        g_imu = np.einsum("ij,nkj,k->ni", R_BS.T, R_world_base, GRAVITY_WORLD)
+        accel_drift, g_imu = imu_terms(v, r, R_BS, dyn.R_world_base_of(q))
         b_imu = measurements.imu_acc - accel_drift @ R_BS + g_imu
         blocks.append(Block("imu", A_imu, b_imu, full("imu", 3), 0))
         A_gyro = np.broadcast_to(R_BS.T, (n, 3, 3)).copy()
