@@ -275,6 +275,28 @@ def _forward_links(LT: FloatArray, invT: FloatArray, v: FloatArray, z: FloatArra
 
 
 @_jit
+def _forward_many(LT: FloatArray, invT: FloatArray, v: FloatArray, z: FloatArray) -> None:
+    """``_forward_links`` for several right-hand sides per link: ``v, z (r, 6, L)`` (the same
+    operations for each, the right-hand sides and links innermost)."""
+    n_rhs, n_links = v.shape[0], v.shape[2]
+    for i in range(6):
+        for r in range(n_rhs):
+            for link in range(n_links):
+                if i == 0:
+                    z[r, 0, link] = v[r, 0, link] * invT[0, link]
+                else:
+                    z[r, i, link] = v[r, i, link] - LT[i, 0, link] * z[r, 0, link]
+        for k in range(1, i):
+            for r in range(n_rhs):
+                for link in range(n_links):
+                    z[r, i, link] -= LT[i, k, link] * z[r, k, link]
+        if i:
+            for r in range(n_rhs):
+                for link in range(n_links):
+                    z[r, i, link] *= invT[i, link]
+
+
+@_jit
 def locate_wrench_ellipsoid(J: FloatArray, delta: FloatArray, precision: FloatArray,
                             magnitude: FloatArray, R: FloatArray, p: FloatArray,
                             order: IntArray, parent: IntArray, support_ptr: IntArray,
@@ -298,6 +320,7 @@ def locate_wrench_ellipsoid(J: FloatArray, delta: FloatArray, precision: FloatAr
     G_all = np.zeros((n_links, 6, 6))
     b_all = np.zeros((n_links, 6))
     weighted = np.empty(nv)
+    JT = np.empty((nv, 6))
     h = np.empty(6)
     g = np.empty(6)
     GT = np.zeros((6, 6, n_links))  # entry-major, links innermost
@@ -306,7 +329,8 @@ def locate_wrench_ellipsoid(J: FloatArray, delta: FloatArray, precision: FloatAr
     invT = np.empty((6, n_links))
     zT = np.empty((6, n_links))
     wT = np.empty((6, n_links))
-    vT = np.empty((6, n_links))
+    V = np.empty((4, 6, n_links))  # the couple's row, then the three rows of tr(C⊥)
+    Z = np.empty((4, 6, n_links))
     mT = np.empty((3, n_links))
     xT = np.empty((3, n_links))
     leverT = np.empty((3, n_links))
@@ -323,7 +347,9 @@ def locate_wrench_ellipsoid(J: FloatArray, delta: FloatArray, precision: FloatAr
     lanes = np.empty(n_links, dtype=np.int64)
     centerT, rotationT, semi_axesT = _links_last(center, rotation, semi_axes)
     for n in range(m):
-        Jn = J[n]
+        for j in range(nv):  # Jᵀ (nv, 6): a column's six entries contiguous
+            for i in range(6):
+                JT[j, i] = J[n, i, j]
         base = 0.0
         for k in range(nv):  # P δE (P symmetric) and δEᵀ P δE
             acc = 0.0
@@ -349,26 +375,35 @@ def locate_wrench_ellipsoid(J: FloatArray, delta: FloatArray, precision: FloatAr
             # g_k = Σ_{j new} P_kj J_j (the upper triangle; the sum is symmetric)
             for t in range(new_start, new_stop):
                 k = new_cols[t]
-                for i in range(6):
-                    h[i] = 0.0
-                    g[i] = 0.0
+                h0 = h1 = h2 = h3 = h4 = h5 = 0.0  # in registers: six independent sums
                 for s in range(parent_start, parent_stop):
                     j = support_cols[s]
                     P_kj = precision[k, j]
-                    for i in range(6):
-                        h[i] += P_kj * Jn[i, j]
+                    h0 += P_kj * JT[j, 0]
+                    h1 += P_kj * JT[j, 1]
+                    h2 += P_kj * JT[j, 2]
+                    h3 += P_kj * JT[j, 3]
+                    h4 += P_kj * JT[j, 4]
+                    h5 += P_kj * JT[j, 5]
+                g0 = g1 = g2 = g3 = g4 = g5 = 0.0
                 for s in range(new_start, new_stop):
                     j = new_cols[s]
                     P_kj = precision[k, j]
-                    for i in range(6):
-                        g[i] += P_kj * Jn[i, j]
+                    g0 += P_kj * JT[j, 0]
+                    g1 += P_kj * JT[j, 1]
+                    g2 += P_kj * JT[j, 2]
+                    g3 += P_kj * JT[j, 3]
+                    g4 += P_kj * JT[j, 4]
+                    g5 += P_kj * JT[j, 5]
+                h[0], h[1], h[2], h[3], h[4], h[5] = h0, h1, h2, h3, h4, h5
+                g[0], g[1], g[2], g[3], g[4], g[5] = g0, g1, g2, g3, g4, g5
                 for a in range(6):
-                    Ja, ha = Jn[a, k], h[a]
+                    Ja, ha = JT[k, a], h[a]
                     for c in range(a, 6):
-                        G[a, c] += Ja * (h[c] + g[c]) + ha * Jn[c, k]
+                        G[a, c] += Ja * (h[c] + g[c]) + ha * JT[k, c]
                 wk = weighted[k]
                 for a in range(6):
-                    b[a] += Jn[a, k] * wk
+                    b[a] += JT[k, a] * wk
         # ---- the wrench fit's tail (lines._wrench_tail), over all links at once: the
         # links are independent, so the innermost loops run across them (no latency chain)
         for link in range(n_links):
@@ -415,10 +450,10 @@ def locate_wrench_ellipsoid(J: FloatArray, delta: FloatArray, precision: FloatAr
             f0, f1, f2 = F0 * inv_norm, F1 * inv_norm, F2 * inv_norm
             couple = m0 * f0 + m1 * f1 + m2 * f2
             coupleT[link] = couple
-            vT[0, link] = (m0 - couple * f0) * inv_norm
-            vT[1, link] = (m1 - couple * f1) * inv_norm
-            vT[2, link] = (m2 - couple * f2) * inv_norm
-            vT[3, link], vT[4, link], vT[5, link] = f0, f1, f2
+            V[0, 0, link] = (m0 - couple * f0) * inv_norm
+            V[0, 1, link] = (m1 - couple * f1) * inv_norm
+            V[0, 2, link] = (m2 - couple * f2) * inv_norm
+            V[0, 3, link], V[0, 4, link], V[0, 5, link] = f0, f1, f2
             c0, c1, c2 = p[n, link, 0], p[n, link, 1], p[n, link, 2]
             m0, m1, m2 = (m0 - (c1 * F2 - c2 * F1), m1 - (c2 * F0 - c0 * F2),
                           m2 - (c0 * F1 - c1 * F0))
@@ -432,29 +467,36 @@ def locate_wrench_ellipsoid(J: FloatArray, delta: FloatArray, precision: FloatAr
                 leverT[i, link] = 2.0 * xT[i, link] + p[n, link, i]
             alongT[link] = F0 * c0 + F1 * c1 + F2 * c2
             traceT[link] = 0.0
-        _forward_links(LT, invT, vT, zT)
+        for link in range(n_links):  # tr(C⊥): the rows across F of |F|² ∂x0/∂(F, m)
+            w0, w1, w2 = wT[0, link], wT[1, link], wT[2, link]
+            x0, x1, x2 = xT[0, link], xT[1, link], xT[2, link]
+            l0, l1, l2 = leverT[0, link], leverT[1, link], leverT[2, link]
+            m0, m1, m2 = mT[0, link], mT[1, link], mT[2, link]
+            along = alongT[link]
+            # row i: w_i x − lever_i w − S(m)_i· (the diagonal: + along), then S(F)_i·
+            V[1, 0, link] = (w0 * x0 - l0 * w0) + along
+            V[1, 1, link] = (w0 * x1 - l0 * w1) + m2
+            V[1, 2, link] = (w0 * x2 - l0 * w2) - m1
+            V[1, 3, link], V[1, 4, link], V[1, 5, link] = 0.0, -w2, w1
+            V[2, 0, link] = (w1 * x0 - l1 * w0) - m2
+            V[2, 1, link] = (w1 * x1 - l1 * w1) + along
+            V[2, 2, link] = (w1 * x2 - l1 * w2) + m0
+            V[2, 3, link], V[2, 4, link], V[2, 5, link] = w2, 0.0, -w0
+            V[3, 0, link] = (w2 * x0 - l2 * w0) + m1
+            V[3, 1, link] = (w2 * x1 - l2 * w1) - m0
+            V[3, 2, link] = (w2 * x2 - l2 * w2) + along
+            V[3, 3, link], V[3, 4, link], V[3, 5, link] = -w1, w0, 0.0
+            extraT[link] = 0.0  # the couple's denominator, until the quotient below
+        _forward_many(LT, invT, V, Z)
+        for a in range(6):
+            for link in range(n_links):
+                extraT[link] += Z[0, a, link] * Z[0, a, link]
         for link in range(n_links):
-            denominator = 0.0
-            for i in range(6):
-                denominator += zT[i, link] * zT[i, link]
-            extraT[link] = coupleT[link] * coupleT[link] / denominator
-        for i in range(3):  # tr(C⊥): the rows across F of |F|² ∂x0/∂(F, m)
-            for link in range(n_links):
-                for j in range(3):
-                    entry = wT[i, link] * xT[j, link] - leverT[i, link] * wT[j, link]
-                    if i != j:  # − S(m)_ij = ε_ijk m_k
-                        k = 3 - i - j
-                        sign = 1.0 if (j - i) % 3 == 1 else -1.0
-                        entry += sign * mT[k, link]
-                        vT[3 + j, link] = -sign * wT[k, link]  # S(F)_ij
-                    else:
-                        entry += alongT[link]
-                        vT[3 + j, link] = 0.0
-                    vT[j, link] = entry
-            _forward_links(LT, invT, vT, zT)
-            for link in range(n_links):
-                for a in range(6):
-                    traceT[link] += zT[a, link] * zT[a, link]
+            extraT[link] = coupleT[link] * coupleT[link] / extraT[link]
+        for r in range(1, 4):
+            for a in range(6):
+                for link in range(n_links):
+                    traceT[link] += Z[r, a, link] * Z[r, a, link]
         for link in range(n_links):  # e1, the spread, the line in the link frame
             F0, F1, F2 = wT[0, link], wT[1, link], wT[2, link]
             inv_f2 = invf2T[link]
