@@ -27,6 +27,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 from typing import TYPE_CHECKING, Any, NamedTuple
 
+import numba
 import numpy as np
 
 from virtualskin.data.schema import MAX_CONTACTS
@@ -209,7 +210,7 @@ def single_chi2(located: LocateResult, unit: float) -> FloatArray:
 def run_contacts(robot: RobotModel, q: FloatArray, delta_E: FloatArray, force_world: FloatArray,
                  located: LocateResult, params: ContactsParams, locate: LocateParams,
                  noise: NoiseModel | None = None, t: FloatArray | None = None,
-                 state_terms: StateTerms | None = None) -> Contacts:
+                 state_terms: StateTerms | None = None, reference: bool = False) -> Contacts:
     """``contacts`` on N samples (see the module docstring): ``q (N, nq)``, ``delta_E (N, nv)``
     [N, N·m], ``force_world (N, 3)`` [N] world, ``located`` the ``locate`` result of the same
     samples with ``locate`` its parameters, ``noise`` the wrench stage's noise model.
@@ -218,7 +219,11 @@ def run_contacts(robot: RobotModel, q: FloatArray, delta_E: FloatArray, force_wo
     reads their Jacobians, the ones ``locate`` used, instead of computing its own.
 
     No search (the single selection, P = 0) with ``max_contacts = 1``, with ``locate``'s
-    ``line="paper"`` or a foot without an F/T sensor (one contact only there)."""
+    ``line="paper"`` or a foot without an F/T sensor (one contact only there).
+
+    The single fit's χ² (columns 0 and 1, ``single_chi2``) come from one compiled pass over
+    the samples (``_single_fit``); ``reference``: from numpy (a whitening product, the
+    per-link χ² and their ``nanmin``), the reference it is tested against."""
     k_max = params.max_contacts
     if k_max == 1 or locate.line != "wrench" or unsensed_contacts(robot):
         return single_contacts(located, k_max, penalty=params.penalty)
@@ -232,12 +237,21 @@ def run_contacts(robot: RobotModel, q: FloatArray, delta_E: FloatArray, force_wo
     weights = row_weights(delta_E, force_world, locate, noise)
     W, unit = weights
     chi2 = np.full((n, k_max + 1), np.nan)
-    finite = np.all(np.isfinite(delta_E), axis=1)
-    white = np.where(finite[:, None], delta_E, 0.0) @ W.T
-    chi2[:, 0] = np.where(finite, np.sum(white * white, axis=1) / unit**2, np.nan)
-    per_link = single_chi2(located, unit)
     located_mask = np.asarray(located.best) >= 0
-    chi2[located_mask, 1] = np.nanmin(per_link[located_mask], axis=1)
+    if reference:
+        finite = np.all(np.isfinite(delta_E), axis=1)
+        white = np.where(finite[:, None], delta_E, 0.0) @ W.T
+        chi2[:, 0] = np.where(finite, np.sum(white * white, axis=1) / unit**2, np.nan)
+        per_link = single_chi2(located, unit)
+        chi2[located_mask, 1] = np.nanmin(per_link[located_mask], axis=1)
+    else:
+        per_link = np.empty(located.e1.shape)
+        W = np.ascontiguousarray(W, dtype=float)
+        _single_fit(np.ascontiguousarray(delta_E), W, not np.tril(W, -1).any(), float(unit),
+                    np.ascontiguousarray(located.e1, dtype=float),
+                    np.ascontiguousarray(located.gap, dtype=float),
+                    np.ascontiguousarray(located.geometry_sigma, dtype=float),
+                    np.ascontiguousarray(located_mask), chi2, per_link)
     tested = _lasting(located_mask & (chi2[:, 1] > params.test_chi2), t, params.min_tested_s)
     p_keep = params.hypotheses
     hyp_links = np.full((n, p_keep, k_max), -1, dtype=np.int64)
@@ -258,6 +272,64 @@ def run_contacts(robot: RobotModel, q: FloatArray, delta_E: FloatArray, force_wo
     count = np.where(located_mask, 1 + np.argmin(scores, axis=1), 0).astype(np.int64)
     return Contacts(links, count, tested, chi2, hyp_links, hyp_chi2, hyp_force, hyp_world,
                     hyp_link_points, hyp_separable, float(params.penalty))
+
+
+_WHITE_BLOCK = 128
+"""Samples whitened side by side in ``_single_fit``."""
+
+
+@numba.njit(cache=True, error_model="numpy", nogil=True)
+def _single_fit(delta_E: FloatArray, W: FloatArray, upper: bool, unit: float, e1: FloatArray,
+                gap: FloatArray, sigma: FloatArray, located: BoolArray, chi2: FloatArray,
+                per_link: FloatArray) -> None:
+    """``run_contacts``' single-fit columns (compiled), sample by sample: ``chi2[:, 0]`` the
+    whitened ``|W δE|² / unit²`` (NaN: a non-finite row), ``per_link (N, L)``
+    (``single_chi2``) and, at the ``located (N,)`` samples, their smallest in ``chi2[:, 1]``
+    (NaN: none). ``upper``: ``W (nv, nv)`` is upper triangular (its zeros are skipped)."""
+    n, nv = delta_E.shape
+    n_links = e1.shape[1]
+    unit_squared = unit**2
+    # |W δE|² over a block of samples side by side (the samples innermost: independent sums,
+    # each row's in the order of c, then the rows' squares in the order of r)
+    block = _WHITE_BLOCK
+    values = np.empty((nv, block))  # the block's δE, transposed (0: a non-finite sample)
+    finite = np.empty(block, dtype=np.bool_)
+    row = np.empty(block)
+    total = np.empty(block)
+    for start in range(0, n, block):
+        m = min(block, n - start)
+        for i in range(m):
+            finite[i] = True
+            for c in range(nv):
+                if not np.isfinite(delta_E[start + i, c]):
+                    finite[i] = False
+                    break
+        for c in range(nv):
+            for i in range(m):
+                values[c, i] = delta_E[start + i, c] if finite[i] else 0.0
+        total[:m] = 0.0
+        for r in range(nv):
+            row[:m] = 0.0
+            for c in range(r if upper else 0, nv):
+                weight = W[r, c]
+                for i in range(m):
+                    row[i] += weight * values[c, i]
+            for i in range(m):
+                total[i] += row[i] * row[i]
+        for i in range(m):
+            chi2[start + i, 0] = total[i] / unit_squared if finite[i] else np.nan
+    for i in range(n):
+        for j in range(n_links):
+            torque = e1[i, j] / unit
+            surface = gap[i, j] / sigma[j]
+            per_link[i, j] = torque * torque + surface * surface
+        if located[i]:
+            smallest = np.nan
+            for j in range(n_links):
+                value = per_link[i, j]
+                if value == value and not smallest <= value:  # np.nanmin: NaN skipped
+                    smallest = value
+            chi2[i, 1] = smallest
 
 
 def _search_tested(robot: RobotModel, q: FloatArray, delta_E: FloatArray,
