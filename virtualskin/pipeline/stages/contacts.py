@@ -266,10 +266,14 @@ def run_contacts(robot: RobotModel, q: FloatArray, delta_E: FloatArray, force_wo
         _search_tested(robot, q, delta_E, located, params, locate, W, unit, per_link, chi2,
                        chosen, (hyp_links, hyp_chi2, hyp_force, hyp_world, hyp_link_points,
                                 hyp_separable), state_terms)
-    chi2 = np.where(np.isfinite(chi2), chi2, np.nan)
-    scores = chi2[:, 1:] + params.penalty * np.arange(1, k_max + 1)
-    scores = np.where(np.isfinite(scores), scores, np.inf)
-    count = np.where(located_mask, 1 + np.argmin(scores, axis=1), 0).astype(np.int64)
+    if reference:
+        chi2 = np.where(np.isfinite(chi2), chi2, np.nan)
+        scores = chi2[:, 1:] + params.penalty * np.arange(1, k_max + 1)
+        scores = np.where(np.isfinite(scores), scores, np.inf)
+        count = np.where(located_mask, 1 + np.argmin(scores, axis=1), 0).astype(np.int64)
+    else:
+        count = np.zeros(n, dtype=np.int64)
+        _select_count(chi2, float(params.penalty), np.ascontiguousarray(located_mask), count)
     return Contacts(links, count, tested, chi2, hyp_links, hyp_chi2, hyp_force, hyp_world,
                     hyp_link_points, hyp_separable, float(params.penalty))
 
@@ -330,6 +334,27 @@ def _single_fit(delta_E: FloatArray, W: FloatArray, upper: bool, unit: float, e1
                 if value == value and not smallest <= value:  # np.nanmin: NaN skipped
                     smallest = value
             chi2[i, 1] = smallest
+
+
+@numba.njit(cache=True, error_model="numpy", nogil=True)
+def _select_count(chi2: FloatArray, penalty: float, located: BoolArray, count: IntArray
+                  ) -> None:
+    """``run_contacts``' model selection (compiled): ``chi2 (N, K+1)``'s infinities made NaN
+    in place, and at the ``located (N,)`` samples ``count (N,)`` the K' ∈ 1..K of smallest
+    ``χ²_K' + K'·penalty`` (the first of ties; 1 when none is finite)."""
+    n, columns = chi2.shape
+    for i in range(n):
+        best, best_score = 0, np.inf
+        for k in range(columns):
+            value = chi2[i, k]
+            if not np.isfinite(value):
+                chi2[i, k] = np.nan
+            elif k >= 1:
+                score = value + penalty * float(k)
+                if np.isfinite(score) and score < best_score:
+                    best, best_score = k - 1, score
+        if located[i]:
+            count[i] = 1 + best
 
 
 def _search_tested(robot: RobotModel, q: FloatArray, delta_E: FloatArray,
