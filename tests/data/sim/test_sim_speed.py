@@ -169,11 +169,13 @@ def test_controller_step_falls_back_with_the_observer_updated_once(
 
 def test_sensor_sample_equals_the_four_calls() -> None:
     """``SensorModel.sample`` draws the same numbers as ``joints``, ``ft``, ``imu`` and
-    ``odometry`` called in turn on a twin model (same seed), bit for bit, over 50 samples."""
+    ``odometry`` called in turn on a twin model (same seed), bit for bit, over 50 samples;
+    ``sample_values`` gives them one after the other in one array."""
     rng = np.random.default_rng(3)
     for spec in (REALISTIC, IDEAL):
         a = SensorModel(spec, 29, 2, 1000.0, 7)
         b = SensorModel(spec, 29, 2, 1000.0, 7)
+        c = SensorModel(spec, 29, 2, 1000.0, 7)
         for _ in range(50):
             R1 = np.linalg.qr(rng.normal(size=(3, 3)))[0]
             R2 = np.linalg.qr(rng.normal(size=(3, 3)))[0]
@@ -185,6 +187,9 @@ def test_sensor_sample_equals_the_four_calls() -> None:
             fast = b.sample(*args)
             for x, y in zip(ref, fast, strict=True):
                 assert np.array_equal(x, y)
+            values = c.sample_values(*args)
+            assert values.dtype == np.float64
+            assert np.array_equal(values, np.concatenate([np.ravel(x) for x in ref]))
         assert a.odom_yaw_drift == b.odom_yaw_drift
         assert a.imu_yaw_drift == b.imu_yaw_drift
         assert (a.odom_yaw_drift != 0.0) == (spec is REALISTIC)
@@ -272,3 +277,36 @@ def test_unknown_implementation_names_the_choices(g1: RobotModel, tmp_path: Path
         simulate(g1, builtin_scenario("stand"), tmp_path / "x.mcap",
                  SimulationOptions(duration=0.1, implementation="turbo"))
     assert not (tmp_path / "x.mcap").exists()
+
+
+def test_cholesky_columns_is_the_row_factor_bit_for_bit() -> None:
+    """``kernel._cholesky_columns`` (four rows of a column at a time) gives the factor of
+    ``_cholesky_row`` row by row, bit for bit: a dense matrix, the controller's shape (a
+    dense block, then a diagonal one) and ragged envelopes; both raise on the same
+    matrix that is not positive definite."""
+    from virtualskin.data.sim.kernel import _cholesky_columns, _cholesky_row
+
+    rng = np.random.default_rng(9)
+    for n, dense in ((13, 13), (47, 35), (30, 7)):
+        A = rng.standard_normal((n + 3, n))
+        S = A.T @ A + np.eye(n)
+        S[dense:, :] = 0.0
+        S[:, dense:] = 0.0
+        S[dense:, dense:] = np.diag(rng.uniform(0.5, 2.0, n - dense))
+        for ragged in (False, True):
+            if ragged:  # envelopes starting at random columns
+                for i in range(1, n):
+                    cut = int(rng.integers(0, i + 1))
+                    S[i, :cut] = S[:cut, i] = 0.0
+                S += n * np.eye(n)
+            start = np.array([next(j for j in range(i + 1) if S[i, j] != 0.0 or j == i)
+                              for i in range(n)], dtype=np.int64)
+            rows, cols = np.zeros((n, n)), np.zeros((n, n))
+            for i in range(n):
+                _cholesky_row(S, rows, i, start)
+            _cholesky_columns(S, cols, start)
+            assert np.array_equal(rows, cols), (n, ragged)
+    bad = np.eye(6)
+    bad[4, 4] = -1.0
+    with pytest.raises(np.linalg.LinAlgError):
+        _cholesky_columns(bad, np.zeros((6, 6)), np.arange(6))

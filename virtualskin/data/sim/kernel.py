@@ -200,6 +200,49 @@ def _cholesky_row(S: FloatArray, L: FloatArray, i: int, start: IntArray) -> None
 
 
 @_njit
+def _cholesky_columns(S: FloatArray, L: FloatArray, start: IntArray) -> None:
+    """``L`` ← the Cholesky factor of ``S`` (n, n) in its envelope (``start`` as for
+    ``_cholesky_row``; ``L`` zero outside it): every entry by the same operations as
+    ``_cholesky_row`` row by row (bit for bit), computed column by column, four rows of a
+    column at a time where their envelopes start alike (their sums run side by side
+    instead of one after the other). Raises ``LinAlgError`` at the same diagonal entry."""
+    n = S.shape[0]
+    for j in range(n):
+        t = S[j, j]
+        for p in range(start[j], j):
+            t -= L[j, p] * L[j, p]
+        if not t > 0.0:
+            raise np.linalg.LinAlgError("the matrix is not positive definite")
+        d = np.sqrt(t)
+        L[j, j] = d
+        i = j + 1
+        while i + 3 < n:
+            first = max(start[i], start[j])
+            if not (first < j and max(start[i + 1], start[j]) == first
+                    and max(start[i + 2], start[j]) == first
+                    and max(start[i + 3], start[j]) == first):
+                break
+            t0, t1, t2, t3 = S[i, j], S[i + 1, j], S[i + 2, j], S[i + 3, j]
+            for p in range(first, j):
+                ljp = L[j, p]
+                t0 -= L[i, p] * ljp
+                t1 -= L[i + 1, p] * ljp
+                t2 -= L[i + 2, p] * ljp
+                t3 -= L[i + 3, p] * ljp
+            L[i, j] = t0 / d
+            L[i + 1, j] = t1 / d
+            L[i + 2, j] = t2 / d
+            L[i + 3, j] = t3 / d
+            i += 4
+        for k in range(i, n):
+            if j >= start[k]:
+                t = S[k, j]
+                for p in range(max(start[k], start[j]), j):
+                    t -= L[k, p] * L[j, p]
+                L[k, j] = t / d
+
+
+@_njit
 def _cholesky_solve(L: FloatArray, m: int, b: FloatArray, out: FloatArray) -> None:
     """``out[:m]`` ← ``(L Lᵀ)⁻¹ b`` with ``L`` the leading (m, m) Cholesky factor."""
     for i in range(m):
@@ -241,8 +284,7 @@ def solve_active_set(K: FloatArray, rhs: FloatArray, nx: int, nv: int, G1: Float
         while j < i and H[i, j] == 0.0:
             j += 1
         start[i] = j
-    for i in range(nx):  # H = L Lᵀ, row by row, in the envelope
-        _cholesky_row(H, L, i, start)
+    _cholesky_columns(H, L, start)  # H = L Lᵀ in the envelope
     E0 = np.ascontiguousarray(K[nx:, :nx])
     B = np.empty((nx, m0 + 1))  # [Eᵀ, c] ← L⁻¹ [Eᵀ, c] (forward substitution, row updates)
     for i in range(nx):
@@ -368,9 +410,10 @@ def sensor_sample(z: FloatArray, position: FloatArray, velocity: FloatArray,
                   scalars: FloatArray, torque_offset: FloatArray, ft_bias: FloatArray,
                   ft_sigma: FloatArray, accel_bias: FloatArray, gyro_bias: FloatArray,
                   odom_position_drift: FloatArray, imu_yaw_drift: float,
-                  odom_yaw_drift: float) -> tuple[Any, ...]:
+                  odom_yaw_drift: float, out: FloatArray) -> tuple[float, float]:
     """The arithmetic of ``SensorModel.sample`` on its block of standard normals ``z``,
-    the same operations in the same order: the eleven readings of ``Readings``, then the
+    the same operations in the same order: the eleven readings of ``Readings`` into
+    ``out`` one after the other (``SENSOR_BLOCK``: the matrices row by row), returns the
     new IMU yaw drift and odometry yaw drift [rad]; ``odom_position_drift`` (3,) is
     updated in place. ``scalars``: joint position, velocity and torque noise, encoder
     step, accelerometer and gyro sigma, orientation yaw walk, √dt, orientation yaw and
@@ -433,8 +476,20 @@ def sensor_sample(z: FloatArray, position: FloatArray, velocity: FloatArray,
               @ R_drift @ R_world_base)
     lin = linear + odom_lin * z[k + 19: k + 22]
     ang = angular + odom_ang * z[k + 22: k + 25]
-    return (pos, vel, eff, ft, acc, gyr, R_imu, odom_position, R_odom, lin, ang,
-            imu_yaw_drift, odom_yaw_drift)
+    out[0:n] = pos
+    out[n: 2 * n] = vel
+    out[2 * n: 3 * n] = eff
+    k = 3 * n
+    out[k: k + n_ft] = ft.reshape(n_ft)
+    k += n_ft
+    out[k: k + 3] = acc
+    out[k + 3: k + 6] = gyr
+    out[k + 6: k + 15] = R_imu.reshape(9)
+    out[k + 15: k + 18] = odom_position
+    out[k + 18: k + 27] = R_odom.reshape(9)
+    out[k + 27: k + 30] = lin
+    out[k + 30: k + 33] = ang
+    return imu_yaw_drift, odom_yaw_drift
 
 
 @_njit

@@ -937,16 +937,22 @@ class CdrEmitter(FastEmitter):
         sec, nanosec = divmod(stamp_ns, 1_000_000_000)
         if R_world_base is None:
             R_world_base = states.rotation(np.array([q[6], q[3], q[4], q[5]]))
-        r = sensors.sample(q[7:], v[6:], tau, ft, accel, gyro, R_world_imu, q[0:3],
-                           R_world_base, v[0:3], v[3:6])
-        out = [records["joints"].pack(sec, nanosec, r.position, r.velocity, r.effort)]
-        for record, w in zip(records["ft"], r.ft.tolist(), strict=True):
-            out.append(record.pack(sec, nanosec, *w))
-        out.append(records["imu"].pack(sec, nanosec, *states.quat_xyzw(r.R_imu),
-                                       *r.gyro.tolist(), *r.accel.tolist()))
-        out.append(records["odom"].pack(sec, nanosec, *r.odom_position.tolist(),
-                                        *states.quat_xyzw(r.odom_R),
-                                        *r.odom_linear.tolist(), *r.odom_angular.tolist()))
+        r = sensors.sample_values(q[7:], v[6:], tau, ft, accel, gyro, R_world_imu, q[0:3],
+                                  R_world_base, v[0:3], v[3:6])
+        n = len(names)
+        k = 3 * n
+        values = r[k:].tolist()  # the F/T readings, then the IMU's and the odometry's
+        out = [records["joints"].pack(sec, nanosec, r[0:n], r[n:k - n], r[k - n:k])]
+        j = 0
+        for record in records["ft"]:
+            out.append(record.pack(sec, nanosec, *values[j: j + 6]))
+            j += 6
+        k += j
+        out.append(records["imu"].pack(sec, nanosec, *states.quat_xyzw(r[k + 6: k + 15]),
+                                       *values[j + 3: j + 6], *values[j: j + 3]))
+        out.append(records["odom"].pack(sec, nanosec, *values[j + 15: j + 18],
+                                        *states.quat_xyzw(r[k + 18: k + 27]),
+                                        *values[j + 27: j + 33]))
         self._truth_data(out, sec, nanosec, q, v, contacts, records)
         self._handles = self._write(writer, stamp_ns, records["topics"], out, self._handles,
                                     self._extra(payload_json, joints_json))

@@ -329,10 +329,34 @@ class SensorModel:
         if self.ideal:
             return Readings(position, velocity, effort, wrenches, accel, gyro, R_world_imu,
                             base_position, R_world_base, linear, angular)
+        values = self.sample_values(position, velocity, effort, wrenches, accel, gyro,
+                                    R_world_imu, base_position, R_world_base, linear,
+                                    angular)
+        n, n_ft = self.n_joints, wrenches.size
+        k = 3 * n + n_ft
+        return Readings(values[0:n], values[n: 2 * n], values[2 * n: 3 * n],
+                        values[3 * n: k].reshape(wrenches.shape), values[k: k + 3],
+                        values[k + 3: k + 6], values[k + 6: k + 15].reshape(3, 3),
+                        values[k + 15: k + 18], values[k + 18: k + 27].reshape(3, 3),
+                        values[k + 27: k + 30], values[k + 30: k + 33])
+
+    def sample_values(self, position: FloatArray, velocity: FloatArray, effort: FloatArray,
+                      wrenches: FloatArray, accel: FloatArray, gyro: FloatArray,
+                      R_world_imu: FloatArray, base_position: FloatArray,
+                      R_world_base: FloatArray, linear: FloatArray, angular: FloatArray
+                      ) -> FloatArray:
+        """``sample``'s eleven readings one after the other in one float64 array
+        ``(3 n_joints + 6 n_ft + 33,)``, the matrices row by row: the same numbers."""
+        if self.ideal:
+            return np.concatenate([np.ravel(np.asarray(x, dtype=float)) for x in (
+                position, velocity, effort, wrenches, accel, gyro, R_world_imu,
+                base_position, R_world_base, linear, angular)])
         z = self.rng.standard_normal(3 * self.n_joints + wrenches.size + 25)
-        *readings, self.imu_yaw_drift, self.odom_yaw_drift = sensor_sample(
+        out = np.empty(3 * self.n_joints + wrenches.size + 33)
+        self.imu_yaw_drift, self.odom_yaw_drift = sensor_sample(
             z, position, velocity, effort, wrenches, accel, gyro, R_world_imu, base_position,
             R_world_base, linear, angular, self._kernel_scalars, self.torque_offset,
             self.ft_bias, self.ft_sigma, self.accel_bias, self.gyro_bias,
-            self.odom_position_drift, float(self.imu_yaw_drift), float(self.odom_yaw_drift))
-        return Readings(*readings)
+            self.odom_position_drift, float(self.imu_yaw_drift), float(self.odom_yaw_drift),
+            out)
+        return out
