@@ -368,3 +368,10 @@ def test_sample_chunks_cover_every_sample_once_long_runs_as_slices():
     in_slices = sum(n for c, n in zip(chunks, lengths, strict=True) if isinstance(c, slice))
     assert in_slices >= 1400 + 40  # the push and the short contact, no gather
     assert loc.sample_chunks(active[:0], 256) == []
+    for parts in (2, 3):  # a run in nearly equal chunks, their count a multiple of parts
+        chunks = loc.sample_chunks(active, 256, min_run=32, parts=parts)
+        covered = np.concatenate([np.arange(c.start, c.stop) if isinstance(c, slice) else c
+                                  for c in chunks])
+        assert sorted(covered.tolist()) == active.tolist() and len(covered) == len(active)
+        push = [c.stop - c.start for c in chunks if isinstance(c, slice) and c.stop <= 1500]
+        assert len(push) % parts == 0 and max(push) - min(push) <= 1 and max(push) <= 256

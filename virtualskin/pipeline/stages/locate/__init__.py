@@ -329,7 +329,8 @@ def locate_samples(kin: Kinematics, delta_E: FloatArray, force_world: FloatArray
     pool = ThreadPoolExecutor(threads) if tree is not None and threads > 1 else None
     pending: deque[Future[None]] = deque()
     done = 0
-    for count, idx in enumerate(sample_chunks(active, params.chunk)):
+    for count, idx in enumerate(sample_chunks(active, params.chunk,
+                                              parts=threads if pool is not None else 1)):
         if progress is not None and count % 5 == 0 and len(active) > params.chunk:
             progress(f"  locate: {done}/{len(active)} samples")
         done += _chunk_length(idx)
@@ -413,11 +414,13 @@ the inputs and outputs); shorter ones, e.g. scattered quiet samples just above
 ``min_force``, are gathered into chunks of their own."""
 
 
-def sample_chunks(active: IntArray, size: int, min_run: int = RUN_SAMPLES
+def sample_chunks(active: IntArray, size: int, min_run: int = RUN_SAMPLES, parts: int = 1
                   ) -> list[slice | IntArray]:
     """The sorted sample indices ``active`` as chunks of at most ``size`` samples: a
     contiguous run of ≥ ``min_run`` samples (the usual case: a push) in slices, no gathers;
-    the samples of shorter runs gathered, in order, into index arrays. Every sample once; a
+    the samples of shorter runs gathered, in order, into index arrays. A run (and the
+    gathered samples) is cut into chunks of nearly equal length, their count rounded up to a
+    multiple of ``parts`` (the threads that share them: balanced loads). Every sample once; a
     sample's result does not depend on its chunk."""
     if not len(active):
         return []
@@ -430,12 +433,20 @@ def sample_chunks(active: IntArray, size: int, min_run: int = RUN_SAMPLES
             scattered.append(active[a:b])
             continue
         first = int(active[a])
-        chunks.extend(slice(first + k, first + min(k + size, b - a))
-                      for k in range(0, b - a, size))
+        chunks.extend(slice(first + lo, first + hi)
+                      for lo, hi in itertools.pairwise(_cuts(b - a, size, parts)))
     if scattered:
         rest = np.concatenate(scattered)
-        chunks.extend(rest[k:k + size] for k in range(0, len(rest), size))
+        chunks.extend(rest[lo:hi] for lo, hi in itertools.pairwise(_cuts(len(rest), size, parts)))
     return chunks
+
+
+def _cuts(length: int, size: int, parts: int) -> list[int]:
+    """Bounds that cut ``length`` samples into chunks of at most ``size`` whose lengths
+    differ by at most one, their count the least multiple of ``parts`` (at most ``length``)."""
+    count = -(-length // size)
+    count = min(-(-count // parts) * parts, length)
+    return [k * length // count for k in range(count + 1)]
 
 
 def _chunk_length(idx: slice | IntArray) -> int:
@@ -451,10 +462,18 @@ def _unlocated_outputs(shape: tuple[int, int], unlocated: BoolArray) -> _Outputs
     """``LocateResult``'s per-link outputs (cost, e1, gap, hit, point_link, point_world,
     moment_world, spread) of ``shape`` (N, L), allocated but not written except on the
     ``unlocated`` samples (N,): NaN there (``hit`` False). The located samples' rows are
-    all written by the closed form, so they are not filled first."""
-    outputs = (np.empty(shape), np.empty(shape), np.empty(shape), np.empty(shape, dtype=bool),
-               np.empty((*shape, 3)), np.empty((*shape, 3)), np.empty((*shape, 3)),
-               np.empty(shape))
+    all written by the closed form, so they are not filled first. The float outputs are
+    C-ordered views of one allocation: one block of memory to map on first write (numpy
+    asks for huge pages from 4 MB on) instead of seven."""
+    n, n_links = shape
+    shapes = [shape, shape, shape, (n, n_links, 3), (n, n_links, 3), (n, n_links, 3), shape]
+    sizes = [int(np.prod(s)) for s in shapes]
+    block = np.empty(sum(sizes))
+    cost, e1, gap, point_link, point_world, moment_world, spread = (
+        part.reshape(s) for part, s in zip(np.split(block, np.cumsum(sizes)[:-1]), shapes,
+                                           strict=True))
+    outputs = (cost, e1, gap, np.empty(shape, dtype=bool), point_link, point_world,
+               moment_world, spread)
     rows = np.flatnonzero(unlocated)
     whole: NDArray[Any]
     for whole in outputs:
