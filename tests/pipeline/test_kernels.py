@@ -224,3 +224,17 @@ def test_locate_takes_the_default_links_poses_from_the_frame_terms(robots):
     assert np.array_equal(kin.R_world_link, R) and np.array_equal(kin.p_world_link, p)
     some = locate.kinematics(robot, q, links[2:5], shared)  # other links: joint_poses
     assert np.array_equal(some.R_world_link, R[:, 2:5])
+
+
+def test_output_block_arrays_are_disjoint_contiguous_views_of_one_aligned_block():
+    shapes = ((3, 2, 6, 5), (3, 2, 6), (0, 4), (7,), (2, 3, 3))
+    arrays = kernels.output_block(*shapes)
+    assert [a.shape for a in arrays] == list(shapes)
+    base = arrays[0].base
+    assert all(a.base is base and a.flags["C_CONTIGUOUS"] and a.dtype == np.float64
+               for a in arrays)
+    assert arrays[0].ctypes.data % kernels.HUGE_PAGE == 0
+    assert all(a.ctypes.data % 64 == 0 for a in arrays if a.size)
+    for k, a in enumerate(arrays):
+        a[...] = k
+    assert all(np.all(a == k) for k, a in enumerate(arrays))  # no overlap

@@ -28,6 +28,7 @@ each with its own ``pinocchio.Data``, with the GIL released; the result does not
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -50,6 +51,27 @@ if _kernels is not None and getattr(_kernels, "ABI", None) != ABI:
     _kernels = None
 
 AVAILABLE: bool = _kernels is not None
+
+HUGE_PAGE = 2 * 1024 * 1024
+"""[bytes] The transparent huge page the output blocks are aligned to (x86-64 Linux)."""
+
+
+def output_block(*shapes: tuple[int, ...]) -> list[FloatArray]:
+    """Uninitialized float64 arrays of ``shapes`` (C order), views into one allocation.
+
+    numpy advises the kernel to back an allocation of 4 MiB or more with transparent huge
+    pages; a kernel's outputs of a few MB each, allocated apart, are mostly below that and
+    are faulted in 4 KiB page by page on first write. One block, aligned to ``HUGE_PAGE``,
+    gets huge pages for all of them (the arrays start on 64-byte boundaries inside it).
+    """
+    sizes = [-(-math.prod(shape) // 8) * 8 for shape in shapes]
+    raw = np.empty(sum(sizes) + HUGE_PAGE // 8)
+    offset = (-raw.ctypes.data % HUGE_PAGE) // 8
+    arrays = []
+    for shape, size in zip(shapes, sizes, strict=True):
+        arrays.append(raw[offset:offset + math.prod(shape)].reshape(shape))
+        offset += size
+    return arrays
 
 
 @dataclass(frozen=True)
@@ -181,9 +203,10 @@ def frame_terms(est: _HasKernel | KernelModel, q: FloatArray, v: FloatArray,
     if v.shape[0] != q.shape[0]:
         raise PipelineError(f"q has {q.shape[0]} samples, v {v.shape[0]}")
     n, nf, nv, nl = q.shape[0], len(frame_ids), kernel.nv, len(joint_ids)
-    jacobian, drift, J_world = np.empty((n, nf, 6, nv)), np.empty((n, nf, 6)), np.empty((n, 6, nv))
-    R_frame, p_frame = np.empty((n, nf, 3, 3)), np.empty((n, nf, 3))
-    R_joint, p_joint = np.empty((n, nl, 3, 3)), np.empty((n, nl, 3))
+    jacobian, drift, J_world, R_frame, p_frame, R_joint, p_joint = output_block(
+        (n, nf, 6, nv), (n, nf, 6), (n, 6, nv), (n, nf, 3, 3), (n, nf, 3), (n, nl, 3, 3),
+        (n, nl, 3))
+    # apart: handed out but not kept (StateTerms), which a view would keep the block from
     mass = np.empty((n, nv, nv)) if with_mass else None
     ids = np.asarray(frame_ids, dtype=np.int64).reshape(-1)
     joints = np.asarray(joint_ids, dtype=np.int64).reshape(-1)
