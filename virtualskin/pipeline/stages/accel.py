@@ -25,7 +25,6 @@ from __future__ import annotations
 import math
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
-from functools import partial
 from typing import TYPE_CHECKING, Any
 
 import numba
@@ -737,33 +736,46 @@ def _cholesky_solve(L: FloatArray, X: FloatArray) -> None:  # pragma: no cover (
 
 
 @numba.njit(cache=True, error_model="numpy", nogil=True)
-def _schur_kernel(As: Any, rows: Any, row_ptr_b: IntArray, col_ptr_b: IntArray,
-                  local: IntArray, at: IntArray, place: IntArray, id_start: IntArray,
-                  order: IntArray, free: IntArray, n_joints: int, m_joint: int,
-                  row_ptr: IntArray, col_ptr: IntArray, start: int, stop: int, out: FloatArray
-                  ) -> int:  # pragma: no cover (compiled)
-    """``solve_schur``'s maths one sample at a time on the samples ``start:stop``, ``C``
-    block-diagonal over the groups of ``SchurLayout``; returns the first sample whose
-    factorization fails (or whose free column has no positive diagonal), or −1.
+def _scatter_rows(U: FloatArray, beta: FloatArray, A: FloatArray, b: FloatArray,
+                  weight: FloatArray, local: IntArray, at: IntArray, place: IntArray,
+                  start: int) -> None:  # pragma: no cover (compiled)
+    """One block's rows into the stack: ``U[s, place[i], at[j]] = √w A[start + s, i, local[j]]``
+    and ``beta[s, place[i]] = √w b[start + s, i]``."""
+    for s in range(U.shape[0]):
+        for i in range(place.shape[0]):
+            root = math.sqrt(weight[start + s, i])
+            row = place[i]
+            beta[s, row] = b[start + s, i] * root
+            for j in range(local.shape[0]):
+                U[s, row, at[j]] = A[start + s, i, local[j]] * root
 
-    Each sample's stack of rows ``U = √Q A`` (m, c), ``β = √Q b`` (m,) is scattered from
-    the blocks into a buffer of its own: ``As`` are the non-identity blocks' ``A``;
-    ``rows`` their ``b``, then their ``weight``, then the identity blocks' ``b``, then
-    their ``weight``; block ``k``'s rows are ``row_ptr_b[k]:row_ptr_b[k + 1]`` of
-    ``place``, its kept columns ``col_ptr_b[k]:col_ptr_b[k + 1]`` of ``local`` and ``at``
-    (as ``SchurLayout.rows``). The identity blocks (their first columns ``id_start``) give
-    ``D`` and their share ``γ`` of ``g`` as ``_identity_terms`` sums them;
-    ``out[s, free] = γ / D`` on the columns outside ``order``."""
-    m = place.shape[0]
-    c = order.shape[0]
-    n_blocks, n_identity = len(As), id_start.shape[0]
+
+@numba.njit(cache=True, error_model="numpy", nogil=True)
+def _add_identity(diagonal: FloatArray, gamma: FloatArray, weight: FloatArray, b: FloatArray,
+                  col_start: int, start: int) -> None:  # pragma: no cover (compiled)
+    """One identity block's share of ``D`` and ``γ`` (as ``_identity_terms`` adds it):
+    ``diagonal[s, col_start + j] += w`` and ``gamma[s, col_start + j] += w b`` for the
+    samples ``start + s``."""
+    for s in range(diagonal.shape[0]):
+        for j in range(weight.shape[1]):
+            diagonal[s, col_start + j] += weight[start + s, j]
+            gamma[s, col_start + j] += weight[start + s, j] * b[start + s, j]
+
+
+@numba.njit(cache=True, error_model="numpy", nogil=True)
+def _schur_kernel(U: FloatArray, beta: FloatArray, diagonal: FloatArray, gamma: FloatArray,
+                  order: IntArray, free: IntArray, n_joints: int, m_joint: int,
+                  row_ptr: IntArray, col_ptr: IntArray, start: int, out: FloatArray
+                  ) -> int:  # pragma: no cover (compiled)
+    """``solve_schur``'s maths one sample at a time on a chunk: its stacked rows ``U``
+    (n, m, c), ``β`` (n, m), the identity blocks' ``D`` and ``γ`` (n, nv), into the rows
+    ``start:start + n`` of ``out`` (the coupled columns ``order``, and ``γ / D`` on the
+    ``free`` ones); ``C`` block-diagonal over the groups of ``SchurLayout``. Returns the
+    first sample whose factorization fails (or whose free column has no positive
+    diagonal), or −1."""
+    n, m, c = U.shape
     nL, m1, nK = n_joints, m_joint, c - n_joints
     n_groups = row_ptr.shape[0] - 1
-    U = np.zeros((m, c))
-    beta = np.empty(m)
-    nv = out.shape[1]
-    diagonal = np.empty(nv)  # D and γ of the sample
-    gamma = np.empty(nv)
     d = np.empty(c)
     g = np.empty(c)
     E = np.zeros((m1, nL))
@@ -773,56 +785,38 @@ def _schur_kernel(As: Any, rows: Any, row_ptr_b: IntArray, col_ptr_b: IntArray,
     aK = np.empty((nK, 1))
     z = np.empty(nL)
     w = np.empty((m1, 1))
-    for s in range(start, stop):
-        for k in range(n_blocks):  # U = √Q A, β = √Q b, rows of each block in their places
-            A, rhs, weight = As[k], rows[k], rows[n_blocks + k]
-            r0 = row_ptr_b[k]
-            for i in range(r0, row_ptr_b[k + 1]):
-                root = math.sqrt(weight[s, i - r0])
-                row = place[i]
-                beta[row] = rhs[s, i - r0] * root
-                for j in range(col_ptr_b[k], col_ptr_b[k + 1]):
-                    U[row, at[j]] = A[s, i - r0, local[j]] * root
-        for j in range(nv):
-            diagonal[j] = 0.0
-            gamma[j] = 0.0
-        for k in range(n_identity):  # D += w, γ += w b, block after block
-            rhs = rows[2 * n_blocks + k]
-            weight = rows[2 * n_blocks + n_identity + k]
-            for j in range(weight.shape[1]):
-                diagonal[id_start[k] + j] += weight[s, j]
-                gamma[id_start[k] + j] += weight[s, j] * rhs[s, j]
+    for s in range(n):
         for j in range(c):  # g = Uᵀ β + γ
-            d[j] = diagonal[order[j]]
-            acc = gamma[order[j]]
+            d[j] = diagonal[s, order[j]]
+            acc = gamma[s, order[j]]
             for i in range(m):
-                acc += U[i, j] * beta[i]
+                acc += U[s, i, j] * beta[s, i]
             g[j] = acc
         for q in range(n_groups):
             r0, r1, l0, l1 = row_ptr[q], row_ptr[q + 1], col_ptr[q], col_ptr[q + 1]
             for i in range(r0, r1):  # E = U₁L D⁻¹; X = [U₁K, y] with y = E g_L
                 acc = 0.0
                 for j in range(l0, l1):
-                    E[i, j] = U[i, j] / d[j]
+                    E[i, j] = U[s, i, j] / d[j]
                     acc += E[i, j] * g[j]
                 X[i, nK] = acc
                 for k in range(nK):
-                    X[i, k] = U[i, nL + k]
+                    X[i, k] = U[s, i, nL + k]
             for i in range(r0, r1):  # C = I + E U₁Lᵀ (the group's block, lower triangle)
                 for k in range(r0, i + 1):
                     acc = 1.0 if i == k else 0.0
                     for j in range(l0, l1):
-                        acc += E[i, j] * U[k, j]
+                        acc += E[i, j] * U[s, k, j]
                     C[i, k] = acc
             block = C[r0:r1, r0:r1]
             if not _cholesky(block):
-                return s
+                return start + s
             _forward(block, X[r0:r1])  # X = L_C⁻¹ [U₁K, y], C = L_C L_Cᵀ
         for a in range(nK):  # S = D_K + U₀Kᵀ U₀K + U₁Kᵀ C⁻¹ U₁K; rhs = g_K − U₁Kᵀ C⁻¹ y
             for b in range(a + 1):
                 acc = d[nL + a] if a == b else 0.0
                 for i in range(m1, m):
-                    acc += U[i, nL + a] * U[i, nL + b]
+                    acc += U[s, i, nL + a] * U[s, i, nL + b]
                 for i in range(m1):
                     acc += X[i, a] * X[i, b]
                 S[a, b] = acc
@@ -832,7 +826,7 @@ def _schur_kernel(As: Any, rows: Any, row_ptr_b: IntArray, col_ptr_b: IntArray,
             aK[a, 0] = acc
         base = S[0:nK, 0:nK]  # a strided view, as C's blocks: one compiled form of each helper
         if not _cholesky(base):
-            return s
+            return start + s
         _cholesky_solve(base, aK)
         for j in range(nL):
             z[j] = g[j]
@@ -841,9 +835,9 @@ def _schur_kernel(As: Any, rows: Any, row_ptr_b: IntArray, col_ptr_b: IntArray,
             for i in range(r0, r1):  # z = g_L − U₁Lᵀ U₁K a_K
                 acc = 0.0
                 for k in range(nK):
-                    acc += U[i, nL + k] * aK[k, 0]
+                    acc += U[s, i, nL + k] * aK[k, 0]
                 for j in range(l0, l1):
-                    z[j] -= U[i, j] * acc
+                    z[j] -= U[s, i, j] * acc
             for i in range(r0, r1):  # a_L = D⁻¹ z − Eᵀ C⁻¹ E z
                 acc = 0.0
                 for j in range(l0, l1):
@@ -854,22 +848,14 @@ def _schur_kernel(As: Any, rows: Any, row_ptr_b: IntArray, col_ptr_b: IntArray,
                 acc = z[j] / d[j]
                 for i in range(r0, r1):
                     acc -= E[i, j] * w[i, 0]
-                out[s, order[j]] = acc
+                out[start + s, order[j]] = acc
         for k in range(nK):
-            out[s, order[nL + k]] = aK[k, 0]
+            out[start + s, order[nL + k]] = aK[k, 0]
         for f in free:  # the columns only identity blocks touch: H diagonal there
-            if not diagonal[f] > 0.0:
-                return s
-            out[s, f] = gamma[f] / diagonal[f]
+            if not diagonal[s, f] > 0.0:
+                return start + s
+            out[start + s, f] = gamma[s, f] / diagonal[s, f]
     return -1
-
-
-def _typed_arrays(arrays: list[FloatArray], ndim: int) -> Any:
-    """``arrays`` (float, ``ndim`` dimensions, any strides) as a numba typed list."""
-    typed = numba.typed.List.empty_list(numba.types.Array(numba.float64, ndim, "A"))
-    for array in arrays:
-        typed.append(array)
-    return typed
 
 
 def solve_schur(problem: AccelProblem, layout: SchurLayout, out: FloatArray,
@@ -886,9 +872,10 @@ def solve_schur(problem: AccelProblem, layout: SchurLayout, out: FloatArray,
     (``rhs = g_K − U₁Kᵀ C⁻¹ E g_L``), and ``a_L = D⁻¹ z − Eᵀ C⁻¹ E z`` with
     ``z = g_L − U₁Lᵀ U₁K a_K``: the dense normal equations' solution, exactly in exact
     arithmetic, with Cholesky factorizations of ``C`` and ``S`` instead of an LU of ``H``,
-    one sample at a time in compiled loops (numba) that read each sample's rows from the
-    blocks, ``chunk`` samples at once, the chunks on ``threads`` threads (the kernel
-    releases the GIL; a sample's result does not depend on the thread). ``free``: columns
+    one sample at a time in compiled loops (numba), ``chunk`` samples at once (their rows
+    stacked, the identity blocks' ``D`` and ``γ`` summed, both compiled), the chunks on
+    ``threads`` threads (the kernels release the GIL; a sample's result does not depend on
+    the thread). ``free``: columns
     only identity blocks touch, also solved (``out[:, free] = g / D``). Returns False
     (``out`` partly written) when a factorization fails — ``S`` not numerically positive
     definite (the base unobservable in some sample) or NaN — or a free column's ``D`` is
@@ -896,23 +883,24 @@ def solve_schur(problem: AccelProblem, layout: SchurLayout, out: FloatArray,
     error).
     """
     n = problem.n_samples
-    blocks = [problem.blocks[k] for k, *_ in layout.rows]
     identity = [blk for blk in problem.blocks if blk.identity]
-    rows = _typed_arrays([blk.b for blk in blocks] + [blk.weight for blk in blocks]
-                         + [blk.b for blk in identity] + [blk.weight for blk in identity], 2)
-    local, at, place = (np.concatenate([rows[i] for rows in layout.rows]) for i in (1, 2, 3))
-    row_ptr_b = np.cumsum([0] + [len(rows[3]) for rows in layout.rows], dtype=np.int64)
-    col_ptr_b = np.cumsum([0] + [len(rows[1]) for rows in layout.rows], dtype=np.int64)
-    kernel = partial(_schur_kernel, _typed_arrays([blk.A for blk in blocks], 3), rows,
-                     row_ptr_b, col_ptr_b, local, at, place,
-                     np.array([blk.col_start for blk in identity], dtype=np.int64),
-                     np.asarray(layout.coupled, dtype=np.int64),
-                     np.zeros(0, dtype=np.int64) if free is None
-                     else np.asarray(free, dtype=np.int64),
-                     layout.n_joints, layout.m_joint, layout.row_ptr, layout.col_ptr)
+    order = np.asarray(layout.coupled, dtype=np.int64)
+    free_ = np.zeros(0, dtype=np.int64) if free is None else np.asarray(free, dtype=np.int64)
 
     def solve(begin: int) -> bool:
-        return bool(kernel(begin, min(begin + chunk, n), out) < 0)
+        stop = min(begin + chunk, n)
+        U = np.zeros((stop - begin, layout.m, len(order)))
+        beta = np.empty((stop - begin, layout.m))
+        for k, local, at, place in layout.rows:
+            blk = problem.blocks[k]
+            _scatter_rows(U, beta, blk.A, blk.b, blk.weight, local, at, place, begin)
+        diagonal = np.zeros((stop - begin, problem.nv))
+        gamma = np.zeros((stop - begin, problem.nv))
+        for blk in identity:
+            _add_identity(diagonal, gamma, blk.weight, blk.b, blk.col_start, begin)
+        return bool(_schur_kernel(U, beta, diagonal, gamma, order, free_, layout.n_joints,
+                                  layout.m_joint, layout.row_ptr, layout.col_ptr, begin,
+                                  out) < 0)
 
     starts = range(0, n, chunk)
     if threads > 1 and len(starts) > 1:
