@@ -224,7 +224,8 @@ def residual(robot: RobotModel, signals: Signals, state: State, a: FloatArray,
              state_terms: dyn.StateTerms | None = None) -> FloatArray:
     """Untared ``δE`` (N, nv) [N, N·m] for accelerations ``a`` (N, nv): ``RNEA`` less the
     joint torques and the F/T wrenches' generalized forces, in one compiled pass
-    (``_residual_kernel``; ``residual_reference``: the numpy form, the same to rounding)."""
+    (``_residual_kernel``, written over the RNEA's own fresh output; ``residual_reference``:
+    the numpy form, the same to rounding)."""
     shared = dyn.state_terms(robot, state.q, state.v, state_terms)
     terms = shared.frames()
     inverse = dyn.rnea(shared.est, state.q, state.v, a)
@@ -233,9 +234,8 @@ def residual(robot: RobotModel, signals: Signals, state: State, a: FloatArray,
     if (tau.shape != (len(inverse), inverse.shape[1] - 6) or ft.shape != jacobian.shape[:3]
             or jacobian.shape[0] != len(inverse)):
         return residual_reference(robot, signals, state, a, shared)
-    out = np.empty_like(inverse)
-    _residual_kernel(inverse, tau, jacobian, ft, out)
-    return out
+    _residual_kernel(inverse, tau, jacobian, ft, inverse)  # each element read before written
+    return inverse
 
 
 def residual_reference(robot: RobotModel, signals: Signals, state: State, a: FloatArray,
@@ -253,7 +253,8 @@ def residual_reference(robot: RobotModel, signals: Signals, state: State, a: Flo
 def _residual_kernel(inverse: FloatArray, tau: FloatArray, jacobian: FloatArray,
                      wrench: FloatArray, out: FloatArray) -> None:  # pragma: no cover
     """``out = inverse − [0, tau] − Σ_f J_fᵀ w_f`` per sample: ``inverse`` (N, nv),
-    ``tau`` (N, nv − 6), ``jacobian`` (N, nf, 6, nv), ``wrench`` (N, nf, 6)."""
+    ``tau`` (N, nv − 6), ``jacobian`` (N, nf, 6, nv), ``wrench`` (N, nf, 6); ``out`` may be
+    ``inverse`` itself."""
     n, nf, _, nv = jacobian.shape
     acc = np.empty(nv)
     for s in range(n):
@@ -362,7 +363,7 @@ def wrench_of_residual(robot: RobotModel, signals: Signals, state: State, delta:
                   foot_wrench=np.zeros((n, len(robot.config.contacts), 6)),
                   hypothesis=np.full(n, -1, dtype=np.int64),
                   force_std_white=np.full(n, std_white), force_std_band=np.zeros(n),
-                  noise_white=white, noise_band=np.zeros_like(delta),
+                  noise_white=white, noise_band=np.zeros(delta.shape),
                   noise_correlation=correlation, noise_covariance=covariance, noise_tau=tau)
 
 
