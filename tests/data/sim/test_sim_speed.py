@@ -310,3 +310,33 @@ def test_cholesky_columns_is_the_row_factor_bit_for_bit() -> None:
     bad[4, 4] = -1.0
     with pytest.raises(np.linalg.LinAlgError):
         _cholesky_columns(bad, np.zeros((6, 6)), np.arange(6))
+
+
+def test_log3_between_is_pinocchios_log3() -> None:
+    """``kernel.log3_between(R_a, R_b)`` is ``pin.log3(R_a @ R_b.T)``: to 1e-12 rad on
+    rotations of angles from 1e-12 rad (the series) to π − 1e-9 and π itself (the axis
+    formula); to 1e-10 rad on products of two random rotations (the product's rounding,
+    which the log near π amplifies as 1 / sin θ: measured 1.8e-12)."""
+    import pinocchio as pin
+
+    from virtualskin.data.sim.kernel import log3_between
+
+    rng = np.random.default_rng(4)
+    eye = np.eye(3)
+    out = np.empty(3)
+    angles = [0.0, 1e-12, 1e-8, 5e-6, 7e-6, 1e-3, 0.5, 2.0, 3.0, np.pi - 1e-3, np.pi - 1e-6,
+              np.pi - 1e-9, np.pi]
+    for angle in angles:
+        for _ in range(20):
+            axis = rng.standard_normal(3)
+            R = pin.exp3(angle * axis / np.linalg.norm(axis))
+            log3_between(R, eye, out)
+            want = pin.log3(R)
+            if angle == np.pi:  # ±π about the axis: the same rotation
+                assert min(np.abs(out - want).max(), np.abs(out + want).max()) < 1e-12
+            else:
+                assert np.abs(out - want).max() < 1e-12, angle
+    for _ in range(50):
+        R_a, R_b = (pin.exp3(rng.standard_normal(3)) for _ in range(2))
+        log3_between(R_a, R_b, out)
+        np.testing.assert_allclose(out, pin.log3(R_a @ R_b.T), rtol=0, atol=1e-10)

@@ -524,8 +524,8 @@ class BalanceController(ReferenceBalanceController):
     law and arithmetic with less Python and numpy overhead per step.
 
     Python makes the Pinocchio calls and reads their results; everything after them (the
-    mass matrix mirrored, the observer, the KKT assembly, its structured solve, the
-    torques) is one compiled call, ``kernel.control_step``. The torques equal the
+    mass matrix mirrored, the orientation errors' ``log3``, the observer, the KKT assembly,
+    its structured solve, the torques) is one compiled call, ``kernel.control_step``. The torques equal the
     reference's to 1e-9 N·m (tests/data/sim/test_sim_speed.py; the solve is not the
     reference's LU, docs/simulate.md states the rule).
     """
@@ -578,15 +578,14 @@ class BalanceController(ReferenceBalanceController):
             posture = self._zero_j if targets.posture is None else targets.posture
             d_post = self._zero_j if targets.d_posture is None else targets.d_posture
             dd_post = self._zero_j if targets.dd_posture is None else targets.dd_posture
-        err_torso = pin.log3(R_torso_des @ R_world_torso.T)
-        err_pelvis = pin.log3(R_pelvis_des @ R_world_pelvis.T)
         K, rhs, g = self._K, self._rhs, self.gains
         alpha = min(1.0, 2.0 * np.pi * g.observer_hz * dt)
         try:
             tau = self._control_step(
                 K, rhs, self._A_var, self._b_var, data.M, M, h, data.com[0], data.Jcom.copy(),
                 data.acom[0], J_c, self._drift_c, J_torso, torso_acc_drift, R_world_pelvis,
-                q, v, err_torso, err_pelvis, float(z_t), float(dz_t), float(ddz_t), rates,
+                q, v, R_torso_des, R_world_torso, R_pelvis_des, float(z_t), float(dz_t),
+                float(ddz_t), rates,
                 has_posture, np.asarray(posture, dtype=float), np.asarray(d_post, dtype=float),
                 np.asarray(dd_post, dtype=float), self._kernel_scalars, self._com_ref_xy,
                 self.lean, self.joint_stiffness, self._q_ref_j, self.posture_weight,

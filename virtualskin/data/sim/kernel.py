@@ -492,13 +492,80 @@ def sensor_sample(z: FloatArray, position: FloatArray, velocity: FloatArray,
     return imu_yaw_drift, odom_yaw_drift
 
 
+LOG3_PRECISION = float(np.finfo(float).eps) ** (1.0 / 3.0)
+"""Pinocchio's ``TaylorSeriesExpansion::precision<2>()``: the angle below which ``log3``
+takes its series (and ``cos θ`` within it of −1, the rotation by π)."""
+
+
+@_njit
+def log3_between(R_a: FloatArray, R_b: FloatArray, out: FloatArray) -> None:
+    """``out`` (3,) ← ``pin.log3(R_a @ R_b.T)`` [rad]: Pinocchio's ``log3`` (its
+    renormalization, the series near 0 and the axis formula near π) on the product.
+    Agrees with ``pin.log3`` to rounding (tests/data/sim/test_sim_speed.py)."""
+    eps = 2.220446049250313e-16
+    prec = LOG3_PRECISION
+    E = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            E[i, j] = R_a[i, 0] * R_b[j, 0] + R_a[i, 1] * R_b[j, 1] + R_a[i, 2] * R_b[j, 2]
+    R = np.empty((3, 3))  # renormalize_rotation_matrix
+    n0 = np.sqrt(E[0, 0] * E[0, 0] + E[1, 0] * E[1, 0] + E[2, 0] * E[2, 0])
+    n1 = np.sqrt(E[0, 1] * E[0, 1] + E[1, 1] * E[1, 1] + E[2, 1] * E[2, 1])
+    for i in range(3):
+        R[i, 0] = E[i, 0] / n0
+        R[i, 1] = E[i, 1] / n1
+    R[0, 2] = R[1, 0] * R[2, 1] - R[2, 0] * R[1, 1]
+    R[1, 2] = R[2, 0] * R[0, 1] - R[0, 0] * R[2, 1]
+    R[2, 2] = R[0, 0] * R[1, 1] - R[1, 0] * R[0, 1]
+    R[0, 0] = R[1, 1] * R[2, 2] - R[2, 1] * R[1, 2]
+    R[1, 0] = R[2, 1] * R[0, 2] - R[0, 1] * R[2, 2]
+    R[2, 0] = R[0, 1] * R[1, 2] - R[1, 1] * R[0, 2]
+    tr = R[0, 0] + R[1, 1] + R[2, 2]
+    cos_value = (tr - 1.0) / 2.0
+    if cos_value >= -1.0 + prec:
+        acos_expansion = np.sqrt(2.0 * (1.0 - cos_value) + eps * eps)
+        if tr <= 3.0 - prec:
+            theta = np.arccos(cos_value) if tr >= -1.0 + prec else np.pi - acos_expansion
+        else:
+            theta = acos_expansion
+        a0 = 0.5 * (R[2, 1] - R[1, 2])
+        a1 = 0.5 * (R[0, 2] - R[2, 0])
+        a2 = 0.5 * (R[1, 0] - R[0, 1])
+        n2 = a0 * a0 + a1 * a1 + a2 * a2
+        t = (theta / np.sin(theta) if theta >= prec
+             else 1.0 + n2 / 6.0 + n2 * n2 * 3.0 / 40.0)
+        out[0] = t * a0
+        out[1] = t * a1
+        out[2] = t * a2
+        return
+    v0 = 2.0 * R[0, 0] - tr + 1.0  # the rotation by about π: compute_theta_axis
+    v1 = 2.0 * R[1, 1] - tr + 1.0
+    v2 = 2.0 * R[2, 2] - tr + 1.0
+    if v0 >= v1:
+        i0, val = (0, v0) if v0 >= v2 else (2, v2)
+    else:
+        i0, val = (1, v1) if v1 >= v2 else (2, v2)
+    i1, i2 = (i0 + 1) % 3, (i0 + 2) % 3
+    s = np.sqrt(val + eps + eps * eps) * (1.0 if R[i2, i1] >= R[i1, i2] else -1.0)
+    axis = np.empty(3)
+    axis[i0] = s / 2.0
+    axis[i1] = 1.0 / (2.0 * s) * (R[i1, i0] + R[i0, i1])
+    axis[i2] = 1.0 / (2.0 * s) * (R[i2, i0] + R[i0, i2])
+    w = 1.0 / (2.0 * s) * (R[i2, i1] - R[i1, i2])
+    norm = np.sqrt(axis[0] * axis[0] + axis[1] * axis[1] + axis[2] * axis[2])
+    angle = 2.0 * np.arctan2(norm, w)
+    for k in range(3):
+        out[k] = angle * (axis[k] / norm)
+
+
 @_njit
 def control_step(K: FloatArray, rhs: FloatArray, A: FloatArray, b: FloatArray,
                  M_upper: FloatArray, M: FloatArray, h: FloatArray, com: FloatArray,
                  J_com: FloatArray, com_acc_drift: FloatArray, J_c: FloatArray,
                  drift_c: FloatArray, J_torso: FloatArray, torso_acc_drift: FloatArray,
                  R_world_pelvis: FloatArray, q: FloatArray, v: FloatArray,
-                 err_torso: FloatArray, err_pelvis: FloatArray, z_t: float, dz_t: float,
+                 R_torso_des: FloatArray, R_world_torso: FloatArray,
+                 R_pelvis_des: FloatArray, z_t: float, dz_t: float,
                  ddz_t: float, rates: FloatArray, has_posture: bool, posture: FloatArray,
                  d_post: FloatArray, dd_post: FloatArray, scalars: FloatArray,
                  com_ref: FloatArray, lean: FloatArray, kj: FloatArray, q_ref_j: FloatArray,
@@ -516,14 +583,20 @@ def control_step(K: FloatArray, rhs: FloatArray, A: FloatArray, b: FloatArray,
     (``solve_active_set``); returns the joint torques (n_joints,) [N·m] of
     ``ReferenceBalanceController._torques_of``, ``M_j v̇ + h_j − J_c,jᵀ f`` less
     ``compensation`` × the observed joint torques, within ``±effort_limit``. The
-    arguments are those of the three kernels; ``R_world_pelvis`` is the observer's base
-    rotation and ``q[0:3]`` its base position. A normal matrix that is not positive
+    arguments are those of the three kernels, but the orientation errors: ``err_torso``
+    and ``err_pelvis`` are ``log3_between(R_torso_des, R_world_torso)`` and
+    ``log3_between(R_pelvis_des, R_world_pelvis)``; ``R_world_pelvis`` is the observer's
+    base rotation and ``q[0:3]`` its base position. A normal matrix that is not positive
     definite raises ``LinAlgError`` with ``M``, ``K``, ``rhs`` and the observer updated."""
     nv = M.shape[0]
     for i in range(nv):
         for j in range(i, nv):
             M[i, j] = M_upper[i, j]
             M[j, i] = M_upper[i, j]
+    err_torso = np.empty(3)
+    err_pelvis = np.empty(3)
+    log3_between(R_torso_des, R_world_torso, err_torso)
+    log3_between(R_pelvis_des, R_world_pelvis, err_pelvis)
     if observing:
         observe(M, h, J_c, vdot, foot_wrenches, foot_z_rows, foot_weight, foot_com,
                 tau_last, alpha, wrench_ext_base, tau_ext_joint, R_world_pelvis, com,
