@@ -139,14 +139,16 @@ def _columns(df: pd.DataFrame, names: list[str], what: str) -> FloatArray:
     return values
 
 
-def _all_columns(df: pd.DataFrame, groups: dict[str, list[str]], columns: set[Any]
+def _all_columns(df: pd.DataFrame, groups: dict[str, list[str]], position: dict[Any, int]
                  ) -> dict[str, FloatArray] | None:
-    """Every group's columns (N, k) in one extraction from the table, or None when one is
-    missing or holds a non-finite value (then ``_columns`` says which, group by group)."""
+    """Every group's columns (N, k) in one extraction from the table, taken by their
+    ``position`` among its columns (no name lookup in the table's index), or None when one
+    is missing, a name is not unique, or a value is not finite (then ``_columns`` says
+    which, group by group)."""
     names = [name for group in groups.values() for name in group]
-    if not all(name in columns for name in names):
+    if len(position) != df.shape[1] or not all(name in position for name in names):
         return None
-    values = df[names].to_numpy(dtype=float)
+    values = df.take([position[name] for name in names], axis=1).to_numpy(dtype=float)
     if not np.all(np.isfinite(values)):
         return None
     out, start = {}, 0
@@ -179,10 +181,10 @@ def signals_from_frame(robot: RobotModel, df: pd.DataFrame) -> Signals:
                    for i, sensor in enumerate(sensors)})
     groups["imu"] = list(schema.IMU_COLUMNS)
     base_names = list(schema.BASE_COLUMNS)
-    columns = set(df.columns)
-    if any(c in columns for c in base_names):
+    position = {name: i for i, name in enumerate(df.columns.tolist())}
+    if any(c in position for c in base_names):
         groups["base"] = base_names
-    values = _all_columns(df, groups, columns)
+    values = _all_columns(df, groups, position)
     if values is None:  # something is missing or not finite: say what, group by group
         what = {"q": "joint position", "dq": "joint velocity", "tau": "joint torque",
                 "imu": "IMU", "base": "base odometry"}
