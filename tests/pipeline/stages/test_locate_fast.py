@@ -215,6 +215,25 @@ def test_near_tangent_crossings_differ_only_by_the_flag(g1):
     assert np.abs(gap - reference_gap).max() <= 1e-9
 
 
+def test_compiled_ranking_is_the_stable_sort():
+    """``rank_links``' compiled scan gives the numpy form's best, runner-up and margin on
+    costs with ties, NaN and ±inf, rows without a finite cost, and one or two links."""
+    rng = np.random.default_rng(4)
+    for n_links in (1, 2, 3, 28):
+        cost = rng.integers(0, 4, size=(3000, n_links)).astype(float)  # many ties
+        cost[rng.random(cost.shape) < 0.2] = np.nan
+        cost[rng.random(cost.shape) < 0.1] = np.inf
+        cost[rng.random(cost.shape) < 0.05] = -np.inf
+        cost[:40] = np.nan
+        cost[40:80] += rng.random((40, n_links))
+        fast = loc.rank_links(cost)
+        reference = loc.rank_links(cost, reference=True)
+        for a, b in zip(fast, reference, strict=True):
+            assert a.dtype == b.dtype
+            np.testing.assert_array_equal(a, b)
+        assert np.all(fast[0][:40] == -1) and np.isnan(fast[2][:40]).all()
+
+
 def _viterbi_brute(evidence, penalty):
     """Min-sum Viterbi with the full L × L transition matrix (independent of the kernel)."""
     n, n_links = evidence.shape

@@ -402,7 +402,7 @@ def locate_samples(kin: Kinematics, delta_E: FloatArray, force_world: FloatArray
                 future.result()
         finally:
             pool.shutdown(cancel_futures=True)
-    best, runner, margin = rank_links(cost)
+    best, runner, margin = rank_links(cost, reference=reference)
     return LocateResult(tuple(links), cost, e1, gap, hit, point_link, point_world, moment_world,
                         best, runner, margin, dof=dof, row_scale=scale, spread=spread,
                         geometry_sigma=geometry_sigmas(geometries, params), noise_unit=unit)

@@ -528,3 +528,29 @@ def locate_wrench_ellipsoid(J: FloatArray, delta: FloatArray, precision: FloatAr
             lever_error = e1[n, link] / magnitude_n
             gap_line = gap[n, link]
             cost[n, link] = np.sqrt(lever_error * lever_error + gap_line * gap_line)
+
+
+@_jit
+def rank_rows(cost: FloatArray, best: IntArray, runner: IntArray, margin: FloatArray) -> None:
+    """``rank.rank_links``' ranking compiled: per row of ``cost (N, L)`` [m], the first and
+    second link in the stable order of the costs (non-finite as +inf) into ``best``,
+    ``runner (N,)`` (−1 for both when no cost is finite; ``runner`` −1 when L = 1) and their
+    difference into ``margin (N,)`` [m] (NaN when not finite)."""
+    n, n_links = cost.shape
+    for row in range(n):
+        first, second = -1, -1
+        first_cost, second_cost = np.inf, np.inf
+        for link in range(n_links):
+            value = cost[row, link]
+            if not np.isfinite(value):
+                value = np.inf
+            if first < 0 or value < first_cost:  # strictly lower: ties keep the first index
+                second, second_cost = first, first_cost
+                first, first_cost = link, value
+            elif second < 0 or value < second_cost:
+                second, second_cost = link, value
+        gap = second_cost - first_cost if second >= 0 else np.nan
+        if not np.isfinite(first_cost):
+            first, second = -1, -1
+        best[row], runner[row] = first, second
+        margin[row] = gap if np.isfinite(gap) and first >= 0 else np.nan
