@@ -57,27 +57,29 @@ def support_tree(support: BoolArray) -> Tree:
     n_links = support.shape[0]
     sizes = support.sum(axis=1)
     order = np.lexsort((np.arange(n_links), sizes)).astype(np.int64)
+    rows, cols = np.nonzero(support)
+    masks = [0] * n_links  # each support as the bits of its columns
+    for row, col in zip(rows.tolist(), cols.tolist(), strict=True):
+        masks[row] |= 1 << col
     parent = np.full(n_links, -1, dtype=np.int64)
-    # inside[j, l]: support j ⊆ support l
-    inside = (support.astype(np.int64) @ (~support).T.astype(np.int64)) == 0
-    for position, link in enumerate(order):
-        earlier = order[:position][inside[order[:position], link]]
-        if len(earlier):  # the largest, then the first in index order
-            parent[link] = earlier[np.lexsort((earlier, -sizes[earlier]))[0]]
-    support_cols = [np.flatnonzero(row) for row in support]
-    new_cols = [np.flatnonzero(support[link] & ~(support[parent[link]] if parent[link] >= 0
-                                                 else np.zeros_like(support[link])))
-                for link in range(n_links)]
+    size = sizes.tolist()
+    for position, link in enumerate(order.tolist()):
+        chosen = -1  # the largest earlier subset, then the first in index order
+        for other in order[:position].tolist():
+            if masks[other] & ~masks[link] == 0 and (
+                    chosen < 0 or (size[other], -other) > (size[chosen], -chosen)):
+                chosen = other
+        parent[link] = chosen
+    inherited = np.where((parent >= 0)[:, None], support[np.maximum(parent, 0)], False)
+    new_rows, new_cols = np.nonzero(support & ~inherited)
 
-    def csr(rows: list[IntArray]) -> tuple[IntArray, IntArray]:
-        ptr = np.zeros(len(rows) + 1, dtype=np.int64)
-        ptr[1:] = np.cumsum([len(r) for r in rows])
-        cols = np.concatenate(rows).astype(np.int64) if rows else np.zeros(0, dtype=np.int64)
-        return ptr, cols
+    def ptr(row_of_each: IntArray) -> IntArray:
+        out = np.zeros(n_links + 1, dtype=np.int64)
+        out[1:] = np.cumsum(np.bincount(row_of_each, minlength=n_links))
+        return out
 
-    support_ptr, support_flat = csr(support_cols)
-    new_ptr, new_flat = csr(new_cols)
-    return Tree(order, parent, support_ptr, support_flat, new_ptr, new_flat)
+    return Tree(order, parent, ptr(rows), cols.astype(np.int64), ptr(new_rows),
+                new_cols.astype(np.int64))
 
 
 _jit = numba.njit(cache=True, error_model="numpy", nogil=True)
