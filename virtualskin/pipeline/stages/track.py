@@ -437,10 +437,8 @@ def _best_torque(e1: FloatArray, best: FloatArray) -> None:
         smallest = np.inf
         for j in range(n_links):
             value = e1[i, j]
-            if np.isfinite(value):
-                squared = value * value
-                if squared < smallest:
-                    smallest = squared
+            squared = value * value if np.abs(value) < np.inf else np.inf
+            smallest = squared if squared < smallest else smallest
         best[i] = smallest
 
 
@@ -450,44 +448,44 @@ def _evidence(e1: FloatArray, gap: FloatArray, spread: FloatArray, has_spread: b
               cap: float, evidence: FloatArray, torque: FloatArray,
               geometry: FloatArray) -> None:
     """``stretch_evidence``' sample loop (compiled): ``link_evidence`` into ``evidence``,
-    ``evidence_parts`` into ``torque`` and ``geometry`` (all ``(n, L)``)."""
+    ``evidence_parts`` into ``torque`` and ``geometry`` (all ``(n, L)``). Selects rather
+    than branches in the loops over links, so that they vectorize."""
     n, n_links = e1.shape
     total = np.empty(n_links)
     twice = 2.0 * variance
+    tolerance = sigma_g * sigma_g
     for i in range(n):
-        if not np.isfinite(best_torque[i]):  # not located: no evidence, no parts
+        best = best_torque[i]
+        if not np.isfinite(best):  # not located: no evidence, no parts
             for j in range(n_links):
                 evidence[i, j] = 0.0
                 torque[i, j] = np.nan
                 geometry[i, j] = np.nan
             continue
-        smallest = np.inf
-        has_nan = False
         for j in range(n_links):
             value = e1[i, j]
-            finite = np.isfinite(value)
+            finite = np.abs(value) < np.inf
             squared = value * value if finite else np.inf
             g = gap[i, j]
             g = 0.0 if g != g else g  # np.nan_to_num(nan=0): ±inf square to inf either way
-            line = 0.0
-            if has_spread:
-                s = spread[i, j]
-                s = 0.0 if s != s else s
-                line = variance * (s * s)
-            misfit = (g * g) / (2.0 * (sigma_g[j] * sigma_g[j] + line))
-            value_total = squared / twice + misfit
-            total[j] = value_total
-            if value_total != value_total:
-                has_nan = True
-            elif value_total < smallest:
-                smallest = value_total
-            excess = (squared - best_torque[i]) / twice
-            torque[i, j] = min(excess, cap) if np.isfinite(excess) else cap
+            s = spread[i, j] if has_spread else 0.0
+            s = 0.0 if s != s else s
+            line = variance * (s * s) if has_spread else 0.0
+            misfit = (g * g) / (2.0 * (tolerance[j] + line))
+            total[j] = squared / twice + misfit
+            excess = (squared - best) / twice
+            torque[i, j] = min(excess, cap) if np.abs(excess) < np.inf else cap
             geometry[i, j] = misfit if finite else cap
+        # np.min propagates NaN: a row holding one has no finite excess
+        smallest = np.inf
+        has_nan = False
         for j in range(n_links):
-            # np.min propagates NaN: a row holding one has no finite excess
+            value = total[j]
+            has_nan |= value != value
+            smallest = value if value < smallest else smallest
+        for j in range(n_links):
             excess = total[j] - smallest if not has_nan else np.nan
-            evidence[i, j] = min(excess, cap) if np.isfinite(excess) else cap
+            evidence[i, j] = min(excess, cap) if np.abs(excess) < np.inf else cap
 
 
 def effective_evidence(effective: float, bias: float) -> float:
