@@ -319,8 +319,6 @@ def locate_wrench_ellipsoid(J: FloatArray, delta: FloatArray, precision: FloatAr
     """
     m, _, nv = J.shape
     n_links = len(order)
-    G_all = np.zeros((n_links, 6, 6))
-    b_all = np.zeros((n_links, 6))
     weighted = np.empty(nv)
     JT = np.empty((nv, 6))
     h = np.empty(6)
@@ -362,15 +360,18 @@ def locate_wrench_ellipsoid(J: FloatArray, delta: FloatArray, precision: FloatAr
         for position in range(n_links):
             link = order[position]
             parent_link = parent[link]
-            G = G_all[link]
-            b = b_all[link]
+            # G and b straight into the tail's links-last layout (the upper triangle of G)
             if parent_link >= 0:
-                G[:, :] = G_all[parent_link]
-                b[:] = b_all[parent_link]
+                for a in range(6):
+                    bT[a, link] = bT[a, parent_link]
+                    for c in range(a, 6):
+                        GT[a, c, link] = GT[a, c, parent_link]
                 parent_start, parent_stop = support_ptr[parent_link], support_ptr[parent_link + 1]
             else:
-                G[:, :] = 0.0
-                b[:] = 0.0
+                for a in range(6):
+                    bT[a, link] = 0.0
+                    for c in range(a, 6):
+                        GT[a, c, link] = 0.0
                 parent_start, parent_stop = 0, 0
             new_start, new_stop = new_ptr[link], new_ptr[link + 1]
             # G_c = G_p + Σ_{k new} (J_k h_kᵀ + h_k J_kᵀ + J_k g_kᵀ), h_k = Σ_{j parent} P_kj J_j,
@@ -398,21 +399,17 @@ def locate_wrench_ellipsoid(J: FloatArray, delta: FloatArray, precision: FloatAr
                     g4 += P_kj * JT[j, 4]
                     g5 += P_kj * JT[j, 5]
                 h[0], h[1], h[2], h[3], h[4], h[5] = h0, h1, h2, h3, h4, h5
-                g[0], g[1], g[2], g[3], g[4], g[5] = g0, g1, g2, g3, g4, g5
+                g[0], g[1], g[2] = h0 + g0, h1 + g1, h2 + g2  # h + g
+                g[3], g[4], g[5] = h3 + g3, h4 + g4, h5 + g5
                 for a in range(6):
                     Ja, ha = JT[k, a], h[a]
                     for c in range(a, 6):
-                        G[a, c] += Ja * (h[c] + g[c]) + ha * JT[k, c]
+                        GT[a, c, link] += Ja * g[c] + ha * JT[k, c]
                 wk = weighted[k]
                 for a in range(6):
-                    b[a] += JT[k, a] * wk
+                    bT[a, link] += JT[k, a] * wk
         # ---- the wrench fit's tail (lines._wrench_tail), over all links at once: the
         # links are independent, so the innermost loops run across them (no latency chain)
-        for link in range(n_links):
-            for j in range(6):
-                bT[j, link] = b_all[link, j]
-                for i in range(j, 6):
-                    GT[j, i, link] = G_all[link, j, i]
         for j in range(6):  # Cholesky (lines._cholesky6)
             for link in range(n_links):
                 pivot[link] = GT[j, j, link]
