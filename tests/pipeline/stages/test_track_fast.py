@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -12,6 +14,7 @@ from virtualskin.pipeline.stages.track import (
     EventNoise,
     Track,
     TrackParams,
+    count_evidence,
     event_posterior,
     evidence_parts,
     link_evidence,
@@ -151,3 +154,18 @@ def test_span_values_and_nan_column_means_equal_numpy() -> None:
             np.testing.assert_array_equal(nan_column_means(points[:, k]),
                                           np.nanmean(points[:, k], axis=0))
     assert np.isnan(nan_column_means(np.full((6, 3), np.nan))).all()
+
+
+def test_count_evidence_compiled_equals_reference() -> None:
+    """Tested, untested and unlocated samples, χ² missing (NaN, inf) for some counts."""
+    _, _, _, contacts = two_contacts()
+    chi2 = contacts.chi2.copy()
+    rng = np.random.default_rng(10)
+    chi2[rng.random(chi2.shape) < 0.05] = np.nan
+    chi2[rng.random(chi2.shape) < 0.02] = np.inf
+    holed = replace(contacts, chi2=chi2)
+    for found in (contacts, holed):
+        for part in (slice(0, len(found)), slice(900, 1300)):
+            np.testing.assert_array_equal(count_evidence(found, part, TrackParams()),
+                                          count_evidence(found, part, TrackParams(),
+                                                         reference=True))

@@ -614,7 +614,8 @@ def true_runs(flags: BoolArray) -> list[tuple[int, int]]:
     return list(zip(change[0::2].tolist(), change[1::2].tolist(), strict=True))
 
 
-def count_evidence(contacts: Contacts, part: slice, params: TrackParams) -> FloatArray:
+def count_evidence(contacts: Contacts, part: slice, params: TrackParams,
+                   reference: bool = False) -> FloatArray:
     """Per-sample negative log-likelihoods ``(n, K)`` [nats] of 1, …, K contacts at the
     samples ``part`` of ``contacts``, relative to the sample's best.
 
@@ -622,7 +623,15 @@ def count_evidence(contacts: Contacts, part: slice, params: TrackParams) -> Floa
     less its smallest, capped at ``max_evidence`` (a count without a χ²: the cap). An
     untested sample passed the test, so k contacts can fit it by at most ``(k − 1)·penalty``
     better in penalized χ²: ``(k − 1)·penalty/2``, capped. A sample without a location
-    (``count`` 0) carries no evidence (0)."""
+    (``count`` 0) carries no evidence (0). Compiled (``_count_evidence``: the same
+    operations); ``reference``: by numpy."""
+    if not reference:
+        chi2 = np.ascontiguousarray(contacts.chi2[part, 1:], dtype=float)
+        out = np.empty(chi2.shape)
+        _count_evidence(chi2, np.ascontiguousarray(contacts.tested[part], dtype=np.bool_),
+                        np.ascontiguousarray(contacts.count[part], dtype=np.int64),
+                        float(contacts.penalty), float(params.max_evidence), out)
+        return out
     chi2 = np.asarray(contacts.chi2[part, 1:], dtype=float)
     k = chi2.shape[1]
     added = contacts.penalty * np.arange(k)
@@ -636,6 +645,31 @@ def count_evidence(contacts: Contacts, part: slice, params: TrackParams) -> Floa
     evidence[untested] = np.minimum(added / 2.0, params.max_evidence)
     evidence[np.asarray(contacts.count[part]) <= 0] = 0.0
     return np.asarray(evidence)
+
+
+@_jit
+def _count_evidence(chi2: FloatArray, tested: BoolArray, count: IntArray, penalty: float,
+                    cap: float, evidence: FloatArray) -> None:
+    """``count_evidence``' sample loop (compiled) into ``evidence (n, K)``, from the χ² of
+    1..K contacts ``chi2 (n, K)`` and the samples' ``tested`` and ``count (n,)``."""
+    n, k = chi2.shape
+    added = penalty * np.arange(k).astype(np.float64)
+    total = np.empty(k)
+    for i in range(n):
+        best = np.inf
+        for j in range(k):
+            value = chi2[i, j]
+            total[j] = value + added[j] if np.isfinite(value) else np.inf
+            best = total[j] if total[j] < best else best
+        for j in range(k):
+            if count[i] <= 0:  # not located: no evidence
+                evidence[i, j] = 0.0
+            elif not tested[i] or not np.isfinite(best):
+                half = added[j] / 2.0
+                evidence[i, j] = half if half < cap or half != half else cap  # np.minimum
+            else:
+                excess = (total[j] - best) / 2.0
+                evidence[i, j] = min(excess, cap) if np.isfinite(excess) else cap
 
 
 def hold_minimum(path: IntArray, t: FloatArray, evidence: FloatArray, min_s: float) -> IntArray:
@@ -660,12 +694,13 @@ def hold_minimum(path: IntArray, t: FloatArray, evidence: FloatArray, min_s: flo
         out[start:stop] = neighbours[int(np.argmin(costs))]
 
 
-def tracked_count(t: FloatArray, contacts: Contacts, part: slice, params: TrackParams
-                  ) -> IntArray:
+def tracked_count(t: FloatArray, contacts: Contacts, part: slice, params: TrackParams,
+                  reference: bool = False) -> IntArray:
     """The tracked number of contacts ``(n,)``, 1..K, over the samples ``part`` of one
     contact: the Viterbi path of ``count_evidence`` with ``count_switch_penalty`` per change,
-    runs shorter than ``min_count_s`` joined to a neighbour (``hold_minimum``)."""
-    evidence = count_evidence(contacts, part, params)
+    runs shorter than ``min_count_s`` joined to a neighbour (``hold_minimum``; ``reference``:
+    ``count_evidence``'s)."""
+    evidence = count_evidence(contacts, part, params, reference)
     if evidence.shape[1] <= 1:
         return np.ones(evidence.shape[0], dtype=np.int64)
     path = viterbi_links(evidence, params.count_switch_penalty)
@@ -822,7 +857,7 @@ def run_track(t: FloatArray, force_world: FloatArray, located: LocateResult,
         count[start:stop] = 1
         if contacts is None or not several:
             continue
-        count[start:stop] = tracked_count(t, contacts, slice(start, stop), params)
+        count[start:stop] = tracked_count(t, contacts, slice(start, stop), params, reference)
         for size in range(2, contacts.max_contacts + 1):
             for first, last in true_runs(count[start:stop] == size):
                 found = stretch_hypotheses(contacts, start + first, start + last, size,
