@@ -88,6 +88,9 @@ GRAVITY_DIRECTION = np.array([0.0, 0.0, -1.0])
 EVENT_CONTACT, EVENT_PAYLOAD = EVENT_KINDS
 """The events' ``kind`` values (``data.schema.EVENT_KINDS``)."""
 
+PosteriorMemo = dict[tuple[int, int], FloatArray]
+"""``event_posterior``'s posteriors by span ``(start, stop)`` within one ``run_track``."""
+
 
 @dataclass(frozen=True)
 class TrackParams:
@@ -590,7 +593,7 @@ def _viterbi(evidence: FloatArray, switch_penalty: float, path: IntArray) -> Non
 
 def _most_probable(path: IntArray, evidence: tuple[FloatArray, FloatArray],
                    noise: EventNoise | None, params: TrackParams, offset: int,
-                   reference: bool = False) -> IntArray:
+                   reference: bool = False, memo: PosteriorMemo | None = None) -> IntArray:
     """``path (n,)`` (samples ``offset`` … of the log) with each run of one link relabelled
     to its posterior's argmax (``event_posterior`` of the run) where it has one.
     ``run_track`` applies it to contacts that Viterbi did not split: in a split contact the
@@ -601,7 +604,7 @@ def _most_probable(path: IntArray, evidence: tuple[FloatArray, FloatArray],
     for start, stop in zip([0, *boundaries.tolist()], [*boundaries.tolist(), len(path)],
                            strict=True):
         probability = event_posterior(evidence, noise, slice(offset + start, offset + stop),
-                                      params, reference)
+                                      params, reference, memo)
         if np.isfinite(probability).all():
             out[start:stop] = int(np.argmax(probability))
     return out
@@ -775,7 +778,8 @@ def stretch_hypotheses(contacts: Contacts, start: int, stop: int, size: int,
 
 def _single_links(located: LocateResult, start: int, stop: int, params: TrackParams,
                   noise: EventNoise | None, sigma_g: FloatArray, link: IntArray,
-                  evidence: tuple[FloatArray, FloatArray], reference: bool = False) -> None:
+                  evidence: tuple[FloatArray, FloatArray], reference: bool = False,
+                  memo: PosteriorMemo | None = None) -> None:
     """The link of one single-contact stretch ``start:stop`` into ``link`` (N,), its
     posterior's evidence parts into ``evidence`` ((N, L) each): the Viterbi path of
     ``link_evidence``; a path without a switch takes its posterior's argmax. A stretch with
@@ -802,7 +806,7 @@ def _single_links(located: LocateResult, start: int, stop: int, params: TrackPar
         scores = found
     path = viterbi_links(scores, params.switch_penalty)
     # an unsplit contact takes its posterior's argmax; a switch Viterbi found stands
-    link[start:stop] = (_most_probable(path, evidence, noise, params, start, reference)
+    link[start:stop] = (_most_probable(path, evidence, noise, params, start, reference, memo)
                         if np.all(path == path[0]) else path)
 
 
@@ -866,12 +870,15 @@ def run_track(t: FloatArray, force_world: FloatArray, located: LocateResult,
                     count[start + first:start + last] = 1
                 else:
                     runs.append(found)
+    memo: PosteriorMemo = {}  # the posteriors by span, found once
     for start, stop in true_runs(count == 1):
-        _single_links(located, start, stop, params, noise, sigma_g, link, evidence, reference)
+        _single_links(located, start, stop, params, noise, sigma_g, link, evidence, reference,
+                      memo)
     tracked = _tracked_contacts(force_world, located, contacts, link, count, runs)
     payload = payload_runs(t, force_world, contact, params)
     events, slot_of_event, spans = contact_events(t, force_world, located, contact, tracked,
-                                                  noise, evidence, params, payload, reference)
+                                                  noise, evidence, params, payload, reference,
+                                                  memo)
     track = _with_slots(contact, tracked, events, slot_of_event, spans, payload)
     if robot is not None and q is not None:
         track = replace(track, events=flag_observability(track.events, robot, t, q))
@@ -990,7 +997,8 @@ def flag_observability(events: pd.DataFrame, robot: RobotModel, t: FloatArray, q
 
 
 def event_posterior(evidence: tuple[FloatArray, FloatArray], noise: EventNoise | None,
-                    part: slice, params: TrackParams, reference: bool = False) -> FloatArray:
+                    part: slice, params: TrackParams, reference: bool = False,
+                    memo: PosteriorMemo | None = None) -> FloatArray:
     """The posterior ``(L,)`` over links of the event ``part`` from the per-sample evidence
     parts ``(torque, geometry)``, ``(N, L)`` each (``evidence_parts``; NaN rows: not
     located): its located samples' mean torque evidence counted with ``effective_evidence``
@@ -998,7 +1006,20 @@ def event_posterior(evidence: tuple[FloatArray, FloatArray], noise: EventNoise |
     ``params.bias_ratio`` + the friction band's (``EventNoise.bias_share``), its mean
     geometric evidence once (``link_posterior``). The means are summed in one compiled pass
     (``_located_sums``: the rows in order, as numpy's mean over them); ``reference``: by
-    numpy over the selected rows."""
+    numpy over the selected rows. ``memo``: the posteriors already found by span within one
+    ``run_track`` (the same evidence, noise and parameters), looked up and filled."""
+    key = (int(part.start), int(part.stop))
+    if memo is not None and key in memo:
+        return memo[key].copy()
+    probability = _event_posterior(evidence, noise, part, params, reference)
+    if memo is not None:
+        memo[key] = probability.copy()
+    return probability
+
+
+def _event_posterior(evidence: tuple[FloatArray, FloatArray], noise: EventNoise | None,
+                     part: slice, params: TrackParams, reference: bool) -> FloatArray:
+    """``event_posterior`` without the memo."""
     torque, geometry = evidence[0][part], evidence[1][part]
     if reference or not (torque.flags.c_contiguous and geometry.flags.c_contiguous):
         rows = np.isfinite(torque).all(axis=1) & np.isfinite(geometry).all(axis=1)
@@ -1044,7 +1065,7 @@ def contact_events(t: FloatArray, force_world: FloatArray, located: LocateResult
                    noise: EventNoise | None = None,
                    evidence: tuple[FloatArray, FloatArray] | None = None,
                    params: TrackParams | None = None, payload: BoolArray | None = None,
-                   reference: bool = False
+                   reference: bool = False, memo: PosteriorMemo | None = None
                    ) -> tuple[pd.DataFrame, list[int], list[tuple[int, int, int, IntArray]]]:
     """One row per contact event: a maximal run of samples in contact in which one link is
     among the tracked contacts (a contact without any location: a run without a link).
@@ -1069,8 +1090,7 @@ def contact_events(t: FloatArray, force_world: FloatArray, located: LocateResult
     overlapping it, ``;``-joined in order of their start; ``kind``: ``"payload"`` for an event
     within the samples of ``payload (N,)`` (``payload_runs``; None: none), else
     ``"contact"``. An event without a sample of several contacts has exactly the values of a
-    single-contact track. ``reference``: the posteriors' means by numpy
-    (``event_posterior``).
+    single-contact track. ``reference``, ``memo``: ``event_posterior``'s.
     """
     spans: list[tuple[int, int, int, IntArray]] = []
     unlocated = contact & ~tracked.multi & (tracked.links[:, 0] < 0)
@@ -1098,7 +1118,8 @@ def contact_events(t: FloatArray, force_world: FloatArray, located: LocateResult
                                         partners, reference)
         else:
             values = _single_event_row(t, force_world, located, magnitude, k,
-                                       slice(start, stop), noise, evidence, params, reference)
+                                       slice(start, stop), noise, evidence, params, reference,
+                                       memo)
         kind = EVENT_PAYLOAD if payload is not None and payload[start] else EVENT_CONTACT
         for name, value in zip(EVENTS_COLUMNS, (*values, slot,
                                                 ";".join(dict.fromkeys(partners)), kind),
@@ -1158,7 +1179,8 @@ def _assign_slots(spans: list[tuple[int, int, int, IntArray]], strength: FloatAr
 def _single_event_row(t: FloatArray, force_world: FloatArray, located: LocateResult,
                       magnitude: FloatArray, k: int, part: slice, noise: EventNoise | None,
                       evidence: tuple[FloatArray, FloatArray] | None,
-                      params: TrackParams | None, reference: bool = False) -> tuple[Any, ...]:
+                      params: TrackParams | None, reference: bool = False,
+                      memo: PosteriorMemo | None = None) -> tuple[Any, ...]:
     """The values of an event of one contact alone, ``EVENTS_COLUMNS`` up to ``link_set``."""
     start, stop = int(part.start), int(part.stop)
     mean_world = mean_link = np.full(3, np.nan)
@@ -1174,7 +1196,8 @@ def _single_event_row(t: FloatArray, force_world: FloatArray, located: LocateRes
     posterior: tuple[Any, ...] = (float("nan"), "", float("nan"), False,
                                   located.links[k] if k >= 0 else "")
     if k >= 0 and evidence is not None and params is not None:
-        single = _single_posterior(evidence, noise, part, params, k, located.links, reference)
+        single = _single_posterior(evidence, noise, part, params, k, located.links, reference,
+                                   memo)
         if single is not None:
             probability, runner, runner_probability, members = single
             ambiguous = bool(probability < params.confidence)
@@ -1220,11 +1243,12 @@ def _nan_column_means(values: FloatArray, means: FloatArray) -> None:
 
 def _single_posterior(evidence: tuple[FloatArray, FloatArray], noise: EventNoise | None,
                       part: slice, params: TrackParams, k: int, links: tuple[str, ...],
-                      reference: bool = False) -> tuple[float, str, float, list[str]] | None:
+                      reference: bool = False, memo: PosteriorMemo | None = None
+                      ) -> tuple[float, str, float, list[str]] | None:
     """Link ``k``'s posterior over the single-contact samples of ``part``
     (``event_posterior``), the runner-up and its posterior, and the smallest link set
     reaching ``confidence`` (None: no such sample)."""
-    probability = event_posterior(evidence, noise, part, params, reference)
+    probability = event_posterior(evidence, noise, part, params, reference, memo)
     if not np.isfinite(probability[k]):
         return None
     rivals = np.where(np.arange(len(probability)) == k, -np.inf, probability)
