@@ -151,6 +151,16 @@ class KernelModel {
     const std::vector<pinocchio::FrameIndex> frames = frame_indices(frame_ids);
     const std::vector<pinocchio::JointIndex> joints = joint_indices(joint_ids);
     const std::vector<std::vector<std::array<int, 2>>> support = frame_support(frames);
+    // the joints whose velocity and acceleration the frames' drifts need: theirs and their
+    // ancestors'; every other joint gets its placement only
+    std::vector<char> moving(static_cast<std::size_t>(model_.njoints), 0);
+    for (const pinocchio::FrameIndex f : frames)
+      for (pinocchio::JointIndex j = model_.frames[f].parentJoint; j > 0; j = model_.parents[j])
+        moving[j] = 1;
+    using Placement = pinocchio::impl::ForwardKinematicZeroStep<
+        double, 0, pinocchio::JointCollectionDefaultTpl, ConstVector>;
+    using Motion = pinocchio::impl::ForwardKinematicSecondStep<
+        double, 0, pinocchio::JointCollectionDefaultTpl, ConstVector, ConstVector, ConstVector>;
     const double* qp = q.data();
     const double* vp = v.data();
     double* Jp = jacobian.data();
@@ -169,7 +179,18 @@ class KernelModel {
       for (std::size_t k = begin; k < end; ++k) {
         const ConstVector qk(Eigen::Map<const Eigen::VectorXd>(qp + k * nq, nq));
         const ConstVector vk(Eigen::Map<const Eigen::VectorXd>(vp + k * nv, nv));
-        pinocchio::forwardKinematics(model_, data, qk, vk, a);
+        // forwardKinematics(q, v, 0), its own steps joint by joint, the second-order one
+        // only where a frame's drift needs it
+        data.v[0].setZero();
+        data.a[0].setZero();
+        for (pinocchio::JointIndex j = 1; j < static_cast<pinocchio::JointIndex>(model_.njoints);
+             ++j) {
+          if (moving[j])
+            Motion::run(model_.joints[j], data.joints[j],
+                        Motion::ArgsType(model_, data, qk, vk, a));
+          else
+            Placement::run(model_.joints[j], data.joints[j], Placement::ArgsType(model_, data, qk));
+        }
         pinocchio::computeJointJacobians(model_, data);
         Eigen::Map<RowMajor6x>(Jwp + k * 6 * nv, 6, nv) = data.J;
         for (std::size_t i = 0; i < nf; ++i) {

@@ -43,6 +43,10 @@ def test_frame_terms_match_pinocchios_python_loop(robots, name):
         assert got.shape == want.shape, field
         scale = max(1.0, float(np.max(np.abs(want))))
         assert np.max(np.abs(got - want)) <= 1e-9 * scale, field
+    # the same Pinocchio operations (the forward kinematics joint by joint, second order only
+    # on the frames' chains; the LOCAL Jacobian written in place): the same bits
+    for field in FIELDS:
+        assert np.array_equal(getattr(reference, field), getattr(compiled, field)), field
     # mirrored in C++: exactly what the one symmetrization makes of it (DESIGN), bit for bit
     assert np.array_equal(compiled.mass_matrix, np.swapaxes(compiled.mass_matrix, 1, 2))
     assert np.array_equal(symmetrized_from_upper(compiled.mass_matrix), compiled.mass_matrix)
