@@ -8,9 +8,10 @@ same KKT systems as the reference's ``_solve`` by block elimination (a Cholesky 
 the normal matrix, the Schur complement on the equalities and its Cholesky factor, grown by
 one row per active wrench limit); it agrees with the reference's LU to rounding (≤ 1e-9 N·m
 in torque, tests/data/sim/test_sim_speed.py). ``control_step`` is the whole step after the
-Pinocchio calls: the mass matrix mirrored, ``observe``, ``assemble_kkt``,
-``solve_active_set`` and the torques. ``sensor_sample`` is the arithmetic of
-``SensorModel.sample`` on its block of standard normals (bit for bit the numpy code).
+Pinocchio calls: the mass matrix mirrored, the orientation errors (``log3_between``),
+``observe``, ``assemble_kkt``, ``solve_active_set`` and the torques. ``sensor_sample`` is
+the arithmetic of ``SensorModel.sample`` on its block of standard normals (bit for bit the
+numpy code).
 
 numba is imported, and each kernel compiled (or loaded from numba's cache), at the first
 call, so that importing the simulator stays cheap (a CLI checks its arguments first). A
