@@ -612,8 +612,10 @@ def _most_probable(path: IntArray, evidence: tuple[FloatArray, FloatArray],
 
 def true_runs(flags: BoolArray) -> list[tuple[int, int]]:
     """Runs of True as ``(start, stop)`` index pairs (stop exclusive)."""
-    padded = np.concatenate([[False], np.asarray(flags, dtype=bool), [False]]).astype(np.int8)
-    change = np.flatnonzero(np.diff(padded))
+    flags = np.asarray(flags, dtype=bool)
+    padded = np.zeros(len(flags) + 2, dtype=np.int8)
+    padded[1:-1] = flags
+    change = np.flatnonzero(padded[1:] != padded[:-1])
     return list(zip(change[0::2].tolist(), change[1::2].tolist(), strict=True))
 
 
@@ -1096,7 +1098,8 @@ def contact_events(t: FloatArray, force_world: FloatArray, located: LocateResult
     unlocated = contact & ~tracked.multi & (tracked.links[:, 0] < 0)
     for start, stop in true_runs(unlocated):
         spans.append((-1, start, stop, np.zeros(stop - start, dtype=np.int64)))
-    for k in np.unique(tracked.links[tracked.links >= 0]).tolist():
+    # the tracked links, ascending (as np.unique)
+    for k in np.flatnonzero(np.bincount(tracked.links[tracked.links >= 0])).tolist():
         present = tracked.links == k
         for start, stop in true_runs(present.any(axis=1)):
             spans.append((int(k), start, stop,
