@@ -1,9 +1,9 @@
 """Compiled closed form of locate (numba): each link's wrench fit, line and ellipsoid crossing, per sample.
 
 The same maths as the numpy reference (``lines.solve_wrenches`` with a precision,
-``lines._wrench_tail``, ``ellipsoid.cross_ellipsoids``, ``rank.link_cost``), one sample and
-one link at a time in scalar loops, with no (samples × links) temporaries. Two savings the
-reference cannot make in numpy:
+``lines._wrench_tail``, ``ellipsoid.cross_ellipsoids``, ``rank.link_cost``), one sample at a
+time with the same operations per link, with no (samples × links) temporaries. Two savings
+the reference cannot make in numpy:
 
 - the links' Gram matrices ``G_l = J_S P_SS J_Sᵀ`` are built along the kinematic tree:
   a link's support is its parent link's plus a few joints (``Tree``), so ``G_l`` is the
