@@ -9,6 +9,7 @@ import pandas as pd
 import pytest
 
 from virtualskin.data import schema
+from virtualskin.errors import PipelineError
 from virtualskin.models.conventions import quat_normalize
 from virtualskin.models.robot import RobotModel
 from virtualskin.pipeline import dynamics as dyn
@@ -74,3 +75,21 @@ def test_one_extraction_equals_the_columns_one_by_one(g1: RobotModel, kind: str)
     np.testing.assert_array_equal(signals.imu_quat_wxyz, quat_normalize(imu[:, 6:10]))
     assert signals.base is not None
     np.testing.assert_array_equal(signals.base["pos"], read(list(schema.BASE_COLUMNS))[:, 0:3])
+
+
+def test_time_comes_with_the_extraction_and_is_checked_first(g1: RobotModel) -> None:
+    """``t`` read in the same extraction; a non-increasing ``t`` is named before a missing
+    column; a NaN in ``t`` (which the increasing test lets through, as before) takes the
+    group-by-group path with the same arrays."""
+    df = _tables(g1)["consolidated"]
+    signals = dyn.signals_from_frame(g1, df)
+    np.testing.assert_array_equal(signals.t, df["t"].to_numpy(dtype=float))
+    backwards = df.assign(t=df["t"].to_numpy()[::-1].copy())
+    with pytest.raises(PipelineError, match="not strictly increasing"):
+        dyn.signals_from_frame(g1, backwards.drop(columns=["imu.ax"]))
+    holed = df.copy()
+    holed.loc[5, "t"] = np.nan
+    other = dyn.signals_from_frame(g1, holed)
+    np.testing.assert_array_equal(other.t, holed["t"].to_numpy(dtype=float))
+    np.testing.assert_array_equal(other.q_joints, signals.q_joints)
+    assert other.q_joints.flags.f_contiguous

@@ -167,13 +167,11 @@ def signals_from_frame(robot: RobotModel, df: pd.DataFrame) -> Signals:
     order with the config's ``sign`` applied; the ``base.*`` odometry is optional (``base``
     is None when none of its columns exist). Raises ``PipelineError`` naming what is missing.
     """
-    if "t" not in df.columns:
+    position = {name: i for i, name in enumerate(df.columns.tolist())}
+    if "t" not in position:
         raise PipelineError("dataset has no 't' column")
     if len(df) < 2:
         raise PipelineError(f"dataset has {len(df)} sample(s); the estimator needs at least 2")
-    t = df["t"].to_numpy(dtype=float)
-    if np.any(np.diff(t) <= 0):
-        raise PipelineError("dataset column 't' is not strictly increasing")
     joints = list(robot.joint_names)
     sensors = robot.config.ft_sensors
     groups = {kind: list(schema.joint_columns(kind, joints)) for kind in schema.JOINT_KINDS}
@@ -181,10 +179,13 @@ def signals_from_frame(robot: RobotModel, df: pd.DataFrame) -> Signals:
                    for i, sensor in enumerate(sensors)})
     groups["imu"] = list(schema.IMU_COLUMNS)
     base_names = list(schema.BASE_COLUMNS)
-    position = {name: i for i, name in enumerate(df.columns.tolist())}
     if any(c in position for c in base_names):
         groups["base"] = base_names
-    values = _all_columns(df, groups, position)
+    # 't' in the same extraction; its own checks come before any other column's
+    values = _all_columns(df, {"t": ["t"], **groups}, position)
+    t = values["t"][:, 0] if values is not None else df["t"].to_numpy(dtype=float)
+    if np.any(np.diff(t) <= 0):
+        raise PipelineError("dataset column 't' is not strictly increasing")
     if values is None:  # something is missing or not finite: say what, group by group
         what = {"q": "joint position", "dq": "joint velocity", "tau": "joint torque",
                 "imu": "IMU", "base": "base odometry"}
