@@ -86,6 +86,12 @@ def test_event_posterior_compiled_means_equal_numpy() -> None:
                                                                 reference=True))
     empty = (np.full((4, 5), np.nan), np.full((4, 5), np.nan))
     assert np.isnan(event_posterior(empty, None, slice(0, 4), params)).all()
+    memo: dict[tuple[int, int], np.ndarray] = {}  # found once per span, then looked up
+    first = event_posterior(parts, noise, slice(17, 230), params, memo=memo)
+    assert set(memo) == {(17, 230)}
+    np.testing.assert_array_equal(first, event_posterior(parts, noise, slice(17, 230), params))
+    np.testing.assert_array_equal(event_posterior(parts, noise, slice(17, 230), params,
+                                                  memo=memo), first)
 
 
 def _single_contact(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, LocateResult]:

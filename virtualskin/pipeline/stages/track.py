@@ -1010,13 +1010,12 @@ def event_posterior(evidence: tuple[FloatArray, FloatArray], noise: EventNoise |
     (``_located_sums``: the rows in order, as numpy's mean over them); ``reference``: by
     numpy over the selected rows. ``memo``: the posteriors already found by span within one
     ``run_track`` (the same evidence, noise and parameters), looked up and filled."""
+    if memo is None:
+        return _event_posterior(evidence, noise, part, params, reference)
     key = (int(part.start), int(part.stop))
-    if memo is not None and key in memo:
-        return memo[key].copy()
-    probability = _event_posterior(evidence, noise, part, params, reference)
-    if memo is not None:
-        memo[key] = probability.copy()
-    return probability
+    if key not in memo:
+        memo[key] = _event_posterior(evidence, noise, part, params, reference)
+    return memo[key].copy()
 
 
 def _event_posterior(evidence: tuple[FloatArray, FloatArray], noise: EventNoise | None,
