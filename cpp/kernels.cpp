@@ -103,6 +103,52 @@ void over_samples(const Model& model, std::size_t n, int threads, Body body) {
     if (e) std::rethrow_exception(e);
 }
 
+// The joint types whose forward-kinematics steps kernels.cpp runs itself (the free flyer and
+// the revolute joints of the robots here); instantiating the steps for every joint type of
+// Pinocchio's variant would double the compile time.
+using JointFreeFlyer = pinocchio::JointModelFreeFlyerTpl<double, 0>;
+using JointRX = pinocchio::JointModelRevoluteTpl<double, 0, 0>;
+using JointRY = pinocchio::JointModelRevoluteTpl<double, 0, 1>;
+using JointRZ = pinocchio::JointModelRevoluteTpl<double, 0, 2>;
+using JointRevoluteUnaligned = pinocchio::JointModelRevoluteUnalignedTpl<double, 0>;
+
+template <typename JointType>
+bool is_joint(const pinocchio::JointModel& jmodel) {
+  return boost::get<JointType>(&jmodel.toVariant()) != nullptr;
+}
+
+bool of_known_joints(const Model& model) {
+  for (pinocchio::JointIndex j = 1; j < static_cast<pinocchio::JointIndex>(model.njoints); ++j) {
+    const pinocchio::JointModel& jm = model.joints[j];
+    if (!(is_joint<JointFreeFlyer>(jm) || is_joint<JointRX>(jm) || is_joint<JointRY>(jm) ||
+          is_joint<JointRZ>(jm) || is_joint<JointRevoluteUnaligned>(jm)))
+      return false;
+  }
+  return true;
+}
+
+// Step::algo (a Pinocchio visitor step) on the joint when it is a JointType.
+template <typename Step, typename JointType, typename... Args>
+bool step_as(const pinocchio::JointModel& jmodel, pinocchio::JointData& jdata,
+             const Model& model, Data& data, const Args&... args) {
+  const JointType* jm = boost::get<JointType>(&jmodel.toVariant());
+  if (jm == nullptr) return false;
+  Step::algo(*jm, boost::get<typename JointType::JointDataDerived>(jdata.toVariant()), model,
+             data, args...);
+  return true;
+}
+
+// Step::algo on a joint of the types above (of_known_joints), as Step::run would dispatch it.
+template <typename Step, typename... Args>
+void step(const pinocchio::JointModel& jmodel, pinocchio::JointData& jdata, const Model& model,
+          Data& data, const Args&... args) {
+  step_as<Step, JointRY>(jmodel, jdata, model, data, args...) ||
+      step_as<Step, JointRX>(jmodel, jdata, model, data, args...) ||
+      step_as<Step, JointRZ>(jmodel, jdata, model, data, args...) ||
+      step_as<Step, JointFreeFlyer>(jmodel, jdata, model, data, args...) ||
+      step_as<Step, JointRevoluteUnaligned>(jmodel, jdata, model, data, args...);
+}
+
 class KernelModel {
  public:
   explicit KernelModel(nb::bytes serialized) {
@@ -157,6 +203,7 @@ class KernelModel {
     for (const pinocchio::FrameIndex f : frames)
       for (pinocchio::JointIndex j = model_.frames[f].parentJoint; j > 0; j = model_.parents[j])
         moving[j] = 1;
+    const bool by_joint = of_known_joints(model_);
     using Placement = pinocchio::impl::ForwardKinematicZeroStep<
         double, 0, pinocchio::JointCollectionDefaultTpl, ConstVector>;
     using Motion = pinocchio::impl::ForwardKinematicSecondStep<
@@ -180,16 +227,19 @@ class KernelModel {
         const ConstVector qk(Eigen::Map<const Eigen::VectorXd>(qp + k * nq, nq));
         const ConstVector vk(Eigen::Map<const Eigen::VectorXd>(vp + k * nv, nv));
         // forwardKinematics(q, v, 0), its own steps joint by joint, the second-order one
-        // only where a frame's drift needs it
-        data.v[0].setZero();
-        data.a[0].setZero();
-        for (pinocchio::JointIndex j = 1; j < static_cast<pinocchio::JointIndex>(model_.njoints);
-             ++j) {
-          if (moving[j])
-            Motion::run(model_.joints[j], data.joints[j],
-                        Motion::ArgsType(model_, data, qk, vk, a));
-          else
-            Placement::run(model_.joints[j], data.joints[j], Placement::ArgsType(model_, data, qk));
+        // only where a frame's drift needs it (other joint types: the whole call)
+        if (by_joint) {
+          data.v[0].setZero();
+          data.a[0].setZero();
+          for (pinocchio::JointIndex j = 1;
+               j < static_cast<pinocchio::JointIndex>(model_.njoints); ++j) {
+            if (moving[j])
+              step<Motion>(model_.joints[j], data.joints[j], model_, data, qk, vk, a);
+            else
+              step<Placement>(model_.joints[j], data.joints[j], model_, data, qk);
+          }
+        } else {
+          pinocchio::forwardKinematics(model_, data, qk, vk, a);
         }
         pinocchio::computeJointJacobians(model_, data);
         Eigen::Map<RowMajor6x>(Jwp + k * 6 * nv, 6, nv) = data.J;

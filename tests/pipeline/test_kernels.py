@@ -242,3 +242,29 @@ def test_output_block_arrays_are_disjoint_contiguous_views_of_one_aligned_block(
     for k, a in enumerate(arrays):
         a[...] = k
     assert all(np.all(a == k) for k, a in enumerate(arrays))  # no overlap
+
+
+def test_frame_terms_of_other_joint_types_run_pinocchios_whole_forward_kinematics():
+    # the kernel runs the forward kinematics' steps itself for the free flyer and revolute
+    # joints only; a spherical or prismatic joint takes Pinocchio's own call: same bits
+    from types import SimpleNamespace
+
+    rng = np.random.default_rng(29)
+    model = pin.Model()
+    parent = 0
+    joints = (pin.JointModelFreeFlyer(), pin.JointModelSpherical(), pin.JointModelRY(),
+              pin.JointModelPX(), pin.JointModelRevoluteUnaligned(0.6, 0.0, 0.8))
+    for k, joint in enumerate(joints):
+        parent = model.addJoint(parent, joint, pin.SE3.Random(), f"j{k}")
+        model.appendBodyToJoint(parent, pin.Inertia.Random(), pin.SE3.Identity())
+    frames = tuple(model.addFrame(pin.Frame(f"f{j}", j, pin.SE3.Random(), pin.FrameType.OP_FRAME))
+                   for j in (2, model.njoints - 1))
+    q = np.stack([pin.randomConfiguration(model, -np.ones(model.nq), np.ones(model.nq))
+                  for _ in range(6)])
+    v = rng.normal(size=(6, model.nv))
+    reference = dyn.frame_terms_reference(SimpleNamespace(model=model), q, v, frames,  # type: ignore[arg-type]
+                                          joint_ids=(1, 4), with_mass=True)
+    compiled = kernels.frame_terms(kernels.KernelModel.of(model), q, v, frames, joint_ids=(1, 4),
+                                   with_mass=True, threads=2)
+    for field in (*FIELDS, "R_world_joint", "p_world_joint"):
+        assert np.array_equal(getattr(reference, field), getattr(compiled, field)), field
