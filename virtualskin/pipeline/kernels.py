@@ -19,6 +19,8 @@ Public interface (issue 19; others code against it):
   placement ``data.oMi`` (forward kinematics of the configuration only).
 - ``joint_poses(est_or_model, q, joint_ids, *, threads=1) -> (R (N, L, 3, 3), p (N, L, 3))``:
   the rotations and translations of ``placements`` for the L joints ``joint_ids`` only.
+- ``output_block(*shapes)``: uninitialized arrays as views of one huge-page-aligned block
+  (what ``frame_terms`` writes into).
 
 ``est_or_model`` is an ``EstimatorModel`` (anything with a ``kernel``), a ``KernelModel`` or a
 ``pin.Model`` (serialized for that one call). Samples are split over ``threads`` std::threads,
