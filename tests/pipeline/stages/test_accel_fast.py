@@ -132,6 +132,10 @@ def test_fast_solve_with_feet_lifted_and_chunks(g1, bench):
         assert ac.solve_schur(problem, layout, threaded, chunk=64, threads=threads)
         np.testing.assert_array_equal(threaded[:, coupled], fast[:, coupled])
     np.testing.assert_array_equal(ac.solve_numpy(problem, threads=2), fast)
+    for chunk in (1, ac.SCHUR_LANES + 3):  # a sample alone in its lanes, partial packs
+        alone = np.full_like(fast, np.nan)
+        assert ac.solve_schur(problem, layout, alone, chunk=chunk)
+        np.testing.assert_array_equal(alone[:, coupled], fast[:, coupled])
 
 
 def test_identity_blocks_read_in_the_solve_are_summed_as_the_reference(bench):

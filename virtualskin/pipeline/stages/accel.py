@@ -691,65 +691,73 @@ def schur_layout(problem: AccelProblem, diagonal: FloatArray | None = None
     return layout if layout.cost() < len(coupled) ** 3 else None
 
 
-@numba.njit(cache=True, error_model="numpy", nogil=True)
-def _cholesky(M: FloatArray) -> bool:  # pragma: no cover (compiled)
-    """``M``'s lower Cholesky factor in place (its upper triangle is not read); False when a
-    pivot is not positive (or NaN)."""
-    p = M.shape[0]
-    for j in range(p):
-        acc = M[j, j]
-        for k in range(j):
-            acc -= M[j, k] * M[j, k]
-        if not acc > 0.0:
-            return False
-        pivot = math.sqrt(acc)
-        M[j, j] = pivot
-        for i in range(j + 1, p):
-            acc = M[i, j]
-            for k in range(j):
-                acc -= M[i, k] * M[j, k]
-            M[i, j] = acc / pivot
-    return True
+SCHUR_LANES = 8
+"""Samples ``_schur_kernel`` takes at once, one per lane of its arrays' last axis."""
 
 
 @numba.njit(cache=True, error_model="numpy", nogil=True)
-def _forward(L: FloatArray, X: FloatArray) -> None:  # pragma: no cover (compiled)
-    """``X ← L⁻¹ X`` in place for a lower-triangular ``L`` (p, p), ``X`` (p, k)."""
-    p = L.shape[0]
+def _cholesky(M: FloatArray, o: int, p: int, ok: BoolArray) -> None:  # pragma: no cover
+    """Per lane, the lower Cholesky factor of ``M[o:o + p, o:o + p]`` (M (·, ·, lanes)) in
+    place (its upper triangle is not read); ``ok`` False on a lane whose pivot is not
+    positive (or NaN)."""
+    for j in range(o, o + p):
+        for k in range(o, j):
+            for ln in range(SCHUR_LANES):
+                M[j, j, ln] -= M[j, k, ln] * M[j, k, ln]
+        for ln in range(SCHUR_LANES):
+            ok[ln] &= M[j, j, ln] > 0.0
+            M[j, j, ln] = math.sqrt(M[j, j, ln])
+        for i in range(j + 1, o + p):
+            for k in range(o, j):
+                for ln in range(SCHUR_LANES):
+                    M[i, j, ln] -= M[i, k, ln] * M[j, k, ln]
+            for ln in range(SCHUR_LANES):
+                M[i, j, ln] /= M[j, j, ln]
+
+
+@numba.njit(cache=True, error_model="numpy", nogil=True)
+def _forward(L: FloatArray, o: int, p: int, X: FloatArray) -> None:  # pragma: no cover
+    """Per lane, ``X[o:o + p] ← L⁻¹ X[o:o + p]`` for ``L = M[o:o + p, o:o + p]`` lower
+    triangular, ``X`` (·, k, lanes)."""
     for col in range(X.shape[1]):
-        for i in range(p):
-            acc = X[i, col]
-            for k in range(i):
-                acc -= L[i, k] * X[k, col]
-            X[i, col] = acc / L[i, i]
+        for i in range(o, o + p):
+            for k in range(o, i):
+                for ln in range(SCHUR_LANES):
+                    X[i, col, ln] -= L[i, k, ln] * X[k, col, ln]
+            for ln in range(SCHUR_LANES):
+                X[i, col, ln] /= L[i, i, ln]
 
 
 @numba.njit(cache=True, error_model="numpy", nogil=True)
-def _cholesky_solve(L: FloatArray, X: FloatArray) -> None:  # pragma: no cover (compiled)
-    """``X ← (L Lᵀ)⁻¹ X`` in place for the lower factor ``L`` (p, p), ``X`` (p, k)."""
-    p = L.shape[0]
-    _forward(L, X)
+def _cholesky_solve(L: FloatArray, o: int, p: int, X: FloatArray) -> None:  # pragma: no cover
+    """Per lane, ``X[o:o + p] ← (L Lᵀ)⁻¹ X[o:o + p]`` for the lower factor
+    ``L = M[o:o + p, o:o + p]``, ``X`` (·, k, lanes)."""
+    _forward(L, o, p, X)
     for col in range(X.shape[1]):
-        for i in range(p - 1, -1, -1):
-            acc = X[i, col]
-            for k in range(i + 1, p):
-                acc -= L[k, i] * X[k, col]
-            X[i, col] = acc / L[i, i]
+        for i in range(o + p - 1, o - 1, -1):
+            for k in range(i + 1, o + p):
+                for ln in range(SCHUR_LANES):
+                    X[i, col, ln] -= L[k, i, ln] * X[k, col, ln]
+            for ln in range(SCHUR_LANES):
+                X[i, col, ln] /= L[i, i, ln]
 
 
 @numba.njit(cache=True, error_model="numpy", nogil=True)
 def _scatter_rows(U: FloatArray, beta: FloatArray, A: FloatArray, b: FloatArray,
                   weight: FloatArray, local: IntArray, at: IntArray, place: IntArray,
-                  start: int) -> None:  # pragma: no cover (compiled)
-    """One block's rows into the stack: ``U[s, place[i], at[j]] = √w A[start + s, i, local[j]]``
-    and ``beta[s, place[i]] = √w b[start + s, i]``."""
-    for s in range(U.shape[0]):
+                  start: int, n: int) -> None:  # pragma: no cover (compiled)
+    """One block's rows of the samples ``start + s`` (s < n) into the stack, sample ``s`` in
+    lane ``l = s mod lanes`` of ``t = s // lanes``:
+    ``U[t, place[i], at[j], l] = √w A[start + s, i, local[j]]`` and
+    ``beta[t, place[i], l] = √w b[start + s, i]``."""
+    for s in range(n):
+        t, ln = s // SCHUR_LANES, s % SCHUR_LANES
         for i in range(place.shape[0]):
             root = math.sqrt(weight[start + s, i])
             row = place[i]
-            beta[s, row] = b[start + s, i] * root
+            beta[t, row, ln] = b[start + s, i] * root
             for j in range(local.shape[0]):
-                U[s, row, at[j]] = A[start + s, i, local[j]] * root
+                U[t, row, at[j], ln] = A[start + s, i, local[j]] * root
 
 
 @numba.njit(cache=True, error_model="numpy", nogil=True)
@@ -769,94 +777,122 @@ def _schur_kernel(U: FloatArray, beta: FloatArray, diagonal: FloatArray, gamma: 
                   order: IntArray, free: IntArray, n_joints: int, m_joint: int,
                   row_ptr: IntArray, col_ptr: IntArray, start: int, out: FloatArray
                   ) -> int:  # pragma: no cover (compiled)
-    """``solve_schur``'s maths one sample at a time on a chunk: its stacked rows ``U``
-    (n, m, c), ``β`` (n, m), the identity blocks' ``D`` and ``γ`` (n, nv), into the rows
-    ``start:start + n`` of ``out`` (the coupled columns ``order``, and ``γ / D`` on the
-    ``free`` ones); ``C`` block-diagonal over the groups of ``SchurLayout``. Returns the
+    """``solve_schur``'s maths on a chunk of ``n`` samples, ``SCHUR_LANES`` at a time (one
+    per lane, each lane by the operations of one sample alone): their stacked rows ``U``
+    (⌈n / lanes⌉, m, c, lanes), ``β`` (⌈n / lanes⌉, m, lanes) as ``_scatter_rows`` lays them
+    out (zero on the lanes past ``n``), the identity blocks' ``D`` and ``γ`` (n, nv), into
+    the rows ``start:start + n`` of ``out`` (the coupled columns ``order``, and ``γ / D`` on
+    the ``free`` ones); ``C`` block-diagonal over the groups of ``SchurLayout``. Returns the
     first sample whose factorization fails (or whose free column has no positive
     diagonal), or −1."""
-    n, m, c = U.shape
+    W = SCHUR_LANES
+    n = diagonal.shape[0]
+    m, c = U.shape[1], U.shape[2]
     nL, m1, nK = n_joints, m_joint, c - n_joints
     n_groups = row_ptr.shape[0] - 1
-    d = np.empty(c)
-    g = np.empty(c)
-    E = np.zeros((m1, nL))
-    C = np.empty((m1, m1))
-    X = np.empty((m1, nK + 1))
-    S = np.empty((nK, nK))
-    aK = np.empty((nK, 1))
-    z = np.empty(nL)
-    w = np.empty((m1, 1))
-    for s in range(n):
+    d = np.empty((c, W))
+    g = np.empty((c, W))
+    E = np.zeros((m1, nL, W))
+    C = np.empty((m1, m1, W))
+    X = np.empty((m1, nK + 1, W))
+    S = np.empty((nK, nK, W))
+    aK = np.empty((nK, 1, W))
+    z = np.empty((nL, W))
+    w = np.empty((m1, 1, W))
+    acc = np.empty(W)
+    ok = np.empty(W, dtype=np.bool_)
+    for t in range(U.shape[0]):
+        s0 = t * W
+        lanes = min(W, n - s0)
+        for ln in range(W):
+            ok[ln] = True
         for j in range(c):  # g = Uᵀ β + γ
-            d[j] = diagonal[s, order[j]]
-            acc = gamma[s, order[j]]
+            for ln in range(lanes):
+                d[j, ln] = diagonal[s0 + ln, order[j]]
+                g[j, ln] = gamma[s0 + ln, order[j]]
+            for ln in range(lanes, W):  # past n: U = 0, β = 0, D = 1
+                d[j, ln] = 1.0
+                g[j, ln] = 0.0
             for i in range(m):
-                acc += U[s, i, j] * beta[s, i]
-            g[j] = acc
+                for ln in range(W):
+                    g[j, ln] += U[t, i, j, ln] * beta[t, i, ln]
         for q in range(n_groups):
             r0, r1, l0, l1 = row_ptr[q], row_ptr[q + 1], col_ptr[q], col_ptr[q + 1]
             for i in range(r0, r1):  # E = U₁L D⁻¹; X = [U₁K, y] with y = E g_L
-                acc = 0.0
+                for ln in range(W):
+                    X[i, nK, ln] = 0.0
                 for j in range(l0, l1):
-                    E[i, j] = U[s, i, j] / d[j]
-                    acc += E[i, j] * g[j]
-                X[i, nK] = acc
+                    for ln in range(W):
+                        E[i, j, ln] = U[t, i, j, ln] / d[j, ln]
+                        X[i, nK, ln] += E[i, j, ln] * g[j, ln]
                 for k in range(nK):
-                    X[i, k] = U[s, i, nL + k]
+                    for ln in range(W):
+                        X[i, k, ln] = U[t, i, nL + k, ln]
             for i in range(r0, r1):  # C = I + E U₁Lᵀ (the group's block, lower triangle)
                 for k in range(r0, i + 1):
-                    acc = 1.0 if i == k else 0.0
+                    for ln in range(W):
+                        C[i, k, ln] = 1.0 if i == k else 0.0
                     for j in range(l0, l1):
-                        acc += E[i, j] * U[s, k, j]
-                    C[i, k] = acc
-            block = C[r0:r1, r0:r1]
-            if not _cholesky(block):
-                return start + s
-            _forward(block, X[r0:r1])  # X = L_C⁻¹ [U₁K, y], C = L_C L_Cᵀ
+                        for ln in range(W):
+                            C[i, k, ln] += E[i, j, ln] * U[t, k, j, ln]
+            _cholesky(C, r0, r1 - r0, ok)
+            _forward(C, r0, r1 - r0, X)  # X = L_C⁻¹ [U₁K, y], C = L_C L_Cᵀ
         for a in range(nK):  # S = D_K + U₀Kᵀ U₀K + U₁Kᵀ C⁻¹ U₁K; rhs = g_K − U₁Kᵀ C⁻¹ y
             for b in range(a + 1):
-                acc = d[nL + a] if a == b else 0.0
+                for ln in range(W):
+                    S[a, b, ln] = d[nL + a, ln] if a == b else 0.0
                 for i in range(m1, m):
-                    acc += U[s, i, nL + a] * U[s, i, nL + b]
+                    for ln in range(W):
+                        S[a, b, ln] += U[t, i, nL + a, ln] * U[t, i, nL + b, ln]
                 for i in range(m1):
-                    acc += X[i, a] * X[i, b]
-                S[a, b] = acc
-            acc = g[nL + a]
+                    for ln in range(W):
+                        S[a, b, ln] += X[i, a, ln] * X[i, b, ln]
+            for ln in range(W):
+                aK[a, 0, ln] = g[nL + a, ln]
             for i in range(m1):
-                acc -= X[i, a] * X[i, nK]
-            aK[a, 0] = acc
-        base = S[0:nK, 0:nK]  # a strided view, as C's blocks: one compiled form of each helper
-        if not _cholesky(base):
-            return start + s
-        _cholesky_solve(base, aK)
+                for ln in range(W):
+                    aK[a, 0, ln] -= X[i, a, ln] * X[i, nK, ln]
+        _cholesky(S, 0, nK, ok)
+        _cholesky_solve(S, 0, nK, aK)
         for j in range(nL):
-            z[j] = g[j]
+            for ln in range(W):
+                z[j, ln] = g[j, ln]
         for q in range(n_groups):
             r0, r1, l0, l1 = row_ptr[q], row_ptr[q + 1], col_ptr[q], col_ptr[q + 1]
             for i in range(r0, r1):  # z = g_L − U₁Lᵀ U₁K a_K
-                acc = 0.0
+                for ln in range(W):
+                    acc[ln] = 0.0
                 for k in range(nK):
-                    acc += U[s, i, nL + k] * aK[k, 0]
+                    for ln in range(W):
+                        acc[ln] += U[t, i, nL + k, ln] * aK[k, 0, ln]
                 for j in range(l0, l1):
-                    z[j] -= U[s, i, j] * acc
+                    for ln in range(W):
+                        z[j, ln] -= U[t, i, j, ln] * acc[ln]
             for i in range(r0, r1):  # a_L = D⁻¹ z − Eᵀ C⁻¹ E z
-                acc = 0.0
+                for ln in range(W):
+                    w[i, 0, ln] = 0.0
                 for j in range(l0, l1):
-                    acc += E[i, j] * z[j]
-                w[i, 0] = acc
-            _cholesky_solve(C[r0:r1, r0:r1], w[r0:r1])
+                    for ln in range(W):
+                        w[i, 0, ln] += E[i, j, ln] * z[j, ln]
+            _cholesky_solve(C, r0, r1 - r0, w)
             for j in range(l0, l1):
-                acc = z[j] / d[j]
+                for ln in range(W):
+                    acc[ln] = z[j, ln] / d[j, ln]
                 for i in range(r0, r1):
-                    acc -= E[i, j] * w[i, 0]
-                out[start + s, order[j]] = acc
+                    for ln in range(W):
+                        acc[ln] -= E[i, j, ln] * w[i, 0, ln]
+                for ln in range(lanes):
+                    out[start + s0 + ln, order[j]] = acc[ln]
         for k in range(nK):
-            out[start + s, order[nL + k]] = aK[k, 0]
+            for ln in range(lanes):
+                out[start + s0 + ln, order[nL + k]] = aK[k, 0, ln]
         for f in free:  # the columns only identity blocks touch: H diagonal there
-            if not diagonal[s, f] > 0.0:
-                return start + s
-            out[start + s, f] = gamma[s, f] / diagonal[s, f]
+            for ln in range(lanes):
+                ok[ln] &= diagonal[s0 + ln, f] > 0.0
+                out[start + s0 + ln, f] = gamma[s0 + ln, f] / diagonal[s0 + ln, f]
+        for ln in range(lanes):
+            if not ok[ln]:
+                return start + s0 + ln
     return -1
 
 
@@ -891,11 +927,13 @@ def solve_schur(problem: AccelProblem, layout: SchurLayout, out: FloatArray,
 
     def solve(begin: int) -> bool:
         stop = min(begin + chunk, n)
-        U = np.zeros((stop - begin, layout.m, len(order)))
-        beta = np.empty((stop - begin, layout.m))
+        packs = -(-(stop - begin) // SCHUR_LANES)
+        U = np.zeros((packs, layout.m, len(order), SCHUR_LANES))
+        beta = np.zeros((packs, layout.m, SCHUR_LANES))
         for k, local, at, place in layout.rows:
             blk = problem.blocks[k]
-            _scatter_rows(U, beta, blk.A, blk.b, blk.weight, local, at, place, begin)
+            _scatter_rows(U, beta, blk.A, blk.b, blk.weight, local, at, place, begin,
+                          stop - begin)
         diagonal = np.zeros((stop - begin, problem.nv))
         gamma = np.zeros((stop - begin, problem.nv))
         for blk in identity:
