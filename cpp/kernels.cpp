@@ -4,7 +4,7 @@
 // same Pinocchio C++ calls per sample as the Python reference loop of
 // virtualskin/pipeline/dynamics.py (the algorithms themselves come from libpinocchio's
 // explicit template instantiations), writes into arrays the caller allocated (C order), and
-// releases the GIL. A thread owns a contiguous block of samples and its own pinocchio::Data.
+// releases the GIL. A thread owns its own pinocchio::Data and takes blocks of samples in turn.
 #include <nanobind/nanobind.h>
 #include <nanobind/ndarray.h>
 
@@ -21,6 +21,7 @@
 
 #include <algorithm>
 #include <array>
+#include <atomic>
 #include <cstring>
 #include <cstdint>
 #include <exception>
@@ -76,20 +77,37 @@ void expect(const char* name, const A& a, std::initializer_list<std::size_t> wan
   expect_shape(name, a.ndim(), shape.data(), want);
 }
 
-// Run body(data, begin, end) over [0, n) split into `threads` contiguous blocks, each block
-// with its own Data; the first exception of any thread is rethrown here.
+// Run body(data, begin, end) over [0, n) on `threads` workers, each with its own Data. The
+// samples come in blocks that the workers take one after another from a shared counter, so
+// a faster (or less busy) core takes more of them instead of every worker waiting for the
+// slowest one's fixed share. A sample's result does not depend on its block or worker. The
+// first exception of any worker is rethrown here (the others stop taking blocks).
 template <typename Body>
 void over_samples(const Model& model, std::size_t n, int threads, Body body) {
   std::size_t workers = static_cast<std::size_t>(std::max(1, threads));
   workers = std::max<std::size_t>(1, std::min(workers, n));
+  if (workers == 1) {
+    Data data(model);
+    nb::gil_scoped_release release;
+    body(data, 0, n);
+    return;
+  }
+  // about 32 blocks per worker, between 8 and 256 samples each
+  const std::size_t block = std::clamp<std::size_t>(n / (32 * workers), 8, 256);
+  std::atomic<std::size_t> next{0};
+  std::atomic<bool> failed{false};
   std::vector<std::exception_ptr> errors(workers);
   auto run = [&](std::size_t w) {
     try {
       Data data(model);
-      std::size_t begin = n * w / workers, end = n * (w + 1) / workers;
-      body(data, begin, end);
+      while (!failed.load(std::memory_order_relaxed)) {
+        const std::size_t begin = next.fetch_add(block, std::memory_order_relaxed);
+        if (begin >= n) break;
+        body(data, begin, std::min(n, begin + block));
+      }
     } catch (...) {
       errors[w] = std::current_exception();
+      failed.store(true, std::memory_order_relaxed);
     }
   };
   {

@@ -102,7 +102,8 @@ def test_state_terms_hand_out_the_searched_links_poses(robots):
 def test_threads_give_the_same_bits(robots):
     robot = robots["g1"]
     est = dyn.estimator_model(robot)
-    q, v = _states(est.model, 33, seed=3)  # not a multiple of the threads
+    # not a multiple of the threads, nor of the blocks (8 samples) the workers take in turn
+    q, v = _states(est.model, 33, seed=3)
     frames = dyn.stage_frames(robot, est)
     joints = (1, 5, 12)
     one = kernels.frame_terms(est, q, v, frames, joint_ids=joints, with_mass=True, threads=1)
