@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import pytest
 
@@ -387,10 +389,34 @@ def test_sample_chunks_cover_every_sample_once_long_runs_as_slices():
     in_slices = sum(n for c, n in zip(chunks, lengths, strict=True) if isinstance(c, slice))
     assert in_slices >= 1400 + 40  # the push and the short contact, no gather
     assert loc.sample_chunks(active[:0], 256) == []
-    for parts in (2, 3):  # a run in nearly equal chunks, their count a multiple of parts
+    for parts in (2, 16, 1000):  # about ``parts`` chunks, not shorter than MIN_CHUNK
+        limit = min(256, max(loc.MIN_CHUNK, -(-len(active) // parts)))
         chunks = loc.sample_chunks(active, 256, min_run=32, parts=parts)
         covered = np.concatenate([np.arange(c.start, c.stop) if isinstance(c, slice) else c
                                   for c in chunks])
         assert sorted(covered.tolist()) == active.tolist() and len(covered) == len(active)
         push = [c.stop - c.start for c in chunks if isinstance(c, slice) and c.stop <= 1500]
-        assert len(push) % parts == 0 and max(push) - min(push) <= 1 and max(push) <= 256
+        assert max(push) - min(push) <= 1 and max(push) <= limit
+        assert len(push) == -(-sum(push) // limit)  # the fewest within the limit
+
+
+def test_pull_chunks_every_chunk_once_and_errors_raised():
+    """The threads take every chunk exactly once; a job's error stops the taking and is
+    raised in the caller."""
+    chunks: list[Any] = [slice(k, k + 1) for k in range(50)]
+    seen: list[int] = []
+
+    def record(idx: Any) -> None:
+        seen.append(idx.start)
+
+    for threads in (1, 3):
+        seen.clear()
+        loc._pull_chunks(chunks, record, threads, None, 50, 1)
+        assert sorted(seen) == list(range(50))
+
+    def failing(idx: Any) -> None:
+        if idx.start == 7:
+            raise ValueError("chunk 7")
+
+    with pytest.raises(ValueError, match="chunk 7"):
+        loc._pull_chunks(chunks, failing, 2, None, 50, 1)

@@ -63,10 +63,11 @@ per-link cost, point and moment, not Jacobians.
 from __future__ import annotations
 
 import itertools
-from collections import deque
+import threading
 from collections.abc import Callable
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from functools import partial
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -90,7 +91,12 @@ from virtualskin.pipeline.stages.feet import (
     unsensed_contacts,
 )
 from virtualskin.pipeline.stages.locate.algebra import cross_force_link
-from virtualskin.pipeline.stages.locate.kernel import Tree, locate_wrench_ellipsoid, support_tree
+from virtualskin.pipeline.stages.locate.kernel import (
+    Tree,
+    locate_wrench_ellipsoid,
+    rank_rows,
+    support_tree,
+)
 from virtualskin.pipeline.stages.locate.lines import (
     CovarianceWeights,
     Lines,
@@ -325,40 +331,31 @@ def locate_samples(kin: Kinematics, delta_E: FloatArray, force_world: FloatArray
     compiled = (not reference and wrench and feet is None and params.geometry == "ellipsoid")
     tree = support_tree(kin.support) if compiled else None
     identity = np.eye(nv)
-    # the kernel releases the GIL: chunks on ``threads`` threads, a few in flight at a time
-    pool = ThreadPoolExecutor(threads) if tree is not None and threads > 1 else None
-    pending: deque[Future[None]] = deque()
+    chunks = sample_chunks(active, params.chunk,
+                           parts=threads * CHUNKS_PER_THREAD if tree is not None and threads > 1
+                           else 1)
+    if tree is not None:
+        ranking = _unranked(~located)
+        job = partial(_compiled_chunk, kin=kin, delta=delta_w, divide=None if full else divide,
+                      precision=identity if precision is None else precision,
+                      magnitude=magnitude, tree=tree, stack=stack,
+                      push=params.contact == "push", outputs=outputs, ranking=ranking)
+        _pull_chunks(chunks, job, threads, progress, len(active), params.chunk)
     done = 0
-    for count, idx in enumerate(sample_chunks(active, params.chunk,
-                                              parts=threads if pool is not None else 1)):
+    for count, idx in enumerate([] if tree is not None else chunks):  # the numpy path
         if progress is not None and count % 5 == 0 and len(active) > params.chunk:
             progress(f"  locate: {done}/{len(active)} samples")
         done += _chunk_length(idx)
         F = force_world[idx]
-        if full:  # the full precision enters the fit itself
-            J = kin.J_world[idx]
-            nuisance = None
-            delta_idx = delta_w[idx]
-        elif feet is not None:  # per-sample row weights, and the unknown feet
+        if feet is not None:  # per-sample row weights, and the unknown feet
             J = kin.J_world[idx] / divide[idx][:, None, :]
             nuisance = foot_basis(feet.columns[idx] / divide[idx][:, :, None])
-            delta_idx = delta_w[idx]
-        else:
-            J = kin.J_world[idx] / divide  # row weights: column k of J is row k of Jᵀ
+        else:  # row weights (none with the full precision): column k of J is row k of Jᵀ
+            J = kin.J_world[idx] if full else kin.J_world[idx] / divide
             nuisance = None
-            delta_idx = delta_w[idx]
+        delta_idx = delta_w[idx]
         R = kin.R_world_link[idx]  # (m, L, 3, 3)
         p = kin.p_world_link[idx]
-        if tree is not None:
-            job = (idx, J, delta_idx, identity if precision is None else precision,
-                   magnitude[idx], R, p, tree, stack, params.contact == "push", outputs)
-            if pool is None:
-                _compiled_chunk(*job)
-                continue
-            pending.append(pool.submit(_compiled_chunk, *job))
-            while len(pending) > 2 * threads:
-                pending.popleft().result()
-            continue
         if wrench:
             fit = solve_wrenches(J, kin.support, delta_idx, reference=p, nuisance=nuisance,
                                  precision=precision)
@@ -396,13 +393,8 @@ def locate_samples(kin: Kinematics, delta_E: FloatArray, force_world: FloatArray
         point_world[idx] = q_world
         moment_world[idx] = moment
         spread[idx] = line_spread
-    if pool is not None:
-        try:
-            for future in pending:
-                future.result()
-        finally:
-            pool.shutdown(cancel_futures=True)
-    best, runner, margin = rank_links(cost, reference=reference)
+    best, runner, margin = (rank_links(cost, reference=reference) if tree is None
+                            else ranking)
     return LocateResult(tuple(links), cost, e1, gap, hit, point_link, point_world, moment_world,
                         best, runner, margin, dof=dof, row_scale=scale, spread=spread,
                         geometry_sigma=geometry_sigmas(geometries, params), noise_unit=unit)
@@ -414,16 +406,28 @@ the inputs and outputs); shorter ones, e.g. scattered quiet samples just above
 ``min_force``, are gathered into chunks of their own."""
 
 
+CHUNKS_PER_THREAD = 8
+"""The compiled chunks are short enough that each thread takes about this many: the threads
+pull them one at a time, so a faster core (or one less loaded) takes more of them and all
+finish within about one chunk of each other."""
+
+MIN_CHUNK = 32
+"""Samples of a chunk at the least (``sample_chunks``' ``parts`` does not cut below it): the
+per-call work of a chunk stays small against its samples'."""
+
+
 def sample_chunks(active: IntArray, size: int, min_run: int = RUN_SAMPLES, parts: int = 1
                   ) -> list[slice | IntArray]:
     """The sorted sample indices ``active`` as chunks of at most ``size`` samples: a
     contiguous run of ≥ ``min_run`` samples (the usual case: a push) in slices, no gathers;
-    the samples of shorter runs gathered, in order, into index arrays. A run (and the
-    gathered samples) is cut into chunks of nearly equal length, their count rounded up to a
-    multiple of ``parts`` (the threads that share them: balanced loads). Every sample once; a
-    sample's result does not depend on its chunk."""
+    the samples of shorter runs gathered, in order, into index arrays. ``parts``: the chunks
+    are also at most ``len(active) / parts`` long (rounded up, not below ``MIN_CHUNK``), so
+    that there are about ``parts`` of them to share out. A run (and the gathered samples) is
+    cut into the fewest chunks of nearly equal length within these bounds. Every sample
+    once; a sample's result does not depend on its chunk."""
     if not len(active):
         return []
+    size = min(size, max(MIN_CHUNK, -(-len(active) // parts)))
     starts = np.flatnonzero(np.diff(active) != 1) + 1
     bounds = [0, *starts.tolist(), len(active)]
     chunks: list[slice | IntArray] = []
@@ -434,18 +438,17 @@ def sample_chunks(active: IntArray, size: int, min_run: int = RUN_SAMPLES, parts
             continue
         first = int(active[a])
         chunks.extend(slice(first + lo, first + hi)
-                      for lo, hi in itertools.pairwise(_cuts(b - a, size, parts)))
+                      for lo, hi in itertools.pairwise(_cuts(b - a, size)))
     if scattered:
         rest = np.concatenate(scattered)
-        chunks.extend(rest[lo:hi] for lo, hi in itertools.pairwise(_cuts(len(rest), size, parts)))
+        chunks.extend(rest[lo:hi] for lo, hi in itertools.pairwise(_cuts(len(rest), size)))
     return chunks
 
 
-def _cuts(length: int, size: int, parts: int) -> list[int]:
-    """Bounds that cut ``length`` samples into chunks of at most ``size`` whose lengths
-    differ by at most one, their count the least multiple of ``parts`` (at most ``length``)."""
+def _cuts(length: int, size: int) -> list[int]:
+    """Bounds that cut ``length`` samples into the fewest chunks of at most ``size``, their
+    lengths differing by at most one."""
     count = -(-length // size)
-    count = min(-(-count // parts) * parts, length)
     return [k * length // count for k in range(count + 1)]
 
 
@@ -481,28 +484,93 @@ def _unlocated_outputs(shape: tuple[int, int], unlocated: BoolArray) -> _Outputs
     return outputs
 
 
-def _compiled_chunk(idx: slice | IntArray, J: FloatArray, delta: FloatArray,
-                    precision: FloatArray, magnitude: FloatArray, R: FloatArray,
-                    p: FloatArray, tree: Tree, stack: EllipsoidStack, push: bool,
-                    outputs: _Outputs) -> None:
-    """One chunk of samples through ``kernel.locate_wrench_ellipsoid``, its rows of the
-    outputs (cost, e1, gap, hit, point_link, point_world, moment_world, spread) filled:
+_Ranking = tuple[IntArray, IntArray, FloatArray]
+"""best, runner_up, margin of ``LocateResult``."""
+
+
+def _unranked(unlocated: BoolArray) -> _Ranking:
+    """``LocateResult``'s ranking (best, runner_up, margin) of N samples, allocated but not
+    written except on the ``unlocated`` samples (N,): −1, −1, NaN there (``rank_links`` of
+    their NaN costs)."""
+    n = len(unlocated)
+    best, runner, margin = (np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64),
+                            np.empty(n))
+    best[unlocated] = -1
+    runner[unlocated] = -1
+    margin[unlocated] = np.nan
+    return best, runner, margin
+
+
+def _pull_chunks(chunks: list[slice | IntArray], job: Callable[[slice | IntArray], None],
+                 threads: int, progress: Callable[[str], None] | None, total: int,
+                 size: int) -> None:
+    """``job`` on every chunk, on ``threads`` threads (the calling one and ``threads`` − 1
+    others) that each take the next chunk when done with the last, in order (a thread that
+    runs faster takes more); ``progress`` as the chunks are taken. An error stops the
+    taking and is raised once the threads are done."""
+    lock = threading.Lock()
+    taken = iter(enumerate(chunks))
+    stop = threading.Event()
+    done = [0]
+
+    def worker() -> None:
+        while not stop.is_set():
+            with lock:
+                count, idx = next(taken, (-1, None))
+                if idx is None:
+                    return
+                if progress is not None and count % 5 == 0 and total > size:
+                    progress(f"  locate: {done[0]}/{total} samples")
+                done[0] += _chunk_length(idx)
+            try:
+                job(idx)
+            except BaseException:
+                stop.set()
+                raise
+
+    if threads <= 1 or len(chunks) <= 1:
+        worker()
+        return
+    with ThreadPoolExecutor(threads - 1) as pool:
+        others = [pool.submit(worker) for _ in range(threads - 1)]
+        try:
+            worker()
+        finally:
+            for future in others:
+                future.result()
+
+
+def _compiled_chunk(idx: slice | IntArray, kin: Kinematics, delta: FloatArray,
+                    divide: FloatArray | None, precision: FloatArray, magnitude: FloatArray,
+                    tree: Tree, stack: EllipsoidStack, push: bool, outputs: _Outputs,
+                    ranking: _Ranking) -> None:
+    """The samples ``idx`` through ``kernel.locate_wrench_ellipsoid`` and their ranking
+    (``kernel.rank_rows``), their rows of the outputs (cost, e1, gap, hit, point_link,
+    point_world, moment_world, spread) and of the ranking (best, runner_up, margin) filled:
     written in place when ``idx`` is a slice (rows of C-ordered arrays: contiguous views),
-    else into parts copied to their rows."""
-    m, n_links = len(magnitude), len(tree.order)
+    else into parts copied to their rows. ``delta (N, nv)`` the residuals already divided by
+    the row scales ``divide (nv,)``, which divide the Jacobians' columns here (``None``:
+    the full ``precision`` weighs them)."""
+    J = kin.J_world[idx] if divide is None else kin.J_world[idx] / divide
+    m, n_links = len(J), len(tree.order)
     parts: list[NDArray[Any]]
+    ranks: list[NDArray[Any]]
     if isinstance(idx, slice):
         parts = [whole[idx] for whole in outputs]
+        ranks = [whole[idx] for whole in ranking]
     else:
         parts = [np.empty((m, n_links)), np.empty((m, n_links)), np.empty((m, n_links)),
                  np.empty((m, n_links), dtype=bool), np.empty((m, n_links, 3)),
                  np.empty((m, n_links, 3)), np.empty((m, n_links, 3)), np.empty((m, n_links))]
+        ranks = [np.empty(m, dtype=np.int64), np.empty(m, dtype=np.int64), np.empty(m)]
     c = np.ascontiguousarray
-    locate_wrench_ellipsoid(c(J), c(delta), c(precision), c(magnitude), c(R), c(p), *tree,
+    locate_wrench_ellipsoid(c(J), c(delta[idx]), c(precision), c(magnitude[idx]),
+                            c(kin.R_world_link[idx]), c(kin.p_world_link[idx]), *tree,
                             c(stack.center), c(stack.rotation), c(stack.semi_axes), push,
                             *parts)
+    rank_rows(parts[0], *ranks)
     if not isinstance(idx, slice):
-        for whole, part in zip(outputs, parts, strict=True):
+        for whole, part in zip((*outputs, *ranking), (*parts, *ranks), strict=True):
             whole[idx] = part
 
 
