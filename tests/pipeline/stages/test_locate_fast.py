@@ -153,6 +153,25 @@ def test_support_tree_nests_the_supports(g1):
     assert roots == 1
 
 
+def test_support_tree_parents_as_the_plain_rule():
+    """On random (partly nested, repeated, empty) supports each parent is the plain loop's:
+    the largest earlier subset in the processing order, ties to the first index."""
+    rng = np.random.default_rng(5)
+    for _ in range(100):
+        n_links, nv = int(rng.integers(1, 10)), int(rng.integers(1, 9))
+        support = rng.random((n_links, nv)) < rng.random()
+        for link in range(1, n_links):
+            if rng.random() < 0.5:
+                support[link] |= support[rng.integers(0, link)]
+        tree = kernel.support_tree(support)
+        sizes = support.sum(axis=1)
+        for position, link in enumerate(tree.order):
+            earlier = [int(o) for o in tree.order[:position]
+                       if not np.any(support[o] & ~support[link])]
+            expected = max(earlier, key=lambda o: (sizes[o], -o)) if earlier else -1
+            assert tree.parent[link] == expected
+
+
 def test_tied_costs_pick_the_first_link_in_both_paths(noisy):
     """A link searched twice has bit-identical costs in both paths (the kernel copies the
     parent's normal equations when a support adds nothing): the tie goes to the first."""

@@ -58,18 +58,16 @@ def support_tree(support: BoolArray) -> Tree:
     sizes = support.sum(axis=1)
     order = np.lexsort((np.arange(n_links), sizes)).astype(np.int64)
     rows, cols = np.nonzero(support)
-    masks = [0] * n_links  # each support as the bits of its columns
-    for row, col in zip(rows.tolist(), cols.tolist(), strict=True):
-        masks[row] |= 1 << col
-    parent = np.full(n_links, -1, dtype=np.int64)
-    size = sizes.tolist()
-    for position, link in enumerate(order.tolist()):
-        chosen = -1  # the largest earlier subset, then the first in index order
-        for other in order[:position].tolist():
-            if masks[other] & ~masks[link] == 0 and (
-                    chosen < 0 or (size[other], -other) > (size[chosen], -chosen)):
-                chosen = other
-        parent[link] = chosen
+    position = np.empty(n_links, dtype=np.int64)
+    position[order] = np.arange(n_links)
+    # subset[a, b]: link a, processed before b, has a support inside b's (no column of a's
+    # outside b's: a count, exact in floats)
+    subset = support.astype(float) @ (~support).T.astype(float) == 0.0
+    subset &= position[:, None] < position[None, :]
+    # the largest such subset, then the first in index order: the greatest (size, −index)
+    key = np.where(subset, (sizes * n_links + (n_links - 1 - np.arange(n_links)))[:, None], -1)
+    chosen = np.argmax(key, axis=0) if n_links else np.zeros(0, dtype=np.int64)
+    parent = np.where(key[chosen, np.arange(n_links)] >= 0, chosen, -1).astype(np.int64)
     inherited = np.where((parent >= 0)[:, None], support[np.maximum(parent, 0)], False)
     new_rows, new_cols = np.nonzero(support & ~inherited)
 
