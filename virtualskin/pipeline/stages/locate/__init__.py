@@ -469,19 +469,19 @@ def _unlocated_outputs(shape: tuple[int, int], unlocated: BoolArray) -> _Outputs
     C-ordered views of one allocation: one block of memory to map on first write (numpy
     asks for huge pages from 4 MB on) instead of seven."""
     n, n_links = shape
-    shapes = [shape, shape, shape, (n, n_links, 3), (n, n_links, 3), (n, n_links, 3), shape]
-    sizes = [int(np.prod(s)) for s in shapes]
-    block = np.empty(sum(sizes))
-    cost, e1, gap, point_link, point_world, moment_world, spread = (
-        part.reshape(s) for part, s in zip(np.split(block, np.cumsum(sizes)[:-1]), shapes,
-                                           strict=True))
-    outputs = (cost, e1, gap, np.empty(shape, dtype=bool), point_link, point_world,
-               moment_world, spread)
+    size = n * n_links
+    block = np.empty(13 * size)  # cost, e1, gap; point_link, point_world, moment_world; spread
+    flat, points = block[:3 * size].reshape(3, n, n_links), block[3 * size:12 * size]
+    cost, e1, gap = flat
+    point_link, point_world, moment_world = points.reshape(3, n, n_links, 3)
+    spread = block[12 * size:].reshape(n, n_links)
+    hit = np.empty(shape, dtype=bool)
     rows = np.flatnonzero(unlocated)
-    whole: NDArray[Any]
-    for whole in outputs:
-        whole[rows] = False if whole.dtype == bool else np.nan
-    return outputs
+    flat[:, rows] = np.nan
+    points.reshape(3, n, 3 * n_links)[:, rows] = np.nan
+    spread[rows] = np.nan
+    hit[rows] = False
+    return cost, e1, gap, hit, point_link, point_world, moment_world, spread
 
 
 _Ranking = tuple[IntArray, IntArray, FloatArray]
