@@ -419,6 +419,16 @@ def test_sample_chunks_cover_every_sample_once_long_runs_as_slices():
         assert len(push) == -(-sum(push) // limit)  # the fewest within the limit
 
 
+def test_force_magnitude_is_numpys_norm():
+    """``_force_magnitude`` gives np.linalg.norm's bits (over 600 decades, zeros, NaN, inf)."""
+    rng = np.random.default_rng(6)
+    force = rng.standard_normal((5000, 3)) * 10.0 ** rng.uniform(-300, 300, (5000, 1))
+    force[:4] = [[0.0, -0.0, 0.0], [-3.0, 4.0, 0.0], [np.inf, 1.0, -np.inf], [1e-320, 1e308, -1e308]]
+    force[10:20, 1] = np.nan
+    with np.errstate(over="ignore"):
+        np.testing.assert_array_equal(loc._force_magnitude(force), np.linalg.norm(force, axis=1))
+
+
 def test_pull_chunks_every_chunk_once_and_errors_raised():
     """The threads take every chunk exactly once; a job's error stops the taking and is
     raised in the caller."""

@@ -291,7 +291,7 @@ def locate_samples(kin: Kinematics, delta_E: FloatArray, force_world: FloatArray
         raise PipelineError(f"locate: delta_E {delta_E.shape}, force_world {force_world.shape} "
                             f"and Jacobians {kin.J_world.shape} disagree on samples")
     n_links = len(links)
-    magnitude = np.linalg.norm(force_world, axis=1)
+    magnitude = _force_magnitude(force_world)
     finite = np.all(np.isfinite(delta_E), axis=1) & np.all(np.isfinite(force_world), axis=1)
     located = finite & (magnitude >= max(params.min_force, 1e-9))
     active = np.flatnonzero(located)
@@ -454,6 +454,13 @@ def _cuts(length: int, size: int) -> list[int]:
 
 def _chunk_length(idx: slice | IntArray) -> int:
     return int(idx.stop - idx.start) if isinstance(idx, slice) else len(idx)
+
+
+def _force_magnitude(force: FloatArray) -> FloatArray:
+    """[N] ``|F|`` of ``force (N, 3)``: ``np.linalg.norm(force, axis=1)``'s squares and sums in
+    its order (the same bits), without its per-row reduction."""
+    f0, f1, f2 = force.T
+    return np.asarray(np.sqrt(f0 * f0 + f1 * f1 + f2 * f2))
 
 
 _Outputs = tuple[FloatArray, FloatArray, FloatArray, BoolArray, FloatArray, FloatArray,
