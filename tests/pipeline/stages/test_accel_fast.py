@@ -85,9 +85,23 @@ def test_support_hints_are_exact_and_give_the_scanned_layout(robots, name):
     for field in ("coupled", "row_ptr", "col_ptr"):
         np.testing.assert_array_equal(getattr(hint, field), getattr(scan, field))
     assert (hint.n_joints, hint.m, hint.m_joint) == (scan.n_joints, scan.m, scan.m_joint)
-    for ours, theirs in zip(hint.rows, scan.rows, strict=True):
-        assert all(np.array_equal(x, y) for x, y in zip(ours, theirs, strict=True))
+    for (k, local, at, place), (k_, local_, at_, place_) in zip(hint.rows, scan.rows,
+                                                                strict=True):
+        assert k == k_ and np.array_equal(place, place_)
+        support = problem.blocks[k].support
+        keep = np.ones(len(local_), dtype=bool) if support is None else support[local_]
+        np.testing.assert_array_equal(local, local_[keep])  # the hint's zeros not scattered
+        np.testing.assert_array_equal(at, at_[keep])
     np.testing.assert_array_equal(ac.solve_numpy(problem), ac.solve_numpy(_scanned(problem)))
+    blk = hinted[0]  # a weight not finite: √w × 0 is not 0, every column scattered
+    weight = blk.weight.copy()
+    weight[2, 0] = np.inf
+    infinite = replace(problem, blocks=tuple(replace(b, weight=weight) if b is blk else b
+                                             for b in problem.blocks))
+    k = next(i for i, b in enumerate(problem.blocks) if b is blk)
+    rows = {row[0]: row[1] for row in _layout(infinite).rows}
+    scanned_rows = {row[0]: row[1] for row in scan.rows}
+    np.testing.assert_array_equal(rows[k], scanned_rows[k])
 
 
 def test_fast_solve_equals_the_dense_normal_equations_on_the_bench_problem(bench):

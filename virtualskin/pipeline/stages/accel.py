@@ -584,8 +584,8 @@ class SchurLayout:
     (for a legged robot: one per foot, its contact rows and its leg's joints): group ``q``
     holds rows ``row_ptr[q]:row_ptr[q + 1]`` and joint columns ``col_ptr[q]:col_ptr[q + 1]``
     and none of its rows touches another group's joint. ``rows`` gives, per non-identity
-    block, ``(block index, its kept columns (local), their places in coupled, its rows'
-    places in the stack)``.
+    block, ``(block index, its kept columns (local: in coupled and, with finite weights, in
+    its ``support``), their places in coupled, its rows' places in the stack)``.
     """
 
     coupled: NDArray[np.intp]
@@ -683,7 +683,10 @@ def schur_layout(problem: AccelProblem, diagonal: FloatArray | None = None
     for k, _ in patterns:
         blk = problem.blocks[k]
         r = blk.A.shape[1]
-        local = np.flatnonzero(position[blk.cols] >= 0).astype(np.int64)
+        kept = position[blk.cols] >= 0
+        if blk.support is not None and np.all(np.isfinite(blk.weight)):
+            kept &= blk.support  # the others: √w × (+0) = +0, U's zeros, not scattered
+        local = np.flatnonzero(kept).astype(np.int64)
         at = position[blk.col_start + local].astype(np.int64)
         rows.append((k, local, at, place[start:start + r].astype(np.int64)))
         start += r
