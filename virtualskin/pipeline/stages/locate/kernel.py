@@ -344,17 +344,20 @@ def locate_wrench_ellipsoid(J: FloatArray, delta: FloatArray, precision: FloatAr
     work = np.empty((12, n_links))
     lanes = np.empty(n_links, dtype=np.int64)
     centerT, rotationT, semi_axesT = _links_last(center, rotation, semi_axes)
+    precisionT = np.ascontiguousarray(precision.T)  # precisionT[j, k] = precision[k, j]
     for n in range(m):
         for j in range(nv):  # Jᵀ (nv, 6): a column's six entries contiguous
             for i in range(6):
                 JT[j, i] = J[n, i, j]
+        for k in range(nv):  # P δE, each row's sum in j order, the rows innermost (they vectorize)
+            weighted[k] = 0.0
+        for j in range(nv):
+            delta_j = delta[n, j]
+            for k in range(nv):
+                weighted[k] += precisionT[j, k] * delta_j
         base = 0.0
-        for k in range(nv):  # P δE (P symmetric) and δEᵀ P δE
-            acc = 0.0
-            for j in range(nv):
-                acc += precision[k, j] * delta[n, j]
-            weighted[k] = acc
-            base += delta[n, k] * acc
+        for k in range(nv):  # δEᵀ P δE
+            base += delta[n, k] * weighted[k]
         for position in range(n_links):
             link = order[position]
             parent_link = parent[link]
