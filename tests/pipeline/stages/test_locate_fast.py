@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import threading
+import time
 from typing import Any
 
 import numpy as np
@@ -430,18 +432,24 @@ def test_force_magnitude_is_numpys_norm():
 
 
 def test_pull_chunks_every_chunk_once_and_errors_raised():
-    """The threads take every chunk exactly once; a job's error stops the taking and is
-    raised in the caller."""
+    """The threads take every chunk exactly once, progress is reported from the calling
+    thread only; a job's error stops the taking and is raised in the caller."""
     chunks: list[Any] = [slice(k, k + 1) for k in range(50)]
     seen: list[int] = []
 
+    reports: list[int] = []
+
     def record(idx: Any) -> None:
+        time.sleep(0.001)  # the calling thread takes some chunks too
         seen.append(idx.start)
 
     for threads in (1, 3):
         seen.clear()
-        loc._pull_chunks(chunks, record, threads, None, 50, 1)
+        reports.clear()
+        loc._pull_chunks(chunks, record, threads,
+                         lambda _: reports.append(threading.get_ident()), 50, 1)
         assert sorted(seen) == list(range(50))
+        assert reports and set(reports) == {threading.get_ident()}  # progress: the caller's
 
     def failing(idx: Any) -> None:
         if idx.start == 7:

@@ -513,12 +513,15 @@ def _pull_chunks(chunks: list[slice | IntArray], job: Callable[[slice | IntArray
                  size: int) -> None:
     """``job`` on every chunk, on ``threads`` threads (the calling one and ``threads`` − 1
     others) that each take the next chunk when done with the last, in order (a thread that
-    runs faster takes more); ``progress`` as the chunks are taken. An error stops the
-    taking and is raised once the threads are done."""
+    runs faster takes more); ``progress`` called from the calling thread only, as it takes
+    chunks (at least five chunks apart). An error stops the taking and is raised once the
+    threads are done."""
     lock = threading.Lock()
     taken = iter(enumerate(chunks))
     stop = threading.Event()
     done = [0]
+    caller = threading.get_ident()
+    reported = [-5]
 
     def worker() -> None:
         while not stop.is_set():
@@ -526,9 +529,12 @@ def _pull_chunks(chunks: list[slice | IntArray], job: Callable[[slice | IntArray
                 count, idx = next(taken, (-1, None))
                 if idx is None:
                     return
-                if progress is not None and count % 5 == 0 and total > size:
-                    progress(f"  locate: {done[0]}/{total} samples")
+                samples = done[0]
                 done[0] += _chunk_length(idx)
+            if (progress is not None and total > size and count - reported[0] >= 5
+                    and threading.get_ident() == caller):
+                reported[0] = count
+                progress(f"  locate: {samples}/{total} samples")
             try:
                 job(idx)
             except BaseException:
