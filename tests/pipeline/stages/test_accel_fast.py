@@ -1,9 +1,9 @@
-"""The fast paths of accel, state and wrench against their references (to 1e-9).
+"""The fast paths of accel and state against their references (to 1e-9).
 
 accel: the Schur complement on the base (compiled) against the dense normal equations, the
 Savitzky–Golay derivative against scipy's over the whole log;
-state: the compiled base-relative kinematics against Pinocchio's loop; wrench: the residual
-with the F/T Jacobians as a view against the copy it replaced.
+state: the compiled base-relative kinematics against Pinocchio's loop (the wrench residual's
+tests are in test_wrench_fast.py).
 """
 
 from __future__ import annotations
@@ -22,7 +22,6 @@ from virtualskin.pipeline.experiments import synthetic_dataset as syn
 from virtualskin.pipeline.stages import accel as ac
 from virtualskin.pipeline.stages import stance
 from virtualskin.pipeline.stages import state as st
-from virtualskin.pipeline.stages import wrench as wr
 from virtualskin.pipeline.stages.state import StateParams, run_state
 
 TOLERANCE = 1e-9
@@ -296,22 +295,3 @@ def test_compiled_stance_integration_equals_the_python_loop():
     reference = st._integrate_stance_reference(t, R, p_base_contact, v_from_foot, stance, 0.02)
     for got, want in zip(fast, reference, strict=True):
         np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
-
-
-# --------------------------------------------------------------------------- wrench
-def test_residual_equals_the_copied_jacobians_form(g1):
-    trajectory = mt.cached_trajectory(g1)
-    signals = mt.signals_of(trajectory)
-    state = run_state(g1, signals, StateParams())
-    terms = dyn.StateTerms(dyn.estimator_model(g1), state.q, state.v)
-    a = np.random.default_rng(9).normal(size=state.v.shape)
-    frames = terms.frames()
-    copied = frames.jacobian[:, frames.index(g1.ft_frame_ids)]
-    reference = (dyn.rnea(terms.est, state.q, state.v, a)
-                 - dyn.joint_torques_full(signals.tau_joints)
-                 - dyn.jacobian_transpose_wrench(copied, signals.ft))
-    np.testing.assert_allclose(wr.residual(g1, signals, state, a, terms), reference,
-                               rtol=1e-12, atol=1e-9)  # the compiled pass
-    np.testing.assert_array_equal(wr.residual_reference(g1, signals, state, a, terms),
-                                  reference)
-    assert np.shares_memory(wr.frame_jacobians(frames, g1.ft_frame_ids), frames.jacobian)

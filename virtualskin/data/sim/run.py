@@ -656,6 +656,22 @@ def _truth_totals(contacts: list[TruthContact]
     return force_world, torque_origin, point_world, link_name
 
 
+def _truth_contact_values(contacts: list[TruthContact]
+                          ) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...], str]:
+    """The truth wrench's force [N] and torque [N·m] about the world origin, the point [m]
+    and the link of a sample's contacts (world frame): their totals when several, the one
+    contact's own values, or zeros and "" when none."""
+    if len(contacts) > 1:
+        f, t, p, link = _truth_totals(contacts)
+        return _vec(f), _vec(t), _vec(p), link
+    if contacts:
+        c = contacts[0]
+        px, py, pz = point = tuple(c.point.tolist())
+        fx, fy, fz = force = tuple(c.force.tolist())
+        return force, (py * fz - pz * fy, pz * fx - px * fz, px * fy - py * fx), point, c.link
+    return _ZERO3, _ZERO3, _ZERO3, ""
+
+
 def _emit_truth(writer: Any, stamp_ns: int, q: FloatArray, v: FloatArray,
                 contacts: list[TruthContact], base_frame: str, payload_json: str | None,
                 joints_json: str | None = None,
@@ -815,18 +831,7 @@ class FastEmitter:
         m["twist"]["twist"]["linear"] = tuple(v[0:3].tolist())
         m["twist"]["twist"]["angular"] = tuple(v[3:6].tolist())
         write(TRUTH_TOPICS["odom"], ODOMETRY, stamp_ns, m)
-        if len(contacts) > 1:
-            f, t, p, link = _truth_totals(contacts)
-            force, torque, point = _vec(f), _vec(t), _vec(p)
-        elif contacts:
-            c = contacts[0]
-            px, py, pz = point = tuple(c.point.tolist())
-            fx, fy, fz = force = tuple(c.force.tolist())
-            torque = (py * fz - pz * fy, pz * fx - px * fz, px * fy - py * fx)
-            link = c.link
-        else:
-            force = torque = point = _ZERO3
-            link = ""
+        force, torque, point, link = _truth_contact_values(contacts)
         m = msgs["wrench"]
         m["wrench"]["force"], m["wrench"]["torque"] = force, torque
         write(TRUTH_TOPICS["wrench"], WRENCH, stamp_ns, m)
@@ -885,18 +890,7 @@ class CdrEmitter(FastEmitter):
         vx, vy, vz, wx, wy, wz = v[0:6].tolist()
         out.append(records["truth_odom"].pack(sec, nanosec, x, y, z, qx, qy, qz, qw, vx, vy,
                                               vz, wx, wy, wz))
-        if len(contacts) > 1:
-            f, t, p, link = _truth_totals(contacts)
-            force, torque, point = _vec(f), _vec(t), _vec(p)
-        elif contacts:
-            c = contacts[0]
-            px, py, pz = point = tuple(c.point.tolist())
-            fx, fy, fz = force = tuple(c.force.tolist())
-            torque = (py * fz - pz * fy, pz * fx - px * fz, px * fy - py * fx)
-            link = c.link
-        else:
-            force = torque = point = _ZERO3
-            link = ""
+        force, torque, point, link = _truth_contact_values(contacts)
         out.append(records["wrench"].pack(sec, nanosec, *force, *torque))
         out.append(records["point"].pack(sec, nanosec, *point))
         strings = self._strings
