@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import threading
+import time
 from dataclasses import replace
 
 import numpy as np
@@ -192,3 +194,30 @@ def test_blas_threads_limits_numpys_blas_inside_the_estimator():
     with dyn.blas_threads():
         inside = [lib["num_threads"] for lib in threadpool_info() if lib["user_api"] == "blas"]
     assert inside and all(n == dyn.BLAS_THREADS for n in inside)
+
+
+def test_pulled_on_threads_returns_every_result_in_order_and_raises_the_first_error():
+    calls: list[int] = []
+
+    def square(k: int) -> int:
+        time.sleep(0.0005)  # the calling thread takes some items too
+        calls.append(threading.get_ident())
+        return k * k
+
+    caller: list[int] = []
+    for threads in (1, 2, 5):
+        calls.clear()
+        caller.clear()
+        got = dyn.pulled_on_threads(range(40), square, threads,
+                                    lambda k: caller.append(threading.get_ident()))
+        assert got == [k * k for k in range(40)]
+        assert caller and set(caller) == {threading.get_ident()}
+        assert len(calls) == 40
+
+    def failing(k: int) -> int:
+        if k == 3:
+            raise ValueError("item 3")
+        return k
+
+    with pytest.raises(ValueError, match="item 3"):
+        dyn.pulled_on_threads(range(40), failing, 2)

@@ -20,10 +20,13 @@ Three things live here, shared by ``state``, ``accel``, ``wrench``, ``momentum``
 """
 from __future__ import annotations
 
+import threading
 import xml.etree.ElementTree as ET
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
 from functools import cached_property
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
 import pinocchio as pin
@@ -49,6 +52,9 @@ if TYPE_CHECKING:
 
 VERSION = "1"
 
+T = TypeVar("T")
+R = TypeVar("R")
+
 RNEA_THREADS = 2
 """Default threads of Pinocchio's parallel RNEA and of the compiled frame-terms kernels
 (``estimator_model(threads=...)``)."""
@@ -68,6 +74,52 @@ def blas_threads(limit: int = BLAS_THREADS) -> Any:
 
     return threadpool_limits(limits=limit, user_api="blas")
 
+
+
+def pulled_on_threads(items: Sequence[T], task: Callable[[T], R], threads: int,
+                      on_caller: Callable[[int], None] | None = None) -> list[R]:
+    """``task(item)`` for every item (their results, in ``items``' order), on ``threads``
+    threads: the calling one and ``threads`` − 1 pool threads each take the next item when
+    done with the last, so a faster or less busy core takes more of them and one the machine
+    does not schedule soon leaves its share to the others (the compiled chunks of ``accel``
+    and ``locate``; the C++ kernels take their blocks the same way).
+
+    ``on_caller(k)``: called on the calling thread just before it runs item ``k`` (progress
+    lines come from there only). An error stops the taking; it is raised once the threads
+    are done.
+    """
+    results: list[Any] = [None] * len(items)
+    taken = iter(range(len(items)))
+    lock = threading.Lock()
+    stop = threading.Event()
+    caller = threading.get_ident()
+
+    def work() -> None:
+        while not stop.is_set():
+            with lock:
+                k = next(taken, -1)
+            if k < 0:
+                return
+            if on_caller is not None and threading.get_ident() == caller:
+                on_caller(k)
+            try:
+                results[k] = task(items[k])
+            except BaseException:
+                stop.set()
+                raise
+
+    threads = max(1, min(threads, len(items)))
+    if threads == 1:
+        work()
+        return results
+    with ThreadPoolExecutor(threads - 1) as pool:
+        others = [pool.submit(work) for _ in range(threads - 1)]
+        try:
+            work()
+        finally:
+            for future in others:
+                future.result()
+    return results
 
 # --------------------------------------------------------------------------- signals
 @dataclass(frozen=True)

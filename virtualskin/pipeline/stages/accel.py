@@ -23,9 +23,6 @@ the derivative filter are discussed in docs/estimator.md.
 from __future__ import annotations
 
 import math
-import threading
-from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -945,33 +942,7 @@ def solve_schur(problem: AccelProblem, layout: SchurLayout, out: FloatArray,
                                   layout.m_joint, layout.row_ptr, layout.col_ptr, begin,
                                   out) < 0)
 
-    return _all_on_threads(solve, range(0, n, chunk), threads)
-
-
-def _all_on_threads(task: Callable[[int], bool], starts: range, threads: int) -> bool:
-    """Whether ``task(start)`` holds for every start, run on ``threads`` threads: the
-    calling thread and ``threads − 1`` pool threads each take the next start until none is
-    left (so a thread the machine does not schedule soon leaves its share to the others,
-    and there is one thread fewer to start than in a pool of ``threads``)."""
-    threads = max(1, min(threads, len(starts)))
-    if threads == 1:
-        return all(task(start) for start in starts)
-    pending = iter(starts)
-    lock = threading.Lock()
-
-    def run() -> bool:
-        intact = True
-        while True:
-            with lock:
-                start = next(pending, None)
-            if start is None:
-                return intact
-            intact = task(start) and intact
-
-    with ThreadPoolExecutor(threads - 1) as pool:
-        others = [pool.submit(run) for _ in range(threads - 1)]
-        mine = run()
-        return all([mine] + [future.result() for future in others])
+    return all(dyn.pulled_on_threads(range(0, n, chunk), solve, threads))
 
 
 def solve_numpy(problem: AccelProblem, threads: int = 1) -> FloatArray:

@@ -63,9 +63,7 @@ per-link cost, point and moment, not Jacobians.
 from __future__ import annotations
 
 import itertools
-import threading
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from functools import partial
 from typing import TYPE_CHECKING, Any
@@ -83,6 +81,7 @@ from virtualskin.models.geometry.ellipsoid import (
     matvec3_t,
 )
 from virtualskin.models.kinematics import link_poses, link_support
+from virtualskin.pipeline import dynamics as dyn
 from virtualskin.pipeline import kernels
 from virtualskin.pipeline.stages.feet import (
     contact_jacobians,
@@ -237,8 +236,6 @@ def kinematics(robot: RobotModel, q: FloatArray, links: tuple[str, ...],
     ``models.kinematics.link_poses``, the same poses to rounding, without the extension);
     without them one ``computeJointJacobians`` per sample here.
     """
-    from virtualskin.pipeline import dynamics as dyn
-
     q = np.asarray(q, dtype=float)
     if q.ndim != 2 or q.shape[1] != robot.nq:
         raise PipelineError(f"q must have shape (N, {robot.nq}), got {q.shape}")
@@ -511,46 +508,19 @@ def _unranked(unlocated: BoolArray) -> _Ranking:
 def _pull_chunks(chunks: list[slice | IntArray], job: Callable[[slice | IntArray], None],
                  threads: int, progress: Callable[[str], None] | None, total: int,
                  size: int) -> None:
-    """``job`` on every chunk, on ``threads`` threads (the calling one and ``threads`` − 1
-    others) that each take the next chunk when done with the last, in order (a thread that
-    runs faster takes more); ``progress`` called from the calling thread only, as it takes
-    chunks (at least five chunks apart). An error stops the taking and is raised once the
-    threads are done."""
-    lock = threading.Lock()
-    taken = iter(enumerate(chunks))
-    stop = threading.Event()
-    done = [0]
-    caller = threading.get_ident()
+    """``job`` on every chunk, on ``threads`` threads taking the next chunk in turn
+    (``dynamics.pulled_on_threads``); ``progress`` from the calling thread only, at least
+    five chunks apart, with the samples of the chunks taken before (of ``total``, when more
+    than one chunk of ``size``)."""
+    before = np.concatenate([[0], np.cumsum([_chunk_length(idx) for idx in chunks])])
     reported = [-5]
 
-    def worker() -> None:
-        while not stop.is_set():
-            with lock:
-                count, idx = next(taken, (-1, None))
-                if idx is None:
-                    return
-                samples = done[0]
-                done[0] += _chunk_length(idx)
-            if (progress is not None and total > size and count - reported[0] >= 5
-                    and threading.get_ident() == caller):
-                reported[0] = count
-                progress(f"  locate: {samples}/{total} samples")
-            try:
-                job(idx)
-            except BaseException:
-                stop.set()
-                raise
+    def report(k: int) -> None:
+        if progress is not None and total > size and k - reported[0] >= 5:
+            reported[0] = k
+            progress(f"  locate: {int(before[k])}/{total} samples")
 
-    if threads <= 1 or len(chunks) <= 1:
-        worker()
-        return
-    with ThreadPoolExecutor(threads - 1) as pool:
-        others = [pool.submit(worker) for _ in range(threads - 1)]
-        try:
-            worker()
-        finally:
-            for future in others:
-                future.result()
+    dyn.pulled_on_threads(chunks, job, threads, report)
 
 
 def _compiled_chunk(idx: slice | IntArray, kin: Kinematics, delta: FloatArray,
@@ -649,8 +619,6 @@ class UnknownFeet:
 def unknown_feet(robot: RobotModel, q: FloatArray, stance: BoolArray, noise: NoiseModel,
                  state_terms: StateTerms | None = None) -> UnknownFeet:
     """``UnknownFeet`` from the stance mask (N, n_contacts) and the noise model."""
-    from virtualskin.pipeline import dynamics as dyn
-
     contacts = unsensed_contacts(robot)
     terms = (state_terms.check(robot, q) if state_terms is not None
              else dyn.state_terms(robot, q, np.zeros((len(q), robot.nv)))).frames()
