@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pinocchio as pin
 
 from virtualskin.models.conventions import (
     BoolArray,
@@ -16,11 +17,15 @@ from virtualskin.models.robot import RobotModel
 
 def link_support(robot: RobotModel, links: tuple[str, ...]) -> BoolArray:
     """``(L, nv)`` bool: the velocity columns on each link's path to the root."""
-    model = robot.model  # its vectors read once: each boost.python access costs µs
+    return joint_support(robot.model, [robot.link(name).joint_id for name in links])
+
+
+def joint_support(model: pin.Model, joints: list[int]) -> BoolArray:
+    """``(L, nv)`` bool: the velocity columns on each joint's path to the root (the columns a
+    Jacobian of a frame on that joint can have nonzero)."""
     parents, idx_v, nv = list(model.parents), list(model.idx_vs), list(model.nvs)
-    support = np.zeros((len(links), robot.nv), dtype=bool)
-    for k, name in enumerate(links):
-        joint = robot.link(name).joint_id
+    support = np.zeros((len(joints), model.nv), dtype=bool)  # vectors read once: µs per access
+    for k, joint in enumerate(joints):
         while joint > 0:
             support[k, idx_v[joint]: idx_v[joint] + nv[joint]] = True
             joint = parents[joint]

@@ -31,6 +31,7 @@ import numpy as np
 
 from virtualskin.errors import PipelineError
 from virtualskin.models.conventions import GRAVITY_WORLD, BoolArray, FloatArray, IntArray, skew
+from virtualskin.models.kinematics import joint_support
 from virtualskin.pipeline import dynamics as dyn
 from virtualskin.pipeline.stages.stance import contact_mask, contact_rules
 
@@ -318,13 +319,7 @@ def frame_support(est: dyn.EstimatorModel, frame_id: int) -> BoolArray:
     coordinates of the joints that support the frame (the base and its chain). Pinocchio
     writes only these columns of ``getFrameJacobian`` (the kernels and the reference loop
     pass it a zeroed matrix), so the others are exactly zero, whatever the state."""
-    model = est.model
-    support = np.zeros(est.nv, dtype=bool)
-    for joint in model.supports[model.frames[frame_id].parentJoint]:
-        if joint > 0:
-            start = model.idx_vs[joint]
-            support[start:start + model.nvs[joint]] = True
-    return support
+    return joint_support(est.model, [est.model.frames[frame_id].parentJoint])[0]
 
 
 def imu_terms_reference(v: FloatArray, r: FloatArray, R_BS: FloatArray,
